@@ -1,0 +1,233 @@
+//! Checkpoint files: one safetensors file with every weight (A and B included), the full config and
+//! the training provenance in its metadata. Written atomically.
+
+use crate::model::{Cknet, Config};
+use candle_core::{DType, Device, Tensor};
+use safetensors::tensor::{Dtype, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_NAME: &str = "cknet-checkpoint";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a cknet checkpoint ({reason})")]
+    Format { path: PathBuf, reason: String },
+    #[error("{path}: the weights do not fit the config: {source}")]
+    Mismatch {
+        path: PathBuf,
+        #[source]
+        source: candle_core::Error,
+    },
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Where a checkpoint came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Provenance {
+    pub dataset_id: Option<String>,
+    /// Optimiser steps taken.
+    pub steps: usize,
+    pub val_loss: Option<f64>,
+    /// Seconds since the Unix epoch when the file was written.
+    pub created_unix: u64,
+    /// Training wall time so far, resumed segments included.
+    pub wall_seconds: f64,
+    pub cknet_version: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    pub config: Config,
+    pub provenance: Provenance,
+    /// f32 tensors by variable name.
+    pub tensors: BTreeMap<String, Tensor>,
+}
+
+/// Serialises named f32 tensors with one metadata entry, `format` → `payload` as JSON (checkpoints and
+/// optimiser state share this). A single entry keeps the bytes deterministic: safetensors writes its
+/// metadata map in hash order.
+pub fn encode_tensors(
+    tensors: &BTreeMap<String, Tensor>,
+    format: &str,
+    payload: &serde_json::Value,
+) -> Result<Vec<u8>> {
+    let metadata = HashMap::from([(format.to_string(), payload.to_string())]);
+    let mut bytes = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let data: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        let raw: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        bytes.push((name.clone(), t.dims().to_vec(), raw));
+    }
+    let views: Vec<(String, TensorView)> = bytes
+        .iter()
+        .map(|(n, shape, raw)| {
+            let v = TensorView::new(Dtype::F32, shape.clone(), raw).expect("sizes agree");
+            (n.clone(), v)
+        })
+        .collect();
+    Ok(safetensors::serialize(views, Some(metadata)).expect("in-memory serialisation"))
+}
+
+/// Parses named f32 tensors and the JSON payload of the `format` entry.
+pub fn decode_tensors(
+    path: &Path,
+    bytes: &[u8],
+    format: &str,
+    device: &Device,
+) -> Result<(BTreeMap<String, Tensor>, serde_json::Value)> {
+    let bad = |reason: String| Error::Format {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let payload = metadata
+        .get(format)
+        .ok_or_else(|| bad(format!("no '{format}' entry in the header")))?;
+    let payload: serde_json::Value =
+        serde_json::from_str(payload).map_err(|e| bad(format!("{format}: {e}")))?;
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(format!(
+                "tensor {name} is {:?}, expected F32",
+                view.dtype()
+            )));
+        }
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect();
+        tensors.insert(name, Tensor::from_vec(values, view.shape(), device)?);
+    }
+    Ok((tensors, payload))
+}
+
+impl Checkpoint {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let payload = serde_json::json!({
+            "format_version": FORMAT_VERSION,
+            "config": self.config,
+            "provenance": self.provenance,
+        });
+        encode_tensors(&self.tensors, FORMAT_NAME, &payload)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let bytes = self.to_bytes()?;
+        crate::fsio::atomic_write(path, &bytes).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes(path, &bytes, device)
+    }
+
+    pub fn from_bytes(path: &Path, bytes: &[u8], device: &Device) -> Result<Self> {
+        let bad = |reason: String| Error::Format {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let (tensors, payload) = decode_tensors(path, bytes, FORMAT_NAME, device)?;
+        let version = payload.get("format_version").and_then(|v| v.as_u64());
+        if version != Some(FORMAT_VERSION as u64) {
+            return Err(bad(format!(
+                "format version {version:?}, this build reads {FORMAT_VERSION}"
+            )));
+        }
+        let field = |k: &str| {
+            payload
+                .get(k)
+                .cloned()
+                .ok_or_else(|| bad(format!("no '{k}' entry")))
+        };
+        let config: Config =
+            serde_json::from_value(field("config")?).map_err(|e| bad(format!("config: {e}")))?;
+        config.validate().map_err(|e| bad(format!("config: {e}")))?;
+        let provenance: Provenance = serde_json::from_value(field("provenance")?)
+            .map_err(|e| bad(format!("provenance: {e}")))?;
+        let ckpt = Self {
+            config,
+            provenance,
+            tensors,
+        };
+        // Building the model checks every shape.
+        ckpt.model(device).map_err(|e| match e {
+            Error::Candle(source) => Error::Mismatch {
+                path: path.to_path_buf(),
+                source,
+            },
+            other => other,
+        })?;
+        Ok(ckpt)
+    }
+
+    /// The inference model built from these weights.
+    pub fn model(&self, device: &Device) -> Result<Cknet> {
+        let map: HashMap<String, Tensor> = self
+            .tensors
+            .iter()
+            .map(|(k, v)| Ok((k.clone(), v.to_device(device)?)))
+            .collect::<candle_core::Result<_>>()?;
+        let vb = candle_nn::VarBuilder::from_tensors(map, DType::F32, device);
+        Ok(Cknet::new(vb, &self.config.model)?)
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.tensors.values().map(|t| t.elem_count()).sum()
+    }
+
+    /// A and B as f64 nalgebra matrices (B has zero columns for unforced models).
+    pub fn system_matrices(&self) -> Result<(nalgebra::DMatrix<f64>, nalgebra::DMatrix<f64>)> {
+        system_matrices(
+            &self.tensors[crate::model::A_NAME],
+            self.tensors.get(crate::model::B_NAME),
+        )
+    }
+}
+
+/// Converts candle A `[L, L]` and B `[L, n]` to nalgebra.
+pub fn system_matrices(
+    a: &Tensor,
+    b: Option<&Tensor>,
+) -> Result<(nalgebra::DMatrix<f64>, nalgebra::DMatrix<f64>)> {
+    let to_matrix = |t: &Tensor| -> Result<nalgebra::DMatrix<f64>> {
+        let (r, c) = t.dims2()?;
+        let v: Vec<f64> = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+        Ok(nalgebra::DMatrix::from_row_slice(r, c, &v))
+    };
+    let a = to_matrix(a)?;
+    let b = match b {
+        Some(b) => to_matrix(b)?,
+        None => nalgebra::DMatrix::zeros(a.nrows(), 0),
+    };
+    Ok((a, b))
+}
+
+pub fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}

@@ -1,0 +1,381 @@
+//! `cknet collect`: episodes from the simulators under exploring controllers, split and saved.
+//!
+//! CartPole: an LQR on the true state (the gain comes from the discrete Riccati equation of the
+//! simulator's own finite-difference linearisation), tracking a cart set-point redrawn every 40-80 steps
+//! in [-1.5, 1.5] m, plus Ornstein-Uhlenbeck noise (σ = 0.35): the pole stays up while the cart travels
+//! the track. MountainCar: energy pumping toward a target energy redrawn every 50-120 steps (uniform
+//! between the valley floor and a little above the goal's potential), plus Gaussian noise (σ = 0.3):
+//! the car sweeps the whole valley in both directions and reaches the goal in some episodes but not all.
+//! Episodes are generated in parallel; each has its own RNG seeded from (seed, episode index), so the
+//! bytes do not depend on the thread count.
+
+use super::dataset::{write_split, DatasetMeta, EpisodeData, Split, FORMAT_VERSION};
+use super::{Error, Result};
+use crate::env::{cartpole, mountaincar::MountainCar, EnvKind, Preprocess, Simulator};
+use nalgebra::{Matrix1, Matrix4, RowVector4, Vector4};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone)]
+pub struct CollectOptions {
+    pub env: EnvKind,
+    pub out: PathBuf,
+    /// Total episodes; `None` takes the paper's Table I (CartPole 250, MountainCar 240).
+    pub episodes: Option<usize>,
+    pub seed: u64,
+    pub preprocess: Preprocess,
+    /// Episode length range in steps (inclusive); `None` takes Table I.
+    pub steps: Option<(usize, usize)>,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct CollectSummary {
+    pub episodes: [usize; 3],
+    pub frames: usize,
+    pub bytes_on_disk: u64,
+    pub seconds: f64,
+    /// CartPole: episodes ended early because the pole fell; MountainCar: episodes that reached the goal.
+    pub notable_episodes: usize,
+    pub notable_label: &'static str,
+}
+
+impl EnvKind {
+    /// Table I: (test, val, train) episodes.
+    pub fn table_one_split(self) -> (usize, usize, usize) {
+        match self {
+            EnvKind::CartPole => (25, 25, 200),
+            EnvKind::MountainCar => (20, 20, 200),
+        }
+    }
+
+    /// Table I: episode length range in steps.
+    pub fn table_one_steps(self) -> (usize, usize) {
+        match self {
+            EnvKind::CartPole => (200, 300),
+            EnvKind::MountainCar => (300, 400),
+        }
+    }
+
+    pub fn controller_description(self) -> &'static str {
+        match self {
+            EnvKind::CartPole => {
+                "LQR on the true state tracking a random cart set-point + OU noise"
+            }
+            EnvKind::MountainCar => "energy pumping to a redrawn target energy + Gaussian noise",
+        }
+    }
+}
+
+/// Splits `total` episodes in Table I's proportions (test, val, train), each split at least one.
+pub fn split_counts(env: EnvKind, total: usize) -> Result<(usize, usize, usize)> {
+    let (te, va, tr) = env.table_one_split();
+    if total == te + va + tr {
+        return Ok((te, va, tr));
+    }
+    if total < 3 {
+        return Err(Error::Options(format!(
+            "--episodes must be at least 3 (one per split), got {total}"
+        )));
+    }
+    let share = |k: usize| {
+        ((total * k) as f64 / (te + va + tr) as f64)
+            .round()
+            .max(1.0) as usize
+    };
+    let (test, val) = (share(te), share(va));
+    Ok((test, val, total - test - val))
+}
+
+pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
+    opts.preprocess.validate()?;
+    let total = opts.episodes.unwrap_or_else(|| {
+        let (a, b, c) = opts.env.table_one_split();
+        a + b + c
+    });
+    let (test, val, train) = split_counts(opts.env, total)?;
+    let (min_steps, max_steps) = opts.steps.unwrap_or_else(|| opts.env.table_one_steps());
+    if min_steps == 0 || min_steps > max_steps {
+        return Err(Error::Options(format!(
+            "episode length range {min_steps}..={max_steps} is empty"
+        )));
+    }
+    std::fs::create_dir_all(&opts.out).map_err(|source| Error::Io {
+        path: opts.out.clone(),
+        source,
+    })?;
+    let started = std::time::Instant::now();
+    let bar = crate::progress::bar(total as u64, "episodes", opts.progress);
+    let episodes: Vec<(EpisodeData, bool)> = (0..total)
+        .into_par_iter()
+        .map(|i| {
+            let ep = run_episode(opts, i, min_steps, max_steps);
+            bar.inc(1);
+            ep
+        })
+        .collect();
+    bar.finish_and_clear();
+    let notable_episodes = episodes.iter().filter(|e| e.1).count();
+    let episodes: Vec<EpisodeData> = episodes.into_iter().map(|e| e.0).collect();
+
+    let mut bytes_on_disk = 0;
+    let bounds = [
+        (Split::Test, 0, test),
+        (Split::Val, test, test + val),
+        (Split::Train, test + val, total),
+    ];
+    for (split, a, b) in bounds {
+        let meta = DatasetMeta {
+            format_version: FORMAT_VERSION,
+            dataset_id: dataset_id(opts.env, opts.seed, total, &opts.preprocess),
+            env: opts.env,
+            split,
+            seed: opts.seed,
+            preprocess: opts.preprocess,
+            control_dim: opts.env.control_dim(),
+            state_dim: opts.env.state_dim(),
+            episodes: b - a,
+            frames: 0,
+            dt: opts.env.dt(),
+            controller: opts.env.controller_description().into(),
+        };
+        bytes_on_disk += write_split(&opts.out, &meta, &episodes[a..b])?;
+    }
+    Ok(CollectSummary {
+        episodes: [test, val, train],
+        frames: episodes
+            .iter()
+            .map(|e| e.states.len() / opts.env.state_dim())
+            .sum(),
+        bytes_on_disk,
+        seconds: started.elapsed().as_secs_f64(),
+        notable_episodes,
+        notable_label: match opts.env {
+            EnvKind::CartPole => "ended early (pole fell)",
+            EnvKind::MountainCar => "reached the goal",
+        },
+    })
+}
+
+pub fn dataset_id(env: EnvKind, seed: u64, episodes: usize, p: &Preprocess) -> String {
+    format!("{env}-s{seed}-e{episodes}-{}x{}", p.height, p.width)
+}
+
+/// One episode; the flag is [`CollectSummary::notable_episodes`]'s criterion.
+fn run_episode(
+    opts: &CollectOptions,
+    index: usize,
+    min_steps: usize,
+    max_steps: usize,
+) -> (EpisodeData, bool) {
+    let mut rng =
+        StdRng::seed_from_u64(opts.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let steps = rng.random_range(min_steps..=max_steps);
+    let mut sim = opts.env.reset(&mut rng);
+    let mut controller = Controller::new(opts.env, &mut rng);
+    let mut ep = EpisodeData::default();
+    let record = |sim: &dyn Simulator, ep: &mut EpisodeData| {
+        ep.frames.extend(opts.preprocess.apply(&sim.render()));
+        ep.states.extend(sim.state());
+    };
+    record(sim.as_ref(), &mut ep);
+    let mut flag = false;
+    for _ in 0..steps {
+        // Stored as f32, so apply the f32 value: the recorded data replay exactly.
+        let u = controller.act(&sim.state(), &mut rng) as f32;
+        let outcome = sim.step(u as f64);
+        ep.controls.push(u);
+        record(sim.as_ref(), &mut ep);
+        if outcome.terminated {
+            flag = true;
+            // A fallen pole ends a CartPole episode; MountainCar data goes on past the goal.
+            if opts.env == EnvKind::CartPole {
+                break;
+            }
+        }
+    }
+    (ep, flag)
+}
+
+enum Controller {
+    CartPole {
+        gain: RowVector4<f64>,
+        setpoint: f64,
+        until_redraw: usize,
+        noise: f64,
+    },
+    MountainCar {
+        target_energy: f64,
+        until_redraw: usize,
+    },
+}
+
+impl Controller {
+    fn new(env: EnvKind, rng: &mut StdRng) -> Self {
+        match env {
+            EnvKind::CartPole => Controller::CartPole {
+                gain: cartpole_lqr_gain(),
+                setpoint: 0.0,
+                until_redraw: rng.random_range(40..=80),
+                noise: 0.0,
+            },
+            EnvKind::MountainCar => Controller::MountainCar {
+                target_energy: draw_target_energy(rng),
+                until_redraw: rng.random_range(50..=120),
+            },
+        }
+    }
+
+    fn act(&mut self, state: &[f64], rng: &mut StdRng) -> f64 {
+        let gauss =
+            |rng: &mut StdRng, sigma: f64| Normal::new(0.0, sigma).expect("sigma > 0").sample(rng);
+        match self {
+            Controller::CartPole {
+                gain,
+                setpoint,
+                until_redraw,
+                noise,
+            } => {
+                *until_redraw -= 1;
+                if *until_redraw == 0 {
+                    *setpoint = rng.random_range(-1.5..=1.5);
+                    *until_redraw = rng.random_range(40..=80);
+                }
+                // Ornstein-Uhlenbeck exploration noise, stationary σ = 0.35.
+                *noise += -0.15 * *noise + gauss(rng, 0.35 * (1.0f64 - 0.85 * 0.85).sqrt());
+                let error = Vector4::new(
+                    (state[0] - *setpoint).clamp(-0.5, 0.5),
+                    state[1],
+                    state[2],
+                    state[3],
+                );
+                (-(*gain * error)[0] + *noise).clamp(-1.0, 1.0)
+            }
+            Controller::MountainCar {
+                target_energy,
+                until_redraw,
+            } => {
+                *until_redraw -= 1;
+                if *until_redraw == 0 {
+                    *target_energy = draw_target_energy(rng);
+                    *until_redraw = rng.random_range(50..=120);
+                }
+                let (x, v) = (state[0], state[1]);
+                let direction = if v >= 0.0 { 1.0 } else { -1.0 };
+                let deficit = *target_energy - MountainCar::energy(x, v);
+                let u = if deficit > 0.0 {
+                    direction
+                } else {
+                    -direction * (deficit.abs() / 2e-4).min(1.0)
+                };
+                (u + gauss(rng, 0.3)).clamp(-1.0, 1.0)
+            }
+        }
+    }
+}
+
+/// Between the valley floor (-8.3e-4) and a little above the goal's potential (8.1e-4).
+fn draw_target_energy(rng: &mut StdRng) -> f64 {
+    rng.random_range(-7.0e-4..=1.0e-3)
+}
+
+/// Discrete LQR gain (in units of the normalised control) for the simulator linearised at upright,
+/// Q = diag(1, 1, 10, 1), R = 1, from iterating the Riccati equation to convergence.
+pub fn cartpole_lqr_gain() -> RowVector4<f64> {
+    let f = |s: [f64; 4], u: f64| {
+        let mut sim = cartpole::CartPole::new(s);
+        sim.step(u);
+        Vector4::from(sim.state)
+    };
+    let eps = 1e-6;
+    let base = f([0.0; 4], 0.0);
+    let mut a = Matrix4::zeros();
+    for j in 0..4 {
+        let mut s = [0.0; 4];
+        s[j] = eps;
+        a.set_column(j, &((f(s, 0.0) - base) / eps));
+    }
+    let b = (f([0.0; 4], eps) - base) / eps;
+    let q = Matrix4::from_diagonal(&Vector4::new(1.0, 1.0, 10.0, 1.0));
+    let r = Matrix1::new(1.0);
+    let mut p = q;
+    let mut k = RowVector4::zeros();
+    for _ in 0..10_000 {
+        let s = r + b.transpose() * p * b;
+        k = (b.transpose() * p * a) / s[0];
+        let next = q + a.transpose() * p * (a - b * k);
+        let done = (next - p).abs().max() < 1e-10;
+        p = next;
+        if done {
+            break;
+        }
+    }
+    k
+}
+
+/// A contact sheet: `rows` episodes from `path`'s split, `cols` frames each, evenly spaced.
+pub fn preview(dataset: &super::Dataset, rows: usize, cols: usize, out: &Path) -> Result<()> {
+    let (h, w) = dataset.frame_size();
+    let rows = rows.min(dataset.episodes()).max(1);
+    let gap = 2;
+    let mut sheet = image::GrayImage::from_pixel(
+        (cols * (w + gap) + gap) as u32,
+        (rows * (h + gap) + gap) as u32,
+        image::Luma([96]),
+    );
+    for r in 0..rows {
+        let e = r * dataset.episodes() / rows;
+        let len = dataset.episode_len(e);
+        for c in 0..cols {
+            let t = c * (len - 1) / (cols - 1).max(1);
+            let frame = dataset.frame(e, t);
+            for y in 0..h {
+                for x in 0..w {
+                    sheet.put_pixel(
+                        (gap + c * (w + gap) + x) as u32,
+                        (gap + r * (h + gap) + y) as u32,
+                        image::Luma([frame[y * w + x]]),
+                    );
+                }
+            }
+        }
+    }
+    crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out).map_err(
+        |source| Error::Io {
+            path: out.to_path_buf(),
+            source,
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lqr_gain_stabilises_the_linearised_pole() {
+        let k = cartpole_lqr_gain();
+        let mut sim = cartpole::CartPole::new([0.0, 0.0, 0.1, 0.0]);
+        for _ in 0..500 {
+            let u = (-(k * Vector4::from(sim.state))[0]).clamp(-1.0, 1.0);
+            assert!(!sim.step(u).terminated, "pole fell at {:?}", sim.state);
+        }
+        assert!(sim.state[2].abs() < 1e-3, "theta {}", sim.state[2]);
+    }
+
+    #[test]
+    fn split_counts_follow_table_one() {
+        assert_eq!(split_counts(EnvKind::CartPole, 250).unwrap(), (25, 25, 200));
+        assert_eq!(
+            split_counts(EnvKind::MountainCar, 240).unwrap(),
+            (20, 20, 200)
+        );
+        let (a, b, c) = split_counts(EnvKind::CartPole, 10).unwrap();
+        assert_eq!(a + b + c, 10);
+        assert!(a >= 1 && b >= 1 && c >= 1);
+        assert!(split_counts(EnvKind::CartPole, 2).is_err());
+    }
+}

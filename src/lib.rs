@@ -1,0 +1,32 @@
+//! cknet: CKNet (a convolutional Koopman network) for controlled systems seen through pixels.
+//!
+//! An encoder maps a stack of `c` frames to a latent `z`, a learned linear system `z' = A z + B u`
+//! predicts it forward, and a decoder maps latents back to frames. This crate collects pixel data from
+//! built-in simulators, trains the network (the paper's Algorithm 1), analyses the learned system and
+//! serves it over gRPC.
+//!
+//! Module map (data flows top to bottom):
+//! - [`env`]: CartPole and MountainCar physics (Gymnasium's), their 600×400 renderer, frame preprocessing.
+//! - [`data`]: `cknet collect` (exploring controllers), the safetensors dataset format, the window reader.
+//! - [`model`]: the network in candle (config, fast CPU convolutions, encoder, decoder, Koopman rollout);
+//!   no I/O.
+//! - [`analysis`]: eigenvalues, Kalman rank and PBH test of (A, B) with nalgebra.
+//! - [`checkpoint`]: the checkpoint file (weights + config + provenance).
+//! - [`train`]: losses (eqs. 10-16), Adam, the training loop with validation, metrics and resume.
+//! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
+//! - [`bench`]: `cknet bench`, timings of training and inference.
+//! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
+//! - [`fsio`], [`imageio`], [`progress`]: atomic writes, PNG helpers, progress bars.
+
+pub mod analysis;
+pub mod bench;
+pub mod checkpoint;
+pub mod cli;
+pub mod data;
+pub mod env;
+pub mod fsio;
+pub mod imageio;
+pub mod model;
+pub mod progress;
+pub mod serve;
+pub mod train;

@@ -1,0 +1,347 @@
+//! Model and training configuration: serde structs stored in TOML files and in checkpoint metadata.
+//!
+//! The paper's Tables II and III did not survive text extraction; the presets below are this project's
+//! choices (see `preset_notes`), every value overridable from a TOML file or the command line.
+
+use crate::env::{EnvKind, Preprocess};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderKind {
+    /// The MLP outputs the latent directly.
+    Deterministic,
+    /// The MLP outputs mean and ln σ; training samples (eq. 5), inference uses the mean.
+    Variational,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LatentActivation {
+    None,
+    Tanh,
+}
+
+/// The network: sizes of every block. Convolutions are all kernel 4, stride 2, padding 1 (each halves
+/// the image); the decoder mirrors the encoder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Environment the model was made for, if any (for the daemon's preprocessing of PNG input).
+    pub env: Option<EnvKind>,
+    /// Input height and width in pixels.
+    pub height: usize,
+    pub width: usize,
+    /// c: frames stacked as input channels.
+    pub stack: usize,
+    /// c': decoder output channels, c (all input frames) or 1 (the newest frame).
+    pub out_channels: usize,
+    /// L: latent dimension.
+    pub latent: usize,
+    /// n: control dimension (0 for unforced systems).
+    pub controls: usize,
+    /// Output channels of each encoder convolution.
+    pub conv_channels: Vec<usize>,
+    /// Hidden widths of the encoder MLP (the decoder MLP mirrors them).
+    pub mlp_hidden: Vec<usize>,
+    pub encoder: EncoderKind,
+    pub latent_activation: LatentActivation,
+    /// Initial bias of the decoder's last layer: sigmoid(4) ≈ 0.98, near the white background, which
+    /// keeps the run off the all-white collapse (see the method notes' pitfalls).
+    pub decoder_last_bias: f32,
+    /// Frame period in seconds (for continuous-time eigenvalues ln(λ)/dt).
+    pub dt: f64,
+    /// How raw frames become input; `None` when the model was trained on synthetic data.
+    pub preprocess: Option<Preprocess>,
+}
+
+/// Algorithm 1's hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// p: reconstructed steps of each window.
+    pub recon_steps: usize,
+    /// p_l: steps of the linearity loss.
+    pub linear_steps: usize,
+    /// p_p: steps of the prediction loss.
+    pub pred_steps: usize,
+    /// τ_l: auxiliary weight ρ_i = 1 + tanh(τ_l i) on the linearity loss (eq. 14).
+    pub tau_linear: f64,
+    /// τ_p: auxiliary weight ι_i = 1 + tanh(τ_p i) on the prediction loss (eq. 14).
+    pub tau_pred: f64,
+    /// α1..α4 of eq. 16: linearity, reconstruction, prediction, L2.
+    pub alpha: [f64; 4],
+    /// Weight of the optional KL term of the variational encoder (the paper uses none).
+    pub kl_weight: f64,
+    pub learning_rate: f64,
+    /// Linear learning-rate warm-up from 0 over this many steps.
+    pub warmup_steps: usize,
+    pub batch_size: usize,
+    pub steps: usize,
+    pub seed: u64,
+    /// Validation every this many steps, on this many batches of the val split.
+    pub val_every: usize,
+    pub val_batches: usize,
+    /// Checkpoint every this many steps (and at the end).
+    pub checkpoint_every: usize,
+    /// Relative tolerance of the Kalman rank: singular values below `tol * σ_max` count as zero.
+    pub rank_tolerance: f64,
+}
+
+impl TrainConfig {
+    /// ms = max(p, p_l, p_p): the window's number of transitions.
+    pub fn window_steps(&self) -> usize {
+        self.recon_steps.max(self.linear_steps).max(self.pred_steps)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// A name for the model (checkpoint metadata, the daemon's model info).
+    pub name: String,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    Cartpole,
+    Mountaincar,
+    Tiny,
+}
+
+impl Preset {
+    pub fn config(self) -> Config {
+        match self {
+            Preset::Cartpole => cartpole(),
+            Preset::Mountaincar => mountaincar(),
+            Preset::Tiny => tiny(),
+        }
+    }
+}
+
+/// Why the presets are what they are.
+pub fn preset_notes() -> &'static str {
+    "cartpole: 40x120 input, c=2, c'=1, four convolutions 32-32-64-64 (the paper's CartPole net has one \
+more than MountainCar's) down to 64x2x7, MLP 896-256-32. mountaincar: 64x64, c=2, c'=1, three convolutions \
+32-32-64 down to 64x8x8, MLP 4096-256-32. Both: L=32, p=p_l=p_p=10, tau_l=tau_p=0.05, alpha=(1,1,1,1e-7), \
+Adam lr 1e-3 with 100 warm-up steps, batch 32. Sizes were picked so that a training step fits a 2-core CPU \
+budget (see `cknet bench train`) and a checkpoint stays a few MB; p=10 rather than the reference run's 20 \
+halves the step cost. tiny: 16x16, c=2, two convolutions 4-8, L=4, for tests."
+}
+
+fn base_train() -> TrainConfig {
+    TrainConfig {
+        recon_steps: 10,
+        linear_steps: 10,
+        pred_steps: 10,
+        tau_linear: 0.05,
+        tau_pred: 0.05,
+        alpha: [1.0, 1.0, 1.0, 1e-7],
+        kl_weight: 0.0,
+        learning_rate: 1e-3,
+        warmup_steps: 100,
+        batch_size: 32,
+        steps: 20_000,
+        seed: 0,
+        val_every: 250,
+        val_batches: 4,
+        checkpoint_every: 250,
+        rank_tolerance: 1e-7,
+    }
+}
+
+fn cartpole() -> Config {
+    Config {
+        name: "cartpole".into(),
+        model: ModelConfig {
+            env: Some(EnvKind::CartPole),
+            height: 40,
+            width: 120,
+            stack: 2,
+            out_channels: 1,
+            latent: 32,
+            controls: 1,
+            conv_channels: vec![32, 32, 64, 64],
+            mlp_hidden: vec![256],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 4.0,
+            dt: EnvKind::CartPole.dt(),
+            preprocess: Some(Preprocess::cartpole()),
+        },
+        train: base_train(),
+    }
+}
+
+fn mountaincar() -> Config {
+    Config {
+        name: "mountaincar".into(),
+        model: ModelConfig {
+            env: Some(EnvKind::MountainCar),
+            height: 64,
+            width: 64,
+            stack: 2,
+            out_channels: 1,
+            latent: 32,
+            controls: 1,
+            conv_channels: vec![32, 32, 64],
+            mlp_hidden: vec![256],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 4.0,
+            dt: EnvKind::MountainCar.dt(),
+            preprocess: Some(Preprocess::mountaincar()),
+        },
+        train: base_train(),
+    }
+}
+
+fn tiny() -> Config {
+    Config {
+        name: "tiny".into(),
+        model: ModelConfig {
+            env: None,
+            height: 16,
+            width: 16,
+            stack: 2,
+            out_channels: 1,
+            latent: 4,
+            controls: 1,
+            conv_channels: vec![4, 8],
+            mlp_hidden: vec![16],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 0.0,
+            dt: 0.1,
+            preprocess: None,
+        },
+        train: TrainConfig {
+            recon_steps: 3,
+            linear_steps: 3,
+            pred_steps: 3,
+            batch_size: 4,
+            steps: 30,
+            warmup_steps: 0,
+            val_every: 10,
+            val_batches: 1,
+            checkpoint_every: 10,
+            learning_rate: 3e-3,
+            ..base_train()
+        },
+    }
+}
+
+impl ModelConfig {
+    /// Spatial sizes after each convolution, input first.
+    pub fn feature_sizes(&self) -> Vec<(usize, usize)> {
+        let mut sizes = vec![(self.height, self.width)];
+        for _ in &self.conv_channels {
+            let (h, w) = *sizes.last().expect("non-empty");
+            sizes.push((conv_out(h), conv_out(w)));
+        }
+        sizes
+    }
+
+    /// Length of the flattened convolutional features.
+    pub fn flat_features(&self) -> usize {
+        let (h, w) = *self.feature_sizes().last().expect("non-empty");
+        h * w * self.conv_channels.last().copied().unwrap_or(self.stack)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.stack == 0 {
+            return Err("model.stack (c) must be at least 1".into());
+        }
+        if self.out_channels != 1 && self.out_channels != self.stack {
+            return Err(format!(
+                "model.out_channels (c') must be 1 or c = {}, got {}",
+                self.stack, self.out_channels
+            ));
+        }
+        if self.latent == 0 || self.latent > 4096 {
+            return Err(format!(
+                "model.latent must be within 1..=4096, got {}",
+                self.latent
+            ));
+        }
+        if self.conv_channels.contains(&0) || self.mlp_hidden.contains(&0) {
+            return Err("model.conv_channels and model.mlp_hidden must be positive".into());
+        }
+        for (i, (h, w)) in self.feature_sizes().into_iter().enumerate().skip(1) {
+            if h == 0 || w == 0 {
+                return Err(format!(
+                    "{}x{} input is too small for {} convolutions (layer {i} has no pixels)",
+                    self.height,
+                    self.width,
+                    self.conv_channels.len()
+                ));
+            }
+        }
+        if !(self.dt > 0.0 && self.dt.is_finite()) {
+            return Err(format!("model.dt must be positive, got {}", self.dt));
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    pub fn validate(&self) -> Result<(), String> {
+        self.model.validate()?;
+        let t = &self.train;
+        if t.recon_steps == 0 || t.linear_steps == 0 || t.pred_steps == 0 {
+            return Err("train.recon_steps, linear_steps and pred_steps must be at least 1".into());
+        }
+        if t.batch_size == 0 || t.val_every == 0 || t.checkpoint_every == 0 {
+            return Err(
+                "train.batch_size, val_every and checkpoint_every must be at least 1".into(),
+            );
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return Err(format!(
+                "train.learning_rate must be positive, got {}",
+                t.learning_rate
+            ));
+        }
+        if t.alpha.iter().any(|a| !a.is_finite() || *a < 0.0) {
+            return Err(format!(
+                "train.alpha must be non-negative, got {:?}",
+                t.alpha
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Output size of a kernel-4, stride-2, padding-1 convolution.
+pub fn conv_out(size: usize) -> usize {
+    (size + 2).saturating_sub(4) / 2 + 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_round_trip_through_toml() {
+        for p in [Preset::Cartpole, Preset::Mountaincar, Preset::Tiny] {
+            let c = p.config();
+            c.validate().unwrap();
+            let text = toml::to_string(&c).unwrap();
+            assert_eq!(toml::from_str::<Config>(&text).unwrap(), c);
+        }
+        assert_eq!(Preset::Cartpole.config().model.flat_features(), 64 * 2 * 7);
+        assert_eq!(
+            Preset::Mountaincar.config().model.flat_features(),
+            64 * 8 * 8
+        );
+    }
+
+    #[test]
+    fn rejects_bad_out_channels() {
+        let mut c = Preset::Tiny.config();
+        c.model.out_channels = 3;
+        assert!(c.validate().unwrap_err().contains("out_channels"));
+    }
+}

@@ -1,0 +1,147 @@
+//! The latent linear system: recursive rollouts (eq. 11) in candle for training, and in plain f32 for the
+//! daemon's latent-only predictions, where candle's per-op overhead would dominate.
+
+use candle_core::{Result, Tensor};
+
+/// `z_{i+1} = A z_i + B u_i` for a batch of row vectors: `z0` `[N, L]`, `controls` `[N, h, n]`
+/// → `[N, h + 1, L]`. The control term `u B^T` is one matmul for all steps.
+pub fn rollout(
+    a: &Tensor,
+    b: Option<&Tensor>,
+    z0: &Tensor,
+    controls: Option<&Tensor>,
+    horizon: usize,
+) -> Result<Tensor> {
+    let (n, l) = z0.dims2()?;
+    let at = a.t()?;
+    let forcing = match (b, controls) {
+        (Some(b), Some(u)) => {
+            let (_, h, m) = u.dims3()?;
+            Some(u.reshape((n * h, m))?.matmul(&b.t()?)?.reshape((n, h, l))?)
+        }
+        _ => None,
+    };
+    let mut states = Vec::with_capacity(horizon + 1);
+    let mut z = z0.clone();
+    states.push(z.clone());
+    for i in 0..horizon {
+        z = z.matmul(&at)?;
+        if let Some(f) = &forcing {
+            z = (z + f.narrow(1, i, 1)?.squeeze(1)?)?;
+        }
+        states.push(z.clone());
+    }
+    Tensor::stack(&states, 1)
+}
+
+/// The same rollout on plain slices, row-major: `a` `[L, L]`, `b` `[L, n]`, `z0` `[K, L]`, `controls`
+/// `[K, h, n]` → `[K, h + 1, L]`. Accumulates in f64 per step for a stable long horizon.
+pub fn rollout_f32(
+    a: &[f32],
+    b: &[f32],
+    l: usize,
+    n: usize,
+    z0: &[f32],
+    controls: &[f32],
+    horizon: usize,
+) -> Vec<f32> {
+    let k = z0.len() / l;
+    let mut out = vec![0f32; k * (horizon + 1) * l];
+    for c in 0..k {
+        let traj = &mut out[c * (horizon + 1) * l..(c + 1) * (horizon + 1) * l];
+        traj[..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+        for i in 0..horizon {
+            let (done, rest) = traj.split_at_mut((i + 1) * l);
+            let z = &done[i * l..];
+            let u = if n > 0 {
+                &controls[(c * horizon + i) * n..(c * horizon + i + 1) * n]
+            } else {
+                &[][..]
+            };
+            for (r, next) in rest[..l].iter_mut().enumerate() {
+                let row = &a[r * l..(r + 1) * l];
+                let mut acc: f32 = row.iter().zip(z).map(|(x, y)| x * y).sum();
+                for (j, uj) in u.iter().enumerate() {
+                    acc += b[r * n + j] * uj;
+                }
+                *next = acc;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Tensor};
+
+    fn closed_form(a: &Tensor, b: &Tensor, z0: &Tensor, u: &Tensor, i: usize) -> Tensor {
+        // A^i z0 + sum_{j=1..i} A^{j-1} B u_{i-j}, with row vectors.
+        let l = a.dim(0).unwrap();
+        let eye = Tensor::eye(l, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let pow = |p: usize| (0..p).fold(eye.clone(), |m, _| m.matmul(a).unwrap());
+        let mut z = z0.matmul(&pow(i).t().unwrap()).unwrap();
+        for j in 1..=i {
+            let uk = u.narrow(1, i - j, 1).unwrap().squeeze(1).unwrap();
+            let term = uk
+                .matmul(&b.t().unwrap())
+                .unwrap()
+                .matmul(&pow(j - 1).t().unwrap())
+                .unwrap();
+            z = (z + term).unwrap();
+        }
+        z
+    }
+
+    #[test]
+    fn recursive_rollout_equals_closed_form_and_plain_version() {
+        let dev = Device::Cpu;
+        let (l, n, k, h) = (5, 2, 3, 6);
+        let a = (Tensor::randn(0f32, 0.3, (l, l), &dev).unwrap()
+            + Tensor::eye(l, candle_core::DType::F32, &dev).unwrap())
+        .unwrap();
+        let b = Tensor::randn(0f32, 1.0, (l, n), &dev).unwrap();
+        let z0 = Tensor::randn(0f32, 1.0, (k, l), &dev).unwrap();
+        let u = Tensor::randn(0f32, 1.0, (k, h, n), &dev).unwrap();
+        let traj = rollout(&a, Some(&b), &z0, Some(&u), h).unwrap();
+        assert_eq!(traj.dims(), &[k, h + 1, l]);
+        for i in 0..=h {
+            let want = closed_form(&a, &b, &z0, &u, i);
+            let got = traj.narrow(1, i, 1).unwrap().squeeze(1).unwrap();
+            let err: f32 = (got - &want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert!(err < 1e-4, "step {i}: {err}");
+        }
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let plain = rollout_f32(&flat(&a), &flat(&b), l, n, &flat(&z0), &flat(&u), h);
+        let reference = flat(&traj);
+        for (p, r) in plain.iter().zip(&reference) {
+            assert!((p - r).abs() < 1e-4 * r.abs().max(1.0), "{p} vs {r}");
+        }
+    }
+
+    #[test]
+    fn unforced_rollout_is_powers_of_a() {
+        let dev = Device::Cpu;
+        let a = Tensor::new(&[[0.5f32, 0.0], [0.0, 2.0]], &dev).unwrap();
+        let z0 = Tensor::new(&[[1f32, 1.0]], &dev).unwrap();
+        let traj = rollout(&a, None, &z0, None, 3).unwrap();
+        let v: Vec<Vec<f32>> = traj.squeeze(0).unwrap().to_vec2().unwrap();
+        assert_eq!(
+            v,
+            vec![
+                vec![1.0, 1.0],
+                vec![0.5, 2.0],
+                vec![0.25, 4.0],
+                vec![0.125, 8.0]
+            ]
+        );
+    }
+}

@@ -1,0 +1,291 @@
+//! CKNet in candle: encoder, decoder and the Koopman linear system `z' = A z + B u`.
+//!
+//! Tensors here are f32. Images enter and leave channel-major (`[C, N, H, W]`, see [`conv`]); latents are
+//! rows, `[N, L]`. The model code does no I/O and knows nothing of datasets, checkpoints or the wire.
+
+pub mod config;
+pub mod conv;
+pub mod init;
+pub mod koopman;
+
+pub use config::{Config, EncoderKind, LatentActivation, ModelConfig, Preset, TrainConfig};
+
+use candle_core::{Device, Module, Result, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+use conv::{Conv2d, ConvGeometry, ConvTranspose2d};
+
+/// What the encoder returns for a batch.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    /// The latent: φ(x) for the deterministic encoder, μ(x) for the variational one. `[N, L]`.
+    pub mean: Tensor,
+    /// ln σ(x) of the variational encoder. `[N, L]`.
+    pub log_sigma: Option<Tensor>,
+}
+
+impl Encoded {
+    /// Eq. 5: `μ + exp(ln σ) ⊙ ξ` for the variational encoder (with `xi` ~ N(0, I) drawn by the caller,
+    /// so that training stays reproducible), the latent itself otherwise.
+    pub fn sample(&self, xi: &Tensor) -> Result<Tensor> {
+        match &self.log_sigma {
+            Some(ls) => self.mean.add(&ls.exp()?.mul(xi)?),
+            None => Ok(self.mean.clone()),
+        }
+    }
+}
+
+fn linear(vb: VarBuilder, fan_in: usize, fan_out: usize) -> Result<Linear> {
+    // PyTorch's default initialisation, U(±1/√fan_in).
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    let init = Init::Uniform {
+        lo: -bound,
+        up: bound,
+    };
+    let weight = vb.get_with_hints((fan_out, fan_in), "weight", init)?;
+    let bias = vb.get_with_hints(fan_out, "bias", init)?;
+    Ok(Linear::new(weight, Some(bias)))
+}
+
+/// Convolutions (ReLU, no pooling), then an MLP to the latent.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    convs: Vec<Conv2d>,
+    mlp: Vec<Linear>,
+    kind: EncoderKind,
+    activation: LatentActivation,
+    latent: usize,
+}
+
+impl Encoder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let mut convs = Vec::new();
+        let mut channels = cfg.stack;
+        for (i, &oc) in cfg.conv_channels.iter().enumerate() {
+            convs.push(Conv2d::new(
+                vb.pp(format!("conv{i}")),
+                channels,
+                oc,
+                ConvGeometry::HALVING,
+            )?);
+            channels = oc;
+        }
+        let outputs = match cfg.encoder {
+            EncoderKind::Deterministic => cfg.latent,
+            EncoderKind::Variational => 2 * cfg.latent,
+        };
+        let widths: Vec<usize> = std::iter::once(cfg.flat_features())
+            .chain(cfg.mlp_hidden.iter().copied())
+            .chain(std::iter::once(outputs))
+            .collect();
+        let mlp = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| linear(vb.pp(format!("fc{i}")), w[0], w[1]))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            convs,
+            mlp,
+            kind: cfg.encoder,
+            activation: cfg.latent_activation,
+            latent: cfg.latent,
+        })
+    }
+
+    /// `x`: stacked frames `[c, N, H, W]`, values in [0, 1].
+    pub fn forward_cm(&self, x: &Tensor) -> Result<Encoded> {
+        let mut h = x.clone();
+        for conv in &self.convs {
+            h = conv.forward_cm(&h)?.relu()?;
+        }
+        let n = h.dim(1)?;
+        // Flatten each sample in NCHW order, as PyTorch's nn.Flatten would.
+        let mut h = h.transpose(0, 1)?.contiguous()?.reshape((n, ()))?;
+        let last = self.mlp.len() - 1;
+        for (i, fc) in self.mlp.iter().enumerate() {
+            h = fc.forward(&h)?;
+            if i < last {
+                h = h.relu()?;
+            }
+        }
+        let squash = |t: Tensor| match self.activation {
+            LatentActivation::None => Ok(t),
+            LatentActivation::Tanh => t.tanh(),
+        };
+        Ok(match self.kind {
+            EncoderKind::Deterministic => Encoded {
+                mean: squash(h)?,
+                log_sigma: None,
+            },
+            EncoderKind::Variational => Encoded {
+                mean: squash(h.narrow(1, 0, self.latent)?)?,
+                log_sigma: Some(h.narrow(1, self.latent, self.latent)?),
+            },
+        })
+    }
+}
+
+/// The encoder's mirror: MLP (ReLU), transposed convolutions (ReLU, Sigmoid last) to `c'` channels.
+#[derive(Debug, Clone)]
+pub struct Decoder {
+    mlp: Vec<Linear>,
+    deconvs: Vec<ConvTranspose2d>,
+    /// Output padding of each transposed convolution, so that sizes retrace the encoder's exactly.
+    output_padding: Vec<(usize, usize)>,
+    /// Shape of the first feature map, `(C, h, w)`.
+    feature: (usize, usize, usize),
+}
+
+impl Decoder {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let widths: Vec<usize> = std::iter::once(cfg.latent)
+            .chain(cfg.mlp_hidden.iter().rev().copied())
+            .chain(std::iter::once(cfg.flat_features()))
+            .collect();
+        let mlp = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| linear(vb.pp(format!("fc{i}")), w[0], w[1]))
+            .collect::<Result<_>>()?;
+        let sizes = cfg.feature_sizes();
+        let g = ConvGeometry::HALVING;
+        let mut channels: Vec<usize> = vec![cfg.out_channels];
+        channels.extend(
+            cfg.conv_channels
+                .iter()
+                .take(cfg.conv_channels.len().saturating_sub(1)),
+        );
+        // Layer j maps sizes[j+1] → sizes[j] and channels conv_channels[j] → channels[j], deepest first.
+        let layers = cfg.conv_channels.len();
+        let mut deconvs = Vec::new();
+        let mut output_padding = Vec::new();
+        for (i, j) in (0..layers).rev().enumerate() {
+            let (ic, oc) = (cfg.conv_channels[j], channels[j]);
+            let layer = if j == 0 {
+                ConvTranspose2d::with_bias_value(
+                    vb.pp(format!("deconv{i}")),
+                    ic,
+                    oc,
+                    g,
+                    cfg.decoder_last_bias,
+                )?
+            } else {
+                ConvTranspose2d::new(vb.pp(format!("deconv{i}")), ic, oc, g)?
+            };
+            deconvs.push(layer);
+            let ((th, tw), (sh, sw)) = (sizes[j], sizes[j + 1]);
+            output_padding.push((th - g.transpose_out(sh), tw - g.transpose_out(sw)));
+        }
+        let (fh, fw) = *sizes.last().expect("non-empty");
+        let fc = cfg.conv_channels.last().copied().unwrap_or(cfg.stack);
+        Ok(Self {
+            mlp,
+            deconvs,
+            output_padding,
+            feature: (fc, fh, fw),
+        })
+    }
+
+    /// `z`: `[N, L]` → frames `[c', N, H, W]` in (0, 1).
+    pub fn forward_cm(&self, z: &Tensor) -> Result<Tensor> {
+        let mut h = z.clone();
+        for fc in &self.mlp {
+            h = fc.forward(&h)?.relu()?;
+        }
+        let n = h.dim(0)?;
+        let (c, fh, fw) = self.feature;
+        let mut h = h.reshape((n, c, fh, fw))?.transpose(0, 1)?.contiguous()?;
+        let last = self.deconvs.len().saturating_sub(1);
+        for (i, (deconv, &op)) in self.deconvs.iter().zip(&self.output_padding).enumerate() {
+            h = deconv.forward_cm(&h, op)?;
+            h = if i < last {
+                h.relu()?
+            } else {
+                candle_nn::ops::sigmoid(&h)?
+            };
+        }
+        if self.deconvs.is_empty() {
+            h = candle_nn::ops::sigmoid(&h)?;
+        }
+        Ok(h)
+    }
+}
+
+/// The whole network.
+#[derive(Debug, Clone)]
+pub struct Cknet {
+    pub config: ModelConfig,
+    pub encoder: Encoder,
+    pub decoder: Decoder,
+    /// System matrix A, `[L, L]`.
+    pub a: Tensor,
+    /// Control matrix B, `[L, n]`; `None` for unforced models (n = 0).
+    pub b: Option<Tensor>,
+}
+
+/// Variable names of the Koopman matrices (the rest are `encoder.*` and `decoder.*`).
+pub const A_NAME: &str = "koopman.A";
+pub const B_NAME: &str = "koopman.B";
+
+impl Cknet {
+    pub fn new(vb: VarBuilder, config: &ModelConfig) -> Result<Self> {
+        config.validate().map_err(candle_core::Error::msg)?;
+        let l = config.latent;
+        let koopman = vb.pp("koopman");
+        // Small random entries; training code starts A near the identity (see `init::fresh_model`).
+        let a = koopman.get_with_hints(
+            (l, l),
+            "A",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.01,
+            },
+        )?;
+        let b = if config.controls > 0 {
+            let stdev = 1.0 / (l as f64).sqrt();
+            Some(koopman.get_with_hints(
+                (l, config.controls),
+                "B",
+                Init::Randn { mean: 0.0, stdev },
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            config: config.clone(),
+            encoder: Encoder::new(vb.pp("encoder"), config)?,
+            decoder: Decoder::new(vb.pp("decoder"), config)?,
+            a,
+            b,
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        self.a.device()
+    }
+
+    /// Encodes stacked frames `[c, N, H, W]`.
+    pub fn encode_cm(&self, x: &Tensor) -> Result<Encoded> {
+        self.encoder.forward_cm(x)
+    }
+
+    /// Decodes latents `[N, L]` to `[c', N, H, W]`.
+    pub fn decode_cm(&self, z: &Tensor) -> Result<Tensor> {
+        self.decoder.forward_cm(z)
+    }
+
+    /// Eq. 11 for a batch: `z0` `[N, L]`, `controls` `[N, h, n]` (ignored when n = 0; pass `None`)
+    /// → `[N, h + 1, L]` with `z0` first.
+    pub fn rollout(
+        &self,
+        z0: &Tensor,
+        controls: Option<&Tensor>,
+        horizon: usize,
+    ) -> Result<Tensor> {
+        koopman::rollout(&self.a, self.b.as_ref(), z0, controls, horizon)
+    }
+
+    /// Converts NCHW frames to the channel-major layout the model uses.
+    pub fn to_channel_major(x: &Tensor) -> Result<Tensor> {
+        x.transpose(0, 1)?.contiguous()
+    }
+}

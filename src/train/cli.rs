@@ -1,0 +1,253 @@
+//! `cknet train` and `cknet inspect`.
+
+use super::{train as run_training, TrainOptions};
+use crate::checkpoint::Checkpoint;
+use crate::model::{Config, EncoderKind, LatentActivation, Preset};
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Presets: see `cknet train --show-preset NAME`. The run folder gets checkpoint.safetensors, \
+optimizer.safetensors, metrics.jsonl (one JSON object per step) and config.toml. Ctrl-C saves a checkpoint and \
+exits; `--resume` continues exactly where the checkpoint stopped."
+)]
+pub struct TrainArgs {
+    /// Dataset folder made by `cknet collect`.
+    #[arg(long, required_unless_present = "show_preset")]
+    pub data: Option<PathBuf>,
+    /// Run folder for checkpoints and metrics.
+    #[arg(long, required_unless_present = "show_preset")]
+    pub out: Option<PathBuf>,
+    /// Starting configuration.
+    #[arg(long, value_enum, default_value_t = Preset::Mountaincar)]
+    pub preset: Preset,
+    /// A TOML config file (replaces the preset; see --show-preset for the layout).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue the run in --out from its checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print a preset's config as TOML and exit.
+    #[arg(long, value_enum)]
+    pub show_preset: Option<Preset>,
+    #[arg(long)]
+    pub steps: Option<usize>,
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    #[arg(long)]
+    pub warmup_steps: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long, value_enum)]
+    pub encoder: Option<EncoderKind>,
+    #[arg(long, value_enum)]
+    pub latent_activation: Option<LatentActivation>,
+    /// L, the latent dimension.
+    #[arg(long)]
+    pub latent: Option<usize>,
+    /// p, reconstructed steps per window.
+    #[arg(long)]
+    pub recon_steps: Option<usize>,
+    /// p_l, steps of the linearity loss.
+    #[arg(long)]
+    pub linear_steps: Option<usize>,
+    /// p_p, steps of the prediction loss.
+    #[arg(long)]
+    pub pred_steps: Option<usize>,
+    /// τ_l of the linearity weights 1 + tanh(τ_l i).
+    #[arg(long)]
+    pub tau_linear: Option<f64>,
+    /// τ_p of the prediction weights 1 + tanh(τ_p i).
+    #[arg(long)]
+    pub tau_pred: Option<f64>,
+    /// α1..α4 (linearity, reconstruction, prediction, L2), comma separated.
+    #[arg(long, value_delimiter = ',')]
+    pub alpha: Option<Vec<f64>>,
+    #[arg(long)]
+    pub kl_weight: Option<f64>,
+    #[arg(long)]
+    pub checkpoint_every: Option<usize>,
+    #[arg(long)]
+    pub val_every: Option<usize>,
+    /// A name for the model [default: the preset's].
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl TrainArgs {
+    fn config(&self) -> Result<Config> {
+        let mut c = match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+            }
+            None => self.preset.config(),
+        };
+        let t = &mut c.train;
+        macro_rules! set {
+            ($field:expr, $value:expr) => {
+                if let Some(v) = $value.clone() {
+                    $field = v;
+                }
+            };
+        }
+        set!(t.steps, self.steps);
+        set!(t.batch_size, self.batch_size);
+        set!(t.learning_rate, self.lr);
+        set!(t.warmup_steps, self.warmup_steps);
+        set!(t.seed, self.seed);
+        set!(t.recon_steps, self.recon_steps);
+        set!(t.linear_steps, self.linear_steps);
+        set!(t.pred_steps, self.pred_steps);
+        set!(t.tau_linear, self.tau_linear);
+        set!(t.tau_pred, self.tau_pred);
+        set!(t.kl_weight, self.kl_weight);
+        set!(t.checkpoint_every, self.checkpoint_every);
+        set!(t.val_every, self.val_every);
+        if let Some(a) = &self.alpha {
+            t.alpha = a
+                .as_slice()
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("--alpha takes 4 values, got {}", a.len()))?;
+        }
+        set!(c.model.encoder, self.encoder);
+        set!(c.model.latent_activation, self.latent_activation);
+        set!(c.model.latent, self.latent);
+        set!(c.name, self.name);
+        c.validate()
+            .map_err(|e| anyhow::anyhow!("invalid config: {e}"))?;
+        Ok(c)
+    }
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    if let Some(p) = args.show_preset {
+        print!("{}", toml::to_string(&p.config())?);
+        println!("# {}", crate::model::config::preset_notes());
+        return Ok(());
+    }
+    let config = args.config()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!(
+                "\nstopping after this step (checkpoint follows); Ctrl-C again to quit at once"
+            );
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let out = args.out.clone().expect("clap requires --out");
+    let summary = run_training(TrainOptions {
+        config,
+        data: args.data.clone().expect("clap requires --data"),
+        out: out.clone(),
+        resume: args.resume,
+        progress: !args.quiet,
+        stop,
+        max_steps_this_run: None,
+    })?;
+    let last = summary.last.as_ref();
+    println!(
+        "{} at step {}{}: total {} val {} rank {}",
+        summary.checkpoint.display(),
+        summary.steps,
+        if summary.interrupted {
+            " (interrupted; --resume continues)"
+        } else {
+            ""
+        },
+        last.map_or("-".into(), |m| format!("{:.4e}", m.total)),
+        summary.val_loss.map_or("-".into(), |v| format!("{v:.4e}")),
+        last.and_then(|m| m.kalman_rank)
+            .map_or("-".into(), |r| r.to_string()),
+    );
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// Checkpoint file.
+    pub checkpoint: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn inspect(args: InspectArgs) -> Result<()> {
+    let ckpt = Checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)?;
+    let (a, b) = ckpt.system_matrices()?;
+    let eig = crate::analysis::eigenvalues(&a, ckpt.config.model.dt);
+    let ctrl = crate::analysis::controllability(&a, &b, ckpt.config.train.rank_tolerance);
+    if args.json {
+        let report = serde_json::json!({
+            "config": ckpt.config,
+            "parameters": ckpt.parameter_count(),
+            "provenance": ckpt.provenance,
+            "eigenvalues": eig,
+            "controllability": ctrl,
+        });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let m = &ckpt.config.model;
+    println!(
+        "model      {} ({:?} encoder, latent activation {:?})",
+        ckpt.config.name, m.encoder, m.latent_activation
+    );
+    println!(
+        "input      c={} x {}x{}, output c'={}, L={}, n={}, dt={} s",
+        m.stack, m.height, m.width, m.out_channels, m.latent, m.controls, m.dt
+    );
+    println!(
+        "layers     conv {:?}, mlp {:?}, flat features {}",
+        m.conv_channels,
+        m.mlp_hidden,
+        m.flat_features()
+    );
+    println!("parameters {}", ckpt.parameter_count());
+    let p = &ckpt.provenance;
+    println!(
+        "trained    {} steps, val loss {}, {:.0} s wall, dataset {}",
+        p.steps,
+        p.val_loss.map_or("-".into(), |v| format!("{v:.4e}")),
+        p.wall_seconds,
+        p.dataset_id.as_deref().unwrap_or("-")
+    );
+    println!(
+        "control    Kalman rank(S) = {}/{} (tol {:.0e}), PBH: {}, cond(S) = {:.3e}",
+        ctrl.kalman_rank,
+        ctrl.dim,
+        ctrl.tolerance,
+        if ctrl.pbh_controllable {
+            "controllable".to_string()
+        } else {
+            format!(
+                "{} uncontrollable modes",
+                ctrl.pbh.iter().filter(|m| !m.controllable).count()
+            )
+        },
+        ctrl.condition_number
+    );
+    println!("eigenvalues of A (|λ|, angle rad, ln(λ)/dt):");
+    for e in &eig {
+        println!(
+            "  {:+.5} {:+.5}i   |λ| {:.5}  ∠ {:+.4}   {:+.4} {:+.4}i /s",
+            e.re, e.im, e.magnitude, e.angle, e.continuous_re, e.continuous_im
+        );
+    }
+    Ok(())
+}

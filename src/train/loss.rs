@@ -1,0 +1,185 @@
+//! The CKNet losses of eqs. 10 and 12-16 on a batch of windows.
+
+use crate::model::{Cknet, TrainConfig};
+use candle_core::{Result, Tensor, D};
+
+/// Eq. 14: `1 + tanh(τ i)` for i = 1..=steps.
+pub fn auxiliary_weights(tau: f64, steps: usize) -> Vec<f32> {
+    (1..=steps)
+        .map(|i| (1.0 + (tau * i as f64).tanh()) as f32)
+        .collect()
+}
+
+/// A batch of training windows: `frames` `[B, ms + c, H, W]` in [0, 1], `controls` `[B, ms, n]`
+/// (`None` for unforced models).
+pub struct Batch {
+    pub frames: Tensor,
+    pub controls: Option<Tensor>,
+}
+
+/// Every term, as scalar tensors (for backprop) of the batch.
+pub struct Losses {
+    pub linear: Tensor,
+    pub recon: Tensor,
+    pub pred: Tensor,
+    pub l2: Tensor,
+    pub kl: Option<Tensor>,
+    pub total: Tensor,
+    /// MSE of predicting the batch's mean frame everywhere: the plateau a stuck run sits on.
+    pub mean_frame_mse: f32,
+}
+
+/// Per-step mean squared error: `a`, `b` `[c', B, steps, H, W]` → `[steps]`.
+fn per_step_mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    (a - b)?
+        .sqr()?
+        .mean_keepdim(4)?
+        .mean_keepdim(3)?
+        .mean_keepdim(1)?
+        .mean_keepdim(0)?
+        .flatten_all()
+}
+
+/// `[c', B·k, H, W]` decoder output → `[c', B, k, H, W]`.
+fn unflatten(x: &Tensor, batch: usize, steps: usize) -> Result<Tensor> {
+    let (c, _, h, w) = x.dims4()?;
+    x.reshape((c, batch, steps, h, w))
+}
+
+/// Decoder targets for states `x_first .. x_{first+steps-1}`: the newest frame (c' = 1) or all c frames.
+fn targets(
+    frames: &Tensor,
+    first: usize,
+    steps: usize,
+    stack: usize,
+    out_channels: usize,
+) -> Result<Tensor> {
+    let channels: Vec<Tensor> = (stack - out_channels..stack)
+        .map(|j| frames.narrow(1, first + j, steps))
+        .collect::<Result<_>>()?;
+    Tensor::stack(&channels, 0)
+}
+
+/// Stacked states `x_0 .. x_{count-1}` of every window, channel-major: `[c, B·count, H, W]`.
+pub fn stacked_states(frames: &Tensor, count: usize, stack: usize) -> Result<Tensor> {
+    let (b, _, h, w) = frames.dims4()?;
+    let channels: Vec<Tensor> = (0..stack)
+        .map(|j| frames.narrow(1, j, count)?.reshape((b * count, h, w)))
+        .collect::<Result<_>>()?;
+    Tensor::stack(&channels, 0)
+}
+
+/// Computes every loss term. `noise` is ξ for the variational encoder, `[B·(max(p, p_l) + 1), L]`;
+/// `None` uses the mean (validation). `l2_params` are the tensors of eq. 15.
+pub fn losses(
+    model: &Cknet,
+    batch: &Batch,
+    noise: Option<&Tensor>,
+    cfg: &TrainConfig,
+    l2_params: &[Tensor],
+) -> Result<Losses> {
+    let m = &model.config;
+    let (b, _, _, _) = batch.frames.dims4()?;
+    let (p, pl, pp) = (cfg.recon_steps, cfg.linear_steps, cfg.pred_steps);
+    let encoded_states = p.max(pl) + 1;
+    let x = stacked_states(&batch.frames, encoded_states, m.stack)?;
+    let enc = model.encode_cm(&x)?;
+    let phi = match noise {
+        Some(xi) => enc.sample(xi)?,
+        None => enc.mean.clone(),
+    };
+    let phi = phi.reshape((b, encoded_states, m.latent))?;
+    let horizon = pl.max(pp);
+    let controls = batch
+        .controls
+        .as_ref()
+        .map(|u| u.narrow(1, 0, horizon))
+        .transpose()?;
+    let traj = model.rollout(
+        &phi.narrow(1, 0, 1)?.squeeze(1)?,
+        controls.as_ref(),
+        horizon,
+    )?;
+    let device = phi.device();
+
+    // Eq. 10: weighted multi-step linearity in the latent space.
+    let lin_err = (traj.narrow(1, 1, pl)? - phi.narrow(1, 1, pl)?)?
+        .sqr()?
+        .mean_keepdim(D::Minus1)?
+        .mean_keepdim(0)?
+        .flatten_all()?;
+    let rho = Tensor::new(auxiliary_weights(cfg.tau_linear, pl), device)?;
+    let linear = ((lin_err * rho)?.sum_all()? / pl as f64)?;
+
+    // Eqs. 12 and 13: one decoder pass over the encoded states x_1..x_p and the predictions G^i Ψ.
+    let dec_in = Tensor::cat(
+        &[
+            phi.narrow(1, 1, p)?.reshape((b * p, m.latent))?,
+            traj.narrow(1, 1, pp)?.reshape((b * pp, m.latent))?,
+        ],
+        0,
+    )?;
+    let decoded = model.decode_cm(&dec_in)?;
+    let recon_out = unflatten(&decoded.narrow(1, 0, b * p)?, b, p)?;
+    let pred_out = unflatten(&decoded.narrow(1, b * p, b * pp)?, b, pp)?;
+    let recon_target = targets(&batch.frames, 1, p, m.stack, m.out_channels)?;
+    let pred_target = targets(&batch.frames, 1, pp, m.stack, m.out_channels)?;
+    let recon = per_step_mse(&recon_out, &recon_target)?.mean_all()?;
+    let iota = Tensor::new(auxiliary_weights(cfg.tau_pred, pp), device)?;
+    let pred = ((per_step_mse(&pred_out, &pred_target)? * iota)?.sum_all()? / pp as f64)?;
+
+    // Eq. 15: squared L2 norm of the weights (biases excluded) of encoder, decoder, A and B.
+    let mut l2 = Tensor::zeros((), candle_core::DType::F32, device)?;
+    for w in l2_params {
+        l2 = (l2 + w.sqr()?.sum_all()?)?;
+    }
+    let kl = match (&enc.log_sigma, cfg.kl_weight > 0.0) {
+        (Some(ls), true) => {
+            // KL(N(μ, σ²) || N(0, I)) per element, averaged.
+            let mu2 = enc.mean.sqr()?;
+            let s2 = (ls * 2.0)?.exp()?;
+            Some(((mu2 + s2)? - (ls * 2.0)?)?.affine(0.5, -0.5)?.mean_all()?)
+        }
+        _ => None,
+    };
+    // Eq. 16.
+    let [a1, a2, a3, a4] = cfg.alpha;
+    let mut total =
+        ((linear.affine(a1, 0.0)? + recon.affine(a2, 0.0)?)? + pred.affine(a3, 0.0)?)?;
+    total = (total + l2.affine(a4, 0.0)?)?;
+    if let Some(kl) = &kl {
+        total = (&total + kl.affine(cfg.kl_weight, 0.0)?)?;
+    }
+    let target = recon_target.detach();
+    let mean_frame = target.mean_keepdim(2)?.mean_keepdim(1)?;
+    let mean_frame_mse = target
+        .broadcast_sub(&mean_frame)?
+        .sqr()?
+        .mean_all()?
+        .to_scalar::<f32>()?;
+    Ok(Losses {
+        linear,
+        recon,
+        pred,
+        l2,
+        kl,
+        total,
+        mean_frame_mse,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auxiliary_weights_follow_eq_14() {
+        let w = auxiliary_weights(0.3, 4);
+        for (i, v) in w.iter().enumerate() {
+            let want = 1.0 + (0.3 * (i + 1) as f64).tanh();
+            assert!((*v as f64 - want).abs() < 1e-6);
+            assert!((1.0..=2.0).contains(v));
+        }
+        assert!(auxiliary_weights(0.0, 5).iter().all(|&v| v == 1.0));
+    }
+}

@@ -1,0 +1,538 @@
+//! Algorithm 1: mini-batch training of CKNet on dataset windows, with validation, controllability
+//! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
+
+pub mod cli;
+pub mod loss;
+pub mod optim;
+
+use crate::checkpoint::{self, Checkpoint, Provenance};
+use crate::data::{Dataset, Split};
+use crate::model::{init::fresh_model, Cknet, Config};
+use candle_core::{Device, Tensor, Var};
+use loss::{losses, Batch};
+use optim::Adam;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+pub const METRICS_FILE: &str = "metrics.jsonl";
+const OPTIMIZER_FORMAT: &str = "cknet-optimizer";
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Data(#[from] crate::data::Error),
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::Error),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("dataset {dataset} does not fit the model: {reason}")]
+    DatasetMismatch { dataset: PathBuf, reason: String },
+    #[error("the {term} loss became {value} at step {step}; stopped without updating the weights. The last good checkpoint ({checkpoint}) is kept. Lower the learning rate or raise the warm-up and resume.")]
+    NonFinite {
+        step: usize,
+        term: &'static str,
+        value: f32,
+        checkpoint: String,
+    },
+    #[error("{0}: nothing to resume (no checkpoint.safetensors); start without --resume")]
+    NothingToResume(PathBuf),
+    #[error("{out}: a run is already there; pass --resume to continue it or choose another --out")]
+    RunExists { out: PathBuf },
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+pub struct TrainOptions {
+    pub config: Config,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    /// Continue the run in `out` from its checkpoint (its config wins except for `train.steps`).
+    pub resume: bool,
+    pub progress: bool,
+    /// Set to stop after the current step with a checkpoint (Ctrl-C).
+    pub stop: Arc<AtomicBool>,
+    /// Stop (with a checkpoint) after this many steps of this invocation, whatever `train.steps` says.
+    pub max_steps_this_run: Option<usize>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepMetrics {
+    pub step: usize,
+    pub linear: f32,
+    pub recon: f32,
+    pub pred: f32,
+    pub l2: f32,
+    pub kl: Option<f32>,
+    pub total: f32,
+    pub mean_frame_mse: f32,
+    pub lr: f64,
+    pub samples_per_s: f64,
+    pub val_loss: Option<f64>,
+    pub kalman_rank: Option<usize>,
+    pub pbh_controllable: Option<bool>,
+    pub wall_seconds: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub last: Option<StepMetrics>,
+    pub val_loss: Option<f64>,
+    pub interrupted: bool,
+    pub checkpoint: PathBuf,
+}
+
+/// Learning rate at `step` (0-based): linear warm-up, then constant.
+pub fn learning_rate(base: f64, warmup: usize, step: usize) -> f64 {
+    if warmup == 0 {
+        base
+    } else {
+        base * ((step + 1) as f64 / warmup as f64).min(1.0)
+    }
+}
+
+/// The model being trained: its variables by name and the model built over them.
+struct Trainee {
+    vars: BTreeMap<String, Var>,
+    model: Cknet,
+    l2_params: Vec<Tensor>,
+}
+
+impl Trainee {
+    fn new(config: &Config, device: &Device) -> Result<Self> {
+        let (varmap, model) = fresh_model(&config.model, config.train.seed, device)?;
+        let vars: BTreeMap<String, Var> = varmap
+            .data()
+            .lock()
+            .expect("var map lock")
+            .clone()
+            .into_iter()
+            .collect();
+        let l2_params = vars
+            .iter()
+            .filter(|(name, _)| name.ends_with(".weight") || name.starts_with("koopman."))
+            .map(|(_, v)| v.as_tensor().clone())
+            .collect();
+        Ok(Self {
+            vars,
+            model,
+            l2_params,
+        })
+    }
+
+    fn tensors(&self) -> BTreeMap<String, Tensor> {
+        self.vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
+    }
+
+    fn load(&self, tensors: &BTreeMap<String, Tensor>) -> Result<()> {
+        for (name, var) in &self.vars {
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| candle_core::Error::msg(format!("checkpoint lacks {name}")))?;
+            var.set(t)?;
+        }
+        Ok(())
+    }
+}
+
+/// Draws a batch of windows and (for variational models) the noise ξ.
+struct Sampler<'a> {
+    data: &'a Dataset,
+    starts: Vec<(usize, usize)>,
+    steps: usize,
+    stack: usize,
+    controls: usize,
+    device: Device,
+}
+
+impl Sampler<'_> {
+    fn batch(&self, windows: &[(usize, usize)]) -> Result<Batch> {
+        let (h, w) = self.data.frame_size();
+        let (b, frames_per) = (windows.len(), self.steps + self.stack);
+        let n = self.data.meta.control_dim;
+        let mut frames = vec![0f32; b * frames_per * h * w];
+        let mut controls = vec![0f32; b * self.steps * n];
+        for (i, &start) in windows.iter().enumerate() {
+            self.data.fill_window(
+                start,
+                self.steps,
+                self.stack,
+                &mut frames[i * frames_per * h * w..(i + 1) * frames_per * h * w],
+                &mut controls[i * self.steps * n..(i + 1) * self.steps * n],
+            );
+        }
+        let frames = Tensor::from_vec(frames, (b, frames_per, h, w), &self.device)?;
+        let controls = (self.controls > 0)
+            .then(|| Tensor::from_vec(controls, (b, self.steps, n), &self.device))
+            .transpose()?;
+        Ok(Batch { frames, controls })
+    }
+
+    fn random_windows(&self, rng: &mut StdRng, count: usize) -> Vec<(usize, usize)> {
+        (0..count)
+            .map(|_| self.starts[rng.random_range(0..self.starts.len())])
+            .collect()
+    }
+}
+
+/// The RNG of step `step`: batches and noise depend only on (seed, step), so a resumed run draws what an
+/// uninterrupted one would.
+fn step_rng(seed: u64, step: usize) -> StdRng {
+    StdRng::seed_from_u64(seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+fn check_dataset(data: &Dataset, config: &Config) -> Result<()> {
+    let m = &config.model;
+    let mismatch = |reason: String| Error::DatasetMismatch {
+        dataset: data.path.clone(),
+        reason,
+    };
+    let (h, w) = data.frame_size();
+    if (h, w) != (m.height, m.width) {
+        return Err(mismatch(format!(
+            "frames are {h}x{w}, the model takes {}x{} (set model.height/width or collect with --height/--width)",
+            m.height, m.width
+        )));
+    }
+    if m.controls != 0 && m.controls != data.meta.control_dim {
+        return Err(mismatch(format!(
+            "{} control values per step, the model takes {}",
+            data.meta.control_dim, m.controls
+        )));
+    }
+    Ok(())
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
+    let device = Device::Cpu;
+    let ckpt_path = opts.out.join(CHECKPOINT_FILE);
+    let optim_path = opts.out.join(OPTIMIZER_FILE);
+    let metrics_path = opts.out.join(METRICS_FILE);
+
+    let train_data = Dataset::open_split(&opts.data, Split::Train)?;
+    let val_data = Dataset::open_split(&opts.data, Split::Val)?;
+
+    let (config, resumed) = if opts.resume {
+        if !ckpt_path.exists() {
+            return Err(Error::NothingToResume(opts.out.clone()));
+        }
+        let ckpt = Checkpoint::load(&ckpt_path, &device)?;
+        let mut config = ckpt.config.clone();
+        config.train.steps = opts.config.train.steps;
+        (config, Some(ckpt))
+    } else {
+        if ckpt_path.exists() {
+            return Err(Error::RunExists {
+                out: opts.out.clone(),
+            });
+        }
+        let mut config = opts.config.clone();
+        // The data decide what the model's frames mean.
+        config.model.env = Some(train_data.meta.env);
+        config.model.dt = train_data.meta.dt;
+        config.model.preprocess = Some(train_data.meta.preprocess);
+        (config, None)
+    };
+    config.validate().map_err(Error::Config)?;
+    check_dataset(&train_data, &config)?;
+    check_dataset(&val_data, &config)?;
+    std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
+
+    let t = config.train.clone();
+    let m = config.model.clone();
+    let ms = t.window_steps();
+    let trainee = Trainee::new(&config, &device)?;
+    let mut adam = Adam::new(&trainee.vars)?;
+    let mut provenance = Provenance {
+        dataset_id: Some(train_data.meta.dataset_id.clone()),
+        cknet_version: env!("CARGO_PKG_VERSION").into(),
+        ..Default::default()
+    };
+    if let Some(ckpt) = &resumed {
+        trainee.load(&ckpt.tensors)?;
+        let bytes = std::fs::read(&optim_path).map_err(io_err(&optim_path))?;
+        let (state, meta) =
+            checkpoint::decode_tensors(&optim_path, &bytes, OPTIMIZER_FORMAT, &device)?;
+        let saved_step = meta
+            .get("step")
+            .and_then(|s| s.as_u64())
+            .map_or(usize::MAX, |s| s as usize);
+        if saved_step != ckpt.provenance.steps {
+            return Err(Error::Config(format!(
+                "optimizer state is for step {saved_step}, the checkpoint for step {}",
+                ckpt.provenance.steps
+            )));
+        }
+        adam.load_state(&state, saved_step)?;
+        provenance = ckpt.provenance.clone();
+        truncate_metrics(&metrics_path, saved_step)?;
+    } else {
+        std::fs::write(
+            opts.out.join("config.toml"),
+            toml::to_string(&config).expect("serialisable"),
+        )
+        .map_err(io_err(&opts.out))?;
+        let _ = std::fs::remove_file(&metrics_path);
+    }
+
+    fn make_sampler<'d>(
+        data: &'d Dataset,
+        ms: usize,
+        m: &crate::model::ModelConfig,
+        device: &Device,
+    ) -> Result<Sampler<'d>> {
+        let starts = data.window_starts(ms, m.stack);
+        if starts.is_empty() {
+            return Err(Error::DatasetMismatch {
+                dataset: data.path.clone(),
+                reason: format!("no episode has the {} frames a window needs", ms + m.stack),
+            });
+        }
+        Ok(Sampler {
+            data,
+            starts,
+            steps: ms,
+            stack: m.stack,
+            controls: m.controls,
+            device: device.clone(),
+        })
+    }
+    let train_sampler = make_sampler(&train_data, ms, &m, &device)?;
+    let val_sampler = make_sampler(&val_data, ms, &m, &device)?;
+    let val_batches: Vec<Batch> = {
+        let mut rng = StdRng::seed_from_u64(t.seed ^ 0x005E_ED0F_7A11);
+        (0..t.val_batches)
+            .map(|_| val_sampler.batch(&val_sampler.random_windows(&mut rng, t.batch_size)))
+            .collect::<Result<_>>()?
+    };
+
+    let start_step = adam.step;
+    let end_step = match opts.max_steps_this_run {
+        Some(k) => (start_step + k).min(t.steps),
+        None => t.steps,
+    };
+    let mut metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io_err(&metrics_path))?;
+    let bar = crate::progress::bar(t.steps as u64, "steps", opts.progress);
+    bar.set_position(start_step as u64);
+    let wall_before = provenance.wall_seconds;
+    let run_started = Instant::now();
+    let mut last = None;
+    let mut interrupted = false;
+    let encoded_states = t.recon_steps.max(t.linear_steps) + 1;
+
+    let save = |provenance: &mut Provenance,
+                adam: &Adam,
+                step: usize,
+                val_loss: Option<f64>|
+     -> Result<()> {
+        provenance.steps = step;
+        provenance.val_loss = val_loss.or(provenance.val_loss);
+        provenance.created_unix = checkpoint::unix_now();
+        provenance.wall_seconds = wall_before + run_started.elapsed().as_secs_f64();
+        // Optimizer state first: a crash between the two writes leaves a newer optimizer beside an older
+        // checkpoint, which resume detects by the step numbers.
+        let bytes = checkpoint::encode_tensors(
+            &adam.state(),
+            OPTIMIZER_FORMAT,
+            &serde_json::json!({ "step": step }),
+        )?;
+        crate::fsio::atomic_write(&optim_path, &bytes).map_err(io_err(&optim_path))?;
+        Checkpoint {
+            config: config.clone(),
+            provenance: provenance.clone(),
+            tensors: trainee.tensors(),
+        }
+        .save(&ckpt_path)?;
+        Ok(())
+    };
+
+    let mut latest_val = provenance.val_loss;
+    for step in start_step..end_step {
+        let step_started = Instant::now();
+        let mut rng = step_rng(t.seed, step);
+        let batch = train_sampler.batch(&train_sampler.random_windows(&mut rng, t.batch_size))?;
+        let noise = match m.encoder {
+            crate::model::EncoderKind::Variational => {
+                let count = t.batch_size * encoded_states * m.latent;
+                let v: Vec<f32> = (0..count)
+                    .map(|_| StandardNormal.sample(&mut rng))
+                    .collect();
+                Some(Tensor::from_vec(
+                    v,
+                    (t.batch_size * encoded_states, m.latent),
+                    &device,
+                )?)
+            }
+            crate::model::EncoderKind::Deterministic => None,
+        };
+        let l = losses(
+            &trainee.model,
+            &batch,
+            noise.as_ref(),
+            &t,
+            &trainee.l2_params,
+        )?;
+        let scalar = |x: &Tensor| x.to_scalar::<f32>();
+        let (linear, recon, pred, l2, total) = (
+            scalar(&l.linear)?,
+            scalar(&l.recon)?,
+            scalar(&l.pred)?,
+            scalar(&l.l2)?,
+            scalar(&l.total)?,
+        );
+        for (term, value) in [
+            ("linearity", linear),
+            ("reconstruction", recon),
+            ("prediction", pred),
+            ("total", total),
+        ] {
+            if !value.is_finite() {
+                bar.abandon();
+                return Err(Error::NonFinite {
+                    step: step + 1,
+                    term,
+                    value,
+                    checkpoint: if ckpt_path.exists() {
+                        format!("{} at step {}", ckpt_path.display(), provenance.steps)
+                    } else {
+                        "none was written yet".into()
+                    },
+                });
+            }
+        }
+        let grads = l.total.backward()?;
+        let lr = learning_rate(t.learning_rate, t.warmup_steps, step);
+        adam.step(&grads, lr)?;
+        let done = step + 1;
+
+        let mut record = StepMetrics {
+            step: done,
+            linear,
+            recon,
+            pred,
+            l2,
+            kl: l.kl.as_ref().map(scalar).transpose()?,
+            total,
+            mean_frame_mse: l.mean_frame_mse,
+            lr,
+            samples_per_s: t.batch_size as f64 / step_started.elapsed().as_secs_f64(),
+            val_loss: None,
+            kalman_rank: None,
+            pbh_controllable: None,
+            wall_seconds: wall_before + run_started.elapsed().as_secs_f64(),
+        };
+        let is_last = done == end_step;
+        if done % t.val_every == 0 || is_last {
+            let val = validation_loss(&trainee, &val_batches, &t)?;
+            let (a, b) = checkpoint::system_matrices(&trainee.model.a, trainee.model.b.as_ref())?;
+            let c = crate::analysis::controllability(&a, &b, t.rank_tolerance);
+            record.val_loss = Some(val);
+            record.kalman_rank = Some(c.kalman_rank);
+            record.pbh_controllable = Some(c.pbh_controllable);
+            latest_val = Some(val);
+            tracing::debug!(step = done, val, rank = c.kalman_rank, "validation");
+        }
+        writeln!(
+            metrics_file,
+            "{}",
+            serde_json::to_string(&record).expect("serialisable")
+        )
+        .map_err(io_err(&metrics_path))?;
+        bar.set_position(done as u64);
+        bar.set_message(format!(
+            "lin {linear:.2e} rec {recon:.2e} (mean frame {:.2e}) pred {pred:.2e} val {} rank {}",
+            l.mean_frame_mse,
+            latest_val.map_or("-".into(), |v| format!("{v:.2e}")),
+            record
+                .kalman_rank
+                .map_or("-".into(), |r| format!("{r}/{}", m.latent)),
+        ));
+        let stop = opts.stop.load(Ordering::SeqCst);
+        if done % t.checkpoint_every == 0 || is_last || stop {
+            save(&mut provenance, &adam, done, latest_val)?;
+        }
+        last = Some(record);
+        if stop {
+            interrupted = true;
+            break;
+        }
+    }
+    if start_step == end_step && !ckpt_path.exists() {
+        save(&mut provenance, &adam, start_step, latest_val)?;
+    }
+    bar.finish_and_clear();
+    Ok(TrainSummary {
+        steps: adam.step,
+        last,
+        val_loss: latest_val,
+        interrupted,
+        checkpoint: ckpt_path,
+    })
+}
+
+/// Mean over the fixed validation batches of `α1 L_linear + α2 L_recon + α3 L_pred` (the data terms),
+/// with the encoder's mean as the latent.
+fn validation_loss(
+    trainee: &Trainee,
+    batches: &[Batch],
+    t: &crate::model::TrainConfig,
+) -> Result<f64> {
+    let mut sum = 0.0;
+    for batch in batches {
+        let l = losses(&trainee.model, batch, None, t, &[])?;
+        let [a1, a2, a3, _] = t.alpha;
+        let v = |x: &Tensor| x.to_scalar::<f32>().map(|v| v as f64);
+        sum += a1 * v(&l.linear)? + a2 * v(&l.recon)? + a3 * v(&l.pred)?;
+    }
+    Ok(sum / batches.len().max(1) as f64)
+}
+
+/// Drops metric lines after `step` (and any torn last line) so that a resumed run continues the file.
+fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|line| {
+            serde_json::from_str::<serde_json::Value>(line)
+                .ok()
+                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                .is_some_and(|s| s as usize <= step)
+        })
+        .map(|line| format!("{line}\n"))
+        .collect();
+    crate::fsio::atomic_write(path, kept.as_bytes()).map_err(io_err(path))
+}
