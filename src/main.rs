@@ -1,6 +1,7 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    cknet::tune_allocator();
     let cli = cknet::cli::Cli::parse();
     cknet::cli::init_logging(cli.log_format);
     match cknet::cli::run(cli) {

@@ -1,13 +1,14 @@
 //! Convolution and transposed convolution for the CPU whose forward and backward passes are gemms.
 //!
 //! candle's CPU `conv_transpose2d` is a plain loop and its `conv2d` backward uses it, which made a
-//! training step ~7x slower than PyTorch's. Here both layers are compositions of candle ops whose
-//! gradients candle already knows: strided views (reshape + narrow), concatenation, padding and one large
-//! matmul. Activations are kept channel-major, `[C, N, H, W]`, so that the im2col matrix is
-//! `[C·K·K, N·OH·OW]` and a layer is a single gemm over the whole batch, which candle's CPU matmul splits
-//! across cores. On other devices (a `cuda` build) the layers call candle's own kernels.
+//! training step ~7x slower than PyTorch's. Here both layers are one large matmul plus an im2col or
+//! col2im custom op (each the other's gradient, both parallel over rows or image planes), so the
+//! forward and backward passes of every layer are gemms. Activations are kept channel-major,
+//! `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]` and a layer is a single gemm over the
+//! whole batch, which candle's CPU matmul splits across cores. On other devices (a `cuda` build) the layers call candle's own kernels.
 
-use candle_core::{Device, Module, Result, Tensor, D};
+use candle_core::backend::BackendStorage;
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// Geometry shared by both layers.
@@ -98,12 +99,151 @@ impl Conv2d {
     }
 }
 
-/// Pads `x` by `before` and `after` (both >= 0) along `dim`.
-fn pad(x: &Tensor, dim: usize, before: usize, after: usize) -> Result<Tensor> {
-    if before == 0 && after == 0 {
-        Ok(x.clone())
-    } else {
-        x.pad_with_zeros(dim, before, after)
+/// Sizes of one im2col/col2im pairing: an image `[C, N, H, W]` and its column matrix
+/// `[C·K·K, N·OH·OW]`, where tap (kh, kw) of output pixel (oh, ow) reads image pixel
+/// (s·oh + kh - p, s·ow + kw - p).
+#[derive(Debug, Clone, Copy)]
+struct Unfold {
+    g: ConvGeometry,
+    c: usize,
+    n: usize,
+    h: usize,
+    w: usize,
+    oh: usize,
+    ow: usize,
+}
+
+impl Unfold {
+    fn cols_shape(&self) -> (usize, usize) {
+        let k = self.g.kernel;
+        (self.c * k * k, self.n * self.oh * self.ow)
+    }
+
+    /// For output index `o` and tap `t`, the image index `s·o + t - p` if it is inside `0..size`.
+    #[inline]
+    fn source(&self, o: usize, t: usize, size: usize) -> Option<usize> {
+        (o * self.g.stride + t)
+            .checked_sub(self.g.padding)
+            .filter(|&i| i < size)
+    }
+
+    fn im2col<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
+        use rayon::prelude::*;
+        let k = self.g.kernel;
+        let (rows, cols) = self.cols_shape();
+        let mut out = vec![T::default(); rows * cols];
+        out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+            let (c, kh, kw) = (r / (k * k), (r / k) % k, r % k);
+            for n in 0..self.n {
+                let plane = &x[(c * self.n + n) * self.h * self.w..][..self.h * self.w];
+                let dst = &mut row[n * self.oh * self.ow..][..self.oh * self.ow];
+                for oh in 0..self.oh {
+                    let Some(ih) = self.source(oh, kh, self.h) else {
+                        continue;
+                    };
+                    let src = &plane[ih * self.w..][..self.w];
+                    for ow in 0..self.ow {
+                        if let Some(iw) = self.source(ow, kw, self.w) {
+                            dst[oh * self.ow + ow] = src[iw];
+                        }
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    fn col2im<T: Copy + Default + Send + Sync + std::ops::AddAssign>(&self, cols: &[T]) -> Vec<T> {
+        use rayon::prelude::*;
+        let k = self.g.kernel;
+        let ncols = self.cols_shape().1;
+        let mut out = vec![T::default(); self.c * self.n * self.h * self.w];
+        // Each (c, n) image plane is written by one task.
+        out.par_chunks_mut(self.h * self.w)
+            .enumerate()
+            .for_each(|(cn, plane)| {
+                let (c, n) = (cn / self.n, cn % self.n);
+                for kh in 0..k {
+                    for kw in 0..k {
+                        let row = &cols
+                            [(c * k * k + kh * k + kw) * ncols + n * self.oh * self.ow..]
+                            [..self.oh * self.ow];
+                        for oh in 0..self.oh {
+                            let Some(ih) = self.source(oh, kh, self.h) else {
+                                continue;
+                            };
+                            let dst = &mut plane[ih * self.w..][..self.w];
+                            for ow in 0..self.ow {
+                                if let Some(iw) = self.source(ow, kw, self.w) {
+                                    dst[iw] += row[oh * self.ow + ow];
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        out
+    }
+}
+
+fn contiguous_slice<'a, T>(data: &'a [T], layout: &candle_core::Layout) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("im2col/col2im need contiguous input"),
+    }
+}
+
+/// `[C, N, H, W]` → `[C·K·K, N·OH·OW]`; its gradient is [`Col2Im`].
+struct Im2Col(Unfold);
+/// `[C·K·K, N·OH·OW]` → `[C, N, H, W]` (scatter-add); its gradient is [`Im2Col`].
+struct Col2Im(Unfold);
+
+impl candle_core::CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "cknet-im2col"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage as S;
+        let out = match storage {
+            S::F32(v) => S::F32(self.0.im2col(contiguous_slice(v, layout)?)),
+            S::F64(v) => S::F64(self.0.im2col(contiguous_slice(v, layout)?)),
+            other => candle_core::bail!("im2col: unsupported dtype {:?}", other.dtype()),
+        };
+        Ok((out, self.0.cols_shape().into()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im(self.0))?))
+    }
+}
+
+impl candle_core::CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "cknet-col2im"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage as S;
+        let out = match storage {
+            S::F32(v) => S::F32(self.0.col2im(contiguous_slice(v, layout)?)),
+            S::F64(v) => S::F64(self.0.col2im(contiguous_slice(v, layout)?)),
+            other => candle_core::bail!("col2im: unsupported dtype {:?}", other.dtype()),
+        };
+        let u = self.0;
+        Ok((out, (u.c, u.n, u.h, u.w).into()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Im2Col(self.0))?))
     }
 }
 
@@ -111,24 +251,36 @@ fn pad(x: &Tensor, dim: usize, before: usize, after: usize) -> Result<Tensor> {
 /// a flattened `[OC, C, K, K]` weight.
 fn im2col_cm(x: &Tensor, g: ConvGeometry, oh: usize, ow: usize) -> Result<Tensor> {
     let (c, n, h, w) = x.dims4()?;
-    let (k, s, p) = (g.kernel, g.stride, g.padding);
-    // Pad so that every strided tap fits and the padded size is a multiple of the stride: then tap
-    // (kh, kw) = (s·ah + rh, s·aw + rw) is plane (rh, rw) of the stride-reshaped view, shifted by (ah, aw).
-    let taps = k.div_ceil(s);
-    let (hp, wp) = ((oh + taps) * s, (ow + taps) * s);
-    let x = pad(x, 2, p, hp.saturating_sub(h + p))?;
-    let x = pad(&x, 3, p, wp.saturating_sub(w + p))?;
-    let x = x.narrow(2, 0, hp)?.narrow(3, 0, wp)?;
-    let view = x.reshape((c, n, hp / s, s, wp / s, s))?;
-    let mut columns = Vec::with_capacity(k * k);
-    for kh in 0..k {
-        let plane_h = view.narrow(3, kh % s, 1)?.narrow(2, kh / s, oh)?;
-        for kw in 0..k {
-            let tap = plane_h.narrow(5, kw % s, 1)?.narrow(4, kw / s, ow)?;
-            columns.push(tap.reshape((c, 1, n * oh * ow))?);
-        }
-    }
-    Tensor::cat(&columns, 1)?.reshape((c * k * k, n * oh * ow))
+    x.contiguous()?.apply_op1(Im2Col(Unfold {
+        g,
+        c,
+        n,
+        h,
+        w,
+        oh,
+        ow,
+    }))
+}
+
+/// col2im in channel-major layout: taps `[OC·K·K, N·H·W]` → `[OC, N, OH, OW]`, where tap (kh, kw) of input
+/// pixel (i, j) lands on output pixel (s·i + kh - p, s·j + kw - p). It is im2col's adjoint with the
+/// roles of input and output exchanged.
+fn col2im_cm(
+    cols: &Tensor,
+    g: ConvGeometry,
+    (oc, n, h, w): (usize, usize, usize, usize),
+    oh: usize,
+    ow: usize,
+) -> Result<Tensor> {
+    cols.contiguous()?.apply_op1(Col2Im(Unfold {
+        g,
+        c: oc,
+        n,
+        h: oh,
+        w: ow,
+        oh: h,
+        ow: w,
+    }))
 }
 
 /// 2-D transposed convolution, weight `[IC, OC, K, K]` as in candle and PyTorch.
@@ -199,7 +351,7 @@ impl ConvTranspose2d {
             // gemm: [OC·K·K, IC] x [IC, N·H·W], then scatter-add the taps (col2im).
             let wt = self.weight.reshape((ic, oc * k * k))?.t()?;
             let cols = wt.matmul(&x.reshape((ic, n * h * w))?)?;
-            col2im_cm(&cols.reshape((oc, k, k, n, h, w))?, g, oh, ow)?
+            col2im_cm(&cols, g, (oc, n, h, w), oh, ow)?
         } else {
             let nchw = x.transpose(0, 1)?.contiguous()?;
             let y =
@@ -211,60 +363,6 @@ impl ConvTranspose2d {
         };
         y.broadcast_add(&self.bias.reshape((oc, 1, 1, 1))?)
     }
-}
-
-/// col2im in channel-major layout: taps `[OC, K, K, N, H, W]` → `[OC, N, OH, OW]`, where tap (kh, kw)
-/// of input pixel (i, j) lands on output pixel (s·i + kh - p, s·j + kw - p).
-fn col2im_cm(cols: &Tensor, g: ConvGeometry, oh: usize, ow: usize) -> Result<Tensor> {
-    let (oc, k, n, h, w) = match *cols.dims() {
-        [oc, k, _, n, h, w] => (oc, k, n, h, w),
-        _ => candle_core::bail!("col2im expects 6 dims, got {:?}", cols.dims()),
-    };
-    let (s, p) = (g.stride, g.padding);
-    let taps = k.div_ceil(s);
-    // Output pixel s·I + r, with I = i + a for tap kh = s·a + r: sum the shifted taps per phase r.
-    let mut rows = Vec::with_capacity(s);
-    for rh in 0..s {
-        let mut phases = Vec::with_capacity(s);
-        for rw in 0..s {
-            let mut acc: Option<Tensor> = None;
-            for ah in 0..taps {
-                for aw in 0..taps {
-                    let (kh, kw) = (s * ah + rh, s * aw + rw);
-                    if kh >= k || kw >= k {
-                        continue;
-                    }
-                    let tap = cols
-                        .narrow(1, kh, 1)?
-                        .narrow(2, kw, 1)?
-                        .reshape((oc, n, h, w))?;
-                    let shifted = pad(&pad(&tap, 2, ah, taps - 1 - ah)?, 3, aw, taps - 1 - aw)?;
-                    acc = Some(match acc {
-                        None => shifted,
-                        Some(a) => (a + shifted)?,
-                    });
-                }
-            }
-            let phase = match acc {
-                Some(a) => a,
-                None => Tensor::zeros(
-                    (oc, n, h + taps - 1, w + taps - 1),
-                    cols.dtype(),
-                    cols.device(),
-                )?,
-            };
-            phases.push(phase);
-        }
-        // [OC, N, H', W', s]
-        rows.push(Tensor::stack(&phases, D::Minus1)?);
-    }
-    // [OC, N, H', s, W', s] → [OC, N, H'·s, W'·s]
-    let (hh, ww) = (h + taps - 1, w + taps - 1);
-    let full = Tensor::stack(&rows, 3)?.reshape((oc, n, hh * s, ww * s))?;
-    // Crop the padding; output padding may reach past the computed rows (those are zero).
-    let full = pad(&full, 2, 0, (p + oh).saturating_sub(hh * s))?;
-    let full = pad(&full, 3, 0, (p + ow).saturating_sub(ww * s))?;
-    full.narrow(2, p, oh)?.narrow(3, p, ow)
 }
 
 /// A conv layer as a [`Module`] in candle's NCHW layout, for comparisons with candle's own op.

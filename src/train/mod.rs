@@ -454,7 +454,8 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             wall_seconds: wall_before + run_started.elapsed().as_secs_f64(),
         };
         let is_last = done == end_step;
-        if done % t.val_every == 0 || is_last {
+        // Validation depends only on the step number, so an interrupted run logs what an uninterrupted one would.
+        if done % t.val_every == 0 || done == t.steps {
             let val = validation_loss(&trainee, &val_batches, &t)?;
             let (a, b) = checkpoint::system_matrices(&trainee.model.a, trainee.model.b.as_ref())?;
             let c = crate::analysis::controllability(&a, &b, t.rank_tolerance);

@@ -1,0 +1,63 @@
+//! Helpers shared by the integration tests: a tiny synthetic dataset.
+#![allow(dead_code)]
+
+use cknet::data::dataset::{write_split, DatasetMeta, EpisodeData, FORMAT_VERSION};
+use cknet::data::Split;
+use cknet::env::EnvKind;
+use std::path::Path;
+
+/// A 16×16 dataset: a dark 3×3 square whose column follows `c' = c + 1.5 u` (clamped) and whose row
+/// drifts down one pixel every four steps. `nan_control` plants a NaN control in the train split.
+pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
+    let (h, w) = (16usize, 16usize);
+    let mut pre = EnvKind::MountainCar.default_preprocess();
+    pre.height = h;
+    pre.width = w;
+    for (split, episodes, seed) in [
+        (Split::Train, 6, 1u64),
+        (Split::Val, 2, 2),
+        (Split::Test, 2, 3),
+    ] {
+        let eps: Vec<EpisodeData> = (0..episodes)
+            .map(|e| {
+                let len = 24;
+                let mut col = 3.0 + ((e as u64 * 5 + seed) % 8) as f64;
+                let mut ep = EpisodeData::default();
+                for t in 0..len {
+                    let row = ((t / 4) % 10) + 2;
+                    let mut frame = vec![255u8; h * w];
+                    let c = col.round() as usize;
+                    for r in row..row + 3 {
+                        for x in c..c + 3 {
+                            frame[r * w + x] = 20;
+                        }
+                    }
+                    ep.frames.extend(frame);
+                    ep.states.extend([col, row as f64]);
+                    if t + 1 < len {
+                        let u = (((t as u64 * 7 + e as u64 * 3 + seed) % 5) as f32 - 2.0) / 2.0;
+                        ep.controls
+                            .push(if nan_control && t == 5 { f32::NAN } else { u });
+                        col = (col + 1.5 * u as f64).clamp(0.0, (w - 3) as f64);
+                    }
+                }
+                ep
+            })
+            .collect();
+        let meta = DatasetMeta {
+            format_version: FORMAT_VERSION,
+            dataset_id: "synthetic-square".into(),
+            env: EnvKind::MountainCar,
+            split,
+            seed,
+            preprocess: pre,
+            control_dim: 1,
+            state_dim: 2,
+            episodes,
+            frames: 0,
+            dt: 0.1,
+            controller: "synthetic".into(),
+        };
+        write_split(dir, &meta, &eps).unwrap();
+    }
+}

@@ -1,0 +1,224 @@
+//! The model, its losses, training, checkpoints and resume, on tiny synthetic data.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor};
+use cknet::checkpoint::Checkpoint;
+use cknet::model::{init::fresh_model, EncoderKind, Preset};
+use cknet::train::{train, TrainOptions, CHECKPOINT_FILE, METRICS_FILE};
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+fn options(data: &Path, out: &Path, steps: usize) -> TrainOptions {
+    let mut config = Preset::Tiny.config();
+    config.train.steps = steps;
+    TrainOptions {
+        config,
+        data: data.to_path_buf(),
+        out: out.to_path_buf(),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        max_steps_this_run: None,
+    }
+}
+
+fn metrics(out: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join(METRICS_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn every_block_has_the_configured_shape() {
+    let dev = Device::Cpu;
+    for preset in [Preset::Cartpole, Preset::Mountaincar, Preset::Tiny] {
+        let mut cfg = preset.config().model;
+        for kind in [EncoderKind::Deterministic, EncoderKind::Variational] {
+            cfg.encoder = kind;
+            let (_, model) = fresh_model(&cfg, 0, &dev).unwrap();
+            let n = 3;
+            let x = Tensor::rand(0f32, 1.0, (cfg.stack, n, cfg.height, cfg.width), &dev).unwrap();
+            let enc = model.encode_cm(&x).unwrap();
+            assert_eq!(enc.mean.dims(), &[n, cfg.latent]);
+            assert_eq!(enc.log_sigma.is_some(), kind == EncoderKind::Variational);
+            let y = model.decode_cm(&enc.mean).unwrap();
+            assert_eq!(y.dims(), &[cfg.out_channels, n, cfg.height, cfg.width]);
+            let u = Tensor::zeros((n, 5, cfg.controls), DType::F32, &dev).unwrap();
+            assert_eq!(
+                model.rollout(&enc.mean, Some(&u), 5).unwrap().dims(),
+                &[n, 6, cfg.latent]
+            );
+        }
+    }
+}
+
+#[test]
+fn variational_inference_uses_the_mean() {
+    let dev = Device::Cpu;
+    let mut cfg = Preset::Tiny.config().model;
+    cfg.encoder = EncoderKind::Variational;
+    let (_, model) = fresh_model(&cfg, 3, &dev).unwrap();
+    let x = Tensor::rand(0f32, 1.0, (cfg.stack, 2, cfg.height, cfg.width), &dev).unwrap();
+    let a = model.encode_cm(&x).unwrap();
+    let b = model.encode_cm(&x).unwrap();
+    let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(v(&a.mean), v(&b.mean));
+    let zero = Tensor::zeros(a.mean.dims(), DType::F32, &dev).unwrap();
+    assert_eq!(v(&a.sample(&zero).unwrap()), v(&a.mean));
+    let ones = Tensor::ones(a.mean.dims(), DType::F32, &dev).unwrap();
+    let sampled = v(&a.sample(&ones).unwrap());
+    let sigma: Vec<f32> = v(a.log_sigma.as_ref().unwrap())
+        .iter()
+        .map(|l| l.exp())
+        .collect();
+    for ((s, m), sg) in sampled.iter().zip(v(&a.mean)).zip(sigma) {
+        assert!((s - (m + sg)).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn loss_decreases_on_a_short_run() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    let summary = train(options(data.path(), out.path(), 60)).unwrap();
+    assert_eq!(summary.steps, 60);
+    let m = metrics(out.path());
+    assert_eq!(m.len(), 60);
+    let total = |i: usize| m[i]["total"].as_f64().unwrap();
+    let first: f64 = (0..5).map(total).sum::<f64>() / 5.0;
+    let last: f64 = (55..60).map(total).sum::<f64>() / 5.0;
+    assert!(last < 0.7 * first, "loss went from {first} to {last}");
+    assert!(m[59]["val_loss"].as_f64().is_some());
+    assert!(m[59]["kalman_rank"].as_u64().is_some());
+}
+
+#[test]
+fn checkpoint_round_trip_is_bit_exact_and_resume_matches_an_uninterrupted_run() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let full = tempfile::tempdir().unwrap();
+    train(options(data.path(), full.path(), 20)).unwrap();
+
+    let split = tempfile::tempdir().unwrap();
+    let mut first = options(data.path(), split.path(), 20);
+    first.max_steps_this_run = Some(7);
+    assert_eq!(train(first).unwrap().steps, 7);
+    let mut second = options(data.path(), split.path(), 20);
+    second.resume = true;
+    assert_eq!(train(second).unwrap().steps, 20);
+
+    let (a, b) = (metrics(full.path()), metrics(split.path()));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        for key in ["linear", "recon", "pred", "total", "val_loss"] {
+            assert_eq!(x[key], y[key], "step {} {key}", x["step"]);
+        }
+    }
+    let dev = Device::Cpu;
+    let ca = Checkpoint::load(&full.path().join(CHECKPOINT_FILE), &dev).unwrap();
+    let cb = Checkpoint::load(&split.path().join(CHECKPOINT_FILE), &dev).unwrap();
+    assert_eq!(ca.provenance.steps, 20);
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for (name, t) in &ca.tensors {
+        assert_eq!(
+            flat(t),
+            flat(&cb.tensors[name]),
+            "{name} differs after resume"
+        );
+    }
+    // Save → load is bit-exact, metadata included.
+    let path = full.path().join("copy.safetensors");
+    ca.save(&path).unwrap();
+    let again = Checkpoint::load(&path, &dev).unwrap();
+    assert_eq!(again.config, ca.config);
+    assert_eq!(again.provenance, ca.provenance);
+    for (name, t) in &ca.tensors {
+        let (x, y) = (flat(t), flat(&again.tensors[name]));
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "{name}"
+        );
+    }
+    assert_eq!(std::fs::read(&path).unwrap(), ca.to_bytes().unwrap());
+}
+
+#[test]
+fn corrupt_and_foreign_checkpoints_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let dev = Device::Cpu;
+    let (vars, _) = fresh_model(&Preset::Tiny.config().model, 0, &dev).unwrap();
+    let tensors = vars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let ckpt = Checkpoint {
+        config: Preset::Tiny.config(),
+        provenance: Default::default(),
+        tensors,
+    };
+    let path = dir.path().join("c.safetensors");
+    ckpt.save(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() - 100]).unwrap();
+    let err = Checkpoint::load(&path, &dev).unwrap_err().to_string();
+    assert!(err.contains("not a cknet checkpoint"), "{err}");
+    // A dataset file is a safetensors file too, but not a checkpoint.
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let err = Checkpoint::load(&data.path().join("val.safetensors"), &dev)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no 'cknet-checkpoint' entry"), "{err}");
+    // Weights that do not fit the config.
+    let mut wrong = ckpt.clone();
+    wrong.config.model.latent = 5;
+    wrong.save(&path).unwrap();
+    let err = Checkpoint::load(&path, &dev).unwrap_err().to_string();
+    assert!(err.contains("do not fit the config"), "{err}");
+}
+
+#[test]
+fn a_nan_loss_stops_training_and_keeps_the_last_checkpoint() {
+    let (good, bad) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    common::synthetic_dataset(good.path(), false);
+    common::synthetic_dataset(bad.path(), true);
+    let out = tempfile::tempdir().unwrap();
+    train(options(good.path(), out.path(), 10)).unwrap();
+    let before = std::fs::read(out.path().join(CHECKPOINT_FILE)).unwrap();
+    let mut resumed = options(bad.path(), out.path(), 40);
+    resumed.resume = true;
+    let err = train(resumed).unwrap_err().to_string();
+    assert!(
+        err.contains("became NaN") && err.contains("step 10"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(out.path().join(CHECKPOINT_FILE)).unwrap(),
+        before
+    );
+}
+
+#[test]
+fn an_existing_run_is_not_overwritten_and_dataset_mismatch_is_named() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    train(options(data.path(), out.path(), 2)).unwrap();
+    let err = train(options(data.path(), out.path(), 2))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--resume"), "{err}");
+    let other = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), other.path(), 2);
+    opts.config.model.height = 32;
+    let err = train(opts).unwrap_err().to_string();
+    assert!(err.contains("frames are 16x16"), "{err}");
+}
