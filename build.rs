@@ -1,1 +1,16 @@
-fn main() {}
+//! Compiles `proto/cknet/v1/cknet.proto` with protox (pure Rust, no system `protoc`) and generates the
+//! tonic client and server, plus the encoded descriptor set that server reflection serves.
+
+use prost::Message;
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    println!("cargo:rerun-if-changed=proto");
+    let fds = protox::compile(["cknet/v1/cknet.proto"], ["proto"])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(out.join("cknet_descriptor.bin"), fds.encode_to_vec())?;
+    tonic_prost_build::configure()
+        .bytes(".cknet.v1")
+        .compile_fds(fds)?;
+    Ok(())
+}

@@ -1,5 +1,102 @@
+//! `cknet serve` arguments.
+
+use super::{serve as run_server, shutdown_signal, Limits, LoadedModel, ServeOptions};
+use crate::checkpoint::Checkpoint;
+use anyhow::{Context, Result};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The model `cknet serve` loads without `--model`: shipped in the repository, found relative to the
+/// crate at build time (so `cargo run` works from any folder of a clone).
+pub const DEFAULT_MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/mountaincar.safetensors"
+);
+
 #[derive(Debug, clap::Args)]
-pub struct ServeArgs {}
-pub fn serve(_args: ServeArgs) -> anyhow::Result<()> {
-    anyhow::bail!("serve is being written")
+#[command(
+    after_help = "Health (grpc.health.v1) and server reflection are served on the same port. Example:\n  \
+grpcurl -plaintext 127.0.0.1:50051 list\n  grpcurl -plaintext 127.0.0.1:50051 cknet.v1.Cknet/GetModelInfo"
+)]
+pub struct ServeArgs {
+    /// Checkpoint to serve [default: models/mountaincar.safetensors of this crate].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Listen address; loopback unless you say otherwise.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub addr: SocketAddr,
+    /// Compute threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Requests that may wait for a compute thread before the server sheds load (RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = Limits::default().queue)]
+    pub queue: usize,
+    #[arg(long, default_value_t = Limits::default().max_horizon)]
+    pub max_horizon: usize,
+    #[arg(long, default_value_t = Limits::default().max_candidates)]
+    pub max_candidates: usize,
+    #[arg(long, default_value_t = Limits::default().max_batch)]
+    pub max_batch: usize,
+    /// Largest request or response message in MiB.
+    #[arg(long, default_value_t = Limits::default().max_message_bytes >> 20)]
+    pub max_message_mib: usize,
+    /// Seconds in-flight calls get to finish after SIGTERM or Ctrl-C.
+    #[arg(long, default_value_t = 10.0)]
+    pub drain_timeout: f64,
+    /// File holding a bearer token that cknet.v1 calls must present (`authorization: Bearer <token>`).
+    #[arg(long)]
+    pub auth_token_file: Option<PathBuf>,
+    /// PEM certificate chain for TLS (with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+}
+
+pub fn serve(args: ServeArgs) -> Result<()> {
+    let path = args
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
+    let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)
+        .with_context(|| format!("loading the model to serve ({})", path.display()))?;
+    let model = Arc::new(LoadedModel::from_checkpoint(ckpt)?);
+    let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let auth_token = args
+        .auth_token_file
+        .as_ref()
+        .map(|p| read(p).map(|b| String::from_utf8_lossy(&b).trim().to_string()))
+        .transpose()?;
+    if auth_token.as_deref() == Some("") {
+        anyhow::bail!("--auth-token-file is empty");
+    }
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+        _ => None,
+    };
+    let options = ServeOptions {
+        limits: Limits {
+            max_horizon: args.max_horizon,
+            max_candidates: args.max_candidates,
+            max_batch: args.max_batch,
+            max_message_bytes: args.max_message_mib << 20,
+            queue: args.queue,
+        },
+        workers: args.workers,
+        drain_timeout: Duration::from_secs_f64(args.drain_timeout),
+        auth_token,
+        tls,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.addr)
+            .await
+            .with_context(|| format!("binding {}", args.addr))?;
+        run_server(model, options, listener, shutdown_signal()).await?;
+        Ok(())
+    })
 }

@@ -1,1 +1,218 @@
+//! `cknet serve`: the gRPC daemon. The only module that knows the wire format (`proto/cknet/v1`).
+//!
+//! Layout: [`pb`] is the generated code; [`convert`] validates wire messages into model inputs (every bad
+//! field is `INVALID_ARGUMENT` naming it); [`engine`] holds the loaded model and the compute pool
+//! (dedicated threads behind a bounded queue: a full queue answers `RESOURCE_EXHAUSTED`); [`service`]
+//! implements the RPCs; [`error`] maps errors to status codes in one place. Health (tonic-health) and
+//! reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
+
 pub mod cli;
+pub mod convert;
+pub mod engine;
+pub mod error;
+pub mod pb;
+pub mod service;
+
+pub use engine::LoadedModel;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+use tonic::transport::server::TcpIncoming;
+use tonic::transport::{Identity, ServerTlsConfig};
+
+/// Request limits; every one is enforced before compute.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub max_horizon: usize,
+    pub max_candidates: usize,
+    /// Most states (Encode) or latents (Decode) in one call.
+    pub max_batch: usize,
+    /// Largest request or response message.
+    pub max_message_bytes: usize,
+    /// Compute jobs that may wait for a thread; beyond that, `RESOURCE_EXHAUSTED`.
+    pub queue: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_horizon: 1000,
+            max_candidates: 1024,
+            max_batch: 256,
+            max_message_bytes: 64 << 20,
+            queue: 64,
+        }
+    }
+}
+
+#[derive(Clone)]
+pub struct ServeOptions {
+    pub limits: Limits,
+    /// Compute threads.
+    pub workers: usize,
+    /// After a shutdown signal, how long in-flight calls may take to finish.
+    pub drain_timeout: Duration,
+    /// Require `authorization: Bearer <token>` on `cknet.v1` calls (health and reflection stay open
+    /// for probes and tooling).
+    pub auth_token: Option<String>,
+    /// PEM certificate chain and key.
+    pub tls: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            limits: Limits::default(),
+            workers: 2,
+            drain_timeout: Duration::from_secs(10),
+            auth_token: None,
+            tls: None,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// Compares in time independent of where the first difference is.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Serves `model` on `listener` until `shutdown` resolves, then drains: health turns NOT_SERVING, new
+/// connections are refused, in-flight calls get `drain_timeout` to finish.
+pub async fn serve(
+    model: Arc<LoadedModel>,
+    options: ServeOptions,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), Error> {
+    let pool = Arc::new(engine::Pool::new(options.workers, options.limits.queue));
+    let service = service::CknetService {
+        model: model.clone(),
+        pool: pool.clone(),
+        limits: options.limits,
+    };
+    let max = options.limits.max_message_bytes;
+    let token = options
+        .auth_token
+        .clone()
+        .map(|t| format!("Bearer {t}").into_bytes());
+    let auth = move |req: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
+        let Some(expected) = &token else {
+            return Ok(req);
+        };
+        match req.metadata().get("authorization") {
+            Some(v) if constant_time_eq(v.as_bytes(), expected) => Ok(req),
+            Some(_) => Err(tonic::Status::unauthenticated("invalid bearer token")),
+            None => Err(tonic::Status::unauthenticated(
+                "missing `authorization: Bearer <token>` metadata",
+            )),
+        }
+    };
+    let cknet = tonic::service::interceptor::InterceptedService::new(
+        pb::cknet_server::CknetServer::new(service)
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max),
+        auth,
+    );
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
+        .await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+
+    let mut builder = tonic::transport::Server::builder();
+    if let Some((cert, key)) = &options.tls {
+        builder =
+            builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
+    }
+    let addr = listener.local_addr()?;
+    // serve_with_incoming does not set TCP_NODELAY by itself; small Predict replies need it.
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let router = builder
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(cknet);
+    let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
+        let _ = stop_rx.await;
+    }));
+    let m = &model.config.model;
+    tracing::info!(
+        model = %model.config.name,
+        env = m.env.map(|e| e.name()).unwrap_or("-"),
+        latent = m.latent,
+        controls = m.controls,
+        %addr,
+        tls = options.tls.is_some(),
+        auth = options.auth_token.is_some(),
+        max_horizon = options.limits.max_horizon,
+        max_candidates = options.limits.max_candidates,
+        max_batch = options.limits.max_batch,
+        queue = options.limits.queue,
+        workers = options.workers,
+        "serving"
+    );
+    shutdown.await;
+    tracing::info!(
+        drain_timeout_s = options.drain_timeout.as_secs_f64(),
+        "shutting down: health NOT_SERVING, draining"
+    );
+    health
+        .set_not_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
+        .await;
+    let _ = stop_tx.send(());
+    match tokio::time::timeout(options.drain_timeout, server).await {
+        Ok(joined) => joined.map_err(|e| std::io::Error::other(e.to_string()))??,
+        Err(_) => tracing::warn!("drain timeout reached; abandoning the calls still in flight"),
+    }
+    let pool_for_join = pool.clone();
+    tokio::task::spawn_blocking(move || pool_for_join.shutdown())
+        .await
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    Ok(())
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}

@@ -1,0 +1,54 @@
+//! The daemon's errors and their one mapping to gRPC status codes.
+
+use tonic::{Code, Status};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// A request field is malformed; `field` names it as the client wrote it (e.g. `controls.shape`).
+    #[error("{field}: {reason}")]
+    InvalidArgument { field: String, reason: String },
+    #[error("{0}")]
+    FailedPrecondition(String),
+    #[error("server busy: {0}")]
+    ResourceExhausted(String),
+    #[error("the call was cancelled")]
+    Cancelled,
+    #[error("deadline exceeded after {0}")]
+    DeadlineExceeded(String),
+    #[error("server shutting down")]
+    Unavailable,
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServeError {
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::InvalidArgument {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
+impl From<candle_core::Error> for ServeError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Internal(e.to_string())
+    }
+}
+
+impl From<ServeError> for Status {
+    fn from(e: ServeError) -> Self {
+        let code = match &e {
+            ServeError::InvalidArgument { .. } => Code::InvalidArgument,
+            ServeError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ServeError::ResourceExhausted(_) => Code::ResourceExhausted,
+            ServeError::Cancelled => Code::Cancelled,
+            ServeError::DeadlineExceeded(_) => Code::DeadlineExceeded,
+            ServeError::Unavailable => Code::Unavailable,
+            ServeError::Internal(_) => Code::Internal,
+        };
+        Status::new(code, e.to_string())
+    }
+}
+
+pub type Result<T> = std::result::Result<T, ServeError>;

@@ -1,0 +1,580 @@
+//! The daemon over loopback: a random tiny checkpoint, the server in-process on 127.0.0.1:0, the
+//! generated tonic client.
+
+use candle_core::{Device, Tensor};
+use cknet::checkpoint::Checkpoint;
+use cknet::env::Preprocess;
+use cknet::model::{init::fresh_model, Cknet, Preset};
+use cknet::serve::pb::{self, cknet_client::CknetClient};
+use cknet::serve::{convert, serve, Limits, LoadedModel, ServeOptions};
+use std::sync::Arc;
+use std::time::Duration;
+use tonic::transport::Channel;
+use tonic::Code;
+
+struct Running {
+    addr: std::net::SocketAddr,
+    model: Arc<LoadedModel>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<()>,
+}
+
+impl Running {
+    async fn client(&self) -> CknetClient<Channel> {
+        CknetClient::connect(format!("http://{}", self.addr))
+            .await
+            .unwrap()
+    }
+
+    async fn shutdown(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(Duration::from_secs(20), self.server)
+            .await
+            .unwrap()
+            .unwrap();
+    }
+}
+
+/// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
+fn tiny_model() -> Arc<LoadedModel> {
+    let mut config = Preset::Tiny.config();
+    let mut pre = Preprocess::mountaincar();
+    pre.height = 16;
+    pre.width = 16;
+    config.model.preprocess = Some(pre);
+    let (vars, _) = fresh_model(&config.model, 11, &Device::Cpu).unwrap();
+    let tensors = vars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let ckpt = Checkpoint {
+        config,
+        provenance: Default::default(),
+        tensors,
+    };
+    Arc::new(LoadedModel::from_checkpoint(ckpt).unwrap())
+}
+
+async fn start(options: ServeOptions) -> Running {
+    let model = tiny_model();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let m = model.clone();
+    let server = tokio::spawn(async move {
+        serve(m, options, listener, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    // The listener is bound already; the first connect succeeds once the router runs.
+    Running {
+        addr,
+        model,
+        stop: Some(tx),
+        server,
+    }
+}
+
+fn values(t: &pb::Tensor) -> Vec<f32> {
+    convert::dense(t, "reply").unwrap().values
+}
+
+fn tensor(shape: &[usize], v: &[f32]) -> pb::Tensor {
+    convert::tensor(shape, v)
+}
+
+fn ramp(count: usize, scale: f32) -> Vec<f32> {
+    (0..count)
+        .map(|i| ((i * 37 % 101) as f32 / 101.0) * scale)
+        .collect()
+}
+
+fn assert_close(a: &[f32], b: &[f32], tol: f32) {
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * y.abs().max(1.0),
+            "element {i}: {x} vs {y}"
+        );
+    }
+}
+
+/// The direct (in-process, candle) answers the server must reproduce.
+fn direct_encode(model: &LoadedModel, n: usize, states: &[f32]) -> Vec<f32> {
+    let m = &model.config.model;
+    let x = Tensor::from_slice(states, (n, m.stack, m.height, m.width), &Device::Cpu).unwrap();
+    let z = model
+        .net
+        .encode_cm(&Cknet::to_channel_major(&x).unwrap())
+        .unwrap()
+        .mean;
+    z.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+fn direct_decode(model: &LoadedModel, z: &[f32]) -> Vec<f32> {
+    let l = model.latent();
+    let t = Tensor::from_slice(z, (z.len() / l, l), &Device::Cpu).unwrap();
+    let y = model.net.decode_cm(&t).unwrap().transpose(0, 1).unwrap();
+    y.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// z_{i+1} = A z_i + B u_i in f64, from the served A and B.
+fn manual_rollout(
+    a: &[f32],
+    b: &[f32],
+    l: usize,
+    n: usize,
+    z0: &[f32],
+    u: &[f32],
+    h: usize,
+) -> Vec<f32> {
+    let mut out: Vec<f32> = z0.to_vec();
+    let mut z: Vec<f64> = z0.iter().map(|&v| v as f64).collect();
+    for i in 0..h {
+        let next: Vec<f64> = (0..l)
+            .map(|r| {
+                let az: f64 = (0..l).map(|j| a[r * l + j] as f64 * z[j]).sum();
+                let bu: f64 = (0..n)
+                    .map(|j| b[r * n + j] as f64 * u[i * n + j] as f64)
+                    .sum();
+                az + bu
+            })
+            .collect();
+        out.extend(next.iter().map(|&v| v as f32));
+        z = next;
+    }
+    out
+}
+
+#[tokio::test]
+async fn model_info_health_and_reflection() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.name, "tiny");
+    assert_eq!((info.latent_dim, info.control_dim), (4, 1));
+    assert_eq!(info.input_shape, vec![2, 16, 16]);
+    assert_eq!(info.limits.unwrap().max_horizon, 1000);
+    assert!(info.parameters > 0);
+
+    let channel = Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "cknet.v1.Cknet".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+
+    use tonic_reflection::pb::v1::{
+        server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+        ServerReflectionRequest,
+    };
+    let mut reflection = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies = reflection
+        .server_reflection_info(tokio_stream::iter(vec![request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else {
+        panic!("unexpected reply")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"cknet.v1.Cknet".to_string()), "{names:?}");
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn encode_decode_and_predict_match_the_model() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let model = server.model.clone();
+    let (l, n) = (model.latent(), model.controls());
+    let states = ramp(2 * 2 * 16 * 16, 1.0);
+    let enc = client
+        .encode(pb::EncodeRequest {
+            frames: Some(pb::Frames {
+                source: Some(pb::frames::Source::Tensor(tensor(&[2, 2, 16, 16], &states))),
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let z = values(enc.latent.as_ref().unwrap());
+    assert_eq!(enc.latent.unwrap().shape, vec![2, l as u32]);
+    assert_close(&z, &direct_encode(&model, 2, &states), 1e-5);
+
+    let dec = client
+        .decode(pb::DecodeRequest {
+            latent: Some(tensor(&[2, l], &z)),
+            format: pb::FrameFormat::F32 as i32,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let frames = dec.frames.unwrap().tensor.unwrap();
+    assert_eq!(frames.shape, vec![2, 1, 16, 16]);
+    assert_close(&values(&frames), &direct_decode(&model, &z), 1e-5);
+
+    // Predict from frames with one control sequence and every 4th frame.
+    let h = 12;
+    let u = ramp(h * n, 2.0).iter().map(|v| v - 1.0).collect::<Vec<_>>();
+    let reply = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Frames(pb::Frames {
+                source: Some(pb::frames::Source::Tensor(tensor(
+                    &[2, 16, 16],
+                    &states[..2 * 16 * 16],
+                ))),
+            })),
+            horizon: h as u32,
+            controls: Some(tensor(&[h, n], &u)),
+            frame_selection: pb::FrameSelection::Every as i32,
+            frame_stride: 4,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let lat = values(reply.latents.as_ref().unwrap());
+    assert_eq!(
+        reply.latents.unwrap().shape,
+        vec![1, h as u32 + 1, l as u32]
+    );
+    let want = manual_rollout(&model.a, &model.b, l, n, &z[..l], &u, h);
+    assert_close(&lat, &want, 1e-4);
+    assert_eq!(reply.frame_steps, vec![4, 8, 12]);
+    let picked: Vec<f32> = [4, 8, 12]
+        .iter()
+        .flat_map(|&s| lat[s * l..(s + 1) * l].to_vec())
+        .collect();
+    let frames = reply.frames.unwrap().tensor.unwrap();
+    assert_eq!(frames.shape, vec![1, 3, 1, 16, 16]);
+    assert_close(&values(&frames), &direct_decode(&model, &picked), 1e-5);
+
+    // PNG output decodes to 16×16 grayscale images.
+    let png = client
+        .decode(pb::DecodeRequest {
+            latent: Some(tensor(&[l], &z[..l])),
+            format: pb::FrameFormat::Png as i32,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .frames
+        .unwrap()
+        .png;
+    assert_eq!(png.len(), 1);
+    let img = image::load_from_memory(&png[0]).unwrap();
+    assert_eq!((img.width(), img.height()), (16, 16));
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn k_candidates_equal_k_single_calls_and_the_stream_equals_predict() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let model = server.model.clone();
+    let (l, n, h, k) = (model.latent(), model.controls(), 20, 5);
+    let z0 = ramp(l, 0.5);
+    let controls: Vec<f32> = ramp(k * h * n, 2.0).iter().map(|v| v - 1.0).collect();
+    let batch = |controls: pb::Tensor| pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(&[l], &z0))),
+        horizon: h as u32,
+        controls: Some(controls),
+        frame_selection: pb::FrameSelection::Last as i32,
+        ..Default::default()
+    };
+    let all = client
+        .predict(batch(tensor(&[k, h, n], &controls)))
+        .await
+        .unwrap()
+        .into_inner();
+    let all_latents = values(all.latents.as_ref().unwrap());
+    let all_frames = values(all.frames.as_ref().unwrap().tensor.as_ref().unwrap());
+    let frame_len = 16 * 16;
+    for c in 0..k {
+        let one = client
+            .predict(batch(tensor(
+                &[h, n],
+                &controls[c * h * n..(c + 1) * h * n],
+            )))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            values(one.latents.as_ref().unwrap()),
+            all_latents[c * (h + 1) * l..(c + 1) * (h + 1) * l]
+        );
+        assert_close(
+            &values(one.frames.unwrap().tensor.as_ref().unwrap()),
+            &all_frames[c * frame_len..(c + 1) * frame_len],
+            1e-6,
+        );
+    }
+    let mut request = batch(tensor(&[k, h, n], &controls));
+    request.chunk_steps = 6;
+    let mut stream = client.predict_stream(request).await.unwrap().into_inner();
+    let mut per_candidate: Vec<Vec<f32>> = vec![vec![]; k];
+    let mut firsts = vec![];
+    while let Some(chunk) = stream.message().await.unwrap() {
+        firsts.push(chunk.first_step);
+        let t = chunk.latents.unwrap();
+        let len = t.shape[1] as usize;
+        let v = values(&t);
+        for (c, acc) in per_candidate.iter_mut().enumerate() {
+            acc.extend_from_slice(&v[c * len * l..(c + 1) * len * l]);
+        }
+    }
+    assert_eq!(firsts, vec![0, 6, 12, 18]);
+    assert_eq!(per_candidate.concat(), all_latents);
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn bad_input_gets_invalid_argument_naming_the_field() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let (l, n) = (4usize, 1usize);
+    let latent = || Some(pb::predict_request::Start::Latent(tensor(&[l], &[0.1; 4])));
+    let cases: Vec<(pb::PredictRequest, &str)> = vec![
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 0,
+                ..Default::default()
+            },
+            "horizon",
+        ),
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 5000,
+                ..Default::default()
+            },
+            "horizon",
+        ),
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 3,
+                ..Default::default()
+            },
+            "controls",
+        ),
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 3,
+                controls: Some(tensor(&[4, n], &[0.0; 4])),
+                ..Default::default()
+            },
+            "controls.shape",
+        ),
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 2,
+                controls: Some(tensor(&[2, n], &[0.0, f32::NAN])),
+                ..Default::default()
+            },
+            "controls",
+        ),
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 2,
+                controls: Some(tensor(&[2, n], &[0.0, 0.0])),
+                frame_selection: 42,
+                ..Default::default()
+            },
+            "frame_selection",
+        ),
+        (
+            pb::PredictRequest {
+                start: Some(pb::predict_request::Start::Latent(tensor(
+                    &[l + 1],
+                    &[0.0; 5],
+                ))),
+                horizon: 2,
+                controls: Some(tensor(&[2, n], &[0.0, 0.0])),
+                ..Default::default()
+            },
+            "latent.shape",
+        ),
+        (
+            pb::PredictRequest {
+                horizon: 2,
+                ..Default::default()
+            },
+            "start",
+        ),
+    ];
+    for (request, field) in cases {
+        let err = client.predict(request).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{field}: {err:?}");
+        assert!(
+            err.message().starts_with(field),
+            "{field}: {}",
+            err.message()
+        );
+    }
+    // Undecodable and truncated images.
+    let png = cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(image::RgbImage::new(
+        60, 40,
+    )));
+    let images = |list: Vec<Vec<u8>>| pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Images(pb::EncodedImages {
+                images: list.into_iter().map(bytes::Bytes::from).collect(),
+            })),
+        }),
+    };
+    let ok = client
+        .encode(images(vec![png.clone(), png.clone()]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ok.latent.unwrap().shape, vec![1, 4]);
+    let err = client
+        .encode(images(vec![png.clone(), png[..png.len() / 2].to_vec()]))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("frames.images[1]"),
+        "{}",
+        err.message()
+    );
+    let err = client.encode(images(vec![png.clone()])).await.unwrap_err();
+    assert!(
+        err.message().contains("c = 2 images per state"),
+        "{}",
+        err.message()
+    );
+    let err = client
+        .decode(pb::DecodeRequest {
+            latent: Some(pb::Tensor {
+                shape: vec![2, 4],
+                data: bytes::Bytes::from_static(&[0; 7]),
+                ..Default::default()
+            }),
+            format: 0,
+        })
+        .await
+        .unwrap_err();
+    assert!(
+        err.message().starts_with("latent.data"),
+        "{}",
+        err.message()
+    );
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn auth_rejects_a_missing_or_wrong_token() {
+    let server = start(ServeOptions {
+        auth_token: Some("s3cret".into()),
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    let err = client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let mut wrong = tonic::Request::new(pb::GetModelInfoRequest {});
+    wrong
+        .metadata_mut()
+        .insert("authorization", "Bearer nope".parse().unwrap());
+    assert_eq!(
+        client.get_model_info(wrong).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
+    let mut right = tonic::Request::new(pb::GetModelInfoRequest {});
+    right
+        .metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    assert!(client.get_model_info(right).await.is_ok());
+    server.shutdown().await;
+}
+
+/// A Decode big enough to keep a compute thread busy for a while.
+fn slow_decode() -> pb::DecodeRequest {
+    pb::DecodeRequest {
+        latent: Some(tensor(&[256, 4], &ramp(256 * 4, 1.0))),
+        format: 0,
+    }
+}
+
+#[tokio::test]
+async fn over_the_queue_limit_the_server_sheds_load() {
+    let server = start(ServeOptions {
+        workers: 1,
+        limits: Limits {
+            queue: 1,
+            ..Default::default()
+        },
+        ..Default::default()
+    })
+    .await;
+    let client = server.client().await;
+    let calls: Vec<_> = (0..12)
+        .map(|_| {
+            let mut c = client.clone();
+            tokio::spawn(async move { c.decode(slow_decode()).await.map(|_| ()) })
+        })
+        .collect();
+    let mut shed = 0;
+    let mut ok = 0;
+    for call in calls {
+        match call.await.unwrap() {
+            Ok(()) => ok += 1,
+            Err(e) if e.code() == Code::ResourceExhausted => shed += 1,
+            Err(e) => panic!("unexpected {e:?}"),
+        }
+    }
+    assert!(ok >= 1 && shed >= 1, "ok {ok}, shed {shed}");
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn shutdown_drains_an_in_flight_call() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let call = tokio::spawn(async move { client.decode(slow_decode()).await });
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    server.shutdown().await;
+    let reply = call.await.unwrap();
+    assert!(reply.is_ok(), "{reply:?}");
+}
