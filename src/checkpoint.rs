@@ -13,19 +13,15 @@ pub const FORMAT_VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: not a cknet checkpoint ({reason})")]
     Format { path: PathBuf, reason: String },
-    #[error("{path}: the weights do not fit the config: {source}")]
+    #[error("{path}: the weights do not fit the config: {error}")]
     Mismatch {
         path: PathBuf,
-        #[source]
-        source: candle_core::Error,
+        error: candle_core::Error,
     },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
@@ -130,16 +126,16 @@ impl Checkpoint {
 
     pub fn save(&self, path: &Path) -> Result<()> {
         let bytes = self.to_bytes()?;
-        crate::fsio::atomic_write(path, &bytes).map_err(|source| Error::Io {
+        crate::fsio::atomic_write(path, &bytes).map_err(|error| Error::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })
     }
 
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        let bytes = std::fs::read(path).map_err(|error| Error::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         Self::from_bytes(path, &bytes, device)
     }
@@ -174,9 +170,9 @@ impl Checkpoint {
         };
         // Building the model checks every shape.
         ckpt.model(device).map_err(|e| match e {
-            Error::Candle(source) => Error::Mismatch {
+            Error::Candle(error) => Error::Mismatch {
                 path: path.to_path_buf(),
-                source,
+                error,
             },
             other => other,
         })?;

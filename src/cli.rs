@@ -42,8 +42,10 @@ pub enum Command {
     Train(crate::train::cli::TrainArgs),
     /// Print a checkpoint's config, parameter count, spectrum, controllability and provenance.
     Inspect(crate::train::cli::InspectArgs),
-    /// Serve a checkpoint over gRPC (cknet.v1).
+        /// Serve a checkpoint over gRPC (cknet.v1).
     Serve(crate::serve::cli::ServeArgs),
+    /// Ask a running daemon whether it is SERVING (grpc.health.v1); exit status 0 if so.
+    Health(crate::serve::cli::HealthArgs),
     /// Multi-step prediction error against baselines, with plots (not yet available).
     Eval,
     /// Timings of training steps and inference for the presets.
@@ -167,8 +169,9 @@ fn parse_crop(s: &str) -> std::result::Result<CropBand, String> {
 pub fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
+        let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr);
     match format {
         LogFormat::Pretty => builder.init(),
@@ -183,6 +186,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => crate::train::cli::train(args),
         Command::Inspect(args) => crate::train::cli::inspect(args),
         Command::Serve(args) => crate::serve::cli::serve(args),
+        Command::Health(args) => crate::serve::cli::health(args),
         Command::Eval => bail!("`cknet eval` is not yet available (see issue 8)"),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }

@@ -103,9 +103,9 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
             "episode length range {min_steps}..={max_steps} is empty"
         )));
     }
-    std::fs::create_dir_all(&opts.out).map_err(|source| Error::Io {
+    std::fs::create_dir_all(&opts.out).map_err(|error| Error::Io {
         path: opts.out.clone(),
-        source,
+        error,
     })?;
     let started = std::time::Instant::now();
     let bar = crate::progress::bar(total as u64, "episodes", opts.progress);
@@ -344,9 +344,9 @@ pub fn preview(dataset: &super::Dataset, rows: usize, cols: usize, out: &Path) -
         }
     }
     crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out).map_err(
-        |source| Error::Io {
+        |error| Error::Io {
             path: out.to_path_buf(),
-            source,
+            error,
         },
     )
 }

@@ -115,7 +115,7 @@ pub fn encode_split(meta: &DatasetMeta, episodes: &[EpisodeData]) -> Result<Vec<
 pub fn write_split(dir: &Path, meta: &DatasetMeta, episodes: &[EpisodeData]) -> Result<u64> {
     let bytes = encode_split(meta, episodes)?;
     let path = meta.split.file_in(dir);
-    crate::fsio::atomic_write(&path, &bytes).map_err(|source| Error::Io { path, source })?;
+    crate::fsio::atomic_write(&path, &bytes).map_err(|error| Error::Io { path, error })?;
     Ok(bytes.len() as u64)
 }
 
@@ -147,9 +147,9 @@ impl Dataset {
 
     /// Opens and checks a split file: a truncated, foreign or inconsistent file is a [`Error::Format`].
     pub fn open(path: &Path) -> Result<Self> {
-        let io = |source| Error::Io {
+        let io = |error| Error::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         };
         let bad = |reason: String| Error::Format {
             path: path.to_path_buf(),

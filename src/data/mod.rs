@@ -16,12 +16,9 @@ use std::path::PathBuf;
 /// Errors of the data layer.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: not a cknet dataset ({reason})")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: dataset format version {found}, this build reads version {expected}")]

@@ -100,3 +100,40 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         Ok(())
     })
 }
+
+#[derive(Debug, clap::Args)]
+pub struct HealthArgs {
+    /// Address of a running `cknet serve`.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub addr: SocketAddr,
+    /// Service to check ("" is the whole server).
+    #[arg(long, default_value = "cknet.v1.Cknet")]
+    pub service: String,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+}
+
+/// `cknet health`: a grpc.health.v1 check, exit status 0 when SERVING (for container health checks).
+pub fn health(args: HealthArgs) -> Result<()> {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let status = runtime.block_on(async {
+        let timeout = Duration::from_secs_f64(args.timeout);
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", args.addr))?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .with_context(|| format!("connecting to {}", args.addr))?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest { service: args.service.clone() })
+            .await
+            .with_context(|| format!("health check of '{}'", args.service))?;
+        anyhow::Ok(reply.into_inner().status)
+    })?;
+    let name = ServingStatus::try_from(status).map(|s| s.as_str_name()).unwrap_or("UNKNOWN");
+    println!("{name}");
+    anyhow::ensure!(status == ServingStatus::Serving as i32, "{} is {name}", args.addr);
+    Ok(())
+}

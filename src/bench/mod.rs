@@ -2,6 +2,8 @@
 //! reference net that issue 4 compares with PyTorch (convolutions 2→32→64→64→128, MLP 256→32, c' = 1,
 //! windows of 11 frame stacks).
 
+mod rpc;
+
 use crate::model::{init::fresh_model, koopman, Config, Preset};
 use crate::train::{loss, optim::Adam};
 use anyhow::Result;
@@ -62,9 +64,26 @@ pub enum BenchCommand {
         repeats: usize,
         #[arg(long, default_value_t = 120)]
         horizon: usize,
-        /// Candidate control sequences for the latent-only batch rollout.
+                /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
+    },
+    /// Predict latency over loopback against an in-process daemon (p50/p99).
+    Serve {
+        /// Checkpoint [default: the shipped default model].
+        #[arg(long)]
+        model: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 2000)]
+        calls: usize,
+    },
+    /// Mixed load from many concurrent clients against an in-process daemon.
+    Load {
+        #[arg(long)]
+        model: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
     },
 }
 
@@ -89,9 +108,14 @@ fn uniform(shape: &[usize], device: &Device) -> Result<Tensor> {
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
+    let default_model = || std::path::PathBuf::from(crate::serve::cli::DEFAULT_MODEL);
     let device = Device::Cpu;
     let threads = candle_core::utils::get_num_threads();
-    match cmd {
+        match cmd {
+        BenchCommand::Serve { model, calls } => rpc::serve_latency(&model.unwrap_or_else(default_model), calls)?,
+        BenchCommand::Load { model, clients, seconds } => {
+            rpc::load(&model.unwrap_or_else(default_model), clients, seconds)?
+        }
         BenchCommand::Train {
             preset,
             steps,

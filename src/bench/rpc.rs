@@ -1,0 +1,208 @@
+//! `cknet bench serve` and `cknet bench load`: the daemon measured over loopback, in-process.
+
+use crate::checkpoint::Checkpoint;
+use crate::serve::pb::{self, cknet_client::CknetClient};
+use crate::serve::{convert, serve, Limits, LoadedModel, ServeOptions};
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tonic::transport::Channel;
+
+/// Percentile of sorted microsecond samples.
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Peak and current resident set of this process in MiB (Linux `/proc/self/status`).
+fn rss_mib() -> (f64, f64) {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<f64>().ok())
+            .map_or(f64::NAN, |kb| kb / 1024.0)
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+struct Harness {
+    model: Arc<LoadedModel>,
+    channel: Channel,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
+}
+
+async fn start(model_path: &Path, options: ServeOptions) -> Result<Harness> {
+    let ckpt = Checkpoint::load(model_path, &candle_core::Device::Cpu)
+        .with_context(|| format!("loading {}", model_path.display()))?;
+    let model = Arc::new(LoadedModel::from_checkpoint(ckpt)?);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(serve(model.clone(), options, listener, async {
+        let _ = rx.await;
+    }));
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
+        .tcp_nodelay(true)
+        .connect()
+        .await?;
+    Ok(Harness {
+        model,
+        channel,
+        stop,
+        server,
+    })
+}
+
+impl Harness {
+    fn predict_request(&self, candidates: usize, horizon: usize, frames: bool) -> pb::PredictRequest {
+        let (l, n) = (self.model.latent(), self.model.controls());
+        let controls: Vec<f32> = (0..candidates * horizon * n).map(|i| ((i % 7) as f32 - 3.0) / 3.0).collect();
+        pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(convert::tensor(&[l], &vec![0.05; l]))),
+            horizon: horizon as u32,
+            controls: (n > 0).then(|| convert::tensor(&[candidates, horizon, n], &controls)),
+            frame_selection: if frames { pb::FrameSelection::Every as i32 } else { pb::FrameSelection::None as i32 },
+            frame_stride: 1,
+            ..Default::default()
+        }
+    }
+
+    async fn stop(self) -> Result<()> {
+        let _ = self.stop.send(());
+        self.server.await??;
+        Ok(())
+    }
+}
+
+/// Sequential Predict latencies (µs, sorted) for one request shape.
+async fn latencies(client: &mut CknetClient<Channel>, request: &pb::PredictRequest, calls: usize) -> Result<Vec<f64>> {
+    for _ in 0..calls.min(20) {
+        client.predict(request.clone()).await?;
+    }
+    let mut out = Vec::with_capacity(calls);
+    for _ in 0..calls {
+        let t = Instant::now();
+        client.predict(request.clone()).await?;
+        out.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    out.sort_by(f64::total_cmp);
+    Ok(out)
+}
+
+pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async {
+        let h = start(model_path, ServeOptions::default()).await?;
+        let mut client = CknetClient::new(h.channel.clone());
+        let cases = [
+            ("latent-only h=120, K=1", h.predict_request(1, 120, false), calls),
+            ("latent-only h=120, K=64", h.predict_request(64, 120, false), calls),
+            ("h=120 with 120 decoded frames, K=1", h.predict_request(1, 120, true), (calls / 20).max(10)),
+        ];
+        for (name, request, n) in cases {
+            let t = latencies(&mut client, &request, n).await?;
+            println!(
+                "bench serve {} {name}: p50 {:.0} us, p99 {:.0} us, min {:.0} us over {n} calls (loopback, in-process server)",
+                h.model.config.name,
+                percentile(&t, 0.5),
+                percentile(&t, 0.99),
+                t[0]
+            );
+        }
+        h.stop().await
+    })
+}
+
+/// Mixed traffic from `clients` concurrent clients for `seconds`.
+pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async {
+        let (rss_start, _) = rss_mib();
+        let options = ServeOptions {
+            limits: Limits { queue: 32, ..Default::default() },
+            ..Default::default()
+        };
+        let h = Arc::new(start(model_path, options).await?);
+        let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+        let m = &h.model.config.model;
+        let frame = vec![1.0f32; m.stack * m.height * m.width];
+        let encode = pb::EncodeRequest {
+            frames: Some(pb::Frames {
+                source: Some(pb::frames::Source::Tensor(convert::tensor(&[m.stack, m.height, m.width], &frame))),
+            }),
+        };
+        let tasks: Vec<_> = (0..clients)
+            .map(|i| {
+                let h = h.clone();
+                let encode = encode.clone();
+                tokio::spawn(async move {
+                    let mut client = CknetClient::new(h.channel.clone());
+                    let latent = h.predict_request(1, 120, false);
+                    let batch = h.predict_request(64, 120, false);
+                    let frames = h.predict_request(1, 30, true);
+                    let mut samples: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+                    let (mut shed, mut errors) = (0usize, Vec::new());
+                    let mut k = i;
+                    while Instant::now() < deadline {
+                        k += 1;
+                        let t = Instant::now();
+                        let (name, result) = match k % 10 {
+                            0..=3 => ("Predict latent K=1", client.predict(latent.clone()).await.map(|_| ())),
+                            4..=5 => ("Predict latent K=64", client.predict(batch.clone()).await.map(|_| ())),
+                            6 => ("Predict 30 frames", client.predict(frames.clone()).await.map(|_| ())),
+                            7..=8 => ("Encode", client.encode(encode.clone()).await.map(|_| ())),
+                            _ => ("GetEigenvalues", client.get_eigenvalues(pb::GetEigenvaluesRequest::default()).await.map(|_| ())),
+                        };
+                        match result {
+                            Ok(()) => samples.entry(name).or_default().push(t.elapsed().as_secs_f64() * 1e6),
+                            Err(s) if s.code() == tonic::Code::ResourceExhausted => {
+                                shed += 1;
+                                tokio::time::sleep(Duration::from_millis(5)).await;
+                            }
+                            Err(s) => errors.push(format!("{name}: {s}")),
+                        }
+                    }
+                    (samples, shed, errors)
+                })
+            })
+            .collect();
+        let mut all: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+        let (mut shed, mut errors) = (0, Vec::new());
+        for t in tasks {
+            let (s, sh, e) = t.await?;
+            for (k, v) in s {
+                all.entry(k).or_default().extend(v);
+            }
+            shed += sh;
+            errors.extend(e);
+        }
+        let (rss_end, rss_peak) = rss_mib();
+        println!("bench load: {clients} clients for {seconds:.0} s, model {}", h.model.config.name);
+        for (name, mut v) in all {
+            v.sort_by(f64::total_cmp);
+            println!(
+                "  {name:<20} {:>7} calls  p50 {:>8.0} us  p99 {:>8.0} us",
+                v.len(),
+                percentile(&v, 0.5),
+                percentile(&v, 0.99)
+            );
+        }
+        println!("  load shed (RESOURCE_EXHAUSTED): {shed}; other errors: {}", errors.len());
+        for e in errors.iter().take(5) {
+            println!("    {e}");
+        }
+        println!("  RSS: {rss_start:.0} MiB at start, {rss_end:.0} MiB at end, {rss_peak:.0} MiB peak");
+        let h = Arc::into_inner(h).context("clients still hold the harness")?;
+        h.stop().await?;
+        anyhow::ensure!(errors.is_empty(), "{} calls failed with errors other than load shedding", errors.len());
+        Ok(())
+    })
+}
