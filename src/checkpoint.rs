@@ -15,7 +15,10 @@ pub const FORMAT_VERSION: u32 = 1;
 pub enum Error {
     // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
     #[error("{path}: {error}")]
-    Io { path: PathBuf, error: std::io::Error },
+    Io {
+        path: PathBuf,
+        error: std::io::Error,
+    },
     #[error("{path}: not a cknet checkpoint ({reason})")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: the weights do not fit the config: {error}")]

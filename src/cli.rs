@@ -42,7 +42,7 @@ pub enum Command {
     Train(crate::train::cli::TrainArgs),
     /// Print a checkpoint's config, parameter count, spectrum, controllability and provenance.
     Inspect(crate::train::cli::InspectArgs),
-        /// Serve a checkpoint over gRPC (cknet.v1).
+    /// Serve a checkpoint over gRPC (cknet.v1).
     Serve(crate::serve::cli::ServeArgs),
     /// Ask a running daemon whether it is SERVING (grpc.health.v1); exit status 0 if so.
     Health(crate::serve::cli::HealthArgs),
@@ -169,7 +169,7 @@ fn parse_crop(s: &str) -> std::result::Result<CropBand, String> {
 pub fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-        let builder = tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr);

@@ -64,7 +64,7 @@ pub enum BenchCommand {
         repeats: usize,
         #[arg(long, default_value_t = 120)]
         horizon: usize,
-                /// Candidate control sequences for the latent-only batch rollout.
+        /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
     },
@@ -111,11 +111,15 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     let default_model = || std::path::PathBuf::from(crate::serve::cli::DEFAULT_MODEL);
     let device = Device::Cpu;
     let threads = candle_core::utils::get_num_threads();
-        match cmd {
-        BenchCommand::Serve { model, calls } => rpc::serve_latency(&model.unwrap_or_else(default_model), calls)?,
-        BenchCommand::Load { model, clients, seconds } => {
-            rpc::load(&model.unwrap_or_else(default_model), clients, seconds)?
+    match cmd {
+        BenchCommand::Serve { model, calls } => {
+            rpc::serve_latency(&model.unwrap_or_else(default_model), calls)?
         }
+        BenchCommand::Load {
+            model,
+            clients,
+            seconds,
+        } => rpc::load(&model.unwrap_or_else(default_model), clients, seconds)?,
         BenchCommand::Train {
             preset,
             steps,

@@ -62,14 +62,28 @@ async fn start(model_path: &Path, options: ServeOptions) -> Result<Harness> {
 }
 
 impl Harness {
-    fn predict_request(&self, candidates: usize, horizon: usize, frames: bool) -> pb::PredictRequest {
+    fn predict_request(
+        &self,
+        candidates: usize,
+        horizon: usize,
+        frames: bool,
+    ) -> pb::PredictRequest {
         let (l, n) = (self.model.latent(), self.model.controls());
-        let controls: Vec<f32> = (0..candidates * horizon * n).map(|i| ((i % 7) as f32 - 3.0) / 3.0).collect();
+        let controls: Vec<f32> = (0..candidates * horizon * n)
+            .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
+            .collect();
         pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(convert::tensor(&[l], &vec![0.05; l]))),
+            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+                &[l],
+                &vec![0.05; l],
+            ))),
             horizon: horizon as u32,
             controls: (n > 0).then(|| convert::tensor(&[candidates, horizon, n], &controls)),
-            frame_selection: if frames { pb::FrameSelection::Every as i32 } else { pb::FrameSelection::None as i32 },
+            frame_selection: if frames {
+                pb::FrameSelection::Every as i32
+            } else {
+                pb::FrameSelection::None as i32
+            },
             frame_stride: 1,
             ..Default::default()
         }
@@ -83,7 +97,11 @@ impl Harness {
 }
 
 /// Sequential Predict latencies (µs, sorted) for one request shape.
-async fn latencies(client: &mut CknetClient<Channel>, request: &pb::PredictRequest, calls: usize) -> Result<Vec<f64>> {
+async fn latencies(
+    client: &mut CknetClient<Channel>,
+    request: &pb::PredictRequest,
+    calls: usize,
+) -> Result<Vec<f64>> {
     for _ in 0..calls.min(20) {
         client.predict(request.clone()).await?;
     }
@@ -98,7 +116,9 @@ async fn latencies(client: &mut CknetClient<Channel>, request: &pb::PredictReque
 }
 
 pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async {
         let h = start(model_path, ServeOptions::default()).await?;
         let mut client = CknetClient::new(h.channel.clone());
@@ -123,11 +143,16 @@ pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
 
 /// Mixed traffic from `clients` concurrent clients for `seconds`.
 pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async {
         let (rss_start, _) = rss_mib();
         let options = ServeOptions {
-            limits: Limits { queue: 32, ..Default::default() },
+            limits: Limits {
+                queue: 32,
+                ..Default::default()
+            },
             ..Default::default()
         };
         let h = Arc::new(start(model_path, options).await?);
@@ -136,7 +161,10 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
         let frame = vec![1.0f32; m.stack * m.height * m.width];
         let encode = pb::EncodeRequest {
             frames: Some(pb::Frames {
-                source: Some(pb::frames::Source::Tensor(convert::tensor(&[m.stack, m.height, m.width], &frame))),
+                source: Some(pb::frames::Source::Tensor(convert::tensor(
+                    &[m.stack, m.height, m.width],
+                    &frame,
+                ))),
             }),
         };
         let tasks: Vec<_> = (0..clients)
@@ -155,14 +183,32 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
                         k += 1;
                         let t = Instant::now();
                         let (name, result) = match k % 10 {
-                            0..=3 => ("Predict latent K=1", client.predict(latent.clone()).await.map(|_| ())),
-                            4..=5 => ("Predict latent K=64", client.predict(batch.clone()).await.map(|_| ())),
-                            6 => ("Predict 30 frames", client.predict(frames.clone()).await.map(|_| ())),
+                            0..=3 => (
+                                "Predict latent K=1",
+                                client.predict(latent.clone()).await.map(|_| ()),
+                            ),
+                            4..=5 => (
+                                "Predict latent K=64",
+                                client.predict(batch.clone()).await.map(|_| ()),
+                            ),
+                            6 => (
+                                "Predict 30 frames",
+                                client.predict(frames.clone()).await.map(|_| ()),
+                            ),
                             7..=8 => ("Encode", client.encode(encode.clone()).await.map(|_| ())),
-                            _ => ("GetEigenvalues", client.get_eigenvalues(pb::GetEigenvaluesRequest::default()).await.map(|_| ())),
+                            _ => (
+                                "GetEigenvalues",
+                                client
+                                    .get_eigenvalues(pb::GetEigenvaluesRequest::default())
+                                    .await
+                                    .map(|_| ()),
+                            ),
                         };
                         match result {
-                            Ok(()) => samples.entry(name).or_default().push(t.elapsed().as_secs_f64() * 1e6),
+                            Ok(()) => samples
+                                .entry(name)
+                                .or_default()
+                                .push(t.elapsed().as_secs_f64() * 1e6),
                             Err(s) if s.code() == tonic::Code::ResourceExhausted => {
                                 shed += 1;
                                 tokio::time::sleep(Duration::from_millis(5)).await;
@@ -185,7 +231,10 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
             errors.extend(e);
         }
         let (rss_end, rss_peak) = rss_mib();
-        println!("bench load: {clients} clients for {seconds:.0} s, model {}", h.model.config.name);
+        println!(
+            "bench load: {clients} clients for {seconds:.0} s, model {}",
+            h.model.config.name
+        );
         for (name, mut v) in all {
             v.sort_by(f64::total_cmp);
             println!(
@@ -195,14 +244,23 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
                 percentile(&v, 0.99)
             );
         }
-        println!("  load shed (RESOURCE_EXHAUSTED): {shed}; other errors: {}", errors.len());
+        println!(
+            "  load shed (RESOURCE_EXHAUSTED): {shed}; other errors: {}",
+            errors.len()
+        );
         for e in errors.iter().take(5) {
             println!("    {e}");
         }
-        println!("  RSS: {rss_start:.0} MiB at start, {rss_end:.0} MiB at end, {rss_peak:.0} MiB peak");
+        println!(
+            "  RSS: {rss_start:.0} MiB at start, {rss_end:.0} MiB at end, {rss_peak:.0} MiB peak"
+        );
         let h = Arc::into_inner(h).context("clients still hold the harness")?;
         h.stop().await?;
-        anyhow::ensure!(errors.is_empty(), "{} calls failed with errors other than load shedding", errors.len());
+        anyhow::ensure!(
+            errors.is_empty(),
+            "{} calls failed with errors other than load shedding",
+            errors.len()
+        );
         Ok(())
     })
 }

@@ -343,12 +343,12 @@ pub fn preview(dataset: &super::Dataset, rows: usize, cols: usize, out: &Path) -
             }
         }
     }
-    crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out).map_err(
-        |error| Error::Io {
+    crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out).map_err(|error| {
+        Error::Io {
             path: out.to_path_buf(),
             error,
-        },
-    )
+        }
+    })
 }
 
 #[cfg(test)]

@@ -18,7 +18,10 @@ use std::path::PathBuf;
 pub enum Error {
     // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
     #[error("{path}: {error}")]
-    Io { path: PathBuf, error: std::io::Error },
+    Io {
+        path: PathBuf,
+        error: std::io::Error,
+    },
     #[error("{path}: not a cknet dataset ({reason})")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: dataset format version {found}, this build reads version {expected}")]

@@ -116,8 +116,12 @@ pub struct HealthArgs {
 
 /// `cknet health`: a grpc.health.v1 check, exit status 0 when SERVING (for container health checks).
 pub fn health(args: HealthArgs) -> Result<()> {
-    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
-    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    use tonic_health::pb::{
+        health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest,
+    };
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let status = runtime.block_on(async {
         let timeout = Duration::from_secs_f64(args.timeout);
         let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", args.addr))?
@@ -127,13 +131,21 @@ pub fn health(args: HealthArgs) -> Result<()> {
             .await
             .with_context(|| format!("connecting to {}", args.addr))?;
         let reply = HealthClient::new(channel)
-            .check(HealthCheckRequest { service: args.service.clone() })
+            .check(HealthCheckRequest {
+                service: args.service.clone(),
+            })
             .await
             .with_context(|| format!("health check of '{}'", args.service))?;
         anyhow::Ok(reply.into_inner().status)
     })?;
-    let name = ServingStatus::try_from(status).map(|s| s.as_str_name()).unwrap_or("UNKNOWN");
+    let name = ServingStatus::try_from(status)
+        .map(|s| s.as_str_name())
+        .unwrap_or("UNKNOWN");
     println!("{name}");
-    anyhow::ensure!(status == ServingStatus::Serving as i32, "{} is {name}", args.addr);
+    anyhow::ensure!(
+        status == ServingStatus::Serving as i32,
+        "{} is {name}",
+        args.addr
+    );
     Ok(())
 }

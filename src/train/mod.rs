@@ -37,7 +37,10 @@ pub enum Error {
     Candle(#[from] candle_core::Error),
     // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
     #[error("{path}: {error}")]
-    Io { path: PathBuf, error: std::io::Error },
+    Io {
+        path: PathBuf,
+        error: std::io::Error,
+    },
     #[error("invalid config: {0}")]
     Config(String),
     #[error("dataset {dataset} does not fit the model: {reason}")]
