@@ -2,7 +2,7 @@
 
 use crate::data::{self, CollectOptions, Split};
 use crate::env::{CropBand, EnvKind, Preprocess};
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::io::BufRead;
 use std::path::PathBuf;
@@ -46,11 +46,39 @@ pub enum Command {
     Serve(crate::serve::cli::ServeArgs),
     /// Ask a running daemon whether it is SERVING (grpc.health.v1); exit status 0 if so.
     Health(crate::serve::cli::HealthArgs),
-    /// Multi-step prediction error against baselines, with plots (not yet available).
-    Eval,
+    /// Multi-step prediction error against baselines (hold-last, mean frame, DMDc), with plots.
+    Eval(EvalArgs),
     /// Timings of training steps and inference for the presets.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Checkpoint to evaluate.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Dataset folder made by `cknet collect`.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_enum, default_value_t = Split::Test)]
+    pub split: Split,
+    #[arg(long, default_value_t = 120)]
+    pub horizon: usize,
+    /// Episodes of the split to use (the paper: 30).
+    #[arg(long, default_value_t = 30)]
+    pub episodes: usize,
+    /// Frames between starts within an episode.
+    #[arg(long, default_value_t = 40)]
+    pub start_every: usize,
+    /// PCA components per frame for the DMDc baseline.
+    #[arg(long, default_value_t = 16)]
+    pub pca_rank: usize,
+    /// Report folder: report.json, metrics.csv, mae_image.png, mae_latent.png, strip.png, summary.md, ...
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, Args)]
@@ -187,9 +215,41 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Inspect(args) => crate::train::cli::inspect(args),
         Command::Serve(args) => crate::serve::cli::serve(args),
         Command::Health(args) => crate::serve::cli::health(args),
-        Command::Eval => bail!("`cknet eval` is not yet available (see issue 8)"),
+        Command::Eval(args) => eval(args),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let report = crate::eval::evaluate(&crate::eval::EvalOptions {
+        model: args.model,
+        data: args.data,
+        split: args.split,
+        horizon: args.horizon,
+        episodes: args.episodes,
+        start_every: args.start_every,
+        pca_rank: args.pca_rank,
+        out: args.out.clone(),
+        progress: !args.quiet,
+    })?;
+    let pick = |metric: &str, model: &str| {
+        report
+            .metrics
+            .get(metric)
+            .and_then(|m| m.get(model))
+            .map(|c| c.mean[report.horizon - 1])
+    };
+    println!(
+        "{}: {} windows; at step {}: image MAE cknet {:.4} / hold-last {:.4} / mean-frame {:.4} / dmdc {:.4}; see summary.md",
+        args.out.display(),
+        report.windows,
+        report.horizon,
+        pick("image_mae", "cknet").unwrap_or(f64::NAN),
+        pick("image_mae", "hold-last").unwrap_or(f64::NAN),
+        pick("image_mae", "mean-frame").unwrap_or(f64::NAN),
+        pick("image_mae", "dmdc").unwrap_or(f64::NAN),
+    );
+    Ok(())
 }
 
 fn collect(args: CollectArgs) -> Result<()> {

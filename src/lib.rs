@@ -13,6 +13,7 @@
 //! - [`analysis`]: eigenvalues, Kalman rank and PBH test of (A, B) with nalgebra.
 //! - [`checkpoint`]: the checkpoint file (weights + config + provenance).
 //! - [`train`]: losses (eqs. 10-16), Adam, the training loop with validation, metrics and resume.
+//! - [`eval`]: `cknet eval`, multi-step errors against baselines (hold-last, mean frame, DMDc), plots.
 //! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
 //! - [`bench`]: `cknet bench`, timings of training and inference.
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
@@ -24,6 +25,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod data;
 pub mod env;
+pub mod eval;
 pub mod fsio;
 pub mod imageio;
 pub mod model;

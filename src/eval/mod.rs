@@ -1,0 +1,610 @@
+//! `cknet eval`: multi-step prediction error of a checkpoint on a dataset split, against baselines.
+//!
+//! From each start, the model encodes `c` true frames and rolls out `h` steps with the recorded
+//! controls. Per step it measures the latent MAE (against the encoding of the true frames), the image MAE
+//! of the decoded frame, and two object-aware errors, because a few dark pixels on a white frame make
+//! the mean frame score well on pixel MAE: the true state recovered from the latent by a linear probe
+//! fitted on the train split, and the distance between the dark-pixel centroids of predicted and true
+//! frames. Baselines on the same windows: hold-last-frame, the train split's mean frame, and DMDc on
+//! PCA-projected pixels.
+
+pub mod baselines;
+pub mod plot;
+
+use crate::checkpoint::Checkpoint;
+use crate::data::{Dataset, Split};
+use crate::model::Cknet;
+use anyhow::{bail, Context, Result};
+use baselines::{Dmdc, Pca};
+use candle_core::{Device, Tensor};
+use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Steps at which the summary table reports.
+pub const SUMMARY_STEPS: [usize; 4] = [10, 30, 60, 120];
+/// A pixel darker than this belongs to the object (cart, car) for the centroid metric.
+pub const DARK: f32 = 0.5;
+
+pub struct EvalOptions {
+    pub model: PathBuf,
+    pub data: PathBuf,
+    pub split: Split,
+    pub horizon: usize,
+    pub episodes: usize,
+    /// Frames between consecutive starts within an episode.
+    pub start_every: usize,
+    pub pca_rank: usize,
+    pub out: PathBuf,
+    pub progress: bool,
+}
+
+/// Per-step mean and standard deviation over windows.
+#[derive(Debug, Clone, Serialize)]
+pub struct Curve {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    /// Windows that contributed at each step (centroids can be missing).
+    pub count: Vec<usize>,
+}
+
+#[derive(Default, Clone)]
+struct Accumulator {
+    n: Vec<usize>,
+    sum: Vec<f64>,
+    sumsq: Vec<f64>,
+}
+
+impl Accumulator {
+    fn add(&mut self, step: usize, v: f64) {
+        if self.n.len() <= step {
+            self.n.resize(step + 1, 0);
+            self.sum.resize(step + 1, 0.0);
+            self.sumsq.resize(step + 1, 0.0);
+        }
+        self.n[step] += 1;
+        self.sum[step] += v;
+        self.sumsq[step] += v * v;
+    }
+
+    fn curve(&self, steps: usize) -> Curve {
+        let mut c = Curve {
+            mean: vec![f64::NAN; steps],
+            std: vec![f64::NAN; steps],
+            count: vec![0; steps],
+        };
+        for s in 0..steps.min(self.n.len()) {
+            let n = self.n[s];
+            if n > 0 {
+                let m = self.sum[s] / n as f64;
+                c.mean[s] = m;
+                c.std[s] = (self.sumsq[s] / n as f64 - m * m).max(0.0).sqrt();
+                c.count[s] = n;
+            }
+        }
+        c
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub model: String,
+    pub checkpoint: String,
+    pub dataset_id: String,
+    pub split: Split,
+    pub horizon: usize,
+    pub windows: usize,
+    pub episodes: usize,
+    pub state_names: Vec<String>,
+    /// Train-split R² of the linear probe, per state component.
+    pub probe_r2: Vec<f64>,
+    pub pca_rank: usize,
+    /// metric → model → curve over steps 1..=h.
+    pub metrics: BTreeMap<String, BTreeMap<String, Curve>>,
+}
+
+fn mae(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// Dark-pixel centroid (row, col), or `None` when nothing is dark.
+pub fn centroid(frame: &[f32], width: usize) -> Option<(f64, f64)> {
+    let (mut n, mut r, mut c) = (0usize, 0.0, 0.0);
+    for (i, &v) in frame.iter().enumerate() {
+        if v < DARK {
+            n += 1;
+            r += (i / width) as f64;
+            c += (i % width) as f64;
+        }
+    }
+    (n > 0).then(|| (r / n as f64, c / n as f64))
+}
+
+/// Everything evaluation reads from the model side, with the frames of one split.
+struct Evaluator<'a> {
+    net: Cknet,
+    data: &'a Dataset,
+    stack: usize,
+    out_channels: usize,
+    hw: usize,
+}
+
+impl Evaluator<'_> {
+    /// Stacked states starting at frames `t..t+count` of episode `e`: `[count, c, H, W]` values.
+    fn states(&self, e: usize, t: usize, count: usize) -> Vec<f32> {
+        let mut v = Vec::with_capacity(count * self.stack * self.hw);
+        for i in 0..count {
+            for j in 0..self.stack {
+                v.extend(
+                    self.data
+                        .frame(e, t + i + j)
+                        .iter()
+                        .map(|&p| p as f32 / 255.0),
+                );
+            }
+        }
+        v
+    }
+
+    fn encode(&self, states: Vec<f32>, count: usize) -> Result<Vec<f32>> {
+        let (h, w) = self.data.frame_size();
+        let x = Tensor::from_vec(states, (count, self.stack, h, w), &Device::Cpu)?;
+        Ok(self
+            .net
+            .encode_cm(&Cknet::to_channel_major(&x)?)?
+            .mean
+            .flatten_all()?
+            .to_vec1()?)
+    }
+
+    /// Decodes `[N, L]` and keeps the newest channel: `[N, H·W]` flattened.
+    fn decode_newest(&self, z: &[f32], latent: usize) -> Result<Vec<f32>> {
+        let t = Tensor::from_slice(z, (z.len() / latent, latent), &Device::Cpu)?;
+        let y = self.net.decode_cm(&t)?; // [c', N, H, W]
+        Ok(y.narrow(0, self.out_channels - 1, 1)?
+            .flatten_all()?
+            .to_vec1()?)
+    }
+}
+
+pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
+    let device = Device::Cpu;
+    let ckpt = Checkpoint::load(&opts.model, &device)?;
+    let cfg = &ckpt.config.model;
+    let test = Dataset::open_split(&opts.data, opts.split)?;
+    let train = Dataset::open_split(&opts.data, Split::Train)?;
+    let (h, w) = test.frame_size();
+    if (h, w) != (cfg.height, cfg.width) {
+        bail!(
+            "dataset frames are {h}x{w}, the model takes {}x{}",
+            cfg.height,
+            cfg.width
+        );
+    }
+    if cfg.controls != test.meta.control_dim && cfg.controls != 0 {
+        bail!(
+            "dataset has {} controls per step, the model takes {}",
+            test.meta.control_dim,
+            cfg.controls
+        );
+    }
+    if opts.horizon == 0 {
+        bail!("--horizon must be at least 1");
+    }
+    let (l, c, n) = (cfg.latent, cfg.stack, test.meta.control_dim);
+    let horizon = opts.horizon;
+    let hw = h * w;
+    let ev = Evaluator {
+        net: ckpt.model(&device)?,
+        data: &test,
+        stack: c,
+        out_channels: cfg.out_channels,
+        hw,
+    };
+    let train_ev = Evaluator {
+        data: &train,
+        net: ev.net.clone(),
+        ..ev
+    };
+
+    // Windows first, so an impossible request fails before the slow fitting.
+    let windows: Vec<(usize, usize)> = (0..test.episodes().min(opts.episodes))
+        .flat_map(|e| {
+            let len = test.episode_len(e);
+            (0..len)
+                .step_by(opts.start_every.max(1))
+                .take_while(move |&t| t + c + horizon <= len)
+                .map(move |t| (e, t))
+        })
+        .collect();
+    if windows.is_empty() {
+        bail!(
+            "no {} episode is long enough for c + horizon = {} frames; lower --horizon",
+            opts.split.name(),
+            c + horizon
+        );
+    }
+
+    // Fits on the train split: the probe, the mean frame, PCA + DMDc.
+    let bar = crate::progress::bar(windows.len() as u64 + 3, "stages", opts.progress);
+    bar.set_message("fitting the linear probe on train encodings");
+    let s_dim = train.meta.state_dim;
+    let samples: Vec<(usize, usize)> = (0..train.episodes())
+        .flat_map(|e| {
+            (0..train.episode_len(e).saturating_sub(c - 1))
+                .step_by(7)
+                .map(move |t| (e, t))
+        })
+        .take(4000)
+        .collect();
+    let mut z_rows = Vec::with_capacity(samples.len() * l);
+    for chunk in samples.chunks(256) {
+        let mut states = Vec::new();
+        for &(e, t) in chunk {
+            states.extend(train_ev.states(e, t, 1));
+        }
+        z_rows.extend(train_ev.encode(states, chunk.len())?);
+    }
+    let design = DMatrix::from_fn(samples.len(), l + 1, |i, j| {
+        if j < l {
+            z_rows[i * l + j] as f64
+        } else {
+            1.0
+        }
+    });
+    let targets = DMatrix::from_fn(samples.len(), s_dim, |i, j| {
+        let (e, t) = samples[i];
+        train.state(e, t + c - 1)[j]
+    });
+    let gram = design.transpose() * &design + DMatrix::identity(l + 1, l + 1) * 1e-3;
+    let probe = gram
+        .clone()
+        .cholesky()
+        .context("probe normal equations are singular")?
+        .solve(&(design.transpose() * &targets));
+    let fitted = &design * &probe;
+    let probe_r2: Vec<f64> = (0..s_dim)
+        .map(|j| {
+            let y = targets.column(j);
+            let mean = y.mean();
+            let ss_tot: f64 = y.iter().map(|v| (v - mean).powi(2)).sum();
+            let ss_res: f64 = y
+                .iter()
+                .zip(fitted.column(j).iter())
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
+            1.0 - ss_res / ss_tot.max(1e-300)
+        })
+        .collect();
+    let probe_state = |z: &[f32]| -> Vec<f64> {
+        let row = DVector::from_iterator(
+            l + 1,
+            z.iter().map(|&v| v as f64).chain(std::iter::once(1.0)),
+        );
+        (probe.transpose() * row).iter().copied().collect()
+    };
+    bar.inc(1);
+
+    bar.set_message("mean frame");
+    let mut mean_frame = vec![0f64; hw];
+    let mut frames_seen = 0usize;
+    for e in 0..train.episodes() {
+        for t in 0..train.episode_len(e) {
+            for (m, &p) in mean_frame.iter_mut().zip(train.frame(e, t)) {
+                *m += p as f64 / 255.0;
+            }
+            frames_seen += 1;
+        }
+    }
+    let mean_frame: Vec<f32> = mean_frame
+        .iter()
+        .map(|v| (v / frames_seen as f64) as f32)
+        .collect();
+    bar.inc(1);
+
+    bar.set_message("PCA + DMDc on train frames");
+    let every: Vec<(usize, usize)> = (0..train.episodes())
+        .flat_map(|e| (0..train.episode_len(e)).map(move |t| (e, t)))
+        .collect();
+    let pick = |count: usize| -> Vec<(usize, usize)> {
+        let stride = (every.len() / count.max(1)).max(1);
+        every.iter().copied().step_by(stride).take(count).collect()
+    };
+    let pca_frames: Vec<(usize, usize)> = pick(1000);
+    let pca_matrix = DMatrix::from_fn(hw, pca_frames.len(), |i, j| {
+        let (e, t) = pca_frames[j];
+        train.frame(e, t)[i] as f64 / 255.0
+    });
+    let pca = Pca::fit(&pca_matrix, opts.pca_rank);
+    let r = pca.rank();
+    let frame_f32 = |d: &Dataset, e: usize, t: usize| -> Vec<f32> {
+        d.frame(e, t).iter().map(|&p| p as f32 / 255.0).collect()
+    };
+    let stacked = |d: &Dataset, e: usize, t: usize| -> DVector<f64> {
+        let mut v = DVector::zeros(c * r);
+        for j in 0..c {
+            v.rows_mut(j * r, r)
+                .copy_from(&pca.project(&frame_f32(d, e, t + j)));
+        }
+        v
+    };
+    let transitions: Vec<(usize, usize)> = pick(4000)
+        .into_iter()
+        .filter(|&(e, t)| t + c < train.episode_len(e))
+        .collect();
+    let (mut xs, mut ys, mut us) = (Vec::new(), Vec::new(), Vec::new());
+    for &(e, t) in &transitions {
+        xs.push(stacked(&train, e, t));
+        ys.push(stacked(&train, e, t + 1));
+        us.push(DVector::from_iterator(
+            n,
+            train.control(e, t + c - 1).iter().map(|&v| v as f64),
+        ));
+    }
+    let dmdc = Dmdc::fit(
+        &DMatrix::from_columns(&xs),
+        &DMatrix::from_columns(&ys),
+        &DMatrix::from_columns(&us),
+    );
+    bar.inc(1);
+
+    // The windows.
+    let mut acc: BTreeMap<(String, String), Accumulator> = BTreeMap::new();
+    let mut record = |metric: &str, model: &str, step: usize, v: f64| {
+        acc.entry((metric.to_string(), model.to_string()))
+            .or_default()
+            .add(step, v);
+    };
+    let names = test.meta.env.state_names();
+    let mut strip_rows: Option<Vec<Vec<Vec<f32>>>> = None;
+    bar.set_message("rolling out test windows");
+    for &(e, t) in &windows {
+        let states = ev.states(e, t, horizon + 1);
+        let z_true = ev.encode(states, horizon + 1)?;
+        let z0 = &z_true[..l];
+        let controls: Vec<f32> = (0..horizon)
+            .flat_map(|i| test.control(e, t + c - 1 + i).to_vec())
+            .collect();
+        let z_pred = crate::model::koopman::rollout_f32(
+            &flat(&ev.net.a)?,
+            &ev.net.b.as_ref().map(flat).transpose()?.unwrap_or_default(),
+            l,
+            cfg.controls,
+            z0,
+            if cfg.controls > 0 { &controls } else { &[] },
+            horizon,
+        );
+        let decoded = ev.decode_newest(&z_pred[l..], l)?;
+        let last_seen = frame_f32(&test, e, t + c - 1);
+        let mut s = stacked(&test, e, t);
+        let mut dmdc_frames = Vec::with_capacity(horizon);
+        for i in 0..horizon {
+            let u =
+                DVector::from_iterator(n, test.control(e, t + c - 1 + i).iter().map(|&v| v as f64));
+            s = dmdc.step(&s, &u);
+            dmdc_frames.push(pca.reconstruct(&s.rows((c - 1) * r, r).into_owned()));
+        }
+        for i in 1..=horizon {
+            let step = i - 1;
+            let truth = frame_f32(&test, e, t + c - 1 + i);
+            let true_state = test.state(e, t + c - 1 + i);
+            let pred = &decoded[step * hw..i * hw];
+            let candidates: [(&str, &[f32]); 4] = [
+                ("cknet", pred),
+                ("hold-last", &last_seen),
+                ("mean-frame", &mean_frame),
+                ("dmdc", &dmdc_frames[step]),
+            ];
+            let true_centroid = centroid(&truth, w);
+            for (name, frame) in candidates {
+                record("image_mae", name, step, mae(frame, &truth));
+                let missing = match (centroid(frame, w), true_centroid) {
+                    (Some(a), Some(b)) => {
+                        record(
+                            "centroid_error_px",
+                            name,
+                            step,
+                            (a.0 - b.0).hypot(a.1 - b.1),
+                        );
+                        0.0
+                    }
+                    _ => 1.0,
+                };
+                record("centroid_missing", name, step, missing);
+            }
+            let zp = &z_pred[i * l..(i + 1) * l];
+            let zt = &z_true[i * l..(i + 1) * l];
+            record("latent_mae", "cknet", step, mae(zp, zt));
+            record("latent_mae", "hold-last", step, mae(z0, zt));
+            for (name, z) in [("cknet", zp), ("hold-last", z0)] {
+                for (j, v) in probe_state(z).iter().enumerate() {
+                    record(
+                        &format!("state_error_{}", names[j]),
+                        name,
+                        step,
+                        (v - true_state[j]).abs(),
+                    );
+                }
+            }
+        }
+        if strip_rows.is_none() {
+            let stride = strip_stride(horizon);
+            let picks: Vec<usize> = (stride..=horizon).step_by(stride).collect();
+            let row =
+                |f: &dyn Fn(usize) -> Vec<f32>| picks.iter().map(|&i| f(i)).collect::<Vec<_>>();
+            strip_rows = Some(vec![
+                row(&|i| frame_f32(&test, e, t + c - 1 + i)),
+                row(&|i| decoded[(i - 1) * hw..i * hw].to_vec()),
+                row(&|i| dmdc_frames[i - 1].clone()),
+            ]);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    let mut metrics: BTreeMap<String, BTreeMap<String, Curve>> = BTreeMap::new();
+    for ((metric, model), a) in &acc {
+        metrics
+            .entry(metric.clone())
+            .or_default()
+            .insert(model.clone(), a.curve(horizon));
+    }
+    let report = Report {
+        model: ckpt.config.name.clone(),
+        checkpoint: opts.model.display().to_string(),
+        dataset_id: test.meta.dataset_id.clone(),
+        split: opts.split,
+        horizon,
+        windows: windows.len(),
+        episodes: test.episodes().min(opts.episodes),
+        state_names: names.iter().map(|s| s.to_string()).collect(),
+        probe_r2,
+        pca_rank: r,
+        metrics,
+    };
+    write_outputs(&report, &opts.out, strip_rows.unwrap_or_default(), h, w)?;
+    Ok(report)
+}
+
+/// Strip columns every this many steps: 10 for the paper's 120-step horizon.
+fn strip_stride(horizon: usize) -> usize {
+    (horizon / 12).max(1)
+}
+
+fn flat(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1()
+}
+
+fn write_outputs(
+    report: &Report,
+    out: &Path,
+    strip_rows: Vec<Vec<Vec<f32>>>,
+    h: usize,
+    w: usize,
+) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let write = |name: &str, bytes: &[u8]| {
+        let path = out.join(name);
+        crate::fsio::atomic_write(&path, bytes)
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    write(
+        "report.json",
+        serde_json::to_string_pretty(report)?.as_bytes(),
+    )?;
+    let mut csv = String::from("metric,model,step,mean,std,count\n");
+    for (metric, models) in &report.metrics {
+        for (model, curve) in models {
+            for s in 0..curve.mean.len() {
+                let _ = writeln!(
+                    csv,
+                    "{metric},{model},{},{},{},{}",
+                    s + 1,
+                    curve.mean[s],
+                    curve.std[s],
+                    curve.count[s]
+                );
+            }
+        }
+    }
+    write("metrics.csv", csv.as_bytes())?;
+    let plot = |metric: &str, file: &str, title: &str, y: &str| -> Result<()> {
+        if let Some(models) = report.metrics.get(metric) {
+            let series: Vec<(String, Vec<f64>)> = models
+                .iter()
+                .map(|(k, v)| (k.clone(), v.mean.clone()))
+                .collect();
+            plot::line_plot(&out.join(file), title, y, &series)
+                .with_context(|| format!("plotting {file}"))?;
+        }
+        Ok(())
+    };
+    plot(
+        "image_mae",
+        "mae_image.png",
+        "Decoded-frame MAE per prediction step",
+        "pixel MAE",
+    )?;
+    plot(
+        "latent_mae",
+        "mae_latent.png",
+        "Latent MAE per prediction step",
+        "latent MAE",
+    )?;
+    plot(
+        "centroid_error_px",
+        "centroid_error.png",
+        "Object centroid error (dark pixels)",
+        "pixels",
+    )?;
+    for name in &report.state_names {
+        let metric = format!("state_error_{name}");
+        plot(
+            &metric,
+            &format!("{metric}.png"),
+            &format!("Linear-probe error of {name}"),
+            &format!("|{name} error|"),
+        )?;
+    }
+    plot::strip(&out.join("strip.png"), &strip_rows, h, w, 2).context("writing strip.png")?;
+
+    let mut md = format!(
+        "# Evaluation of `{}`\n\nCheckpoint `{}`, dataset `{}` split `{}`: {} windows from {} episodes, horizon {}.\n\
+Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
+        report.model,
+        report.checkpoint,
+        report.dataset_id,
+        report.split.name(),
+        report.windows,
+        report.episodes,
+        report.horizon,
+        report
+            .state_names
+            .iter()
+            .zip(&report.probe_r2)
+            .map(|(n, r)| format!("{n} {r:.3}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        report.pca_rank,
+    );
+    let steps: Vec<usize> = SUMMARY_STEPS
+        .iter()
+        .copied()
+        .filter(|&s| s <= report.horizon)
+        .collect();
+    for (metric, models) in &report.metrics {
+        let _ = writeln!(md, "## {metric}\n");
+        let _ = writeln!(
+            md,
+            "| model | {} |",
+            steps
+                .iter()
+                .map(|s| format!("step {s}"))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        );
+        let _ = writeln!(md, "|---|{}", "---|".repeat(steps.len()));
+        for (model, curve) in models {
+            let cells: Vec<String> = steps
+                .iter()
+                .map(|&s| format!("{:.4}", curve.mean[s - 1]))
+                .collect();
+            let _ = writeln!(md, "| {model} | {} |", cells.join(" | "));
+        }
+        md.push('\n');
+    }
+    let stride = strip_stride(report.horizon);
+    let _ = writeln!(
+        md,
+        "`strip.png`: rows are the true frames, CKNet's predictions and DMDc's, at steps {stride}, {}, ... of the first window.",
+        2 * stride
+    );
+    write("summary.md", md.as_bytes())?;
+    Ok(())
+}

@@ -1,0 +1,133 @@
+//! `cknet eval` on a tiny model and data set.
+
+mod common;
+
+use cknet::data::{Dataset, Split};
+use cknet::eval::{evaluate, EvalOptions};
+use cknet::model::Preset;
+use cknet::train::{train, TrainOptions, CHECKPOINT_FILE};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+#[test]
+fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let run = tempfile::tempdir().unwrap();
+    let mut config = Preset::Tiny.config();
+    config.train.steps = 5;
+    train(TrainOptions {
+        config,
+        data: data.path().to_path_buf(),
+        out: run.path().to_path_buf(),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        max_steps_this_run: None,
+    })
+    .unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let horizon = 6;
+    let report = evaluate(&EvalOptions {
+        model: run.path().join(CHECKPOINT_FILE),
+        data: data.path().to_path_buf(),
+        split: Split::Test,
+        horizon,
+        episodes: 2,
+        start_every: 1000,
+        pca_rank: 4,
+        out: out.path().to_path_buf(),
+        progress: false,
+    })
+    .unwrap();
+    assert_eq!(report.windows, 2);
+    for metric in [
+        "image_mae",
+        "latent_mae",
+        "centroid_error_px",
+        "state_error_position",
+        "state_error_velocity",
+    ] {
+        let models = &report.metrics[metric];
+        assert!(models.contains_key("cknet"), "{metric}");
+        for curve in models.values() {
+            assert_eq!(curve.mean.len(), horizon, "{metric}");
+        }
+    }
+    for model in ["cknet", "hold-last", "mean-frame", "dmdc"] {
+        assert!(
+            report.metrics["image_mae"][model]
+                .mean
+                .iter()
+                .all(|v| v.is_finite()),
+            "{model}"
+        );
+    }
+    // Hold-last by hand: the last observed frame (index c - 1 = 1) against frame 1 + i.
+    let test = Dataset::open_split(data.path(), Split::Test).unwrap();
+    for i in 1..=horizon {
+        let by_hand: f64 = (0..2)
+            .map(|e| {
+                let (a, b) = (test.frame(e, 1), test.frame(e, 1 + i));
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| (*x as f64 - *y as f64).abs() / 255.0)
+                    .sum::<f64>()
+                    / a.len() as f64
+            })
+            .sum::<f64>()
+            / 2.0;
+        let got = report.metrics["image_mae"]["hold-last"].mean[i - 1];
+        assert!((got - by_hand).abs() < 1e-6, "step {i}: {got} vs {by_hand}");
+    }
+    for file in [
+        "mae_image.png",
+        "mae_latent.png",
+        "strip.png",
+        "centroid_error.png",
+    ] {
+        let img = image::open(out.path().join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert!(img.width() > 10 && img.height() > 10);
+    }
+    let summary = std::fs::read_to_string(out.path().join("summary.md")).unwrap();
+    assert!(summary.contains("| cknet |"));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["horizon"], horizon);
+    let csv = std::fs::read_to_string(out.path().join("metrics.csv")).unwrap();
+    assert!(csv.lines().count() > horizon * 4);
+}
+
+#[test]
+fn eval_rejects_a_horizon_longer_than_the_episodes() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let run = tempfile::tempdir().unwrap();
+    let mut config = Preset::Tiny.config();
+    config.train.steps = 1;
+    train(TrainOptions {
+        config,
+        data: data.path().to_path_buf(),
+        out: run.path().to_path_buf(),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        max_steps_this_run: None,
+    })
+    .unwrap();
+    let err = evaluate(&EvalOptions {
+        model: run.path().join(CHECKPOINT_FILE),
+        data: data.path().to_path_buf(),
+        split: Split::Test,
+        horizon: 500,
+        episodes: 2,
+        start_every: 10,
+        pca_rank: 4,
+        out: tempfile::tempdir().unwrap().path().to_path_buf(),
+        progress: false,
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("lower --horizon"), "{err}");
+}
