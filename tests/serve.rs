@@ -1,84 +1,17 @@
 //! The daemon over loopback: a random tiny checkpoint, the server in-process on 127.0.0.1:0, the
 //! generated tonic client.
 
+mod common;
+
+use common::start;
+
 use candle_core::{Device, Tensor};
-use cknet::checkpoint::Checkpoint;
-use cknet::env::Preprocess;
-use cknet::model::{init::fresh_model, Cknet, Preset};
-use cknet::serve::pb::{self, cknet_client::CknetClient};
-use cknet::serve::{convert, serve, Limits, LoadedModel, ServeOptions};
-use std::sync::Arc;
+use cknet::model::Cknet;
+use cknet::serve::pb;
+use cknet::serve::{convert, Limits, LoadedModel, ServeOptions};
 use std::time::Duration;
 use tonic::transport::Channel;
 use tonic::Code;
-
-struct Running {
-    addr: std::net::SocketAddr,
-    model: Arc<LoadedModel>,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    server: tokio::task::JoinHandle<()>,
-}
-
-impl Running {
-    async fn client(&self) -> CknetClient<Channel> {
-        CknetClient::connect(format!("http://{}", self.addr))
-            .await
-            .unwrap()
-    }
-
-    async fn shutdown(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(Duration::from_secs(20), self.server)
-            .await
-            .unwrap()
-            .unwrap();
-    }
-}
-
-/// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
-fn tiny_model() -> Arc<LoadedModel> {
-    let mut config = Preset::Tiny.config();
-    let mut pre = Preprocess::mountaincar();
-    pre.height = 16;
-    pre.width = 16;
-    config.model.preprocess = Some(pre);
-    let (vars, _) = fresh_model(&config.model, 11, &Device::Cpu).unwrap();
-    let tensors = vars
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    let ckpt = Checkpoint {
-        config,
-        provenance: Default::default(),
-        tensors,
-    };
-    Arc::new(LoadedModel::from_checkpoint(ckpt).unwrap())
-}
-
-async fn start(options: ServeOptions) -> Running {
-    let model = tiny_model();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let m = model.clone();
-    let server = tokio::spawn(async move {
-        serve(m, options, listener, async {
-            let _ = rx.await;
-        })
-        .await
-        .unwrap();
-    });
-    // The listener is bound already; the first connect succeeds once the router runs.
-    Running {
-        addr,
-        model,
-        stop: Some(tx),
-        server,
-    }
-}
 
 fn values(t: &pb::Tensor) -> Vec<f32> {
     convert::dense(t, "reply").unwrap().values

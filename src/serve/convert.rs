@@ -8,6 +8,8 @@ use bytes::Bytes;
 /// Limits on decoded image size, so a small compressed file cannot claim gigabytes.
 const MAX_IMAGE_SIDE: u32 = 8192;
 const MAX_IMAGE_ALLOC: u64 = 512 << 20;
+/// Largest tensor accepted, in elements (a 4 GiB message of u8 data).
+const MAX_TENSOR_ELEMENTS: usize = 1 << 32;
 
 /// A validated f32 tensor.
 #[derive(Debug, Clone)]
@@ -26,7 +28,8 @@ pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
         ));
     }
     let count = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
-    let Some(count) = count.filter(|_| !shape.is_empty()) else {
+    // No message can carry more elements than bytes; the cap also keeps `count * 4` from overflowing.
+    let Some(count) = count.filter(|&c| !shape.is_empty() && c <= MAX_TENSOR_ELEMENTS) else {
         return Err(ServeError::invalid(
             format!("{field}.shape"),
             format!("{shape:?} is empty or too large"),

@@ -1,10 +1,19 @@
 //! Helpers shared by the integration tests: a tiny synthetic dataset.
 #![allow(dead_code)]
 
+use candle_core::Device;
+use cknet::checkpoint::Checkpoint;
 use cknet::data::dataset::{write_split, DatasetMeta, EpisodeData, FORMAT_VERSION};
 use cknet::data::Split;
 use cknet::env::EnvKind;
+use cknet::env::Preprocess;
+use cknet::model::{init::fresh_model, Preset};
+use cknet::serve::pb::cknet_client::CknetClient;
+use cknet::serve::{serve, LoadedModel, ServeOptions};
 use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+use tonic::transport::Channel;
 
 /// A 16×16 dataset: a dark 3×3 square whose column follows `c' = c + 1.5 u` (clamped) and whose row
 /// drifts down one pixel every four steps. `nan_control` plants a NaN control in the train split.
@@ -59,5 +68,73 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
             controller: "synthetic".into(),
         };
         write_split(dir, &meta, &eps).unwrap();
+    }
+}
+
+pub struct Running {
+    pub addr: std::net::SocketAddr,
+    pub model: Arc<LoadedModel>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<()>,
+}
+
+impl Running {
+    pub async fn client(&self) -> CknetClient<Channel> {
+        CknetClient::connect(format!("http://{}", self.addr))
+            .await
+            .unwrap()
+    }
+
+    pub async fn shutdown(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(Duration::from_secs(20), self.server)
+            .await
+            .unwrap()
+            .unwrap();
+    }
+}
+
+/// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
+pub fn tiny_model() -> Arc<LoadedModel> {
+    let mut config = Preset::Tiny.config();
+    let mut pre = Preprocess::mountaincar();
+    pre.height = 16;
+    pre.width = 16;
+    config.model.preprocess = Some(pre);
+    let (vars, _) = fresh_model(&config.model, 11, &Device::Cpu).unwrap();
+    let tensors = vars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let ckpt = Checkpoint {
+        config,
+        provenance: Default::default(),
+        tensors,
+    };
+    Arc::new(LoadedModel::from_checkpoint(ckpt).unwrap())
+}
+
+pub async fn start(options: ServeOptions) -> Running {
+    let model = tiny_model();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let m = model.clone();
+    let server = tokio::spawn(async move {
+        serve(m, options, listener, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    // The listener is bound already; the first connect succeeds once the router runs.
+    Running {
+        addr,
+        model,
+        stop: Some(tx),
+        server,
     }
 }
