@@ -48,6 +48,8 @@ pub enum Command {
     Health(crate::serve::cli::HealthArgs),
     /// Multi-step prediction error against baselines (hold-last, mean frame, DMDc), with plots.
     Eval(EvalArgs),
+    /// Train and evaluate the Fig. 5 grid of auxiliary weights (τ_l, τ_p) for both encoders.
+    Ablate(AblateArgs),
     /// Timings of training steps and inference for the presets.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
@@ -77,6 +79,29 @@ pub struct EvalArgs {
     /// Report folder: report.json, metrics.csv, mae_image.png, mae_latent.png, strip.png, summary.md, ...
     #[arg(long)]
     pub out: PathBuf,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct AblateArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Folder for the 18 runs, their evaluations and the combined plots (re-running resumes).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training steps per cell.
+    #[arg(long)]
+    pub steps: usize,
+    #[arg(long, value_enum, default_value_t = crate::model::Preset::Mountaincar)]
+    pub preset: crate::model::Preset,
+    /// The three τ values (0, small, larger), comma separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.05, 0.2])]
+    pub taus: Vec<f64>,
+    #[arg(long, default_value_t = 120)]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 30)]
+    pub episodes: usize,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -216,6 +241,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => crate::serve::cli::serve(args),
         Command::Health(args) => crate::serve::cli::health(args),
         Command::Eval(args) => eval(args),
+        Command::Ablate(args) => ablate(args),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }
 }
@@ -248,6 +274,30 @@ fn eval(args: EvalArgs) -> Result<()> {
         pick("image_mae", "hold-last").unwrap_or(f64::NAN),
         pick("image_mae", "mean-frame").unwrap_or(f64::NAN),
         pick("image_mae", "dmdc").unwrap_or(f64::NAN),
+    );
+    Ok(())
+}
+
+fn ablate(args: AblateArgs) -> Result<()> {
+    let taus: [f64; 3] = args
+        .taus
+        .as_slice()
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("--taus takes 3 values, got {}", args.taus.len()))?;
+    let results = crate::eval::ablate::ablate(&crate::eval::ablate::AblateOptions {
+        base: args.preset.config(),
+        data: args.data,
+        out: args.out.clone(),
+        steps: args.steps,
+        taus,
+        horizon: args.horizon,
+        episodes: args.episodes,
+        progress: !args.quiet,
+    })?;
+    println!(
+        "{}: {} cells; see ablation.md and ablation_*.png",
+        args.out.display(),
+        results.len()
     );
     Ok(())
 }

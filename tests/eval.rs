@@ -131,3 +131,26 @@ fn eval_rejects_a_horizon_longer_than_the_episodes() {
     .to_string();
     assert!(err.contains("lower --horizon"), "{err}");
 }
+
+#[test]
+fn ablate_trains_and_evaluates_the_whole_grid() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    let results = cknet::eval::ablate::ablate(&cknet::eval::ablate::AblateOptions {
+        base: Preset::Tiny.config(),
+        data: data.path().to_path_buf(),
+        out: out.path().to_path_buf(),
+        steps: 2,
+        taus: [0.0, 0.1, 0.5],
+        horizon: 4,
+        episodes: 1,
+        progress: false,
+    })
+    .unwrap();
+    assert_eq!(results.len(), 18);
+    assert!(results.iter().any(|(n, _)| n == "var_tl0.1_tp0.5"));
+    let md = std::fs::read_to_string(out.path().join("ablation.md")).unwrap();
+    assert_eq!(md.matches("| det_").count(), 9 * 3);
+    assert!(out.path().join("ablation_image_mae.png").exists());
+}

@@ -50,7 +50,7 @@ fn kill_9_during_training_then_resume_continues_from_the_last_checkpoint() {
     )
     .expect("the checkpoint left by kill -9 loads");
     let at = ckpt.provenance.steps;
-    assert!(at >= 3 && at % 3 == 0, "checkpoint at step {at}");
+    assert!(at >= 3 && at.is_multiple_of(3), "checkpoint at step {at}");
     let status = args(&["--resume", "--steps", &(at + 4).to_string()])
         .status()
         .unwrap();

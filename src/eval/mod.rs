@@ -8,6 +8,7 @@
 //! frames. Baselines on the same windows: hold-last-frame, the train split's mean frame, and DMDc on
 //! PCA-projected pixels.
 
+pub mod ablate;
 pub mod baselines;
 pub mod plot;
 

@@ -245,6 +245,17 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             return Err(Error::NothingToResume(opts.out.clone()));
         }
         let ckpt = Checkpoint::load(&ckpt_path, &device)?;
+        let trained_on = ckpt.provenance.dataset_id.as_deref();
+        if trained_on.is_some_and(|id| id != train_data.meta.dataset_id) {
+            return Err(Error::DatasetMismatch {
+                dataset: train_data.path.clone(),
+                reason: format!(
+                    "the run was trained on dataset {}, this is {}; resume with the same data",
+                    trained_on.unwrap_or("-"),
+                    train_data.meta.dataset_id
+                ),
+            });
+        }
         let mut config = ckpt.config.clone();
         config.train.steps = opts.config.train.steps;
         (config, Some(ckpt))
