@@ -143,12 +143,12 @@ fn an_unwritable_output_is_an_error_and_the_previous_checkpoint_survives() {
     let before = std::fs::read(run.path().join("checkpoint.safetensors")).unwrap();
     let blocker = run
         .path()
-        .join(format!(".optimizer.safetensors.tmp.{}", std::process::id()));
+        .join(format!(".optimizer-10.safetensors.tmp.{}", std::process::id()));
     std::fs::create_dir(&blocker).unwrap();
     let err = cknet::train::train(options(10, true))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("optimizer.safetensors"), "{err}");
+    assert!(err.contains("optimizer-10.safetensors"), "{err}");
     assert_eq!(
         std::fs::read(run.path().join("checkpoint.safetensors")).unwrap(),
         before

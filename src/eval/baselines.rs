@@ -57,23 +57,25 @@ impl Pca {
     }
 }
 
-/// `s' = A s + B u`, fitted by least squares.
+/// `s' = A s + B u + c`, fitted by least squares. The offset `c` is there because PCA coordinates are
+/// centred on the sample mean, which turns linear pixel dynamics into affine coordinate dynamics.
 pub struct Dmdc {
     pub a: DMatrix<f64>,
     pub b: DMatrix<f64>,
+    pub c: DVector<f64>,
 }
 
 impl Dmdc {
     /// `states`, `next`: `[d, T]`; `controls`: `[n, T]`. Solves `next ≈ [A B] [states; controls]` with a
     /// tiny ridge so that rank-deficient data still give an answer.
     pub fn fit(states: &DMatrix<f64>, next: &DMatrix<f64>, controls: &DMatrix<f64>) -> Self {
-        let (d, n) = (states.nrows(), controls.nrows());
-        let mut omega = DMatrix::zeros(d + n, states.ncols());
+        let (d, n) = (states.nrows(), controls.nrows() + 1);
+        let mut omega = DMatrix::from_element(d + n, states.ncols(), 1.0);
         omega
             .view_mut((0, 0), (d, states.ncols()))
             .copy_from(states);
         omega
-            .view_mut((d, 0), (n, states.ncols()))
+            .view_mut((d, 0), (n - 1, states.ncols()))
             .copy_from(controls);
         let gram = &omega * omega.transpose();
         let ridge = 1e-10 * gram.trace().max(1e-300) / (d + n) as f64;
@@ -86,12 +88,13 @@ impl Dmdc {
         let g = next * omega.transpose() * inverse;
         Self {
             a: g.columns(0, d).into_owned(),
-            b: g.columns(d, n).into_owned(),
+            b: g.columns(d, n - 1).into_owned(),
+            c: g.column(d + n - 1).into_owned(),
         }
     }
 
     pub fn step(&self, s: &DVector<f64>, u: &DVector<f64>) -> DVector<f64> {
-        &self.a * s + &self.b * u
+        &self.a * s + &self.b * u + &self.c
     }
 }
 

@@ -7,6 +7,7 @@
 //! `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]` and a layer is a single gemm over the
 //! whole batch, which candle's CPU matmul splits across cores. On other devices (a `cuda` build) the layers call candle's own kernels.
 
+use super::fused::{bias_act, Activation};
 use candle_core::backend::BackendStorage;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -80,8 +81,8 @@ impl Conv2d {
         }
     }
 
-    /// `x`: `[IC, N, H, W]` (channel-major) → `[OC, N, OH, OW]`.
-    pub fn forward_cm(&self, x: &Tensor) -> Result<Tensor> {
+    /// `x`: `[IC, N, H, W]` (channel-major) → `act([OC, N, OH, OW] + bias)`.
+    pub fn forward_cm(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
         let (oc, ic, k, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -94,8 +95,7 @@ impl Conv2d {
             let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
             y.transpose(0, 1)?.contiguous()?
         };
-        y.reshape((oc, n, oh, ow))?
-            .broadcast_add(&self.bias.reshape((oc, 1, 1, 1))?)
+        bias_act(&y.reshape((oc, n, oh, ow))?, &self.bias, act)
     }
 }
 
@@ -342,7 +342,12 @@ impl ConvTranspose2d {
 
     /// `x`: `[IC, N, H, W]` → `[OC, N, OH, OW]` with `OH = (H-1)·s - 2p + K + out_h` (`out_h`, `out_w`
     /// are the output paddings that let the decoder reach odd sizes).
-    pub fn forward_cm(&self, x: &Tensor, (out_h, out_w): (usize, usize)) -> Result<Tensor> {
+    pub fn forward_cm(
+        &self,
+        x: &Tensor,
+        (out_h, out_w): (usize, usize),
+        act: Activation,
+    ) -> Result<Tensor> {
         let (ic, oc, k, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -361,7 +366,7 @@ impl ConvTranspose2d {
                 .transpose(0, 1)?
                 .contiguous()?
         };
-        y.broadcast_add(&self.bias.reshape((oc, 1, 1, 1))?)
+        bias_act(&y, &self.bias, act)
     }
 }
 
@@ -371,7 +376,7 @@ pub struct Nchw<'a>(pub &'a Conv2d);
 impl Module for Nchw<'_> {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.0
-            .forward_cm(&x.transpose(0, 1)?.contiguous()?)?
+            .forward_cm(&x.transpose(0, 1)?.contiguous()?, Activation::Identity)?
             .transpose(0, 1)?
             .contiguous()
     }
@@ -469,7 +474,11 @@ mod tests {
                 let layer =
                     ConvTranspose2d::from_tensors(wt.as_tensor().clone(), b.as_tensor().clone(), g);
                 let ours = layer
-                    .forward_cm(&x.transpose(0, 1).unwrap().contiguous().unwrap(), out_pad)
+                    .forward_cm(
+                        &x.transpose(0, 1).unwrap().contiguous().unwrap(),
+                        out_pad,
+                        Activation::Identity,
+                    )
                     .unwrap()
                     .transpose(0, 1)
                     .unwrap();
@@ -530,13 +539,13 @@ mod tests {
         let cm = x.transpose(0, 1).unwrap().contiguous().unwrap();
         let loss = |wc: &Tensor, wt: &Tensor| {
             let conv = Conv2d::from_tensors(wc.clone(), bias.clone(), g);
-            let y = conv.forward_cm(&cm).unwrap().relu().unwrap();
+            let y = conv.forward_cm(&cm, Activation::Relu).unwrap();
             let tconv = ConvTranspose2d::from_tensors(
                 wt.clone(),
                 Tensor::zeros(2, DType::F64, &Device::Cpu).unwrap(),
                 g,
             );
-            let z = tconv.forward_cm(&y, (0, 1)).unwrap();
+            let z = tconv.forward_cm(&y, (0, 1), Activation::Identity).unwrap();
             z.sqr().unwrap().sum_all().unwrap()
         };
         let wc = Var::from_tensor(&w0).unwrap();

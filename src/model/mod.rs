@@ -5,6 +5,7 @@
 
 pub mod config;
 pub mod conv;
+pub mod fused;
 pub mod init;
 pub mod koopman;
 
@@ -13,6 +14,7 @@ pub use config::{Config, EncoderKind, LatentActivation, ModelConfig, Preset, Tra
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use conv::{Conv2d, ConvGeometry, ConvTranspose2d};
+use fused::Activation;
 
 /// What the encoder returns for a batch.
 #[derive(Debug, Clone)]
@@ -95,7 +97,7 @@ impl Encoder {
     pub fn forward_cm(&self, x: &Tensor) -> Result<Encoded> {
         let mut h = x.clone();
         for conv in &self.convs {
-            h = conv.forward_cm(&h)?.relu()?;
+            h = conv.forward_cm(&h, Activation::Relu)?;
         }
         let n = h.dim(1)?;
         // Flatten each sample in NCHW order, as PyTorch's nn.Flatten would.
@@ -196,12 +198,12 @@ impl Decoder {
         let mut h = h.reshape((n, c, fh, fw))?.transpose(0, 1)?.contiguous()?;
         let last = self.deconvs.len().saturating_sub(1);
         for (i, (deconv, &op)) in self.deconvs.iter().zip(&self.output_padding).enumerate() {
-            h = deconv.forward_cm(&h, op)?;
-            h = if i < last {
-                h.relu()?
+            let act = if i < last {
+                Activation::Relu
             } else {
-                candle_nn::ops::sigmoid(&h)?
+                Activation::Sigmoid
             };
+            h = deconv.forward_cm(&h, op, act)?;
         }
         if self.deconvs.is_empty() {
             h = candle_nn::ops::sigmoid(&h)?;

@@ -12,7 +12,7 @@ use std::sync::Arc;
 #[derive(Debug, Args)]
 #[command(
     after_help = "Presets: see `cknet train --show-preset NAME`. The run folder gets checkpoint.safetensors, \
-optimizer.safetensors, metrics.jsonl (one JSON object per step) and config.toml. Ctrl-C saves a checkpoint and \
+optimizer-<step>.safetensors, metrics.jsonl (one JSON object per step) and config.toml. Ctrl-C saves a checkpoint and \
 exits; `--resume` continues exactly where the checkpoint stopped."
 )]
 pub struct TrainArgs {

@@ -23,7 +23,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
-pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+/// Optimizer state of the checkpoint at `step`. Each save writes a new one and deletes the older ones
+/// only after the checkpoint that supersedes them is on disk, so whichever checkpoint a crash leaves has
+/// its optimizer state beside it.
+pub fn optimizer_file(step: usize) -> String {
+    format!("optimizer-{step}.safetensors")
+}
 pub const METRICS_FILE: &str = "metrics.jsonl";
 const OPTIMIZER_FORMAT: &str = "cknet-optimizer";
 
@@ -234,7 +239,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
 pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     let device = Device::Cpu;
     let ckpt_path = opts.out.join(CHECKPOINT_FILE);
-    let optim_path = opts.out.join(OPTIMIZER_FILE);
+
     let metrics_path = opts.out.join(METRICS_FILE);
 
     let train_data = Dataset::open_split(&opts.data, Split::Train)?;
@@ -289,6 +294,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     };
     if let Some(ckpt) = &resumed {
         trainee.load(&ckpt.tensors)?;
+        let optim_path = opts.out.join(optimizer_file(ckpt.provenance.steps));
         let bytes = std::fs::read(&optim_path).map_err(io_err(&optim_path))?;
         let (state, meta) =
             checkpoint::decode_tensors(&optim_path, &bytes, OPTIMIZER_FORMAT, &device)?;
@@ -372,8 +378,8 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         provenance.val_loss = val_loss.or(provenance.val_loss);
         provenance.created_unix = checkpoint::unix_now();
         provenance.wall_seconds = wall_before + run_started.elapsed().as_secs_f64();
-        // Optimizer state first: a crash between the two writes leaves a newer optimizer beside an older
-        // checkpoint, which resume detects by the step numbers.
+        // Optimizer state first, under its step's name; older ones go once the checkpoint is written.
+        let optim_path = opts.out.join(optimizer_file(step));
         let bytes = checkpoint::encode_tensors(
             &adam.state(),
             OPTIMIZER_FORMAT,
@@ -386,6 +392,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             tensors: trainee.tensors(),
         }
         .save(&ckpt_path)?;
+        remove_stale_optimizer_files(&opts.out, step);
         Ok(())
     };
 
@@ -529,6 +536,20 @@ fn validation_loss(
         sum += a1 * v(&l.linear)? + a2 * v(&l.recon)? + a3 * v(&l.pred)?;
     }
     Ok(sum / batches.len().max(1) as f64)
+}
+
+/// Deletes `optimizer-<k>.safetensors` for every `k != step` (best effort: a leftover costs disk only).
+fn remove_stale_optimizer_files(dir: &Path, step: usize) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let keep = optimizer_file(step);
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("optimizer-") && name.ends_with(".safetensors") && name != keep {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 /// Drops metric lines after `step` (and any torn last line) so that a resumed run continues the file.
