@@ -5,27 +5,13 @@ mod common;
 use cknet::data::{Dataset, Split};
 use cknet::eval::{evaluate, EvalOptions};
 use cknet::model::Preset;
-use cknet::train::{train, TrainOptions, CHECKPOINT_FILE};
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+use cknet::train::CHECKPOINT_FILE;
 
 #[test]
 fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);
-    let run = tempfile::tempdir().unwrap();
-    let mut config = Preset::Tiny.config();
-    config.train.steps = 5;
-    train(TrainOptions {
-        config,
-        data: data.path().to_path_buf(),
-        out: run.path().to_path_buf(),
-        resume: false,
-        progress: false,
-        stop: Arc::new(AtomicBool::new(false)),
-        max_steps_this_run: None,
-    })
-    .unwrap();
+    let run = common::tiny_run(data.path(), 5);
     let out = tempfile::tempdir().unwrap();
     let horizon = 6;
     let report = evaluate(&EvalOptions {
@@ -103,19 +89,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
 fn eval_rejects_a_horizon_longer_than_the_episodes() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);
-    let run = tempfile::tempdir().unwrap();
-    let mut config = Preset::Tiny.config();
-    config.train.steps = 1;
-    train(TrainOptions {
-        config,
-        data: data.path().to_path_buf(),
-        out: run.path().to_path_buf(),
-        resume: false,
-        progress: false,
-        stop: Arc::new(AtomicBool::new(false)),
-        max_steps_this_run: None,
-    })
-    .unwrap();
+    let run = common::tiny_run(data.path(), 1);
     let err = evaluate(&EvalOptions {
         model: run.path().join(CHECKPOINT_FILE),
         data: data.path().to_path_buf(),

@@ -141,9 +141,10 @@ fn an_unwritable_output_is_an_error_and_the_previous_checkpoint_survives() {
     };
     cknet::train::train(options(5, false)).unwrap();
     let before = std::fs::read(run.path().join("checkpoint.safetensors")).unwrap();
-    let blocker = run
-        .path()
-        .join(format!(".optimizer-10.safetensors.tmp.{}", std::process::id()));
+    let blocker = run.path().join(format!(
+        ".optimizer-10.safetensors.tmp.{}",
+        std::process::id()
+    ));
     std::fs::create_dir(&blocker).unwrap();
     let err = cknet::train::train(options(10, true))
         .unwrap_err()

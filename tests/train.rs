@@ -151,19 +151,7 @@ fn checkpoint_round_trip_is_bit_exact_and_resume_matches_an_uninterrupted_run() 
 fn corrupt_and_foreign_checkpoints_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let dev = Device::Cpu;
-    let (vars, _) = fresh_model(&Preset::Tiny.config().model, 0, &dev).unwrap();
-    let tensors = vars
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    let ckpt = Checkpoint {
-        config: Preset::Tiny.config(),
-        provenance: Default::default(),
-        tensors,
-    };
+    let ckpt = common::fresh_checkpoint(Preset::Tiny.config(), 0);
     let path = dir.path().join("c.safetensors");
     ckpt.save(&path).unwrap();
     let bytes = std::fs::read(&path).unwrap();

@@ -2,7 +2,7 @@
 //! deterministic and the variational encoder, trained with one step budget, evaluated on the same
 //! windows, drawn on one plot per metric and tabulated.
 
-use super::{evaluate, plot, EvalOptions, Report, SUMMARY_STEPS};
+use super::{evaluate, plot, summary_table, EvalOptions, Report};
 use crate::data::Split;
 use crate::model::{Config, EncoderKind};
 use crate::train::{train, TrainOptions, CHECKPOINT_FILE};
@@ -95,26 +95,11 @@ pub fn ablate(opts: &AblateOptions) -> Result<Vec<(String, Report)>> {
             metric,
             &series,
         )?;
-        let steps: Vec<usize> = SUMMARY_STEPS
-            .iter()
-            .copied()
-            .filter(|&s| s <= opts.horizon)
-            .collect();
         let _ = writeln!(
             md,
-            "## {metric} (CKNet)\n\n| cell | {} |",
-            steps
-                .iter()
-                .map(|s| format!("step {s}"))
-                .collect::<Vec<_>>()
-                .join(" | ")
+            "## {metric} (CKNet)\n\n{}",
+            summary_table(&series, opts.horizon)
         );
-        let _ = writeln!(md, "|---|{}", "---|".repeat(steps.len()));
-        for (name, ys) in &series {
-            let cells: Vec<String> = steps.iter().map(|&s| format!("{:.4}", ys[s - 1])).collect();
-            let _ = writeln!(md, "| {name} | {} |", cells.join(" | "));
-        }
-        md.push('\n');
     }
     crate::fsio::atomic_write(&opts.out.join("ablation.md"), md.as_bytes())?;
     Ok(results)

@@ -473,6 +473,29 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     Ok(report)
 }
 
+/// A markdown table of `rows` (name, per-step values) at [`SUMMARY_STEPS`] up to `horizon`.
+pub fn summary_table(rows: &[(String, Vec<f64>)], horizon: usize) -> String {
+    let steps: Vec<usize> = SUMMARY_STEPS
+        .iter()
+        .copied()
+        .filter(|&s| s <= horizon)
+        .collect();
+    let mut md = format!(
+        "| model | {} |\n|---|{}\n",
+        steps
+            .iter()
+            .map(|s| format!("step {s}"))
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(steps.len())
+    );
+    for (name, ys) in rows {
+        let cells: Vec<String> = steps.iter().map(|&s| format!("{:.4}", ys[s - 1])).collect();
+        let _ = writeln!(md, "| {name} | {} |", cells.join(" | "));
+    }
+    md
+}
+
 /// Strip columns every this many steps: 10 for the paper's 120-step horizon.
 fn strip_stride(horizon: usize) -> usize {
     (horizon / 12).max(1)
@@ -574,31 +597,16 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
             .join(", "),
         report.pca_rank,
     );
-    let steps: Vec<usize> = SUMMARY_STEPS
-        .iter()
-        .copied()
-        .filter(|&s| s <= report.horizon)
-        .collect();
     for (metric, models) in &report.metrics {
-        let _ = writeln!(md, "## {metric}\n");
+        let rows: Vec<(String, Vec<f64>)> = models
+            .iter()
+            .map(|(k, c)| (k.clone(), c.mean.clone()))
+            .collect();
         let _ = writeln!(
             md,
-            "| model | {} |",
-            steps
-                .iter()
-                .map(|s| format!("step {s}"))
-                .collect::<Vec<_>>()
-                .join(" | ")
+            "## {metric}\n\n{}",
+            summary_table(&rows, report.horizon)
         );
-        let _ = writeln!(md, "|---|{}", "---|".repeat(steps.len()));
-        for (model, curve) in models {
-            let cells: Vec<String> = steps
-                .iter()
-                .map(|&s| format!("{:.4}", curve.mean[s - 1]))
-                .collect();
-            let _ = writeln!(md, "| {model} | {} |", cells.join(" | "));
-        }
-        md.push('\n');
     }
     let stride = strip_stride(report.horizon);
     let _ = writeln!(

@@ -230,28 +230,9 @@ fn execute(
     plan: &PredictPlan,
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
-    let (l, m) = (model.latent(), &model.config.model);
+    let l = model.latent();
     let latents = model.rollout(&plan.z0, &plan.controls, plan.candidates, plan.horizon);
-    let frames = if plan.frame_steps.is_empty() {
-        None
-    } else {
-        let mut selected = Vec::with_capacity(plan.candidates * plan.frame_steps.len() * l);
-        for k in 0..plan.candidates {
-            for &s in &plan.frame_steps {
-                let at = (k * (plan.horizon + 1) + s) * l;
-                selected.extend_from_slice(&latents[at..at + l]);
-            }
-        }
-        let values = model.decode(&selected, token)?;
-        let shape = [
-            plan.candidates,
-            plan.frame_steps.len(),
-            m.out_channels,
-            m.height,
-            m.width,
-        ];
-        Some(convert::decoded_frames(plan.format, &shape, &values))
-    };
+    let frames = decode_steps(model, plan, &latents, &plan.frame_steps, token)?;
     Ok(pb::PredictResponse {
         latents: Some(convert::tensor(
             &[plan.candidates, plan.horizon + 1, l],
@@ -523,6 +504,37 @@ impl pb::cknet_server::Cknet for CknetService {
     }
 }
 
+/// Decodes the latents of `steps` for every candidate of a rollout `[K, h + 1, L]`:
+/// `[K, len(steps), c', H, W]` in the plan's format, or `None` when no step is asked for.
+fn decode_steps(
+    model: &LoadedModel,
+    plan: &PredictPlan,
+    latents: &[f32],
+    steps: &[usize],
+    token: &CancelToken,
+) -> Result<Option<pb::DecodedFrames>> {
+    if steps.is_empty() {
+        return Ok(None);
+    }
+    let (l, m) = (model.latent(), &model.config.model);
+    let mut selected = Vec::with_capacity(plan.candidates * steps.len() * l);
+    for k in 0..plan.candidates {
+        for &s in steps {
+            let at = (k * (plan.horizon + 1) + s) * l;
+            selected.extend_from_slice(&latents[at..at + l]);
+        }
+    }
+    let values = model.decode(&selected, token)?;
+    let shape = [
+        plan.candidates,
+        steps.len(),
+        m.out_channels,
+        m.height,
+        m.width,
+    ];
+    Ok(Some(convert::decoded_frames(plan.format, &shape, &values)))
+}
+
 /// Sends the prediction in chunks of `plan.chunk_steps` steps; stops when the client goes away.
 fn stream_chunks(
     model: &LoadedModel,
@@ -530,7 +542,7 @@ fn stream_chunks(
     token: &CancelToken,
     tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::PredictChunk, Status>>,
 ) -> Result<()> {
-    let (l, m) = (model.latent(), &model.config.model);
+    let l = model.latent();
     let (k, h) = (plan.candidates, plan.horizon);
     let latents = model.rollout(&plan.z0, &plan.controls, k, h);
     let mut first = 0;
@@ -549,23 +561,7 @@ fn stream_chunks(
             .copied()
             .filter(|s| (first..last).contains(s))
             .collect();
-        let frames = if steps.is_empty() {
-            None
-        } else {
-            let mut selected = Vec::with_capacity(k * steps.len() * l);
-            for c in 0..k {
-                for &s in &steps {
-                    let at = (c * (h + 1) + s) * l;
-                    selected.extend_from_slice(&latents[at..at + l]);
-                }
-            }
-            let values = model.decode(&selected, token)?;
-            Some(convert::decoded_frames(
-                plan.format,
-                &[k, steps.len(), m.out_channels, m.height, m.width],
-                &values,
-            ))
-        };
+        let frames = decode_steps(model, plan, &latents, &steps, token)?;
         let message = pb::PredictChunk {
             first_step: first as u32,
             latents: Some(convert::tensor(&[k, len, l], &chunk)),

@@ -94,14 +94,9 @@ impl Running {
     }
 }
 
-/// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
-pub fn tiny_model() -> Arc<LoadedModel> {
-    let mut config = Preset::Tiny.config();
-    let mut pre = Preprocess::mountaincar();
-    pre.height = 16;
-    pre.width = 16;
-    config.model.preprocess = Some(pre);
-    let (vars, _) = fresh_model(&config.model, 11, &Device::Cpu).unwrap();
+/// A randomly initialised checkpoint of `config`.
+pub fn fresh_checkpoint(config: cknet::model::Config, seed: u64) -> Checkpoint {
+    let (vars, _) = fresh_model(&config.model, seed, &Device::Cpu).unwrap();
     let tensors = vars
         .data()
         .lock()
@@ -109,11 +104,39 @@ pub fn tiny_model() -> Arc<LoadedModel> {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
-    let ckpt = Checkpoint {
+    Checkpoint {
         config,
         provenance: Default::default(),
         tensors,
-    };
+    }
+}
+
+/// A tiny trained run of `steps` steps on `data`.
+pub fn tiny_run(data: &Path, steps: usize) -> tempfile::TempDir {
+    let run = tempfile::tempdir().unwrap();
+    let mut config = Preset::Tiny.config();
+    config.train.steps = steps;
+    cknet::train::train(cknet::train::TrainOptions {
+        config,
+        data: data.to_path_buf(),
+        out: run.path().to_path_buf(),
+        resume: false,
+        progress: false,
+        stop: Default::default(),
+        max_steps_this_run: None,
+    })
+    .unwrap();
+    run
+}
+
+/// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
+pub fn tiny_model() -> Arc<LoadedModel> {
+    let mut config = Preset::Tiny.config();
+    let mut pre = Preprocess::mountaincar();
+    pre.height = 16;
+    pre.width = 16;
+    config.model.preprocess = Some(pre);
+    let ckpt = fresh_checkpoint(config, 11);
     Arc::new(LoadedModel::from_checkpoint(ckpt).unwrap())
 }
 
