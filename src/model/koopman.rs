@@ -35,8 +35,9 @@ pub fn rollout(
 }
 
 /// The same rollout on plain slices, row-major: `a` `[L, L]`, `b` `[L, n]`, `z0` `[K, L]`, `controls`
-/// `[K, h, n]` → `[K, h + 1, L]`. Each step is a sum of axpys over rows of Aᵀ and Bᵀ (no reductions), which
-/// the compiler vectorises: 64 candidates × 120 steps at L = 32 take well under a millisecond.
+/// `[K, h, n]` → `[K, h + 1, L]`. Each step is two small gemms over all K candidates at once,
+/// `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, read from and written into the trajectory buffer in place (strides do the
+/// slicing), so 64 candidates × 120 steps at L = 32 stay well under a millisecond.
 pub fn rollout_f32(
     a: &[f32],
     b: &[f32],
@@ -47,45 +48,65 @@ pub fn rollout_f32(
     horizon: usize,
 ) -> Vec<f32> {
     let k = z0.len() / l;
-    let at = transpose(a, l, l);
-    let bt = transpose(b, l, n);
+    assert_eq!(a.len(), l * l, "A must be [L, L]");
+    assert_eq!(b.len(), l * n, "B must be [L, n]");
+    assert_eq!(
+        controls.len(),
+        k * horizon * n,
+        "controls must be [K, h, n]"
+    );
+    let row = ((horizon + 1) * l) as isize;
     let mut out = vec![0f32; k * (horizon + 1) * l];
     for c in 0..k {
-        let traj = &mut out[c * (horizon + 1) * l..(c + 1) * (horizon + 1) * l];
-        traj[..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
-        for i in 0..horizon {
-            let (done, rest) = traj.split_at_mut((i + 1) * l);
-            let z = &done[i * l..];
-            let next = &mut rest[..l];
-            for (j, &zj) in z.iter().enumerate() {
-                axpy(next, zj, &at[j * l..(j + 1) * l]);
-            }
+        out[c * (horizon + 1) * l..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+    }
+    for i in 0..horizon {
+        let (done, rest) = out.split_at_mut((i + 1) * l);
+        let z = done[i * l..].as_ptr();
+        let next = rest.as_mut_ptr();
+        // SAFETY: every index the strides reach lies inside `out` (rows c < K of width `row`) or inside
+        // `a`, `b`, `controls` (sizes asserted above); the read rows (step i) and the written rows
+        // (step i + 1) do not overlap.
+        unsafe {
+            matrixmultiply::sgemm(
+                k,
+                l,
+                l,
+                1.0,
+                z,
+                row,
+                1,
+                a.as_ptr(),
+                1,
+                l as isize,
+                0.0,
+                next,
+                row,
+                1,
+            );
             if n > 0 {
-                let u = &controls[(c * horizon + i) * n..(c * horizon + i + 1) * n];
-                for (j, &uj) in u.iter().enumerate() {
-                    axpy(next, uj, &bt[j * l..(j + 1) * l]);
-                }
+                let u = controls.as_ptr().add(i * n);
+                let u_row = (horizon * n) as isize;
+                matrixmultiply::sgemm(
+                    k,
+                    n,
+                    l,
+                    1.0,
+                    u,
+                    u_row,
+                    1,
+                    b.as_ptr(),
+                    1,
+                    n as isize,
+                    1.0,
+                    next,
+                    row,
+                    1,
+                );
             }
         }
     }
     out
-}
-
-#[inline]
-fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
-    for (yi, xi) in y.iter_mut().zip(x) {
-        *yi += alpha * xi;
-    }
-}
-
-fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut t = vec![0f32; m.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            t[c * rows + r] = m[r * cols + c];
-        }
-    }
-    t
 }
 
 #[cfg(test)]
