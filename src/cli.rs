@@ -50,7 +50,7 @@ pub enum Command {
     Eval(EvalArgs),
     /// Train and evaluate the Fig. 5 grid of auxiliary weights (τ_l, τ_p) for both encoders.
     Ablate(AblateArgs),
-        /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
+    /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
 }

@@ -71,6 +71,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
         "mae_latent.png",
         "strip.png",
         "centroid_error.png",
+        "eigenvalues.png",
     ] {
         let img = image::open(out.path().join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert!(img.width() > 10 && img.height() > 10);

@@ -470,6 +470,17 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
         metrics,
     };
     write_outputs(&report, &opts.out, strip_rows.unwrap_or_default(), h, w)?;
+    let (a, _) = ckpt.system_matrices()?;
+    let eig: Vec<(f64, f64)> = crate::analysis::eigenvalues(&a, cfg.dt)
+        .iter()
+        .map(|e| (e.re, e.im))
+        .collect();
+    plot::eigenvalue_plot(
+        &opts.out.join("eigenvalues.png"),
+        &format!("Eigenvalues of A ({})", report.model),
+        &eig,
+    )
+    .context("writing eigenvalues.png")?;
     Ok(report)
 }
 

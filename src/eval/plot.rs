@@ -86,6 +86,53 @@ pub fn line_plot(
     crate::imageio::save_png_atomic(&image::DynamicImage::ImageRgb8(img), path)
 }
 
+/// The eigenvalues of A in the complex plane with the unit circle (|λ| = 1: neither growth nor decay).
+pub fn eigenvalue_plot(
+    path: &Path,
+    title: &str,
+    eigenvalues: &[(f64, f64)],
+) -> std::io::Result<()> {
+    register_font();
+    let (w, h) = (560u32, 560u32);
+    let mut buffer = vec![255u8; (w * h * 3) as usize];
+    let reach = eigenvalues
+        .iter()
+        .map(|(re, im)| re.abs().max(im.abs()))
+        .fold(1.0f64, f64::max)
+        * 1.1;
+    let mut draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
+        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(52)
+            .build_cartesian_2d(-reach..reach, -reach..reach)?;
+        chart
+            .configure_mesh()
+            .x_desc("Re λ")
+            .y_desc("Im λ")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        let circle: Vec<(f64, f64)> = (0..=360)
+            .map(|d| (d as f64).to_radians())
+            .map(|t| (t.cos(), t.sin()))
+            .collect();
+        chart.draw_series(LineSeries::new(circle, COLORS[5].stroke_width(1)))?;
+        chart.draw_series(
+            eigenvalues
+                .iter()
+                .map(|&(re, im)| Circle::new((re, im), 4, COLORS[0].filled())),
+        )?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| std::io::Error::other(e.to_string()))?;
+    let img = image::RgbImage::from_raw(w, h, buffer).expect("buffer size");
+    crate::imageio::save_png_atomic(&image::DynamicImage::ImageRgb8(img), path)
+}
+
 /// Rows of equally sized grayscale frames (values in [0, 1]) with a gap, scaled up `zoom` times.
 pub fn strip(
     path: &Path,

@@ -33,13 +33,13 @@ pub struct ServeArgs {
     /// Requests that may wait for a compute thread before the server sheds load (RESOURCE_EXHAUSTED).
     #[arg(long, default_value_t = Limits::default().queue)]
     pub queue: usize,
-        /// Longest Predict horizon accepted (INVALID_ARGUMENT above it).
+    /// Longest Predict horizon accepted (INVALID_ARGUMENT above it).
     #[arg(long, default_value_t = Limits::default().max_horizon)]
     pub max_horizon: usize,
-        /// Most candidate control sequences in one Predict.
+    /// Most candidate control sequences in one Predict.
     #[arg(long, default_value_t = Limits::default().max_candidates)]
     pub max_candidates: usize,
-        /// Most states (Encode) or latents (Decode) in one call.
+    /// Most states (Encode) or latents (Decode) in one call.
     #[arg(long, default_value_t = Limits::default().max_batch)]
     pub max_batch: usize,
     /// Largest request or response message in MiB.
@@ -54,7 +54,7 @@ pub struct ServeArgs {
     /// PEM certificate chain for TLS (with --tls-key).
     #[arg(long, requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
-        /// PEM private key for TLS (with --tls-cert).
+    /// PEM private key for TLS (with --tls-cert).
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
 }
