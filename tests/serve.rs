@@ -511,3 +511,72 @@ async fn shutdown_drains_an_in_flight_call() {
     let reply = call.await.unwrap();
     assert!(reply.is_ok(), "{reply:?}");
 }
+
+#[tokio::test]
+async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let model = server.model.clone();
+    let m = client
+        .get_system_matrices(pb::GetSystemMatricesRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(values(m.a.as_ref().unwrap()), model.a);
+    assert_eq!(values(m.b.as_ref().unwrap()), model.b);
+    assert_eq!(m.a.unwrap().shape, vec![4, 4]);
+    assert_eq!(m.dt, model.config.model.dt);
+
+    let e = client
+        .get_eigenvalues(pb::GetEigenvaluesRequest { eigenvectors: true })
+        .await
+        .unwrap()
+        .into_inner();
+    let want = cknet::analysis::eigenvalues(&model.a_f64, model.config.model.dt);
+    assert_eq!(e.eigenvalues.len(), want.len());
+    for (got, want) in e.eigenvalues.iter().zip(&want) {
+        assert_eq!(
+            (got.re, got.im, got.magnitude),
+            (want.re, want.im, want.magnitude)
+        );
+        assert_eq!(got.eigenvector_re.len(), 4);
+        // A v = λ v for the returned eigenvector.
+        let (vr, vi) = (&got.eigenvector_re, &got.eigenvector_im);
+        for r in 0..4 {
+            let (mut re, mut im) = (0.0, 0.0);
+            for j in 0..4 {
+                re += model.a_f64[(r, j)] * vr[j];
+                im += model.a_f64[(r, j)] * vi[j];
+            }
+            assert!((re - (got.re * vr[r] - got.im * vi[r])).abs() < 1e-6);
+            assert!((im - (got.re * vi[r] + got.im * vr[r])).abs() < 1e-6);
+        }
+    }
+    let magnitudes: Vec<f64> = e.eigenvalues.iter().map(|v| v.magnitude).collect();
+    assert!(
+        magnitudes.windows(2).all(|p| p[0] >= p[1]),
+        "sorted by magnitude"
+    );
+    let plain = client
+        .get_eigenvalues(pb::GetEigenvaluesRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(plain.eigenvalues[0].eigenvector_re.is_empty());
+
+    let c = client
+        .get_controllability(pb::GetControllabilityRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let want = cknet::analysis::controllability(
+        &model.a_f64,
+        &model.b_f64,
+        model.config.train.rank_tolerance,
+    );
+    assert_eq!((c.dim, c.kalman_rank), (4, want.kalman_rank as u32));
+    assert_eq!(c.controllable, want.pbh_controllable);
+    assert_eq!(c.pbh.len(), 4);
+    assert_eq!(c.singular_values, want.singular_values);
+    server.shutdown().await;
+}

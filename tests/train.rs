@@ -210,3 +210,24 @@ fn an_existing_run_is_not_overwritten_and_dataset_mismatch_is_named() {
     let err = train(opts).unwrap_err().to_string();
     assert!(err.contains("frames are 16x16"), "{err}");
 }
+
+#[test]
+fn an_unforced_model_trains_and_a_stop_request_saves_a_checkpoint() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), out.path(), 50);
+    opts.config.model.controls = 0;
+    // Stop requested before the first step (Ctrl-C sets this flag): one step, then a checkpoint.
+    opts.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    let summary = train(opts).unwrap();
+    assert!(summary.interrupted);
+    assert_eq!(summary.steps, 1);
+    let ckpt = Checkpoint::load(&out.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert_eq!(ckpt.provenance.steps, 1);
+    assert_eq!(ckpt.config.model.controls, 0);
+    assert!(!ckpt.tensors.contains_key(cknet::model::B_NAME));
+    let model = ckpt.model(&Device::Cpu).unwrap();
+    let z = Tensor::zeros((1, 4), DType::F32, &Device::Cpu).unwrap();
+    assert_eq!(model.rollout(&z, None, 3).unwrap().dims(), &[1, 4, 4]);
+}

@@ -45,8 +45,8 @@ fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     Some(Instant::now() + d)
 }
 
-/// Logs one line per request: method, status, latency (never payloads).
-fn finish<T>(
+/// Logs one line per request: method, status, latency and the reply's encoded size (never payloads).
+fn finish<T: prost::Message>(
     method: &'static str,
     started: Instant,
     result: Result<T>,
@@ -54,7 +54,13 @@ fn finish<T>(
     let micros = started.elapsed().as_micros() as u64;
     match result {
         Ok(v) => {
-            tracing::debug!(method, micros, status = "OK", "request");
+            tracing::debug!(
+                method,
+                micros,
+                status = "OK",
+                reply_bytes = v.encoded_len(),
+                "request"
+            );
             Ok(Response::new(v))
         }
         Err(e) => {
@@ -393,7 +399,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let (start, mut plan) = match self.plan(req.get_ref()) {
             Ok(v) => v,
             Err(e) => {
-                return Err(finish::<()>("PredictStream", started, Err(e))
+                return Err(finish::<pb::PredictChunk>("PredictStream", started, Err(e))
                     .expect_err("an error stays an error"))
             }
         };
