@@ -9,6 +9,7 @@ RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
     && cargo build --release --locked \
     && rm -rf src
 COPY src src
+COPY assets assets
 COPY models models
 RUN touch src/main.rs src/lib.rs && cargo build --release --locked
 
