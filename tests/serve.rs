@@ -580,3 +580,49 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
     assert_eq!(c.singular_values, want.singular_values);
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn a_cancelled_stream_frees_the_compute_thread() {
+    // One compute thread: if the abandoned stream kept computing, the next call would wait for it.
+    let server = start(ServeOptions {
+        workers: 1,
+        limits: Limits {
+            max_batch: 20_000,
+            ..Default::default()
+        },
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    let (h, k) = (1000, 256);
+    let request = pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(&[4], &[0.1; 4]))),
+        horizon: h as u32,
+        controls: Some(tensor(&[k, h, 1], &vec![0.0; k * h])),
+        frame_selection: pb::FrameSelection::Every as i32,
+        frame_stride: 1,
+        chunk_steps: 1,
+        ..Default::default()
+    };
+    let mut stream = client.predict_stream(request).await.unwrap().into_inner();
+    assert!(stream.message().await.unwrap().is_some());
+    drop(stream);
+    // 256 000 frames would keep the single thread busy for seconds; the next call must not wait for them.
+    let started = std::time::Instant::now();
+    let reply = tokio::time::timeout(
+        Duration::from_secs(5),
+        client.decode(pb::DecodeRequest {
+            latent: Some(tensor(&[4], &[0.0; 4])),
+            format: 0,
+        }),
+    )
+    .await
+    .expect("the compute thread is still busy with the cancelled stream");
+    assert!(reply.is_ok(), "{reply:?}");
+    assert!(
+        started.elapsed() < Duration::from_secs(1),
+        "{:?}",
+        started.elapsed()
+    );
+    server.shutdown().await;
+}
