@@ -198,54 +198,53 @@ struct Im2Col(Unfold);
 /// `[C·K·K, N·OH·OW]` → `[C, N, H, W]` (scatter-add); its gradient is [`Im2Col`].
 struct Col2Im(Unfold);
 
-impl candle_core::CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "cknet-im2col"
-    }
+/// Implements an unfold op for f32 and f64 storage: forward calls the `Unfold` method, the gradient is the
+/// other op of the pair.
+macro_rules! unfold_op {
+    ($op:ident, $name:literal, $method:ident, $out_shape:expr, $grad_op:ident) => {
+        impl candle_core::CustomOp1 for $op {
+            fn name(&self) -> &'static str {
+                $name
+            }
 
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::CpuStorage as S;
-        let out = match storage {
-            S::F32(v) => S::F32(self.0.im2col(contiguous_slice(v, layout)?)),
-            S::F64(v) => S::F64(self.0.im2col(contiguous_slice(v, layout)?)),
-            other => candle_core::bail!("im2col: unsupported dtype {:?}", other.dtype()),
-        };
-        Ok((out, self.0.cols_shape().into()))
-    }
+            fn cpu_fwd(
+                &self,
+                storage: &candle_core::CpuStorage,
+                layout: &candle_core::Layout,
+            ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+                use candle_core::CpuStorage as S;
+                let out = match storage {
+                    S::F32(v) => S::F32(self.0.$method(contiguous_slice(v, layout)?)),
+                    S::F64(v) => S::F64(self.0.$method(contiguous_slice(v, layout)?)),
+                    other => candle_core::bail!("{}: unsupported dtype {:?}", $name, other.dtype()),
+                };
+                let shape: fn(&Unfold) -> candle_core::Shape = $out_shape;
+                Ok((out, shape(&self.0)))
+            }
 
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im(self.0))?))
-    }
+            fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+                Ok(Some(
+                    grad.contiguous()?.apply_op1_no_bwd(&$grad_op(self.0))?,
+                ))
+            }
+        }
+    };
 }
 
-impl candle_core::CustomOp1 for Col2Im {
-    fn name(&self) -> &'static str {
-        "cknet-col2im"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::CpuStorage as S;
-        let out = match storage {
-            S::F32(v) => S::F32(self.0.col2im(contiguous_slice(v, layout)?)),
-            S::F64(v) => S::F64(self.0.col2im(contiguous_slice(v, layout)?)),
-            other => candle_core::bail!("col2im: unsupported dtype {:?}", other.dtype()),
-        };
-        let u = self.0;
-        Ok((out, (u.c, u.n, u.h, u.w).into()))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Im2Col(self.0))?))
-    }
-}
+unfold_op!(
+    Im2Col,
+    "cknet-im2col",
+    im2col,
+    |u| u.cols_shape().into(),
+    Col2Im
+);
+unfold_op!(
+    Col2Im,
+    "cknet-col2im",
+    col2im,
+    |u| (u.c, u.n, u.h, u.w).into(),
+    Im2Col
+);
 
 /// im2col in channel-major layout: `[C, N, H, W]` → `[C·K·K, N·OH·OW]`, rows ordered (c, kh, kw) to match
 /// a flattened `[OC, C, K, K]` weight.
