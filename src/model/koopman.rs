@@ -34,10 +34,13 @@ pub fn rollout(
     Tensor::stack(&states, 1)
 }
 
+/// Candidates from which a rollout step is worth a gemm call (below, a call's fixed cost dominates).
+const GEMM_MIN_CANDIDATES: usize = 8;
+
 /// The same rollout on plain slices, row-major: `a` `[L, L]`, `b` `[L, n]`, `z0` `[K, L]`, `controls`
-/// `[K, h, n]` → `[K, h + 1, L]`. Each step is two small gemms over all K candidates at once,
-/// `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, read from and written into the trajectory buffer in place (strides do the
-/// slicing), so 64 candidates × 120 steps at L = 32 stay well under a millisecond.
+/// `[K, h, n]` → `[K, h + 1, L]`. Many candidates: each step is two small gemms over all of them,
+/// `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, in place in the trajectory buffer (64 × 120 steps at L = 32: ~0.25 ms).
+/// Few candidates: vectorised axpys over rows of Aᵀ, without the gemm's per-call cost.
 pub fn rollout_f32(
     a: &[f32],
     b: &[f32],
@@ -55,6 +58,9 @@ pub fn rollout_f32(
         k * horizon * n,
         "controls must be [K, h, n]"
     );
+    if k < GEMM_MIN_CANDIDATES {
+        return rollout_axpy(a, b, l, n, z0, controls, horizon);
+    }
     let row = ((horizon + 1) * l) as isize;
     let mut out = vec![0f32; k * (horizon + 1) * l];
     for c in 0..k {
@@ -109,6 +115,54 @@ pub fn rollout_f32(
     out
 }
 
+fn rollout_axpy(
+    a: &[f32],
+    b: &[f32],
+    l: usize,
+    n: usize,
+    z0: &[f32],
+    controls: &[f32],
+    horizon: usize,
+) -> Vec<f32> {
+    let k = z0.len() / l;
+    let at = transpose(a, l, l);
+    let bt = transpose(b, l, n);
+    let mut out = vec![0f32; k * (horizon + 1) * l];
+    for c in 0..k {
+        let traj = &mut out[c * (horizon + 1) * l..(c + 1) * (horizon + 1) * l];
+        traj[..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+        for i in 0..horizon {
+            let (done, rest) = traj.split_at_mut((i + 1) * l);
+            let (z, next) = (&done[i * l..], &mut rest[..l]);
+            for (j, &zj) in z.iter().enumerate() {
+                axpy(next, zj, &at[j * l..(j + 1) * l]);
+            }
+            let u = &controls[(c * horizon + i) * n..(c * horizon + i + 1) * n];
+            for (j, &uj) in u.iter().enumerate() {
+                axpy(next, uj, &bt[j * l..(j + 1) * l]);
+            }
+        }
+    }
+    out
+}
+
+#[inline]
+fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0f32; m.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = m[r * cols + c];
+        }
+    }
+    t
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -134,8 +188,15 @@ mod tests {
 
     #[test]
     fn recursive_rollout_equals_closed_form_and_plain_version() {
+        // K = 3 takes the axpy kernel of `rollout_f32`, K = 12 the gemm kernel.
+        for k in [3, 12] {
+            check_rollouts(k);
+        }
+    }
+
+    fn check_rollouts(k: usize) {
         let dev = Device::Cpu;
-        let (l, n, k, h) = (5, 2, 3, 6);
+        let (l, n, h) = (5, 2, 6);
         let a = (Tensor::randn(0f32, 0.3, (l, l), &dev).unwrap()
             + Tensor::eye(l, candle_core::DType::F32, &dev).unwrap())
         .unwrap();
