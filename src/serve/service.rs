@@ -11,6 +11,9 @@ use std::time::{Duration, Instant};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
+/// Candidate-steps of a latent-only Predict answered on the async runtime (64 × 120 takes ~0.25 ms).
+const INLINE_ROLLOUT_STEPS: usize = 64 * 128;
+
 pub struct CknetService {
     pub model: Arc<LoadedModel>,
     pub pool: Arc<Pool>,
@@ -364,9 +367,13 @@ impl pb::cknet_server::Cknet for CknetService {
             let (start, mut plan) = self.plan(req.get_ref())?;
             let model = self.model.clone();
             match start {
-                // Latent-only predictions are microseconds of work: answer on this thread and skip the
-                // hop to the pool.
-                Ok(z0) if plan.frame_steps.is_empty() => {
+                // Small latent-only predictions are microseconds of work: answer on this thread and skip
+                // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
+                // request holds an async worker for milliseconds.
+                Ok(z0)
+                    if plan.frame_steps.is_empty()
+                        && plan.candidates * plan.horizon <= INLINE_ROLLOUT_STEPS =>
+                {
                     plan.z0 = z0;
                     execute(&model, &plan, &CancelToken::new(deadline))
                 }
