@@ -7,10 +7,11 @@
 //! `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]` and a layer is a single gemm over the
 //! whole batch, which candle's CPU matmul splits across cores. On other devices (a `cuda` build) the layers call candle's own kernels.
 
-use super::fused::{bias_act, Activation};
+use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
 use candle_core::backend::BackendStorage;
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder};
+use std::sync::Mutex;
 
 /// Geometry shared by both layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,19 +84,37 @@ impl Conv2d {
 
     /// `x`: `[IC, N, H, W]` (channel-major) → `act([OC, N, OH, OW] + bias)`.
     pub fn forward_cm(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        let (oc, ic, k, _) = self.weight.dims4()?;
+        let (oc, ic, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
         let (oh, ow) = (g.conv_out(h), g.conv_out(w));
-        let y = if matches!(x.device(), Device::Cpu) {
-            let cols = im2col_cm(x, g, oh, ow)?;
-            self.weight.reshape((oc, ic * k * k))?.matmul(&cols)?
-        } else {
-            let nchw = x.transpose(0, 1)?.contiguous()?;
-            let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
-            y.transpose(0, 1)?.contiguous()?
-        };
-        bias_act(&y.reshape((oc, n, oh, ow))?, &self.bias, act)
+        if matches!(x.device(), Device::Cpu) {
+            let layer = FusedLayer {
+                kernel: ConvKernel {
+                    unfold: Unfold {
+                        g,
+                        c: ic,
+                        n,
+                        h,
+                        w,
+                        oh,
+                        ow,
+                    },
+                    out_channels: oc,
+                    cols: Mutex::new(None),
+                },
+                act,
+                out_channels: oc,
+            };
+            return x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &self.bias.contiguous()?,
+                layer,
+            );
+        }
+        let nchw = x.transpose(0, 1)?.contiguous()?;
+        let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
+        bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)
     }
 }
 
@@ -127,13 +146,28 @@ impl Unfold {
             .filter(|&i| i < size)
     }
 
+    /// The output indices `o < outs` whose tap `t` lands inside the image (`0 ≤ s·o + t - p < size`),
+    /// and the image index of the first one, so that the inner loops run without bounds tests.
+    #[inline]
+    fn inside(&self, t: usize, size: usize, outs: usize) -> (std::ops::Range<usize>, usize) {
+        let (s, p) = (self.g.stride, self.g.padding);
+        let lo = p.saturating_sub(t).div_ceil(s);
+        let hi = match (size + p).checked_sub(t + 1) {
+            Some(last) => (last / s + 1).min(outs),
+            None => 0,
+        };
+        let lo = lo.min(hi);
+        (lo..hi, (lo * s + t).saturating_sub(p).min(size))
+    }
+
     fn im2col<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
         use rayon::prelude::*;
-        let k = self.g.kernel;
+        let (k, s) = (self.g.kernel, self.g.stride);
         let (rows, cols) = self.cols_shape();
         let mut out = vec![T::default(); rows * cols];
         out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
             let (c, kh, kw) = (r / (k * k), (r / k) % k, r % k);
+            let (range, first) = self.inside(kw, self.w, self.ow);
             for n in 0..self.n {
                 let plane = &x[(c * self.n + n) * self.h * self.w..][..self.h * self.w];
                 let dst = &mut row[n * self.oh * self.ow..][..self.oh * self.ow];
@@ -141,11 +175,10 @@ impl Unfold {
                     let Some(ih) = self.source(oh, kh, self.h) else {
                         continue;
                     };
-                    let src = &plane[ih * self.w..][..self.w];
-                    for ow in 0..self.ow {
-                        if let Some(iw) = self.source(ow, kw, self.w) {
-                            dst[oh * self.ow + ow] = src[iw];
-                        }
+                    let src = plane[ih * self.w + first..][..self.w - first].iter();
+                    let dst = dst[oh * self.ow..][range.clone()].iter_mut();
+                    for (d, v) in dst.zip(src.step_by(s)) {
+                        *d = *v;
                     }
                 }
             }
@@ -155,7 +188,7 @@ impl Unfold {
 
     fn col2im<T: Copy + Default + Send + Sync + std::ops::AddAssign>(&self, cols: &[T]) -> Vec<T> {
         use rayon::prelude::*;
-        let k = self.g.kernel;
+        let (k, s) = (self.g.kernel, self.g.stride);
         let ncols = self.cols_shape().1;
         let mut out = vec![T::default(); self.c * self.n * self.h * self.w];
         // Each (c, n) image plane is written by one task.
@@ -165,6 +198,7 @@ impl Unfold {
                 let (c, n) = (cn / self.n, cn % self.n);
                 for kh in 0..k {
                     for kw in 0..k {
+                        let (range, first) = self.inside(kw, self.w, self.ow);
                         let row = &cols
                             [(c * k * k + kh * k + kw) * ncols + n * self.oh * self.ow..]
                             [..self.oh * self.ow];
@@ -172,11 +206,10 @@ impl Unfold {
                             let Some(ih) = self.source(oh, kh, self.h) else {
                                 continue;
                             };
-                            let dst = &mut plane[ih * self.w..][..self.w];
-                            for ow in 0..self.ow {
-                                if let Some(iw) = self.source(ow, kw, self.w) {
-                                    dst[iw] += row[oh * self.ow + ow];
-                                }
+                            let dst = plane[ih * self.w + first..][..self.w - first].iter_mut();
+                            let src = row[oh * self.ow..][range.clone()].iter();
+                            for (d, v) in dst.step_by(s).zip(src) {
+                                *d += *v;
                             }
                         }
                     }
@@ -186,100 +219,404 @@ impl Unfold {
     }
 }
 
-fn contiguous_slice<'a, T>(data: &'a [T], layout: &candle_core::Layout) -> Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("im2col/col2im need contiguous input"),
+/// A gemm operand: a matrix read from `data` through a row and a column stride.
+#[derive(Clone, Copy)]
+struct Operand<'a, T> {
+    data: &'a [T],
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a, T> Operand<'a, T> {
+    /// The `[rows, cols]` matrix stored row-major in `data`.
+    fn row_major(data: &'a [T], cols: usize) -> Self {
+        Self {
+            data,
+            row_stride: cols,
+            col_stride: 1,
+        }
+    }
+
+    /// The transpose of the `[cols, rows]` matrix stored row-major in `data`: no copy, only strides.
+    fn transposed(data: &'a [T], rows: usize) -> Self {
+        Self {
+            data,
+            row_stride: 1,
+            col_stride: rows,
+        }
+    }
+
+    /// This matrix without its first `from` columns (the inner dimension of a left operand).
+    fn skip_cols(self, from: usize) -> Self {
+        Self {
+            data: &self.data[(from * self.col_stride).min(self.data.len())..],
+            ..self
+        }
+    }
+
+    /// This matrix without its first `from` rows (the inner dimension of a right operand).
+    fn skip_rows(self, from: usize) -> Self {
+        Self {
+            data: &self.data[(from * self.row_stride).min(self.data.len())..],
+            ..self
+        }
+    }
+
+    /// Whether a `[rows, cols]` matrix read through the strides stays inside `data`.
+    fn covers(&self, rows: usize, cols: usize) -> bool {
+        rows == 0
+            || cols == 0
+            || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
     }
 }
 
-/// `[C, N, H, W]` → `[C·K·K, N·OH·OW]`; its gradient is [`Col2Im`].
-struct Im2Col(Unfold);
-/// `[C·K·K, N·OH·OW]` → `[C, N, H, W]` (scatter-add); its gradient is [`Im2Col`].
-struct Col2Im(Unfold);
-
-/// Implements an unfold op for f32 and f64 storage: forward calls the `Unfold` method, the gradient is the
-/// other op of the pair.
-macro_rules! unfold_op {
-    ($op:ident, $name:literal, $method:ident, $out_shape:expr, $grad_op:ident) => {
-        impl candle_core::CustomOp1 for $op {
-            fn name(&self) -> &'static str {
-                $name
-            }
-
-            fn cpu_fwd(
-                &self,
-                storage: &candle_core::CpuStorage,
-                layout: &candle_core::Layout,
-            ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-                use candle_core::CpuStorage as S;
-                let out = match storage {
-                    S::F32(v) => S::F32(self.0.$method(contiguous_slice(v, layout)?)),
-                    S::F64(v) => S::F64(self.0.$method(contiguous_slice(v, layout)?)),
-                    other => candle_core::bail!("{}: unsupported dtype {:?}", $name, other.dtype()),
-                };
-                let shape: fn(&Unfold) -> candle_core::Shape = $out_shape;
-                Ok((out, shape(&self.0)))
-            }
-
-            fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-                Ok(Some(
-                    grad.contiguous()?.apply_op1_no_bwd(&$grad_op(self.0))?,
-                ))
-            }
-        }
+/// `a [m, k] · b [k, n]` as a new row-major `[m, n]` matrix, on all of candle's threads.
+///
+/// gemm's own threading splits these shapes poorly (measured: 60-90 GFLOP/s on 2 cores where one
+/// thread alone reaches ~100), so the work is cut here, one slice per thread, each a single-threaded
+/// gemm: a weight gradient (small output, inner dimension = every pixel of the batch) is cut along
+/// the inner dimension and the partial products summed; a layer's output (few channels, many pixels)
+/// is cut into column blocks.
+fn gemm<T: Real>(a: Operand<T>, b: Operand<T>, (m, n, k): (usize, usize, usize)) -> Vec<T> {
+    use rayon::prelude::*;
+    let threads = candle_core::utils::get_num_threads();
+    let slices = |len: usize| {
+        let slice = len.div_ceil(threads);
+        (0..threads).map(move |i| (i * slice, ((i + 1) * slice).min(len)))
     };
+    if threads > 1 && k >= 8192 && m * n <= 1 << 17 {
+        let partials: Vec<Vec<T>> = slices(k)
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|(from, to)| {
+                let mut part = Vec::with_capacity(m * n);
+                // SAFETY: `part` has room for the m·n elements gemm_into writes.
+                unsafe {
+                    gemm_into(
+                        part.as_mut_ptr(),
+                        n,
+                        a.skip_cols(from),
+                        b.skip_rows(from),
+                        (m, n, to.saturating_sub(from)),
+                    );
+                    part.set_len(m * n);
+                }
+                part
+            })
+            .collect();
+        let mut partials = partials.into_iter();
+        let mut sum = partials.next().expect("threads > 1");
+        for part in partials {
+            sum.iter_mut().zip(&part).for_each(|(s, &p)| *s += p);
+        }
+        return sum;
+    }
+    let mut dst = Vec::<T>::with_capacity(m * n);
+    let blocks: Vec<(usize, usize)> = if threads > 1 && n >= 1024 * threads {
+        slices(n).collect()
+    } else {
+        vec![(0, n)]
+    };
+    /// The output pointer, shared by the tasks that write disjoint column blocks.
+    struct Dst<T>(*mut T);
+    // SAFETY: each task writes only its own column block.
+    unsafe impl<T> Sync for Dst<T> {}
+    impl<T> Dst<T> {
+        fn at(&self, col: usize) -> *mut T {
+            self.0.wrapping_add(col)
+        }
+    }
+    let out = Dst(dst.as_mut_ptr());
+    blocks.par_iter().for_each(|&(from, to)| {
+        // SAFETY: `out` has room for m·n elements; this block writes columns from..to of each row.
+        unsafe { gemm_into(out.at(from), n, a, b.skip_cols(from), (m, to - from, k)) }
+    });
+    // SAFETY: the blocks cover every column of every row.
+    unsafe { dst.set_len(m * n) };
+    dst
 }
 
-unfold_op!(
-    Im2Col,
-    "cknet-im2col",
-    im2col,
-    |u| u.cols_shape().into(),
-    Col2Im
-);
-unfold_op!(
-    Col2Im,
-    "cknet-col2im",
-    col2im,
-    |u| (u.c, u.n, u.h, u.w).into(),
-    Im2Col
-);
-
-/// im2col in channel-major layout: `[C, N, H, W]` → `[C·K·K, N·OH·OW]`, rows ordered (c, kh, kw) to match
-/// a flattened `[OC, C, K, K]` weight.
-fn im2col_cm(x: &Tensor, g: ConvGeometry, oh: usize, ow: usize) -> Result<Tensor> {
-    let (c, n, h, w) = x.dims4()?;
-    x.contiguous()?.apply_op1(Im2Col(Unfold {
-        g,
-        c,
+/// Single-threaded `dst = a [m, k] · b [k, n]` into a row-major `dst` with row stride `dst_row_stride`;
+/// `dst` is written, never read, so it need not be initialised (on a training step the zeroing was
+/// most of the time spent in memset).
+///
+/// # Safety
+/// `dst` must be valid for writes of `m` rows of `n` elements, `dst_row_stride` apart.
+unsafe fn gemm_into<T: Real>(
+    dst: *mut T,
+    dst_row_stride: usize,
+    a: Operand<T>,
+    b: Operand<T>,
+    (m, n, k): (usize, usize, usize),
+) {
+    assert!(a.covers(m, k) && b.covers(k, n));
+    if k == 0 {
+        for i in 0..m {
+            std::slice::from_raw_parts_mut(dst.add(i * dst_row_stride), n).fill(T::zero());
+        }
+        return;
+    }
+    // SAFETY: `covers` bounds every index the strides reach by the operands' lengths; the caller
+    // vouches for dst.
+    gemm::gemm(
+        m,
         n,
-        h,
-        w,
-        oh,
-        ow,
-    }))
+        k,
+        dst,
+        1,
+        dst_row_stride as isize,
+        false,
+        a.data.as_ptr(),
+        a.col_stride as isize,
+        a.row_stride as isize,
+        b.data.as_ptr(),
+        b.col_stride as isize,
+        b.row_stride as isize,
+        T::zero(),
+        T::one(),
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    )
 }
 
-/// col2im in channel-major layout: taps `[OC·K·K, N·H·W]` → `[OC, N, OH, OW]`, where tap (kh, kw) of input
-/// pixel (i, j) lands on output pixel (s·i + kh - p, s·j + kw - p). It is im2col's adjoint with the
-/// roles of input and output exchanged.
-fn col2im_cm(
-    cols: &Tensor,
-    g: ConvGeometry,
-    (oc, n, h, w): (usize, usize, usize, usize),
-    oh: usize,
-    ow: usize,
-) -> Result<Tensor> {
-    cols.contiguous()?.apply_op1(Col2Im(Unfold {
-        g,
-        c: oc,
-        n,
-        h: oh,
-        w: ow,
-        oh: h,
-        ow: w,
-    }))
+/// The CPU arithmetic of one layer, written once for f32 and f64. `forward` and `backward` see the
+/// layer's three inputs (activation `x`, weight, bias) as contiguous slices.
+trait LayerKernel: Send + Sync + 'static {
+    const NAME: &'static str;
+    fn out_shape(&self) -> Shape;
+    /// The layer before bias and activation.
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T>;
+    /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
+    /// the weight.
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)>;
+}
+
+/// A whole layer — gemm, im2col or col2im, bias and activation — as one graph node with a hand-written
+/// backward. Compared with composing candle ops, this saves the graph's zero-fill + add for every
+/// intermediate gradient (the column matrix is 4x the activation) and the intermediate tensors.
+struct FusedLayer<K> {
+    kernel: K,
+    act: Activation,
+    out_channels: usize,
+}
+
+fn cpu_slice<'a, T: Real>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&T::cpu_storage_as_slice(storage)?[start..end]),
+        None => candle_core::bail!("fused conv layers need contiguous operands"),
+    }
+}
+
+/// The CPU slice behind a contiguous tensor (held by the read guard `storage`).
+fn tensor_slice<'a, T: Real>(storage: &'a Storage, layout: &Layout) -> Result<&'a [T]> {
+    match storage {
+        Storage::Cpu(cpu) => cpu_slice(cpu, layout),
+        _ => candle_core::bail!("fused conv layers run on the CPU only"),
+    }
+}
+
+impl<K: LayerKernel> FusedLayer<K> {
+    fn fwd<T: Real>(
+        &self,
+        (x, w, b): (&CpuStorage, &CpuStorage, &CpuStorage),
+        (lx, lw, lb): (&Layout, &Layout, &Layout),
+    ) -> Result<CpuStorage> {
+        let (x, w, b) = (cpu_slice::<T>(x, lx)?, cpu_slice(w, lw)?, cpu_slice(b, lb)?);
+        let mut y = self.kernel.forward(x, w);
+        bias_act_in_place(&mut y, b, self.act);
+        Ok(T::to_cpu_storage_owned(y))
+    }
+
+    fn bwd_t<T: Real>(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (gs, gl) = grad.storage_and_layout();
+        let (ys, yl) = y.storage_and_layout();
+        let (gy, gb) = act_backward(
+            tensor_slice::<T>(&gs, gl)?,
+            tensor_slice(&ys, yl)?,
+            self.out_channels,
+            self.act,
+        );
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = w.storage_and_layout();
+        let (gx, gw) = self.kernel.backward(
+            tensor_slice::<T>(&xs, xl)?,
+            tensor_slice(&ws, wl)?,
+            &gy,
+            x.track_op(),
+        )?;
+        let dev = &Device::Cpu;
+        let gx = gx
+            .map(|v| Tensor::from_vec(v, x.shape(), dev))
+            .transpose()?;
+        Ok((
+            gx,
+            Some(Tensor::from_vec(gw, w.shape(), dev)?),
+            Some(Tensor::from_vec(gb, b.shape(), dev)?),
+        ))
+    }
+}
+
+impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
+    fn name(&self) -> &'static str {
+        K::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let out = match s1 {
+            CpuStorage::F32(_) => self.fwd::<f32>((s1, s2, s3), (l1, l2, l3))?,
+            CpuStorage::F64(_) => self.fwd::<f64>((s1, s2, s3), (l1, l2, l3))?,
+            other => candle_core::bail!("{}: unsupported dtype {:?}", K::NAME, other.dtype()),
+        };
+        Ok((out, self.kernel.out_shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        match y.dtype() {
+            DType::F32 => self.bwd_t::<f32>(x, w, b, y, grad),
+            DType::F64 => self.bwd_t::<f64>(x, w, b, y, grad),
+            other => candle_core::bail!("{}: unsupported dtype {other:?}", K::NAME),
+        }
+    }
+}
+
+/// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
+struct ConvKernel {
+    unfold: Unfold,
+    out_channels: usize,
+    /// The column matrix of the forward pass, kept for the weight gradient.
+    cols: Mutex<Option<CpuStorage>>,
+}
+
+impl LayerKernel for ConvKernel {
+    const NAME: &'static str = "cknet-conv2d";
+
+    fn out_shape(&self) -> Shape {
+        let u = &self.unfold;
+        (self.out_channels, u.n, u.oh, u.ow).into()
+    }
+
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T> {
+        let cols = self.unfold.im2col(x);
+        let (rows, pixels) = self.unfold.cols_shape();
+        let y = gemm(
+            Operand::row_major(weight, rows),
+            Operand::row_major(&cols, pixels),
+            (self.out_channels, pixels, rows),
+        );
+        *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
+        y
+    }
+
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let cached = self.cols.lock().expect("not poisoned").take();
+        let cols = match cached {
+            Some(storage) => T::cpu_storage_data(storage)?,
+            None => self.unfold.im2col(x),
+        };
+        let gw = gemm(
+            Operand::row_major(gy, pixels),
+            Operand::transposed(&cols, pixels),
+            (self.out_channels, rows, pixels),
+        );
+        drop(cols);
+        let gx = need_x.then(|| {
+            let gcols = gemm(
+                Operand::transposed(weight, rows),
+                Operand::row_major(gy, pixels),
+                (rows, pixels, self.out_channels),
+            );
+            self.unfold.col2im(&gcols)
+        });
+        Ok((gx, gw))
+    }
+}
+
+/// Transposed convolution: `y = col2im(Wᵀ [OC·K·K, IC] · x [IC, N·H·W])`; here `unfold` describes the
+/// output as the image and the input pixels as the column positions.
+struct ConvTransposeKernel {
+    unfold: Unfold,
+    in_channels: usize,
+}
+
+impl LayerKernel for ConvTransposeKernel {
+    const NAME: &'static str = "cknet-conv-transpose2d";
+
+    fn out_shape(&self) -> Shape {
+        let u = &self.unfold;
+        (u.c, u.n, u.h, u.w).into()
+    }
+
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let cols = gemm(
+            Operand::transposed(weight, rows),
+            Operand::row_major(x, pixels),
+            (rows, pixels, self.in_channels),
+        );
+        self.unfold.col2im(&cols)
+    }
+
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let gcols = self.unfold.im2col(gy);
+        let gw = gemm(
+            Operand::row_major(x, pixels),
+            Operand::transposed(&gcols, pixels),
+            (self.in_channels, rows, pixels),
+        );
+        let gx = need_x.then(|| {
+            gemm(
+                Operand::row_major(weight, rows),
+                Operand::row_major(&gcols, pixels),
+                (self.in_channels, pixels, rows),
+            )
+        });
+        Ok((gx, gw))
+    }
 }
 
 /// 2-D transposed convolution, weight `[IC, OC, K, K]` as in candle and PyTorch.
@@ -347,37 +684,37 @@ impl ConvTranspose2d {
         (out_h, out_w): (usize, usize),
         act: Activation,
     ) -> Result<Tensor> {
-        let (ic, oc, k, _) = self.weight.dims4()?;
+        let (ic, oc, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
         let (oh, ow) = (g.transpose_out(h) + out_h, g.transpose_out(w) + out_w);
-        let y = if matches!(x.device(), Device::Cpu) {
-            // gemm: [OC·K·K, IC] x [IC, N·H·W], then scatter-add the taps (col2im).
-            let wt = self.weight.reshape((ic, oc * k * k))?.t()?;
-            let cols = wt.matmul(&x.reshape((ic, n * h * w))?)?;
-            col2im_cm(&cols, g, (oc, n, h, w), oh, ow)?
-        } else {
-            let nchw = x.transpose(0, 1)?.contiguous()?;
-            let y =
-                nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
-            y.narrow(2, 0, oh)?
-                .narrow(3, 0, ow)?
-                .transpose(0, 1)?
-                .contiguous()?
-        };
-        bias_act(&y, &self.bias, act)
-    }
-}
-
-/// A conv layer as a [`Module`] in candle's NCHW layout, for comparisons with candle's own op.
-pub struct Nchw<'a>(pub &'a Conv2d);
-
-impl Module for Nchw<'_> {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.0
-            .forward_cm(&x.transpose(0, 1)?.contiguous()?, Activation::Identity)?
-            .transpose(0, 1)?
-            .contiguous()
+        if matches!(x.device(), Device::Cpu) {
+            let layer = FusedLayer {
+                kernel: ConvTransposeKernel {
+                    unfold: Unfold {
+                        g,
+                        c: oc,
+                        n,
+                        h: oh,
+                        w: ow,
+                        oh: h,
+                        ow: w,
+                    },
+                    in_channels: ic,
+                },
+                act,
+                out_channels: oc,
+            };
+            return x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &self.bias.contiguous()?,
+                layer,
+            );
+        }
+        let nchw = x.transpose(0, 1)?.contiguous()?;
+        let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
+        let y = y.narrow(2, 0, oh)?.narrow(3, 0, ow)?;
+        bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)
     }
 }
 
@@ -407,6 +744,47 @@ mod tests {
         diff.to_scalar::<f32>().unwrap() / scale.to_scalar::<f32>().unwrap().max(1e-12)
     }
 
+    #[test]
+    fn gemm_paths_equal_the_textbook_product() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        // Split along k, split into column blocks (both only with > 1 thread), and one plain gemm.
+        for (m, n, k) in [(3, 5, 9000), (4, 5000, 7), (3, 4, 5)] {
+            let a: Vec<f64> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f64> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            // The same matrices stored transposed.
+            let at: Vec<f64> = (0..m * k).map(|i| a[(i % m) * k + i / m]).collect();
+            let bt: Vec<f64> = (0..k * n).map(|i| b[(i % k) * n + i / k]).collect();
+            let expected: Vec<f64> = (0..m * n)
+                .map(|i| (0..k).map(|d| a[(i / n) * k + d] * b[d * n + i % n]).sum())
+                .collect();
+            for (lhs, rhs) in [
+                (Operand::row_major(&a, k), Operand::row_major(&b, n)),
+                (Operand::transposed(&at, m), Operand::transposed(&bt, k)),
+            ] {
+                let got = gemm(lhs, rhs, (m, n, k));
+                let worst = got
+                    .iter()
+                    .zip(&expected)
+                    .map(|(g, e)| (g - e).abs())
+                    .fold(0.0, f64::max);
+                assert!(worst < 1e-9, "({m}, {n}, {k}): {worst}");
+            }
+        }
+    }
+
+    const ACTIVATIONS: [Activation; 3] =
+        [Activation::Identity, Activation::Relu, Activation::Sigmoid];
+
+    /// The activation in candle's own ops, the reference for the fused layers.
+    fn candle_act(t: Tensor, act: Activation) -> Tensor {
+        match act {
+            Activation::Identity => t,
+            Activation::Relu => t.relu().unwrap(),
+            Activation::Sigmoid => candle_nn::ops::sigmoid(&t).unwrap(),
+        }
+    }
+
     const SHAPES: [(usize, usize, usize, usize, usize); 5] = [
         // (N, IC, OC, H, W)
         (2, 2, 3, 8, 8),
@@ -424,12 +802,19 @@ mod tests {
             let wt = Var::from_tensor(&rand(&[oc, ic, 4, 4], 100 + i as u64)).unwrap();
             let b = Var::from_tensor(&rand(&[oc], 200 + i as u64)).unwrap();
             let layer = Conv2d::from_tensors(wt.as_tensor().clone(), b.as_tensor().clone(), g);
-            let ours = Nchw(&layer).forward(x.as_tensor()).unwrap();
-            let theirs = x
-                .conv2d(&wt, 1, 2, 1, 1)
+            let act = ACTIVATIONS[i % 3];
+            let ours = layer
+                .forward_cm(&x.transpose(0, 1).unwrap().contiguous().unwrap(), act)
                 .unwrap()
-                .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
+                .transpose(0, 1)
                 .unwrap();
+            let theirs = candle_act(
+                x.conv2d(&wt, 1, 2, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
+                    .unwrap(),
+                act,
+            );
             assert_eq!(ours.dims(), theirs.dims());
             assert!(max_rel(&ours, &theirs) < 1e-5, "forward {:?}", SHAPES[i]);
             // Gradients of a random linear functional of the output.
@@ -472,11 +857,12 @@ mod tests {
                 let b = Var::from_tensor(&rand(&[oc], 200 + i as u64)).unwrap();
                 let layer =
                     ConvTranspose2d::from_tensors(wt.as_tensor().clone(), b.as_tensor().clone(), g);
+                let act = ACTIVATIONS[(i + out_pad.0 + 2 * out_pad.1) % 3];
                 let ours = layer
                     .forward_cm(
                         &x.transpose(0, 1).unwrap().contiguous().unwrap(),
                         out_pad,
-                        Activation::Identity,
+                        act,
                     )
                     .unwrap()
                     .transpose(0, 1)
@@ -486,15 +872,17 @@ mod tests {
                     g.transpose_out(h) + out_pad.0,
                     g.transpose_out(w) + out_pad.1,
                 );
-                let theirs = x
-                    .conv_transpose2d(&wt, 1, out_pad.0.max(out_pad.1), 2, 1)
-                    .unwrap()
-                    .narrow(2, 0, oh)
-                    .unwrap()
-                    .narrow(3, 0, ow)
-                    .unwrap()
-                    .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
-                    .unwrap();
+                let theirs = candle_act(
+                    x.conv_transpose2d(&wt, 1, out_pad.0.max(out_pad.1), 2, 1)
+                        .unwrap()
+                        .narrow(2, 0, oh)
+                        .unwrap()
+                        .narrow(3, 0, ow)
+                        .unwrap()
+                        .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
+                        .unwrap(),
+                    act,
+                );
                 assert_eq!(ours.dims(), theirs.dims());
                 assert!(
                     max_rel(&ours, &theirs) < 1e-5,

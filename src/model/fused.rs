@@ -1,12 +1,12 @@
-//! Bias + activation as one pass over a channel-major feature map, with a one-pass gradient.
+//! The element-wise ends of a layer: bias + activation forward, activation gradient backward.
 //!
-//! With candle's generic ops a convolution's `broadcast_add(bias)` and `relu` cost four full-size
-//! passes forward and more backward (ReLU's gradient builds a zero tensor, a comparison, a cast and a
-//! product): 15-20% of a training step in `perf`. Here forward writes `act(x + b)` once and backward
-//! computes `grad · act'(y)` from the saved output once; the bias gradient is one row sum.
+//! On the CPU these run inside the fused layer ops of [`super::conv`] as single passes over a
+//! channel-major feature map (`[C, plane]`, so a row is one channel and one bias). With candle's generic
+//! ops the same work was four full-size passes forward and more backward (ReLU's gradient builds a zero
+//! tensor, a comparison, a cast and a product), each followed by a zero-fill and an add where the
+//! gradient is accumulated. [`bias_act`] is the composed version for other devices.
 
-use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -16,112 +16,79 @@ pub enum Activation {
     Sigmoid,
 }
 
-/// Elements per parallel task.
-const CHUNK: usize = 1 << 14;
-
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        (CpuStorage::F32(_), None) => candle_core::bail!("bias_act needs contiguous input"),
-        (other, _) => candle_core::bail!("bias_act: unsupported dtype {:?}", other.dtype()),
-    }
+/// The floats the CPU kernels run on: f32 for training and serving, f64 for gradient checks.
+pub trait Real:
+    candle_core::WithDType + num_traits::Float + std::ops::AddAssign + Default + Send + Sync
+{
 }
+impl Real for f32 {}
+impl Real for f64 {}
 
-/// `(x [C, ...], bias [C]) → act(x + bias)`.
-struct BiasAct(Activation);
-
-impl CustomOp2 for BiasAct {
-    fn name(&self) -> &'static str {
-        "cknet-bias-act"
+impl Activation {
+    #[inline]
+    fn apply<T: Real>(self, z: T) -> T {
+        match self {
+            Activation::Identity => z,
+            Activation::Relu => num_traits::Float::max(z, T::zero()),
+            Activation::Sigmoid => T::one() / (T::one() + (-z).exp()),
+        }
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, bias) = (contiguous(s1, l1)?, contiguous(s2, l2)?);
-        let plane = x.len() / bias.len();
-        let mut out = vec![0f32; x.len()];
-        let act = self.0;
-        out.par_chunks_mut(CHUNK).enumerate().for_each(|(i, dst)| {
-            let start = i * CHUNK;
-            let src = &x[start..start + dst.len()];
-            for (k, (d, &v)) in dst.iter_mut().zip(src).enumerate() {
-                let z = v + bias[(start + k) / plane];
-                *d = match act {
-                    Activation::Identity => z,
-                    Activation::Relu => z.max(0.0),
-                    Activation::Sigmoid => 1.0 / (1.0 + (-z).exp()),
-                };
+    /// `grad · act'(x)`, written in terms of the output `y = act(x)`.
+    #[inline]
+    fn gradient<T: Real>(self, grad: T, y: T) -> T {
+        match self {
+            Activation::Identity => grad,
+            Activation::Relu => {
+                if y > T::zero() {
+                    grad
+                } else {
+                    T::zero()
+                }
             }
-        });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        _x: &Tensor,
-        bias: &Tensor,
-        y: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let gx = grad.contiguous()?.apply_op2_no_bwd(y, &ActGrad(self.0))?;
-        let channels = bias.elem_count();
-        let gb = gx.reshape((channels, ()))?.sum(1)?;
-        Ok((Some(gx), Some(gb)))
+            Activation::Sigmoid => grad * y * (T::one() - y),
+        }
     }
 }
 
-/// `(grad, y) → grad · act'(x)`, written in terms of the output `y`.
-struct ActGrad(Activation);
+/// `y[c, i] = act(y[c, i] + bias[c])` in place, for `y` stored as `[bias.len(), plane]`.
+pub fn bias_act_in_place<T: Real>(y: &mut [T], bias: &[T], act: Activation) {
+    let plane = y.len() / bias.len();
+    y.par_chunks_mut(plane).zip(bias).for_each(|(row, &b)| {
+        for v in row {
+            *v = act.apply(*v + b);
+        }
+    });
+}
 
-impl CustomOp2 for ActGrad {
-    fn name(&self) -> &'static str {
-        "cknet-act-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (g, y) = (contiguous(s1, l1)?, contiguous(s2, l2)?);
-        let mut out = vec![0f32; g.len()];
-        let act = self.0;
-        out.par_chunks_mut(CHUNK).enumerate().for_each(|(i, dst)| {
-            let start = i * CHUNK;
-            let (gs, ys) = (&g[start..start + dst.len()], &y[start..start + dst.len()]);
-            for ((d, &gv), &yv) in dst.iter_mut().zip(gs).zip(ys) {
-                *d = match act {
-                    Activation::Identity => gv,
-                    Activation::Relu => {
-                        if yv > 0.0 {
-                            gv
-                        } else {
-                            0.0
-                        }
-                    }
-                    Activation::Sigmoid => gv * yv * (1.0 - yv),
-                };
+/// The gradient before the activation, `grad ⊙ act'(y)`, and its row sums (the bias gradient), for
+/// `grad` and `y` stored as `[channels, plane]`.
+pub fn act_backward<T: Real>(
+    grad: &[T],
+    y: &[T],
+    channels: usize,
+    act: Activation,
+) -> (Vec<T>, Vec<T>) {
+    let plane = y.len() / channels;
+    let mut pre = vec![T::zero(); y.len()];
+    let mut bias = vec![T::zero(); channels];
+    pre.par_chunks_mut(plane)
+        .zip(grad.par_chunks(plane).zip(y.par_chunks(plane)))
+        .zip(bias.par_iter_mut())
+        .for_each(|((dst, (g, y)), sum)| {
+            let mut acc = T::zero();
+            for ((d, &g), &y) in dst.iter_mut().zip(g).zip(y) {
+                *d = act.gradient(g, y);
+                acc += *d;
             }
+            *sum = acc;
         });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
+    (pre, bias)
 }
 
-/// `act(x + bias)` with `bias` broadcast along dim 0 of `x` (`[C, ...]`). f32 on the CPU goes through
-/// the fused op; anything else through candle's own ops.
+/// `act(x + bias)` with `bias` broadcast along dim 0 of `x` (`[C, ...]`), in candle ops; the layers use
+/// it on devices other than the CPU.
 pub fn bias_act(x: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
-    let fused =
-        matches!(x.device(), candle_core::Device::Cpu) && x.dtype() == candle_core::DType::F32;
-    if fused {
-        return x.contiguous()?.apply_op2(&bias.contiguous()?, BiasAct(act));
-    }
     let mut shape = vec![1usize; x.rank()];
     shape[0] = bias.elem_count();
     let z = x.broadcast_add(&bias.reshape(shape)?)?;
@@ -129,58 +96,5 @@ pub fn bias_act(x: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
         Activation::Identity => Ok(z),
         Activation::Relu => z.relu(),
         Activation::Sigmoid => candle_nn::ops::sigmoid(&z),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Var};
-
-    #[test]
-    fn fused_bias_act_matches_candle_ops_and_gradients() {
-        let dev = Device::Cpu;
-        for act in [Activation::Identity, Activation::Relu, Activation::Sigmoid] {
-            let x =
-                Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 5, 7, 9), &dev).unwrap()).unwrap();
-            let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, 3, &dev).unwrap()).unwrap();
-            let probe = Tensor::randn(0f32, 1.0, (3, 5, 7, 9), &dev).unwrap();
-            let ours = bias_act(x.as_tensor(), b.as_tensor(), act).unwrap();
-            let z = x.broadcast_add(&b.reshape((3, 1, 1, 1)).unwrap()).unwrap();
-            let theirs = match act {
-                Activation::Identity => z,
-                Activation::Relu => z.relu().unwrap(),
-                Activation::Sigmoid => candle_nn::ops::sigmoid(&z).unwrap(),
-            };
-            let diff = |a: &Tensor, c: &Tensor| {
-                (a - c)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            };
-            assert!(diff(&ours, &theirs) < 1e-6, "{act:?} forward");
-            let g1 = (ours * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (theirs * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            for v in [&x, &b] {
-                assert!(
-                    diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4,
-                    "{act:?} gradient"
-                );
-            }
-        }
     }
 }
