@@ -28,24 +28,31 @@ pub struct TrainArgs {
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Continue the run in --out from its checkpoint.
+    /// Continue the run in --out from its checkpoint, with the run's own config (only --steps changes it).
     #[arg(long)]
     pub resume: bool,
     /// Print a preset's config as TOML and exit.
     #[arg(long, value_enum)]
     pub show_preset: Option<Preset>,
+    /// Total optimiser steps of the run (counting steps done before a --resume).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Windows (trajectory snippets of Algorithm 1) per step.
     #[arg(long)]
     pub batch_size: Option<usize>,
+    /// Adam learning rate after warm-up.
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Steps of linear learning-rate warm-up from 0.
     #[arg(long)]
     pub warmup_steps: Option<usize>,
+    /// Seed of initialisation, window sampling and the variational noise.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Encoder head (eq. 5 for the variational one).
     #[arg(long, value_enum)]
     pub encoder: Option<EncoderKind>,
+    /// Activation on the latent (the encoder's last layer).
     #[arg(long, value_enum)]
     pub latent_activation: Option<LatentActivation>,
     /// L, the latent dimension.
@@ -69,10 +76,13 @@ pub struct TrainArgs {
     /// α1..α4 (linearity, reconstruction, prediction, L2), comma separated.
     #[arg(long, value_delimiter = ',')]
     pub alpha: Option<Vec<f64>>,
+    /// Weight of the KL term of a variational encoder (0 = the paper's loss).
     #[arg(long)]
     pub kl_weight: Option<f64>,
+    /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
+    /// Steps between validation losses and Kalman-rank / PBH checks.
     #[arg(long)]
     pub val_every: Option<usize>,
     /// A name for the model [default: the preset's].
@@ -136,7 +146,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("# {}", crate::model::config::preset_notes());
         return Ok(());
     }
-    let config = args.config()?;
+    let mut config = args.config()?;
+    if args.resume && args.steps.is_none() {
+        // Keep the run's own target rather than the preset's.
+        let out = args.out.as_deref().expect("clap requires --out");
+        let ckpt = out.join(super::CHECKPOINT_FILE);
+        if let Ok(c) = crate::checkpoint::Checkpoint::load(&ckpt, &candle_core::Device::Cpu) {
+            config.train.steps = c.config.train.steps;
+        }
+    }
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
