@@ -44,6 +44,9 @@ pub struct Provenance {
     /// Training wall time so far, resumed segments included.
     pub wall_seconds: f64,
     pub cknet_version: String,
+    /// The checkpoint whose weights started this run (`cknet train --init-from`), if any.
+    #[serde(default)]
+    pub init_from: Option<String>,
 }
 
 #[derive(Debug, Clone)]

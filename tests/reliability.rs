@@ -137,6 +137,7 @@ fn an_unwritable_output_is_an_error_and_the_previous_checkpoint_survives() {
             progress: false,
             stop: Default::default(),
             max_steps_this_run: None,
+            init_from: None,
         }
     };
     cknet::train::train(options(5, false)).unwrap();

@@ -21,6 +21,7 @@ fn options(data: &Path, out: &Path, steps: usize) -> TrainOptions {
         progress: false,
         stop: Arc::new(AtomicBool::new(false)),
         max_steps_this_run: None,
+        init_from: None,
     }
 }
 
@@ -230,4 +231,51 @@ fn an_unforced_model_trains_and_a_stop_request_saves_a_checkpoint() {
     let model = ckpt.model(&Device::Cpu).unwrap();
     let z = Tensor::zeros((1, 4), DType::F32, &Device::Cpu).unwrap();
     assert_eq!(model.rollout(&z, None, 3).unwrap().dims(), &[1, 4, 4]);
+}
+
+#[test]
+fn init_from_starts_a_new_run_from_the_weights_of_another() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let first = common::tiny_run(data.path(), 6);
+    let first_ckpt = first.path().join(CHECKPOINT_FILE);
+    let a = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
+
+    // A second stage with longer prediction windows and a learning rate too small to move an f32
+    // weight: its checkpoint after one step must hold the first run's weights exactly.
+    let second = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), second.path(), 1);
+    opts.config.train.pred_steps += 2;
+    opts.config.train.learning_rate = 1e-30;
+    opts.init_from = Some(first_ckpt.clone());
+    train(opts).unwrap();
+    let b = Checkpoint::load(&second.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert_eq!(b.provenance.steps, 1);
+    assert!(b
+        .provenance
+        .init_from
+        .as_deref()
+        .unwrap()
+        .contains("step 6"));
+    assert_eq!(b.config.train.pred_steps, a.config.train.pred_steps + 2);
+    for (name, t) in &a.tensors {
+        let (x, y) = (
+            t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.tensors[name]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+        );
+        assert_eq!(x, y, "{name}");
+    }
+
+    // A different architecture is refused and the field is named.
+    let third = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), third.path(), 1);
+    opts.config.model.latent += 1;
+    opts.init_from = Some(first_ckpt);
+    let err = train(opts).unwrap_err().to_string();
+    assert!(err.contains("latent"), "{err}");
+    assert!(!third.path().join(CHECKPOINT_FILE).exists());
 }

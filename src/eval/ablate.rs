@@ -58,6 +58,7 @@ pub fn ablate(opts: &AblateOptions) -> Result<Vec<(String, Report)>> {
                     progress: opts.progress,
                     stop: Arc::new(AtomicBool::new(false)),
                     max_steps_this_run: None,
+                    init_from: None,
                 })?;
                 let report = evaluate(&EvalOptions {
                     model: run.join(CHECKPOINT_FILE),

@@ -102,8 +102,135 @@ pub struct Report {
     /// Train-split R² of the linear probe, per state component.
     pub probe_r2: Vec<f64>,
     pub pca_rank: usize,
+    pub facts: ModelFacts,
     /// metric → model → curve over steps 1..=h.
     pub metrics: BTreeMap<String, BTreeMap<String, Curve>>,
+}
+
+/// What a model card states besides the errors: the model's config, how it was trained, and its
+/// learned linear system.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelFacts {
+    pub config: crate::model::Config,
+    pub parameters: usize,
+    pub file_bytes: u64,
+    pub provenance: crate::checkpoint::Provenance,
+    /// Kalman rank of eq. 9 at the config's `rank_tolerance`, singular values, PBH per mode.
+    pub controllability: crate::analysis::Controllability,
+    /// Sorted by decreasing magnitude.
+    pub eigenvalues: Vec<crate::analysis::Eigenvalue>,
+}
+
+impl ModelFacts {
+    fn of(ckpt: &Checkpoint, path: &Path) -> Result<Self> {
+        let (a, b) = ckpt.system_matrices()?;
+        let config = ckpt.config.clone();
+        Ok(Self {
+            controllability: crate::analysis::controllability(&a, &b, config.train.rank_tolerance),
+            eigenvalues: crate::analysis::eigenvalues(&a, config.model.dt),
+            parameters: ckpt.parameter_count(),
+            file_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
+            provenance: ckpt.provenance.clone(),
+            config,
+        })
+    }
+
+    /// The card's fact table in markdown.
+    fn markdown(&self) -> String {
+        let m = &self.config.model;
+        let (p, t) = (&self.provenance, &self.config.train);
+        let c = &self.controllability;
+        let join = |v: &[usize]| {
+            v.iter()
+                .map(|x| x.to_string())
+                .collect::<Vec<_>>()
+                .join("-")
+        };
+        let modes = c.pbh.iter().filter(|m| m.controllable).count();
+        let slowest: Vec<String> = self
+            .eigenvalues
+            .iter()
+            .take(4)
+            .map(|e| {
+                format!(
+                    "{:.4}{:+.4}i (modulus {:.4}, ln λ/dt = {:.3}{:+.3}i s⁻¹)",
+                    e.re, e.im, e.magnitude, e.continuous_re, e.continuous_im
+                )
+            })
+            .collect();
+        let mut md = String::from(
+            "## model
+
+| | |
+|---|---|
+",
+        );
+        let _ = writeln!(
+            md,
+            "| config | `{}`: {}×{} input, c = {}, c' = {}, L = {}, n = {}, {} encoder, latent activation {}, convs {} (k4 s2 p1), MLP {} hidden, mirrored decoder |",
+            self.config.name,
+            m.height,
+            m.width,
+            m.stack,
+            m.out_channels,
+            m.latent,
+            m.controls,
+            format!("{:?}", m.encoder).to_lowercase(),
+            format!("{:?}", m.latent_activation).to_lowercase(),
+            join(&m.conv_channels),
+            join(&m.mlp_hidden),
+        );
+        let _ = writeln!(
+            md,
+            "| size | {} parameters, {:.1} MB |",
+            self.parameters,
+            self.file_bytes as f64 / 1e6
+        );
+        let _ = writeln!(
+            md,
+            "| training | {} steps of p = {}, p_l = {}, p_p = {}, {:.2} h of training wall time, val loss {}, data `{}`, seed {}{} |",
+            p.steps,
+            t.recon_steps,
+            t.linear_steps,
+            t.pred_steps,
+            p.wall_seconds / 3600.0,
+            p.val_loss.map_or("-".into(), |v| format!("{v:.3e}")),
+            p.dataset_id.as_deref().unwrap_or("-"),
+            t.seed,
+            p.init_from
+                .as_deref()
+                .map_or(String::new(), |f| format!("; started from {f}")),
+        );
+        let _ = writeln!(
+            md,
+            "| Kalman rank(S) | {} / {} at relative tolerance {:e}; cond(S) {} |",
+            c.kalman_rank,
+            c.dim,
+            c.tolerance,
+            if c.condition_number.is_finite() {
+                format!("{:.3e}", c.condition_number)
+            } else {
+                "∞ (smallest singular value 0 in f64)".into()
+            }
+        );
+        let _ = writeln!(
+            md,
+            "| PBH test | {} ({modes} of {} modes controllable) |",
+            if c.pbh_controllable {
+                "controllable"
+            } else {
+                "not controllable"
+            },
+            c.pbh.len()
+        );
+        let _ = writeln!(
+            md,
+            "| slowest modes | {} |
+",
+            slowest.join("; ")
+        );
+        md
+    }
 }
 
 fn mae(a: &[f32], b: &[f32]) -> f64 {
@@ -467,11 +594,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
         state_names: names.iter().map(|s| s.to_string()).collect(),
         probe_r2,
         pca_rank: r,
+        facts: ModelFacts::of(&ckpt, &opts.model)?,
         metrics,
     };
     write_outputs(&report, &opts.out, strip_rows.unwrap_or_default(), h, w)?;
-    let (a, _) = ckpt.system_matrices()?;
-    let eig: Vec<(f64, f64)> = crate::analysis::eigenvalues(&a, cfg.dt)
+    let eig: Vec<(f64, f64)> = report
+        .facts
+        .eigenvalues
         .iter()
         .map(|e| (e.re, e.im))
         .collect();
@@ -608,6 +737,7 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
             .join(", "),
         report.pca_rank,
     );
+    md.push_str(&report.facts.markdown());
     for (metric, models) in &report.metrics {
         let rows: Vec<(String, Vec<f64>)> = models
             .iter()

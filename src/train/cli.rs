@@ -31,6 +31,10 @@ pub struct TrainArgs {
     /// Continue the run in --out from its checkpoint, with the run's own config (only --steps changes it).
     #[arg(long)]
     pub resume: bool,
+    /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
+    /// longer prediction windows after a short-window run.
+    #[arg(long, conflicts_with = "resume")]
+    pub init_from: Option<PathBuf>,
     /// Print a preset's config as TOML and exit.
     #[arg(long, value_enum)]
     pub show_preset: Option<Preset>,
@@ -177,6 +181,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         progress: !args.quiet,
         stop,
         max_steps_this_run: None,
+        init_from: args.init_from.clone(),
     })?;
     let last = summary.last.as_ref();
     println!(

@@ -61,6 +61,8 @@ pub enum Error {
     NothingToResume(PathBuf),
     #[error("{out}: a run is already there; pass --resume to continue it or choose another --out")]
     RunExists { out: PathBuf },
+    #[error("{checkpoint}: its model differs from this run's in {fields}; --init-from needs the same architecture")]
+    InitMismatch { checkpoint: PathBuf, fields: String },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -76,6 +78,9 @@ pub struct TrainOptions {
     pub stop: Arc<AtomicBool>,
     /// Stop (with a checkpoint) after this many steps of this invocation, whatever `train.steps` says.
     pub max_steps_this_run: Option<usize>,
+    /// Start a new run from this checkpoint's weights (same model config; fresh optimiser, step 0):
+    /// a curriculum stage, e.g. longer prediction windows after a short-window run.
+    pub init_from: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -312,6 +317,24 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         provenance = ckpt.provenance.clone();
         truncate_metrics(&metrics_path, saved_step)?;
     } else {
+        if let Some(init) = &opts.init_from {
+            let ckpt = Checkpoint::load(init, &device)?;
+            let differing = differing_fields(&ckpt.config.model, &config.model);
+            if !differing.is_empty() {
+                return Err(Error::InitMismatch {
+                    checkpoint: init.clone(),
+                    fields: differing.join(", "),
+                });
+            }
+            trainee.load(&ckpt.tensors)?;
+            provenance.init_from = Some(format!(
+                "{} (model {}, step {}, {:.0} s of training)",
+                init.display(),
+                ckpt.config.name,
+                ckpt.provenance.steps,
+                ckpt.provenance.wall_seconds
+            ));
+        }
         std::fs::write(
             opts.out.join("config.toml"),
             toml::to_string(&config).expect("serialisable"),
@@ -549,6 +572,19 @@ fn remove_stale_optimizer_files(dir: &Path, step: usize) {
         if name.starts_with("optimizer-") && name.ends_with(".safetensors") && name != keep {
             let _ = std::fs::remove_file(entry.path());
         }
+    }
+}
+
+/// The top-level fields in which two model configs differ.
+fn differing_fields(a: &crate::model::ModelConfig, b: &crate::model::ModelConfig) -> Vec<String> {
+    let (a, b) = (serde_json::to_value(a), serde_json::to_value(b));
+    match (a, b) {
+        (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) => a
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, _)| k.clone())
+            .collect(),
+        _ => vec!["(unserialisable config)".into()],
     }
 }
 

@@ -124,6 +124,7 @@ pub fn tiny_run(data: &Path, steps: usize) -> tempfile::TempDir {
         progress: false,
         stop: Default::default(),
         max_steps_this_run: None,
+        init_from: None,
     })
     .unwrap();
     run
