@@ -175,10 +175,12 @@ impl Unfold {
                     let Some(ih) = self.source(oh, kh, self.h) else {
                         continue;
                     };
-                    let src = plane[ih * self.w + first..][..self.w - first].iter();
+                    // Every s-th pixel from `first`: the first element of each s-chunk (chunks, not
+                    // step_by, whose per-element arithmetic showed in perf).
+                    let src = plane[ih * self.w + first..][..self.w - first].chunks(s);
                     let dst = dst[oh * self.ow..][range.clone()].iter_mut();
-                    for (d, v) in dst.zip(src.step_by(s)) {
-                        *d = *v;
+                    for (d, v) in dst.zip(src) {
+                        *d = v[0];
                     }
                 }
             }
@@ -206,10 +208,10 @@ impl Unfold {
                             let Some(ih) = self.source(oh, kh, self.h) else {
                                 continue;
                             };
-                            let dst = plane[ih * self.w + first..][..self.w - first].iter_mut();
+                            let dst = plane[ih * self.w + first..][..self.w - first].chunks_mut(s);
                             let src = row[oh * self.ow..][range.clone()].iter();
-                            for (d, v) in dst.step_by(s).zip(src) {
-                                *d += *v;
+                            for (d, v) in dst.zip(src) {
+                                d[0] += *v;
                             }
                         }
                     }
