@@ -162,29 +162,41 @@ impl Unfold {
 
     fn im2col<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
         use rayon::prelude::*;
+        use std::mem::MaybeUninit;
         let (k, s) = (self.g.kernel, self.g.stride);
         let (rows, cols) = self.cols_shape();
-        let mut out = vec![T::default(); rows * cols];
-        out.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
-            let (c, kh, kw) = (r / (k * k), (r / k) % k, r % k);
-            let (range, first) = self.inside(kw, self.w, self.ow);
-            for n in 0..self.n {
-                let plane = &x[(c * self.n + n) * self.h * self.w..][..self.h * self.w];
-                let dst = &mut row[n * self.oh * self.ow..][..self.oh * self.ow];
-                for oh in 0..self.oh {
-                    let Some(ih) = self.source(oh, kh, self.h) else {
-                        continue;
-                    };
-                    // Every s-th pixel from `first`: the first element of each s-chunk (chunks, not
-                    // step_by, whose per-element arithmetic showed in perf).
-                    let src = plane[ih * self.w + first..][..self.w - first].chunks(s);
-                    let dst = dst[oh * self.ow..][range.clone()].iter_mut();
-                    for (d, v) in dst.zip(src) {
-                        *d = v[0];
+        // Every element is written below (taps inside the image get the pixel, taps in the padding
+        // get zero), so the matrix, 4x the image, is not zero-filled first.
+        let mut out = Vec::<T>::with_capacity(rows * cols);
+        let zero =
+            |dst: &mut [MaybeUninit<T>]| dst.iter_mut().for_each(|d| _ = d.write(T::default()));
+        out.spare_capacity_mut()[..rows * cols]
+            .par_chunks_mut(cols)
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (c, kh, kw) = (r / (k * k), (r / k) % k, r % k);
+                let (range, first) = self.inside(kw, self.w, self.ow);
+                for n in 0..self.n {
+                    let plane = &x[(c * self.n + n) * self.h * self.w..][..self.h * self.w];
+                    let dst = &mut row[n * self.oh * self.ow..][..self.oh * self.ow];
+                    for (oh, dst) in dst.chunks_exact_mut(self.ow).enumerate() {
+                        let Some(ih) = self.source(oh, kh, self.h) else {
+                            zero(dst);
+                            continue;
+                        };
+                        zero(&mut dst[..range.start]);
+                        zero(&mut dst[range.end..]);
+                        // Every s-th pixel from `first`: the first element of each s-chunk (chunks,
+                        // not step_by, whose per-element arithmetic showed in perf).
+                        let src = plane[ih * self.w + first..][..self.w - first].chunks(s);
+                        for (d, v) in dst[range.clone()].iter_mut().zip(src) {
+                            d.write(v[0]);
+                        }
                     }
                 }
-            }
-        });
+            });
+        // SAFETY: the loop above wrote every one of the rows·cols elements.
+        unsafe { out.set_len(rows * cols) };
         out
     }
 

@@ -70,19 +70,24 @@ pub fn act_backward<T: Real>(
     act: Activation,
 ) -> (Vec<T>, Vec<T>) {
     let plane = y.len() / channels;
-    let mut pre = vec![T::zero(); y.len()];
+    // Written in full below, so not zero-filled first.
+    let mut pre = Vec::<T>::with_capacity(y.len());
     let mut bias = vec![T::zero(); channels];
-    pre.par_chunks_mut(plane)
+    pre.spare_capacity_mut()[..y.len()]
+        .par_chunks_mut(plane)
         .zip(grad.par_chunks(plane).zip(y.par_chunks(plane)))
         .zip(bias.par_iter_mut())
         .for_each(|((dst, (g, y)), sum)| {
             let mut acc = T::zero();
             for ((d, &g), &y) in dst.iter_mut().zip(g).zip(y) {
-                *d = act.gradient(g, y);
-                acc += *d;
+                let v = act.gradient(g, y);
+                d.write(v);
+                acc += v;
             }
             *sum = acc;
         });
+    // SAFETY: every chunk of `plane` elements was written (grad, y and pre have the same length).
+    unsafe { pre.set_len(y.len()) };
     (pre, bias)
 }
 
