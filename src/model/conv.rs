@@ -89,28 +89,21 @@ impl Conv2d {
         let g = self.geometry;
         let (oh, ow) = (g.conv_out(h), g.conv_out(w));
         if matches!(x.device(), Device::Cpu) {
-            let layer = FusedLayer {
-                kernel: ConvKernel {
-                    unfold: Unfold {
-                        g,
-                        c: ic,
-                        n,
-                        h,
-                        w,
-                        oh,
-                        ow,
-                    },
-                    out_channels: oc,
-                    cols: Mutex::new(None),
-                },
-                act,
-                out_channels: oc,
+            let unfold = Unfold {
+                g,
+                c: ic,
+                n,
+                h,
+                w,
+                oh,
+                ow,
             };
-            return x.contiguous()?.apply_op3(
-                &self.weight.contiguous()?,
-                &self.bias.contiguous()?,
-                layer,
-            );
+            let kernel = ConvKernel {
+                unfold,
+                out_channels: oc,
+                cols: Mutex::new(None),
+            };
+            return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }
         let nchw = x.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
@@ -438,6 +431,24 @@ fn tensor_slice<'a, T: Real>(storage: &'a Storage, layout: &Layout) -> Result<&'
 }
 
 impl<K: LayerKernel> FusedLayer<K> {
+    /// `act(layer(x) + bias)` as one graph node.
+    fn apply(
+        kernel: K,
+        act: Activation,
+        out_channels: usize,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+    ) -> Result<Tensor> {
+        let layer = Self {
+            kernel,
+            act,
+            out_channels,
+        };
+        x.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, layer)
+    }
+
     fn fwd<T: Real>(
         &self,
         (x, w, b): (&CpuStorage, &CpuStorage, &CpuStorage),
@@ -703,27 +714,21 @@ impl ConvTranspose2d {
         let g = self.geometry;
         let (oh, ow) = (g.transpose_out(h) + out_h, g.transpose_out(w) + out_w);
         if matches!(x.device(), Device::Cpu) {
-            let layer = FusedLayer {
-                kernel: ConvTransposeKernel {
-                    unfold: Unfold {
-                        g,
-                        c: oc,
-                        n,
-                        h: oh,
-                        w: ow,
-                        oh: h,
-                        ow: w,
-                    },
-                    in_channels: ic,
-                },
-                act,
-                out_channels: oc,
+            // The output plays the image of the unfold, the input pixels its column positions.
+            let unfold = Unfold {
+                g,
+                c: oc,
+                n,
+                h: oh,
+                w: ow,
+                oh: h,
+                ow: w,
             };
-            return x.contiguous()?.apply_op3(
-                &self.weight.contiguous()?,
-                &self.bias.contiguous()?,
-                layer,
-            );
+            let kernel = ConvTransposeKernel {
+                unfold,
+                in_channels: ic,
+            };
+            return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }
         let nchw = x.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
