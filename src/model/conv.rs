@@ -1,11 +1,13 @@
 //! Convolution and transposed convolution for the CPU whose forward and backward passes are gemms.
 //!
 //! candle's CPU `conv_transpose2d` is a plain loop and its `conv2d` backward uses it, which made a
-//! training step ~7x slower than PyTorch's. Here both layers are one large matmul plus an im2col or
-//! col2im custom op (each the other's gradient, both parallel over rows or image planes), so the
-//! forward and backward passes of every layer are gemms. Activations are kept channel-major,
-//! `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]` and a layer is a single gemm over the
-//! whole batch, which candle's CPU matmul splits across cores. On other devices (a `cuda` build) the layers call candle's own kernels.
+//! training step ~7x slower than PyTorch's. Here each layer — im2col or col2im, one gemm over the whole
+//! batch, bias and activation — is a single custom op with a hand-written backward (two gemms and the
+//! adjoint unfold), so candle's graph holds one node per layer instead of five, without their
+//! intermediate tensors and the zero-fill + add with which candle accumulates every gradient.
+//! Activations are kept channel-major, `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]`.
+//! The gemms are cut across threads here rather than by the gemm crate (see [`gemm`]).
+//! On other devices (a `cuda` build) the layers call candle's own kernels.
 
 use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
 use candle_core::backend::BackendStorage;
