@@ -6,7 +6,7 @@
 //! serves it over gRPC.
 //!
 //! Module map (data flows top to bottom):
-//! - [`env`]: CartPole and MountainCar physics (Gymnasium's), their 600×400 renderer, frame preprocessing.
+//! - [`env`](mod@env): CartPole and MountainCar physics (Gymnasium's), their 600×400 renderer, frame preprocessing.
 //! - [`data`]: `cknet collect` (exploring controllers), the safetensors dataset format, the window reader.
 //! - [`model`]: the network in candle (config, fast CPU convolutions, encoder, decoder, Koopman rollout);
 //!   no I/O.
@@ -15,7 +15,7 @@
 //! - [`train`]: losses (eqs. 10-16), Adam, the training loop with validation, metrics and resume.
 //! - [`eval`]: `cknet eval`, multi-step errors against baselines (hold-last, mean frame, DMDc), plots.
 //! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
-//! - [`bench`]: `cknet bench`, timings of training and inference.
+//! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
 //! - [`fsio`], [`imageio`], [`progress`]: atomic writes, PNG helpers, progress bars.
 

@@ -1,7 +1,7 @@
 //! Built-in simulators of the two classic-control systems the paper uses, rendered to pixels.
 //!
 //! Physics follows Gymnasium's `CartPole-v1` (with a continuous force) and `MountainCarContinuous-v0`
-//! constant for constant; [`render`] draws the same 600×400 scene as Gymnasium's `rgb_array` mode, and
+//! constant for constant; [`Simulator::render`] draws the same 600×400 scene as Gymnasium's `rgb_array` mode, and
 //! [`preprocess`] turns any RGB frame (simulated or from a camera) into the model's grayscale input.
 //! Nothing here knows about models, datasets or the wire format.
 
