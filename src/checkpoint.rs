@@ -47,6 +47,10 @@ pub struct Provenance {
     /// The checkpoint whose weights started this run (`cknet train --init-from`), if any.
     #[serde(default)]
     pub init_from: Option<String>,
+    /// Training stopped because the validation loss plateaued at the lowest allowed learning rate
+    /// (`train.plateau`), not at a step budget or by hand.
+    #[serde(default)]
+    pub converged: bool,
 }
 
 #[derive(Debug, Clone)]

@@ -39,7 +39,7 @@ pub enum Command {
     #[command(subcommand)]
     Env(EnvCommand),
     /// Train a CKNet checkpoint on a dataset folder (Algorithm 1).
-    Train(crate::train::cli::TrainArgs),
+    Train(Box<crate::train::cli::TrainArgs>),
     /// Print a checkpoint's config, parameter count, spectrum, controllability and provenance.
     Inspect(crate::train::cli::InspectArgs),
     /// Serve a checkpoint over gRPC (cknet.v1).
@@ -236,7 +236,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Collect(args) => collect(args),
         Command::Env(cmd) => env(cmd),
-        Command::Train(args) => crate::train::cli::train(args),
+        Command::Train(args) => crate::train::cli::train(*args),
         Command::Inspect(args) => crate::train::cli::inspect(args),
         Command::Serve(args) => crate::serve::cli::serve(args),
         Command::Health(args) => crate::serve::cli::health(args),

@@ -26,14 +26,16 @@ fn kill_9_during_training_then_resume_continues_from_the_last_checkpoint() {
     let run_dir = run.path().join("r");
     let args = |extra: &[&str]| {
         let mut c = Command::new(BIN);
-        c.args(["train", "--preset", "tiny", "--data"])
+        c.args(["train", "--data"])
             .arg(data.path())
             .arg("--out")
             .arg(&run_dir);
         c.args(["--checkpoint-every", "3", "--quiet"]).args(extra);
         c
     };
-    let mut child = args(&["--steps", "100000"]).spawn().unwrap();
+    let mut child = args(&["--preset", "tiny", "--steps", "100000"])
+        .spawn()
+        .unwrap();
     let started = Instant::now();
     while metrics_steps(&run_dir) < 10 {
         assert!(
@@ -51,6 +53,14 @@ fn kill_9_during_training_then_resume_continues_from_the_last_checkpoint() {
     .expect("the checkpoint left by kill -9 loads");
     let at = ckpt.provenance.steps;
     assert!(at >= 3 && at.is_multiple_of(3), "checkpoint at step {at}");
+    // A resumed run keeps its config: a preset or objective flag is refused.
+    let refused = args(&["--resume", "--preset", "tiny"]).output().unwrap();
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("cannot be used with"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
     let status = args(&["--resume", "--steps", &(at + 4).to_string()])
         .status()
         .unwrap();
@@ -134,6 +144,10 @@ fn an_unwritable_output_is_an_error_and_the_previous_checkpoint_survives() {
             data: data.path().to_path_buf(),
             out: run.path().to_path_buf(),
             resume,
+            schedule: cknet::train::ScheduleChanges {
+                steps: Some(steps),
+                ..Default::default()
+            },
             progress: false,
             stop: Default::default(),
             max_steps_this_run: None,

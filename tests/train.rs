@@ -5,7 +5,7 @@ mod common;
 use candle_core::{DType, Device, Tensor};
 use cknet::checkpoint::Checkpoint;
 use cknet::model::{init::fresh_model, EncoderKind, Preset};
-use cknet::train::{train, TrainOptions, CHECKPOINT_FILE, METRICS_FILE};
+use cknet::train::{train, ScheduleChanges, TrainOptions, CHECKPOINT_FILE, METRICS_FILE};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -18,6 +18,10 @@ fn options(data: &Path, out: &Path, steps: usize) -> TrainOptions {
         data: data.to_path_buf(),
         out: out.to_path_buf(),
         resume: false,
+        schedule: ScheduleChanges {
+            steps: Some(steps),
+            ..Default::default()
+        },
         progress: false,
         stop: Arc::new(AtomicBool::new(false)),
         max_steps_this_run: None,
@@ -278,4 +282,50 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
     let err = train(opts).unwrap_err().to_string();
     assert!(err.contains("latent"), "{err}");
     assert!(!third.path().join(CHECKPOINT_FILE).exists());
+}
+
+#[test]
+fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume_continues_it() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    // No validation can be 99 % better than the best: validation 1 sets the best, 2 cuts the rate to
+    // 1/2 (allowed: min_scale 0.5), 3 would cut it to 1/4, so the run converges at step 30 of 60.
+    let opts = |out: &Path| {
+        let mut o = options(data.path(), out, 60);
+        o.config.train.plateau = cknet::model::Plateau {
+            patience: 1,
+            min_improvement: 0.99,
+            factor: 0.5,
+            min_scale: 0.5,
+        };
+        o
+    };
+    let full = tempfile::tempdir().unwrap();
+    let summary = train(opts(full.path())).unwrap();
+    assert!(summary.converged && !summary.interrupted);
+    assert_eq!(summary.steps, 30);
+    let m = metrics(full.path());
+    assert_eq!(m.len(), 30);
+    let lr = |i: usize| m[i]["lr"].as_f64().unwrap();
+    let base = Preset::Tiny.config().train.learning_rate;
+    assert_eq!((lr(19), lr(20), lr(29)), (base, base * 0.5, base * 0.5));
+    let ckpt = Checkpoint::load(&full.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert!(ckpt.provenance.converged);
+    assert_eq!(ckpt.provenance.steps, 30);
+
+    // Cut off after the rate cut: the resumed run keeps the cut rate and converges at the same step.
+    let split = tempfile::tempdir().unwrap();
+    let mut first = opts(split.path());
+    first.max_steps_this_run = Some(25);
+    assert!(!train(first).unwrap().converged);
+    let mut second = opts(split.path());
+    second.resume = true;
+    let resumed = train(second).unwrap();
+    assert!(resumed.converged);
+    assert_eq!(resumed.steps, 30);
+    let n = metrics(split.path());
+    for (x, y) in m.iter().zip(&n) {
+        assert_eq!(x["lr"], y["lr"], "step {}", x["step"]);
+        assert_eq!(x["total"], y["total"], "step {}", x["step"]);
+    }
 }

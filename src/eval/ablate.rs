@@ -5,7 +5,7 @@
 use super::{evaluate, plot, summary_table, EvalOptions, Report};
 use crate::data::Split;
 use crate::model::{Config, EncoderKind};
-use crate::train::{train, TrainOptions, CHECKPOINT_FILE};
+use crate::train::{train, ScheduleChanges, TrainOptions, CHECKPOINT_FILE};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -55,6 +55,10 @@ pub fn ablate(opts: &AblateOptions) -> Result<Vec<(String, Report)>> {
                     data: opts.data.clone(),
                     out: run.clone(),
                     resume,
+                    schedule: ScheduleChanges {
+                        steps: Some(opts.steps),
+                        ..Default::default()
+                    },
                     progress: opts.progress,
                     stop: Arc::new(AtomicBool::new(false)),
                     max_steps_this_run: None,

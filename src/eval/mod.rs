@@ -203,6 +203,20 @@ impl ModelFacts {
         );
         let _ = writeln!(
             md,
+            "| converged | {} |",
+            if p.converged {
+                format!(
+                    "yes: the validation loss plateaued ({} validations without a {} % gain) at the lowest allowed learning rate",
+                    t.plateau.patience,
+                    t.plateau.min_improvement * 100.0
+                )
+            } else {
+                "no: stopped at its step budget or by hand, before the validation loss plateaued"
+                    .into()
+            }
+        );
+        let _ = writeln!(
+            md,
             "| Kalman rank(S) | {} / {} at relative tolerance {:e}; cond(S) {} |",
             c.kalman_rank,
             c.dim,

@@ -86,6 +86,36 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Relative tolerance of the Kalman rank: singular values below `tol * σ_max` count as zero.
     pub rank_tolerance: f64,
+    /// Learning-rate decay on validation plateaus and the convergence stop it ends in.
+    #[serde(default)]
+    pub plateau: Plateau,
+}
+
+/// When a run is done. Not in the paper, which trains at a fixed rate for a fixed budget: here the
+/// rate is cut by `factor` after `patience` validations in a row that miss the best loss so far by
+/// less than `min_improvement` (relative), and the run has converged, and stops with a checkpoint,
+/// when the next cut would take the rate below `min_scale` × `learning_rate`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plateau {
+    /// Validations without enough improvement before a cut; 0 keeps the rate constant until `steps`.
+    pub patience: usize,
+    pub min_improvement: f64,
+    pub factor: f64,
+    pub min_scale: f64,
+}
+
+impl Default for Plateau {
+    /// Four validations (1 000 steps at the presets' `val_every`) without a 1 % gain halve the rate;
+    /// three halvings (1/8) are allowed, the fourth plateau ends the run.
+    fn default() -> Self {
+        Self {
+            patience: 4,
+            min_improvement: 0.01,
+            factor: 0.5,
+            min_scale: 0.1,
+        }
+    }
 }
 
 impl TrainConfig {
@@ -126,7 +156,8 @@ pub fn preset_notes() -> &'static str {
     "cartpole: 40x120 input, c=2, c'=1, four convolutions 32-32-64-64 (the paper's CartPole net has one \
 more than MountainCar's) down to 64x2x7, MLP 896-256-32. mountaincar: 64x64, c=2, c'=1, three convolutions \
 32-32-64 down to 64x8x8, MLP 4096-256-32. Both: L=32, p=p_l=p_p=10, tau_l=tau_p=0.05, alpha=(1,1,1,1e-7), \
-Adam lr 1e-3 with 100 warm-up steps, batch 32. Sizes were picked so that a training step fits a 2-core CPU \
+Adam lr 1e-3 with 100 warm-up steps, halved after 4 validations (1000 steps) without a 1% gain, \
+converged (stop) at the plateau after the third halving, batch 32. Sizes were picked so that a training step fits a 2-core CPU \
 budget (see `cknet bench train`) and a checkpoint stays a few MB; p=10 rather than the reference run's 20 \
 halves the step cost. tiny: 16x16, c=2, two convolutions 4-8, L=4, for tests."
 }
@@ -149,6 +180,7 @@ fn base_train() -> TrainConfig {
         val_batches: 4,
         checkpoint_every: 250,
         rank_tolerance: 1e-7,
+        plateau: Plateau::default(),
     }
 }
 
@@ -308,6 +340,25 @@ impl Config {
             return Err(format!(
                 "train.alpha must be non-negative, got {:?}",
                 t.alpha
+            ));
+        }
+        let p = &t.plateau;
+        if !(p.factor > 0.0 && p.factor < 1.0) {
+            return Err(format!(
+                "train.plateau.factor must be in (0, 1), got {}",
+                p.factor
+            ));
+        }
+        if !(p.min_scale > 0.0 && p.min_scale <= 1.0) {
+            return Err(format!(
+                "train.plateau.min_scale must be in (0, 1], got {}",
+                p.min_scale
+            ));
+        }
+        if !(0.0..1.0).contains(&p.min_improvement) {
+            return Err(format!(
+                "train.plateau.min_improvement must be in [0, 1), got {}",
+                p.min_improvement
             ));
         }
         Ok(())

@@ -9,7 +9,9 @@ pub mod fused;
 pub mod init;
 pub mod koopman;
 
-pub use config::{Config, EncoderKind, LatentActivation, ModelConfig, Preset, TrainConfig};
+pub use config::{
+    Config, EncoderKind, LatentActivation, ModelConfig, Plateau, Preset, TrainConfig,
+};
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};

@@ -1,6 +1,6 @@
 //! `cknet train` and `cknet inspect`.
 
-use super::{train as run_training, TrainOptions};
+use super::{train as run_training, ScheduleChanges, TrainOptions};
 use crate::checkpoint::Checkpoint;
 use crate::model::{Config, EncoderKind, LatentActivation, Preset};
 use anyhow::{Context, Result};
@@ -13,7 +13,9 @@ use std::sync::Arc;
 #[command(
     after_help = "Presets: see `cknet train --show-preset NAME`. The run folder gets checkpoint.safetensors, \
 optimizer-<step>.safetensors, metrics.jsonl (one JSON object per step) and config.toml. Ctrl-C saves a checkpoint and \
-exits; `--resume` continues exactly where the checkpoint stopped."
+exits; `--resume` continues exactly where the checkpoint stopped. A run ends at --steps or when it has converged: the \
+learning rate is halved after --plateau-patience validations without a 1% gain in validation loss, and the plateau that \
+would take it below --plateau-min-scale × --lr stops the run (`converged` in the checkpoint's provenance)."
 )]
 pub struct TrainArgs {
     /// Dataset folder made by `cknet collect`.
@@ -23,12 +25,13 @@ pub struct TrainArgs {
     #[arg(long, required_unless_present = "show_preset")]
     pub out: Option<PathBuf>,
     /// Starting configuration.
-    #[arg(long, value_enum, default_value_t = Preset::Mountaincar)]
+    #[arg(long, value_enum, default_value_t = Preset::Mountaincar, conflicts_with = "resume")]
     pub preset: Preset,
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub config: Option<PathBuf>,
-    /// Continue the run in --out from its checkpoint, with the run's own config (only --steps changes it).
+    /// Continue the run in --out from its checkpoint with the run's own config; only --steps, --lr,
+    /// --val-every, --checkpoint-every and the --plateau-* flags may change it.
     #[arg(long)]
     pub resume: bool,
     /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
@@ -42,46 +45,46 @@ pub struct TrainArgs {
     #[arg(long)]
     pub steps: Option<usize>,
     /// Windows (trajectory snippets of Algorithm 1) per step.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub batch_size: Option<usize>,
     /// Adam learning rate after warm-up.
     #[arg(long)]
     pub lr: Option<f64>,
     /// Steps of linear learning-rate warm-up from 0.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub warmup_steps: Option<usize>,
     /// Seed of initialisation, window sampling and the variational noise.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub seed: Option<u64>,
     /// Encoder head (eq. 5 for the variational one).
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     pub encoder: Option<EncoderKind>,
     /// Activation on the latent (the encoder's last layer).
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     pub latent_activation: Option<LatentActivation>,
     /// L, the latent dimension.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub latent: Option<usize>,
     /// p, reconstructed steps per window.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub recon_steps: Option<usize>,
     /// p_l, steps of the linearity loss.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub linear_steps: Option<usize>,
     /// p_p, steps of the prediction loss.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub pred_steps: Option<usize>,
     /// τ_l of the linearity weights 1 + tanh(τ_l i).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub tau_linear: Option<f64>,
     /// τ_p of the prediction weights 1 + tanh(τ_p i).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub tau_pred: Option<f64>,
     /// α1..α4 (linearity, reconstruction, prediction, L2), comma separated.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', conflicts_with = "resume")]
     pub alpha: Option<Vec<f64>>,
     /// Weight of the KL term of a variational encoder (0 = the paper's loss).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub kl_weight: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
@@ -89,8 +92,16 @@ pub struct TrainArgs {
     /// Steps between validation losses and Kalman-rank / PBH checks.
     #[arg(long)]
     pub val_every: Option<usize>,
-    /// A name for the model [default: the preset's].
+    /// Validations in a row without a 1% gain before the learning rate is halved (0: constant rate,
+    /// train to --steps) [default: 4].
     #[arg(long)]
+    pub plateau_patience: Option<usize>,
+    /// The run has converged when a plateau would take the rate below this fraction of --lr
+    /// [default: 0.1, i.e. three halvings].
+    #[arg(long)]
+    pub plateau_min_scale: Option<f64>,
+    /// A name for the model [default: the preset's].
+    #[arg(long, conflicts_with = "resume")]
     pub name: Option<String>,
     /// Hide the progress bar.
     #[arg(long)]
@@ -115,9 +126,8 @@ impl TrainArgs {
                 }
             };
         }
-        set!(t.steps, self.steps);
+        self.schedule().apply(t);
         set!(t.batch_size, self.batch_size);
-        set!(t.learning_rate, self.lr);
         set!(t.warmup_steps, self.warmup_steps);
         set!(t.seed, self.seed);
         set!(t.recon_steps, self.recon_steps);
@@ -126,8 +136,6 @@ impl TrainArgs {
         set!(t.tau_linear, self.tau_linear);
         set!(t.tau_pred, self.tau_pred);
         set!(t.kl_weight, self.kl_weight);
-        set!(t.checkpoint_every, self.checkpoint_every);
-        set!(t.val_every, self.val_every);
         if let Some(a) = &self.alpha {
             t.alpha = a
                 .as_slice()
@@ -142,6 +150,17 @@ impl TrainArgs {
             .map_err(|e| anyhow::anyhow!("invalid config: {e}"))?;
         Ok(c)
     }
+
+    fn schedule(&self) -> ScheduleChanges {
+        ScheduleChanges {
+            steps: self.steps,
+            learning_rate: self.lr,
+            val_every: self.val_every,
+            checkpoint_every: self.checkpoint_every,
+            plateau_patience: self.plateau_patience,
+            plateau_min_scale: self.plateau_min_scale,
+        }
+    }
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
@@ -150,15 +169,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("# {}", crate::model::config::preset_notes());
         return Ok(());
     }
-    let mut config = args.config()?;
-    if args.resume && args.steps.is_none() {
-        // Keep the run's own target rather than the preset's.
-        let out = args.out.as_deref().expect("clap requires --out");
-        let ckpt = out.join(super::CHECKPOINT_FILE);
-        if let Ok(c) = crate::checkpoint::Checkpoint::load(&ckpt, &candle_core::Device::Cpu) {
-            config.train.steps = c.config.train.steps;
-        }
-    }
+    let config = args.config()?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -178,6 +189,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         data: args.data.clone().expect("clap requires --data"),
         out: out.clone(),
         resume: args.resume,
+        schedule: args.schedule(),
         progress: !args.quiet,
         stop,
         max_steps_this_run: None,
@@ -190,6 +202,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         summary.steps,
         if summary.interrupted {
             " (interrupted; --resume continues)"
+        } else if summary.converged {
+            " (converged: validation loss plateaued at the lowest learning rate)"
         } else {
             ""
         },
@@ -244,11 +258,16 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
     println!("parameters {}", ckpt.parameter_count());
     let p = &ckpt.provenance;
     println!(
-        "trained    {} steps, val loss {}, {:.0} s wall, dataset {}",
+        "trained    {} steps, val loss {}, {:.0} s wall, dataset {}, {}",
         p.steps,
         p.val_loss.map_or("-".into(), |v| format!("{v:.4e}")),
         p.wall_seconds,
-        p.dataset_id.as_deref().unwrap_or("-")
+        p.dataset_id.as_deref().unwrap_or("-"),
+        if p.converged {
+            "converged"
+        } else {
+            "not converged"
+        }
     );
     println!(
         "control    Kalman rank(S) = {}/{} (tol {:.0e}), PBH: {}, cond(S) = {:.3e}",

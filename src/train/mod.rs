@@ -4,6 +4,7 @@
 pub mod cli;
 pub mod loss;
 pub mod optim;
+pub mod schedule;
 
 use crate::checkpoint::{self, Checkpoint, Provenance};
 use crate::data::{Dataset, Split};
@@ -14,6 +15,7 @@ use optim::Adam;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
+use schedule::{learning_rate, PlateauState, Verdict};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -71,8 +73,10 @@ pub struct TrainOptions {
     pub config: Config,
     pub data: PathBuf,
     pub out: PathBuf,
-    /// Continue the run in `out` from its checkpoint (its config wins except for `train.steps`).
+    /// Continue the run in `out` from its checkpoint with the checkpoint's config (`config` is not
+    /// used) changed by `schedule`.
     pub resume: bool,
+    pub schedule: ScheduleChanges,
     pub progress: bool,
     /// Set to stop after the current step with a checkpoint (Ctrl-C).
     pub stop: Arc<AtomicBool>,
@@ -107,15 +111,37 @@ pub struct TrainSummary {
     pub last: Option<StepMetrics>,
     pub val_loss: Option<f64>,
     pub interrupted: bool,
+    /// The plateau schedule ended the run (`train.plateau`).
+    pub converged: bool,
     pub checkpoint: PathBuf,
 }
 
-/// Learning rate at `step` (0-based): linear warm-up, then constant.
-pub fn learning_rate(base: f64, warmup: usize, step: usize) -> f64 {
-    if warmup == 0 {
-        base
-    } else {
-        base * ((step + 1) as f64 / warmup as f64).min(1.0)
+/// What a resumed run may change of its config: when it stops, validates and saves, and its
+/// learning-rate schedule. The model and the objective stay as they were trained (a new objective is
+/// a new stage: `init_from`). Applied to fresh runs too, so one set of flags means the same either way.
+#[derive(Debug, Clone, Default)]
+pub struct ScheduleChanges {
+    pub steps: Option<usize>,
+    pub learning_rate: Option<f64>,
+    pub val_every: Option<usize>,
+    pub checkpoint_every: Option<usize>,
+    pub plateau_patience: Option<usize>,
+    pub plateau_min_scale: Option<f64>,
+}
+
+impl ScheduleChanges {
+    pub fn apply(&self, t: &mut crate::model::TrainConfig) {
+        fn set<T: Clone>(field: &mut T, value: &Option<T>) {
+            if let Some(v) = value {
+                *field = v.clone();
+            }
+        }
+        set(&mut t.steps, &self.steps);
+        set(&mut t.learning_rate, &self.learning_rate);
+        set(&mut t.val_every, &self.val_every);
+        set(&mut t.checkpoint_every, &self.checkpoint_every);
+        set(&mut t.plateau.patience, &self.plateau_patience);
+        set(&mut t.plateau.min_scale, &self.plateau_min_scale);
     }
 }
 
@@ -267,7 +293,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             });
         }
         let mut config = ckpt.config.clone();
-        config.train.steps = opts.config.train.steps;
+        opts.schedule.apply(&mut config.train);
         (config, Some(ckpt))
     } else {
         if ckpt_path.exists() {
@@ -276,6 +302,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             });
         }
         let mut config = opts.config.clone();
+        opts.schedule.apply(&mut config.train);
         // The data decide what the model's frames mean.
         config.model.env = Some(train_data.meta.env);
         config.model.dt = train_data.meta.dt;
@@ -292,6 +319,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     let ms = t.window_steps();
     let trainee = Trainee::new(&config, &device)?;
     let mut adam = Adam::new(&trainee.vars)?;
+    let mut plateau = PlateauState::default();
     let mut provenance = Provenance {
         dataset_id: Some(train_data.meta.dataset_id.clone()),
         cknet_version: env!("CARGO_PKG_VERSION").into(),
@@ -314,6 +342,12 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             )));
         }
         adam.load_state(&state, saved_step)?;
+        // Optimizer files from before the schedule existed have no state: it starts afresh.
+        if let Some(saved) = meta.get("plateau") {
+            plateau = serde_json::from_value(saved.clone()).map_err(|e| {
+                Error::Config(format!("{}: plateau state: {e}", optim_path.display()))
+            })?;
+        }
         provenance = ckpt.provenance.clone();
         truncate_metrics(&metrics_path, saved_step)?;
     } else {
@@ -335,13 +369,15 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
                 ckpt.provenance.wall_seconds
             ));
         }
-        std::fs::write(
-            opts.out.join("config.toml"),
-            toml::to_string(&config).expect("serialisable"),
-        )
-        .map_err(io_err(&opts.out))?;
         let _ = std::fs::remove_file(&metrics_path);
     }
+    // The effective config, schedule changes of a resume included (the checkpoint holds it too).
+    let config_path = opts.out.join("config.toml");
+    crate::fsio::atomic_write(
+        &config_path,
+        toml::to_string(&config).expect("serialisable").as_bytes(),
+    )
+    .map_err(io_err(&config_path))?;
 
     fn make_sampler<'d>(
         data: &'d Dataset,
@@ -390,14 +426,18 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     let run_started = Instant::now();
     let mut last = None;
     let mut interrupted = false;
+    let mut converged = false;
     let encoded_states = t.recon_steps.max(t.linear_steps) + 1;
 
     let save = |provenance: &mut Provenance,
                 adam: &Adam,
+                plateau: &PlateauState,
                 step: usize,
-                val_loss: Option<f64>|
+                val_loss: Option<f64>,
+                converged: bool|
      -> Result<()> {
         provenance.steps = step;
+        provenance.converged = converged;
         provenance.val_loss = val_loss.or(provenance.val_loss);
         provenance.created_unix = checkpoint::unix_now();
         provenance.wall_seconds = wall_before + run_started.elapsed().as_secs_f64();
@@ -406,7 +446,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         let bytes = checkpoint::encode_tensors(
             &adam.state(),
             OPTIMIZER_FORMAT,
-            &serde_json::json!({ "step": step }),
+            &serde_json::json!({ "step": step, "plateau": plateau }),
         )?;
         crate::fsio::atomic_write(&optim_path, &bytes).map_err(io_err(&optim_path))?;
         Checkpoint {
@@ -474,7 +514,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             }
         }
         let grads = l.total.backward()?;
-        let lr = learning_rate(t.learning_rate, t.warmup_steps, step);
+        let lr = learning_rate(t.learning_rate, t.warmup_steps, step, plateau.scale);
         adam.step(&grads, lr)?;
         let done = step + 1;
 
@@ -505,6 +545,23 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             record.pbh_controllable = Some(c.pbh_controllable);
             latest_val = Some(val);
             tracing::debug!(step = done, val, rank = c.kalman_rank, "validation");
+            match plateau.observe(val, &t.plateau) {
+                Verdict::Decayed => tracing::info!(
+                    step = done,
+                    val,
+                    lr = t.learning_rate * plateau.scale,
+                    "validation plateau: learning rate cut"
+                ),
+                Verdict::Converged => {
+                    tracing::info!(
+                        step = done,
+                        val,
+                        "validation plateau at the lowest rate: converged"
+                    );
+                    converged = true;
+                }
+                Verdict::Improved | Verdict::Stale => {}
+            }
         }
         writeln!(
             metrics_file,
@@ -522,17 +579,34 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
                 .map_or("-".into(), |r| format!("{r}/{}", m.latent)),
         ));
         let stop = opts.stop.load(Ordering::SeqCst);
-        if done % t.checkpoint_every == 0 || is_last || stop {
-            save(&mut provenance, &adam, done, latest_val)?;
+        if done % t.checkpoint_every == 0 || is_last || stop || converged {
+            save(
+                &mut provenance,
+                &adam,
+                &plateau,
+                done,
+                latest_val,
+                converged,
+            )?;
         }
         last = Some(record);
+        if converged {
+            break;
+        }
         if stop {
             interrupted = true;
             break;
         }
     }
     if start_step == end_step && !ckpt_path.exists() {
-        save(&mut provenance, &adam, start_step, latest_val)?;
+        save(
+            &mut provenance,
+            &adam,
+            &plateau,
+            start_step,
+            latest_val,
+            false,
+        )?;
     }
     bar.finish_and_clear();
     Ok(TrainSummary {
@@ -540,6 +614,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         last,
         val_loss: latest_val,
         interrupted,
+        converged,
         checkpoint: ckpt_path,
     })
 }

@@ -121,6 +121,7 @@ pub fn tiny_run(data: &Path, steps: usize) -> tempfile::TempDir {
         data: data.to_path_buf(),
         out: run.path().to_path_buf(),
         resume: false,
+        schedule: Default::default(),
         progress: false,
         stop: Default::default(),
         max_steps_this_run: None,
