@@ -40,6 +40,8 @@ pub enum Command {
     Env(EnvCommand),
     /// Train a CKNet checkpoint on a dataset folder (Algorithm 1).
     Train(Box<crate::train::cli::TrainArgs>),
+    /// Draw training curves (loss terms, mean-frame baseline, validation) from runs' metrics.jsonl.
+    Curves(crate::train::cli::CurvesArgs),
     /// Print a checkpoint's config, parameter count, spectrum, controllability and provenance.
     Inspect(crate::train::cli::InspectArgs),
     /// Serve a checkpoint over gRPC (cknet.v1).
@@ -237,6 +239,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Collect(args) => collect(args),
         Command::Env(cmd) => env(cmd),
         Command::Train(args) => crate::train::cli::train(*args),
+        Command::Curves(args) => crate::train::cli::curves(args),
         Command::Inspect(args) => crate::train::cli::inspect(args),
         Command::Serve(args) => crate::serve::cli::serve(args),
         Command::Health(args) => crate::serve::cli::health(args),

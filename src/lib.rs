@@ -12,12 +12,13 @@
 //!   no I/O.
 //! - [`analysis`]: eigenvalues, Kalman rank and PBH test of (A, B) with nalgebra.
 //! - [`checkpoint`]: the checkpoint file (weights + config + provenance).
-//! - [`train`]: losses (eqs. 10-16), Adam, the training loop with validation, metrics and resume.
+//! - [`train`]: losses (eqs. 10-16), Adam, the learning-rate schedule, the training loop with validation,
+//!   metrics, training curves and resume.
 //! - [`eval`]: `cknet eval`, multi-step errors against baselines (hold-last, mean frame, DMDc), plots.
 //! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
 //! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
-//! - [`fsio`], [`imageio`], [`progress`]: atomic writes, PNG helpers, progress bars.
+//! - [`fsio`], [`imageio`], [`plot`], [`progress`]: atomic writes, PNG helpers, plots, progress bars.
 
 pub mod analysis;
 pub mod bench;
@@ -29,6 +30,7 @@ pub mod eval;
 pub mod fsio;
 pub mod imageio;
 pub mod model;
+pub mod plot;
 pub mod progress;
 pub mod serve;
 pub mod train;

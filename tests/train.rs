@@ -100,6 +100,13 @@ fn loss_decreases_on_a_short_run() {
     assert!(last < 0.7 * first, "loss went from {first} to {last}");
     assert!(m[59]["val_loss"].as_f64().is_some());
     assert!(m[59]["kalman_rank"].as_u64().is_some());
+    // The curves are redrawn at each validation: a 900×520 PNG with the first line's colour in it.
+    let curves = image::open(out.path().join(cknet::train::CURVES_FILE))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(curves.dimensions(), (900, 520));
+    let drawn = curves.pixels().filter(|p| p.0 == [31, 119, 180]).count();
+    assert!(drawn > 100, "{drawn} pixels of the linearity line");
 }
 
 #[test]
@@ -328,4 +335,38 @@ fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume
         assert_eq!(x["lr"], y["lr"], "step {}", x["step"]);
         assert_eq!(x["total"], y["total"], "step {}", x["step"]);
     }
+}
+
+#[test]
+fn curves_draws_stages_one_after_the_other_and_names_a_run_without_metrics() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let (first, second) = (
+        common::tiny_run(data.path(), 10),
+        common::tiny_run(data.path(), 10),
+    );
+    let out = tempfile::tempdir().unwrap();
+    let png = out.path().join("stages.png");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+        .arg("curves")
+        .args([first.path(), second.path()])
+        .arg("--out")
+        .arg(&png)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert_eq!(image::open(&png).unwrap().width(), 900);
+
+    let empty = tempfile::tempdir().unwrap();
+    let failed = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+        .arg("curves")
+        .arg(empty.path())
+        .output()
+        .unwrap();
+    assert!(!failed.status.success());
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert!(
+        err.contains(&*empty.path().to_string_lossy()) && err.contains("metrics.jsonl"),
+        "{err}"
+    );
 }

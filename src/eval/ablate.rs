@@ -2,9 +2,10 @@
 //! deterministic and the variational encoder, trained with one step budget, evaluated on the same
 //! windows, drawn on one plot per metric and tabulated.
 
-use super::{evaluate, plot, summary_table, EvalOptions, Report};
+use super::{evaluate, summary_table, EvalOptions, Report};
 use crate::data::Split;
 use crate::model::{Config, EncoderKind};
+use crate::plot;
 use crate::train::{train, ScheduleChanges, TrainOptions, CHECKPOINT_FILE};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;

@@ -10,11 +10,11 @@
 
 pub mod ablate;
 pub mod baselines;
-pub mod plot;
 
 use crate::checkpoint::Checkpoint;
 use crate::data::{Dataset, Split};
 use crate::model::Cknet;
+use crate::plot;
 use anyhow::{bail, Context, Result};
 use baselines::{Dmdc, Pca};
 use candle_core::{Device, Tensor};

@@ -216,6 +216,43 @@ pub fn train(args: TrainArgs) -> Result<()> {
 }
 
 #[derive(Debug, Args)]
+pub struct CurvesArgs {
+    /// Run folders (each with a metrics.jsonl); several are drawn one after the other as stages of
+    /// one model, e.g. a run and the `--init-from` run that continued it.
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// PNG to write [default: curves.png in the last run folder].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn curves(args: CurvesArgs) -> Result<()> {
+    let mut stages = Vec::new();
+    for run in &args.runs {
+        let name = run.file_name().map_or_else(
+            || run.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        let rows = super::curves::read_metrics(run)?;
+        anyhow::ensure!(!rows.is_empty(), "{}: no metrics yet", run.display());
+        stages.push((name, rows));
+    }
+    let out = args.out.unwrap_or_else(|| {
+        args.runs
+            .last()
+            .expect("clap requires a run")
+            .join(super::CURVES_FILE)
+    });
+    let borrowed: Vec<(&str, &[super::StepMetrics])> = stages
+        .iter()
+        .map(|(name, rows)| (name.as_str(), rows.as_slice()))
+        .collect();
+    super::curves::draw(&out, &borrowed).with_context(|| format!("writing {}", out.display()))?;
+    println!("{}", out.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
 pub struct InspectArgs {
     /// Checkpoint file.
     pub checkpoint: PathBuf,

@@ -2,6 +2,7 @@
 //! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
 
 pub mod cli;
+pub mod curves;
 pub mod loss;
 pub mod optim;
 pub mod schedule;
@@ -16,7 +17,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use schedule::{learning_rate, PlateauState, Verdict};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -32,6 +33,8 @@ pub fn optimizer_file(step: usize) -> String {
     format!("optimizer-{step}.safetensors")
 }
 pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The run's training curves, redrawn at every validation.
+pub const CURVES_FILE: &str = "curves.png";
 const OPTIMIZER_FORMAT: &str = "cknet-optimizer";
 
 #[derive(Debug, thiserror::Error)]
@@ -87,7 +90,7 @@ pub struct TrainOptions {
     pub init_from: Option<PathBuf>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepMetrics {
     pub step: usize,
     pub linear: f32,
@@ -415,6 +418,12 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         Some(k) => (start_step + k).min(t.steps),
         None => t.steps,
     };
+    // Every step's metrics so far, for the curves.
+    let mut history = if resumed.is_some() {
+        curves::read_metrics(&opts.out)?
+    } else {
+        Vec::new()
+    };
     let mut metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -569,6 +578,15 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             serde_json::to_string(&record).expect("serialisable")
         )
         .map_err(io_err(&metrics_path))?;
+        let validated = record.val_loss.is_some();
+        history.push(record.clone());
+        if validated {
+            let path = opts.out.join(CURVES_FILE);
+            if let Err(error) = curves::draw(&path, &[(&config.name, &history)]) {
+                // A picture is not worth stopping a run for.
+                tracing::warn!(path = %path.display(), %error, "could not draw the training curves");
+            }
+        }
         bar.set_position(done as u64);
         bar.set_message(format!(
             "lin {linear:.2e} rec {recon:.2e} (mean frame {:.2e}) pred {pred:.2e} val {} rank {}",

@@ -1,11 +1,11 @@
-//! PNG line plots (plotters, with an embedded DejaVu Sans so that no system font is needed) and image
-//! strips.
+//! PNG pictures: line plots (plotters, with an embedded DejaVu Sans so that no system font is needed), the
+//! eigenvalue plane and image strips. Used by `eval` and by `train` (training curves).
 
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
 
-const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
@@ -23,61 +23,117 @@ fn register_font() {
     });
 }
 
-/// One line per series over steps 1..=len; written atomically as PNG.
+/// One named line of a plot: (x, y) points; non-finite y (and y ≤ 0 on a log axis) are left out.
+pub struct Line {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Titles and scale of a line plot.
+pub struct Axes<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    /// Logarithmic y axis with the legend top right, for falling losses over training; otherwise
+    /// linear from 0 with the legend top left, for errors that grow with the prediction step.
+    pub log_y: bool,
+}
+
+/// One line per series over prediction steps 1..=len; written atomically as PNG.
 pub fn line_plot(
     path: &Path,
     title: &str,
     y_label: &str,
     series: &[(String, Vec<f64>)],
 ) -> std::io::Result<()> {
+    let lines: Vec<Line> = series
+        .iter()
+        .map(|(name, ys)| Line {
+            name: name.clone(),
+            points: ys
+                .iter()
+                .enumerate()
+                .map(|(k, y)| ((k + 1) as f64, *y))
+                .collect(),
+        })
+        .collect();
+    let axes = Axes {
+        title,
+        x_label: "prediction step",
+        y_label,
+        log_y: false,
+    };
+    lines_plot(path, &axes, &lines)
+}
+
+/// Lines over a common x axis; written atomically as PNG.
+pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<()> {
     register_font();
     let (w, h) = (900u32, 520u32);
     let mut buffer = vec![255u8; (w * h * 3) as usize];
-    let steps = series.iter().map(|s| s.1.len()).max().unwrap_or(1).max(2);
-    let ymax = series
+    let drawn = |y: f64| y.is_finite() && (!axes.log_y || y > 0.0);
+    let lines: Vec<(&str, Vec<(f64, f64)>)> = lines
         .iter()
-        .flat_map(|s| s.1.iter().copied())
-        .filter(|v| v.is_finite())
-        .fold(0.0f64, f64::max)
-        .max(1e-9)
-        * 1.05;
+        .map(|l| {
+            let kept = l.points.iter().copied().filter(|p| drawn(p.1)).collect();
+            (l.name.as_str(), kept)
+        })
+        .collect();
+    let all = || lines.iter().flat_map(|l| l.1.iter().copied());
+    let (x0, x1) = all().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+        (lo.min(p.0), hi.max(p.0))
+    });
+    let (x0, x1) = if x0 < x1 { (x0, x1) } else { (0.0, 1.0) };
+    let ymax = all().map(|p| p.1).fold(0.0f64, f64::max).max(1e-9);
+    let ymin = all().map(|p| p.1).fold(ymax, f64::min);
     let mut draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
         let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
         root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(14)
-            .x_label_area_size(42)
-            .y_label_area_size(72)
-            .build_cartesian_2d(1f64..steps as f64, 0f64..ymax)?;
-        chart
-            .configure_mesh()
-            .x_desc("prediction step")
-            .y_desc(y_label)
-            .label_style(("sans-serif", 14))
-            .draw()?;
-        for (i, (name, ys)) in series.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
-            let points: Vec<(f64, f64)> = ys
-                .iter()
-                .enumerate()
-                .filter(|(_, y)| y.is_finite())
-                .map(|(k, y)| ((k + 1) as f64, *y))
-                .collect();
-            chart
-                .draw_series(LineSeries::new(points, color.stroke_width(2)))?
-                .label(name.as_str())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(2))
-                });
+        // The same drawing on a linear or a log y axis (two coordinate types).
+        macro_rules! draw_on {
+            ($y_range:expr) => {{
+                let mut chart = ChartBuilder::on(&root)
+                    .caption(axes.title, ("sans-serif", 22))
+                    .margin(14)
+                    .x_label_area_size(42)
+                    .y_label_area_size(72)
+                    .build_cartesian_2d(x0..x1, $y_range)?;
+                chart
+                    .configure_mesh()
+                    .x_desc(axes.x_label)
+                    .y_desc(axes.y_label)
+                    .x_label_formatter(&|x| format!("{x}"))
+                    .y_label_formatter(&|y| format!("{y}"))
+                    .light_line_style(RGBColor(238, 238, 238))
+                    .label_style(("sans-serif", 14))
+                    .draw()?;
+                for (i, (name, points)) in lines.iter().enumerate() {
+                    let color = COLORS[i % COLORS.len()];
+                    chart
+                        .draw_series(LineSeries::new(points.clone(), color.stroke_width(2)))?
+                        .label(*name)
+                        .legend(move |(x, y)| {
+                            PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(2))
+                        });
+                }
+                chart
+                    .configure_series_labels()
+                    .position(if axes.log_y {
+                        SeriesLabelPosition::UpperRight
+                    } else {
+                        SeriesLabelPosition::UpperLeft
+                    })
+                    .label_font(("sans-serif", 15))
+                    .background_style(WHITE.mix(0.85))
+                    .border_style(BLACK)
+                    .draw()?;
+            }};
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font(("sans-serif", 15))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        if axes.log_y {
+            draw_on!((ymin / 1.25..ymax * 1.25).log_scale())
+        } else {
+            draw_on!(0f64..ymax * 1.05)
+        }
         root.present()?;
         Ok(())
     };
