@@ -327,9 +327,12 @@ fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume
     assert!(!train(first).unwrap().converged);
     let mut second = opts(split.path());
     second.resume = true;
+    second.schedule.name = Some("renamed".into());
     let resumed = train(second).unwrap();
     assert!(resumed.converged);
     assert_eq!(resumed.steps, 30);
+    let renamed = Checkpoint::load(&split.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert_eq!(renamed.config.name, "renamed");
     let n = metrics(split.path());
     for (x, y) in m.iter().zip(&n) {
         assert_eq!(x["lr"], y["lr"], "step {}", x["step"]);

@@ -211,7 +211,7 @@ impl ModelFacts {
                     t.plateau.min_improvement * 100.0
                 )
             } else {
-                "no: stopped at its step budget or by hand, before the validation loss plateaued"
+                "no: stopped at its step budget or by hand, not by the validation-plateau rule (`train.plateau`)"
                     .into()
             }
         );

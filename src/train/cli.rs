@@ -30,8 +30,8 @@ pub struct TrainArgs {
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
     #[arg(long, conflicts_with = "resume")]
     pub config: Option<PathBuf>,
-    /// Continue the run in --out from its checkpoint with the run's own config; only --steps, --lr,
-    /// --val-every, --checkpoint-every and the --plateau-* flags may change it.
+    /// Continue the run in --out from its checkpoint with the run's own config; only --name, --steps,
+    /// --lr, --val-every, --checkpoint-every and the --plateau-* flags may change it.
     #[arg(long)]
     pub resume: bool,
     /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
@@ -100,8 +100,8 @@ pub struct TrainArgs {
     /// [default: 0.1, i.e. three halvings].
     #[arg(long)]
     pub plateau_min_scale: Option<f64>,
-    /// A name for the model [default: the preset's].
-    #[arg(long, conflicts_with = "resume")]
+    /// A name for the model (the daemon's model info) [default: the preset's, or the resumed run's].
+    #[arg(long)]
     pub name: Option<String>,
     /// Hide the progress bar.
     #[arg(long)]
@@ -118,6 +118,7 @@ impl TrainArgs {
             }
             None => self.preset.config(),
         };
+        self.schedule().apply(&mut c);
         let t = &mut c.train;
         macro_rules! set {
             ($field:expr, $value:expr) => {
@@ -126,7 +127,6 @@ impl TrainArgs {
                 }
             };
         }
-        self.schedule().apply(t);
         set!(t.batch_size, self.batch_size);
         set!(t.warmup_steps, self.warmup_steps);
         set!(t.seed, self.seed);
@@ -145,7 +145,6 @@ impl TrainArgs {
         set!(c.model.encoder, self.encoder);
         set!(c.model.latent_activation, self.latent_activation);
         set!(c.model.latent, self.latent);
-        set!(c.name, self.name);
         c.validate()
             .map_err(|e| anyhow::anyhow!("invalid config: {e}"))?;
         Ok(c)
@@ -153,6 +152,7 @@ impl TrainArgs {
 
     fn schedule(&self) -> ScheduleChanges {
         ScheduleChanges {
+            name: self.name.clone(),
             steps: self.steps,
             learning_rate: self.lr,
             val_every: self.val_every,

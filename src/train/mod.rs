@@ -119,11 +119,12 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
 }
 
-/// What a resumed run may change of its config: when it stops, validates and saves, and its
+/// What a resumed run may change of its config: its name, when it stops, validates and saves, and its
 /// learning-rate schedule. The model and the objective stay as they were trained (a new objective is
 /// a new stage: `init_from`). Applied to fresh runs too, so one set of flags means the same either way.
 #[derive(Debug, Clone, Default)]
 pub struct ScheduleChanges {
+    pub name: Option<String>,
     pub steps: Option<usize>,
     pub learning_rate: Option<f64>,
     pub val_every: Option<usize>,
@@ -133,12 +134,14 @@ pub struct ScheduleChanges {
 }
 
 impl ScheduleChanges {
-    pub fn apply(&self, t: &mut crate::model::TrainConfig) {
+    pub fn apply(&self, config: &mut Config) {
         fn set<T: Clone>(field: &mut T, value: &Option<T>) {
             if let Some(v) = value {
                 *field = v.clone();
             }
         }
+        set(&mut config.name, &self.name);
+        let t = &mut config.train;
         set(&mut t.steps, &self.steps);
         set(&mut t.learning_rate, &self.learning_rate);
         set(&mut t.val_every, &self.val_every);
@@ -296,7 +299,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             });
         }
         let mut config = ckpt.config.clone();
-        opts.schedule.apply(&mut config.train);
+        opts.schedule.apply(&mut config);
         (config, Some(ckpt))
     } else {
         if ckpt_path.exists() {
@@ -305,7 +308,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             });
         }
         let mut config = opts.config.clone();
-        opts.schedule.apply(&mut config.train);
+        opts.schedule.apply(&mut config);
         // The data decide what the model's frames mean.
         config.model.env = Some(train_data.meta.env);
         config.model.dt = train_data.meta.dt;
