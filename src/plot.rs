@@ -23,6 +23,25 @@ fn register_font() {
     });
 }
 
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// Runs `draw` on a white `w`×`h` bitmap and writes it as PNG, atomically.
+fn render<F>(path: &Path, (w, h): (u32, u32), draw: F) -> std::io::Result<()>
+where
+    F: for<'a> FnOnce(&Area<'a>) -> Result<(), Box<dyn std::error::Error + 'a>>,
+{
+    register_font();
+    let mut buffer = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+        draw(&root)
+            .and_then(|()| Ok(root.present()?))
+            .map_err(|e| std::io::Error::other(e.to_string()))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buffer).expect("buffer size");
+    crate::imageio::save_png_atomic(&image::DynamicImage::ImageRgb8(img), path)
+}
+
 /// One named line of a plot: (x, y) points; non-finite y (and y ≤ 0 on a log axis) are left out.
 pub struct Line {
     pub name: String,
@@ -68,9 +87,6 @@ pub fn line_plot(
 
 /// Lines over a common x axis; written atomically as PNG.
 pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<()> {
-    register_font();
-    let (w, h) = (900u32, 520u32);
-    let mut buffer = vec![255u8; (w * h * 3) as usize];
     let drawn = |y: f64| y.is_finite() && (!axes.log_y || y > 0.0);
     let lines: Vec<(&str, Vec<(f64, f64)>)> = lines
         .iter()
@@ -86,13 +102,11 @@ pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<(
     let (x0, x1) = if x0 < x1 { (x0, x1) } else { (0.0, 1.0) };
     let ymax = all().map(|p| p.1).fold(0.0f64, f64::max).max(1e-9);
     let ymin = all().map(|p| p.1).fold(ymax, f64::min);
-    let mut draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
-        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
-        root.fill(&WHITE)?;
+    render(path, (900, 520), |root| {
         // The same drawing on a linear or a log y axis (two coordinate types).
         macro_rules! draw_on {
             ($y_range:expr) => {{
-                let mut chart = ChartBuilder::on(&root)
+                let mut chart = ChartBuilder::on(root)
                     .caption(axes.title, ("sans-serif", 22))
                     .margin(14)
                     .x_label_area_size(42)
@@ -134,12 +148,8 @@ pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<(
         } else {
             draw_on!(0f64..ymax * 1.05)
         }
-        root.present()?;
         Ok(())
-    };
-    draw().map_err(|e| std::io::Error::other(e.to_string()))?;
-    let img = image::RgbImage::from_raw(w, h, buffer).expect("buffer size");
-    crate::imageio::save_png_atomic(&image::DynamicImage::ImageRgb8(img), path)
+    })
 }
 
 /// The eigenvalues of A in the complex plane with the unit circle (|λ| = 1: neither growth nor decay).
@@ -148,18 +158,13 @@ pub fn eigenvalue_plot(
     title: &str,
     eigenvalues: &[(f64, f64)],
 ) -> std::io::Result<()> {
-    register_font();
-    let (w, h) = (560u32, 560u32);
-    let mut buffer = vec![255u8; (w * h * 3) as usize];
     let reach = eigenvalues
         .iter()
         .map(|(re, im)| re.abs().max(im.abs()))
         .fold(1.0f64, f64::max)
         * 1.1;
-    let mut draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
-        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
+    render(path, (560, 560), |root| {
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 20))
             .margin(14)
             .x_label_area_size(40)
@@ -181,12 +186,8 @@ pub fn eigenvalue_plot(
                 .iter()
                 .map(|&(re, im)| Circle::new((re, im), 4, COLORS[0].filled())),
         )?;
-        root.present()?;
         Ok(())
-    };
-    draw().map_err(|e| std::io::Error::other(e.to_string()))?;
-    let img = image::RgbImage::from_raw(w, h, buffer).expect("buffer size");
-    crate::imageio::save_png_atomic(&image::DynamicImage::ImageRgb8(img), path)
+    })
 }
 
 /// Rows of equally sized grayscale frames (values in [0, 1]) with a gap, scaled up `zoom` times.
