@@ -320,6 +320,21 @@ fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume
     assert!(ckpt.provenance.converged);
     assert_eq!(ckpt.provenance.steps, 30);
 
+    // Resumed as it is, a converged run stays done; a lower floor allows one more cut (validation
+    // 4) and the run converges again at validation 5.
+    let mut again = opts(full.path());
+    again.resume = true;
+    let done = train(again).unwrap();
+    assert!(done.converged && done.steps == 30 && metrics(full.path()).len() == 30);
+    let mut further = opts(full.path());
+    further.resume = true;
+    further.schedule.plateau_min_scale = Some(0.25);
+    let more = train(further).unwrap();
+    assert!(more.converged);
+    assert_eq!(more.steps, 50);
+    let lr_more = metrics(full.path())[40]["lr"].as_f64().unwrap();
+    assert_eq!(lr_more, base * 0.25);
+
     // Cut off after the rate cut: the resumed run keeps the cut rate and converges at the same step.
     let split = tempfile::tempdir().unwrap();
     let mut first = opts(split.path());

@@ -1,4 +1,4 @@
-//! `cknet train` and `cknet inspect`.
+//! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use super::{train as run_training, ScheduleChanges, TrainOptions};
 use crate::checkpoint::Checkpoint;
@@ -12,10 +12,11 @@ use std::sync::Arc;
 #[derive(Debug, Args)]
 #[command(
     after_help = "Presets: see `cknet train --show-preset NAME`. The run folder gets checkpoint.safetensors, \
-optimizer-<step>.safetensors, metrics.jsonl (one JSON object per step) and config.toml. Ctrl-C saves a checkpoint and \
+optimizer-<step>.safetensors, metrics.jsonl (one JSON object per step), curves.png (redrawn at each validation) and config.toml. Ctrl-C saves a checkpoint and \
 exits; `--resume` continues exactly where the checkpoint stopped. A run ends at --steps or when it has converged: the \
 learning rate is halved after --plateau-patience validations without a 1% gain in validation loss, and the plateau that \
-would take it below --plateau-min-scale × --lr stops the run (`converged` in the checkpoint's provenance)."
+would take it below --plateau-min-scale × --lr stops the run (`converged` in the checkpoint's provenance); resuming a \
+converged run does nothing unless a lower --plateau-min-scale or --plateau-patience 0 allows more."
 )]
 pub struct TrainArgs {
     /// Dataset folder made by `cknet collect`.

@@ -417,7 +417,11 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     };
 
     let start_step = adam.step;
+    // A converged run stays done, unless its plateau settings now allow another cut.
+    let mut converged =
+        resumed.as_ref().is_some_and(|c| c.provenance.converged) && plateau.at_floor(&t.plateau);
     let end_step = match opts.max_steps_this_run {
+        _ if converged => start_step,
         Some(k) => (start_step + k).min(t.steps),
         None => t.steps,
     };
@@ -438,7 +442,6 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
     let run_started = Instant::now();
     let mut last = None;
     let mut interrupted = false;
-    let mut converged = false;
     let encoded_states = t.recon_steps.max(t.linear_steps) + 1;
 
     let save = |provenance: &mut Provenance,

@@ -53,13 +53,17 @@ impl PlateauState {
             return Verdict::Stale;
         }
         self.stale = 0;
-        let next = self.scale * p.factor;
-        // Relative slack so that factor^k == min_scale (e.g. 0.5³ vs 0.125) counts as allowed.
-        if next < p.min_scale * (1.0 - 1e-9) {
+        if self.at_floor(p) {
             return Verdict::Converged;
         }
-        self.scale = next;
+        self.scale *= p.factor;
         Verdict::Decayed
+    }
+
+    /// Whether the next plateau would end the run rather than cut the rate.
+    pub fn at_floor(&self, p: &Plateau) -> bool {
+        // Relative slack so that factor^k == min_scale (e.g. 0.5³ vs 0.125) counts as allowed.
+        p.patience > 0 && self.scale * p.factor < p.min_scale * (1.0 - 1e-9)
     }
 }
 
