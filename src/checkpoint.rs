@@ -1,6 +1,7 @@
 //! Checkpoint files: one safetensors file with every weight (A and B included), the full config and
 //! the training provenance in its metadata. Written atomically.
 
+use crate::analysis::Readout;
 use crate::model::{Cknet, Config};
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype, TensorView};
@@ -26,6 +27,16 @@ pub enum Error {
         path: PathBuf,
         error: candle_core::Error,
     },
+    #[error("{path}: tensor {tensor} has a non-finite value ({value}) at element {index}")]
+    NonFinite {
+        path: PathBuf,
+        tensor: String,
+        index: usize,
+        value: f32,
+    },
+    /// The analysis of the weights' (A, B) failed (it refuses what it cannot decompose).
+    #[error("analysis of (A, B): {0}")]
+    Analysis(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }
@@ -59,6 +70,9 @@ pub struct Checkpoint {
     pub provenance: Provenance,
     /// f32 tensors by variable name.
     pub tensors: BTreeMap<String, Tensor>,
+    /// The task read-out `y = C z + d`, once fitted (`cknet readout`); training drops it, because it
+    /// belongs to the encoder it was fitted on.
+    pub readout: Option<Readout>,
 }
 
 /// Serialises named f32 tensors with one metadata entry, `format` → `payload` as JSON (checkpoints and
@@ -119,6 +133,15 @@ pub fn decode_tensors(
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect();
+        // A NaN weight would serve garbage silently and a NaN in A hangs eigen-solvers: refuse it here.
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                path: path.to_path_buf(),
+                value: values[index],
+                tensor: name,
+                index,
+            });
+        }
         tensors.insert(name, Tensor::from_vec(values, view.shape(), device)?);
     }
     Ok((tensors, payload))
@@ -126,11 +149,14 @@ pub fn decode_tensors(
 
 impl Checkpoint {
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let payload = serde_json::json!({
+        let mut payload = serde_json::json!({
             "format_version": FORMAT_VERSION,
             "config": self.config,
             "provenance": self.provenance,
         });
+        if let Some(readout) = &self.readout {
+            payload["readout"] = serde_json::to_value(readout).expect("plain data");
+        }
         encode_tensors(&self.tensors, FORMAT_NAME, &payload)
     }
 
@@ -173,10 +199,21 @@ impl Checkpoint {
         config.validate().map_err(|e| bad(format!("config: {e}")))?;
         let provenance: Provenance = serde_json::from_value(field("provenance")?)
             .map_err(|e| bad(format!("provenance: {e}")))?;
+        let readout: Option<Readout> = match payload.get("readout") {
+            None => None,
+            Some(v) => {
+                let r: Readout =
+                    serde_json::from_value(v.clone()).map_err(|e| bad(format!("readout: {e}")))?;
+                r.validate(config.model.latent)
+                    .map_err(|e| bad(format!("readout: {e}")))?;
+                Some(r)
+            }
+        };
         let ckpt = Self {
             config,
             provenance,
             tensors,
+            readout,
         };
         // Building the model checks every shape.
         ckpt.model(device).map_err(|e| match e {
@@ -200,40 +237,25 @@ impl Checkpoint {
         Ok(Cknet::new(vb, &self.config.model)?)
     }
 
+    /// A randomly initialised checkpoint of `config` (seeded, as a fresh training run starts).
+    pub fn fresh(config: Config, seed: u64) -> Result<Self> {
+        let (vars, _) = crate::model::init::fresh_model(&config.model, seed, &Device::Cpu)?;
+        let tensors = vars
+            .data()
+            .lock()
+            .expect("var map lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        Ok(Self {
+            config,
+            provenance: Provenance::default(),
+            tensors,
+            readout: None,
+        })
+    }
+
     pub fn parameter_count(&self) -> usize {
         self.tensors.values().map(|t| t.elem_count()).sum()
     }
-
-    /// A and B as f64 nalgebra matrices (B has zero columns for unforced models).
-    pub fn system_matrices(&self) -> Result<(nalgebra::DMatrix<f64>, nalgebra::DMatrix<f64>)> {
-        system_matrices(
-            &self.tensors[crate::model::A_NAME],
-            self.tensors.get(crate::model::B_NAME),
-        )
-    }
-}
-
-/// Converts candle A `[L, L]` and B `[L, n]` to nalgebra.
-pub fn system_matrices(
-    a: &Tensor,
-    b: Option<&Tensor>,
-) -> Result<(nalgebra::DMatrix<f64>, nalgebra::DMatrix<f64>)> {
-    let to_matrix = |t: &Tensor| -> Result<nalgebra::DMatrix<f64>> {
-        let (r, c) = t.dims2()?;
-        let v: Vec<f64> = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-        Ok(nalgebra::DMatrix::from_row_slice(r, c, &v))
-    };
-    let a = to_matrix(a)?;
-    let b = match b {
-        Some(b) => to_matrix(b)?,
-        None => nalgebra::DMatrix::zeros(a.nrows(), 0),
-    };
-    Ok((a, b))
-}
-
-pub fn unix_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
 }

@@ -52,6 +52,10 @@ pub enum Command {
     Eval(EvalArgs),
     /// Train and evaluate the Fig. 5 grid of auxiliary weights (τ_l, τ_p) for both encoders.
     Ablate(AblateArgs),
+    /// Fit a checkpoint's task read-out y = C z + d (latent → simulator state) on a dataset split.
+    Readout(crate::control::cli::ReadoutArgs),
+    /// Steer a built-in simulator from its pixels with a model and a planner (LQR or sampling MPC).
+    Control(crate::control::cli::ControlArgs),
     /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
@@ -245,6 +249,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Health(args) => crate::serve::cli::health(args),
         Command::Eval(args) => eval(args),
         Command::Ablate(args) => ablate(args),
+        Command::Readout(args) => crate::control::cli::readout(args),
+        Command::Control(args) => crate::control::cli::control(args),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }
 }

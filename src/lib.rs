@@ -12,10 +12,14 @@
 //!   no I/O.
 //! - [`analysis`]: eigenvalues, Kalman rank and PBH test of (A, B) with nalgebra.
 //! - [`checkpoint`]: the checkpoint file (weights + config + provenance).
+//! - [`infer`]: the inference core (encode, roll out, decode, the analysis of (A, B)) on plain slices,
+//!   with no transport; the daemon, eval and bench call it.
 //! - [`train`]: losses (eqs. 10-16), Adam, the learning-rate schedule, the training loop with validation,
 //!   metrics, training curves and resume.
 //! - [`eval`]: `cknet eval`, multi-step errors against baselines (hold-last, mean frame, DMDc), plots.
 //! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
+//! - [`control`]: goals and costs in the task read-out, planners (LQR, CEM), the closed loop against a
+//!   simulator seen through pixels (`cknet control`).
 //! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
 //! - [`fsio`], [`imageio`], [`plot`], [`progress`]: atomic writes, PNG helpers, plots, progress bars.
@@ -24,11 +28,13 @@ pub mod analysis;
 pub mod bench;
 pub mod checkpoint;
 pub mod cli;
+pub mod control;
 pub mod data;
 pub mod env;
 pub mod eval;
 pub mod fsio;
 pub mod imageio;
+pub mod infer;
 pub mod model;
 pub mod plot;
 pub mod progress;

@@ -54,7 +54,8 @@ pub struct Axes<'a> {
     pub x_label: &'a str,
     pub y_label: &'a str,
     /// Logarithmic y axis with the legend top right, for falling losses over training; otherwise
-    /// linear from 0 with the legend top left, for errors that grow with the prediction step.
+    /// linear from 0 (or the lowest value, if negative) with the legend top left, for errors that
+    /// grow with the prediction step.
     pub log_y: bool,
 }
 
@@ -117,7 +118,7 @@ pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<(
                     .x_desc(axes.x_label)
                     .y_desc(axes.y_label)
                     .x_label_formatter(&|x| format!("{x}"))
-                    .y_label_formatter(&|y| format!("{y}"))
+                    .y_label_formatter(&|y| tick_label(*y))
                     .light_line_style(RGBColor(238, 238, 238))
                     .label_style(("sans-serif", 14))
                     .draw()?;
@@ -146,10 +147,24 @@ pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<(
         if axes.log_y {
             draw_on!((ymin / 1.25..ymax * 1.25).log_scale())
         } else {
-            draw_on!(0f64..ymax * 1.05)
+            draw_on!(ymin.min(0.0) * 1.05..ymax * 1.05)
         }
         Ok(())
     })
+}
+
+/// A y tick: four significant digits at most, scientific below 1e-3 (loss axes), trailing zeros cut.
+fn tick_label(y: f64) -> String {
+    if y != 0.0 && y.abs() < 1e-3 {
+        return format!("{y:.1e}");
+    }
+    let fixed = format!("{y:.4}");
+    let trimmed = fixed.trim_end_matches('0').trim_end_matches('.');
+    if trimmed == "-0" {
+        "0".into()
+    } else {
+        trimmed.into()
+    }
 }
 
 /// The eigenvalues of A in the complex plane with the unit circle (|λ| = 1: neither growth nor decay).

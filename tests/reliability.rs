@@ -244,7 +244,9 @@ fn random_garbage_at_the_validation_layer_never_panics() {
         ];
         let _ = convert::dense(&tensor, "t");
         for f in &frames {
-            match convert::states(f, "frames", geo, Some(&pre), 8) {
+            let resolved = convert::states(f, "frames", geo, Some(&pre), 8)
+                .and_then(|s| Ok((s.count, s.resolve(&|| false)?)));
+            match resolved {
                 Ok((n, v)) => {
                     assert_eq!(v.len(), n * 2 * 16 * 16);
                     ok += 1;

@@ -6,9 +6,10 @@ mod common;
 use common::start;
 
 use candle_core::{Device, Tensor};
+use cknet::infer::Inference;
 use cknet::model::Cknet;
 use cknet::serve::pb;
-use cknet::serve::{convert, Limits, LoadedModel, ServeOptions};
+use cknet::serve::{convert, Limits, ServeOptions};
 use std::time::Duration;
 use tonic::transport::Channel;
 use tonic::Code;
@@ -38,7 +39,7 @@ fn assert_close(a: &[f32], b: &[f32], tol: f32) {
 }
 
 /// The direct (in-process, candle) answers the server must reproduce.
-fn direct_encode(model: &LoadedModel, n: usize, states: &[f32]) -> Vec<f32> {
+fn direct_encode(model: &Inference, n: usize, states: &[f32]) -> Vec<f32> {
     let m = &model.config.model;
     let x = Tensor::from_slice(states, (n, m.stack, m.height, m.width), &Device::Cpu).unwrap();
     let z = model
@@ -49,7 +50,7 @@ fn direct_encode(model: &LoadedModel, n: usize, states: &[f32]) -> Vec<f32> {
     z.flatten_all().unwrap().to_vec1().unwrap()
 }
 
-fn direct_decode(model: &LoadedModel, z: &[f32]) -> Vec<f32> {
+fn direct_decode(model: &Inference, z: &[f32]) -> Vec<f32> {
     let l = model.latent();
     let t = Tensor::from_slice(z, (z.len() / l, l), &Device::Cpu).unwrap();
     let y = model.net.decode_cm(&t).unwrap().transpose(0, 1).unwrap();
@@ -532,7 +533,7 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
         .await
         .unwrap()
         .into_inner();
-    let want = cknet::analysis::eigenvalues(&model.a_f64, model.config.model.dt);
+    let want = cknet::analysis::eigenvalues(&model.facts.a, model.config.model.dt).unwrap();
     assert_eq!(e.eigenvalues.len(), want.len());
     for (got, want) in e.eigenvalues.iter().zip(&want) {
         assert_eq!(
@@ -545,8 +546,8 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
         for r in 0..4 {
             let (mut re, mut im) = (0.0, 0.0);
             for j in 0..4 {
-                re += model.a_f64[(r, j)] * vr[j];
-                im += model.a_f64[(r, j)] * vi[j];
+                re += model.facts.a[(r, j)] * vr[j];
+                im += model.facts.a[(r, j)] * vi[j];
             }
             assert!((re - (got.re * vr[r] - got.im * vi[r])).abs() < 1e-6);
             assert!((im - (got.re * vi[r] + got.im * vr[r])).abs() < 1e-6);
@@ -570,10 +571,11 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
         .unwrap()
         .into_inner();
     let want = cknet::analysis::controllability(
-        &model.a_f64,
-        &model.b_f64,
+        &model.facts.a,
+        &model.facts.b,
         model.config.train.rank_tolerance,
-    );
+    )
+    .unwrap();
     assert_eq!((c.dim, c.kalman_rank), (4, want.kalman_rank as u32));
     assert_eq!(c.controllable, want.pbh_controllable);
     assert_eq!(c.pbh.len(), 4);
@@ -624,5 +626,132 @@ async fn a_cancelled_stream_frees_the_compute_thread() {
         "{:?}",
         started.elapsed()
     );
+    server.shutdown().await;
+}
+
+/// The tiny model with a read-out y = (z₀ + z₁, z₂) and stable dynamics, for Plan.
+fn plannable_model() -> std::sync::Arc<Inference> {
+    let mut model = std::sync::Arc::try_unwrap(common::tiny_model())
+        .ok()
+        .unwrap();
+    let a: Vec<f32> = (0..16)
+        .map(|i| if i % 5 == 0 { 0.95 } else { 0.0 })
+        .collect();
+    let b = vec![1.0, 0.5, 0.25, 0.0];
+    let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
+    model.a = a;
+    model.b = b;
+    model.facts = cknet::analysis::SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
+    model.readout = Some(cknet::analysis::Readout {
+        names: vec!["position".into(), "velocity".into()],
+        latent: 4,
+        c: vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        d: vec![0.0, 0.0],
+        r2: vec![1.0, 1.0],
+        samples: 0,
+        fitted_on: "synthetic".into(),
+    });
+    std::sync::Arc::new(model)
+}
+
+#[tokio::test]
+async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
+    let server = common::start_model(plannable_model(), ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.readout.unwrap().names, vec!["position", "velocity"]);
+    let request = |method: pb::PlanMethod| pb::PlanRequest {
+        start: Some(pb::plan_request::Start::Latent(tensor(
+            &[4],
+            &[0.1, 0.0, 0.0, 0.0],
+        ))),
+        goal: Some(pb::Goal {
+            target: vec![1.0, 0.0],
+            cost: String::new(),
+        }),
+        q: vec![1.0, 0.1],
+        r: 0.1,
+        u_min: Some(-0.5),
+        u_max: Some(0.5),
+        horizon: 8,
+        method: method as i32,
+        ..Default::default()
+    };
+    for method in [pb::PlanMethod::Lqr, pb::PlanMethod::Cem] {
+        let reply = client.plan(request(method)).await.unwrap().into_inner();
+        let controls = reply.controls.unwrap();
+        assert_eq!(controls.shape, vec![8, 1]);
+        assert!(values(&controls).iter().all(|u| (-0.5..=0.5).contains(u)));
+        assert_eq!(reply.readouts.unwrap().shape, vec![9, 2]);
+        assert_eq!(reply.gain.unwrap().shape, vec![1, 4]);
+        assert!(reply.cost.is_finite());
+    }
+    // Encode and Predict carry the read-out too.
+    let p = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(tensor(
+                &[4],
+                &[1.0, 2.0, 3.0, 0.0],
+            ))),
+            horizon: 2,
+            controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let y = p.readouts.unwrap();
+    assert_eq!(y.shape, vec![1, 3, 2]);
+    assert_eq!(&values(&y)[..2], &[3.0, 3.0]);
+
+    let bad = |mutate: fn(&mut pb::PlanRequest)| {
+        let mut r = request(pb::PlanMethod::Lqr);
+        mutate(&mut r);
+        r
+    };
+    let cases: Vec<(pb::PlanRequest, &str)> = vec![
+        (
+            bad(|r| r.goal.as_mut().unwrap().target[0] = f64::NAN),
+            "goal.target",
+        ),
+        (
+            bad(|r| r.goal.as_mut().unwrap().target.push(1.0)),
+            "goal.target",
+        ),
+        (bad(|r| r.q[1] = -1.0), "weights.q"),
+        (bad(|r| r.r = f64::NAN), "weights.r"),
+        (bad(|r| r.u_max = Some(-1.0)), "bounds"),
+        (bad(|r| r.horizon = 0), "horizon"),
+        (bad(|r| r.goal = None), "goal"),
+        (
+            bad(|r| r.goal.as_mut().unwrap().cost = "nope".into()),
+            "goal.cost",
+        ),
+        (bad(|r| r.method = 9), "method"),
+        (
+            bad(|r| r.warm_start = Some(convert::tensor(&[3, 1], &[0.0; 3]))),
+            "warm_start.shape",
+        ),
+    ];
+    for (req, field) in cases {
+        let status = client.plan(req).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
+        assert!(
+            status.message().starts_with(field),
+            "{field}: {}",
+            status.message()
+        );
+    }
+    server.shutdown().await;
+
+    // A model without a read-out cannot plan.
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let status = client.plan(request(pb::PlanMethod::Lqr)).await.unwrap_err();
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
     server.shutdown().await;
 }

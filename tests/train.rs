@@ -262,12 +262,14 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
     train(opts).unwrap();
     let b = Checkpoint::load(&second.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
     assert_eq!(b.provenance.steps, 1);
-    assert!(b
-        .provenance
-        .init_from
-        .as_deref()
-        .unwrap()
-        .contains("step 6"));
+    let recorded = b.provenance.init_from.as_deref().unwrap();
+    assert!(recorded.contains("step 6"), "{recorded}");
+    // The first run's folder is absolute; the record keeps only its name and the file's.
+    let folder = first.path().file_name().unwrap().to_string_lossy();
+    assert!(
+        recorded.starts_with(&format!("{folder}/{CHECKPOINT_FILE} ")),
+        "{recorded}"
+    );
     assert_eq!(b.config.train.pred_steps, a.config.train.pred_steps + 2);
     for (name, t) in &a.tensors {
         let (x, y) = (

@@ -1,9 +1,108 @@
 //! Linear-systems analysis of a learned (A, B) with nalgebra, in f64: the Koopman spectrum,
-//! controllability (Kalman rank of eq. 9 and the PBH test). Shared by `cknet inspect`, training logs
-//! and the daemon.
+//! controllability (Kalman rank of eq. 9 and the PBH test). [`SystemFacts::of`] is the one entry
+//! point, shared by `cknet inspect`, training logs, `cknet eval` and the daemon.
+//!
+//! Every decomposition here is iterative; each runs under an iteration bound and refuses non-finite
+//! input, so a corrupt matrix is an error instead of a hang.
 
-use nalgebra::{Complex, DMatrix, DVector};
+pub mod readout;
+
+pub use readout::Readout;
+
+use nalgebra::{Complex, DMatrix, DVector, Schur, SVD};
 use serde::Serialize;
+
+/// Iterations any one Schur or SVD may take (a 64×64 matrix converges in a few hundred).
+const MAX_ITERATIONS: usize = 100_000;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Error {
+    #[error("{matrix} has a non-finite entry at ({row}, {col})")]
+    NonFinite {
+        matrix: &'static str,
+        row: usize,
+        col: usize,
+    },
+    #[error("the {0} did not converge within {MAX_ITERATIONS} iterations")]
+    NoConvergence(&'static str),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Everything the analysis says about a learned `(A, B)`: computed once, read by every caller.
+#[derive(Debug, Clone, Serialize)]
+pub struct SystemFacts {
+    #[serde(skip)]
+    pub a: DMatrix<f64>,
+    #[serde(skip)]
+    pub b: DMatrix<f64>,
+    /// Sorted by decreasing magnitude.
+    pub eigenvalues: Vec<Eigenvalue>,
+    /// A unit right eigenvector per eigenvalue, in the same order.
+    #[serde(skip)]
+    pub eigenvectors: Vec<DVector<Complex<f64>>>,
+    pub controllability: Controllability,
+}
+
+impl SystemFacts {
+    /// The spectrum (with `dt` for its continuous-time form), eigenvectors and controllability
+    /// (relative rank tolerance `tolerance`) of `(A, B)`. B may have zero columns.
+    pub fn of(a: DMatrix<f64>, b: DMatrix<f64>, dt: f64, tolerance: f64) -> Result<Self> {
+        check_finite("A", &a)?;
+        check_finite("B", &b)?;
+        let eigenvalues = eigenvalues(&a, dt)?;
+        let eigenvectors = eigenvectors(&a, &eigenvalues)?;
+        let controllability = controllability(&a, &b, tolerance)?;
+        Ok(Self {
+            a,
+            b,
+            eigenvalues,
+            eigenvectors,
+            controllability,
+        })
+    }
+
+    /// The largest eigenvalue modulus (the spectral radius of A).
+    pub fn spectral_radius(&self) -> f64 {
+        self.eigenvalues.first().map_or(0.0, |e| e.magnitude)
+    }
+}
+
+/// A `[L, L]` and B `[L, n]` from row-major f32 (as the model keeps them) to f64 matrices; B has zero
+/// columns when `n = 0`.
+pub fn matrices_from_rows(
+    a: &[f32],
+    b: &[f32],
+    l: usize,
+    n: usize,
+) -> (DMatrix<f64>, DMatrix<f64>) {
+    let widen = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+    (
+        DMatrix::from_row_slice(l, l, &widen(a)),
+        DMatrix::from_row_slice(l, n, &widen(b)),
+    )
+}
+
+fn check_finite(matrix: &'static str, m: &DMatrix<f64>) -> Result<()> {
+    match m.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        // nalgebra is column-major.
+        Some(i) => Err(Error::NonFinite {
+            matrix,
+            row: i % m.nrows(),
+            col: i / m.nrows(),
+        }),
+    }
+}
+
+fn bounded_singular_values<D: nalgebra::ComplexField<RealField = f64>>(
+    m: DMatrix<D>,
+    what: &'static str,
+) -> Result<Vec<f64>> {
+    SVD::try_new(m, false, false, f64::EPSILON, MAX_ITERATIONS)
+        .map(|svd| svd.singular_values.iter().copied().collect())
+        .ok_or(Error::NoConvergence(what))
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Eigenvalue {
@@ -18,14 +117,17 @@ pub struct Eigenvalue {
 }
 
 /// Eigenvalues of `a`, sorted by decreasing magnitude (ties: by angle).
-pub fn eigenvalues(a: &DMatrix<f64>, dt: f64) -> Vec<Eigenvalue> {
-    let mut values: Vec<Complex<f64>> = a.complex_eigenvalues().iter().copied().collect();
+pub fn eigenvalues(a: &DMatrix<f64>, dt: f64) -> Result<Vec<Eigenvalue>> {
+    check_finite("A", a)?;
+    let schur = Schur::try_new(a.clone(), f64::EPSILON, MAX_ITERATIONS)
+        .ok_or(Error::NoConvergence("Schur decomposition of A"))?;
+    let mut values: Vec<Complex<f64>> = schur.complex_eigenvalues().iter().copied().collect();
     values.sort_by(|x, y| {
         y.norm()
             .total_cmp(&x.norm())
             .then(x.arg().total_cmp(&y.arg()))
     });
-    values
+    Ok(values
         .into_iter()
         .map(|l| {
             let ln = l.ln();
@@ -38,17 +140,18 @@ pub fn eigenvalues(a: &DMatrix<f64>, dt: f64) -> Vec<Eigenvalue> {
                 continuous_im: ln.im / dt,
             }
         })
-        .collect()
+        .collect())
 }
 
 /// A unit right eigenvector for each eigenvalue (the least singular direction of `A - λI`).
-pub fn eigenvectors(a: &DMatrix<f64>, values: &[Eigenvalue]) -> Vec<DVector<Complex<f64>>> {
+pub fn eigenvectors(a: &DMatrix<f64>, values: &[Eigenvalue]) -> Result<Vec<DVector<Complex<f64>>>> {
     let ac = a.map(|v| Complex::new(v, 0.0));
     values
         .iter()
         .map(|e| {
             let shifted = &ac - DMatrix::identity(a.nrows(), a.ncols()) * Complex::new(e.re, e.im);
-            let svd = shifted.svd(false, true);
+            let svd = SVD::try_new(shifted, false, true, f64::EPSILON, MAX_ITERATIONS)
+                .ok_or(Error::NoConvergence("SVD for an eigenvector"))?;
             let v_t = svd.v_t.expect("requested");
             let i = svd
                 .singular_values
@@ -57,7 +160,7 @@ pub fn eigenvectors(a: &DMatrix<f64>, values: &[Eigenvalue]) -> Vec<DVector<Comp
                 .min_by(|x, y| x.1.total_cmp(y.1))
                 .map(|(i, _)| i)
                 .unwrap_or(0);
-            v_t.row(i).adjoint()
+            Ok(v_t.row(i).adjoint())
         })
         .collect()
 }
@@ -98,16 +201,18 @@ pub fn controllability_matrix(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64
 }
 
 /// Kalman rank and PBH test of (A, B). A system with n = 0 is controllable only if L = 0.
-pub fn controllability(a: &DMatrix<f64>, b: &DMatrix<f64>, tolerance: f64) -> Controllability {
+pub fn controllability(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    tolerance: f64,
+) -> Result<Controllability> {
+    check_finite("A", a)?;
+    check_finite("B", b)?;
     let l = a.nrows();
     let (singular_values, kalman_rank, condition_number) = if b.ncols() == 0 {
         (vec![], 0, f64::INFINITY)
     } else {
-        let mut sv: Vec<f64> = controllability_matrix(a, b)
-            .singular_values()
-            .iter()
-            .copied()
-            .collect();
+        let mut sv = bounded_singular_values(controllability_matrix(a, b), "SVD of S")?;
         sv.sort_by(|x, y| y.total_cmp(x));
         let max = sv.first().copied().unwrap_or(0.0);
         let rank = sv.iter().filter(|&&s| s > tolerance * max).count();
@@ -116,7 +221,7 @@ pub fn controllability(a: &DMatrix<f64>, b: &DMatrix<f64>, tolerance: f64) -> Co
     };
     let ac = a.map(|v| Complex::new(v, 0.0));
     let bc = b.map(|v| Complex::new(v, 0.0));
-    let pbh: Vec<PbhMode> = eigenvalues(a, 1.0)
+    let pbh: Vec<PbhMode> = eigenvalues(a, 1.0)?
         .iter()
         .map(|e| {
             let lambda = Complex::new(e.re, e.im);
@@ -124,7 +229,7 @@ pub fn controllability(a: &DMatrix<f64>, b: &DMatrix<f64>, tolerance: f64) -> Co
             m.view_mut((0, 0), (l, l))
                 .copy_from(&(DMatrix::identity(l, l) * lambda - &ac));
             m.view_mut((0, l), (l, b.ncols())).copy_from(&bc);
-            let sv = m.singular_values();
+            let sv = bounded_singular_values(m, "SVD of the PBH matrix")?;
             let max = sv.iter().copied().fold(0.0, f64::max);
             let min = if sv.len() >= l {
                 sv.iter().copied().fold(f64::INFINITY, f64::min)
@@ -132,15 +237,15 @@ pub fn controllability(a: &DMatrix<f64>, b: &DMatrix<f64>, tolerance: f64) -> Co
                 0.0
             };
             let relative_margin = if max > 0.0 { min / max } else { 0.0 };
-            PbhMode {
+            Ok(PbhMode {
                 eigenvalue: (e.re, e.im),
                 relative_margin,
                 controllable: relative_margin > tolerance,
-            }
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let pbh_controllable = pbh.iter().all(|m| m.controllable) && (l == 0 || b.ncols() > 0);
-    Controllability {
+    Ok(Controllability {
         dim: l,
         kalman_rank,
         tolerance,
@@ -148,7 +253,7 @@ pub fn controllability(a: &DMatrix<f64>, b: &DMatrix<f64>, tolerance: f64) -> Co
         condition_number,
         pbh,
         pbh_controllable,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -159,7 +264,7 @@ mod tests {
     fn diagonal_system_with_a_zero_row_in_b_is_not_controllable() {
         let a = DMatrix::from_diagonal(&DVector::from_vec(vec![0.9, 0.5, -0.3]));
         let b = DMatrix::from_column_slice(3, 1, &[1.0, 0.0, 1.0]);
-        let c = controllability(&a, &b, 1e-9);
+        let c = controllability(&a, &b, 1e-9).unwrap();
         assert_eq!(c.kalman_rank, 2);
         assert!(!c.pbh_controllable);
         let bad: Vec<_> = c
@@ -175,7 +280,7 @@ mod tests {
     fn companion_system_is_controllable() {
         let a = DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.2, -0.5, 0.9]);
         let b = DMatrix::from_column_slice(3, 1, &[0.0, 0.0, 1.0]);
-        let c = controllability(&a, &b, 1e-9);
+        let c = controllability(&a, &b, 1e-9).unwrap();
         assert_eq!(c.kalman_rank, 3);
         assert!(c.pbh_controllable);
         assert!(c.condition_number.is_finite());
@@ -189,18 +294,44 @@ mod tests {
             2,
             &[r * th.cos(), -r * th.sin(), r * th.sin(), r * th.cos()],
         );
-        let ev = eigenvalues(&a, 0.1);
+        let ev = eigenvalues(&a, 0.1).unwrap();
         assert_eq!(ev.len(), 2);
         for e in &ev {
             assert!((e.magnitude - r).abs() < 1e-12);
             assert!((e.angle.abs() - th).abs() < 1e-12);
             assert!((e.continuous_re - r.ln() / 0.1).abs() < 1e-9);
         }
-        let vecs = eigenvectors(&a, &ev);
+        let vecs = eigenvectors(&a, &ev).unwrap();
         for (e, v) in ev.iter().zip(&vecs) {
             let ac = a.map(|x| Complex::new(x, 0.0));
             let residual = &ac * v - v * Complex::new(e.re, e.im);
             assert!(residual.norm() < 1e-9);
         }
+    }
+
+    #[test]
+    fn non_finite_matrices_are_refused_not_decomposed() {
+        let mut a = DMatrix::<f64>::identity(4, 4);
+        a[(2, 1)] = f64::NAN;
+        let b = DMatrix::from_element(4, 1, 1.0);
+        let err = SystemFacts::of(a.clone(), b.clone(), 0.1, 1e-9).unwrap_err();
+        assert_eq!(
+            err,
+            Error::NonFinite {
+                matrix: "A",
+                row: 2,
+                col: 1
+            }
+        );
+        a[(2, 1)] = 0.0;
+        let mut b_inf = b.clone();
+        b_inf[(3, 0)] = f64::INFINITY;
+        assert!(matches!(
+            SystemFacts::of(a.clone(), b_inf, 0.1, 1e-9),
+            Err(Error::NonFinite { matrix: "B", .. })
+        ));
+        let facts = SystemFacts::of(a, b, 0.1, 1e-9).unwrap();
+        assert_eq!(facts.eigenvalues.len(), 4);
+        assert!((facts.spectral_radius() - 1.0).abs() < 1e-12);
     }
 }

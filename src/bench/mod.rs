@@ -1,14 +1,17 @@
 //! `cknet bench`: training-step and inference timings on synthetic inputs, for the presets and for the
-//! reference net that issue 4 compares with PyTorch (convolutions 2→32→64→64→128, MLP 256→32, c' = 1,
-//! windows of 11 frame stacks).
+//! reference net compared with PyTorch (convolutions 2→32→64→64→128, MLP 256→32, c' = 1, windows of
+//! 11 frame stacks).
 
 mod rpc;
 
-use crate::model::{init::fresh_model, koopman, Config, Preset};
+use crate::checkpoint::Checkpoint;
+use crate::infer::Inference;
+use crate::model::{init::fresh_model, Config, Preset};
 use crate::train::{loss, optim::Adam};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var};
 use clap::{Subcommand, ValueEnum};
+use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -17,9 +20,9 @@ pub enum BenchNet {
     Cartpole,
     Mountaincar,
     Tiny,
-    /// Issue 4's reference net at 32x32.
+    /// The PyTorch comparison's reference net (convs 32-64-64-128, MLP 256) at 32x32.
     Reference32,
-    /// Issue 4's reference net at 64x64.
+    /// The PyTorch comparison's reference net at 64x64.
     Reference64,
 }
 
@@ -174,33 +177,30 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             candidates,
         } => {
             let config = preset.config();
+            let model = Inference::from_checkpoint(Checkpoint::fresh(config.clone(), 0)?)?;
             let m = &config.model;
-            let (_, model) = fresh_model(m, 0, &device)?;
-            let x = uniform(&[m.stack, 1, m.height, m.width], &device)?;
-            let u = Tensor::rand(-1f32, 1.0, (1, horizon, m.controls.max(1)), &device)?;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            let state: Vec<f32> = (0..model.state_len()).map(|_| rng.random()).collect();
+            let u: Vec<f32> = (0..horizon * m.controls)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
             let mut full = Vec::new();
             for i in 0..=repeats {
                 let started = Instant::now();
-                let z = model.encode_cm(&x)?.mean;
-                let traj = model.rollout(&z, Some(&u), horizon)?;
-                let frames = model.decode_cm(&traj.narrow(1, 1, horizon)?.squeeze(0)?)?;
-                frames.flatten_all()?.to_vec1::<f32>()?;
+                let z = model.encode(&state)?.mean;
+                let traj = model.predict(&z, &u, 1, horizon)?;
+                let frames = model.decode(&traj[m.latent..], &|| false)?;
+                std::hint::black_box(frames);
                 if i > 0 {
                     full.push(started.elapsed().as_secs_f64());
                 }
             }
-            let a: Vec<f32> = model.a.flatten_all()?.to_vec1()?;
-            let b: Vec<f32> = match &model.b {
-                Some(b) => b.flatten_all()?.to_vec1()?,
-                None => vec![],
-            };
-            let z0 = vec![0.1f32; candidates * m.latent];
+            let z0 = vec![0.1f32; m.latent];
             let controls = vec![0.5f32; candidates * horizon * m.controls];
             let mut latent = Vec::new();
             for _ in 0..repeats.max(100) {
                 let started = Instant::now();
-                let out =
-                    koopman::rollout_f32(&a, &b, m.latent, m.controls, &z0, &controls, horizon);
+                let out = model.predict(&z0, &controls, candidates, horizon)?;
                 std::hint::black_box(out);
                 latent.push(started.elapsed().as_secs_f64());
             }

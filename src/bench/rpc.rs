@@ -1,8 +1,9 @@
 //! `cknet bench serve` and `cknet bench load`: the daemon measured over loopback, in-process.
 
 use crate::checkpoint::Checkpoint;
+use crate::infer::Inference;
 use crate::serve::pb::{self, cknet_client::CknetClient};
-use crate::serve::{convert, serve, Limits, LoadedModel, ServeOptions};
+use crate::serve::{convert, serve, Limits, ServeOptions};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -33,7 +34,7 @@ fn rss_mib() -> (f64, f64) {
 }
 
 struct Harness {
-    model: Arc<LoadedModel>,
+    model: Arc<Inference>,
     channel: Channel,
     stop: tokio::sync::oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
@@ -42,7 +43,7 @@ struct Harness {
 async fn start(model_path: &Path, options: ServeOptions) -> Result<Harness> {
     let ckpt = Checkpoint::load(model_path, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", model_path.display()))?;
-    let model = Arc::new(LoadedModel::from_checkpoint(ckpt)?);
+    let model = Arc::new(Inference::from_checkpoint(ckpt)?);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = tokio::sync::oneshot::channel::<()>();

@@ -11,13 +11,12 @@
 pub mod ablate;
 pub mod baselines;
 
-use crate::checkpoint::Checkpoint;
+use crate::analysis::{Readout, SystemFacts};
 use crate::data::{Dataset, Split};
-use crate::model::Cknet;
+use crate::infer::Inference;
 use crate::plot;
 use anyhow::{bail, Context, Result};
 use baselines::{Dmdc, Pca};
-use candle_core::{Device, Tensor};
 use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -115,31 +114,28 @@ pub struct ModelFacts {
     pub parameters: usize,
     pub file_bytes: u64,
     pub provenance: crate::checkpoint::Provenance,
-    /// Kalman rank of eq. 9 at the config's `rank_tolerance`, singular values, PBH per mode.
-    pub controllability: crate::analysis::Controllability,
-    /// Sorted by decreasing magnitude.
-    pub eigenvalues: Vec<crate::analysis::Eigenvalue>,
+    /// The eigenvalues (by decreasing magnitude) and the Kalman rank and PBH test at the config's
+    /// `rank_tolerance`.
+    #[serde(flatten)]
+    pub system: SystemFacts,
 }
 
 impl ModelFacts {
-    fn of(ckpt: &Checkpoint, path: &Path) -> Result<Self> {
-        let (a, b) = ckpt.system_matrices()?;
-        let config = ckpt.config.clone();
-        Ok(Self {
-            controllability: crate::analysis::controllability(&a, &b, config.train.rank_tolerance),
-            eigenvalues: crate::analysis::eigenvalues(&a, config.model.dt),
-            parameters: ckpt.parameter_count(),
+    fn of(model: &Inference, path: &Path) -> Self {
+        Self {
+            config: model.config.clone(),
+            parameters: model.parameters,
             file_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
-            provenance: ckpt.provenance.clone(),
-            config,
-        })
+            provenance: model.provenance.clone(),
+            system: model.facts.clone(),
+        }
     }
 
     /// The card's fact table in markdown.
     fn markdown(&self) -> String {
         let m = &self.config.model;
         let (p, t) = (&self.provenance, &self.config.train);
-        let c = &self.controllability;
+        let c = &self.system.controllability;
         let join = |v: &[usize]| {
             v.iter()
                 .map(|x| x.to_string())
@@ -148,6 +144,7 @@ impl ModelFacts {
         };
         let modes = c.pbh.iter().filter(|m| m.controllable).count();
         let slowest: Vec<String> = self
+            .system
             .eigenvalues
             .iter()
             .take(4)
@@ -270,19 +267,17 @@ pub fn centroid(frame: &[f32], width: usize) -> Option<(f64, f64)> {
 
 /// Everything evaluation reads from the model side, with the frames of one split.
 struct Evaluator<'a> {
-    net: Cknet,
+    model: &'a Inference,
     data: &'a Dataset,
-    stack: usize,
-    out_channels: usize,
-    hw: usize,
 }
 
 impl Evaluator<'_> {
     /// Stacked states starting at frames `t..t+count` of episode `e`: `[count, c, H, W]` values.
     fn states(&self, e: usize, t: usize, count: usize) -> Vec<f32> {
-        let mut v = Vec::with_capacity(count * self.stack * self.hw);
+        let stack = self.model.config.model.stack;
+        let mut v = Vec::with_capacity(count * self.model.state_len());
         for i in 0..count {
-            for j in 0..self.stack {
+            for j in 0..stack {
                 v.extend(
                     self.data
                         .frame(e, t + i + j)
@@ -294,31 +289,69 @@ impl Evaluator<'_> {
         v
     }
 
-    fn encode(&self, states: Vec<f32>, count: usize) -> Result<Vec<f32>> {
-        let (h, w) = self.data.frame_size();
-        let x = Tensor::from_vec(states, (count, self.stack, h, w), &Device::Cpu)?;
-        Ok(self
-            .net
-            .encode_cm(&Cknet::to_channel_major(&x)?)?
-            .mean
-            .flatten_all()?
-            .to_vec1()?)
+    fn encode(&self, states: &[f32]) -> Result<Vec<f32>> {
+        Ok(self.model.encode(states)?.mean)
     }
 
     /// Decodes `[N, L]` and keeps the newest channel: `[N, H·W]` flattened.
-    fn decode_newest(&self, z: &[f32], latent: usize) -> Result<Vec<f32>> {
-        let t = Tensor::from_slice(z, (z.len() / latent, latent), &Device::Cpu)?;
-        let y = self.net.decode_cm(&t)?; // [c', N, H, W]
-        Ok(y.narrow(0, self.out_channels - 1, 1)?
-            .flatten_all()?
-            .to_vec1()?)
+    fn decode_newest(&self, z: &[f32]) -> Result<Vec<f32>> {
+        let frames = self.model.decode(z, &|| false)?;
+        let per_frame = self.model.frame_len();
+        let hw = per_frame / self.model.config.model.out_channels;
+        Ok(frames
+            .chunks_exact(per_frame)
+            .flat_map(|f| &f[per_frame - hw..])
+            .copied()
+            .collect())
     }
 }
 
+/// Samples of the probe: every 7th state of the split, at most this many.
+const READOUT_SAMPLES: usize = 4000;
+
+/// Fits the task read-out `y = C z + d` of `model` on a dataset split: the encodings of every 7th
+/// state (at most 4 000) against the true simulator state at the state's newest frame.
+pub fn fit_readout(model: &Inference, data: &Dataset) -> Result<Readout> {
+    let (c, l) = (model.config.model.stack, model.latent());
+    let ev = Evaluator { model, data };
+    let samples: Vec<(usize, usize)> = (0..data.episodes())
+        .flat_map(|e| {
+            (0..data.episode_len(e).saturating_sub(c - 1))
+                .step_by(7)
+                .map(move |t| (e, t))
+        })
+        .take(READOUT_SAMPLES)
+        .collect();
+    let mut z_rows = Vec::with_capacity(samples.len() * l);
+    for chunk in samples.chunks(256) {
+        let mut states = Vec::new();
+        for &(e, t) in chunk {
+            states.extend(ev.states(e, t, 1));
+        }
+        z_rows.extend(ev.encode(&states)?);
+    }
+    let targets: Vec<f64> = samples
+        .iter()
+        .flat_map(|&(e, t)| data.state(e, t + c - 1).to_vec())
+        .collect();
+    Ok(Readout::fit(
+        &z_rows,
+        l,
+        &targets,
+        data.meta
+            .env
+            .state_names()
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        crate::analysis::readout::DEFAULT_RIDGE,
+        format!("{} {}", data.meta.dataset_id, data.meta.split.name()),
+    )?)
+}
+
 pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
-    let device = Device::Cpu;
-    let ckpt = Checkpoint::load(&opts.model, &device)?;
-    let cfg = &ckpt.config.model;
+    let model = Inference::load(&opts.model)?;
+    let cfg = &model.config.model;
     let test = Dataset::open_split(&opts.data, opts.split)?;
     let train = Dataset::open_split(&opts.data, Split::Train)?;
     let (h, w) = test.frame_size();
@@ -343,16 +376,8 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     let horizon = opts.horizon;
     let hw = h * w;
     let ev = Evaluator {
-        net: ckpt.model(&device)?,
+        model: &model,
         data: &test,
-        stack: c,
-        out_channels: cfg.out_channels,
-        hw,
-    };
-    let train_ev = Evaluator {
-        data: &train,
-        net: ev.net.clone(),
-        ..ev
     };
 
     // Windows first, so an impossible request fails before the slow fitting.
@@ -376,61 +401,10 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     // Fits on the train split: the probe, the mean frame, PCA + DMDc.
     let bar = crate::progress::bar(windows.len() as u64 + 3, "stages", opts.progress);
     bar.set_message("fitting the linear probe on train encodings");
-    let s_dim = train.meta.state_dim;
-    let samples: Vec<(usize, usize)> = (0..train.episodes())
-        .flat_map(|e| {
-            (0..train.episode_len(e).saturating_sub(c - 1))
-                .step_by(7)
-                .map(move |t| (e, t))
-        })
-        .take(4000)
-        .collect();
-    let mut z_rows = Vec::with_capacity(samples.len() * l);
-    for chunk in samples.chunks(256) {
-        let mut states = Vec::new();
-        for &(e, t) in chunk {
-            states.extend(train_ev.states(e, t, 1));
-        }
-        z_rows.extend(train_ev.encode(states, chunk.len())?);
-    }
-    let design = DMatrix::from_fn(samples.len(), l + 1, |i, j| {
-        if j < l {
-            z_rows[i * l + j] as f64
-        } else {
-            1.0
-        }
-    });
-    let targets = DMatrix::from_fn(samples.len(), s_dim, |i, j| {
-        let (e, t) = samples[i];
-        train.state(e, t + c - 1)[j]
-    });
-    let gram = design.transpose() * &design + DMatrix::identity(l + 1, l + 1) * 1e-3;
-    let probe = gram
-        .clone()
-        .cholesky()
-        .context("probe normal equations are singular")?
-        .solve(&(design.transpose() * &targets));
-    let fitted = &design * &probe;
-    let probe_r2: Vec<f64> = (0..s_dim)
-        .map(|j| {
-            let y = targets.column(j);
-            let mean = y.mean();
-            let ss_tot: f64 = y.iter().map(|v| (v - mean).powi(2)).sum();
-            let ss_res: f64 = y
-                .iter()
-                .zip(fitted.column(j).iter())
-                .map(|(a, b)| (a - b).powi(2))
-                .sum();
-            1.0 - ss_res / ss_tot.max(1e-300)
-        })
-        .collect();
-    let probe_state = |z: &[f32]| -> Vec<f64> {
-        let row = DVector::from_iterator(
-            l + 1,
-            z.iter().map(|&v| v as f64).chain(std::iter::once(1.0)),
-        );
-        (probe.transpose() * row).iter().copied().collect()
-    };
+    let names = test.meta.env.state_names();
+    let probe = fit_readout(&model, &train)?;
+    let probe_r2 = probe.r2.clone();
+    let probe_state = |z: &[f32]| probe.apply(z);
     bar.inc(1);
 
     bar.set_message("mean frame");
@@ -503,26 +477,22 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
             .or_default()
             .add(step, v);
     };
-    let names = test.meta.env.state_names();
     let mut strip_rows: Option<Vec<Vec<Vec<f32>>>> = None;
     bar.set_message("rolling out test windows");
     for &(e, t) in &windows {
         let states = ev.states(e, t, horizon + 1);
-        let z_true = ev.encode(states, horizon + 1)?;
+        let z_true = ev.encode(&states)?;
         let z0 = &z_true[..l];
         let controls: Vec<f32> = (0..horizon)
             .flat_map(|i| test.control(e, t + c - 1 + i).to_vec())
             .collect();
-        let z_pred = crate::model::koopman::rollout_f32(
-            &flat(&ev.net.a)?,
-            &ev.net.b.as_ref().map(flat).transpose()?.unwrap_or_default(),
-            l,
-            cfg.controls,
+        let z_pred = model.predict(
             z0,
             if cfg.controls > 0 { &controls } else { &[] },
+            1,
             horizon,
-        );
-        let decoded = ev.decode_newest(&z_pred[l..], l)?;
+        )?;
+        let decoded = ev.decode_newest(&z_pred[l..])?;
         let last_seen = frame_f32(&test, e, t + c - 1);
         let mut s = stacked(&test, e, t);
         let mut dmdc_frames = Vec::with_capacity(horizon);
@@ -598,7 +568,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
             .insert(model.clone(), a.curve(horizon));
     }
     let report = Report {
-        model: ckpt.config.name.clone(),
+        model: model.config.name.clone(),
         checkpoint: opts.model.display().to_string(),
         dataset_id: test.meta.dataset_id.clone(),
         split: opts.split,
@@ -608,12 +578,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
         state_names: names.iter().map(|s| s.to_string()).collect(),
         probe_r2,
         pca_rank: r,
-        facts: ModelFacts::of(&ckpt, &opts.model)?,
+        facts: ModelFacts::of(&model, &opts.model),
         metrics,
     };
     write_outputs(&report, &opts.out, strip_rows.unwrap_or_default(), h, w)?;
     let eig: Vec<(f64, f64)> = report
         .facts
+        .system
         .eigenvalues
         .iter()
         .map(|e| (e.re, e.im))
@@ -653,10 +624,6 @@ pub fn summary_table(rows: &[(String, Vec<f64>)], horizon: usize) -> String {
 /// Strip columns every this many steps: 10 for the paper's 120-step horizon.
 fn strip_stride(horizon: usize) -> usize {
     (horizon / 12).max(1)
-}
-
-fn flat(t: &Tensor) -> candle_core::Result<Vec<f32>> {
-    t.flatten_all()?.to_vec1()
 }
 
 fn write_outputs(

@@ -288,6 +288,16 @@ impl Cknet {
         koopman::rollout(&self.a, self.b.as_ref(), z0, controls, horizon)
     }
 
+    /// A `[L, L]` and B `[L, n]` as row-major f32 (B empty for unforced models).
+    pub fn flat_matrices(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        let a = self.a.flatten_all()?.to_vec1()?;
+        let b = match &self.b {
+            Some(b) => b.flatten_all()?.to_vec1()?,
+            None => vec![],
+        };
+        Ok((a, b))
+    }
+
     /// Converts NCHW frames to the channel-major layout the model uses.
     pub fn to_channel_major(x: &Tensor) -> Result<Tensor> {
         x.transpose(0, 1)?.contiguous()

@@ -1,7 +1,8 @@
 //! `cknet serve` arguments.
 
-use super::{serve as run_server, shutdown_signal, Limits, LoadedModel, ServeOptions};
+use super::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use crate::checkpoint::Checkpoint;
+use crate::infer::Inference;
 use anyhow::{Context, Result};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -66,7 +67,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
     let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)
         .with_context(|| format!("loading the model to serve ({})", path.display()))?;
-    let model = Arc::new(LoadedModel::from_checkpoint(ckpt)?);
+    let model = Arc::new(Inference::from_checkpoint(ckpt)?);
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     let auth_token = args
         .auth_token_file

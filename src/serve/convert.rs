@@ -2,6 +2,7 @@
 
 use super::error::{Result, ServeError};
 use super::pb;
+use super::Limits;
 use crate::env::Preprocess;
 use bytes::Bytes;
 
@@ -118,15 +119,90 @@ pub struct InputGeometry {
     pub width: usize,
 }
 
-/// States from wire frames: `[N, c, H, W]` values in [0, 1]. Images are preprocessed with the model's
-/// own preprocessing.
+/// Everything validation needs to know about the served model.
+#[derive(Debug, Clone)]
+pub struct ModelShape {
+    pub input: InputGeometry,
+    pub latent: usize,
+    pub controls: usize,
+    pub out_channels: usize,
+    pub preprocess: Option<Preprocess>,
+}
+
+impl ModelShape {
+    pub fn of(config: &crate::model::Config) -> Self {
+        let m = &config.model;
+        Self {
+            input: InputGeometry {
+                stack: m.stack,
+                height: m.height,
+                width: m.width,
+            },
+            latent: m.latent,
+            controls: m.controls,
+            out_channels: m.out_channels,
+            preprocess: m.preprocess,
+        }
+    }
+
+    fn frame_values(&self) -> usize {
+        self.out_channels * self.input.height * self.input.width
+    }
+}
+
+/// Validated input states, `count` of them. Tensors arrive as values; images are only checked for
+/// count here and are decoded and preprocessed by [`States::resolve`], on a compute thread.
+#[derive(Debug)]
+pub struct States {
+    pub count: usize,
+    source: StatesSource,
+}
+
+#[derive(Debug)]
+enum StatesSource {
+    Values(Vec<f32>),
+    Images {
+        field: String,
+        images: Vec<Bytes>,
+        preprocess: Preprocess,
+    },
+}
+
+impl States {
+    /// The `[N, c, H, W]` values in [0, 1]. Decodes and preprocesses images (CPU work: call it on a
+    /// compute thread); `stop` is asked between images.
+    pub fn resolve(self, stop: &dyn Fn() -> bool) -> Result<Vec<f32>> {
+        match self.source {
+            StatesSource::Values(v) => Ok(v),
+            StatesSource::Images {
+                field,
+                images,
+                preprocess,
+            } => {
+                let mut out = Vec::new();
+                for (i, bytes) in images.iter().enumerate() {
+                    if stop() {
+                        return Err(ServeError::Cancelled);
+                    }
+                    let rgb = decode_image(bytes)
+                        .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))?;
+                    out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
+                }
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// States from wire frames, `[N, c, H, W]`. Images are preprocessed with the model's own
+/// preprocessing when resolved.
 pub fn states(
     frames: &pb::Frames,
     field: &str,
     geo: InputGeometry,
     preprocess: Option<&Preprocess>,
     max_batch: usize,
-) -> Result<(usize, Vec<f32>)> {
+) -> Result<States> {
     let per_state = geo.stack * geo.height * geo.width;
     match &frames.source {
         None => Err(ServeError::invalid(field, "set `tensor` or `images`")),
@@ -149,14 +225,12 @@ pub fn states(
                     ))
                 }
             };
-            if n > max_batch {
-                return Err(ServeError::invalid(
-                    format!("{field}.shape"),
-                    format!("batch {n} is above the limit {max_batch}"),
-                ));
-            }
+            check_batch(n, max_batch, &format!("{field}.shape"))?;
             debug_assert_eq!(d.values.len(), n * per_state);
-            Ok((n, d.values))
+            Ok(States {
+                count: n,
+                source: StatesSource::Values(d.values),
+            })
         }
         Some(pb::frames::Source::Images(images)) => {
             let field = format!("{field}.images");
@@ -173,21 +247,393 @@ pub fn states(
                 ));
             }
             let n = count / geo.stack;
-            if n > max_batch {
-                return Err(ServeError::invalid(
-                    &field,
-                    format!("batch {n} is above the limit {max_batch}"),
-                ));
-            }
-            let mut out = Vec::with_capacity(n * per_state);
-            for (i, bytes) in images.images.iter().enumerate() {
-                let rgb = decode_image(bytes)
-                    .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))?;
-                out.extend(pre.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
-            }
-            Ok((n, out))
+            check_batch(n, max_batch, &field)?;
+            Ok(States {
+                count: n,
+                source: StatesSource::Images {
+                    field,
+                    images: images.images.clone(),
+                    preprocess: *pre,
+                },
+            })
         }
     }
+}
+
+fn check_batch(n: usize, max_batch: usize, field: &str) -> Result<()> {
+    if n > max_batch {
+        return Err(ServeError::invalid(
+            field,
+            format!("batch {n} is above the limit {max_batch}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Latents `[L]` or `[N, L]` from a required wire tensor: `(N, values)`.
+pub fn latents(
+    t: Option<&pb::Tensor>,
+    field: &str,
+    latent: usize,
+    max_batch: usize,
+) -> Result<(usize, Vec<f32>)> {
+    let t = t.ok_or_else(|| ServeError::invalid(field, "required"))?;
+    let d = dense(t, field)?;
+    let n = match d.shape[..] {
+        [x] if x == latent => 1,
+        [n, x] if x == latent => n,
+        _ => {
+            return Err(ServeError::invalid(
+                format!("{field}.shape"),
+                format!("{:?}, the latent is [{latent}] or [N, {latent}]", d.shape),
+            ))
+        }
+    };
+    check_batch(n, max_batch, &format!("{field}.shape"))?;
+    Ok((n, d.values))
+}
+
+/// A validated Encode.
+#[derive(Debug)]
+pub struct EncodeCommand {
+    pub states: States,
+}
+
+pub fn encode_command(
+    req: &pb::EncodeRequest,
+    model: &ModelShape,
+    limits: &Limits,
+) -> Result<EncodeCommand> {
+    let frames = req
+        .frames
+        .as_ref()
+        .ok_or_else(|| ServeError::invalid("frames", "required"))?;
+    Ok(EncodeCommand {
+        states: states(
+            frames,
+            "frames",
+            model.input,
+            model.preprocess.as_ref(),
+            limits.max_batch,
+        )?,
+    })
+}
+
+/// A validated Decode.
+#[derive(Debug)]
+pub struct DecodeCommand {
+    pub count: usize,
+    pub latents: Vec<f32>,
+    pub format: pb::FrameFormat,
+}
+
+pub fn decode_command(
+    req: &pb::DecodeRequest,
+    model: &ModelShape,
+    limits: &Limits,
+) -> Result<DecodeCommand> {
+    let format = enum_field(req.format, "format")?;
+    let (count, latents) = latents(
+        req.latent.as_ref(),
+        "latent",
+        model.latent,
+        limits.max_batch,
+    )?;
+    Ok(DecodeCommand {
+        count,
+        latents,
+        format,
+    })
+}
+
+/// Where a prediction starts.
+#[derive(Debug)]
+pub enum Start {
+    Latent(Vec<f32>),
+    /// One state, still to be encoded.
+    States(States),
+}
+
+/// A validated Predict (or PredictStream): where it starts and what to roll out from there.
+#[derive(Debug)]
+pub struct PredictCommand {
+    pub start: Start,
+    pub rollout: Rollout,
+}
+
+/// The part of a Predict that does not depend on the start.
+#[derive(Debug)]
+pub struct Rollout {
+    /// `[K, h, n]`; empty when n = 0.
+    pub controls: Vec<f32>,
+    pub candidates: usize,
+    pub horizon: usize,
+    /// Predicted steps (1..=h) whose frames are decoded, ascending.
+    pub frame_steps: Vec<usize>,
+    pub format: pb::FrameFormat,
+    /// PredictStream: steps per chunk.
+    pub chunk_steps: usize,
+}
+
+impl Rollout {
+    /// Frames the reply carries.
+    pub fn frames_out(&self) -> usize {
+        self.candidates * self.frame_steps.len()
+    }
+}
+
+pub fn predict_command(
+    req: &pb::PredictRequest,
+    model: &ModelShape,
+    limits: &Limits,
+) -> Result<PredictCommand> {
+    let n = model.controls;
+    let horizon = req.horizon as usize;
+    if horizon == 0 || horizon > limits.max_horizon {
+        return Err(ServeError::invalid(
+            "horizon",
+            format!("{horizon} must be within 1..={}", limits.max_horizon),
+        ));
+    }
+    let start = match &req.start {
+        None => return Err(ServeError::invalid("start", "set `frames` or `latent`")),
+        Some(pb::predict_request::Start::Latent(t)) => {
+            let (count, z) = latents(Some(t), "latent", model.latent, limits.max_batch)?;
+            if count != 1 {
+                return Err(ServeError::invalid(
+                    "latent.shape",
+                    "predict starts from one latent",
+                ));
+            }
+            Start::Latent(z)
+        }
+        Some(pb::predict_request::Start::Frames(f)) => {
+            let states = states(
+                f,
+                "frames",
+                model.input,
+                model.preprocess.as_ref(),
+                limits.max_batch,
+            )?;
+            if states.count != 1 {
+                return Err(ServeError::invalid(
+                    "frames",
+                    format!("predict starts from one state, got {}", states.count),
+                ));
+            }
+            Start::States(states)
+        }
+    };
+    let (candidates, controls) = match (&req.controls, n) {
+        (None, 0) => (1, vec![]),
+        (None, _) => {
+            return Err(ServeError::invalid(
+                "controls",
+                format!("required: [{horizon}, {n}] or [K, {horizon}, {n}]"),
+            ))
+        }
+        (Some(t), _) => {
+            let d = dense(t, "controls")?;
+            let k = match d.shape[..] {
+                [h, m] if h == horizon && m == n => 1,
+                [k, h, m] if h == horizon && m == n => k,
+                _ => {
+                    return Err(ServeError::invalid(
+                        "controls.shape",
+                        format!("{:?}, expected [{horizon}, {n}] or [K, {horizon}, {n}] (horizon {horizon}, n = {n})", d.shape),
+                    ))
+                }
+            };
+            if k > limits.max_candidates {
+                return Err(ServeError::invalid(
+                    "controls.shape",
+                    format!("{k} candidates, the limit is {}", limits.max_candidates),
+                ));
+            }
+            (k, d.values)
+        }
+    };
+    let selection: pb::FrameSelection = enum_field(req.frame_selection, "frame_selection")?;
+    let format: pb::FrameFormat = enum_field(req.format, "format")?;
+    let frame_steps: Vec<usize> = match selection {
+        pb::FrameSelection::Unspecified | pb::FrameSelection::None => vec![],
+        pb::FrameSelection::Last => vec![horizon],
+        pb::FrameSelection::Every => {
+            let stride = (req.frame_stride as usize).max(1);
+            let mut steps: Vec<usize> = (stride..=horizon).step_by(stride).collect();
+            if steps.last() != Some(&horizon) {
+                steps.push(horizon);
+            }
+            steps
+        }
+    };
+    let rollout = Rollout {
+        controls,
+        candidates,
+        horizon,
+        frame_steps,
+        format,
+        chunk_steps: match req.chunk_steps {
+            0 => 10,
+            c => c as usize,
+        },
+    };
+    let frames_out = rollout.frames_out();
+    if frames_out > limits.max_batch * 16 {
+        return Err(ServeError::invalid(
+            "frame_selection",
+            format!(
+                "{frames_out} frames requested, the limit is {}",
+                limits.max_batch * 16
+            ),
+        ));
+    }
+    Ok(PredictCommand { start, rollout })
+}
+
+/// A validated Plan.
+#[derive(Debug)]
+pub struct PlanCommand {
+    pub start: Start,
+    pub task: crate::control::Task,
+    pub method: crate::control::Method,
+    /// CEM's initial mean `[h, n]`, if the client sent one.
+    pub warm_start: Option<Vec<f32>>,
+}
+
+/// Most candidates × horizon a CEM plan may roll out per round.
+const MAX_PLAN_STEPS: usize = 1024 * 1000;
+
+pub fn plan_command(
+    req: &pb::PlanRequest,
+    model: &ModelShape,
+    limits: &Limits,
+) -> Result<PlanCommand> {
+    use crate::control::{CemSettings, Method, NamedCost, Task};
+    let start = match &req.start {
+        None => return Err(ServeError::invalid("start", "set `frames` or `latent`")),
+        Some(pb::plan_request::Start::Latent(t)) => {
+            let (count, z) = latents(Some(t), "latent", model.latent, 1)?;
+            debug_assert_eq!(count, 1);
+            Start::Latent(z)
+        }
+        Some(pb::plan_request::Start::Frames(f)) => {
+            let states = states(f, "frames", model.input, model.preprocess.as_ref(), 1)?;
+            Start::States(states)
+        }
+    };
+    let horizon = req.horizon as usize;
+    if horizon == 0 || horizon > limits.max_horizon {
+        return Err(ServeError::invalid(
+            "horizon",
+            format!("{horizon} must be within 1..={}", limits.max_horizon),
+        ));
+    }
+    let goal = req
+        .goal
+        .as_ref()
+        .ok_or_else(|| ServeError::invalid("goal", "required: `target` or `cost`"))?;
+    let named = match goal.cost.as_str() {
+        "" => None,
+        name => Some(NamedCost::parse(name).ok_or_else(|| {
+            ServeError::invalid(
+                "goal.cost",
+                format!("unknown cost '{name}'; known: mountaincar-energy"),
+            )
+        })?),
+    };
+    if named.is_some() && !goal.target.is_empty() {
+        return Err(ServeError::invalid(
+            "goal",
+            "set either `target` or `cost`, not both",
+        ));
+    }
+    let method_field: pb::PlanMethod = enum_field(req.method, "method")?;
+    let candidates = match req.candidates {
+        0 => CemSettings::default().candidates,
+        k => k as usize,
+    };
+    if candidates > limits.max_candidates || candidates * horizon > MAX_PLAN_STEPS {
+        return Err(ServeError::invalid(
+            "candidates",
+            format!(
+                "{candidates} candidates × {horizon} steps; the limits are {} candidates and {MAX_PLAN_STEPS} candidate-steps",
+                limits.max_candidates
+            ),
+        ));
+    }
+    let iterations = match req.iterations {
+        0 => CemSettings::default().iterations,
+        i if i <= 20 => i as usize,
+        i => {
+            return Err(ServeError::invalid(
+                "iterations",
+                format!("{i} rounds, the limit is 20"),
+            ))
+        }
+    };
+    let cem = Method::Cem(CemSettings {
+        candidates,
+        iterations,
+        elites: (candidates / 10).max(2),
+        seed: req.seed,
+        ..Default::default()
+    });
+    let method = match method_field {
+        pb::PlanMethod::Lqr => Method::Lqr,
+        pb::PlanMethod::Cem => cem,
+        pb::PlanMethod::Unspecified if named.is_some() => cem,
+        pb::PlanMethod::Unspecified => Method::Lqr,
+    };
+    let warm_start = match &req.warm_start {
+        None => None,
+        Some(t) => {
+            let d = dense(t, "warm_start")?;
+            if d.shape != [horizon, model.controls] {
+                return Err(ServeError::invalid(
+                    "warm_start.shape",
+                    format!("{:?}, expected [{horizon}, {}]", d.shape, model.controls),
+                ));
+            }
+            Some(d.values)
+        }
+    };
+    Ok(PlanCommand {
+        start,
+        warm_start,
+        task: Task {
+            target: goal.target.clone(),
+            q: req.q.clone(),
+            r: if req.r == 0.0 && named.is_some() {
+                1e-3
+            } else {
+                req.r
+            },
+            named,
+            u_min: req.u_min.unwrap_or(-1.0),
+            u_max: req.u_max.unwrap_or(1.0),
+            horizon,
+        },
+        method,
+    })
+}
+
+/// An f32 wire tensor from f64 values.
+pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
+    let narrow: Vec<f32> = values.iter().map(|&v| v as f32).collect();
+    tensor(shape, &narrow)
+}
+
+/// Bytes a unary Predict reply takes at least: the latents as f32 and the frames as u8 (PNG of these
+/// mostly-white frames can be smaller, so frames count only when sent raw).
+pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
+    let latents = rollout.candidates * (rollout.horizon + 1) * model.latent * 4;
+    let per_value = match rollout.format {
+        pb::FrameFormat::U8 => 1,
+        pb::FrameFormat::Png => 0,
+        _ => 4,
+    };
+    latents + rollout.frames_out() * model.frame_values() * per_value
 }
 
 /// Decodes a PNG or JPEG with size limits.

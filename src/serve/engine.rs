@@ -1,126 +1,11 @@
-//! The loaded model and the compute pool: candle work runs on dedicated threads fed by a bounded
-//! queue, never on the async runtime; a full queue sheds load instead of growing.
+//! The compute pool: model work runs on dedicated threads fed by a bounded queue, never on the async
+//! runtime; a full queue sheds load instead of growing. Jobs get a [`CancelToken`] that says when the
+//! caller went away or its deadline passed.
 
 use super::error::{Result, ServeError};
-use crate::analysis::{self, Controllability, Eigenvalue};
-use crate::checkpoint::{Checkpoint, Provenance};
-use crate::model::{koopman, Cknet, Config};
-use candle_core::{Device, Tensor};
-use nalgebra::{Complex, DVector};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Instant;
-
-/// Latents decoded per candle call; cancellation is checked between chunks.
-const DECODE_CHUNK: usize = 64;
-
-/// A checkpoint ready to serve: the network, A and B as plain f32 for fast latent rollouts, and the
-/// analysis of (A, B), computed once at load.
-pub struct LoadedModel {
-    pub config: Config,
-    pub provenance: Provenance,
-    pub net: Cknet,
-    pub parameters: usize,
-    /// Row-major `[L, L]` and `[L, n]`.
-    pub a: Vec<f32>,
-    pub b: Vec<f32>,
-    pub a_f64: nalgebra::DMatrix<f64>,
-    pub b_f64: nalgebra::DMatrix<f64>,
-    pub eigenvalues: Vec<Eigenvalue>,
-    pub eigenvectors: Vec<DVector<Complex<f64>>>,
-    pub controllability: Controllability,
-}
-
-impl LoadedModel {
-    pub fn from_checkpoint(ckpt: Checkpoint) -> crate::checkpoint::Result<Self> {
-        let device = Device::Cpu;
-        let net = ckpt.model(&device)?;
-        let (a_f64, b_f64) = ckpt.system_matrices()?;
-        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>());
-        let a = flat(&net.a)?;
-        let b = match &net.b {
-            Some(b) => flat(b)?,
-            None => vec![],
-        };
-        let eigenvalues = analysis::eigenvalues(&a_f64, ckpt.config.model.dt);
-        let eigenvectors = analysis::eigenvectors(&a_f64, &eigenvalues);
-        let controllability =
-            analysis::controllability(&a_f64, &b_f64, ckpt.config.train.rank_tolerance);
-        Ok(Self {
-            parameters: ckpt.parameter_count(),
-            config: ckpt.config,
-            provenance: ckpt.provenance,
-            net,
-            a,
-            b,
-            a_f64,
-            b_f64,
-            eigenvalues,
-            eigenvectors,
-            controllability,
-        })
-    }
-
-    pub fn latent(&self) -> usize {
-        self.config.model.latent
-    }
-
-    pub fn controls(&self) -> usize {
-        self.config.model.controls
-    }
-
-    /// `states` `[N, c, H, W]` → means `[N, L]` and, for variational models, ln σ² `[N, L]`.
-    pub fn encode(&self, n: usize, states: Vec<f32>) -> Result<(Vec<f32>, Option<Vec<f32>>)> {
-        let m = &self.config.model;
-        let x = Tensor::from_vec(states, (n, m.stack, m.height, m.width), self.net.device())?;
-        let enc = self.net.encode_cm(&Cknet::to_channel_major(&x)?)?;
-        let mean = enc.mean.flatten_all()?.to_vec1()?;
-        let log_var = enc
-            .log_sigma
-            .map(|ls| (ls * 2.0)?.flatten_all()?.to_vec1())
-            .transpose()?;
-        Ok((mean, log_var))
-    }
-
-    /// Latents `[N, L]` → frames `[N, c', H, W]`, in chunks so that `token` can stop it.
-    pub fn decode(&self, latents: &[f32], token: &CancelToken) -> Result<Vec<f32>> {
-        let l = self.latent();
-        let m = &self.config.model;
-        let mut out = Vec::with_capacity(latents.len() / l * m.out_channels * m.height * m.width);
-        for chunk in latents.chunks(DECODE_CHUNK * l) {
-            token.check()?;
-            let z = Tensor::from_slice(chunk, (chunk.len() / l, l), self.net.device())?;
-            let frames = self.net.decode_cm(&z)?.transpose(0, 1)?.contiguous()?;
-            out.extend(frames.flatten_all()?.to_vec1::<f32>()?);
-        }
-        Ok(out)
-    }
-
-    /// Latent rollout of K candidates from one start: `[K, h + 1, L]`.
-    pub fn rollout(
-        &self,
-        z0: &[f32],
-        controls: &[f32],
-        candidates: usize,
-        horizon: usize,
-    ) -> Vec<f32> {
-        let starts: Vec<f32> = z0
-            .iter()
-            .copied()
-            .cycle()
-            .take(candidates * z0.len())
-            .collect();
-        koopman::rollout_f32(
-            &self.a,
-            &self.b,
-            self.latent(),
-            self.controls(),
-            &starts,
-            controls,
-            horizon,
-        )
-    }
-}
 
 /// Set when the caller went away (its future was dropped) or its deadline passed.
 #[derive(Clone)]
@@ -141,6 +26,21 @@ impl CancelToken {
         self.cancelled.store(true, Ordering::SeqCst);
     }
 
+    /// Whether the job should stop (for the inference core's stop closures).
+    pub fn stopped(&self) -> bool {
+        self.check().is_err()
+    }
+
+    /// A serve error for an inference error; a stop is reported with this token's reason (cancelled
+    /// or past the deadline).
+    pub fn explain(&self, e: crate::infer::Error) -> ServeError {
+        match e {
+            crate::infer::Error::Stopped => self.check().err().unwrap_or(ServeError::Cancelled),
+            other => other.into(),
+        }
+    }
+
+    /// The reason to stop, if there is one.
     pub fn check(&self) -> Result<()> {
         if self.cancelled.load(Ordering::Relaxed) {
             return Err(ServeError::Cancelled);

@@ -30,6 +30,27 @@ impl ServeError {
     }
 }
 
+impl From<crate::infer::Error> for ServeError {
+    fn from(e: crate::infer::Error) -> Self {
+        match e {
+            // The closure that stopped it was a CancelToken; the handler reports the token's reason.
+            crate::infer::Error::Stopped => Self::Cancelled,
+            other => Self::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<crate::control::Error> for ServeError {
+    fn from(e: crate::control::Error) -> Self {
+        use crate::control::Error as C;
+        match e {
+            C::Invalid { field, reason } => Self::InvalidArgument { field, reason },
+            C::NoReadout | C::Planner(_) => Self::FailedPrecondition(e.to_string()),
+            C::Infer(e) => e.into(),
+        }
+    }
+}
+
 impl From<candle_core::Error> for ServeError {
     fn from(e: candle_core::Error) -> Self {
         Self::Internal(e.to_string())

@@ -1,9 +1,10 @@
 //! `cknet serve`: the gRPC daemon. The only module that knows the wire format (`proto/cknet/v1`).
 //!
-//! Layout: [`pb`] is the generated code; [`convert`] validates wire messages into model inputs (every bad
-//! field is `INVALID_ARGUMENT` naming it); [`engine`] holds the loaded model and the compute pool
+//! Layout: [`pb`] is the generated code; [`convert`] validates wire messages into typed commands (every
+//! bad field is `INVALID_ARGUMENT` naming it) and builds replies; [`engine`] is the compute pool
 //! (dedicated threads behind a bounded queue: a full queue answers `RESOURCE_EXHAUSTED`); [`service`]
-//! implements the RPCs; [`error`] maps errors to status codes in one place. Health (tonic-health) and
+//! has one short adapter per RPC that runs a command through the inference core ([`crate::infer`]) on
+//! the pool; [`error`] maps errors to status codes in one place. Health (tonic-health) and
 //! reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
 
 pub mod cli;
@@ -13,8 +14,7 @@ pub mod error;
 pub mod pb;
 pub mod service;
 
-pub use engine::LoadedModel;
-
+use crate::infer::Inference;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
@@ -95,17 +95,13 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 /// Serves `model` on `listener` until `shutdown` resolves, then drains: health turns NOT_SERVING, new
 /// connections are refused, in-flight calls get `drain_timeout` to finish.
 pub async fn serve(
-    model: Arc<LoadedModel>,
+    model: Arc<Inference>,
     options: ServeOptions,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), Error> {
     let pool = Arc::new(engine::Pool::new(options.workers, options.limits.queue));
-    let service = service::CknetService {
-        model: model.clone(),
-        pool: pool.clone(),
-        limits: options.limits,
-    };
+    let service = service::CknetService::new(model.clone(), pool.clone(), options.limits);
     let max = options.limits.max_message_bytes;
     let token = options
         .auth_token

@@ -1,10 +1,16 @@
-//! The `cknet.v1.Cknet` service: validate the request, run the compute on the pool, convert the answer.
+//! The `cknet.v1.Cknet` service. Each handler is an adapter: `convert` builds a typed command from the
+//! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
+//! the inference core and builds the reply, and [`finish`] logs and maps the result once.
 
-use super::convert::{self, InputGeometry};
-use super::engine::{CancelToken, LoadedModel, Pool};
+use super::convert::{
+    self, DecodeCommand, EncodeCommand, ModelShape, PlanCommand, PredictCommand, Rollout, Start,
+};
+use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
 use super::pb;
 use super::Limits;
+use crate::control::{Planner, RegulatorCache};
+use crate::infer::Inference;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -13,39 +19,48 @@ use tonic::{Request, Response, Status};
 
 /// Candidate-steps of a latent-only Predict answered on the async runtime (64 × 120 takes ~0.25 ms).
 const INLINE_ROLLOUT_STEPS: usize = 64 * 128;
+/// How long a PredictStream chunk may wait for the client to read it before the stream is ended.
+const STREAM_SEND_TIMEOUT: Duration = Duration::from_secs(10);
 
 pub struct CknetService {
-    pub model: Arc<LoadedModel>,
+    pub model: Arc<Inference>,
+    pub shape: ModelShape,
     pub pool: Arc<Pool>,
     pub limits: Limits,
+    /// LQR solutions of recent Plan tasks.
+    pub regulators: Arc<RegulatorCache>,
 }
 
-/// A validated Predict request.
-struct PredictPlan {
-    z0: Vec<f32>,
-    controls: Vec<f32>,
-    candidates: usize,
-    horizon: usize,
-    frame_steps: Vec<usize>,
-    format: pb::FrameFormat,
-    chunk_steps: usize,
+/// Distinct Plan tasks whose LQR solution the daemon keeps.
+const REGULATOR_CACHE: usize = 16;
+
+impl CknetService {
+    pub fn new(model: Arc<Inference>, pool: Arc<Pool>, limits: Limits) -> Self {
+        Self {
+            shape: ModelShape::of(&model.config),
+            model,
+            pool,
+            limits,
+            regulators: Arc::new(RegulatorCache::new(REGULATOR_CACHE)),
+        }
+    }
 }
 
-/// Parses `grpc-timeout` (e.g. `200m`, `5S`) into a deadline.
+/// Parses `grpc-timeout` (e.g. `200m`, `5S`) into a deadline; one too far to represent is none.
 fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     let raw = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = raw.split_at(raw.len().checked_sub(1)?);
     let value: u64 = digits.parse().ok()?;
     let d = match unit {
-        "H" => Duration::from_secs(value * 3600),
-        "M" => Duration::from_secs(value * 60),
+        "H" => Duration::from_secs(value.checked_mul(3600)?),
+        "M" => Duration::from_secs(value.checked_mul(60)?),
         "S" => Duration::from_secs(value),
         "m" => Duration::from_millis(value),
         "u" => Duration::from_micros(value),
         "n" => Duration::from_nanos(value),
         _ => return None,
     };
-    Some(Instant::now() + d)
+    Instant::now().checked_add(d)
 }
 
 /// Logs one line per request: method, status, latency and the reply's encoded size (never payloads).
@@ -74,181 +89,127 @@ fn finish<T: prost::Message>(
     }
 }
 
-impl CknetService {
-    fn geometry(&self) -> InputGeometry {
-        let m = &self.model.config.model;
-        InputGeometry {
-            stack: m.stack,
-            height: m.height,
-            width: m.width,
-        }
-    }
+/// The pool job of an Encode: resolve the states (decoding images), encode, build the reply.
+fn encode_job(
+    model: &Inference,
+    cmd: EncodeCommand,
+    token: &CancelToken,
+) -> Result<pb::EncodeResponse> {
+    let (n, l) = (cmd.states.count, model.latent());
+    let states = cmd.states.resolve(&|| token.stopped())?;
+    let enc = model.encode(&states).map_err(|e| token.explain(e))?;
+    Ok(pb::EncodeResponse {
+        readout: readouts(model, &enc.mean, &[n]),
+        latent: Some(convert::tensor(&[n, l], &enc.mean)),
+        log_variance: enc.log_variance.map(|v| convert::tensor(&[n, l], &v)),
+    })
+}
 
-    fn states(&self, frames: &pb::Frames, field: &str) -> Result<(usize, Vec<f32>)> {
-        convert::states(
-            frames,
-            field,
-            self.geometry(),
-            self.model.config.model.preprocess.as_ref(),
-            self.limits.max_batch,
-        )
-    }
+/// The pool job of a Decode: decode, encode the frames in the requested format.
+fn decode_job(
+    model: &Inference,
+    cmd: DecodeCommand,
+    token: &CancelToken,
+) -> Result<pb::DecodeResponse> {
+    let values = model
+        .decode(&cmd.latents, &|| token.stopped())
+        .map_err(|e| token.explain(e))?;
+    let m = &model.config.model;
+    Ok(pb::DecodeResponse {
+        frames: Some(convert::decoded_frames(
+            cmd.format,
+            &[cmd.count, m.out_channels, m.height, m.width],
+            &values,
+        )),
+    })
+}
 
-    fn latents(&self, t: Option<&pb::Tensor>, field: &str) -> Result<(usize, Vec<f32>)> {
-        let t = t.ok_or_else(|| ServeError::invalid(field, "required"))?;
-        let d = convert::dense(t, field)?;
-        let l = self.model.latent();
-        let n = match d.shape[..] {
-            [x] if x == l => 1,
-            [n, x] if x == l => n,
-            _ => {
-                return Err(ServeError::invalid(
-                    format!("{field}.shape"),
-                    format!("{:?}, the latent is [{l}] or [N, {l}]", d.shape),
-                ))
-            }
-        };
-        if n > self.limits.max_batch {
-            return Err(ServeError::invalid(
-                format!("{field}.shape"),
-                format!("batch {n} is above the limit {}", self.limits.max_batch),
-            ));
+/// The start latent of a prediction (encoding its state if it has one).
+fn start_latent(model: &Inference, start: Start, token: &CancelToken) -> Result<Vec<f32>> {
+    match start {
+        Start::Latent(z) => Ok(z),
+        Start::States(states) => {
+            let states = states.resolve(&|| token.stopped())?;
+            Ok(model.encode(&states).map_err(|e| token.explain(e))?.mean)
         }
-        Ok((n, d.values))
-    }
-
-    /// Everything about a Predict request that can be checked before compute. Frames still need
-    /// encoding: returned as `Err(states)` in the first slot.
-    #[allow(clippy::type_complexity)]
-    fn plan(
-        &self,
-        req: &pb::PredictRequest,
-    ) -> Result<(std::result::Result<Vec<f32>, Vec<f32>>, PredictPlan)> {
-        let l = self.model.latent();
-        let n = self.model.controls();
-        let horizon = req.horizon as usize;
-        if horizon == 0 || horizon > self.limits.max_horizon {
-            return Err(ServeError::invalid(
-                "horizon",
-                format!("{horizon} must be within 1..={}", self.limits.max_horizon),
-            ));
-        }
-        let start = match &req.start {
-            None => return Err(ServeError::invalid("start", "set `frames` or `latent`")),
-            Some(pb::predict_request::Start::Latent(t)) => {
-                let (count, z) = self.latents(Some(t), "latent")?;
-                if count != 1 {
-                    return Err(ServeError::invalid(
-                        "latent.shape",
-                        "predict starts from one latent",
-                    ));
-                }
-                Ok(z)
-            }
-            Some(pb::predict_request::Start::Frames(f)) => {
-                let (count, states) = self.states(f, "frames")?;
-                if count != 1 {
-                    return Err(ServeError::invalid(
-                        "frames",
-                        format!("predict starts from one state, got {count}"),
-                    ));
-                }
-                Err(states)
-            }
-        };
-        let (candidates, controls) = match (&req.controls, n) {
-            (None, 0) => (1, vec![]),
-            (None, _) => {
-                return Err(ServeError::invalid(
-                    "controls",
-                    format!("required: [{horizon}, {n}] or [K, {horizon}, {n}]"),
-                ))
-            }
-            (Some(t), _) => {
-                let d = convert::dense(t, "controls")?;
-                let k = match d.shape[..] {
-                    [h, m] if h == horizon && m == n => 1,
-                    [k, h, m] if h == horizon && m == n => k,
-                    _ => {
-                        return Err(ServeError::invalid(
-                            "controls.shape",
-                            format!("{:?}, expected [{horizon}, {n}] or [K, {horizon}, {n}] (horizon {horizon}, n = {n})", d.shape),
-                        ))
-                    }
-                };
-                if k > self.limits.max_candidates {
-                    return Err(ServeError::invalid(
-                        "controls.shape",
-                        format!(
-                            "{k} candidates, the limit is {}",
-                            self.limits.max_candidates
-                        ),
-                    ));
-                }
-                (k, d.values)
-            }
-        };
-        let selection: pb::FrameSelection =
-            convert::enum_field(req.frame_selection, "frame_selection")?;
-        let format: pb::FrameFormat = convert::enum_field(req.format, "format")?;
-        let frame_steps: Vec<usize> = match selection {
-            pb::FrameSelection::Unspecified | pb::FrameSelection::None => vec![],
-            pb::FrameSelection::Last => vec![horizon],
-            pb::FrameSelection::Every => {
-                let stride = (req.frame_stride as usize).max(1);
-                let mut steps: Vec<usize> = (stride..=horizon).step_by(stride).collect();
-                if steps.last() != Some(&horizon) {
-                    steps.push(horizon);
-                }
-                steps
-            }
-        };
-        let frames_out = candidates * frame_steps.len();
-        if frames_out > self.limits.max_batch * 16 {
-            return Err(ServeError::invalid(
-                "frame_selection",
-                format!(
-                    "{frames_out} frames requested, the limit is {}",
-                    self.limits.max_batch * 16
-                ),
-            ));
-        }
-        let chunk_steps = match req.chunk_steps {
-            0 => 10,
-            c => c as usize,
-        };
-        debug_assert!(start.as_ref().map_or(true, |z| z.len() == l));
-        Ok((
-            start,
-            PredictPlan {
-                z0: vec![],
-                controls,
-                candidates,
-                horizon,
-                frame_steps,
-                format,
-                chunk_steps,
-            },
-        ))
     }
 }
 
-/// Runs a Predict plan on a compute thread: encode (if needed), roll out, decode the selected frames.
-fn execute(
-    model: &LoadedModel,
-    plan: &PredictPlan,
+/// The latent trajectories `[K, h + 1, L]` of a rollout from `z0`.
+fn trajectories(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Vec<f32>> {
+    Ok(model.predict(z0, &rollout.controls, rollout.candidates, rollout.horizon)?)
+}
+
+/// The pool job of a Predict: start latent, rollout, decoded frames of the selected steps.
+fn predict_job(
+    model: &Inference,
+    cmd: PredictCommand,
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
-    let l = model.latent();
-    let latents = model.rollout(&plan.z0, &plan.controls, plan.candidates, plan.horizon);
-    let frames = decode_steps(model, plan, &latents, &plan.frame_steps, token)?;
+    let z0 = start_latent(model, cmd.start, token)?;
+    predict_reply(model, &cmd.rollout, &z0, token)
+}
+
+/// Rollout and selected frames from a known start latent.
+fn predict_reply(
+    model: &Inference,
+    rollout: &Rollout,
+    z0: &[f32],
+    token: &CancelToken,
+) -> Result<pb::PredictResponse> {
+    let latents = trajectories(model, rollout, z0)?;
+    let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
+    let lead = [rollout.candidates, rollout.horizon + 1];
     Ok(pb::PredictResponse {
+        readouts: readouts(model, &latents, &lead),
         latents: Some(convert::tensor(
-            &[plan.candidates, plan.horizon + 1, l],
+            &[lead[0], lead[1], model.latent()],
             &latents,
         )),
-        frame_steps: plan.frame_steps.iter().map(|&s| s as u32).collect(),
+        frame_steps: rollout.frame_steps.iter().map(|&s| s as u32).collect(),
         frames,
+    })
+}
+
+/// The task read-out `[lead..., m]` of latents `[lead..., L]`, when the model has one.
+fn readouts(model: &Inference, latents: &[f32], lead: &[usize]) -> Option<pb::Tensor> {
+    let r = model.readout.as_ref()?;
+    let mut shape = lead.to_vec();
+    shape.push(r.outputs());
+    Some(convert::tensor_f64(&shape, &r.apply_rows(latents)))
+}
+
+/// The pool job of a Plan: start latent, then the planner.
+fn plan_job(
+    model: &Arc<Inference>,
+    regulators: &RegulatorCache,
+    cmd: PlanCommand,
+    token: &CancelToken,
+) -> Result<pb::PlanResponse> {
+    let z0 = start_latent(model, cmd.start, token)?;
+    let mut planner = Planner::with_cache(model.clone(), cmd.task, cmd.method, Some(regulators))?;
+    if let Some(warm) = &cmd.warm_start {
+        planner.warm_start(warm)?;
+    }
+    let plan = planner.plan(&z0)?;
+    let (l, n) = (model.latent(), model.controls());
+    let m = plan.readouts.len() / (plan.controls.len() / n + 1);
+    let h = plan.controls.len() / n;
+    let reg = planner.regulator();
+    Ok(pb::PlanResponse {
+        controls: Some(convert::tensor(&[h, n], &plan.controls)),
+        readouts: Some(convert::tensor_f64(&[h + 1, m], &plan.readouts)),
+        cost: plan.cost,
+        latent: Some(convert::tensor(&[l], &z0)),
+        gain: reg.map(|r| {
+            let k: Vec<f64> = (0..n)
+                .flat_map(|i| (0..l).map(move |j| (i, j)))
+                .map(|(i, j)| r.k[(i, j)])
+                .collect();
+            convert::tensor_f64(&[n, l], &k)
+        }),
+        z_star: reg.map(|r| convert::tensor_f64(&[l], r.z_star.as_slice())),
+        u_star: reg.map(|r| convert::tensor_f64(&[n], r.u_star.as_slice())),
     })
 }
 
@@ -297,6 +258,12 @@ impl pb::cknet_server::Cknet for CknetService {
                 max_concurrent_requests: self.limits.queue as u32,
             }),
             parameters: self.model.parameters as u64,
+            readout: self.model.readout.as_ref().map(|r| pb::Readout {
+                names: r.names.clone(),
+                r2: r.r2.clone(),
+                c: Some(convert::tensor_f64(&[r.outputs(), r.latent], &r.c)),
+                d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
+            }),
         };
         finish("GetModelInfo", started, Ok(info))
     }
@@ -308,22 +275,11 @@ impl pb::cknet_server::Cknet for CknetService {
         let started = Instant::now();
         let deadline = deadline(&req);
         let result = async {
-            let frames = req
-                .get_ref()
-                .frames
-                .as_ref()
-                .ok_or_else(|| ServeError::invalid("frames", "required"))?;
-            let (n, states) = self.states(frames, "frames")?;
+            let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
             let model = self.model.clone();
-            let (mean, log_var) = self
-                .pool
-                .run(deadline, move |_| model.encode(n, states))
-                .await?;
-            let l = self.model.latent();
-            Ok(pb::EncodeResponse {
-                latent: Some(convert::tensor(&[n, l], &mean)),
-                log_variance: log_var.map(|v| convert::tensor(&[n, l], &v)),
-            })
+            self.pool
+                .run(deadline, move |token| encode_job(&model, cmd, token))
+                .await
         }
         .await;
         finish("Encode", started, result)
@@ -336,22 +292,11 @@ impl pb::cknet_server::Cknet for CknetService {
         let started = Instant::now();
         let deadline = deadline(&req);
         let result = async {
-            let r = req.get_ref();
-            let format: pb::FrameFormat = convert::enum_field(r.format, "format")?;
-            let (n, z) = self.latents(r.latent.as_ref(), "latent")?;
+            let cmd = convert::decode_command(req.get_ref(), &self.shape, &self.limits)?;
             let model = self.model.clone();
-            let values = self
-                .pool
-                .run(deadline, move |token| model.decode(&z, token))
-                .await?;
-            let m = &self.model.config.model;
-            Ok(pb::DecodeResponse {
-                frames: Some(convert::decoded_frames(
-                    format,
-                    &[n, m.out_channels, m.height, m.width],
-                    &values,
-                )),
-            })
+            self.pool
+                .run(deadline, move |token| decode_job(&model, cmd, token))
+                .await
         }
         .await;
         finish("Decode", started, result)
@@ -364,28 +309,35 @@ impl pb::cknet_server::Cknet for CknetService {
         let started = Instant::now();
         let deadline = deadline(&req);
         let result = async {
-            let (start, mut plan) = self.plan(req.get_ref())?;
+            let PredictCommand { start, rollout } =
+                convert::predict_command(req.get_ref(), &self.shape, &self.limits)?;
+            let reply_bytes = convert::predict_reply_bytes(&rollout, &self.shape);
+            if reply_bytes > self.limits.max_message_bytes {
+                return Err(ServeError::invalid(
+                    "horizon",
+                    format!(
+                        "the reply would take at least {:.1} MiB, above the message limit of {:.1} MiB; \
+                         ask for fewer candidates, steps or frames, or use PredictStream",
+                        reply_bytes as f64 / (1 << 20) as f64,
+                        self.limits.max_message_bytes as f64 / (1 << 20) as f64
+                    ),
+                ));
+            }
             let model = self.model.clone();
             match start {
                 // Small latent-only predictions are microseconds of work: answer on this thread and skip
                 // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
                 // request holds an async worker for milliseconds.
-                Ok(z0)
-                    if plan.frame_steps.is_empty()
-                        && plan.candidates * plan.horizon <= INLINE_ROLLOUT_STEPS =>
+                Start::Latent(z0)
+                    if rollout.frame_steps.is_empty()
+                        && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS =>
                 {
-                    plan.z0 = z0;
-                    execute(&model, &plan, &CancelToken::new(deadline))
+                    predict_reply(&model, &rollout, &z0, &CancelToken::new(deadline))
                 }
                 start => {
+                    let cmd = PredictCommand { start, rollout };
                     self.pool
-                        .run(deadline, move |token| {
-                            plan.z0 = match start {
-                                Ok(z) => z,
-                                Err(states) => model.encode(1, states)?.0,
-                            };
-                            execute(&model, &plan, token)
-                        })
+                        .run(deadline, move |token| predict_job(&model, cmd, token))
                         .await
                 }
             }
@@ -403,8 +355,8 @@ impl pb::cknet_server::Cknet for CknetService {
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
         let started = Instant::now();
         let deadline = deadline(&req);
-        let (start, mut plan) = match self.plan(req.get_ref()) {
-            Ok(v) => v,
+        let cmd = match convert::predict_command(req.get_ref(), &self.shape, &self.limits) {
+            Ok(cmd) => cmd,
             Err(e) => {
                 return Err(finish::<pb::PredictChunk>("PredictStream", started, Err(e))
                     .expect_err("an error stays an error"))
@@ -412,27 +364,39 @@ impl pb::cknet_server::Cknet for CknetService {
         };
         let (tx, rx) =
             tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(4);
-        let model = self.model.clone();
-        let pool = self.pool.clone();
+        let (model, pool) = (self.model.clone(), self.pool.clone());
         tokio::spawn(async move {
-            let sender = tx.clone();
-            let result = pool
-                .run(deadline, move |token| {
-                    plan.z0 = match start {
-                        Ok(z) => z,
-                        Err(states) => model.encode(1, states)?.0,
-                    };
-                    stream_chunks(&model, &plan, token, &sender)
-                })
-                .await;
-            if let Err(e) = result {
-                let _ = tx.send(Err(e.into())).await;
+            if let Err(e) = stream_chunks(model, pool, cmd, deadline, &tx).await {
+                // Never wait on a client that does not read: the error is dropped if the buffer is full.
+                let _ = tx.try_send(Err(e.into()));
             }
         });
         tracing::debug!(method = "PredictStream", "stream started");
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
+    }
+
+    async fn plan(
+        &self,
+        req: Request<pb::PlanRequest>,
+    ) -> std::result::Result<Response<pb::PlanResponse>, Status> {
+        let started = Instant::now();
+        let deadline = deadline(&req);
+        let result = async {
+            if self.model.readout.is_none() {
+                return Err(crate::control::Error::NoReadout.into());
+            }
+            let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
+            let (model, regulators) = (self.model.clone(), self.regulators.clone());
+            self.pool
+                .run(deadline, move |token| {
+                    plan_job(&model, &regulators, cmd, token)
+                })
+                .await
+        }
+        .await;
+        finish("Plan", started, result)
     }
 
     async fn get_eigenvalues(
@@ -443,9 +407,10 @@ impl pb::cknet_server::Cknet for CknetService {
         let with_vectors = req.get_ref().eigenvectors;
         let eigenvalues = self
             .model
+            .facts
             .eigenvalues
             .iter()
-            .zip(&self.model.eigenvectors)
+            .zip(&self.model.facts.eigenvectors)
             .map(|(e, v)| pb::Eigenvalue {
                 re: e.re,
                 im: e.im,
@@ -480,7 +445,7 @@ impl pb::cknet_server::Cknet for CknetService {
         _req: Request<pb::GetControllabilityRequest>,
     ) -> std::result::Result<Response<pb::GetControllabilityResponse>, Status> {
         let started = Instant::now();
-        let c = &self.model.controllability;
+        let c = &self.model.facts.controllability;
         let reply = pb::GetControllabilityResponse {
             dim: c.dim as u32,
             kalman_rank: c.kalman_rank as u32,
@@ -518,10 +483,10 @@ impl pb::cknet_server::Cknet for CknetService {
 }
 
 /// Decodes the latents of `steps` for every candidate of a rollout `[K, h + 1, L]`:
-/// `[K, len(steps), c', H, W]` in the plan's format, or `None` when no step is asked for.
+/// `[K, len(steps), c', H, W]` in the rollout's format, or `None` when no step is asked for.
 fn decode_steps(
-    model: &LoadedModel,
-    plan: &PredictPlan,
+    model: &Inference,
+    rollout: &Rollout,
     latents: &[f32],
     steps: &[usize],
     token: &CancelToken,
@@ -530,59 +495,93 @@ fn decode_steps(
         return Ok(None);
     }
     let (l, m) = (model.latent(), &model.config.model);
-    let mut selected = Vec::with_capacity(plan.candidates * steps.len() * l);
-    for k in 0..plan.candidates {
+    let mut selected = Vec::with_capacity(rollout.candidates * steps.len() * l);
+    for k in 0..rollout.candidates {
         for &s in steps {
-            let at = (k * (plan.horizon + 1) + s) * l;
+            let at = (k * (rollout.horizon + 1) + s) * l;
             selected.extend_from_slice(&latents[at..at + l]);
         }
     }
-    let values = model.decode(&selected, token)?;
+    let values = model
+        .decode(&selected, &|| token.stopped())
+        .map_err(|e| token.explain(e))?;
     let shape = [
-        plan.candidates,
+        rollout.candidates,
         steps.len(),
         m.out_channels,
         m.height,
         m.width,
     ];
-    Ok(Some(convert::decoded_frames(plan.format, &shape, &values)))
+    Ok(Some(convert::decoded_frames(
+        rollout.format,
+        &shape,
+        &values,
+    )))
 }
 
-/// Sends the prediction in chunks of `plan.chunk_steps` steps; stops when the client goes away.
-fn stream_chunks(
-    model: &LoadedModel,
-    plan: &PredictPlan,
-    token: &CancelToken,
+/// Sends a prediction in chunks of `chunk_steps` steps. The rollout is one pool job and each chunk's
+/// frames another, while the sending happens here, on the runtime: a compute thread never waits for
+/// the client to read. A client that reads nothing for [`STREAM_SEND_TIMEOUT`] loses the stream.
+async fn stream_chunks(
+    model: Arc<Inference>,
+    pool: Arc<Pool>,
+    cmd: PredictCommand,
+    deadline: Option<Instant>,
     tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::PredictChunk, Status>>,
 ) -> Result<()> {
-    let l = model.latent();
-    let (k, h) = (plan.candidates, plan.horizon);
-    let latents = model.rollout(&plan.z0, &plan.controls, k, h);
+    let PredictCommand { start, rollout } = cmd;
+    let rollout = Arc::new(rollout);
+    let (m, r) = (model.clone(), rollout.clone());
+    let latents = Arc::new(
+        pool.run(deadline, move |token| {
+            let z0 = start_latent(&m, start, token)?;
+            trajectories(&m, &r, &z0)
+        })
+        .await?,
+    );
+    let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
     let mut first = 0;
     while first <= h {
-        token.check()?;
-        let last = (first + plan.chunk_steps).min(h + 1);
+        let last = (first + rollout.chunk_steps).min(h + 1);
         let len = last - first;
         let mut chunk = Vec::with_capacity(k * len * l);
         for c in 0..k {
             let at = (c * (h + 1) + first) * l;
             chunk.extend_from_slice(&latents[at..at + len * l]);
         }
-        let steps: Vec<usize> = plan
+        let steps: Vec<usize> = rollout
             .frame_steps
             .iter()
             .copied()
             .filter(|s| (first..last).contains(s))
             .collect();
-        let frames = decode_steps(model, plan, &latents, &steps, token)?;
+        let frames = if steps.is_empty() {
+            None
+        } else {
+            let (m, r, z, s) = (
+                model.clone(),
+                rollout.clone(),
+                latents.clone(),
+                steps.clone(),
+            );
+            pool.run(deadline, move |token| decode_steps(&m, &r, &z, &s, token))
+                .await?
+        };
         let message = pb::PredictChunk {
             first_step: first as u32,
             latents: Some(convert::tensor(&[k, len, l], &chunk)),
             frame_steps: steps.iter().map(|&s| s as u32).collect(),
             frames,
         };
-        if tx.blocking_send(Ok(message)).is_err() {
-            return Err(ServeError::Cancelled);
+        match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(message))).await {
+            Ok(Ok(())) => {}
+            Ok(Err(_)) => return Err(ServeError::Cancelled),
+            Err(_) => {
+                return Err(ServeError::DeadlineExceeded(format!(
+                    "{} s waiting for the client to read the stream",
+                    STREAM_SEND_TIMEOUT.as_secs()
+                )))
+            }
         }
         first = last;
     }

@@ -1,7 +1,6 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use super::{train as run_training, ScheduleChanges, TrainOptions};
-use crate::checkpoint::Checkpoint;
 use crate::model::{Config, EncoderKind, LatentActivation, Preset};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -263,25 +262,23 @@ pub struct InspectArgs {
 }
 
 pub fn inspect(args: InspectArgs) -> Result<()> {
-    let ckpt = Checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)?;
-    let (a, b) = ckpt.system_matrices()?;
-    let eig = crate::analysis::eigenvalues(&a, ckpt.config.model.dt);
-    let ctrl = crate::analysis::controllability(&a, &b, ckpt.config.train.rank_tolerance);
+    let model = crate::infer::Inference::load(&args.checkpoint)?;
+    let (eig, ctrl) = (&model.facts.eigenvalues, &model.facts.controllability);
     if args.json {
         let report = serde_json::json!({
-            "config": ckpt.config,
-            "parameters": ckpt.parameter_count(),
-            "provenance": ckpt.provenance,
+            "config": model.config,
+            "parameters": model.parameters,
+            "provenance": model.provenance,
             "eigenvalues": eig,
             "controllability": ctrl,
         });
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    let m = &ckpt.config.model;
+    let m = &model.config.model;
     println!(
         "model      {} ({:?} encoder, latent activation {:?})",
-        ckpt.config.name, m.encoder, m.latent_activation
+        model.config.name, m.encoder, m.latent_activation
     );
     println!(
         "input      c={} x {}x{}, output c'={}, L={}, n={}, dt={} s",
@@ -293,8 +290,8 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         m.mlp_hidden,
         m.flat_features()
     );
-    println!("parameters {}", ckpt.parameter_count());
-    let p = &ckpt.provenance;
+    println!("parameters {}", model.parameters);
+    let p = &model.provenance;
     println!(
         "trained    {} steps, val loss {}, {:.0} s wall, dataset {}, {}",
         p.steps,
@@ -323,7 +320,7 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         ctrl.condition_number
     );
     println!("eigenvalues of A (|λ|, angle rad, ln(λ)/dt):");
-    for e in &eig {
+    for e in eig {
         println!(
             "  {:+.5} {:+.5}i   |λ| {:.5}  ∠ {:+.4}   {:+.4} {:+.4}i /s",
             e.re, e.im, e.magnitude, e.angle, e.continuous_re, e.continuous_im

@@ -53,6 +53,8 @@ pub enum Error {
     },
     #[error("invalid config: {0}")]
     Config(String),
+    #[error("analysis of the learned (A, B): {0}")]
+    Analysis(#[from] crate::analysis::Error),
     #[error("dataset {dataset} does not fit the model: {reason}")]
     DatasetMismatch { dataset: PathBuf, reason: String },
     #[error("the {term} loss became {value} at step {step}; stopped without updating the weights. The last good checkpoint ({checkpoint}) is kept. Lower the learning rate or raise the warm-up and resume.")]
@@ -369,7 +371,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             trainee.load(&ckpt.tensors)?;
             provenance.init_from = Some(format!(
                 "{} (model {}, step {}, {:.0} s of training)",
-                init.display(),
+                recorded_path(init),
                 ckpt.config.name,
                 ckpt.provenance.steps,
                 ckpt.provenance.wall_seconds
@@ -454,7 +456,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         provenance.steps = step;
         provenance.converged = converged;
         provenance.val_loss = val_loss.or(provenance.val_loss);
-        provenance.created_unix = checkpoint::unix_now();
+        provenance.created_unix = unix_now();
         provenance.wall_seconds = wall_before + run_started.elapsed().as_secs_f64();
         // Optimizer state first, under its step's name; older ones go once the checkpoint is written.
         let optim_path = opts.out.join(optimizer_file(step));
@@ -468,6 +470,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             config: config.clone(),
             provenance: provenance.clone(),
             tensors: trainee.tensors(),
+            readout: None,
         }
         .save(&ckpt_path)?;
         remove_stale_optimizer_files(&opts.out, step);
@@ -553,8 +556,10 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         // Validation depends only on the step number, so an interrupted run logs what an uninterrupted one would.
         if done % t.val_every == 0 || done == t.steps {
             let val = validation_loss(&trainee, &val_batches, &t)?;
-            let (a, b) = checkpoint::system_matrices(&trainee.model.a, trainee.model.b.as_ref())?;
-            let c = crate::analysis::controllability(&a, &b, t.rank_tolerance);
+            let (a, b) = trainee.model.flat_matrices()?;
+            let m = &trainee.model.config;
+            let (a, b) = crate::analysis::matrices_from_rows(&a, &b, m.latent, m.controls);
+            let c = crate::analysis::controllability(&a, &b, t.rank_tolerance)?;
             record.val_loss = Some(val);
             record.kalman_rank = Some(c.kalman_rank);
             record.pbh_controllable = Some(c.pbh_controllable);
@@ -703,4 +708,26 @@ fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
         .map(|line| format!("{line}\n"))
         .collect();
     crate::fsio::atomic_write(path, kept.as_bytes()).map_err(io_err(path))
+}
+
+/// Seconds since the Unix epoch (0 if the clock is before it), for checkpoint provenance.
+fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+/// A path as a checkpoint records it: relative paths as given, absolute ones by their last two
+/// components (run folder and file), so that no build machine's layout ends up in a shipped file.
+fn recorded_path(path: &std::path::Path) -> String {
+    if path.is_relative() {
+        return path.display().to_string();
+    }
+    let tail: Vec<_> = path.components().rev().take(2).collect();
+    tail.iter()
+        .rev()
+        .map(|c| c.as_os_str().to_string_lossy())
+        .collect::<Vec<_>>()
+        .join("/")
 }

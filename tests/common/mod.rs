@@ -1,15 +1,15 @@
 //! Helpers shared by the integration tests: a tiny synthetic dataset.
 #![allow(dead_code)]
 
-use candle_core::Device;
 use cknet::checkpoint::Checkpoint;
 use cknet::data::dataset::{write_split, DatasetMeta, EpisodeData, FORMAT_VERSION};
 use cknet::data::Split;
 use cknet::env::EnvKind;
 use cknet::env::Preprocess;
-use cknet::model::{init::fresh_model, Preset};
+use cknet::infer::Inference;
+use cknet::model::Preset;
 use cknet::serve::pb::cknet_client::CknetClient;
-use cknet::serve::{serve, LoadedModel, ServeOptions};
+use cknet::serve::{serve, ServeOptions};
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
@@ -73,7 +73,7 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
 
 pub struct Running {
     pub addr: std::net::SocketAddr,
-    pub model: Arc<LoadedModel>,
+    pub model: Arc<Inference>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     server: tokio::task::JoinHandle<()>,
 }
@@ -96,19 +96,7 @@ impl Running {
 
 /// A randomly initialised checkpoint of `config`.
 pub fn fresh_checkpoint(config: cknet::model::Config, seed: u64) -> Checkpoint {
-    let (vars, _) = fresh_model(&config.model, seed, &Device::Cpu).unwrap();
-    let tensors = vars
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    Checkpoint {
-        config,
-        provenance: Default::default(),
-        tensors,
-    }
+    Checkpoint::fresh(config, seed).unwrap()
 }
 
 /// A tiny trained run of `steps` steps on `data`.
@@ -132,18 +120,22 @@ pub fn tiny_run(data: &Path, steps: usize) -> tempfile::TempDir {
 }
 
 /// A tiny random model that knows how to preprocess 60×40 RGB images to its 16×16 input.
-pub fn tiny_model() -> Arc<LoadedModel> {
+pub fn tiny_model() -> Arc<Inference> {
     let mut config = Preset::Tiny.config();
     let mut pre = Preprocess::mountaincar();
     pre.height = 16;
     pre.width = 16;
     config.model.preprocess = Some(pre);
     let ckpt = fresh_checkpoint(config, 11);
-    Arc::new(LoadedModel::from_checkpoint(ckpt).unwrap())
+    Arc::new(Inference::from_checkpoint(ckpt).unwrap())
 }
 
 pub async fn start(options: ServeOptions) -> Running {
-    let model = tiny_model();
+    start_model(tiny_model(), options).await
+}
+
+/// Serves `model` in-process on 127.0.0.1:0.
+pub async fn start_model(model: Arc<Inference>, options: ServeOptions) -> Running {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();

@@ -1,0 +1,202 @@
+//! Task read-outs: a linear map `y = C z + d` from the latent to physical quantities (the simulator's
+//! state), fitted by ridge regression. A controller states its goal and its cost in `y`, which means
+//! something to a person, instead of in the latent, which does not.
+
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+/// Ridge on the normal equations (bias column included), small against latent variances of ~1e-2.
+pub const DEFAULT_RIDGE: f64 = 1e-3;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Error {
+    #[error("read-out fit: {0}")]
+    Shape(String),
+    #[error("read-out fit: the normal equations are singular (too few or identical samples)")]
+    Singular,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Readout {
+    /// What each output is (e.g. `position`, `velocity`).
+    pub names: Vec<String>,
+    /// Latent size L.
+    pub latent: usize,
+    /// `C`, row-major `[m, L]`.
+    pub c: Vec<f64>,
+    /// `d`, `[m]`.
+    pub d: Vec<f64>,
+    /// R² of each output on the samples it was fitted on.
+    pub r2: Vec<f64>,
+    /// How many samples, and from where (free text, e.g. the dataset id and split).
+    pub samples: usize,
+    pub fitted_on: String,
+}
+
+impl Readout {
+    /// Least squares with a ridge of `ridge` on `[z, 1]`: latents `z` `[N, L]`, targets `y` `[N, m]`.
+    pub fn fit(
+        z: &[f32],
+        latent: usize,
+        y: &[f64],
+        names: Vec<String>,
+        ridge: f64,
+        fitted_on: String,
+    ) -> Result<Self, Error> {
+        let m = names.len();
+        if latent == 0 || m == 0 || !z.len().is_multiple_of(latent) {
+            return Err(Error::Shape(format!(
+                "{} latent values are not rows of L = {latent}, or no outputs",
+                z.len()
+            )));
+        }
+        let n = z.len() / latent;
+        if y.len() != n * m {
+            return Err(Error::Shape(format!(
+                "{} target values, {n} samples of {m} outputs need {}",
+                y.len(),
+                n * m
+            )));
+        }
+        let design = DMatrix::from_fn(n, latent + 1, |i, j| {
+            if j < latent {
+                z[i * latent + j] as f64
+            } else {
+                1.0
+            }
+        });
+        let targets = DMatrix::from_row_slice(n, m, y);
+        let gram = design.transpose() * &design + DMatrix::identity(latent + 1, latent + 1) * ridge;
+        let coef = gram
+            .cholesky()
+            .ok_or(Error::Singular)?
+            .solve(&(design.transpose() * &targets)); // [L + 1, m]
+        let fitted = &design * &coef;
+        let r2 = (0..m)
+            .map(|j| {
+                let col = targets.column(j);
+                let mean = col.mean();
+                let total: f64 = col.iter().map(|v| (v - mean).powi(2)).sum();
+                let residual: f64 = col
+                    .iter()
+                    .zip(fitted.column(j).iter())
+                    .map(|(a, b)| (a - b).powi(2))
+                    .sum();
+                1.0 - residual / total.max(1e-300)
+            })
+            .collect();
+        Ok(Self {
+            names,
+            latent,
+            c: (0..m)
+                .flat_map(|r| (0..latent).map(move |j| (r, j)))
+                .map(|(r, j)| coef[(j, r)])
+                .collect(),
+            d: (0..m).map(|r| coef[(latent, r)]).collect(),
+            r2,
+            samples: n,
+            fitted_on,
+        })
+    }
+
+    /// Number of outputs m.
+    pub fn outputs(&self) -> usize {
+        self.names.len()
+    }
+
+    /// `y = C z + d` for one latent `[L]`.
+    pub fn apply(&self, z: &[f32]) -> Vec<f64> {
+        self.c
+            .chunks_exact(self.latent)
+            .zip(&self.d)
+            .map(|(row, d)| d + row.iter().zip(z).map(|(c, &v)| c * v as f64).sum::<f64>())
+            .collect()
+    }
+
+    /// `y` for each row of latents `[N, L]`: `[N, m]`.
+    pub fn apply_rows(&self, z: &[f32]) -> Vec<f64> {
+        z.chunks_exact(self.latent)
+            .flat_map(|row| self.apply(row))
+            .collect()
+    }
+
+    /// `C` as a matrix `[m, L]`.
+    pub fn c_matrix(&self) -> DMatrix<f64> {
+        DMatrix::from_row_slice(self.outputs(), self.latent, &self.c)
+    }
+
+    pub fn d_vector(&self) -> DVector<f64> {
+        DVector::from_column_slice(&self.d)
+    }
+
+    /// Checks the sizes and that every number is finite (a read-out from a file).
+    pub fn validate(&self, latent: usize) -> Result<(), Error> {
+        let m = self.outputs();
+        if self.latent != latent
+            || self.c.len() != m * latent
+            || self.d.len() != m
+            || self.r2.len() != m
+        {
+            return Err(Error::Shape(format!(
+                "C is {} values for {m} outputs of L = {} (the model's L is {latent}), d {}, R² {}",
+                self.c.len(),
+                self.latent,
+                self.d.len(),
+                self.r2.len()
+            )));
+        }
+        if self.c.iter().chain(&self.d).any(|v| !v.is_finite()) {
+            return Err(Error::Shape("C or d has a non-finite entry".into()));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_synthetic_linear_map_is_recovered_exactly() {
+        let (l, n) = (3, 40);
+        let c = [0.5, -1.0, 2.0, 0.0, 3.0, 0.25];
+        let d = [0.1, -0.7];
+        let mut z = Vec::new();
+        let mut y = Vec::new();
+        for i in 0..n {
+            let row: Vec<f32> = (0..l)
+                .map(|j| ((i * 7 + j * 13) % 17) as f32 / 17.0 - 0.5)
+                .collect();
+            for r in 0..2 {
+                y.push(d[r] + (0..l).map(|j| c[r * l + j] * row[j] as f64).sum::<f64>());
+            }
+            z.extend(row);
+        }
+        let names = vec!["a".to_string(), "b".to_string()];
+        let fit = Readout::fit(&z, l, &y, names, 1e-12, "synthetic".into()).unwrap();
+        for (got, want) in fit.c.iter().zip(&c) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        for (got, want) in fit.d.iter().zip(&d) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        assert!(fit.r2.iter().all(|&r| r > 1.0 - 1e-9));
+        let y0 = fit.apply(&z[..l]);
+        assert!((y0[0] - y[0]).abs() < 1e-6 && (y0[1] - y[1]).abs() < 1e-6);
+        fit.validate(l).unwrap();
+        assert!(fit.validate(l + 1).is_err());
+    }
+
+    #[test]
+    fn mismatched_targets_are_errors() {
+        let err = Readout::fit(
+            &[0.0; 6],
+            3,
+            &[0.0; 3],
+            vec!["a".into()],
+            1e-3,
+            String::new(),
+        );
+        assert!(matches!(err, Err(Error::Shape(_))));
+    }
+}

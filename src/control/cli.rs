@@ -1,0 +1,334 @@
+//! `cknet readout` (fit a checkpoint's task read-out) and `cknet control` (steer a built-in simulator
+//! from its pixels).
+
+use super::episode::{self, Controller, Episode, LocalController};
+use super::remote::RemoteController;
+use super::{CemSettings, Method, NamedCost, Planner, Task};
+use crate::checkpoint::Checkpoint;
+use crate::data::{Dataset, Split};
+use crate::env::EnvKind;
+use crate::infer::Inference;
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use rand::SeedableRng;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, Args)]
+pub struct ReadoutArgs {
+    /// Checkpoint whose encoder the read-out is fitted for.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Dataset folder made by `cknet collect` for the same environment.
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_enum, default_value_t = Split::Train)]
+    pub split: Split,
+    /// Where to write the checkpoint with its read-out [default: over --model, atomically].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Fits `y = C z + d` from the split's encodings to its recorded states and stores it in the
+/// checkpoint.
+pub fn readout(args: ReadoutArgs) -> Result<()> {
+    let device = candle_core::Device::Cpu;
+    let mut ckpt = Checkpoint::load(&args.model, &device)?;
+    let data = Dataset::open_split(&args.data, args.split)?;
+    let m = &ckpt.config.model;
+    if data.frame_size() != (m.height, m.width) {
+        bail!(
+            "{}: frames are {:?}, the model takes {}x{}",
+            args.data.display(),
+            data.frame_size(),
+            m.height,
+            m.width
+        );
+    }
+    let model = Inference::from_checkpoint(ckpt.clone())?;
+    let fit = crate::eval::fit_readout(&model, &data)?;
+    for (name, r2) in fit.names.iter().zip(&fit.r2) {
+        println!("{name:>10}: R² {r2:.4}");
+    }
+    println!("fitted on {} samples of {}", fit.samples, fit.fitted_on);
+    ckpt.readout = Some(fit);
+    let out = args.out.unwrap_or(args.model);
+    ckpt.save(&out)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PlannerKind {
+    /// Infinite-horizon LQR on (A, B) with the cost on the read-out (quadratic goals only).
+    Lqr,
+    /// Cross-entropy sampling MPC over candidate control sequences.
+    Cem,
+}
+
+#[derive(Debug, Args)]
+pub struct ControlArgs {
+    /// The plant: a built-in simulator, reset from Gymnasium's distribution each episode.
+    #[arg(long, value_enum)]
+    pub env: EnvKind,
+    /// Checkpoint with a task read-out, planned with in this process [default: the shipped model for
+    /// --env].
+    #[arg(long, conflicts_with = "server")]
+    pub model: Option<PathBuf>,
+    /// Plan through a running `cknet serve` at this address (host:port) instead: each step sends the
+    /// preprocessed frame stack in a Plan call.
+    #[arg(long)]
+    pub server: Option<String>,
+    /// Planner [default: cem for mountaincar (its energy cost), lqr for cartpole].
+    #[arg(long, value_enum)]
+    pub planner: Option<PlannerKind>,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Episode i starts from the reset distribution seeded with seed + i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Planning horizon in steps [default: 30 for cem, 10 for lqr].
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// CEM: candidate sequences per iteration.
+    #[arg(long, default_value_t = 128)]
+    pub candidates: usize,
+    /// CEM: sampling rounds per control step.
+    #[arg(long, default_value_t = 3)]
+    pub iterations: usize,
+    /// Steps before an episode is cut [default: Gymnasium's, 999 for mountaincar, 500 for cartpole].
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Draw the first episode's camera frames, every 10 steps, to this PNG.
+    #[arg(long)]
+    pub strip: Option<PathBuf>,
+    /// Plot the first episode's true state against the controller's read-out to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+/// The default task of each environment: MountainCar pumps energy; CartPole holds the pole upright at
+/// the centre.
+pub fn default_task(env: EnvKind, horizon: usize) -> Task {
+    match env {
+        EnvKind::MountainCar => Task {
+            target: vec![],
+            q: vec![],
+            r: 1e-3,
+            named: Some(NamedCost::MountainCarEnergy),
+            u_min: -1.0,
+            u_max: 1.0,
+            horizon,
+        },
+        EnvKind::CartPole => Task {
+            target: vec![0.0; 4],
+            q: vec![1.0, 0.1, 10.0, 0.1],
+            r: 0.1,
+            named: None,
+            u_min: -1.0,
+            u_max: 1.0,
+            horizon,
+        },
+    }
+}
+
+pub fn control(args: ControlArgs) -> Result<()> {
+    let kind = args.planner.unwrap_or(match args.env {
+        EnvKind::MountainCar => PlannerKind::Cem,
+        EnvKind::CartPole => PlannerKind::Lqr,
+    });
+    let horizon = args.horizon.unwrap_or(match kind {
+        PlannerKind::Cem => 30,
+        PlannerKind::Lqr => 10,
+    });
+    let method = match kind {
+        PlannerKind::Lqr => Method::Lqr,
+        PlannerKind::Cem => Method::Cem(CemSettings {
+            candidates: args.candidates,
+            iterations: args.iterations,
+            elites: (args.candidates / 10).max(2),
+            seed: args.seed,
+            ..Default::default()
+        }),
+    };
+    let task = default_task(args.env, horizon);
+    let (mut controller, names, model_name, model_env): (Box<dyn Controller>, _, _, _) = match &args
+        .server
+    {
+        Some(addr) => {
+            let remote = RemoteController::connect(addr, &task, method)?;
+            let m = remote.model.clone();
+            (Box::new(remote), m.readout_names, m.name, m.env)
+        }
+        None => {
+            let path = args
+                .model
+                .clone()
+                .unwrap_or_else(|| default_model(args.env));
+            let model = Arc::new(
+                Inference::load(&path).with_context(|| format!("loading {}", path.display()))?,
+            );
+            let planner = Planner::new(model.clone(), task, method)?;
+            let names = model
+                .readout
+                .as_ref()
+                .map(|r| r.names.clone())
+                .unwrap_or_default();
+            let env = model.config.model.env.map(|e| e.name().to_string());
+            let name = model.config.name.clone();
+            let local = LocalController::new(model, planner).map_err(anyhow::Error::msg)?;
+            (Box::new(local), names, name, env.unwrap_or_default())
+        }
+    };
+    if !model_env.is_empty() && model_env != args.env.name() {
+        bail!(
+            "the model {model_name} was trained on {model_env}, not {}",
+            args.env
+        );
+    }
+    let max_steps = args.max_steps.unwrap_or(episode::step_limit(args.env));
+    let mut episodes = Vec::with_capacity(args.episodes);
+    for i in 0..args.episodes {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed + i as u64);
+        let mut sim = args.env.reset(&mut rng);
+        let keep = (i == 0 && args.strip.is_some()).then_some(10);
+        let ep = episode::run(sim.as_mut(), controller.as_mut(), max_steps, keep)?;
+        println!("episode {i}: {}", describe(&ep));
+        if i == 0 {
+            draw_first_episode(&args, &ep, &names, &model_name)?;
+        }
+        episodes.push(ep);
+    }
+    println!("{}", summary(args.env, kind, &episodes));
+    Ok(())
+}
+
+/// One episode's line: outcome, steps and where the step time went.
+fn describe(ep: &Episode) -> String {
+    let (p50, p95) = percentiles(ep);
+    let part = |f: fn(&episode::StepTiming) -> f64| median(ep.timings.iter().map(f));
+    let split = if part(|t| t.rpc_ms) > 0.0 {
+        format!(
+            "preprocess {:.2}, Plan call (encode + plan on the daemon) {:.2}",
+            part(|t| t.preprocess_ms),
+            part(|t| t.rpc_ms)
+        )
+    } else {
+        format!(
+            "preprocess {:.2}, encode {:.2}, plan {:.2}",
+            part(|t| t.preprocess_ms),
+            part(|t| t.encode_ms),
+            part(|t| t.plan_ms)
+        )
+    };
+    format!(
+        "{} after {} steps; control step p50 {p50:.2} ms, p95 {p95:.2} ms ({split}, medians)",
+        if ep.success { "success" } else { "failure" },
+        ep.steps,
+    )
+}
+
+fn default_model(env: EnvKind) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(format!("{}.safetensors", env.name()))
+}
+
+fn median(values: impl Iterator<Item = f64>) -> f64 {
+    quantile(values.collect(), 0.5)
+}
+
+fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// p50 and p95 of an episode's control step time.
+fn percentiles(ep: &Episode) -> (f64, f64) {
+    let t: Vec<f64> = ep.timings.iter().map(|t| t.control_ms()).collect();
+    (quantile(t.clone(), 0.5), quantile(t, 0.95))
+}
+
+/// The JSON summary line.
+pub fn summary(env: EnvKind, planner: PlannerKind, episodes: &[Episode]) -> serde_json::Value {
+    let successes = episodes.iter().filter(|e| e.success).count();
+    let times: Vec<f64> = episodes
+        .iter()
+        .flat_map(|e| e.timings.iter().map(|t| t.control_ms()))
+        .collect();
+    let n = episodes.len().max(1) as f64;
+    serde_json::json!({
+        "env": env.name(),
+        "planner": planner.to_possible_value().map(|v| v.get_name().to_string()),
+        "episodes": episodes.len(),
+        "successes": successes,
+        "success_rate": successes as f64 / n,
+        "mean_steps": episodes.iter().map(|e| e.steps as f64).sum::<f64>() / n,
+        "step_ms_p50": quantile(times.clone(), 0.5),
+        "step_ms_p95": quantile(times, 0.95),
+    })
+}
+
+fn draw_first_episode(
+    args: &ControlArgs,
+    ep: &Episode,
+    names: &[String],
+    model_name: &str,
+) -> Result<()> {
+    if let Some(path) = &args.strip {
+        let pre = args.env.default_preprocess();
+        let row: Vec<Vec<f32>> = ep
+            .frames
+            .iter()
+            .take(24)
+            .map(|f| pre.apply(f).into_iter().map(|v| v as f32 / 255.0).collect())
+            .collect();
+        crate::plot::strip(path, &[row], pre.height, pre.width, 2)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.plot {
+        // Outputs differ in scale by orders of magnitude: each is divided by its largest true |value|.
+        let mut lines = Vec::new();
+        for (j, name) in names.iter().enumerate() {
+            let scale = ep.states.iter().map(|s| s[j].abs()).fold(1e-12, f64::max);
+            let line = |label: String, ys: Vec<f64>| crate::plot::Line {
+                name: label,
+                points: ys
+                    .into_iter()
+                    .enumerate()
+                    .map(|(k, y)| (k as f64, y / scale))
+                    .collect(),
+            };
+            lines.push(line(
+                format!("{name} (true, /{scale:.3})"),
+                ep.states.iter().map(|s| s[j]).collect(),
+            ));
+            lines.push(line(
+                format!("{name} (read-out)"),
+                ep.readouts.iter().map(|y| y[j]).collect(),
+            ));
+        }
+        lines.push(crate::plot::Line {
+            name: "control u".into(),
+            points: ep
+                .controls
+                .iter()
+                .enumerate()
+                .map(|(k, &u)| (k as f64, u))
+                .collect(),
+        });
+        let title = format!("{} under {model_name} control, episode 0", args.env);
+        let axes = crate::plot::Axes {
+            title: &title,
+            x_label: "control step",
+            y_label: "value / largest true |value|",
+            log_y: false,
+        };
+        crate::plot::lines_plot(path, &axes, &lines)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

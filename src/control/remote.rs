@@ -1,0 +1,195 @@
+//! A controller that plans through a running daemon: it preprocesses its camera frames itself (the same
+//! code the daemon would run) and sends the stacked state with each Plan call. A client of the daemon,
+//! like the tests and `cknet bench serve`.
+
+use super::episode::{Action, Controller, FrameStack, StepTiming};
+use super::{Error, Method, Result, Task};
+use crate::serve::pb::{self, cknet_client::CknetClient};
+use std::time::Instant;
+use tonic::transport::Channel;
+
+/// What the daemon's model looks like, from GetModelInfo.
+#[derive(Debug, Clone)]
+pub struct RemoteModel {
+    pub name: String,
+    pub env: String,
+    pub controls: usize,
+    pub readout_names: Vec<String>,
+}
+
+pub struct RemoteController {
+    runtime: tokio::runtime::Runtime,
+    client: CknetClient<Channel>,
+    stack: FrameStack,
+    input: [usize; 3],
+    request: pb::PlanRequest,
+    /// The previous plan shifted by one step, sent back as the next call's warm start.
+    warm: Option<Vec<f32>>,
+    step: u64,
+    pub model: RemoteModel,
+}
+
+fn transport(e: impl std::fmt::Display) -> Error {
+    Error::Planner(format!("daemon: {e}"))
+}
+
+impl RemoteController {
+    /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task`.
+    pub fn connect(addr: &str, task: &Task, method: Method) -> Result<Self> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(transport)?;
+        let url = if addr.contains("://") {
+            addr.to_string()
+        } else {
+            format!("http://{addr}")
+        };
+        let (client, info) = runtime.block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared(url)
+                .map_err(transport)?
+                .tcp_nodelay(true)
+                .connect()
+                .await
+                .map_err(transport)?;
+            let mut client = CknetClient::new(channel);
+            let info = client
+                .get_model_info(pb::GetModelInfoRequest {})
+                .await
+                .map_err(transport)?
+                .into_inner();
+            Ok::<_, Error>((client, info))
+        })?;
+        let pre = info
+            .preprocessing
+            .ok_or_else(|| transport("the served model records no image preprocessing"))?;
+        let preprocess = crate::env::Preprocess {
+            threshold: pre.threshold,
+            crop: crate::env::CropBand {
+                top: pre.crop_top,
+                bottom: pre.crop_bottom,
+                left: pre.crop_left,
+                right: pre.crop_right,
+            },
+            height: pre.height as usize,
+            width: pre.width as usize,
+        };
+        let [c, h, w] = info.input_shape[..] else {
+            return Err(transport("input_shape is not [c, H, W]"));
+        };
+        let (method, candidates, iterations, seed) = match method {
+            Method::Lqr => (pb::PlanMethod::Lqr, 0, 0, 0),
+            Method::Cem(s) => (
+                pb::PlanMethod::Cem,
+                s.candidates as u32,
+                s.iterations as u32,
+                s.seed,
+            ),
+        };
+        let request = pb::PlanRequest {
+            start: None,
+            goal: Some(pb::Goal {
+                target: task.target.clone(),
+                cost: task.named.map(|c| c.name().to_string()).unwrap_or_default(),
+            }),
+            q: task.q.clone(),
+            r: task.r,
+            u_min: Some(task.u_min),
+            u_max: Some(task.u_max),
+            horizon: task.horizon as u32,
+            method: method as i32,
+            candidates,
+            iterations,
+            seed,
+            warm_start: None,
+        };
+        Ok(Self {
+            runtime,
+            client,
+            stack: FrameStack::new(preprocess, c as usize),
+            input: [c as usize, h as usize, w as usize],
+            request,
+            warm: None,
+            step: 0,
+            model: RemoteModel {
+                name: info.name,
+                env: info.env,
+                controls: info.control_dim as usize,
+                readout_names: info.readout.map(|r| r.names).unwrap_or_default(),
+            },
+        })
+    }
+}
+
+impl Controller for RemoteController {
+    fn reset(&mut self) -> Result<()> {
+        self.stack.clear();
+        self.warm = None;
+        Ok(())
+    }
+
+    fn act(&mut self, frame: &image::RgbImage) -> Result<Action> {
+        let t0 = Instant::now();
+        let state = self.stack.push(frame);
+        // The preprocessed pixels are whole bytes: u8 on the wire is exact and 4x smaller than f32.
+        let bytes: Vec<u8> = state.iter().map(|&v| (v * 255.0).round() as u8).collect();
+        let [c, h, w] = self.input;
+        let mut request = self.request.clone();
+        request.start = Some(pb::plan_request::Start::Frames(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(pb::Tensor {
+                shape: vec![1, c as u32, h as u32, w as u32],
+                dtype: pb::Dtype::U8 as i32,
+                data: bytes.into(),
+                values: vec![],
+            })),
+        }));
+        let n = self.model.controls;
+        if self.request.method == pb::PlanMethod::Cem as i32 {
+            request.warm_start = self
+                .warm
+                .as_ref()
+                .map(|w| crate::serve::convert::tensor(&[w.len() / n, n], w));
+            // A new draw each step, as the in-process planner's RNG advances.
+            request.seed = self.request.seed.wrapping_add(self.step);
+        }
+        self.step += 1;
+        let t1 = Instant::now();
+        let reply = self
+            .runtime
+            .block_on(self.client.plan(request))
+            .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
+            .into_inner();
+        let t2 = Instant::now();
+        let controls = crate::serve::convert::dense(
+            reply
+                .controls
+                .as_ref()
+                .ok_or_else(|| transport("no controls"))?,
+            "controls",
+        )
+        .map_err(transport)?;
+        let readouts = crate::serve::convert::dense(
+            reply
+                .readouts
+                .as_ref()
+                .ok_or_else(|| transport("no readouts"))?,
+            "readouts",
+        )
+        .map_err(transport)?;
+        let m = readouts.shape.get(1).copied().unwrap_or(0);
+        let u = &controls.values;
+        self.warm = Some(u[n..].iter().chain(&u[u.len() - n..]).copied().collect());
+        Ok(Action {
+            u: controls.values[..self.model.controls]
+                .iter()
+                .map(|&v| v as f64)
+                .collect(),
+            readout: readouts.values[..m].iter().map(|&v| v as f64).collect(),
+            timing: StepTiming {
+                preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
+                rpc_ms: (t2 - t1).as_secs_f64() * 1e3,
+                ..Default::default()
+            },
+        })
+    }
+}

@@ -1,0 +1,225 @@
+//! The inference core: a checkpoint made ready to encode, roll out, decode and read out, with no
+//! transport. The daemon, `cknet eval` and `cknet bench` call it; none of them touches the network
+//! or A and B directly.
+//!
+//! Layouts are the wire's and the dataset's: states `[N, c, H, W]` with values in [0, 1], latents rows
+//! `[N, L]`, controls `[K, h, n]`, frames `[N, c', H, W]`. Everything is plain `f32` slices, so a
+//! caller needs no candle.
+
+use crate::analysis::{self, Readout, SystemFacts};
+use crate::checkpoint::{self, Checkpoint, Provenance};
+use crate::model::{koopman, Cknet, Config};
+use candle_core::{Device, Tensor};
+use std::path::Path;
+
+/// Latents decoded per candle call; the stop closure is asked between chunks.
+const DECODE_CHUNK: usize = 64;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The caller's stop closure said so (a cancelled call, a passed deadline).
+    #[error("stopped before the computation finished")]
+    Stopped,
+    /// A slice whose length does not fit the model; the message names it.
+    #[error("{0}")]
+    Shape(String),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// What the encoder says of a batch of states.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Encoding {
+    /// `[N, L]`: φ(x), or μ(x) for variational models.
+    pub mean: Vec<f32>,
+    /// `[N, L]` ln σ² of variational models.
+    pub log_variance: Option<Vec<f32>>,
+}
+
+/// A loaded model: the network, A and B as plain row-major f32 for fast rollouts, and the analysis of
+/// (A, B), computed once.
+pub struct Inference {
+    pub config: Config,
+    pub provenance: Provenance,
+    pub net: Cknet,
+    pub parameters: usize,
+    /// Row-major `[L, L]`.
+    pub a: Vec<f32>,
+    /// Row-major `[L, n]` (empty when n = 0).
+    pub b: Vec<f32>,
+    pub facts: SystemFacts,
+    /// The task read-out `y = C z + d`, if the checkpoint has one.
+    pub readout: Option<Readout>,
+}
+
+impl Inference {
+    pub fn load(path: &Path) -> checkpoint::Result<Self> {
+        Self::from_checkpoint(Checkpoint::load(path, &Device::Cpu)?)
+    }
+
+    pub fn from_checkpoint(ckpt: Checkpoint) -> checkpoint::Result<Self> {
+        let net = ckpt.model(&Device::Cpu)?;
+        let (a, b) = net.flat_matrices()?;
+        let m = &ckpt.config.model;
+        let (a64, b64) = analysis::matrices_from_rows(&a, &b, m.latent, m.controls);
+        let facts = SystemFacts::of(a64, b64, m.dt, ckpt.config.train.rank_tolerance)
+            .map_err(|e| checkpoint::Error::Analysis(e.to_string()))?;
+        Ok(Self {
+            parameters: ckpt.parameter_count(),
+            config: ckpt.config,
+            provenance: ckpt.provenance,
+            net,
+            a,
+            b,
+            facts,
+            readout: ckpt.readout,
+        })
+    }
+
+    pub fn latent(&self) -> usize {
+        self.config.model.latent
+    }
+
+    pub fn controls(&self) -> usize {
+        self.config.model.controls
+    }
+
+    /// Values in one input state, `c·H·W`.
+    pub fn state_len(&self) -> usize {
+        let m = &self.config.model;
+        m.stack * m.height * m.width
+    }
+
+    /// Values in one decoded frame stack, `c'·H·W`.
+    pub fn frame_len(&self) -> usize {
+        let m = &self.config.model;
+        m.out_channels * m.height * m.width
+    }
+
+    /// States `[N, c, H, W]` → latents.
+    pub fn encode(&self, states: &[f32]) -> Result<Encoding> {
+        let n = rows(states.len(), self.state_len(), "states")?;
+        let m = &self.config.model;
+        let x = Tensor::from_slice(states, (n, m.stack, m.height, m.width), self.net.device())?;
+        let enc = self.net.encode_cm(&Cknet::to_channel_major(&x)?)?;
+        Ok(Encoding {
+            mean: enc.mean.flatten_all()?.to_vec1()?,
+            log_variance: enc
+                .log_sigma
+                .map(|ls| (ls * 2.0)?.flatten_all()?.to_vec1())
+                .transpose()?,
+        })
+    }
+
+    /// Latents `[N, L]` → frames `[N, c', H, W]`, in chunks; `stop` is asked before each chunk.
+    pub fn decode(&self, latents: &[f32], stop: &dyn Fn() -> bool) -> Result<Vec<f32>> {
+        let l = self.latent();
+        let n = rows(latents.len(), l, "latents")?;
+        let mut out = Vec::with_capacity(n * self.frame_len());
+        for chunk in latents.chunks(DECODE_CHUNK * l) {
+            if stop() {
+                return Err(Error::Stopped);
+            }
+            let z = Tensor::from_slice(chunk, (chunk.len() / l, l), self.net.device())?;
+            let frames = self.net.decode_cm(&z)?.transpose(0, 1)?.contiguous()?;
+            out.extend(frames.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    /// Rolls K starts `[K, L]` forward under controls `[K, h, n]`: `[K, h + 1, L]`, each start first.
+    pub fn rollout(&self, starts: &[f32], controls: &[f32], horizon: usize) -> Result<Vec<f32>> {
+        let k = rows(starts.len(), self.latent(), "starts")?;
+        let want = k * horizon * self.controls();
+        if controls.len() != want {
+            return Err(Error::Shape(format!(
+                "controls: {} values, {k} starts × {horizon} steps × n = {} need {want}",
+                controls.len(),
+                self.controls()
+            )));
+        }
+        Ok(koopman::rollout_f32(
+            &self.a,
+            &self.b,
+            self.latent(),
+            self.controls(),
+            starts,
+            controls,
+            horizon,
+        ))
+    }
+
+    /// K candidate control sequences `[K, h, n]` from one start `[L]`: `[K, h + 1, L]`.
+    pub fn predict(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        candidates: usize,
+        horizon: usize,
+    ) -> Result<Vec<f32>> {
+        if z0.len() != self.latent() {
+            return Err(Error::Shape(format!(
+                "start: {} values, the latent has {}",
+                z0.len(),
+                self.latent()
+            )));
+        }
+        let starts: Vec<f32> = z0
+            .iter()
+            .copied()
+            .cycle()
+            .take(candidates * z0.len())
+            .collect();
+        self.rollout(&starts, controls, horizon)
+    }
+}
+
+/// How many rows of `width` values `len` holds; an error naming `what` if it is not a whole number.
+fn rows(len: usize, width: usize, what: &str) -> Result<usize> {
+    if width == 0 || !len.is_multiple_of(width) {
+        return Err(Error::Shape(format!(
+            "{what}: {len} values are not whole rows of {width}"
+        )));
+    }
+    Ok(len / width)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Preset;
+
+    fn tiny() -> Inference {
+        Inference::from_checkpoint(Checkpoint::fresh(Preset::Tiny.config(), 3).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_errors_naming_the_input() {
+        let inf = tiny();
+        let err = inf.encode(&vec![0.5; inf.state_len() + 1]).unwrap_err();
+        assert!(err.to_string().starts_with("states:"), "{err}");
+        let err = inf.decode(&[0.0; 3], &|| false).unwrap_err();
+        assert!(err.to_string().starts_with("latents:"), "{err}");
+        let z0 = vec![0.0; inf.latent()];
+        let err = inf.predict(&z0, &[0.0; 5], 2, 3).unwrap_err();
+        assert!(err.to_string().starts_with("controls:"), "{err}");
+    }
+
+    #[test]
+    fn decode_stops_when_asked_and_predict_repeats_the_start() {
+        let inf = tiny();
+        let z = vec![0.1; inf.latent() * 3];
+        assert!(matches!(inf.decode(&z, &|| true), Err(Error::Stopped)));
+        let frames = inf.decode(&z, &|| false).unwrap();
+        assert_eq!(frames.len(), 3 * inf.frame_len());
+        let (k, h, n) = (2, 4, inf.controls());
+        let u: Vec<f32> = (0..k * h * n).map(|i| i as f32 * 0.1).collect();
+        let traj = inf.predict(&z[..inf.latent()], &u, k, h).unwrap();
+        assert_eq!(traj.len(), k * (h + 1) * inf.latent());
+        assert_eq!(&traj[..inf.latent()], &z[..inf.latent()]);
+        let second = (h + 1) * inf.latent();
+        assert_eq!(&traj[second..second + inf.latent()], &z[..inf.latent()]);
+    }
+}

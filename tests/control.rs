@@ -1,0 +1,210 @@
+//! Planners on a known linear system, the closed loop, and the read-out stored in a checkpoint.
+
+mod common;
+
+use cknet::analysis::{Readout, SystemFacts};
+use cknet::checkpoint::Checkpoint;
+use cknet::control::{lqr, CemSettings, Error, Method, NamedCost, Planner, Task};
+use cknet::infer::Inference;
+use cknet::model::Preset;
+use nalgebra::DMatrix;
+use std::sync::Arc;
+
+/// A tiny model (L = 4, n = 1) whose dynamics are replaced by a known system
+/// z' = A z + B u with A = diag(1.02, 0.9, 0.8, 0.5), B = (1, 0.5, 0, 0)ᵀ, read out as y = z₀ + 1.
+fn known_system() -> Inference {
+    let mut model =
+        Inference::from_checkpoint(common::fresh_checkpoint(Preset::Tiny.config(), 5)).unwrap();
+    let a = [
+        1.02, 0.0, 0.0, 0.0, 0.0, 0.9, 0.0, 0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0, 0.5,
+    ];
+    let b = [1.0, 0.5, 0.0, 0.0];
+    model.a = a.to_vec();
+    model.b = b.to_vec();
+    let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
+    model.facts = SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
+    model.readout = Some(Readout {
+        names: vec!["x".into()],
+        latent: 4,
+        c: vec![1.0, 0.0, 0.0, 0.0],
+        d: vec![1.0],
+        r2: vec![1.0],
+        samples: 0,
+        fitted_on: "synthetic".into(),
+    });
+    model
+}
+
+fn task(horizon: usize) -> Task {
+    Task {
+        target: vec![3.0],
+        q: vec![1.0],
+        r: 0.5,
+        named: None,
+        u_min: -10.0,
+        u_max: 10.0,
+        horizon,
+    }
+}
+
+#[test]
+fn lqr_gain_is_the_dare_solution_and_drives_the_read_out_to_the_target() {
+    let model = Arc::new(known_system());
+    let mut planner = Planner::new(model.clone(), task(200), Method::Lqr).unwrap();
+    let reg = planner.regulator().unwrap().clone();
+    // The gain equals the one computed from an independent DARE solve of the same cost.
+    let c = DMatrix::from_row_slice(1, 4, &[1.0, 0.0, 0.0, 0.0]);
+    let q = c.transpose() * &c + DMatrix::identity(4, 4) * 1e-6;
+    let sol = lqr::dare(
+        &model.facts.a,
+        &model.facts.b,
+        &q,
+        &DMatrix::from_element(1, 1, 0.5),
+    )
+    .unwrap();
+    assert!((&reg.k - &sol.k).norm() < 1e-9 * sol.k.norm());
+    // The steady state reads out as the target.
+    assert!((reg.z_star[0] + 1.0 - 3.0).abs() < 1e-6, "{}", reg.z_star);
+    let plan = planner.plan(&[0.0; 4]).unwrap();
+    let last = *plan.readouts.last().unwrap();
+    assert!((last - 3.0).abs() < 1e-3, "read-out after 200 steps {last}");
+}
+
+#[test]
+fn bounds_are_respected_by_every_planner() {
+    let model = Arc::new(known_system());
+    let mut tight = task(20);
+    tight.u_min = -0.05;
+    tight.u_max = 0.08;
+    for method in [Method::Lqr, Method::Cem(CemSettings::default())] {
+        let mut planner = Planner::new(model.clone(), tight.clone(), method).unwrap();
+        let plan = planner.plan(&[0.0; 4]).unwrap();
+        assert_eq!(plan.controls.len(), 20);
+        assert!(
+            plan.controls.iter().all(|&u| (-0.05..=0.08).contains(&u)),
+            "{method:?}: {:?}",
+            plan.controls
+        );
+        // The target is far above: LQR's first control is clipped at the upper bound; CEM's (three
+        // rounds from a zero mean) pushes up.
+        if method == Method::Lqr {
+            assert!((plan.controls[0] - 0.08).abs() < 1e-6, "{}", plan.controls[0]);
+        } else {
+            assert!(plan.controls[0] > 0.0, "{}", plan.controls[0]);
+        }
+    }
+}
+
+#[test]
+fn cem_finds_the_quadratic_optimum() {
+    // With the LQR cost-to-go as terminal cost, the optimal finite-horizon sequence follows the LQR
+    // law, so CEM's plan must match LQR's and cost no more.
+    let model = Arc::new(known_system());
+    let z0 = [0.5, -0.2, 0.1, 0.0];
+    let mut lqr = Planner::new(model.clone(), task(3), Method::Lqr).unwrap();
+    let best = lqr.plan(&z0).unwrap();
+    let settings = CemSettings {
+        candidates: 512,
+        iterations: 12,
+        elites: 32,
+        init_std: 0.5,
+        seed: 7,
+    };
+    let mut cem = Planner::new(model, task(3), Method::Cem(settings)).unwrap();
+    let found = cem.plan(&z0).unwrap();
+    for (u, want) in found.controls.iter().zip(&best.controls) {
+        assert!(
+            (u - want).abs() < 0.05,
+            "{:?} vs {:?}",
+            found.controls,
+            best.controls
+        );
+    }
+    assert!(
+        found.cost <= best.cost * (1.0 + 1e-3),
+        "{} vs {}",
+        found.cost,
+        best.cost
+    );
+}
+
+#[test]
+fn bad_tasks_are_refused_naming_the_field() {
+    let model = Arc::new(known_system());
+    let field = |t: Task, method: Method| match Planner::new(model.clone(), t, method) {
+        Err(Error::Invalid { field, .. }) => field,
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("accepted"),
+    };
+    let mut t = task(5);
+    t.target = vec![f64::NAN];
+    assert_eq!(field(t, Method::Lqr), "goal.target");
+    let mut t = task(5);
+    t.target = vec![1.0, 2.0];
+    assert_eq!(field(t, Method::Lqr), "goal.target");
+    let mut t = task(5);
+    t.q = vec![-1.0];
+    assert_eq!(field(t, Method::Lqr), "weights.q");
+    let mut t = task(5);
+    t.r = 0.0;
+    assert_eq!(field(t, Method::Lqr), "weights.r");
+    let mut t = task(5);
+    t.u_min = 1.0;
+    t.u_max = -1.0;
+    assert_eq!(field(t, Method::Lqr), "bounds");
+    assert_eq!(field(task(0), Method::Lqr), "horizon");
+    // The energy cost needs position and velocity read-outs.
+    let mut t = task(5);
+    t.named = Some(NamedCost::MountainCarEnergy);
+    assert_eq!(field(t, Method::Cem(CemSettings::default())), "cost");
+    // No read-out at all.
+    let mut bare = known_system();
+    bare.readout = None;
+    assert!(matches!(
+        Planner::new(Arc::new(bare), task(5), Method::Lqr),
+        Err(Error::NoReadout)
+    ));
+}
+
+#[test]
+fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let run = common::tiny_run(data.path(), 2);
+    let path = run.path().join("checkpoint.safetensors");
+    let mut ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu).unwrap();
+    assert!(ckpt.readout.is_none());
+    let model = Inference::from_checkpoint(ckpt.clone()).unwrap();
+    let train = cknet::data::Dataset::open_split(data.path(), cknet::data::Split::Train).unwrap();
+    let fit = cknet::eval::fit_readout(&model, &train).unwrap();
+    assert_eq!(fit.outputs(), 2);
+    ckpt.readout = Some(fit.clone());
+    ckpt.save(&path).unwrap();
+    let back = Checkpoint::load(&path, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(back.readout, Some(fit));
+}
+
+#[test]
+fn the_mountaincar_model_pumps_the_car_to_the_flag_from_pixels() {
+    // The shipped model with its read-out, in process: a short version of `cknet control`.
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mountaincar.safetensors");
+    let model = Arc::new(Inference::load(&path).unwrap());
+    let settings = CemSettings {
+        candidates: 64,
+        iterations: 2,
+        elites: 6,
+        ..Default::default()
+    };
+    let planner = Planner::new(
+        model.clone(),
+        cknet::control::cli::default_task(cknet::env::EnvKind::MountainCar, 30),
+        Method::Cem(settings),
+    )
+    .unwrap();
+    let mut controller = cknet::control::episode::LocalController::new(model, planner).unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+    let mut sim = cknet::env::EnvKind::MountainCar.reset(&mut rng);
+    let ep = cknet::control::episode::run(sim.as_mut(), &mut controller, 400, None).unwrap();
+    assert!(ep.success, "not at the flag after {} steps", ep.steps);
+}
