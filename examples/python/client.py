@@ -1,9 +1,7 @@
 """A controller-side cknet client: model info, then a batch of candidate control sequences.
 
-Generate the stubs first (grpcio-tools, no system protoc needed):
-    python -m grpc_tools.protoc -I proto --python_out=examples/python --grpc_python_out=examples/python \
-        proto/cknet/v1/cknet.proto
-Then: python examples/python/client.py 127.0.0.1:50051
+Needs the package in python/ (pip install ./python), which carries the generated stubs:
+then: python examples/python/client.py 127.0.0.1:50051
 """
 
 import struct

@@ -1,18 +1,31 @@
 #!/usr/bin/env bash
-# Generates the Python stubs, starts `cknet serve` on a free loopback port with the shipped default model,
-# runs client.py against it, and stops the server. Usage: run_against_server.sh PATH_TO_CKNET_BINARY
+# Installs the Python package (python/), checks its committed stubs against the proto, starts `cknet serve`
+# on a free loopback port with the shipped default model, and runs against it: the package's reference
+# tests (numpy encode/rollout/decode against the daemon), the example client, and a short control run
+# with Gymnasium's MountainCarContinuous as the plant. Usage: run_against_server.sh PATH_TO_CKNET_BINARY
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 bin=${1:-target/debug/cknet}
 venv=target/py-client-venv
-if [ ! -x "$venv/bin/python" ]; then
+# Gymnasium renders through pygame; no display here.
+export SDL_VIDEODRIVER=dummy SDL_AUDIODRIVER=dummy
+py="$venv/bin/python"
+if [ ! -x "$py" ]; then
   python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check grpcio grpcio-tools
 fi
+# grpcio-tools is pinned: the committed stubs are its output, and a different version writes other bytes.
+"$venv/bin/pip" install --quiet --disable-pip-version-check grpcio-tools==1.86.0 "gymnasium[classic-control]" ./python[test]
 out=target/py-client
-mkdir -p "$out"
-"$venv/bin/python" -m grpc_tools.protoc -I proto --python_out="$out" --grpc_python_out="$out" proto/cknet/v1/cknet.proto
-port=$("$venv/bin/python" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+rm -rf "$out" && mkdir -p "$out"
+"$py" -m grpc_tools.protoc -I proto --python_out="$out" --grpc_python_out="$out" proto/cknet/v1/cknet.proto
+for f in cknet_pb2.py cknet_pb2_grpc.py; do
+  if ! cmp -s "$out/cknet/v1/$f" "python/cknet/v1/$f"; then
+    echo "python/cknet/v1/$f is stale: regenerate it with" >&2
+    echo "  $py -m grpc_tools.protoc -I proto --python_out=python --grpc_python_out=python proto/cknet/v1/cknet.proto" >&2
+    exit 1
+  fi
+done
+port=$("$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 "$bin" serve --addr "127.0.0.1:$port" > "$out/server.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null || true; wait $server 2>/dev/null || true' EXIT
@@ -21,7 +34,9 @@ for _ in $(seq 1 100); do
   if ! kill -0 $server 2>/dev/null; then cat "$out/server.log"; exit 1; fi
   sleep 0.1
 done
-PYTHONPATH="$out" "$venv/bin/python" examples/python/client.py "127.0.0.1:$port"
+CKNET_ADDR="127.0.0.1:$port" CKNET_MODEL=models/mountaincar.safetensors "$py" -m pytest -q python/tests
+"$py" examples/python/client.py "127.0.0.1:$port"
+"$py" examples/python/control.py "127.0.0.1:$port" --episodes 2
 kill -TERM $server
 wait $server
-echo "python client: 1 passed, 0 failed"
+echo "python: reference tests, client and control passed"

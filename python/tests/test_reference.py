@@ -1,0 +1,78 @@
+"""The numpy reference against the Rust code: preprocessing on the committed test vector, and
+encode / rollout / decode against a live `cknet serve` (address in CKNET_ADDR) of the same checkpoint
+(path in CKNET_MODEL)."""
+
+import os
+import pathlib
+
+import grpc
+import numpy as np
+import pytest
+
+from cknet import Checkpoint, from_tensor, to_tensor
+from cknet.v1 import cknet_pb2, cknet_pb2_grpc
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+VECTORS = ROOT / "docs" / "vectors"
+TOLERANCE = 1e-5
+
+
+def frame_rgb():
+    from PIL import Image
+
+    return np.asarray(Image.open(VECTORS / "mountaincar-frame.png").convert("RGB"))
+
+
+@pytest.fixture(scope="module")
+def ckpt():
+    return Checkpoint(os.environ.get("CKNET_MODEL", ROOT / "models" / "mountaincar.safetensors"))
+
+
+@pytest.fixture(scope="module")
+def stub():
+    addr = os.environ.get("CKNET_ADDR")
+    if not addr:
+        pytest.skip("CKNET_ADDR is not set (run through examples/python/run_against_server.sh)")
+    channel = grpc.insecure_channel(addr)
+    yield cknet_pb2_grpc.CknetStub(channel)
+    channel.close()
+
+
+def state(ckpt):
+    """Two frames: the test vector, then the same frame shifted 2 px right (a moving car)."""
+    plane = ckpt.preprocess.apply(frame_rgb()).astype(np.float32) / 255.0
+    moved = np.roll(plane, 2, axis=1)
+    return np.stack([plane, moved])[None]
+
+
+def close(got, want, what):
+    err = np.max(np.abs(np.asarray(got, np.float64) - np.asarray(want, np.float64)) / np.maximum(1.0, np.abs(want)))
+    assert err <= TOLERANCE, f"{what}: largest relative difference {err:.2e}"
+
+
+def test_preprocessing_matches_the_test_vector(ckpt):
+    want = np.fromfile(VECTORS / "mountaincar-frame.u8", dtype=np.uint8).reshape(64, 64)
+    got = ckpt.preprocess.apply(frame_rgb())
+    assert np.array_equal(got, want), f"{np.count_nonzero(got != want)} of 4096 bytes differ"
+
+
+def test_encode_matches_the_server(ckpt, stub):
+    x = state(ckpt)
+    reply = stub.Encode(cknet_pb2.EncodeRequest(frames=cknet_pb2.Frames(tensor=to_tensor(x))), timeout=30)
+    close(from_tensor(reply.latent), ckpt.encode(x), "encode")
+
+
+def test_rollout_and_decode_match_the_server(ckpt, stub):
+    z0 = ckpt.encode(state(ckpt))[0].astype(np.float32)
+    h = 30
+    u = np.sin(np.arange(h, dtype=np.float32) / 5.0)[:, None]
+    reply = stub.Predict(
+        cknet_pb2.PredictRequest(
+            latent=to_tensor(z0), horizon=h, controls=to_tensor(u), frame_selection=cknet_pb2.FRAME_SELECTION_LAST
+        ),
+        timeout=30,
+    )
+    latents = from_tensor(reply.latents)[0]
+    close(latents, ckpt.rollout(z0, u), "rollout")
+    frames = from_tensor(reply.frames.tensor)[0, 0]
+    close(frames, ckpt.decode(latents[-1:].astype(np.float64))[0], "decode")
