@@ -6,13 +6,18 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-const COLORS: [RGBColor; 6] = [
+// matplotlib's tab10, so that up to ten lines stay apart.
+const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
     RGBColor(148, 103, 189),
     RGBColor(255, 127, 14),
     RGBColor(127, 127, 127),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
 fn register_font() {
@@ -155,7 +160,11 @@ pub fn lines_plot(path: &Path, axes: &Axes, lines: &[Line]) -> std::io::Result<(
 
 /// A y tick: four significant digits at most, scientific below 1e-3 (loss axes), trailing zeros cut.
 fn tick_label(y: f64) -> String {
-    if y != 0.0 && y.abs() < 1e-3 {
+    // Ticks computed as sums of steps land at ±1e-16 for zero.
+    if y.abs() < 1e-12 {
+        return "0".into();
+    }
+    if y.abs() < 1e-3 {
         return format!("{y:.1e}");
     }
     let fixed = format!("{y:.4}");

@@ -88,7 +88,11 @@ fn bounds_are_respected_by_every_planner() {
         // The target is far above: LQR's first control is clipped at the upper bound; CEM's (three
         // rounds from a zero mean) pushes up.
         if method == Method::Lqr {
-            assert!((plan.controls[0] - 0.08).abs() < 1e-6, "{}", plan.controls[0]);
+            assert!(
+                (plan.controls[0] - 0.08).abs() < 1e-6,
+                "{}",
+                plan.controls[0]
+            );
         } else {
             assert!(plan.controls[0] > 0.0, "{}", plan.controls[0]);
         }

@@ -1,0 +1,156 @@
+//! Regressions of the hardening findings fixed so far: a deadline header that overflows, non-finite
+//! checkpoints, image decoding off the async runtime, replies that cannot fit the message limit.
+
+mod common;
+
+use cknet::checkpoint::Checkpoint;
+use cknet::serve::pb;
+use cknet::serve::{convert, ServeOptions};
+use std::time::{Duration, Instant};
+use tonic::Code;
+
+#[tokio::test]
+async fn a_grpc_timeout_too_large_to_represent_means_no_deadline() {
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    for raw in [
+        "18446744073709551615S",
+        "9223372036854775807S",
+        "2562047788015216H",
+    ] {
+        let mut req = tonic::Request::new(pb::DecodeRequest {
+            latent: Some(convert::tensor(&[4], &[0.1; 4])),
+            format: 0,
+        });
+        req.metadata_mut()
+            .insert("grpc-timeout", raw.parse().unwrap());
+        let reply = client.decode(req).await;
+        assert!(reply.is_ok(), "{raw}: {:?}", reply.err());
+    }
+    server.shutdown().await;
+}
+
+#[test]
+fn non_finite_weights_are_refused_at_load_naming_the_tensor() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, value) in [
+        ("koopman.A", f32::NAN),
+        ("decoder.deconv0.weight", f32::INFINITY),
+    ] {
+        let mut ckpt = Checkpoint::fresh(cknet::model::Preset::Tiny.config(), 1).unwrap();
+        let t = &ckpt.tensors[name];
+        let mut v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v[1] = value;
+        let bad = candle_core::Tensor::from_vec(v, t.dims(), &candle_core::Device::Cpu).unwrap();
+        ckpt.tensors.insert(name.to_string(), bad);
+        let path = dir.path().join("bad.safetensors");
+        ckpt.save(&path).unwrap();
+        let started = Instant::now();
+        let err = cknet::infer::Inference::load(&path)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "took {:?}",
+            started.elapsed()
+        );
+        assert!(err.contains(name) && err.contains("element 1"), "{err}");
+    }
+}
+
+#[tokio::test]
+async fn health_answers_while_images_are_decoded() {
+    // Encode calls with large PNGs keep both compute threads busy decoding; before, that work ran on
+    // the async runtime and stalled every other call, health included.
+    let server = common::start(ServeOptions::default()).await;
+    let img = image::RgbImage::from_fn(3000, 2000, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
+    });
+    let png = bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
+        img,
+    )));
+    let mut calls = Vec::new();
+    for _ in 0..4 {
+        let mut client = server.client().await;
+        let images = vec![png.clone(); 2 * 4];
+        calls.push(tokio::spawn(async move {
+            client
+                .encode(pb::EncodeRequest {
+                    frames: Some(pb::Frames {
+                        source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
+                    }),
+                })
+                .await
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut worst = Duration::ZERO;
+    for _ in 0..10 {
+        let started = Instant::now();
+        health
+            .check(tonic_health::pb::HealthCheckRequest::default())
+            .await
+            .unwrap();
+        worst = worst.max(started.elapsed());
+    }
+    let still_running = calls.iter().filter(|c| !c.is_finished()).count();
+    for c in calls {
+        let _ = c.await.unwrap();
+    }
+    assert!(
+        still_running > 0,
+        "the image work finished before health was asked"
+    );
+    assert!(
+        worst < Duration::from_millis(100),
+        "health took {worst:?} under image load"
+    );
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_reply_too_large_for_the_message_limit_is_refused_before_compute() {
+    // The request (4 MB of controls) fits an 8 MiB limit; its reply (16 MB of latents) would not.
+    let server = common::start(ServeOptions {
+        limits: cknet::serve::Limits {
+            max_message_bytes: 8 << 20,
+            ..Default::default()
+        },
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    let (k, h) = (1024, 1000);
+    let started = Instant::now();
+    let status = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+                &[4],
+                &[0.1; 4],
+            ))),
+            horizon: h,
+            controls: Some(convert::tensor(
+                &[k, h as usize, 1],
+                &vec![0.0; k * h as usize],
+            )),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("horizon"),
+        "{}",
+        status.message()
+    );
+    assert!(status.message().contains("MiB"), "{}", status.message());
+    assert!(started.elapsed() < Duration::from_secs(2));
+    server.shutdown().await;
+}
