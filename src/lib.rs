@@ -21,13 +21,15 @@
 //! - [`control`]: goals and costs in the task read-out, planners (LQR, CEM), the closed loop against a
 //!   simulator seen through pixels (`cknet control`).
 //! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
-//! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary.
+//! - [`client`]: clients of the daemon (a controller that plans through it).
+//! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary, one file per command family.
 //! - [`fsio`], [`imageio`], [`plot`], [`progress`]: atomic writes, PNG helpers, plots, progress bars.
 
 pub mod analysis;
 pub mod bench;
 pub mod checkpoint;
 pub mod cli;
+pub mod client;
 pub mod control;
 pub mod data;
 pub mod env;

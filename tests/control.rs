@@ -202,7 +202,7 @@ fn the_mountaincar_model_pumps_the_car_to_the_flag_from_pixels() {
     };
     let planner = Planner::new(
         model.clone(),
-        cknet::control::cli::default_task(cknet::env::EnvKind::MountainCar, 30),
+        Task::default_for(cknet::env::EnvKind::MountainCar, 30),
         Method::Cem(settings),
     )
     .unwrap();

@@ -755,3 +755,167 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
     assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn raw_rgb_frames_encode_as_their_png_images_do() {
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let frames: Vec<image::RgbImage> = (0..2)
+        .map(|k| {
+            image::RgbImage::from_fn(60, 40, |x, y| {
+                let dark = (x as i32 - 20 - 5 * k).abs() < 4 && (y as i32 - 25).abs() < 3;
+                image::Rgb(if dark { [10, 10, 10] } else { [250, 250, 250] })
+            })
+        })
+        .collect();
+    let frames_request = |source| pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(source),
+        }),
+    };
+    let pngs = frames
+        .iter()
+        .map(|f| {
+            bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
+                f.clone(),
+            )))
+        })
+        .collect();
+    let from_png = client
+        .encode(frames_request(pb::frames::Source::Images(
+            pb::EncodedImages { images: pngs },
+        )))
+        .await
+        .unwrap()
+        .into_inner();
+    let raw: Vec<u8> = frames.iter().flat_map(|f| f.as_raw().clone()).collect();
+    let rgb = pb::Tensor {
+        shape: vec![2, 40, 60, 3],
+        dtype: pb::Dtype::U8 as i32,
+        data: raw.into(),
+        values: vec![],
+    };
+    let from_rgb = client
+        .encode(frames_request(pb::frames::Source::Rgb(rgb.clone())))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        values(from_rgb.latent.as_ref().unwrap()),
+        values(from_png.latent.as_ref().unwrap())
+    );
+    // Wrong shape, dtype and length are named.
+    let mut bad = rgb.clone();
+    bad.shape = vec![2, 40, 60, 4];
+    let mut f32_data = rgb.clone();
+    f32_data.dtype = pb::Dtype::F32 as i32;
+    let mut short = rgb.clone();
+    short.data = short.data.slice(1..);
+    let mut odd = rgb;
+    odd.shape = vec![1, 40, 60, 3];
+    odd.data = odd.data.slice(..40 * 60 * 3);
+    for (t, field) in [
+        (bad, "frames.rgb.shape"),
+        (f32_data, "frames.rgb.dtype"),
+        (short, "frames.rgb.data"),
+        (odd, "frames.rgb.shape"),
+    ] {
+        let err = client
+            .encode(frames_request(pb::frames::Source::Rgb(t)))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{field}: {err:?}");
+        assert!(
+            err.message().starts_with(field),
+            "{field}: {}",
+            err.message()
+        );
+    }
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
+    let server = common::start_model(
+        plannable_model(),
+        ServeOptions {
+            limits: Limits {
+                control_idle: Duration::from_millis(300),
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .await;
+    let mut client = server.client().await;
+    let setup = pb::PlanRequest {
+        goal: Some(pb::Goal {
+            target: vec![0.5, 0.0],
+            cost: String::new(),
+        }),
+        q: vec![1.0, 0.1],
+        r: 0.1,
+        horizon: 5,
+        method: pb::PlanMethod::Cem as i32,
+        ..Default::default()
+    };
+    let frame = |k: usize| pb::Observation {
+        setup: None,
+        frame: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(tensor(
+                &[1, 16, 16],
+                &ramp(256, 0.1 * k as f32),
+            ))),
+        }),
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(pb::Observation {
+        setup: Some(setup.clone()),
+        frame: None,
+    })
+    .await
+    .unwrap();
+    let mut actions = client
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    for k in 0..3 {
+        tx.send(frame(k)).await.unwrap();
+        let action = actions.message().await.unwrap().unwrap();
+        assert_eq!(action.step, k as u64);
+        let u = values(action.control.as_ref().unwrap());
+        assert_eq!(u.len(), 1);
+        assert!((-1.0..=1.0).contains(&u[0]));
+        assert_eq!(action.readouts.unwrap().shape, vec![6, 2]);
+    }
+    // Silence: the server closes the session.
+    let started = std::time::Instant::now();
+    let status = actions.message().await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(started.elapsed() < Duration::from_secs(5));
+    drop(tx);
+
+    // A bad setup is refused naming the field.
+    let mut bad = setup;
+    bad.goal.as_mut().unwrap().target[1] = f64::NAN;
+    let stream = tokio_stream::iter(vec![pb::Observation {
+        setup: Some(bad),
+        frame: None,
+    }]);
+    let status = client
+        .control(stream)
+        .await
+        .unwrap()
+        .into_inner()
+        .message()
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("goal.target"),
+        "{}",
+        status.message()
+    );
+    server.shutdown().await;
+}

@@ -42,26 +42,56 @@ pub trait Controller {
     fn act(&mut self, frame: &image::RgbImage) -> Result<Action>;
 }
 
-/// The last `c` preprocessed frames, oldest first; the first frame of an episode fills the stack (a
+/// The last `c` model-input planes, oldest first; the first plane of an episode fills the stack (a
 /// system at rest looks the same in every frame).
+#[derive(Debug, Clone)]
+pub struct PlaneStack {
+    depth: usize,
+    planes: VecDeque<Vec<f32>>,
+}
+
+impl PlaneStack {
+    pub fn new(depth: usize) -> Self {
+        Self {
+            depth,
+            planes: VecDeque::with_capacity(depth),
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.planes.clear();
+    }
+
+    /// Adds the newest plane `[H, W]`; returns the state `[c, H, W]`.
+    pub fn push(&mut self, plane: Vec<f32>) -> Vec<f32> {
+        while self.planes.len() < self.depth.saturating_sub(1) {
+            self.planes.push_back(plane.clone());
+        }
+        if self.planes.len() == self.depth {
+            self.planes.pop_front();
+        }
+        self.planes.push_back(plane);
+        self.planes.iter().flatten().copied().collect()
+    }
+}
+
+/// Camera frames preprocessed into a [`PlaneStack`].
 #[derive(Debug, Clone)]
 pub struct FrameStack {
     preprocess: Preprocess,
-    depth: usize,
-    frames: VecDeque<Vec<f32>>,
+    planes: PlaneStack,
 }
 
 impl FrameStack {
     pub fn new(preprocess: Preprocess, depth: usize) -> Self {
         Self {
             preprocess,
-            depth,
-            frames: VecDeque::with_capacity(depth),
+            planes: PlaneStack::new(depth),
         }
     }
 
     pub fn clear(&mut self) {
-        self.frames.clear();
+        self.planes.clear();
     }
 
     /// Adds a camera frame; returns the state `[c, H, W]`.
@@ -72,14 +102,7 @@ impl FrameStack {
             .into_iter()
             .map(|v| v as f32 / 255.0)
             .collect();
-        while self.frames.len() < self.depth.saturating_sub(1) {
-            self.frames.push_back(pixels.clone());
-        }
-        if self.frames.len() == self.depth {
-            self.frames.pop_front();
-        }
-        self.frames.push_back(pixels);
-        self.frames.iter().flatten().copied().collect()
+        self.planes.push(pixels)
     }
 }
 

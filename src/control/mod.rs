@@ -2,13 +2,11 @@
 //! that pick controls from a latent (LQR, sampling MPC), and the closed loop against a built-in
 //! simulator seen only through its pixels (`cknet control`).
 //!
-//! Nothing here knows the wire: the daemon's Plan RPC and `cknet control --model` call the same
-//! [`Planner`].
+//! Nothing here knows the wire: the daemon's Plan and Control RPCs and `cknet control --model` call
+//! the same [`Planner`]; `crate::client` plans through the daemon instead.
 
-pub mod cli;
 pub mod episode;
 pub mod lqr;
-pub mod remote;
 
 use crate::analysis::Readout;
 use crate::infer::Inference;
@@ -84,6 +82,33 @@ pub struct Task {
     pub u_max: f64,
     /// Planning horizon in steps.
     pub horizon: usize,
+}
+
+impl Task {
+    /// The default task of each environment: MountainCar pumps energy; CartPole holds the pole upright at
+    /// the centre.
+    pub fn default_for(env: crate::env::EnvKind, horizon: usize) -> Self {
+        match env {
+            crate::env::EnvKind::MountainCar => Self {
+                target: vec![],
+                q: vec![],
+                r: 1e-3,
+                named: Some(NamedCost::MountainCarEnergy),
+                u_min: -1.0,
+                u_max: 1.0,
+                horizon,
+            },
+            crate::env::EnvKind::CartPole => Self {
+                target: vec![0.0; 4],
+                q: vec![1.0, 0.1, 10.0, 0.1],
+                r: 0.1,
+                named: None,
+                u_min: -1.0,
+                u_max: 1.0,
+                horizon,
+            },
+        }
+    }
 }
 
 /// How to plan.

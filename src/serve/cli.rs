@@ -46,6 +46,9 @@ pub struct ServeArgs {
     /// Largest request or response message in MiB.
     #[arg(long, default_value_t = Limits::default().max_message_bytes >> 20)]
     pub max_message_mib: usize,
+    /// Seconds a Control session may stay silent before the server closes it.
+    #[arg(long, default_value_t = Limits::default().control_idle.as_secs_f64())]
+    pub control_idle: f64,
     /// Seconds in-flight calls get to finish after SIGTERM or Ctrl-C.
     #[arg(long, default_value_t = 10.0)]
     pub drain_timeout: f64,
@@ -88,6 +91,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             max_batch: args.max_batch,
             max_message_bytes: args.max_message_mib << 20,
             queue: args.queue,
+            control_idle: Duration::from_secs_f64(args.control_idle),
         },
         workers: args.workers,
         drain_timeout: Duration::from_secs_f64(args.drain_timeout),

@@ -166,6 +166,14 @@ enum StatesSource {
         images: Vec<Bytes>,
         preprocess: Preprocess,
     },
+    /// Raw RGB frames `[count, h, w, 3]` as sent.
+    Rgb {
+        data: Bytes,
+        count: usize,
+        height: usize,
+        width: usize,
+        preprocess: Preprocess,
+    },
 }
 
 impl States {
@@ -190,6 +198,26 @@ impl States {
                 }
                 Ok(out)
             }
+            StatesSource::Rgb {
+                data,
+                count,
+                height,
+                width,
+                preprocess,
+            } => {
+                let per_frame = height * width * 3;
+                let mut out = Vec::with_capacity(count * preprocess.height * preprocess.width);
+                for frame in data.chunks_exact(per_frame) {
+                    if stop() {
+                        return Err(ServeError::Cancelled);
+                    }
+                    let rgb =
+                        image::RgbImage::from_raw(width as u32, height as u32, frame.to_vec())
+                            .expect("sizes checked when the command was built");
+                    out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
+                }
+                Ok(out)
+            }
         }
     }
 }
@@ -205,7 +233,13 @@ pub fn states(
 ) -> Result<States> {
     let per_state = geo.stack * geo.height * geo.width;
     match &frames.source {
-        None => Err(ServeError::invalid(field, "set `tensor` or `images`")),
+        None => Err(ServeError::invalid(
+            field,
+            "set `tensor`, `images` or `rgb`",
+        )),
+        Some(pb::frames::Source::Rgb(t)) => {
+            rgb_states(t, &format!("{field}.rgb"), geo, preprocess, max_batch)
+        }
         Some(pb::frames::Source::Tensor(t)) => {
             let field = format!("{field}.tensor");
             let d = dense(t, &field)?;
@@ -258,6 +292,70 @@ pub fn states(
             })
         }
     }
+}
+
+/// Raw RGB u8 camera frames `[k, H, W, 3]` or `[H, W, 3]`-stacks as states of `c` frames each.
+fn rgb_states(
+    t: &pb::Tensor,
+    field: &str,
+    geo: InputGeometry,
+    preprocess: Option<&Preprocess>,
+    max_batch: usize,
+) -> Result<States> {
+    let Some(pre) = preprocess else {
+        return Err(ServeError::FailedPrecondition(
+            "this model was trained without an image preprocessing; send tensors".into(),
+        ));
+    };
+    if t.dtype != pb::Dtype::U8 as i32 || t.data.is_empty() {
+        return Err(ServeError::invalid(
+            format!("{field}.dtype"),
+            "raw frames are u8 RGB in `data`",
+        ));
+    }
+    let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
+    let (k, h, w) = match shape[..] {
+        [k, h, w, 3] => (k, h, w),
+        _ => {
+            return Err(ServeError::invalid(
+                format!("{field}.shape"),
+                format!("{shape:?}, raw frames are [N·c, H, W, 3]"),
+            ))
+        }
+    };
+    let side = MAX_IMAGE_SIDE as usize;
+    if k == 0 || h == 0 || w == 0 || h > side || w > side || k % geo.stack != 0 {
+        return Err(ServeError::invalid(
+            format!("{field}.shape"),
+            format!(
+                "{shape:?}: need a multiple of c = {} frames, sides within 1..={side}",
+                geo.stack
+            ),
+        ));
+    }
+    let bytes = k.checked_mul(h * w * 3);
+    if bytes != Some(t.data.len()) {
+        return Err(ServeError::invalid(
+            format!("{field}.data"),
+            format!(
+                "{} bytes, shape {shape:?} needs {}",
+                t.data.len(),
+                k * h * w * 3
+            ),
+        ));
+    }
+    let n = k / geo.stack;
+    check_batch(n, max_batch, &format!("{field}.shape"))?;
+    Ok(States {
+        count: n,
+        source: StatesSource::Rgb {
+            data: t.data.clone(),
+            count: k,
+            height: h,
+            width: w,
+            preprocess: *pre,
+        },
+    })
 }
 
 fn check_batch(n: usize, max_batch: usize, field: &str) -> Result<()> {
@@ -509,7 +607,6 @@ pub fn plan_command(
     model: &ModelShape,
     limits: &Limits,
 ) -> Result<PlanCommand> {
-    use crate::control::{CemSettings, Method, NamedCost, Task};
     let start = match &req.start {
         None => return Err(ServeError::invalid("start", "set `frames` or `latent`")),
         Some(pb::plan_request::Start::Latent(t)) => {
@@ -522,6 +619,27 @@ pub fn plan_command(
             Start::States(states)
         }
     };
+    let (task, method, warm_start) = plan_task(req, model, limits)?;
+    Ok(PlanCommand {
+        start,
+        task,
+        method,
+        warm_start,
+    })
+}
+
+/// The task, method and warm start of a Plan request (or of a Control session's setup).
+#[allow(clippy::type_complexity)]
+pub fn plan_task(
+    req: &pb::PlanRequest,
+    model: &ModelShape,
+    limits: &Limits,
+) -> Result<(
+    crate::control::Task,
+    crate::control::Method,
+    Option<Vec<f32>>,
+)> {
+    use crate::control::{CemSettings, Method, NamedCost, Task};
     let horizon = req.horizon as usize;
     if horizon == 0 || horizon > limits.max_horizon {
         return Err(ServeError::invalid(
@@ -598,10 +716,8 @@ pub fn plan_command(
             Some(d.values)
         }
     };
-    Ok(PlanCommand {
-        start,
-        warm_start,
-        task: Task {
+    Ok((
+        Task {
             target: goal.target.clone(),
             q: req.q.clone(),
             r: if req.r == 0.0 && named.is_some() {
@@ -615,7 +731,21 @@ pub fn plan_command(
             horizon,
         },
         method,
-    })
+        warm_start,
+    ))
+}
+
+/// One frame of a Control session: `[H, W]` values of the model's input, resolved in the pool.
+pub fn control_frame(obs: &pb::Observation, model: &ModelShape) -> Result<States> {
+    let frame = obs
+        .frame
+        .as_ref()
+        .ok_or_else(|| ServeError::invalid("frame", "required after the setup message"))?;
+    let one = InputGeometry {
+        stack: 1,
+        ..model.input
+    };
+    states(frame, "frame", one, model.preprocess.as_ref(), 1)
 }
 
 /// An f32 wire tensor from f64 values.

@@ -32,6 +32,8 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Compute jobs that may wait for a thread; beyond that, `RESOURCE_EXHAUSTED`.
     pub queue: usize,
+    /// A Control session that sends nothing for this long is closed.
+    pub control_idle: Duration,
 }
 
 impl Default for Limits {
@@ -42,6 +44,7 @@ impl Default for Limits {
             max_batch: 256,
             max_message_bytes: 64 << 20,
             queue: 64,
+            control_idle: Duration::from_secs(30),
         }
     }
 }

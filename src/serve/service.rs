@@ -9,6 +9,7 @@ use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
 use super::pb;
 use super::Limits;
+use crate::control::episode::PlaneStack;
 use crate::control::{Planner, RegulatorCache};
 use crate::infer::Inference;
 use std::pin::Pin;
@@ -399,6 +400,45 @@ impl pb::cknet_server::Cknet for CknetService {
         finish("Plan", started, result)
     }
 
+    type ControlStream =
+        Pin<Box<dyn Stream<Item = std::result::Result<pb::Action, Status>> + Send>>;
+
+    async fn control(
+        &self,
+        req: Request<tonic::Streaming<pb::Observation>>,
+    ) -> std::result::Result<Response<Self::ControlStream>, Status> {
+        if self.model.readout.is_none() {
+            let e: ServeError = crate::control::Error::NoReadout.into();
+            return Err(e.into());
+        }
+        let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::Action, Status>>(4);
+        let session = ControlSession {
+            model: self.model.clone(),
+            pool: self.pool.clone(),
+            regulators: self.regulators.clone(),
+            shape: self.shape.clone(),
+            limits: self.limits,
+        };
+        let inbound = req.into_inner();
+        tokio::spawn(async move {
+            let started = Instant::now();
+            let result = session.run(inbound, &tx).await;
+            let micros = started.elapsed().as_micros() as u64;
+            match result {
+                Ok(steps) => tracing::debug!(method = "Control", micros, steps, "session ended"),
+                Err(e) => {
+                    let status: Status = e.into();
+                    tracing::info!(method = "Control", micros, status = ?status.code(), message = status.message(), "session failed");
+                    // Never wait on a client that does not read.
+                    let _ = tx.try_send(Err(status));
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+
     async fn get_eigenvalues(
         &self,
         req: Request<pb::GetEigenvaluesRequest>,
@@ -586,4 +626,127 @@ async fn stream_chunks(
         first = last;
     }
     Ok(())
+}
+
+/// What a Control session needs from the service.
+struct ControlSession {
+    model: Arc<Inference>,
+    pool: Arc<Pool>,
+    regulators: Arc<RegulatorCache>,
+    shape: ModelShape,
+    limits: Limits,
+}
+
+/// The state a Control session carries from frame to frame; moved into each pool job and back.
+struct SessionState {
+    planner: Planner,
+    planes: PlaneStack,
+    step: u64,
+}
+
+impl ControlSession {
+    /// The next message, `None` when the client closed its side; a quiet client is an error.
+    async fn next(
+        &self,
+        inbound: &mut tonic::Streaming<pb::Observation>,
+    ) -> Result<Option<pb::Observation>> {
+        match tokio::time::timeout(self.limits.control_idle, inbound.message()).await {
+            Err(_) => Err(ServeError::DeadlineExceeded(format!(
+                "{:.1} s without a message; the Control session is closed",
+                self.limits.control_idle.as_secs_f64()
+            ))),
+            Ok(Err(status)) => Err(ServeError::invalid("observation", status.message())),
+            Ok(Ok(message)) => Ok(message),
+        }
+    }
+
+    /// Runs the session until the client closes it; returns the frames answered.
+    async fn run(
+        &self,
+        mut inbound: tonic::Streaming<pb::Observation>,
+        tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::Action, Status>>,
+    ) -> Result<u64> {
+        let Some(first) = self.next(&mut inbound).await? else {
+            return Ok(0);
+        };
+        let setup = first
+            .setup
+            .as_ref()
+            .ok_or_else(|| ServeError::invalid("setup", "the first message sets the task"))?;
+        let (task, method, warm) = convert::plan_task(setup, &self.shape, &self.limits)?;
+        let (model, regulators) = (self.model.clone(), self.regulators.clone());
+        let depth = self.shape.input.stack;
+        // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.
+        let mut state = Some(
+            self.pool
+                .run(None, move |_| {
+                    let mut planner = Planner::with_cache(model, task, method, Some(&regulators))?;
+                    if let Some(w) = warm {
+                        planner.warm_start(&w)?;
+                    }
+                    Ok(SessionState {
+                        planner,
+                        planes: PlaneStack::new(depth),
+                        step: 0,
+                    })
+                })
+                .await?,
+        );
+        let mut pending = first.frame.is_some().then_some(first);
+        loop {
+            let obs = match pending.take() {
+                Some(obs) => obs,
+                None => match self.next(&mut inbound).await? {
+                    Some(obs) => obs,
+                    None => return Ok(state.map_or(0, |s| s.step)),
+                },
+            };
+            let frame = convert::control_frame(&obs, &self.shape)?;
+            let (model, session) = (
+                self.model.clone(),
+                state.take().expect("returned by the last job"),
+            );
+            let (session, action) = self
+                .pool
+                .run(None, move |token| {
+                    control_step(&model, session, frame, token)
+                })
+                .await?;
+            state = Some(session);
+            match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(action))).await {
+                Ok(Ok(())) => {}
+                Ok(Err(_)) => return Err(ServeError::Cancelled),
+                Err(_) => {
+                    return Err(ServeError::DeadlineExceeded(format!(
+                        "{} s waiting for the client to read its actions",
+                        STREAM_SEND_TIMEOUT.as_secs()
+                    )))
+                }
+            }
+        }
+    }
+}
+
+/// One frame of a Control session: preprocess, stack, encode, plan.
+fn control_step(
+    model: &Inference,
+    mut session: SessionState,
+    frame: convert::States,
+    token: &CancelToken,
+) -> Result<(SessionState, pb::Action)> {
+    let plane = frame.resolve(&|| token.stopped())?;
+    let state = session.planes.push(plane);
+    let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
+    let plan = session.planner.plan(&z)?;
+    let n = model.controls();
+    let h = plan.controls.len() / n;
+    let m = plan.readouts.len() / (h + 1);
+    let action = pb::Action {
+        step: session.step,
+        control: Some(convert::tensor(&[n], &plan.controls[..n])),
+        readouts: Some(convert::tensor_f64(&[h + 1, m], &plan.readouts)),
+        cost: plan.cost,
+    };
+    session.step += 1;
+    Ok((session, action))
 }

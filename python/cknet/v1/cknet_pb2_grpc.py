@@ -79,6 +79,11 @@ class CknetStub:
                 request_serializer=cknet_dot_v1_dot_cknet__pb2.PlanRequest.SerializeToString,
                 response_deserializer=cknet_dot_v1_dot_cknet__pb2.PlanResponse.FromString,
                 _registered_method=True)
+        self.Control = channel.stream_stream(
+                '/cknet.v1.Cknet/Control',
+                request_serializer=cknet_dot_v1_dot_cknet__pb2.Observation.SerializeToString,
+                response_deserializer=cknet_dot_v1_dot_cknet__pb2.Action.FromString,
+                _registered_method=True)
 
 
 class CknetServicer:
@@ -148,6 +153,16 @@ class CknetServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Control(self, request_iterator, context):
+        """A control session. The first message sets the task (`setup`: goal, weights, bounds, horizon,
+        method); every later one carries the newest camera frame, and the server — which keeps the last c
+        frames and the warm-started plan — answers each with the next control. A session that sends
+        nothing for the server's idle timeout is closed with DEADLINE_EXCEEDED.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_CknetServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -195,6 +210,11 @@ def add_CknetServicer_to_server(servicer, server):
                     servicer.Plan,
                     request_deserializer=cknet_dot_v1_dot_cknet__pb2.PlanRequest.FromString,
                     response_serializer=cknet_dot_v1_dot_cknet__pb2.PlanResponse.SerializeToString,
+            ),
+            'Control': grpc.stream_stream_rpc_method_handler(
+                    servicer.Control,
+                    request_deserializer=cknet_dot_v1_dot_cknet__pb2.Observation.FromString,
+                    response_serializer=cknet_dot_v1_dot_cknet__pb2.Action.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -440,6 +460,33 @@ class Cknet:
             '/cknet.v1.Cknet/Plan',
             cknet_dot_v1_dot_cknet__pb2.PlanRequest.SerializeToString,
             cknet_dot_v1_dot_cknet__pb2.PlanResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Control(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/cknet.v1.Cknet/Control',
+            cknet_dot_v1_dot_cknet__pb2.Observation.SerializeToString,
+            cknet_dot_v1_dot_cknet__pb2.Action.FromString,
             options,
             channel_credentials,
             insecure,

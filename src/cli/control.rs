@@ -1,10 +1,10 @@
 //! `cknet readout` (fit a checkpoint's task read-out) and `cknet control` (steer a built-in simulator
 //! from its pixels).
 
-use super::episode::{self, Controller, Episode, LocalController};
-use super::remote::RemoteController;
-use super::{CemSettings, Method, NamedCost, Planner, Task};
 use crate::checkpoint::Checkpoint;
+use crate::client::RemoteController;
+use crate::control::episode::{self, Controller, Episode, LocalController};
+use crate::control::{CemSettings, Method, Planner, Task};
 use crate::data::{Dataset, Split};
 use crate::env::EnvKind;
 use crate::infer::Inference;
@@ -107,31 +107,6 @@ pub struct ControlArgs {
     pub plot: Option<PathBuf>,
 }
 
-/// The default task of each environment: MountainCar pumps energy; CartPole holds the pole upright at
-/// the centre.
-pub fn default_task(env: EnvKind, horizon: usize) -> Task {
-    match env {
-        EnvKind::MountainCar => Task {
-            target: vec![],
-            q: vec![],
-            r: 1e-3,
-            named: Some(NamedCost::MountainCarEnergy),
-            u_min: -1.0,
-            u_max: 1.0,
-            horizon,
-        },
-        EnvKind::CartPole => Task {
-            target: vec![0.0; 4],
-            q: vec![1.0, 0.1, 10.0, 0.1],
-            r: 0.1,
-            named: None,
-            u_min: -1.0,
-            u_max: 1.0,
-            horizon,
-        },
-    }
-}
-
 pub fn control(args: ControlArgs) -> Result<()> {
     let kind = args.planner.unwrap_or(match args.env {
         EnvKind::MountainCar => PlannerKind::Cem,
@@ -151,7 +126,7 @@ pub fn control(args: ControlArgs) -> Result<()> {
             ..Default::default()
         }),
     };
-    let task = default_task(args.env, horizon);
+    let task = Task::default_for(args.env, horizon);
     let (mut controller, names, model_name, model_env): (Box<dyn Controller>, _, _, _) = match &args
         .server
     {

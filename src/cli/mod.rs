@@ -1,5 +1,7 @@
 //! The `cknet` command line: argument definitions and dispatch into the library.
 
+pub mod control;
+
 use crate::data::{self, CollectOptions, Split};
 use crate::env::{CropBand, EnvKind, Preprocess};
 use anyhow::{Context, Result};
@@ -53,9 +55,9 @@ pub enum Command {
     /// Train and evaluate the Fig. 5 grid of auxiliary weights (τ_l, τ_p) for both encoders.
     Ablate(AblateArgs),
     /// Fit a checkpoint's task read-out y = C z + d (latent → simulator state) on a dataset split.
-    Readout(crate::control::cli::ReadoutArgs),
+    Readout(control::ReadoutArgs),
     /// Steer a built-in simulator from its pixels with a model and a planner (LQR or sampling MPC).
-    Control(crate::control::cli::ControlArgs),
+    Control(control::ControlArgs),
     /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
@@ -249,8 +251,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Health(args) => crate::serve::cli::health(args),
         Command::Eval(args) => eval(args),
         Command::Ablate(args) => ablate(args),
-        Command::Readout(args) => crate::control::cli::readout(args),
-        Command::Control(args) => crate::control::cli::control(args),
+        Command::Readout(args) => control::readout(args),
+        Command::Control(args) => control::control(args),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }
 }

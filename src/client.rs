@@ -1,9 +1,9 @@
-//! A controller that plans through a running daemon: it preprocesses its camera frames itself (the same
-//! code the daemon would run) and sends the stacked state with each Plan call. A client of the daemon,
-//! like the tests and `cknet bench serve`.
+//! Clients of the daemon. [`RemoteController`] plans through a running `cknet serve`: it preprocesses
+//! its camera frames itself (the same code the daemon would run) and sends the stacked state with each
+//! Plan call, the previous plan as warm start.
 
-use super::episode::{Action, Controller, FrameStack, StepTiming};
-use super::{Error, Method, Result, Task};
+use crate::control::episode::{Action, Controller, FrameStack, StepTiming};
+use crate::control::{Error, Method, Result, Task};
 use crate::serve::pb::{self, cknet_client::CknetClient};
 use std::time::Instant;
 use tonic::transport::Channel;
