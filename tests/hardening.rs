@@ -154,3 +154,103 @@ async fn a_reply_too_large_for_the_message_limit_is_refused_before_compute() {
     assert!(started.elapsed() < Duration::from_secs(2));
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn the_bearer_scheme_is_case_insensitive() {
+    let server = common::start(ServeOptions {
+        auth_token: Some("s3cret".into()),
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    for (value, ok) in [
+        ("Bearer s3cret", true),
+        ("bearer s3cret", true),
+        ("BEARER  s3cret", true),
+        ("Bearer wrong", false),
+        ("Basic s3cret", false),
+        ("Bearer", false),
+    ] {
+        let mut req = tonic::Request::new(pb::GetModelInfoRequest {});
+        req.metadata_mut()
+            .insert("authorization", value.parse().unwrap());
+        let reply = client.get_model_info(req).await;
+        match reply {
+            Ok(_) => assert!(ok, "{value} was accepted"),
+            Err(status) => {
+                assert!(!ok, "{value}: {status:?}");
+                assert_eq!(status.code(), Code::Unauthenticated);
+            }
+        }
+    }
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(60, 40, |x, _| {
+        image::Rgb([(x * 4) as u8, 200, 30])
+    }));
+    let mut jpeg = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut jpeg),
+        image::ImageFormat::Jpeg,
+    )
+    .unwrap();
+    let encode = |images: Vec<Vec<u8>>| pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Images(pb::EncodedImages {
+                images: images.into_iter().map(bytes::Bytes::from).collect(),
+            })),
+        }),
+    };
+    client
+        .encode(encode(vec![jpeg.clone(), jpeg.clone()]))
+        .await
+        .unwrap();
+    let cut = jpeg[..jpeg.len() * 2 / 3].to_vec();
+    let status = client
+        .encode(encode(vec![jpeg.clone(), cut]))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("frames.images[1]"),
+        "{}",
+        status.message()
+    );
+    assert!(
+        status.message().contains("truncated"),
+        "{}",
+        status.message()
+    );
+
+    server.shutdown().await;
+
+    // A growing mode (|λ| = 2) from a large but finite start leaves f32's range within 50 steps.
+    let mut model = std::sync::Arc::try_unwrap(common::tiny_model()).ok().unwrap();
+    model.a = (0..16).map(|i| if i % 5 == 0 { 2.0 } else { 0.0 }).collect();
+    let server = common::start_model(std::sync::Arc::new(model), ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let status = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+                &[4],
+                &[3e37; 4],
+            ))),
+            horizon: 50,
+            controls: Some(convert::tensor(&[50, 1], &[1.0; 50])),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().contains("overflowed"),
+        "{}",
+        status.message()
+    );
+    server.shutdown().await;
+}

@@ -777,12 +777,35 @@ pub fn decode_image(bytes: &[u8]) -> std::result::Result<image::RgbImage, String
     ) {
         return Err("not a PNG or JPEG image".into());
     }
+    // A JPEG whose end-of-image marker is missing was cut short; the decoder would fill the rest.
+    if reader.format() == Some(image::ImageFormat::Jpeg) && !ends_with_eoi(bytes) {
+        return Err("truncated JPEG (no end-of-image marker)".into());
+    }
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
     limits.max_alloc = Some(MAX_IMAGE_ALLOC);
     reader.limits(limits);
     Ok(reader.decode().map_err(|e| e.to_string())?.to_rgb8())
+}
+
+/// Whether a JPEG ends with its EOI marker `FF D9` (trailing padding allowed).
+fn ends_with_eoi(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(64)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+}
+
+/// Refuses results that left f32's range: finite inputs (e.g. latents of 3e38) can overflow.
+pub fn finite_result(values: &[f32], field: &str) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(ServeError::invalid(
+            field,
+            format!(
+                "the result overflowed f32 at element {i}; the input is too large for this model"
+            ),
+        )),
+    }
 }
 
 /// Output frames `[lead..., c', H, W]` in the requested format.

@@ -21,6 +21,11 @@ use std::time::Duration;
 use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Identity, ServerTlsConfig};
 
+/// After this long a connection is asked to go away (GOAWAY) and the client reconnects.
+pub const MAX_CONNECTION_AGE: Duration = Duration::from_secs(30 * 60);
+/// Concurrent calls on one HTTP/2 connection.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 256;
+
 /// Request limits; every one is enforced before compute.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
@@ -87,6 +92,15 @@ pub enum Error {
     Io(#[from] std::io::Error),
 }
 
+/// Whether an `authorization` value is `Bearer <expected>`; the scheme is case-insensitive (RFC 7235),
+/// the token is compared in constant time.
+fn bearer_matches(value: &[u8], expected: &[u8]) -> bool {
+    const SCHEME: &[u8] = b"bearer ";
+    value.len() > SCHEME.len()
+        && value[..SCHEME.len()].eq_ignore_ascii_case(SCHEME)
+        && constant_time_eq(value[SCHEME.len()..].trim_ascii_start(), expected)
+}
+
 /// Compares in time independent of where the first difference is.
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     if a.len() != b.len() {
@@ -106,16 +120,13 @@ pub async fn serve(
     let pool = Arc::new(engine::Pool::new(options.workers, options.limits.queue));
     let service = service::CknetService::new(model.clone(), pool.clone(), options.limits);
     let max = options.limits.max_message_bytes;
-    let token = options
-        .auth_token
-        .clone()
-        .map(|t| format!("Bearer {t}").into_bytes());
+    let token = options.auth_token.clone().map(String::into_bytes);
     let auth = move |req: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
         let Some(expected) = &token else {
             return Ok(req);
         };
         match req.metadata().get("authorization") {
-            Some(v) if constant_time_eq(v.as_bytes(), expected) => Ok(req),
+            Some(v) if bearer_matches(v.as_bytes(), expected) => Ok(req),
             Some(_) => Err(tonic::Status::unauthenticated("invalid bearer token")),
             None => Err(tonic::Status::unauthenticated(
                 "missing `authorization: Bearer <token>` metadata",
@@ -141,7 +152,14 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
-    let mut builder = tonic::transport::Server::builder();
+    // Keepalive pings find dead peers; the connection age makes long-lived clients reconnect, so that
+    // a balancer can spread them over new replicas.
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(20)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        .max_connection_age(MAX_CONNECTION_AGE)
+        .max_connection_age_grace(options.drain_timeout)
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
     if let Some((cert, key)) = &options.tls {
         builder =
             builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;

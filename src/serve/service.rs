@@ -1,6 +1,6 @@
 //! The `cknet.v1.Cknet` service. Each handler is an adapter: `convert` builds a typed command from the
 //! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
-//! the inference core and builds the reply, and [`finish`] logs and maps the result once.
+//! the inference core and builds the reply, and `finish` logs and maps the result once.
 
 use super::convert::{
     self, DecodeCommand, EncodeCommand, ModelShape, PlanCommand, PredictCommand, Rollout, Start,
@@ -99,6 +99,7 @@ fn encode_job(
     let (n, l) = (cmd.states.count, model.latent());
     let states = cmd.states.resolve(&|| token.stopped())?;
     let enc = model.encode(&states).map_err(|e| token.explain(e))?;
+    convert::finite_result(&enc.mean, "frames")?;
     Ok(pb::EncodeResponse {
         readout: readouts(model, &enc.mean, &[n]),
         latent: Some(convert::tensor(&[n, l], &enc.mean)),
@@ -115,6 +116,7 @@ fn decode_job(
     let values = model
         .decode(&cmd.latents, &|| token.stopped())
         .map_err(|e| token.explain(e))?;
+    convert::finite_result(&values, "latent")?;
     let m = &model.config.model;
     Ok(pb::DecodeResponse {
         frames: Some(convert::decoded_frames(
@@ -159,6 +161,7 @@ fn predict_reply(
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
     let latents = trajectories(model, rollout, z0)?;
+    convert::finite_result(&latents, "latent")?;
     let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
     let lead = [rollout.candidates, rollout.horizon + 1];
     Ok(pb::PredictResponse {
