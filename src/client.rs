@@ -160,22 +160,12 @@ impl Controller for RemoteController {
             .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
             .into_inner();
         let t2 = Instant::now();
-        let controls = crate::serve::convert::dense(
-            reply
-                .controls
-                .as_ref()
-                .ok_or_else(|| transport("no controls"))?,
-            "controls",
-        )
-        .map_err(transport)?;
-        let readouts = crate::serve::convert::dense(
-            reply
-                .readouts
-                .as_ref()
-                .ok_or_else(|| transport("no readouts"))?,
-            "readouts",
-        )
-        .map_err(transport)?;
+        let field = |t: Option<&pb::Tensor>, name: &str| {
+            let t = t.ok_or_else(|| transport(format!("the reply has no {name}")))?;
+            crate::serve::convert::dense(t, name).map_err(transport)
+        };
+        let controls = field(reply.controls.as_ref(), "controls")?;
+        let readouts = field(reply.readouts.as_ref(), "readouts")?;
         let m = readouts.shape.get(1).copied().unwrap_or(0);
         let u = &controls.values;
         self.warm = Some(u[n..].iter().chain(&u[u.len() - n..]).copied().collect());

@@ -230,8 +230,12 @@ async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
     server.shutdown().await;
 
     // A growing mode (|λ| = 2) from a large but finite start leaves f32's range within 50 steps.
-    let mut model = std::sync::Arc::try_unwrap(common::tiny_model()).ok().unwrap();
-    model.a = (0..16).map(|i| if i % 5 == 0 { 2.0 } else { 0.0 }).collect();
+    let mut model = std::sync::Arc::try_unwrap(common::tiny_model())
+        .ok()
+        .unwrap();
+    model.a = (0..16)
+        .map(|i| if i % 5 == 0 { 2.0 } else { 0.0 })
+        .collect();
     let server = common::start_model(std::sync::Arc::new(model), ServeOptions::default()).await;
     let mut client = server.client().await;
     let status = client

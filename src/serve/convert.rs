@@ -186,18 +186,10 @@ impl States {
                 field,
                 images,
                 preprocess,
-            } => {
-                let mut out = Vec::new();
-                for (i, bytes) in images.iter().enumerate() {
-                    if stop() {
-                        return Err(ServeError::Cancelled);
-                    }
-                    let rgb = decode_image(bytes)
-                        .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))?;
-                    out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
-                }
-                Ok(out)
-            }
+            } => preprocess_all(&preprocess, images.len(), stop, |i| {
+                decode_image(&images[i])
+                    .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))
+            }),
             StatesSource::Rgb {
                 data,
                 count,
@@ -206,20 +198,34 @@ impl States {
                 preprocess,
             } => {
                 let per_frame = height * width * 3;
-                let mut out = Vec::with_capacity(count * preprocess.height * preprocess.width);
-                for frame in data.chunks_exact(per_frame) {
-                    if stop() {
-                        return Err(ServeError::Cancelled);
-                    }
-                    let rgb =
-                        image::RgbImage::from_raw(width as u32, height as u32, frame.to_vec())
-                            .expect("sizes checked when the command was built");
-                    out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
-                }
-                Ok(out)
+                preprocess_all(&preprocess, count, stop, |i| {
+                    let frame = data[i * per_frame..(i + 1) * per_frame].to_vec();
+                    Ok(
+                        image::RgbImage::from_raw(width as u32, height as u32, frame)
+                            .expect("sizes checked when the command was built"),
+                    )
+                })
             }
         }
     }
+}
+
+/// Preprocesses `count` frames, fetching each with `frame(i)`; `stop` is asked before each.
+fn preprocess_all(
+    preprocess: &Preprocess,
+    count: usize,
+    stop: &dyn Fn() -> bool,
+    frame: impl Fn(usize) -> Result<image::RgbImage>,
+) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(count * preprocess.height * preprocess.width);
+    for i in 0..count {
+        if stop() {
+            return Err(ServeError::Cancelled);
+        }
+        let rgb = frame(i)?;
+        out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
+    }
+    Ok(out)
 }
 
 /// States from wire frames, `[N, c, H, W]`. Images are preprocessed with the model's own
