@@ -258,3 +258,37 @@ async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
     );
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn errors_do_not_echo_unbounded_input() {
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let status = client
+        .decode(pb::DecodeRequest {
+            latent: Some(pb::Tensor {
+                shape: vec![1; 5_000_000],
+                ..Default::default()
+            }),
+            format: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        status.code(),
+        Code::InvalidArgument,
+        "{}",
+        &status.message()[..100]
+    );
+    assert!(
+        status.message().starts_with("latent"),
+        "{}",
+        &status.message()[..100]
+    );
+    assert!(
+        status.message().len() <= 1100,
+        "{} bytes",
+        status.message().len()
+    );
+    assert!(status.message().contains("more bytes"));
+    server.shutdown().await;
+}

@@ -68,8 +68,42 @@ impl From<ServeError> for Status {
             ServeError::Unavailable => Code::Unavailable,
             ServeError::Internal(_) => Code::Internal,
         };
-        Status::new(code, e.to_string())
+        Status::new(code, truncate(e.to_string(), MAX_MESSAGE_BYTES))
     }
 }
 
+/// Longest status message (it travels as a header and is logged): a message that echoes a
+/// 5-million-entry shape must not become a 50 MB header.
+pub const MAX_MESSAGE_BYTES: usize = 1024;
+
+/// `text` cut to at most `max` bytes at a character boundary, marked when cut.
+pub fn truncate(mut text: String, max: usize) -> String {
+    if text.len() <= max {
+        return text;
+    }
+    let mut end = max.saturating_sub(40);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    let cut = text.len() - end;
+    text.truncate(end);
+    text.push_str(&format!(" … ({cut} more bytes)"));
+    text
+}
+
 pub type Result<T> = std::result::Result<T, ServeError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn truncation_keeps_short_text_and_cuts_long_text_at_a_char_boundary() {
+        assert_eq!(truncate("short".into(), 1024), "short");
+        let long = "λ".repeat(2000); // 2 bytes each
+        let cut = truncate(long, 101);
+        assert!(cut.len() <= 101 + 30, "{}", cut.len());
+        assert!(cut.ends_with("more bytes)"), "{cut}");
+        assert!(cut.starts_with("λλ"));
+    }
+}
