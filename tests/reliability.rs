@@ -317,6 +317,19 @@ async fn tls_with_a_self_signed_certificate() {
         .unwrap()
         .into_inner();
     assert_eq!(info.name, "tiny");
+    // `cknet health --tls-ca` speaks TLS (a container health check of a TLS daemon).
+    let status = cknet::serve::cli::check_health(
+        server.addr,
+        "cknet.v1.Cknet",
+        Duration::from_secs(5),
+        Some((cert_pem.clone().into_bytes(), "localhost".into())),
+    )
+    .await
+    .unwrap();
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
     // Plain text to a TLS port does not get an answer.
     let mut plain = server.client().await;
     assert!(plain

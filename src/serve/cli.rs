@@ -121,32 +121,62 @@ pub struct HealthArgs {
     /// Seconds to wait for the answer.
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
+    /// Speak TLS, trusting this PEM certificate (the daemon's own, or the CA that signed it).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// The name the daemon's certificate is issued to (with --tls-ca).
+    #[arg(long, default_value = "localhost", requires = "tls_ca")]
+    pub tls_domain: String,
+}
+
+/// The grpc.health.v1 status of `service` at `addr` (plain text, or TLS trusting `tls` = (PEM,
+/// domain)).
+pub async fn check_health(
+    addr: SocketAddr,
+    service: &str,
+    timeout: Duration,
+    tls: Option<(Vec<u8>, String)>,
+) -> Result<i32> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let mut endpoint = Endpoint::from_shared(format!("{scheme}://{addr}"))?
+        .connect_timeout(timeout)
+        .timeout(timeout);
+    if let Some((pem, domain)) = tls {
+        endpoint = endpoint.tls_config(
+            ClientTlsConfig::new()
+                .ca_certificate(Certificate::from_pem(pem))
+                .domain_name(domain),
+        )?;
+    }
+    let channel = endpoint
+        .connect()
+        .await
+        .with_context(|| format!("connecting to {addr}"))?;
+    let reply = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: service.to_string(),
+        })
+        .await
+        .with_context(|| format!("health check of '{service}'"))?;
+    Ok(reply.into_inner().status)
 }
 
 /// `cknet health`: a grpc.health.v1 check, exit status 0 when SERVING (for container health checks).
 pub fn health(args: HealthArgs) -> Result<()> {
-    use tonic_health::pb::{
-        health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest,
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let tls = match &args.tls_ca {
+        Some(path) => Some((
+            std::fs::read(path).with_context(|| format!("reading {}", path.display()))?,
+            args.tls_domain.clone(),
+        )),
+        None => None,
     };
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let status = runtime.block_on(async {
-        let timeout = Duration::from_secs_f64(args.timeout);
-        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", args.addr))?
-            .connect_timeout(timeout)
-            .timeout(timeout)
-            .connect()
-            .await
-            .with_context(|| format!("connecting to {}", args.addr))?;
-        let reply = HealthClient::new(channel)
-            .check(HealthCheckRequest {
-                service: args.service.clone(),
-            })
-            .await
-            .with_context(|| format!("health check of '{}'", args.service))?;
-        anyhow::Ok(reply.into_inner().status)
-    })?;
+    let timeout = Duration::from_secs_f64(args.timeout);
+    let status = runtime.block_on(check_health(args.addr, &args.service, timeout, tls))?;
     let name = ServingStatus::try_from(status)
         .map(|s| s.as_str_name())
         .unwrap_or("UNKNOWN");
