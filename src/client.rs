@@ -183,3 +183,97 @@ impl Controller for RemoteController {
         })
     }
 }
+
+/// A controller that holds one Control session per episode: the setup once, then only the newest
+/// preprocessed frame per step; the daemon keeps the frame stack and the warm plan.
+pub struct SessionController {
+    runtime: tokio::runtime::Runtime,
+    client: CknetClient<Channel>,
+    preprocess: crate::env::Preprocess,
+    setup: pb::PlanRequest,
+    session: Option<(
+        tokio::sync::mpsc::Sender<pb::Observation>,
+        tonic::Streaming<pb::Action>,
+    )>,
+    pub model: RemoteModel,
+}
+
+impl SessionController {
+    pub fn connect(addr: &str, task: &Task, method: Method) -> Result<Self> {
+        let plan = RemoteController::connect(addr, task, method)?;
+        Ok(Self {
+            preprocess: plan.stack.preprocess(),
+            setup: plan.request,
+            model: plan.model,
+            runtime: plan.runtime,
+            client: plan.client,
+            session: None,
+        })
+    }
+}
+
+impl Controller for SessionController {
+    fn reset(&mut self) -> Result<()> {
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tx.try_send(pb::Observation {
+            setup: Some(self.setup.clone()),
+            frame: None,
+        })
+        .map_err(transport)?;
+        let actions = self
+            .runtime
+            .block_on(
+                self.client
+                    .control(tokio_stream::wrappers::ReceiverStream::new(rx)),
+            )
+            .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
+            .into_inner();
+        self.session = Some((tx, actions));
+        Ok(())
+    }
+
+    fn act(&mut self, frame: &image::RgbImage) -> Result<Action> {
+        let t0 = Instant::now();
+        let plane = self.preprocess.apply(frame);
+        let (h, w) = (self.preprocess.height as u32, self.preprocess.width as u32);
+        let t1 = Instant::now();
+        let (tx, actions) = self
+            .session
+            .as_mut()
+            .ok_or_else(|| transport("no session; reset first"))?;
+        tx.try_send(pb::Observation {
+            setup: None,
+            frame: Some(pb::Frames {
+                source: Some(pb::frames::Source::Tensor(pb::Tensor {
+                    shape: vec![1, h, w],
+                    dtype: pb::Dtype::U8 as i32,
+                    data: plane.into(),
+                    values: vec![],
+                })),
+            }),
+        })
+        .map_err(transport)?;
+        let action = self
+            .runtime
+            .block_on(actions.message())
+            .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
+            .ok_or_else(|| transport("the daemon closed the session"))?;
+        let t2 = Instant::now();
+        let field = |t: Option<&pb::Tensor>, name: &str| {
+            let t = t.ok_or_else(|| transport(format!("the action has no {name}")))?;
+            crate::serve::convert::dense(t, name).map_err(transport)
+        };
+        let control = field(action.control.as_ref(), "control")?;
+        let readouts = field(action.readouts.as_ref(), "readouts")?;
+        let m = readouts.shape.get(1).copied().unwrap_or(0);
+        Ok(Action {
+            u: control.values.iter().map(|&v| v as f64).collect(),
+            readout: readouts.values[..m].iter().map(|&v| v as f64).collect(),
+            timing: StepTiming {
+                preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
+                rpc_ms: (t2 - t1).as_secs_f64() * 1e3,
+                ..Default::default()
+            },
+        })
+    }
+}

@@ -212,3 +212,40 @@ fn the_mountaincar_model_pumps_the_car_to_the_flag_from_pixels() {
     let ep = cknet::control::episode::run(sim.as_mut(), &mut controller, 400, None).unwrap();
     assert!(ep.success, "not at the flag after {} steps", ep.steps);
 }
+
+#[test]
+fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
+    // The daemon on its own runtime, the blocking clients of `cknet control --server` on this thread.
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mountaincar.safetensors");
+    let model = Arc::new(Inference::load(&path).unwrap());
+    let server = runtime.block_on(common::start_model(model, Default::default()));
+    let addr = server.addr.to_string();
+    let settings = CemSettings {
+        candidates: 64,
+        iterations: 2,
+        elites: 6,
+        ..Default::default()
+    };
+    let task = Task::default_for(cknet::env::EnvKind::MountainCar, 30);
+    let plan =
+        cknet::client::RemoteController::connect(&addr, &task, Method::Cem(settings)).unwrap();
+    let session =
+        cknet::client::SessionController::connect(&addr, &task, Method::Cem(settings)).unwrap();
+    let controllers: Vec<Box<dyn cknet::control::episode::Controller>> =
+        vec![Box::new(plan), Box::new(session)];
+    for (i, mut controller) in controllers.into_iter().enumerate() {
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(4);
+        let mut sim = cknet::env::EnvKind::MountainCar.reset(&mut rng);
+        let ep =
+            cknet::control::episode::run(sim.as_mut(), controller.as_mut(), 400, None).unwrap();
+        assert!(
+            ep.success,
+            "client {i}: not at the flag after {} steps",
+            ep.steps
+        );
+        assert!(ep.timings.iter().all(|t| t.rpc_ms > 0.0));
+    }
+    runtime.block_on(server.shutdown());
+}

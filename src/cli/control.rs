@@ -2,7 +2,7 @@
 //! from its pixels).
 
 use crate::checkpoint::Checkpoint;
-use crate::client::RemoteController;
+use crate::client::{RemoteController, SessionController};
 use crate::control::episode::{self, Controller, Episode, LocalController};
 use crate::control::{CemSettings, Method, Planner, Task};
 use crate::data::{Dataset, Split};
@@ -79,6 +79,10 @@ pub struct ControlArgs {
     /// preprocessed frame stack in a Plan call.
     #[arg(long)]
     pub server: Option<String>,
+    /// With --server: hold one Control session per episode (only the newest frame per step) instead
+    /// of a Plan call with the whole frame stack per step.
+    #[arg(long, requires = "server")]
+    pub session: bool,
     /// Planner [default: cem for mountaincar (its energy cost), lqr for cartpole].
     #[arg(long, value_enum)]
     pub planner: Option<PlannerKind>,
@@ -130,6 +134,11 @@ pub fn control(args: ControlArgs) -> Result<()> {
     let (mut controller, names, model_name, model_env): (Box<dyn Controller>, _, _, _) = match &args
         .server
     {
+        Some(addr) if args.session => {
+            let remote = SessionController::connect(addr, &task, method)?;
+            let m = remote.model.clone();
+            (Box::new(remote), m.readout_names, m.name, m.env)
+        }
         Some(addr) => {
             let remote = RemoteController::connect(addr, &task, method)?;
             let m = remote.model.clone();
@@ -184,7 +193,7 @@ fn describe(ep: &Episode) -> String {
     let part = |f: fn(&episode::StepTiming) -> f64| median(ep.timings.iter().map(f));
     let split = if part(|t| t.rpc_ms) > 0.0 {
         format!(
-            "preprocess {:.2}, Plan call (encode + plan on the daemon) {:.2}",
+            "preprocess {:.2}, daemon call (encode + plan) {:.2}",
             part(|t| t.preprocess_ms),
             part(|t| t.rpc_ms)
         )

@@ -94,6 +94,10 @@ impl FrameStack {
         self.planes.clear();
     }
 
+    pub fn preprocess(&self) -> Preprocess {
+        self.preprocess
+    }
+
     /// Adds a camera frame; returns the state `[c, H, W]`.
     pub fn push(&mut self, frame: &image::RgbImage) -> Vec<f32> {
         let pixels: Vec<f32> = self
