@@ -33,6 +33,12 @@ fn transport(e: impl std::fmt::Display) -> Error {
     Error::Planner(format!("daemon: {e}"))
 }
 
+/// A required tensor of the daemon's answer, validated.
+fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::serve::convert::Dense> {
+    let t = t.ok_or_else(|| transport(format!("the answer has no {name}")))?;
+    crate::serve::convert::dense(t, name).map_err(transport)
+}
+
 impl RemoteController {
     /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task`.
     pub fn connect(addr: &str, task: &Task, method: Method) -> Result<Self> {
@@ -160,12 +166,8 @@ impl Controller for RemoteController {
             .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
             .into_inner();
         let t2 = Instant::now();
-        let field = |t: Option<&pb::Tensor>, name: &str| {
-            let t = t.ok_or_else(|| transport(format!("the reply has no {name}")))?;
-            crate::serve::convert::dense(t, name).map_err(transport)
-        };
-        let controls = field(reply.controls.as_ref(), "controls")?;
-        let readouts = field(reply.readouts.as_ref(), "readouts")?;
+        let controls = reply_tensor(reply.controls.as_ref(), "controls")?;
+        let readouts = reply_tensor(reply.readouts.as_ref(), "readouts")?;
         let m = readouts.shape.get(1).copied().unwrap_or(0);
         let u = &controls.values;
         self.warm = Some(u[n..].iter().chain(&u[u.len() - n..]).copied().collect());
@@ -259,12 +261,8 @@ impl Controller for SessionController {
             .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
             .ok_or_else(|| transport("the daemon closed the session"))?;
         let t2 = Instant::now();
-        let field = |t: Option<&pb::Tensor>, name: &str| {
-            let t = t.ok_or_else(|| transport(format!("the action has no {name}")))?;
-            crate::serve::convert::dense(t, name).map_err(transport)
-        };
-        let control = field(action.control.as_ref(), "control")?;
-        let readouts = field(action.readouts.as_ref(), "readouts")?;
+        let control = reply_tensor(action.control.as_ref(), "control")?;
+        let readouts = reply_tensor(action.readouts.as_ref(), "readouts")?;
         let m = readouts.shape.get(1).copied().unwrap_or(0);
         Ok(Action {
             u: control.values.iter().map(|&v| v as f64).collect(),
