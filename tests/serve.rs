@@ -699,6 +699,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
             ))),
             horizon: 2,
             controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
+            readouts: true,
             ..Default::default()
         })
         .await
@@ -707,6 +708,21 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
     let y = p.readouts.unwrap();
     assert_eq!(y.shape, vec![1, 3, 2]);
     assert_eq!(&values(&y)[..2], &[3.0, 3.0]);
+    // Unasked, Predict spends nothing on them.
+    let plain = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(tensor(
+                &[4],
+                &[1.0, 2.0, 3.0, 0.0],
+            ))),
+            horizon: 2,
+            controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(plain.readouts.is_none());
 
     let bad = |mutate: fn(&mut pb::PlanRequest)| {
         let mut r = request(pb::PlanMethod::Lqr);

@@ -106,18 +106,22 @@ impl Readout {
 
     /// `y = C z + d` for one latent `[L]`.
     pub fn apply(&self, z: &[f32]) -> Vec<f64> {
-        self.c
-            .chunks_exact(self.latent)
-            .zip(&self.d)
-            .map(|(row, d)| d + row.iter().zip(z).map(|(c, &v)| c * v as f64).sum::<f64>())
-            .collect()
+        self.apply_rows(z)
     }
 
-    /// `y` for each row of latents `[N, L]`: `[N, m]`.
+    /// `y` for each row of latents `[N, L]`: `[N, m]`, in one buffer (planners call this for every
+    /// candidate step).
     pub fn apply_rows(&self, z: &[f32]) -> Vec<f64> {
-        z.chunks_exact(self.latent)
-            .flat_map(|row| self.apply(row))
-            .collect()
+        let mut out = Vec::with_capacity(z.len() / self.latent * self.outputs());
+        for row in z.chunks_exact(self.latent) {
+            out.extend(
+                self.c
+                    .chunks_exact(self.latent)
+                    .zip(&self.d)
+                    .map(|(c, d)| d + c.iter().zip(row).map(|(c, &v)| c * v as f64).sum::<f64>()),
+            );
+        }
+        out
     }
 
     /// `C` as a matrix `[m, L]`.

@@ -477,6 +477,8 @@ pub struct Rollout {
     pub format: pb::FrameFormat,
     /// PredictStream: steps per chunk.
     pub chunk_steps: usize,
+    /// Unary Predict: return the read-out along each trajectory.
+    pub readouts: bool,
 }
 
 impl Rollout {
@@ -581,6 +583,7 @@ pub fn predict_command(
             0 => 10,
             c => c as usize,
         },
+        readouts: req.readouts,
     };
     let frames_out = rollout.frames_out();
     if frames_out > limits.max_batch * 16 {

@@ -165,7 +165,10 @@ fn predict_reply(
     let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
     let lead = [rollout.candidates, rollout.horizon + 1];
     Ok(pb::PredictResponse {
-        readouts: readouts(model, &latents, &lead),
+        readouts: rollout
+            .readouts
+            .then(|| readouts(model, &latents, &lead))
+            .flatten(),
         latents: Some(convert::tensor(
             &[lead[0], lead[1], model.latent()],
             &latents,
