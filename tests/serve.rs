@@ -687,8 +687,25 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         assert_eq!(controls.shape, vec![8, 1]);
         assert!(values(&controls).iter().all(|u| (-0.5..=0.5).contains(u)));
         assert_eq!(reply.readouts.unwrap().shape, vec![9, 2]);
-        assert_eq!(reply.gain.unwrap().shape, vec![1, 4]);
+        let gain = reply.gain.unwrap();
+        assert_eq!(gain.shape, vec![1, 4]);
         assert!(reply.cost.is_finite());
+        // The gain is the planner's own K, row-major.
+        let task = cknet::control::Task {
+            target: vec![1.0, 0.0],
+            q: vec![1.0, 0.1],
+            r: 0.1,
+            named: None,
+            u_min: -0.5,
+            u_max: 0.5,
+            horizon: 8,
+        };
+        let local =
+            cknet::control::Planner::new(server.model.clone(), task, cknet::control::Method::Lqr)
+                .unwrap();
+        let k = &local.regulator().unwrap().k;
+        let want: Vec<f32> = (0..4).map(|j| k[(0, j)] as f32).collect();
+        assert_eq!(values(&gain), want);
     }
     // Encode and Predict carry the read-out too.
     let p = client

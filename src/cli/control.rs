@@ -103,7 +103,8 @@ pub struct ControlArgs {
     /// Steps before an episode is cut [default: Gymnasium's, 999 for mountaincar, 500 for cartpole].
     #[arg(long)]
     pub max_steps: Option<usize>,
-    /// Draw the first episode's camera frames, every 10 steps, to this PNG.
+    /// Draw the first episode's frames every 10 steps, preprocessed as the model sees them (with
+    /// --env's default preprocessing), to this PNG.
     #[arg(long)]
     pub strip: Option<PathBuf>,
     /// Plot the first episode's true state against the controller's read-out to this PNG.

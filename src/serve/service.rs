@@ -178,6 +178,20 @@ fn predict_reply(
     })
 }
 
+/// A plan's controls `[h, n]` and predicted read-outs `[h + 1, m]` as wire tensors.
+fn plan_tensors(
+    model: &Inference,
+    planner: &Planner,
+    plan: &crate::control::Plan,
+) -> (pb::Tensor, pb::Tensor) {
+    let (h, n) = (planner.task().horizon, model.controls());
+    let m = model.readout.as_ref().map_or(0, |r| r.outputs());
+    (
+        convert::tensor(&[h, n], &plan.controls),
+        convert::tensor_f64(&[h + 1, m], &plan.readouts),
+    )
+}
+
 /// The task read-out `[lead..., m]` of latents `[lead..., L]`, when the model has one.
 fn readouts(model: &Inference, latents: &[f32], lead: &[usize]) -> Option<pb::Tensor> {
     let r = model.readout.as_ref()?;
@@ -200,21 +214,15 @@ fn plan_job(
     }
     let plan = planner.plan(&z0)?;
     let (l, n) = (model.latent(), model.controls());
-    let m = plan.readouts.len() / (plan.controls.len() / n + 1);
-    let h = plan.controls.len() / n;
+    let (controls, readouts) = plan_tensors(model, &planner, &plan);
     let reg = planner.regulator();
     Ok(pb::PlanResponse {
-        controls: Some(convert::tensor(&[h, n], &plan.controls)),
-        readouts: Some(convert::tensor_f64(&[h + 1, m], &plan.readouts)),
+        controls: Some(controls),
+        readouts: Some(readouts),
         cost: plan.cost,
         latent: Some(convert::tensor(&[l], &z0)),
-        gain: reg.map(|r| {
-            let k: Vec<f64> = (0..n)
-                .flat_map(|i| (0..l).map(move |j| (i, j)))
-                .map(|(i, j)| r.k[(i, j)])
-                .collect();
-            convert::tensor_f64(&[n, l], &k)
-        }),
+        // nalgebra is column-major: the transpose's storage is K row-major.
+        gain: reg.map(|r| convert::tensor_f64(&[n, l], r.k.transpose().as_slice())),
         z_star: reg.map(|r| convert::tensor_f64(&[l], r.z_star.as_slice())),
         u_star: reg.map(|r| convert::tensor_f64(&[n], r.u_star.as_slice())),
     })
@@ -745,12 +753,11 @@ fn control_step(
     let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
     let plan = session.planner.plan(&z)?;
     let n = model.controls();
-    let h = plan.controls.len() / n;
-    let m = plan.readouts.len() / (h + 1);
+    let (_, readouts) = plan_tensors(model, &session.planner, &plan);
     let action = pb::Action {
         step: session.step,
         control: Some(convert::tensor(&[n], &plan.controls[..n])),
-        readouts: Some(convert::tensor_f64(&[h + 1, m], &plan.readouts)),
+        readouts: Some(readouts),
         cost: plan.cost,
     };
     session.step += 1;
