@@ -165,6 +165,7 @@ fn tiny_collect(dir: &std::path::Path, env: EnvKind, seed: u64) -> CollectOption
         seed,
         preprocess: p,
         steps: Some((20, 30)),
+        holds: None,
         progress: false,
     }
 }
@@ -209,6 +210,61 @@ fn collection_is_deterministic_and_round_trips() {
     );
 }
 
+/// Share of the split's controls that lie in runs of at least `min` equal ±1 values.
+fn held_share(data: &Dataset, min: usize) -> f64 {
+    let (mut held, mut total) = (0, 0);
+    for e in 0..data.episodes() {
+        let u: Vec<f32> = (0..data.episode_len(e) - 1)
+            .map(|t| data.control(e, t)[0])
+            .collect();
+        total += u.len();
+        let mut t = 0;
+        while t < u.len() {
+            let run = u[t..].iter().take_while(|&&v| v == u[t]).count();
+            if u[t].abs() == 1.0 && run >= min {
+                held += run;
+            }
+            t += run;
+        }
+    }
+    held as f64 / total as f64
+}
+
+#[test]
+fn held_segments_are_recorded_and_make_long_runs_of_full_push() {
+    let (plain, held) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut opts = tiny_collect(plain.path(), EnvKind::MountainCar, 3);
+    opts.steps = Some((150, 200));
+    collect(&opts).unwrap();
+    let spec = cknet::data::collect::HoldSegments {
+        share: 0.5,
+        min_steps: 10,
+        max_steps: 12,
+    };
+    opts.out = held.path().to_path_buf();
+    opts.holds = Some(spec);
+    collect(&opts).unwrap();
+    let (plain, held) = (
+        Dataset::open_split(plain.path(), Split::Train).unwrap(),
+        Dataset::open_split(held.path(), Split::Train).unwrap(),
+    );
+    assert_eq!(plain.meta.holds, None);
+    assert_eq!(held.meta.holds, Some(spec));
+    assert!(
+        held.meta.dataset_id.contains("hold"),
+        "{}",
+        held.meta.dataset_id
+    );
+    assert_ne!(plain.meta.dataset_id, held.meta.dataset_id);
+    let (p, h) = (held_share(&plain, 10), held_share(&held, 10));
+    assert!(p < 0.1, "controller alone holds {p:.2} of steps");
+    assert!((0.3..0.7).contains(&h), "held share {h:.2}, asked 0.5");
+    let bad = cknet::data::collect::HoldSegments { share: 1.0, ..spec };
+    opts.holds = Some(bad);
+    let err = collect(&opts).unwrap_err().to_string();
+    assert!(err.contains("--hold-share"), "{err}");
+}
+
 #[test]
 fn windows_hold_the_right_frames_and_controls() {
     let dir = tempfile::tempdir().unwrap();
@@ -237,6 +293,7 @@ fn windows_hold_the_right_frames_and_controls() {
         frames: 12,
         dt: 0.02,
         controller: "test".into(),
+        holds: None,
     };
     dataset::write_split(dir.path(), &meta, &episodes).unwrap();
     let ds = Dataset::open_split(dir.path(), Split::Train).unwrap();

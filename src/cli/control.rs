@@ -58,6 +58,91 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
     Ok(())
 }
 
+#[derive(Debug, Args)]
+pub struct ResponseArgs {
+    /// The simulator whose response is the reference.
+    #[arg(long, value_enum)]
+    pub env: EnvKind,
+    /// Checkpoint with a task read-out [default: the shipped model for --env].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Start states (reset, then a random warm-up).
+    #[arg(long, default_value_t = 50)]
+    pub starts: usize,
+    /// Steps the control is held at +1 and at -1.
+    #[arg(long, default_value_t = 30)]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also score the model's loss terms on fixed batches of this dataset's validation split with
+    /// its B and with B = 0: how much the control matters to each loss.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+}
+
+/// Prints how the model's response to held u = ±1 compares with the simulator's; JSON last.
+pub fn response(args: ResponseArgs) -> Result<()> {
+    let path = args.model.unwrap_or_else(|| default_model(args.env));
+    let model = Inference::load(&path).with_context(|| format!("loading {}", path.display()))?;
+    let report = crate::control::response::measure(
+        &model,
+        args.env,
+        &crate::control::response::ResponseOptions {
+            starts: args.starts,
+            horizon: args.horizon,
+            seed: args.seed,
+        },
+    )?;
+    println!(
+        "{}: u held at +1 and at -1 for {} steps from {} starts; the model's read-out against the simulator",
+        path.display(),
+        report.horizon,
+        report.starts
+    );
+    println!(
+        "{:>10}  {:>12} {:>12} {:>10}  {:>9} {:>9}  {:>5}",
+        "output", "separation", "model", "sep. err", "err(+1)", "err(-1)", "sign"
+    );
+    for o in &report.outputs {
+        println!(
+            "{:>10}  {:>12.4} {:>12.4} {:>10.4}  {:>9.4} {:>9.4}  {:>4.0}%",
+            o.name,
+            o.true_separation,
+            o.model_separation,
+            o.separation_error,
+            o.error_plus,
+            o.error_minus,
+            100.0 * o.sign_agreement
+        );
+    }
+    let sensitivity = match &args.data {
+        Some(dir) => {
+            let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)?;
+            let s = crate::train::control_sensitivity(&ckpt, dir, Split::Val, 8)?;
+            println!(
+                "loss terms on {} validation windows of {} (with B / with B = 0 / ratio):",
+                s.windows,
+                dir.display()
+            );
+            for (i, name) in ["linear", "recon", "pred"].iter().enumerate() {
+                println!(
+                    "{name:>10}  {:.4e} / {:.4e} / {:.3}",
+                    s.with_b[i],
+                    s.without_b[i],
+                    s.without_b[i] / s.with_b[i]
+                );
+            }
+            Some(s)
+        }
+        None => None,
+    };
+    println!(
+        "{}",
+        serde_json::json!({ "response": report, "loss_sensitivity": sensitivity })
+    );
+    Ok(())
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PlannerKind {
     /// Infinite-horizon LQR on (A, B) with the cost on the read-out (quadratic goals only).

@@ -58,6 +58,8 @@ pub enum Command {
     Readout(control::ReadoutArgs),
     /// Steer a built-in simulator from its pixels with a model and a planner (LQR or sampling MPC).
     Control(control::ControlArgs),
+    /// Compare a model's response to held u = +1 / -1 with the simulator's (read-out at the horizon).
+    Response(control::ResponseArgs),
     /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
     #[command(subcommand)]
     Bench(crate::bench::BenchCommand),
@@ -131,6 +133,13 @@ pub struct CollectArgs {
     pub steps: Option<(usize, usize)>,
     #[command(flatten)]
     pub preprocess: PreprocessArgs,
+    /// Share of steps in which the control is held at +1 or -1 instead of the controller's action,
+    /// e.g. 0.3: makes the control's effect visible to training (recorded in the dataset metadata).
+    #[arg(long)]
+    pub hold_share: Option<f64>,
+    /// Length range of a held segment in steps [default: 30..60 mountaincar, 4..10 cartpole].
+    #[arg(long, value_parser = parse_range, requires = "hold_share")]
+    pub hold_steps: Option<(usize, usize)>,
     /// Also write a contact sheet of frames from a few training episodes.
     #[arg(long)]
     pub preview: Option<PathBuf>,
@@ -240,7 +249,31 @@ pub fn init_logging(format: LogFormat) {
     }
 }
 
+impl Command {
+    /// Whether the command opens sockets (a daemon, or a client of one).
+    fn talks_to_sockets(&self) -> bool {
+        match self {
+            Command::Serve(_) | Command::Health(_) | Command::Bench(_) => true,
+            Command::Control(args) => args.server.is_some(),
+            _ => false,
+        }
+    }
+}
+
+/// Commands that open no socket end quietly when their reader goes away (`cknet inspect M | head`),
+/// as Unix filters do, instead of panicking in `println!`. The others keep Rust's ignored SIGPIPE: a
+/// peer closing a socket must be an error on that connection, not the end of the process.
+fn die_quietly_on_broken_pipe(command: &Command) {
+    if !command.talks_to_sockets() {
+        // SAFETY: restores the default disposition of one signal before any thread is started.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
+}
+
 pub fn run(cli: Cli) -> Result<()> {
+    die_quietly_on_broken_pipe(&cli.command);
     match cli.command {
         Command::Collect(args) => collect(args),
         Command::Env(cmd) => env(cmd),
@@ -253,6 +286,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Ablate(args) => ablate(args),
         Command::Readout(args) => control::readout(args),
         Command::Control(args) => control::control(args),
+        Command::Response(args) => control::response(args),
         Command::Bench(cmd) => crate::bench::run(cmd),
     }
 }
@@ -321,6 +355,13 @@ fn collect(args: CollectArgs) -> Result<()> {
         seed: args.seed,
         preprocess: args.preprocess.resolve(args.env)?,
         steps: args.steps,
+        holds: args.hold_share.map(|share| {
+            let mut h = data::collect::HoldSegments::default_for(args.env, share);
+            if let Some((lo, hi)) = args.hold_steps {
+                (h.min_steps, h.max_steps) = (lo, hi);
+            }
+            h
+        }),
         progress: !args.quiet,
     };
     let s = data::collect(&opts)?;

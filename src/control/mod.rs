@@ -7,6 +7,7 @@
 
 pub mod episode;
 pub mod lqr;
+pub mod response;
 
 use crate::analysis::Readout;
 use crate::infer::Inference;

@@ -29,7 +29,94 @@ pub struct CollectOptions {
     pub preprocess: Preprocess,
     /// Episode length range in steps (inclusive); `None` takes Table I.
     pub steps: Option<(usize, usize)>,
+    /// Held ±1 segments mixed into the controller's actions; `None` keeps Table I's data byte for byte.
+    pub holds: Option<HoldSegments>,
     pub progress: bool,
+}
+
+/// Segments in which the control is held at +1 or −1 (chosen at random) instead of the controller's
+/// action: they make the control's effect visible over a window (a MountainCar car moves many pixels
+/// under a held push, and barely under the controller's noisy one). Recorded in the dataset metadata.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HoldSegments {
+    /// Expected share of steps inside a held segment, in (0, 1).
+    pub share: f64,
+    /// Segment length range in steps (inclusive).
+    pub min_steps: usize,
+    pub max_steps: usize,
+}
+
+impl HoldSegments {
+    /// Per-env segment lengths: long enough to move the car across the MountainCar frame; short enough
+    /// that a CartPole pole can be caught again.
+    pub fn default_for(env: EnvKind, share: f64) -> Self {
+        let (min_steps, max_steps) = match env {
+            EnvKind::MountainCar => (30, 60),
+            EnvKind::CartPole => (4, 10),
+        };
+        Self {
+            share,
+            min_steps,
+            max_steps,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if !(self.share > 0.0 && self.share < 1.0) {
+            return Err(Error::Options(format!(
+                "--hold-share must be in (0, 1), got {}",
+                self.share
+            )));
+        }
+        if self.min_steps == 0 || self.min_steps > self.max_steps {
+            return Err(Error::Options(format!(
+                "--hold-steps range {}..={} is empty",
+                self.min_steps, self.max_steps
+            )));
+        }
+        Ok(())
+    }
+
+    /// Per-step chance of starting a segment, so that `share` of the steps are held on average:
+    /// segments of mean length m starting with chance p per free step hold p·m / (1 + p·m) of them.
+    fn start_chance(&self) -> f64 {
+        let mean = (self.min_steps + self.max_steps) as f64 / 2.0;
+        self.share / (mean * (1.0 - self.share))
+    }
+}
+
+/// The hold schedule of one episode, drawn from its own RNG so that episodes without holds keep the
+/// bytes they had before holds existed.
+struct Holder {
+    spec: HoldSegments,
+    rng: StdRng,
+    left: usize,
+    value: f64,
+}
+
+impl Holder {
+    fn new(spec: HoldSegments, seed: u64) -> Self {
+        Self {
+            spec,
+            rng: StdRng::seed_from_u64(seed ^ 0x4F1D_5E67_0000_0001),
+            left: 0,
+            value: 0.0,
+        }
+    }
+
+    /// The held value for this step, if a segment is on.
+    fn next(&mut self) -> Option<f64> {
+        if self.left == 0 && self.rng.random::<f64>() < self.spec.start_chance() {
+            self.left = self
+                .rng
+                .random_range(self.spec.min_steps..=self.spec.max_steps);
+            self.value = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
+        }
+        (self.left > 0).then(|| {
+            self.left -= 1;
+            self.value
+        })
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -92,6 +179,9 @@ pub fn split_counts(env: EnvKind, total: usize) -> Result<(usize, usize, usize)>
 
 pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     opts.preprocess.validate()?;
+    if let Some(h) = &opts.holds {
+        h.validate()?;
+    }
     let total = opts.episodes.unwrap_or_else(|| {
         let (a, b, c) = opts.env.table_one_split();
         a + b + c
@@ -130,7 +220,7 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     for (split, a, b) in bounds {
         let meta = DatasetMeta {
             format_version: FORMAT_VERSION,
-            dataset_id: dataset_id(opts.env, opts.seed, total, &opts.preprocess),
+            dataset_id: dataset_id(opts.env, opts.seed, total, &opts.preprocess, opts.holds),
             env: opts.env,
             split,
             seed: opts.seed,
@@ -141,6 +231,7 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
             frames: 0,
             dt: opts.env.dt(),
             controller: opts.env.controller_description().into(),
+            holds: opts.holds,
         };
         bytes_on_disk += write_split(&opts.out, &meta, &episodes[a..b])?;
     }
@@ -160,8 +251,18 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     })
 }
 
-pub fn dataset_id(env: EnvKind, seed: u64, episodes: usize, p: &Preprocess) -> String {
-    format!("{env}-s{seed}-e{episodes}-{}x{}", p.height, p.width)
+pub fn dataset_id(
+    env: EnvKind,
+    seed: u64,
+    episodes: usize,
+    p: &Preprocess,
+    holds: Option<HoldSegments>,
+) -> String {
+    let base = format!("{env}-s{seed}-e{episodes}-{}x{}", p.height, p.width);
+    match holds {
+        None => base,
+        Some(h) => format!("{base}-hold{}x{}-{}", h.share, h.min_steps, h.max_steps),
+    }
 }
 
 /// One episode; the flag is [`CollectSummary::notable_episodes`]'s criterion.
@@ -171,8 +272,9 @@ fn run_episode(
     min_steps: usize,
     max_steps: usize,
 ) -> (EpisodeData, bool) {
-    let mut rng =
-        StdRng::seed_from_u64(opts.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let episode_seed = opts.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let mut rng = StdRng::seed_from_u64(episode_seed);
+    let mut holder = opts.holds.map(|h| Holder::new(h, episode_seed));
     let steps = rng.random_range(min_steps..=max_steps);
     let mut sim = opts.env.reset(&mut rng);
     let mut controller = Controller::new(opts.env, &mut rng);
@@ -185,7 +287,9 @@ fn run_episode(
     let mut flag = false;
     for _ in 0..steps {
         // Stored as f32, so apply the f32 value: the recorded data replay exactly.
-        let u = controller.act(&sim.state(), &mut rng) as f32;
+        let action = controller.act(&sim.state(), &mut rng);
+        let held = holder.as_mut().and_then(Holder::next);
+        let u = held.unwrap_or(action) as f32;
         let outcome = sim.step(u as f64);
         ep.controls.push(u);
         record(sim.as_ref(), &mut ep);

@@ -52,6 +52,9 @@ pub struct DatasetMeta {
     pub dt: f64,
     /// How the controls were produced.
     pub controller: String,
+    /// Held ±1 segments mixed into the controls, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub holds: Option<super::collect::HoldSegments>,
 }
 
 /// One recorded episode, as collection produces it.

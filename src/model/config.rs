@@ -89,6 +89,34 @@ pub struct TrainConfig {
     /// Learning-rate decay on validation plateaus and the convergence stop it ends in.
     #[serde(default)]
     pub plateau: Plateau,
+    /// A penalty on A's growth over long horizons (off by default; not in the paper).
+    #[serde(default)]
+    pub growth: GrowthPenalty,
+}
+
+/// `weight · max(ln σ(A^k) / k − ln(1 + margin), 0)`, σ the largest singular value: σ(A^k)^(1/k) tends
+/// to A's spectral radius as k grows (Gelfand), and at k near the prediction horizon it is the growth
+/// a k-step rollout can show. A model whose modes have |λ| > 1 drifts off over long rollouts while
+/// scoring well on short windows; this pushes those modes back inside the margin.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrowthPenalty {
+    /// 0 turns the penalty off.
+    pub weight: f64,
+    /// k, rounded up to a power of two (A^k by repeated squaring).
+    pub steps: usize,
+    /// Growth per step allowed without penalty: σ(A^k)^(1/k) ≤ 1 + margin.
+    pub margin: f64,
+}
+
+impl Default for GrowthPenalty {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            steps: 128,
+            margin: 0.0,
+        }
+    }
 }
 
 /// When a run is done. Not in the paper, which trains at a fixed rate for a fixed budget: here the
@@ -181,6 +209,7 @@ fn base_train() -> TrainConfig {
         checkpoint_every: 250,
         rank_tolerance: 1e-7,
         plateau: Plateau::default(),
+        growth: GrowthPenalty::default(),
     }
 }
 
@@ -359,6 +388,25 @@ impl Config {
             return Err(format!(
                 "train.plateau.min_improvement must be in [0, 1), got {}",
                 p.min_improvement
+            ));
+        }
+        let g = &t.growth;
+        if !(g.weight.is_finite() && g.weight >= 0.0) {
+            return Err(format!(
+                "train.growth.weight must be non-negative, got {}",
+                g.weight
+            ));
+        }
+        if !(1..=4096).contains(&g.steps) {
+            return Err(format!(
+                "train.growth.steps must be in 1..=4096, got {}",
+                g.steps
+            ));
+        }
+        if !(g.margin.is_finite() && g.margin >= 0.0) {
+            return Err(format!(
+                "train.growth.margin must be non-negative, got {}",
+                g.margin
             ));
         }
         Ok(())

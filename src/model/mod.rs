@@ -10,7 +10,7 @@ pub mod init;
 pub mod koopman;
 
 pub use config::{
-    Config, EncoderKind, LatentActivation, ModelConfig, Plateau, Preset, TrainConfig,
+    Config, EncoderKind, GrowthPenalty, LatentActivation, ModelConfig, Plateau, Preset, TrainConfig,
 };
 
 use candle_core::{Device, Module, Result, Tensor};

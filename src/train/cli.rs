@@ -86,6 +86,16 @@ pub struct TrainArgs {
     /// Weight of the KL term of a variational encoder (0 = the paper's loss).
     #[arg(long, conflicts_with = "resume")]
     pub kl_weight: Option<f64>,
+    /// Weight of the long-horizon growth penalty max(ln σ(A^k)/k − ln(1 + margin), 0), which pushes
+    /// modes with |λ| > 1 + margin back inside (0 = off, the paper's loss; try 0.1).
+    #[arg(long, conflicts_with = "resume")]
+    pub growth_weight: Option<f64>,
+    /// k of the growth penalty, about the longest horizon you predict [default: 128].
+    #[arg(long, conflicts_with = "resume")]
+    pub growth_steps: Option<usize>,
+    /// Growth per step allowed without penalty [default: 0].
+    #[arg(long, conflicts_with = "resume")]
+    pub growth_margin: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -136,6 +146,9 @@ impl TrainArgs {
         set!(t.tau_linear, self.tau_linear);
         set!(t.tau_pred, self.tau_pred);
         set!(t.kl_weight, self.kl_weight);
+        set!(t.growth.weight, self.growth_weight);
+        set!(t.growth.steps, self.growth_steps);
+        set!(t.growth.margin, self.growth_margin);
         if let Some(a) = &self.alpha {
             t.alpha = a
                 .as_slice()

@@ -24,6 +24,8 @@ pub struct Losses {
     pub pred: Tensor,
     pub l2: Tensor,
     pub kl: Option<Tensor>,
+    /// The long-horizon growth penalty's value (before its weight), when it is on.
+    pub growth: Option<Tensor>,
     pub total: Tensor,
     /// MSE of predicting the batch's mean frame everywhere: the plateau a stuck run sits on.
     pub mean_frame_mse: f32,
@@ -150,6 +152,12 @@ pub fn losses(
     if let Some(kl) = &kl {
         total = (&total + kl.affine(cfg.kl_weight, 0.0)?)?;
     }
+    let growth = (cfg.growth.weight > 0.0)
+        .then(|| growth_penalty(&model.a, cfg.growth.steps, cfg.growth.margin))
+        .transpose()?;
+    if let Some(g) = &growth {
+        total = (&total + g.affine(cfg.growth.weight, 0.0)?)?;
+    }
     let target = recon_target.detach();
     let mean_frame = target.mean_keepdim(2)?.mean_keepdim(1)?;
     let mean_frame_mse = target
@@ -163,14 +171,82 @@ pub fn losses(
         pred,
         l2,
         kl,
+        growth,
         total,
         mean_frame_mse,
     })
 }
 
+/// Power iterations for σ(M); a few suffice since only the penalty's direction matters.
+const POWER_ITERATIONS: usize = 12;
+
+/// `max(ln σ(A^k) / k − ln(1 + margin), 0)` with k = `steps` rounded up to a power of two (see
+/// [`crate::model::GrowthPenalty`]). σ comes from power iteration on MᵀM with the vector detached, the
+/// spectral-normalisation trick: the gradient flows through ‖M v‖ only.
+pub fn growth_penalty(a: &Tensor, steps: usize, margin: f64) -> Result<Tensor> {
+    let squarings = steps.max(1).next_power_of_two().trailing_zeros() as usize;
+    let k = (1usize << squarings) as f64;
+    let mut m = a.clone();
+    for _ in 0..squarings {
+        m = m.matmul(&m)?;
+    }
+    let n = a.dim(0)?;
+    let detached = m.detach();
+    let mut v =
+        Tensor::ones((n, 1), a.dtype(), a.device())?.affine(1.0 / (n as f64).sqrt(), 0.0)?;
+    for _ in 0..POWER_ITERATIONS {
+        let w = detached.t()?.matmul(&detached.matmul(&v)?)?;
+        // A nilpotent-looking M (every mode decayed to zero in f32) has nothing to penalise.
+        let norm = w.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()?;
+        if !(norm > 0.0 && norm.is_finite()) {
+            return Tensor::zeros((), a.dtype(), a.device());
+        }
+        v = (w / norm as f64)?;
+    }
+    let sigma = m.matmul(&v)?.sqr()?.sum_all()?.sqrt()?;
+    (sigma.log()? / k)?
+        .affine(1.0, -(1.0 + margin).ln())?
+        .relu()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn growth_penalty_is_the_excess_of_the_spectral_radius() {
+        let dev = candle_core::Device::Cpu;
+        // A rotation scaled by r has σ(A^k) = r^k exactly: the penalty is ln r above 1, zero below.
+        for (r, want) in [(1.02f64, 1.02f64.ln()), (0.97, 0.0), (1.0, 0.0)] {
+            let (c, s) = (r * 0.3f64.cos(), r * 0.3f64.sin());
+            let a = Tensor::new(&[[c as f32, -s as f32], [s as f32, c as f32]], &dev).unwrap();
+            let g = growth_penalty(&a, 100, 0.0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64;
+            assert!((g - want).abs() < 1e-4, "r = {r}: {g} vs {want}");
+        }
+        // A non-normal A with ρ < 1 but a large transient: at k = 128 the transient has died out.
+        let a = Tensor::new(&[[0.95f32, 5.0], [0.0, 0.9]], &dev).unwrap();
+        let g = growth_penalty(&a, 128, 0.0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(g, 0.0);
+        // The margin allows growth up to 1 + margin per step.
+        let a = Tensor::new(&[[1.01f32, 0.0], [0.0, 0.5]], &dev).unwrap();
+        let g = growth_penalty(&a, 64, 0.02)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(g, 0.0);
+        // And the gradient points toward a smaller A.
+        let v = candle_core::Var::from_tensor(&a).unwrap();
+        let g = growth_penalty(v.as_tensor(), 64, 0.0).unwrap();
+        let grads = g.backward().unwrap();
+        let da = grads.get(v.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        assert!(da[0][0] > 0.0, "{da:?}");
+    }
 
     #[test]
     fn auxiliary_weights_follow_eq_14() {

@@ -100,6 +100,9 @@ pub struct StepMetrics {
     pub pred: f32,
     pub l2: f32,
     pub kl: Option<f32>,
+    /// The growth penalty (unweighted), when `train.growth` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub growth: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,
@@ -543,6 +546,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             pred,
             l2,
             kl: l.kl.as_ref().map(scalar).transpose()?,
+            growth: l.growth.as_ref().map(scalar).transpose()?,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,
@@ -663,6 +667,72 @@ fn validation_loss(
         sum += a1 * v(&l.linear)? + a2 * v(&l.recon)? + a3 * v(&l.pred)?;
     }
     Ok(sum / batches.len().max(1) as f64)
+}
+
+/// The data terms (linearity, reconstruction, prediction) of a checkpoint on `batches` fixed batches
+/// of a split, with its own B and with B = 0: how much the control matrix matters to each loss.
+#[derive(Debug, Clone, Serialize)]
+pub struct ControlSensitivity {
+    pub windows: usize,
+    /// `[linear, recon, pred]` with the checkpoint's B.
+    pub with_b: [f64; 3],
+    /// The same with B set to zero.
+    pub without_b: [f64; 3],
+}
+
+pub fn control_sensitivity(
+    ckpt: &Checkpoint,
+    data_dir: &Path,
+    split: Split,
+    batches: usize,
+) -> Result<ControlSensitivity> {
+    let device = Device::Cpu;
+    let data = Dataset::open_split(data_dir, split)?;
+    check_dataset(&data, &ckpt.config)?;
+    let t = &ckpt.config.train;
+    let m = &ckpt.config.model;
+    let steps = t.window_steps();
+    let sampler = Sampler {
+        starts: data.window_starts(steps, m.stack),
+        data: &data,
+        steps,
+        stack: m.stack,
+        controls: m.controls,
+        device: device.clone(),
+    };
+    if sampler.starts.is_empty() || m.controls == 0 {
+        return Err(Error::DatasetMismatch {
+            dataset: data.path.clone(),
+            reason: "no windows, or a model without controls".into(),
+        });
+    }
+    let mut rng = StdRng::seed_from_u64(0x5E_4517);
+    let fixed: Vec<Batch> = (0..batches.max(1))
+        .map(|_| sampler.batch(&sampler.random_windows(&mut rng, t.batch_size)))
+        .collect::<Result<_>>()?;
+    let terms = |model: &Cknet| -> Result<[f64; 3]> {
+        let mut sum = [0.0; 3];
+        for batch in &fixed {
+            let l = losses(model, batch, None, t, &[])?;
+            for (s, x) in sum.iter_mut().zip([&l.linear, &l.recon, &l.pred]) {
+                *s += x.to_scalar::<f32>()? as f64 / fixed.len() as f64;
+            }
+        }
+        Ok(sum)
+    };
+    let with_b = terms(&ckpt.model(&device)?)?;
+    let mut zeroed = ckpt.clone();
+    let b = zeroed
+        .tensors
+        .get_mut(crate::model::B_NAME)
+        .ok_or_else(|| candle_core::Error::msg("the checkpoint has no koopman.B"))?;
+    *b = b.zeros_like()?;
+    let without_b = terms(&zeroed.model(&device)?)?;
+    Ok(ControlSensitivity {
+        windows: fixed.len() * t.batch_size,
+        with_b,
+        without_b,
+    })
 }
 
 /// Deletes `optimizer-<k>.safetensors` for every `k != step` (best effort: a leftover costs disk only).

@@ -66,6 +66,7 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
             frames: 0,
             dt: 0.1,
             controller: "synthetic".into(),
+            holds: None,
         };
         write_split(dir, &meta, &eps).unwrap();
     }

@@ -1,0 +1,167 @@
+//! How well a model's response to the control matches the simulator's: from the same start, hold
+//! u = +1 and u = −1 for `horizon` steps in the simulator and in the model, and compare the read-out
+//! of the model's rollout with the true state (`cknet response`). A model whose B is weakly identified
+//! predicts the wrong separation between the two outcomes, however well it predicts either alone.
+
+use super::episode::FrameStack;
+use super::{Error, Result};
+use crate::env::{EnvKind, Simulator};
+use crate::infer::Inference;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// The held controls compared.
+pub const HELD: [f64; 2] = [1.0, -1.0];
+
+#[derive(Debug, Clone)]
+pub struct ResponseOptions {
+    /// Start states, each reset from Gymnasium's distribution and then driven for a random warm-up
+    /// (MountainCar: up to 80 steps of random pushes, so starts have speed; CartPole: up to 10 steps
+    /// at u = 0, so the pole has not fallen).
+    pub starts: usize,
+    pub horizon: usize,
+    pub seed: u64,
+}
+
+/// One read-out component's figures at the horizon, averaged over the starts.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct OutputResponse {
+    pub name: String,
+    /// Mean of y(+1) − y(−1) in the simulator.
+    pub true_separation: f64,
+    /// Mean of ŷ(+1) − ŷ(−1) read from the model's rollouts.
+    pub model_separation: f64,
+    /// Mean |(ŷ(+1) − ŷ(−1)) − (y(+1) − y(−1))|: the error of the response itself.
+    pub separation_error: f64,
+    /// Mean |ŷ − y| under u = +1 and under u = −1.
+    pub error_plus: f64,
+    pub error_minus: f64,
+    /// Share of starts where the model's separation has the simulator's sign.
+    pub sign_agreement: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ResponseReport {
+    pub env: EnvKind,
+    pub horizon: usize,
+    pub starts: usize,
+    pub outputs: Vec<OutputResponse>,
+}
+
+impl ResponseReport {
+    /// model separation / true separation of the first output (position, or cart position).
+    pub fn separation_ratio(&self) -> f64 {
+        let o = &self.outputs[0];
+        o.model_separation / o.true_separation
+    }
+}
+
+/// Per start: the true and the read-out state at the horizon under each held control.
+struct Outcome {
+    truth: [Vec<f64>; 2],
+    model: [Vec<f64>; 2],
+}
+
+pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Result<ResponseReport> {
+    let readout = model.readout.as_ref().ok_or(Error::NoReadout)?;
+    if readout.outputs() != env.state_dim() {
+        return Err(Error::invalid(
+            "env",
+            format!(
+                "the read-out has {} outputs, {env} has {} state components",
+                readout.outputs(),
+                env.state_dim()
+            ),
+        ));
+    }
+    if opts.starts == 0 || opts.horizon == 0 {
+        return Err(Error::invalid(
+            "starts",
+            "starts and horizon must be positive",
+        ));
+    }
+    let m = &model.config.model;
+    let preprocess = m
+        .preprocess
+        .ok_or_else(|| Error::invalid("model", "the model records no image preprocessing"))?;
+    let mut rng = StdRng::seed_from_u64(opts.seed);
+    let mut outcomes = Vec::with_capacity(opts.starts);
+    for _ in 0..opts.starts {
+        let mut sim = env.reset(&mut rng);
+        let mut stack = FrameStack::new(preprocess, m.stack);
+        let state = warm_up(sim.as_mut(), env, m.stack, &mut stack, &mut rng);
+        let z0 = model.encode(&state)?.mean;
+        let start = sim.state();
+        let mut truth: [Vec<f64>; 2] = Default::default();
+        let mut predicted: [Vec<f64>; 2] = Default::default();
+        for (i, &u) in HELD.iter().enumerate() {
+            let mut branch = env
+                .simulator(&start)
+                .map_err(|e| Error::Planner(e.to_string()))?;
+            for _ in 0..opts.horizon {
+                branch.step(u);
+            }
+            truth[i] = branch.state();
+            let controls = vec![u as f32; opts.horizon * model.controls()];
+            let traj = model.predict(&z0, &controls, 1, opts.horizon)?;
+            let last = &traj[opts.horizon * model.latent()..];
+            predicted[i] = readout.apply(last);
+        }
+        outcomes.push(Outcome {
+            truth,
+            model: predicted,
+        });
+    }
+    let outputs = readout
+        .names
+        .iter()
+        .enumerate()
+        .map(|(j, name)| summarise(name, j, &outcomes))
+        .collect();
+    Ok(ResponseReport {
+        env,
+        horizon: opts.horizon,
+        starts: opts.starts,
+        outputs,
+    })
+}
+
+/// Drives `sim` to a start state and returns the model state `[c, H, W]` of its last c frames.
+fn warm_up(
+    sim: &mut dyn Simulator,
+    env: EnvKind,
+    stack: usize,
+    frames: &mut FrameStack,
+    rng: &mut StdRng,
+) -> Vec<f32> {
+    let extra = match env {
+        EnvKind::MountainCar => rng.random_range(0..=80),
+        EnvKind::CartPole => rng.random_range(0..=10),
+    };
+    let mut push = 0.0;
+    let mut state = frames.push(&sim.render());
+    for t in 0..stack - 1 + extra {
+        if env == EnvKind::MountainCar && t % 20 == 0 {
+            push = rng.random_range(-1.0..=1.0);
+        }
+        sim.step(push);
+        state = frames.push(&sim.render());
+    }
+    state
+}
+
+fn summarise(name: &str, j: usize, outcomes: &[Outcome]) -> OutputResponse {
+    let n = outcomes.len() as f64;
+    let mean = |f: &dyn Fn(&Outcome) -> f64| outcomes.iter().map(f).sum::<f64>() / n;
+    let true_sep = |o: &Outcome| o.truth[0][j] - o.truth[1][j];
+    let model_sep = |o: &Outcome| o.model[0][j] - o.model[1][j];
+    OutputResponse {
+        name: name.to_string(),
+        true_separation: mean(&true_sep),
+        model_separation: mean(&model_sep),
+        separation_error: mean(&|o| (model_sep(o) - true_sep(o)).abs()),
+        error_plus: mean(&|o| (o.model[0][j] - o.truth[0][j]).abs()),
+        error_minus: mean(&|o| (o.model[1][j] - o.truth[1][j]).abs()),
+        sign_agreement: mean(&|o| f64::from(model_sep(o) * true_sep(o) > 0.0)),
+    }
+}
