@@ -5,7 +5,10 @@
 //! of the decoded frame, and two object-aware errors, because a few dark pixels on a white frame make
 //! the mean frame score well on pixel MAE: the true state recovered from the latent by a linear probe
 //! fitted on the train split, and the distance between the dark-pixel centroids of predicted and true
-//! frames. Baselines on the same windows: hold-last-frame, the train split's mean frame, and DMDc on
+//! frames, scored three ways: its mean where both objects are found (`centroid_error_px`), the share of
+//! windows with the predicted object within 3 px and 1 px (`within_3px`, `within_1px`; a vanished
+//! object is a miss, so a baseline that loses the object cannot look good), and the median distance
+//! with a vanished object infinitely far (`centroid_distance_px`). Baselines on the same windows: hold-last-frame, the train split's mean frame, and DMDc on
 //! PCA-projected pixels.
 
 pub mod ablate;
@@ -41,50 +44,86 @@ pub struct EvalOptions {
     pub progress: bool,
 }
 
-/// Per-step mean and standard deviation over windows.
+/// Per-step mean, standard deviation and median over windows.
 #[derive(Debug, Clone, Serialize)]
 pub struct Curve {
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
+    /// Infinite values (a vanished object's distance) sort last; JSON writes ±∞ as null.
+    pub median: Vec<f64>,
     /// Windows that contributed at each step (centroids can be missing).
     pub count: Vec<usize>,
 }
 
+/// Every window's value at each step.
 #[derive(Default, Clone)]
 struct Accumulator {
-    n: Vec<usize>,
-    sum: Vec<f64>,
-    sumsq: Vec<f64>,
+    values: Vec<Vec<f64>>,
 }
 
 impl Accumulator {
     fn add(&mut self, step: usize, v: f64) {
-        if self.n.len() <= step {
-            self.n.resize(step + 1, 0);
-            self.sum.resize(step + 1, 0.0);
-            self.sumsq.resize(step + 1, 0.0);
+        if self.values.len() <= step {
+            self.values.resize(step + 1, Vec::new());
         }
-        self.n[step] += 1;
-        self.sum[step] += v;
-        self.sumsq[step] += v * v;
+        self.values[step].push(v);
     }
 
     fn curve(&self, steps: usize) -> Curve {
         let mut c = Curve {
             mean: vec![f64::NAN; steps],
             std: vec![f64::NAN; steps],
+            median: vec![f64::NAN; steps],
             count: vec![0; steps],
         };
-        for s in 0..steps.min(self.n.len()) {
-            let n = self.n[s];
-            if n > 0 {
-                let m = self.sum[s] / n as f64;
-                c.mean[s] = m;
-                c.std[s] = (self.sumsq[s] / n as f64 - m * m).max(0.0).sqrt();
-                c.count[s] = n;
+        for (s, values) in self.values.iter().enumerate().take(steps) {
+            let n = values.len();
+            if n == 0 {
+                continue;
             }
+            let m = values.iter().sum::<f64>() / n as f64;
+            c.mean[s] = m;
+            c.std[s] = (values.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / n as f64).sqrt();
+            let mut sorted = values.clone();
+            sorted.sort_by(f64::total_cmp);
+            c.median[s] = if n % 2 == 1 || sorted[n / 2].is_infinite() {
+                sorted[n / 2]
+            } else {
+                (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0
+            };
+            c.count[s] = n;
         }
         c
+    }
+}
+
+/// The share-of-windows thresholds of the object metric, in pixels.
+pub const WITHIN_PX: [f64; 2] = [3.0, 1.0];
+
+/// Records the object metrics of one predicted frame against the true object position: the error
+/// where both are found, the distance with a vanished object counted as infinitely far, and whether
+/// it lies within each of [`WITHIN_PX`] (a vanished object is a miss). Frames without a true object
+/// score nothing but the missing share.
+fn object_metrics(
+    predicted: Option<(f64, f64)>,
+    truth: Option<(f64, f64)>,
+    mut record: impl FnMut(&str, f64),
+) {
+    let Some(b) = truth else {
+        return;
+    };
+    let distance = match predicted {
+        Some(a) => {
+            let d = (a.0 - b.0).hypot(a.1 - b.1);
+            record("centroid_error_px", d);
+            d
+        }
+        None => f64::INFINITY,
+    };
+    record("centroid_missing", f64::from(predicted.is_none()));
+    record("centroid_distance_px", distance);
+    for px in WITHIN_PX {
+        record(&format!("within_{px}px"), f64::from(distance <= px));
     }
 }
 
@@ -516,19 +555,9 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
             let true_centroid = centroid(&truth, w);
             for (name, frame) in candidates {
                 record("image_mae", name, step, mae(frame, &truth));
-                let missing = match (centroid(frame, w), true_centroid) {
-                    (Some(a), Some(b)) => {
-                        record(
-                            "centroid_error_px",
-                            name,
-                            step,
-                            (a.0 - b.0).hypot(a.1 - b.1),
-                        );
-                        0.0
-                    }
-                    _ => 1.0,
-                };
-                record("centroid_missing", name, step, missing);
+                object_metrics(centroid(frame, w), true_centroid, |metric, v| {
+                    record(metric, name, step, v)
+                });
             }
             let zp = &z_pred[i * l..(i + 1) * l];
             let zt = &z_true[i * l..(i + 1) * l];
@@ -688,6 +717,12 @@ fn write_outputs(
         "Object centroid error (dark pixels)",
         "pixels",
     )?;
+    plot(
+        "within_3px",
+        "within_3px.png",
+        "Windows with the predicted object within 3 px (vanished = miss)",
+        "share of windows",
+    )?;
     for name in &report.state_names {
         let metric = format!("state_error_{name}");
         plot(
@@ -720,13 +755,20 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
     );
     md.push_str(&report.facts.markdown());
     for (metric, models) in &report.metrics {
+        // Distances with vanished objects at infinity only have a meaningful median.
+        let median = metric == "centroid_distance_px";
         let rows: Vec<(String, Vec<f64>)> = models
             .iter()
-            .map(|(k, c)| (k.clone(), c.mean.clone()))
+            .map(|(k, c)| (k.clone(), if median { &c.median } else { &c.mean }.clone()))
             .collect();
         let _ = writeln!(
             md,
-            "## {metric}\n\n{}",
+            "## {metric}{}\n\n{}",
+            if median {
+                " (median over windows; a vanished object counts as infinitely far)"
+            } else {
+                ""
+            },
             summary_table(&rows, report.horizon)
         );
     }
@@ -738,4 +780,46 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
     );
     write("summary.md", md.as_bytes())?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scored(predicted: Option<(f64, f64)>, truth: Option<(f64, f64)>) -> BTreeMap<String, f64> {
+        let mut out = BTreeMap::new();
+        object_metrics(predicted, truth, |m, v| {
+            out.insert(m.to_string(), v);
+        });
+        out
+    }
+
+    #[test]
+    fn a_vanished_object_is_a_miss_and_infinitely_far() {
+        let near = scored(Some((10.0, 10.0)), Some((10.0, 12.0)));
+        assert_eq!(near["within_3px"], 1.0);
+        assert_eq!(near["within_1px"], 0.0);
+        assert_eq!(near["centroid_error_px"], 2.0);
+        assert_eq!(near["centroid_missing"], 0.0);
+        let gone = scored(None, Some((10.0, 12.0)));
+        assert_eq!(gone["within_3px"], 0.0);
+        assert_eq!(gone["centroid_distance_px"], f64::INFINITY);
+        assert!(!gone.contains_key("centroid_error_px"));
+        assert_eq!(gone["centroid_missing"], 1.0);
+        assert!(scored(Some((1.0, 1.0)), None).is_empty());
+    }
+
+    #[test]
+    fn medians_put_infinities_last() {
+        let mut acc = Accumulator::default();
+        for v in [1.0, f64::INFINITY, 3.0] {
+            acc.add(0, v);
+        }
+        for v in [2.0, f64::INFINITY, f64::INFINITY, 0.0] {
+            acc.add(1, v);
+        }
+        let c = acc.curve(2);
+        assert_eq!(c.median, vec![3.0, f64::INFINITY]);
+        assert_eq!(c.count, vec![3, 4]);
+    }
 }
