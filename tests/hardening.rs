@@ -292,3 +292,101 @@ async fn errors_do_not_echo_unbounded_input() {
     assert!(status.message().contains("more bytes"));
     server.shutdown().await;
 }
+
+/// CRC-32 (IEEE) of PNG chunks.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// A PNG of a few dozen bytes whose header declares `width`×`height` at `depth` bits per channel
+/// (colour type 6, RGBA); its pixel data is absent, so only a header check can judge it cheaply.
+fn png_declaring(width: u32, height: u32, depth: u8) -> bytes::Bytes {
+    let mut ihdr = b"IHDR".to_vec();
+    ihdr.extend(width.to_be_bytes());
+    ihdr.extend(height.to_be_bytes());
+    ihdr.extend([depth, 6, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(13u32.to_be_bytes());
+    png.extend(&ihdr);
+    png.extend(crc32(&ihdr).to_be_bytes());
+    // One IDAT with an empty zlib stream: the decoder reads the header up to the first IDAT.
+    let idat = b"IDAT\x78\x9c\x03\x00\x00\x00\x00\x01";
+    png.extend(8u32.to_be_bytes());
+    png.extend(idat);
+    png.extend(crc32(idat).to_be_bytes());
+    png.extend(0u32.to_be_bytes());
+    png.extend(b"IEND");
+    png.extend(crc32(b"IEND").to_be_bytes());
+    bytes::Bytes::from(png)
+}
+
+async fn encode_images(
+    client: &mut cknet::serve::pb::cknet_client::CknetClient<tonic::transport::Channel>,
+    images: Vec<bytes::Bytes>,
+) -> tonic::Status {
+    client
+        .encode(pb::EncodeRequest {
+            frames: Some(pb::Frames {
+                source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
+            }),
+        })
+        .await
+        .unwrap_err()
+}
+
+#[tokio::test]
+async fn image_bombs_are_refused_from_their_headers_before_decoding() {
+    let server = common::start(ServeOptions {
+        limits: cknet::serve::Limits {
+            decode_budget_bytes: 64 << 20,
+            ..Default::default()
+        },
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    // 16-bit RGBA at 6000×6000 would take 275 MiB to decode: more than one image may.
+    let started = Instant::now();
+    let status = encode_images(&mut client, vec![png_declaring(6000, 6000, 16); 2]).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("frames.images[0]") && status.message().contains("MiB"),
+        "{}",
+        status.message()
+    );
+    // 8-bit RGBA 4000×3000: 46 MiB, within the per-image cap, but with its 34 MiB RGB copy more
+    // than this daemon's whole 64 MiB budget.
+    let status = encode_images(&mut client, vec![png_declaring(4000, 3000, 8); 2]).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().contains("decoded-image budget"),
+        "{}",
+        status.message()
+    );
+    // Many small declared images: over the per-request pixel limit (48 M) in all.
+    let status = encode_images(&mut client, vec![png_declaring(2000, 2000, 8); 14]).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("frames.images:")
+            && status.message().contains("a request may decode"),
+        "{}",
+        status.message()
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "header checks took {:?}",
+        started.elapsed()
+    );
+    server.shutdown().await;
+}

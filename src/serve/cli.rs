@@ -23,44 +23,59 @@ grpcurl -plaintext 127.0.0.1:50051 list\n  grpcurl -plaintext 127.0.0.1:50051 ck
 )]
 pub struct ServeArgs {
     /// Checkpoint to serve [default: models/mountaincar.safetensors of this crate].
-    #[arg(long)]
+    #[arg(long, env = "CKNET_MODEL")]
     pub model: Option<PathBuf>,
     /// Listen address; loopback unless you say otherwise.
-    #[arg(long, default_value = "127.0.0.1:50051")]
+    #[arg(long, env = "CKNET_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
     /// Compute threads.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, env = "CKNET_WORKERS", default_value_t = 2)]
     pub workers: usize,
     /// Requests that may wait for a compute thread before the server sheds load (RESOURCE_EXHAUSTED).
-    #[arg(long, default_value_t = Limits::default().queue)]
+    #[arg(long, env = "CKNET_QUEUE", default_value_t = Limits::default().queue)]
     pub queue: usize,
     /// Longest Predict horizon accepted (INVALID_ARGUMENT above it).
-    #[arg(long, default_value_t = Limits::default().max_horizon)]
+    #[arg(long, env = "CKNET_MAX_HORIZON", default_value_t = Limits::default().max_horizon)]
     pub max_horizon: usize,
     /// Most candidate control sequences in one Predict.
-    #[arg(long, default_value_t = Limits::default().max_candidates)]
+    #[arg(long, env = "CKNET_MAX_CANDIDATES", default_value_t = Limits::default().max_candidates)]
     pub max_candidates: usize,
     /// Most states (Encode) or latents (Decode) in one call.
-    #[arg(long, default_value_t = Limits::default().max_batch)]
+    #[arg(long, env = "CKNET_MAX_BATCH", default_value_t = Limits::default().max_batch)]
     pub max_batch: usize,
     /// Largest request or response message in MiB.
-    #[arg(long, default_value_t = Limits::default().max_message_bytes >> 20)]
+    #[arg(long, env = "CKNET_MAX_MESSAGE_MIB", default_value_t = Limits::default().max_message_bytes >> 20)]
     pub max_message_mib: usize,
+    /// Most pixels the PNG/JPEG images of one request may declare, checked from their headers before
+    /// decoding (INVALID_ARGUMENT above it).
+    #[arg(long, env = "CKNET_MAX_REQUEST_PIXELS", default_value_t = Limits::default().max_request_pixels)]
+    pub max_request_pixels: u64,
+    /// MiB of decoded images all calls together may hold at once; a decode that does not fit is
+    /// refused with RESOURCE_EXHAUSTED (retryable) instead of risking the memory limit.
+    #[arg(long, env = "CKNET_DECODE_BUDGET_MIB", default_value_t = Limits::default().decode_budget_bytes >> 20)]
+    pub decode_budget_mib: u64,
     /// Seconds a Control session may stay silent before the server closes it.
-    #[arg(long, default_value_t = Limits::default().control_idle.as_secs_f64())]
+    #[arg(long, env = "CKNET_CONTROL_IDLE", default_value_t = Limits::default().control_idle.as_secs_f64())]
     pub control_idle: f64,
     /// Seconds in-flight calls get to finish after SIGTERM or Ctrl-C.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, env = "CKNET_DRAIN_TIMEOUT", default_value_t = 10.0)]
     pub drain_timeout: f64,
     /// File holding a bearer token that cknet.v1 calls must present (`authorization: Bearer <token>`).
-    #[arg(long)]
+    #[arg(long, env = "CKNET_AUTH_TOKEN_FILE")]
     pub auth_token_file: Option<PathBuf>,
     /// PEM certificate chain for TLS (with --tls-key).
-    #[arg(long, requires = "tls_key")]
+    #[arg(long, env = "CKNET_TLS_CERT", requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
     /// PEM private key for TLS (with --tls-cert).
-    #[arg(long, requires = "tls_cert")]
+    #[arg(long, env = "CKNET_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+}
+
+/// A duration flag in seconds: finite and not negative (`Duration::from_secs_f64` would panic).
+fn seconds(value: f64, flag: &str) -> Result<Duration> {
+    Duration::try_from_secs_f64(value).map_err(|_| {
+        anyhow::anyhow!("{flag} must be a finite, non-negative number of seconds, got {value}")
+    })
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
@@ -91,10 +106,12 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             max_batch: args.max_batch,
             max_message_bytes: args.max_message_mib << 20,
             queue: args.queue,
-            control_idle: Duration::from_secs_f64(args.control_idle),
+            control_idle: seconds(args.control_idle, "--control-idle")?,
+            max_request_pixels: args.max_request_pixels,
+            decode_budget_bytes: args.decode_budget_mib << 20,
         },
         workers: args.workers,
-        drain_timeout: Duration::from_secs_f64(args.drain_timeout),
+        drain_timeout: seconds(args.drain_timeout, "--drain-timeout")?,
         auth_token,
         tls,
     };
@@ -175,7 +192,7 @@ pub fn health(args: HealthArgs) -> Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let timeout = Duration::from_secs_f64(args.timeout);
+    let timeout = seconds(args.timeout, "--timeout")?;
     let status = runtime.block_on(check_health(args.addr, &args.service, timeout, tls))?;
     let name = ServingStatus::try_from(status)
         .map(|s| s.as_str_name())

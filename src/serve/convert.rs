@@ -1,14 +1,12 @@
 //! Wire ↔ model conversions with validation: every malformed field becomes `INVALID_ARGUMENT` naming it.
 
 use super::error::{Result, ServeError};
+use super::images::{self, DecodeLimits, MAX_IMAGE_SIDE};
 use super::pb;
 use super::Limits;
 use crate::env::Preprocess;
 use bytes::Bytes;
 
-/// Limits on decoded image size, so a small compressed file cannot claim gigabytes.
-const MAX_IMAGE_SIDE: u32 = 8192;
-const MAX_IMAGE_ALLOC: u64 = 512 << 20;
 /// Largest tensor accepted, in elements (a 4 GiB message of u8 data).
 const MAX_TENSOR_ELEMENTS: usize = 1 << 32;
 
@@ -178,18 +176,30 @@ enum StatesSource {
 
 impl States {
     /// The `[N, c, H, W]` values in [0, 1]. Decodes and preprocesses images (CPU work: call it on a
-    /// compute thread); `stop` is asked between images.
-    pub fn resolve(self, stop: &dyn Fn() -> bool) -> Result<Vec<f32>> {
+    /// compute thread) within `limits`; `stop` is asked between images.
+    pub fn resolve(self, limits: &DecodeLimits, stop: &dyn Fn() -> bool) -> Result<Vec<f32>> {
         match self.source {
             StatesSource::Values(v) => Ok(v),
             StatesSource::Images {
                 field,
                 images,
                 preprocess,
-            } => preprocess_all(&preprocess, images.len(), stop, |i| {
-                decode_image(&images[i])
-                    .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))
-            }),
+            } => {
+                let headers = image_headers(&images, &field, limits)?;
+                preprocess_all(&preprocess, images.len(), stop, |i| {
+                    let _held = limits
+                        .budget
+                        .try_reserve(headers[i].decoded_bytes)
+                        .ok_or_else(|| {
+                            ServeError::ResourceExhausted(format!(
+                                "other calls hold the daemon's decoded-image budget ({} MiB); retry",
+                                limits.budget.capacity() >> 20
+                            ))
+                        })?;
+                    images::decode(&images[i])
+                        .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))
+                })
+            }
             StatesSource::Rgb {
                 data,
                 count,
@@ -208,6 +218,50 @@ impl States {
             }
         }
     }
+}
+
+/// Every image's header, checked against the per-request pixel limit and the process-wide budget
+/// before any pixel is decoded.
+fn image_headers(
+    images: &[Bytes],
+    field: &str,
+    limits: &DecodeLimits,
+) -> Result<Vec<images::Header>> {
+    let headers: Vec<images::Header> = images
+        .iter()
+        .enumerate()
+        .map(|(i, bytes)| {
+            images::header(bytes)
+                .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))
+        })
+        .collect::<Result<_>>()?;
+    let pixels: u64 = headers.iter().map(images::Header::pixels).sum();
+    if pixels > limits.max_request_pixels {
+        return Err(ServeError::invalid(
+            field,
+            format!(
+                "the images declare {pixels} pixels in all, more than the {} a request may decode",
+                limits.max_request_pixels
+            ),
+        ));
+    }
+    if let Some((i, h)) = headers
+        .iter()
+        .enumerate()
+        .find(|(_, h)| h.decoded_bytes > limits.budget.capacity())
+    {
+        return Err(ServeError::invalid(
+            format!("{field}[{i}]"),
+            format!(
+                "{}x{} decodes to {} MiB, more than the daemon's decoded-image budget of {} MiB",
+                h.width,
+                h.height,
+                h.decoded_bytes >> 20,
+                limits.budget.capacity() >> 20
+            ),
+        ));
+    }
+    Ok(headers)
 }
 
 /// Preprocesses `count` frames, fetching each with `frame(i)`; `stop` is asked before each.
@@ -775,35 +829,6 @@ pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
     latents + rollout.frames_out() * model.frame_values() * per_value
 }
 
-/// Decodes a PNG or JPEG with size limits.
-pub fn decode_image(bytes: &[u8]) -> std::result::Result<image::RgbImage, String> {
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| e.to_string())?;
-    if !matches!(
-        reader.format(),
-        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg)
-    ) {
-        return Err("not a PNG or JPEG image".into());
-    }
-    // A JPEG whose end-of-image marker is missing was cut short; the decoder would fill the rest.
-    if reader.format() == Some(image::ImageFormat::Jpeg) && !ends_with_eoi(bytes) {
-        return Err("truncated JPEG (no end-of-image marker)".into());
-    }
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    limits.max_alloc = Some(MAX_IMAGE_ALLOC);
-    reader.limits(limits);
-    Ok(reader.decode().map_err(|e| e.to_string())?.to_rgb8())
-}
-
-/// Whether a JPEG ends with its EOI marker `FF D9` (trailing padding allowed).
-fn ends_with_eoi(bytes: &[u8]) -> bool {
-    let tail = &bytes[bytes.len().saturating_sub(64)..];
-    tail.windows(2).any(|w| w == [0xFF, 0xD9])
-}
-
 /// Refuses results that left f32's range: finite inputs (e.g. latents of 3e38) can overflow.
 pub fn finite_result(values: &[f32], field: &str) -> Result<()> {
     match values.iter().position(|v| !v.is_finite()) {
@@ -917,14 +942,5 @@ mod tests {
             values: vec![],
         };
         assert_eq!(dense(&t, "x").unwrap().values, vec![0.0, 1.0]);
-    }
-
-    #[test]
-    fn truncated_png_is_an_error_not_a_panic() {
-        let img = image::DynamicImage::ImageRgb8(image::RgbImage::new(40, 30));
-        let png = crate::imageio::png_bytes(&img);
-        assert!(decode_image(&png).is_ok());
-        assert!(decode_image(&png[..png.len() / 2]).is_err());
-        assert!(decode_image(b"GIF89a....").is_err());
     }
 }

@@ -11,6 +11,7 @@ pub mod cli;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod images;
 pub mod pb;
 pub mod service;
 
@@ -39,6 +40,10 @@ pub struct Limits {
     pub queue: usize,
     /// A Control session that sends nothing for this long is closed.
     pub control_idle: Duration,
+    /// Most pixels the images of one request may declare (checked from their headers).
+    pub max_request_pixels: u64,
+    /// Decoded image bytes all calls together may hold; a decode beyond it is `RESOURCE_EXHAUSTED`.
+    pub decode_budget_bytes: u64,
 }
 
 impl Default for Limits {
@@ -50,6 +55,9 @@ impl Default for Limits {
             max_message_bytes: 64 << 20,
             queue: 64,
             control_idle: Duration::from_secs(30),
+            // 200 camera frames of 600×400 (100 states of c = 2).
+            max_request_pixels: 48_000_000,
+            decode_budget_bytes: 256 << 20,
         }
     }
 }

@@ -7,6 +7,7 @@ use super::convert::{
 };
 use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
+use super::images::DecodeLimits;
 use super::pb;
 use super::Limits;
 use crate::control::episode::PlaneStack;
@@ -30,6 +31,8 @@ pub struct CknetService {
     pub limits: Limits,
     /// LQR solutions of recent Plan tasks.
     pub regulators: Arc<RegulatorCache>,
+    /// Per-request and process-wide limits on decoding images.
+    pub decode: Arc<DecodeLimits>,
 }
 
 /// Distinct Plan tasks whose LQR solution the daemon keeps.
@@ -43,6 +46,10 @@ impl CknetService {
             pool,
             limits,
             regulators: Arc::new(RegulatorCache::new(REGULATOR_CACHE)),
+            decode: Arc::new(DecodeLimits::new(
+                limits.decode_budget_bytes,
+                limits.max_request_pixels,
+            )),
         }
     }
 }
@@ -93,11 +100,12 @@ fn finish<T: prost::Message>(
 /// The pool job of an Encode: resolve the states (decoding images), encode, build the reply.
 fn encode_job(
     model: &Inference,
+    decode: &DecodeLimits,
     cmd: EncodeCommand,
     token: &CancelToken,
 ) -> Result<pb::EncodeResponse> {
     let (n, l) = (cmd.states.count, model.latent());
-    let states = cmd.states.resolve(&|| token.stopped())?;
+    let states = cmd.states.resolve(decode, &|| token.stopped())?;
     let enc = model.encode(&states).map_err(|e| token.explain(e))?;
     convert::finite_result(&enc.mean, "frames")?;
     Ok(pb::EncodeResponse {
@@ -128,11 +136,16 @@ fn decode_job(
 }
 
 /// The start latent of a prediction (encoding its state if it has one).
-fn start_latent(model: &Inference, start: Start, token: &CancelToken) -> Result<Vec<f32>> {
+fn start_latent(
+    model: &Inference,
+    decode: &DecodeLimits,
+    start: Start,
+    token: &CancelToken,
+) -> Result<Vec<f32>> {
     match start {
         Start::Latent(z) => Ok(z),
         Start::States(states) => {
-            let states = states.resolve(&|| token.stopped())?;
+            let states = states.resolve(decode, &|| token.stopped())?;
             Ok(model.encode(&states).map_err(|e| token.explain(e))?.mean)
         }
     }
@@ -146,10 +159,11 @@ fn trajectories(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Vec<
 /// The pool job of a Predict: start latent, rollout, decoded frames of the selected steps.
 fn predict_job(
     model: &Inference,
+    decode: &DecodeLimits,
     cmd: PredictCommand,
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
-    let z0 = start_latent(model, cmd.start, token)?;
+    let z0 = start_latent(model, decode, cmd.start, token)?;
     predict_reply(model, &cmd.rollout, &z0, token)
 }
 
@@ -204,10 +218,11 @@ fn readouts(model: &Inference, latents: &[f32], lead: &[usize]) -> Option<pb::Te
 fn plan_job(
     model: &Arc<Inference>,
     regulators: &RegulatorCache,
+    decode: &DecodeLimits,
     cmd: PlanCommand,
     token: &CancelToken,
 ) -> Result<pb::PlanResponse> {
-    let z0 = start_latent(model, cmd.start, token)?;
+    let z0 = start_latent(model, decode, cmd.start, token)?;
     let mut planner = Planner::with_cache(model.clone(), cmd.task, cmd.method, Some(regulators))?;
     if let Some(warm) = &cmd.warm_start {
         planner.warm_start(warm)?;
@@ -291,9 +306,11 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = async {
             let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
-            let model = self.model.clone();
+            let (model, decode) = (self.model.clone(), self.decode.clone());
             self.pool
-                .run(deadline, move |token| encode_job(&model, cmd, token))
+                .run(deadline, move |token| {
+                    encode_job(&model, &decode, cmd, token)
+                })
                 .await
         }
         .await;
@@ -351,8 +368,9 @@ impl pb::cknet_server::Cknet for CknetService {
                 }
                 start => {
                     let cmd = PredictCommand { start, rollout };
+                    let decode = self.decode.clone();
                     self.pool
-                        .run(deadline, move |token| predict_job(&model, cmd, token))
+                        .run(deadline, move |token| predict_job(&model, &decode, cmd, token))
                         .await
                 }
             }
@@ -379,9 +397,9 @@ impl pb::cknet_server::Cknet for CknetService {
         };
         let (tx, rx) =
             tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(4);
-        let (model, pool) = (self.model.clone(), self.pool.clone());
+        let (model, pool, decode) = (self.model.clone(), self.pool.clone(), self.decode.clone());
         tokio::spawn(async move {
-            if let Err(e) = stream_chunks(model, pool, cmd, deadline, &tx).await {
+            if let Err(e) = stream_chunks(model, pool, decode, cmd, deadline, &tx).await {
                 // Never wait on a client that does not read: the error is dropped if the buffer is full.
                 let _ = tx.try_send(Err(e.into()));
             }
@@ -404,9 +422,10 @@ impl pb::cknet_server::Cknet for CknetService {
             }
             let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
             let (model, regulators) = (self.model.clone(), self.regulators.clone());
+            let decode = self.decode.clone();
             self.pool
                 .run(deadline, move |token| {
-                    plan_job(&model, &regulators, cmd, token)
+                    plan_job(&model, &regulators, &decode, cmd, token)
                 })
                 .await
         }
@@ -430,6 +449,7 @@ impl pb::cknet_server::Cknet for CknetService {
             model: self.model.clone(),
             pool: self.pool.clone(),
             regulators: self.regulators.clone(),
+            decode: self.decode.clone(),
             shape: self.shape.clone(),
             limits: self.limits,
         };
@@ -579,6 +599,7 @@ fn decode_steps(
 async fn stream_chunks(
     model: Arc<Inference>,
     pool: Arc<Pool>,
+    decode: Arc<DecodeLimits>,
     cmd: PredictCommand,
     deadline: Option<Instant>,
     tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::PredictChunk, Status>>,
@@ -588,7 +609,7 @@ async fn stream_chunks(
     let (m, r) = (model.clone(), rollout.clone());
     let latents = Arc::new(
         pool.run(deadline, move |token| {
-            let z0 = start_latent(&m, start, token)?;
+            let z0 = start_latent(&m, &decode, start, token)?;
             trajectories(&m, &r, &z0)
         })
         .await?,
@@ -647,6 +668,7 @@ struct ControlSession {
     model: Arc<Inference>,
     pool: Arc<Pool>,
     regulators: Arc<RegulatorCache>,
+    decode: Arc<DecodeLimits>,
     shape: ModelShape,
     limits: Limits,
 }
@@ -716,14 +738,15 @@ impl ControlSession {
                 },
             };
             let frame = convert::control_frame(&obs, &self.shape)?;
-            let (model, session) = (
+            let (model, decode, session) = (
                 self.model.clone(),
+                self.decode.clone(),
                 state.take().expect("returned by the last job"),
             );
             let (session, action) = self
                 .pool
                 .run(None, move |token| {
-                    control_step(&model, session, frame, token)
+                    control_step(&model, &decode, session, frame, token)
                 })
                 .await?;
             state = Some(session);
@@ -744,11 +767,12 @@ impl ControlSession {
 /// One frame of a Control session: preprocess, stack, encode, plan.
 fn control_step(
     model: &Inference,
+    decode: &DecodeLimits,
     mut session: SessionState,
     frame: convert::States,
     token: &CancelToken,
 ) -> Result<(SessionState, pb::Action)> {
-    let plane = frame.resolve(&|| token.stopped())?;
+    let plane = frame.resolve(decode, &|| token.stopped())?;
     let state = session.planes.push(plane);
     let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
     let plan = session.planner.plan(&z)?;
