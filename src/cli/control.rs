@@ -115,6 +115,17 @@ pub fn response(args: ResponseArgs) -> Result<()> {
             100.0 * o.sign_agreement
         );
     }
+    let o = &report.object;
+    println!(
+        "{:>10}  {:>10.2}px {:>10.2}px {:>8.2}px  error {:.2} px, vanished in {} of {} starts",
+        "object",
+        o.true_separation_px,
+        o.model_separation_px,
+        o.separation_error_px,
+        o.error_px,
+        o.vanished,
+        report.starts
+    );
     let sensitivity = match &args.data {
         Some(dir) => {
             let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)?;

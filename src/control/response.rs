@@ -5,6 +5,7 @@
 
 use super::episode::FrameStack;
 use super::{Error, Result};
+use crate::analysis::object::centroid;
 use crate::env::{EnvKind, Simulator};
 use crate::infer::Inference;
 use rand::rngs::StdRng;
@@ -40,12 +41,28 @@ pub struct OutputResponse {
     pub sign_agreement: f64,
 }
 
+/// The same comparison on the object's column in the frames: the true frame at the horizon against
+/// the model's decoded prediction (what the prediction loss trains), in pixels of the model's frame.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ObjectResponse {
+    /// Mean column(+1) − column(−1) in the true frames.
+    pub true_separation_px: f64,
+    /// The same in the decoded predictions, over starts where both predicted objects were found.
+    pub model_separation_px: f64,
+    pub separation_error_px: f64,
+    /// Mean distance of the predicted from the true object (both branches), where found.
+    pub error_px: f64,
+    /// Starts where a predicted object vanished (they count in no mean above).
+    pub vanished: usize,
+}
+
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ResponseReport {
     pub env: EnvKind,
     pub horizon: usize,
     pub starts: usize,
     pub outputs: Vec<OutputResponse>,
+    pub object: ObjectResponse,
 }
 
 impl ResponseReport {
@@ -56,10 +73,13 @@ impl ResponseReport {
     }
 }
 
-/// Per start: the true and the read-out state at the horizon under each held control.
+/// Per start: the true and the read-out state at the horizon under each held control, and the
+/// object's centroid in the true and the predicted frame.
 struct Outcome {
     truth: [Vec<f64>; 2],
     model: [Vec<f64>; 2],
+    true_object: [Option<(f64, f64)>; 2],
+    model_object: [Option<(f64, f64)>; 2],
 }
 
 pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Result<ResponseReport> {
@@ -94,6 +114,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         let start = sim.state();
         let mut truth: [Vec<f64>; 2] = Default::default();
         let mut predicted: [Vec<f64>; 2] = Default::default();
+        let (mut true_object, mut model_object) = ([None; 2], [None; 2]);
         for (i, &u) in HELD.iter().enumerate() {
             let mut branch = env
                 .simulator(&start)
@@ -102,14 +123,25 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
                 branch.step(u);
             }
             truth[i] = branch.state();
+            let seen: Vec<f32> = preprocess
+                .apply(&branch.render())
+                .into_iter()
+                .map(|v| v as f32 / 255.0)
+                .collect();
+            true_object[i] = centroid(&seen, m.width);
             let controls = vec![u as f32; opts.horizon * model.controls()];
             let traj = model.predict(&z0, &controls, 1, opts.horizon)?;
             let last = &traj[opts.horizon * model.latent()..];
             predicted[i] = readout.apply(last);
+            let decoded = model.decode(last, &|| false)?;
+            let newest = &decoded[decoded.len() - m.height * m.width..];
+            model_object[i] = centroid(newest, m.width);
         }
         outcomes.push(Outcome {
             truth,
             model: predicted,
+            true_object,
+            model_object,
         });
     }
     let outputs = readout
@@ -123,6 +155,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         horizon: opts.horizon,
         starts: opts.starts,
         outputs,
+        object: summarise_object(&outcomes),
     })
 }
 
@@ -148,6 +181,34 @@ fn warm_up(
         state = frames.push(&sim.render());
     }
     state
+}
+
+fn summarise_object(outcomes: &[Outcome]) -> ObjectResponse {
+    let column_gap = |o: &[Option<(f64, f64)>; 2]| Some(o[0]?.1 - o[1]?.1);
+    let (mut n, mut sums, mut vanished) = (0usize, [0.0; 4], 0);
+    for o in outcomes {
+        let (Some(t), Some(p)) = (column_gap(&o.true_object), column_gap(&o.model_object)) else {
+            vanished += usize::from(o.model_object.iter().any(Option::is_none));
+            continue;
+        };
+        let miss = |i: usize| {
+            let (a, b) = (o.model_object[i].unwrap(), o.true_object[i].unwrap());
+            (a.0 - b.0).hypot(a.1 - b.1)
+        };
+        n += 1;
+        sums[0] += t;
+        sums[1] += p;
+        sums[2] += (p - t).abs();
+        sums[3] += (miss(0) + miss(1)) / 2.0;
+    }
+    let mean = |s: f64| if n == 0 { f64::NAN } else { s / n as f64 };
+    ObjectResponse {
+        true_separation_px: mean(sums[0]),
+        model_separation_px: mean(sums[1]),
+        separation_error_px: mean(sums[2]),
+        error_px: mean(sums[3]),
+        vanished,
+    }
 }
 
 fn summarise(name: &str, j: usize, outcomes: &[Outcome]) -> OutputResponse {

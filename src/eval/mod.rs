@@ -28,8 +28,7 @@ use std::path::{Path, PathBuf};
 
 /// Steps at which the summary table reports.
 pub const SUMMARY_STEPS: [usize; 4] = [10, 30, 60, 120];
-/// A pixel darker than this belongs to the object (cart, car) for the centroid metric.
-pub const DARK: f32 = 0.5;
+pub use crate::analysis::object::{centroid, DARK};
 
 pub struct EvalOptions {
     pub model: PathBuf,
@@ -289,19 +288,6 @@ fn mae(a: &[f32], b: &[f32]) -> f64 {
         .map(|(x, y)| (x - y).abs() as f64)
         .sum::<f64>()
         / a.len() as f64
-}
-
-/// Dark-pixel centroid (row, col), or `None` when nothing is dark.
-pub fn centroid(frame: &[f32], width: usize) -> Option<(f64, f64)> {
-    let (mut n, mut r, mut c) = (0usize, 0.0, 0.0);
-    for (i, &v) in frame.iter().enumerate() {
-        if v < DARK {
-            n += 1;
-            r += (i / width) as f64;
-            c += (i % width) as f64;
-        }
-    }
-    (n > 0).then(|| (r / n as f64, c / n as f64))
 }
 
 /// Everything evaluation reads from the model side, with the frames of one split.
