@@ -243,9 +243,10 @@ fn random_garbage_at_the_validation_layer_never_panics() {
             pb::Frames { source: None },
         ];
         let _ = convert::dense(&tensor, "t");
+        let decode = cknet::serve::images::DecodeLimits::new(64 << 20, 4_000_000);
         for f in &frames {
             let resolved = convert::states(f, "frames", geo, Some(&pre), 8)
-                .and_then(|s| Ok((s.count, s.resolve(&|| false)?)));
+                .and_then(|s| Ok((s.count, s.resolve(&decode, &|| false)?)));
             match resolved {
                 Ok((n, v)) => {
                     assert_eq!(v.len(), n * 2 * 16 * 16);

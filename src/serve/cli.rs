@@ -57,6 +57,9 @@ pub struct ServeArgs {
     /// Seconds a Control session may stay silent before the server closes it.
     #[arg(long, env = "CKNET_CONTROL_IDLE", default_value_t = Limits::default().control_idle.as_secs_f64())]
     pub control_idle: f64,
+    /// Open connections at most; further clients wait in the listen backlog until one closes.
+    #[arg(long, env = "CKNET_MAX_CONNECTIONS", default_value_t = ServeOptions::default().max_connections)]
+    pub max_connections: usize,
     /// Seconds in-flight calls get to finish after SIGTERM or Ctrl-C.
     #[arg(long, env = "CKNET_DRAIN_TIMEOUT", default_value_t = 10.0)]
     pub drain_timeout: f64,
@@ -114,17 +117,21 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         drain_timeout: seconds(args.drain_timeout, "--drain-timeout")?,
         auth_token,
         tls,
+        max_connections: args.max_connections,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    runtime.block_on(async move {
+    let result = runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(args.addr)
             .await
             .with_context(|| format!("binding {}", args.addr))?;
         run_server(model, options, listener, shutdown_signal()).await?;
         Ok(())
-    })
+    });
+    // Dropping a runtime waits for its blocking tasks without limit; the drain is already bounded.
+    runtime.shutdown_timeout(Duration::from_millis(200));
+    result
 }
 
 #[derive(Debug, clap::Args)]

@@ -7,11 +7,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Instant;
 
-/// Set when the caller went away (its future was dropped) or its deadline passed.
+/// Set when the caller went away (its future was dropped), its deadline passed, or the server's drain
+/// ran out of time.
 #[derive(Clone)]
 pub struct CancelToken {
     cancelled: Arc<AtomicBool>,
     deadline: Option<Instant>,
+    /// The pool's: set once, for every job, when the drain timeout is reached.
+    closing: Option<Arc<AtomicBool>>,
 }
 
 impl CancelToken {
@@ -19,6 +22,7 @@ impl CancelToken {
         Self {
             cancelled: Arc::new(AtomicBool::new(false)),
             deadline,
+            closing: None,
         }
     }
 
@@ -44,6 +48,13 @@ impl CancelToken {
     pub fn check(&self) -> Result<()> {
         if self.cancelled.load(Ordering::Relaxed) {
             return Err(ServeError::Cancelled);
+        }
+        if self
+            .closing
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+        {
+            return Err(ServeError::Unavailable);
         }
         if let Some(d) = self.deadline {
             if Instant::now() > d {
@@ -72,6 +83,7 @@ pub struct Pool {
     queue: Mutex<Option<mpsc::SyncSender<Job>>>,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
     capacity: usize,
+    closing: Arc<AtomicBool>,
 }
 
 impl Pool {
@@ -98,6 +110,7 @@ impl Pool {
             queue: Mutex::new(Some(tx)),
             workers: Mutex::new(handles),
             capacity: queue,
+            closing: Arc::new(AtomicBool::new(false)),
         }
     }
 
@@ -108,7 +121,10 @@ impl Pool {
         T: Send + 'static,
         F: FnOnce(&CancelToken) -> Result<T> + Send + 'static,
     {
-        let token = CancelToken::new(deadline);
+        let token = CancelToken {
+            closing: Some(self.closing.clone()),
+            ..CancelToken::new(deadline)
+        };
         let guard = CancelOnDrop(token.clone());
         let (tx, rx) = tokio::sync::oneshot::channel();
         let job: Job = Box::new(move || {
@@ -137,6 +153,12 @@ impl Pool {
             .unwrap_or(Err(ServeError::Internal("compute thread stopped".into())));
         drop(guard);
         result
+    }
+
+    /// Tells every running and queued job to stop at its next check (`UNAVAILABLE`): the drain's time
+    /// is up.
+    pub fn cancel_all(&self) {
+        self.closing.store(true, Ordering::SeqCst);
     }
 
     /// Stops accepting work and waits for the queued and running jobs.

@@ -12,6 +12,7 @@ pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod images;
+pub mod incoming;
 pub mod pb;
 pub mod service;
 
@@ -19,7 +20,6 @@ use crate::infer::Inference;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
-use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Identity, ServerTlsConfig};
 
 /// After this long a connection is asked to go away (GOAWAY) and the client reconnects.
@@ -74,6 +74,8 @@ pub struct ServeOptions {
     pub auth_token: Option<String>,
     /// PEM certificate chain and key.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// Open connections at most; more wait in the listen backlog until one closes.
+    pub max_connections: usize,
 }
 
 impl Default for ServeOptions {
@@ -84,6 +86,7 @@ impl Default for ServeOptions {
             drain_timeout: Duration::from_secs(10),
             auth_token: None,
             tls: None,
+            max_connections: 1024,
         }
     }
 }
@@ -173,8 +176,7 @@ pub async fn serve(
             builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
     }
     let addr = listener.local_addr()?;
-    // serve_with_incoming does not set TCP_NODELAY by itself; small Predict replies need it.
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let incoming = incoming::incoming(listener, options.max_connections);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let router = builder
         .add_service(health_service)
@@ -209,16 +211,27 @@ pub async fn serve(
         .set_not_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
         .await;
     let _ = stop_tx.send(());
-    match tokio::time::timeout(options.drain_timeout, server).await {
+    let mut server = server;
+    match tokio::time::timeout(options.drain_timeout, &mut server).await {
         Ok(joined) => joined.map_err(|e| std::io::Error::other(e.to_string()))??,
-        Err(_) => tracing::warn!("drain timeout reached; abandoning the calls still in flight"),
+        Err(_) => {
+            // Time is up: stop the computations still running and drop every connection, busy,
+            // idle or still in its handshake.
+            tracing::warn!("drain timeout reached; cancelling the calls still in flight");
+            pool.cancel_all();
+            server.abort();
+        }
     }
     let pool_for_join = pool.clone();
-    tokio::task::spawn_blocking(move || pool_for_join.shutdown())
-        .await
-        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    let joined = tokio::task::spawn_blocking(move || pool_for_join.shutdown());
+    if tokio::time::timeout(POOL_JOIN_GRACE, joined).await.is_err() {
+        tracing::warn!("a compute thread did not stop in time; leaving it to the process exit");
+    }
     Ok(())
 }
+
+/// How long the compute threads get, after the drain, to notice they were cancelled.
+const POOL_JOIN_GRACE: Duration = Duration::from_millis(500);
 
 /// Resolves on Ctrl-C or SIGTERM.
 pub async fn shutdown_signal() {

@@ -1,0 +1,110 @@
+//! Shutdown is bounded: with `drain_timeout` T, `serve` returns within T + 1 s whatever the
+//! connections do — idle clients, connections that never sent the HTTP/2 preface, calls still
+//! computing.
+
+mod common;
+
+use cknet::serve::pb;
+use cknet::serve::ServeOptions;
+use std::time::{Duration, Instant};
+
+fn big_png() -> bytes::Bytes {
+    let img = image::RgbImage::from_fn(3000, 2000, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
+    });
+    bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
+        img,
+    )))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drain_ends_within_its_timeout_despite_idle_silent_and_busy_connections() {
+    let drain = Duration::from_secs(1);
+    let server = common::start(ServeOptions {
+        drain_timeout: drain,
+        ..Default::default()
+    })
+    .await;
+    // An idle client that made one call and keeps its connection.
+    let mut idle = server.client().await;
+    idle.get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap();
+    // A TCP connection that never says anything.
+    let silent = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    // Calls that keep both compute threads busy for many seconds (8 large PNGs each, 4 calls).
+    let png = big_png();
+    let mut busy = Vec::new();
+    for _ in 0..4 {
+        let mut client = server.client().await;
+        let images = vec![png.clone(); 8];
+        busy.push(tokio::spawn(async move {
+            client
+                .encode(pb::EncodeRequest {
+                    frames: Some(pb::Frames {
+                        source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
+                    }),
+                })
+                .await
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(
+        busy.iter().any(|c| !c.is_finished()),
+        "the load ended too soon"
+    );
+    let started = Instant::now();
+    server.shutdown().await;
+    let took = started.elapsed();
+    assert!(
+        took < drain + Duration::from_secs(1),
+        "serve returned {took:?} after the shutdown signal (drain timeout {drain:?})"
+    );
+    for call in busy {
+        let _ = call.await;
+    }
+    drop((idle, silent));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_cap_wait_until_one_closes() {
+    let server = common::start(ServeOptions {
+        max_connections: 2,
+        ..Default::default()
+    })
+    .await;
+    let (mut a, mut b) = (server.client().await, server.client().await);
+    a.get_model_info(pb::GetModelInfoRequest {}).await.unwrap();
+    b.get_model_info(pb::GetModelInfoRequest {}).await.unwrap();
+    // A third connection is accepted by the kernel but not served while two are open.
+    let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .timeout(Duration::from_millis(400));
+    let third = endpoint.connect_lazy();
+    let mut c = pb::cknet_client::CknetClient::new(third);
+    let status = c
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            status.code(),
+            tonic::Code::Cancelled | tonic::Code::DeadlineExceeded | tonic::Code::Unavailable
+        ),
+        "{status:?}"
+    );
+    drop(a);
+    let started = Instant::now();
+    loop {
+        match c.get_model_info(pb::GetModelInfoRequest {}).await {
+            Ok(_) => break,
+            Err(e) if started.elapsed() < Duration::from_secs(5) => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(e) => panic!("the third client was never served after a slot freed: {e:?}"),
+        }
+    }
+    drop((b, c));
+    server.shutdown().await;
+}
