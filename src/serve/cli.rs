@@ -34,6 +34,10 @@ pub struct ServeArgs {
     /// Requests that may wait for a compute thread before the server sheds load (RESOURCE_EXHAUSTED).
     #[arg(long, env = "CKNET_QUEUE", default_value_t = Limits::default().queue)]
     pub queue: usize,
+    /// Seconds a request may expect to wait for a compute thread (jobs ahead × mean job time /
+    /// threads) before it is shed with RESOURCE_EXHAUSTED; a call whose deadline is nearer is shed too.
+    #[arg(long, env = "CKNET_MAX_QUEUE_WAIT", default_value_t = Limits::default().max_queue_wait.as_secs_f64())]
+    pub max_queue_wait: f64,
     /// Longest Predict horizon accepted (INVALID_ARGUMENT above it).
     #[arg(long, env = "CKNET_MAX_HORIZON", default_value_t = Limits::default().max_horizon)]
     pub max_horizon: usize,
@@ -109,6 +113,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             max_batch: args.max_batch,
             max_message_bytes: args.max_message_mib << 20,
             queue: args.queue,
+            max_queue_wait: seconds(args.max_queue_wait, "--max-queue-wait")?,
             control_idle: seconds(args.control_idle, "--control-idle")?,
             max_request_pixels: args.max_request_pixels,
             decode_budget_bytes: args.decode_budget_mib << 20,

@@ -3,9 +3,9 @@
 //! caller went away or its deadline passed.
 
 use super::error::{Result, ServeError};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// Set when the caller went away (its future was dropped), its deadline passed, or the server's drain
 /// ran out of time.
@@ -82,13 +82,51 @@ type Job = Box<dyn FnOnce() + Send>;
 pub struct Pool {
     queue: Mutex<Option<mpsc::SyncSender<Job>>>,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
+    threads: usize,
     capacity: usize,
     closing: Arc<AtomicBool>,
+    load: Arc<Load>,
+    max_wait: Duration,
+}
+
+/// What the pool knows of its load: jobs queued or running, and a moving average of how long a job
+/// runs, from which the wait of a new job is estimated.
+#[derive(Default)]
+struct Load {
+    in_pool: AtomicUsize,
+    /// Exponential moving average of job run time, in microseconds.
+    mean_job_us: AtomicU64,
+}
+
+impl Load {
+    fn record(&self, ran: Duration) {
+        let sample = ran.as_micros().min(u64::MAX as u128) as u64;
+        let _ = self
+            .mean_job_us
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |mean| {
+                Some(if mean == 0 {
+                    sample
+                } else {
+                    // Weight 1/8 for the new sample.
+                    mean - mean / 8 + sample / 8
+                })
+            });
+    }
+
+    /// The expected wait of a job queued now on `threads` threads: none while a thread is free, else
+    /// one mean job time per `threads` jobs ahead of it.
+    fn expected_wait(&self, threads: usize) -> Duration {
+        let threads = threads.max(1) as u64;
+        let ahead = (self.in_pool.load(Ordering::Relaxed) as u64 + 1).saturating_sub(threads);
+        let mean = self.mean_job_us.load(Ordering::Relaxed);
+        Duration::from_micros(ahead.saturating_mul(mean) / threads)
+    }
 }
 
 impl Pool {
-    /// `workers` threads; at most `queue` jobs wait beyond the running ones.
-    pub fn new(workers: usize, queue: usize) -> Self {
+    /// `workers` threads; at most `queue` jobs wait beyond the running ones, and none is queued whose
+    /// expected wait exceeds `max_wait` (or its own deadline).
+    pub fn new(workers: usize, queue: usize, max_wait: Duration) -> Self {
         let (tx, rx) = mpsc::sync_channel::<Job>(queue);
         let rx = Arc::new(Mutex::new(rx));
         let handles = (0..workers.max(1))
@@ -109,8 +147,11 @@ impl Pool {
         Self {
             queue: Mutex::new(Some(tx)),
             workers: Mutex::new(handles),
+            threads: workers.max(1),
             capacity: queue,
             closing: Arc::new(AtomicBool::new(false)),
+            load: Arc::default(),
+            max_wait,
         }
     }
 
@@ -121,18 +162,24 @@ impl Pool {
         T: Send + 'static,
         F: FnOnce(&CancelToken) -> Result<T> + Send + 'static,
     {
+        self.admit(deadline)?;
         let token = CancelToken {
             closing: Some(self.closing.clone()),
             ..CancelToken::new(deadline)
         };
         let guard = CancelOnDrop(token.clone());
         let (tx, rx) = tokio::sync::oneshot::channel();
+        let load = self.load.clone();
+        load.in_pool.fetch_add(1, Ordering::Relaxed);
         let job: Job = Box::new(move || {
+            let started = Instant::now();
             let result = token.check().and_then(|()| {
                 std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&token))).unwrap_or_else(
                     |_| Err(ServeError::Internal("the computation panicked".into())),
                 )
             });
+            load.record(started.elapsed());
+            load.in_pool.fetch_sub(1, Ordering::Relaxed);
             let _ = tx.send(result);
         });
         {
@@ -140,12 +187,15 @@ impl Pool {
             let Some(sender) = queue.as_ref() else {
                 return Err(ServeError::Unavailable);
             };
-            sender.try_send(job).map_err(|e| match e {
-                mpsc::TrySendError::Full(_) => ServeError::ResourceExhausted(format!(
-                    "{} requests are already queued for compute; retry with backoff",
-                    self.capacity
-                )),
-                mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
+            sender.try_send(job).map_err(|e| {
+                self.load.in_pool.fetch_sub(1, Ordering::Relaxed);
+                match e {
+                    mpsc::TrySendError::Full(_) => ServeError::ResourceExhausted(format!(
+                        "{} requests are already queued for compute; retry with backoff",
+                        self.capacity
+                    )),
+                    mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
+                }
             })?;
         }
         let result = rx
@@ -153,6 +203,27 @@ impl Pool {
             .unwrap_or(Err(ServeError::Internal("compute thread stopped".into())));
         drop(guard);
         result
+    }
+
+    /// Sheds a job that would wait longer than the pool allows or than its caller has left.
+    fn admit(&self, deadline: Option<Instant>) -> Result<()> {
+        let wait = self.load.expected_wait(self.threads);
+        if let Some(d) = deadline {
+            if Instant::now() + wait > d {
+                return Err(ServeError::ResourceExhausted(format!(
+                    "the expected wait for a compute thread ({} ms) is longer than the call's deadline",
+                    wait.as_millis()
+                )));
+            }
+        }
+        if wait > self.max_wait {
+            return Err(ServeError::ResourceExhausted(format!(
+                "the expected wait for a compute thread is {} ms, over the daemon's {} ms; retry with backoff",
+                wait.as_millis(),
+                self.max_wait.as_millis()
+            )));
+        }
+        Ok(())
     }
 
     /// Tells every running and queued job to stop at its next check (`UNAVAILABLE`): the drain's time
@@ -167,5 +238,46 @@ impl Pool {
         for h in self.workers.lock().expect("workers lock").drain(..) {
             let _ = h.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sleeper(ms: u64) -> impl FnOnce(&CancelToken) -> Result<()> + Send + 'static {
+        move |_| {
+            std::thread::sleep(Duration::from_millis(ms));
+            Ok(())
+        }
+    }
+
+    #[tokio::test]
+    async fn jobs_are_shed_by_their_expected_wait_not_only_by_queue_length() {
+        let pool = Arc::new(Pool::new(1, 64, Duration::from_millis(150)));
+        // Teach the pool that a job takes about 100 ms; an idle pool admits at once.
+        pool.run(None, sleeper(100)).await.unwrap();
+        let busy = {
+            let pool = pool.clone();
+            tokio::spawn(async move { pool.run(None, sleeper(300)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        // One job ahead: 100 ms expected, admitted.
+        let second = {
+            let pool = pool.clone();
+            tokio::spawn(async move { pool.run(None, sleeper(10)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        // Two ahead: 200 ms expected, over 150 ms, shed with far fewer than 64 queued.
+        let err = pool.run(None, sleeper(10)).await.unwrap_err();
+        assert!(matches!(err, ServeError::ResourceExhausted(_)), "{err}");
+        assert!(err.to_string().contains("expected wait"), "{err}");
+        // A deadline nearer than the expected wait is shed too.
+        let soon = Instant::now() + Duration::from_millis(50);
+        let err = pool.run(Some(soon), sleeper(10)).await.unwrap_err();
+        assert!(err.to_string().contains("deadline"), "{err}");
+        busy.await.unwrap().unwrap();
+        second.await.unwrap().unwrap();
+        pool.run(None, sleeper(1)).await.unwrap();
     }
 }

@@ -38,6 +38,9 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Compute jobs that may wait for a thread; beyond that, `RESOURCE_EXHAUSTED`.
     pub queue: usize,
+    /// A job whose expected wait for a thread (jobs ahead × mean job time / threads) exceeds this,
+    /// or its own deadline, is shed at once with `RESOURCE_EXHAUSTED`.
+    pub max_queue_wait: Duration,
     /// A Control session that sends nothing for this long is closed.
     pub control_idle: Duration,
     /// Most pixels the images of one request may declare (checked from their headers).
@@ -54,6 +57,7 @@ impl Default for Limits {
             max_batch: 256,
             max_message_bytes: 64 << 20,
             queue: 64,
+            max_queue_wait: Duration::from_secs(2),
             control_idle: Duration::from_secs(30),
             // 200 camera frames of 600×400 (100 states of c = 2).
             max_request_pixels: 48_000_000,
@@ -128,7 +132,11 @@ pub async fn serve(
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), Error> {
-    let pool = Arc::new(engine::Pool::new(options.workers, options.limits.queue));
+    let pool = Arc::new(engine::Pool::new(
+        options.workers,
+        options.limits.queue,
+        options.limits.max_queue_wait,
+    ));
     let service = service::CknetService::new(model.clone(), pool.clone(), options.limits);
     let max = options.limits.max_message_bytes;
     let token = options.auth_token.clone().map(String::into_bytes);
