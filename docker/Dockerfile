@@ -10,7 +10,6 @@ RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
     && rm -rf src
 COPY src src
 COPY assets assets
-COPY models models
 RUN touch src/main.rs src/lib.rs && cargo build --release --locked
 
 FROM debian:bookworm-slim
@@ -20,8 +19,11 @@ COPY --chown=cknet models /srv/cknet/models
 USER cknet
 WORKDIR /srv/cknet
 EXPOSE 50051
-# grpc.health.v1 through the binary itself: no extra probe tool in the image.
+# grpc.health.v1 through the binary itself: no extra probe tool in the image. With TLS on, set
+# CKNET_HEALTH_TLS_CA (and CKNET_HEALTH_TLS_DOMAIN if the certificate is not for localhost).
 HEALTHCHECK --interval=10s --timeout=3s --start-period=10s \
-    CMD ["cknet", "health", "--addr", "127.0.0.1:50051"]
-# Inside the container the daemon must listen beyond loopback: say so explicitly.
-ENTRYPOINT ["cknet", "serve", "--addr", "0.0.0.0:50051", "--model", "/srv/cknet/models/mountaincar.safetensors"]
+    CMD ["cknet", "health"]
+# Inside the container the daemon must listen beyond loopback: say so explicitly. The model is in CMD,
+# so `docker run IMAGE --model models/cartpole.safetensors` replaces it instead of repeating the flag.
+ENTRYPOINT ["cknet", "serve", "--addr", "0.0.0.0:50051"]
+CMD ["--model", "/srv/cknet/models/mountaincar.safetensors"]

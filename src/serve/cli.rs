@@ -142,7 +142,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
 #[derive(Debug, clap::Args)]
 pub struct HealthArgs {
     /// Address of a running `cknet serve`.
-    #[arg(long, default_value = "127.0.0.1:50051")]
+    #[arg(long, env = "CKNET_HEALTH_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
     /// Service to check ("" is the whole server).
     #[arg(long, default_value = "cknet.v1.Cknet")]
@@ -150,11 +150,12 @@ pub struct HealthArgs {
     /// Seconds to wait for the answer.
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
-    /// Speak TLS, trusting this PEM certificate (the daemon's own, or the CA that signed it).
-    #[arg(long)]
+    /// Speak TLS, trusting this PEM certificate (the daemon's own, or the CA that signed it). From
+    /// the environment too, so that a container's HEALTHCHECK works once TLS is turned on.
+    #[arg(long, env = "CKNET_HEALTH_TLS_CA")]
     pub tls_ca: Option<PathBuf>,
     /// The name the daemon's certificate is issued to (with --tls-ca).
-    #[arg(long, default_value = "localhost", requires = "tls_ca")]
+    #[arg(long, env = "CKNET_HEALTH_TLS_DOMAIN", default_value = "localhost")]
     pub tls_domain: String,
 }
 
