@@ -108,3 +108,40 @@ async fn connections_beyond_the_cap_wait_until_one_closes() {
     drop((b, c));
     server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_never_speaks_is_closed_and_frees_its_place() {
+    use tokio::io::AsyncReadExt;
+    let server = common::start(ServeOptions {
+        max_connections: 1,
+        first_byte_timeout: Duration::from_millis(300),
+        ..Default::default()
+    })
+    .await;
+    let mut silent = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    let started = Instant::now();
+    let mut buf = [0u8; 64];
+    // The server closes it (EOF or reset), well before a test timeout.
+    let closed = tokio::time::timeout(Duration::from_secs(3), async {
+        loop {
+            match silent.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {}
+            }
+        }
+    })
+    .await;
+    assert!(closed.is_ok(), "the silent connection was kept open");
+    assert!(started.elapsed() >= Duration::from_millis(250));
+    // Its place under the cap of one is free again.
+    let mut client = server.client().await;
+    tokio::time::timeout(
+        Duration::from_secs(3),
+        client.get_model_info(pb::GetModelInfoRequest {}),
+    )
+    .await
+    .expect("the freed place was not given to the next client")
+    .unwrap();
+    drop(client);
+    server.shutdown().await;
+}

@@ -123,6 +123,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         auth_token,
         tls,
         max_connections: args.max_connections,
+        ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -1,7 +1,10 @@
 //! The accept loop: at most `max_connections` open at once (a connection holds a permit until it
-//! closes; beyond the cap new ones wait in the kernel's backlog), and a failing `accept` (out of file
-//! descriptors, say) backs off instead of spinning.
+//! closes; beyond the cap new ones wait in the kernel's backlog), a connection that sends nothing
+//! within [`FIRST_BYTE_TIMEOUT`] of being accepted is closed (keepalive pings only start after the
+//! HTTP/2 handshake, so a silent socket would otherwise hold its place forever), and a failing
+//! `accept` (out of file descriptors, say) backs off instead of spinning.
 
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
@@ -11,6 +14,9 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::transport::server::{Connected, TcpConnectInfo};
 
+/// How long an accepted connection may stay silent before its first byte.
+pub const FIRST_BYTE_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// First and longest pause after a failed accept.
 const BACKOFF_MIN: Duration = Duration::from_millis(5);
 const BACKOFF_MAX: Duration = Duration::from_secs(1);
@@ -19,6 +25,8 @@ const BACKOFF_MAX: Duration = Duration::from_secs(1);
 pub struct Counted {
     stream: TcpStream,
     _permit: OwnedSemaphorePermit,
+    /// Until the first byte arrives: when the connection is given up.
+    first_byte: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl Connected for Counted {
@@ -35,7 +43,24 @@ impl AsyncRead for Counted {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.stream).poll_read(cx, buf)
+        let before = buf.filled().len();
+        let polled = Pin::new(&mut self.stream).poll_read(cx, buf);
+        if self.first_byte.is_some() {
+            if polled.is_ready() && buf.filled().len() > before {
+                self.first_byte = None;
+            } else if polled.is_pending()
+                && self
+                    .first_byte
+                    .as_mut()
+                    .is_some_and(|timer| timer.as_mut().poll(cx).is_ready())
+            {
+                return Poll::Ready(Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "no byte within the first-byte timeout",
+                )));
+            }
+        }
+        polled
     }
 }
 
@@ -74,6 +99,7 @@ impl AsyncWrite for Counted {
 pub fn incoming(
     listener: TcpListener,
     max_connections: usize,
+    first_byte_timeout: Duration,
 ) -> tokio_stream::wrappers::ReceiverStream<std::io::Result<Counted>> {
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let cap = Arc::new(Semaphore::new(max_connections.max(1)));
@@ -96,6 +122,7 @@ pub fn incoming(
                     let conn = Counted {
                         stream,
                         _permit: permit,
+                        first_byte: Some(Box::pin(tokio::time::sleep(first_byte_timeout))),
                     };
                     if tx.send(Ok(conn)).await.is_err() {
                         return;

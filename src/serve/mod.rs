@@ -80,6 +80,8 @@ pub struct ServeOptions {
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
     /// Open connections at most; more wait in the listen backlog until one closes.
     pub max_connections: usize,
+    /// A connection that sends nothing this long after being accepted is closed.
+    pub first_byte_timeout: Duration,
 }
 
 impl Default for ServeOptions {
@@ -91,6 +93,7 @@ impl Default for ServeOptions {
             auth_token: None,
             tls: None,
             max_connections: 1024,
+            first_byte_timeout: incoming::FIRST_BYTE_TIMEOUT,
         }
     }
 }
@@ -184,7 +187,11 @@ pub async fn serve(
             builder.tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))?;
     }
     let addr = listener.local_addr()?;
-    let incoming = incoming::incoming(listener, options.max_connections);
+    let incoming = incoming::incoming(
+        listener,
+        options.max_connections,
+        options.first_byte_timeout,
+    );
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let router = builder
         .add_service(health_service)
