@@ -8,15 +8,6 @@ use cknet::serve::pb;
 use cknet::serve::ServeOptions;
 use std::time::{Duration, Instant};
 
-fn big_png() -> bytes::Bytes {
-    let img = image::RgbImage::from_fn(3000, 2000, |x, y| {
-        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
-    });
-    bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
-        img,
-    )))
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drain_ends_within_its_timeout_despite_idle_silent_and_busy_connections() {
     let drain = Duration::from_secs(1);
@@ -33,19 +24,13 @@ async fn drain_ends_within_its_timeout_despite_idle_silent_and_busy_connections(
     // A TCP connection that never says anything.
     let silent = tokio::net::TcpStream::connect(server.addr).await.unwrap();
     // Calls that keep both compute threads busy for many seconds (8 large PNGs each, 4 calls).
-    let png = big_png();
+    let png = common::big_png();
     let mut busy = Vec::new();
     for _ in 0..4 {
         let mut client = server.client().await;
         let images = vec![png.clone(); 8];
         busy.push(tokio::spawn(async move {
-            client
-                .encode(pb::EncodeRequest {
-                    frames: Some(pb::Frames {
-                        source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
-                    }),
-                })
-                .await
+            client.encode(common::images_request(images)).await
         }));
     }
     tokio::time::sleep(Duration::from_millis(300)).await;

@@ -64,33 +64,17 @@ async fn health_answers_while_images_are_decoded() {
     // Encode calls with large PNGs keep both compute threads busy decoding; before, that work ran on
     // the async runtime and stalled every other call, health included.
     let server = common::start(ServeOptions::default()).await;
-    let img = image::RgbImage::from_fn(3000, 2000, |x, y| {
-        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
-    });
-    let png = bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
-        img,
-    )));
+    let png = common::big_png();
     let mut calls = Vec::new();
     for _ in 0..4 {
         let mut client = server.client().await;
         let images = vec![png.clone(); 2 * 4];
         calls.push(tokio::spawn(async move {
-            client
-                .encode(pb::EncodeRequest {
-                    frames: Some(pb::Frames {
-                        source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
-                    }),
-                })
-                .await
+            client.encode(common::images_request(images)).await
         }));
     }
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut health = server.health().await;
     let mut worst = Duration::ZERO;
     for _ in 0..10 {
         let started = Instant::now();
@@ -336,11 +320,7 @@ async fn encode_images(
     images: Vec<bytes::Bytes>,
 ) -> tonic::Status {
     client
-        .encode(pb::EncodeRequest {
-            frames: Some(pb::Frames {
-                source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
-            }),
-        })
+        .encode(common::images_request(images))
         .await
         .unwrap_err()
 }

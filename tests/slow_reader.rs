@@ -85,12 +85,7 @@ async fn zero_window_readers_do_not_stall_the_compute_threads() {
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
     let mut client = server.client().await;
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut health = server.health().await;
     let mut worst = Duration::ZERO;
     for _ in 0..20 {
         let started = Instant::now();

@@ -86,12 +86,43 @@ impl Running {
             .unwrap()
     }
 
+    /// A grpc.health.v1 client on its own connection.
+    pub async fn health(&self) -> tonic_health::pb::health_client::HealthClient<Channel> {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", self.addr))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        tonic_health::pb::health_client::HealthClient::new(channel)
+    }
+
     pub async fn shutdown(mut self) {
         let _ = self.stop.take().unwrap().send(());
         tokio::time::timeout(Duration::from_secs(20), self.server)
             .await
             .unwrap()
             .unwrap();
+    }
+}
+
+/// A 3000×2000 PNG that takes a while to decode (a varied pattern, so that it
+/// does not compress to nothing).
+pub fn big_png() -> bytes::Bytes {
+    let img = image::RgbImage::from_fn(3000, 2000, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
+    });
+    bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
+        img,
+    )))
+}
+
+/// An Encode request carrying `images` (PNG or JPEG bytes).
+pub fn images_request(images: Vec<bytes::Bytes>) -> cknet::serve::pb::EncodeRequest {
+    use cknet::serve::pb;
+    pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
+        }),
     }
 }
 
