@@ -952,3 +952,60 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     );
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn calls_carry_a_request_id_and_their_queue_and_compute_times() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let frames = convert::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
+    let mut req = tonic::Request::new(pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(frames)),
+        }),
+    });
+    req.metadata_mut()
+        .insert("x-request-id", "controller-7".parse().unwrap());
+    let reply = client.encode(req).await.unwrap();
+    let md = reply.metadata();
+    assert_eq!(md.get("x-request-id").unwrap(), "controller-7");
+    let micros = |key: &str| -> u64 { md.get(key).unwrap().to_str().unwrap().parse().unwrap() };
+    assert!(
+        micros("cknet-compute-us") > 0,
+        "an Encode computes on the pool"
+    );
+    // Present and a number (it may be 0 on an idle pool).
+    let _queue = micros("cknet-queue-us");
+    // Without one, the daemon makes an id, different per call.
+    let ids: Vec<String> = model_info_ids(&mut client).await;
+    assert!(!ids[0].is_empty() && ids[0] != ids[1], "{ids:?}");
+    // Errors carry it too.
+    let mut bad = tonic::Request::new(pb::EncodeRequest { frames: None });
+    bad.metadata_mut()
+        .insert("x-request-id", "bad-1".parse().unwrap());
+    let status = client.encode(bad).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert_eq!(status.metadata().get("x-request-id").unwrap(), "bad-1");
+    server.shutdown().await;
+}
+
+async fn model_info_ids(
+    client: &mut cknet::serve::pb::cknet_client::CknetClient<tonic::transport::Channel>,
+) -> Vec<String> {
+    let mut ids = Vec::new();
+    for _ in 0..2 {
+        let reply = client
+            .get_model_info(pb::GetModelInfoRequest {})
+            .await
+            .unwrap();
+        ids.push(
+            reply
+                .metadata()
+                .get("x-request-id")
+                .unwrap()
+                .to_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    ids
+}

@@ -78,6 +78,35 @@ impl Drop for CancelOnDrop {
 
 type Job = Box<dyn FnOnce() + Send>;
 
+/// Microseconds a call's pool jobs spent waiting for a thread and running, summed over its jobs.
+#[derive(Debug, Default)]
+pub struct JobTimes {
+    queue_us: AtomicU64,
+    compute_us: AtomicU64,
+}
+
+impl JobTimes {
+    fn add(&self, queued: Duration, ran: Duration) {
+        self.queue_us
+            .fetch_add(queued.as_micros() as u64, Ordering::Relaxed);
+        self.compute_us
+            .fetch_add(ran.as_micros() as u64, Ordering::Relaxed);
+    }
+
+    /// (queue µs, compute µs).
+    pub fn get(&self) -> (u64, u64) {
+        (
+            self.queue_us.load(Ordering::Relaxed),
+            self.compute_us.load(Ordering::Relaxed),
+        )
+    }
+}
+
+tokio::task_local! {
+    /// The timer of the call whose future runs now, if it keeps one (`serve::call::Call::timed`).
+    pub static JOB_TIMES: Arc<JobTimes>;
+}
+
 /// A fixed set of compute threads behind a bounded queue.
 pub struct Pool {
     queue: Mutex<Option<mpsc::SyncSender<Job>>>,
@@ -171,6 +200,8 @@ impl Pool {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let load = self.load.clone();
         load.in_pool.fetch_add(1, Ordering::Relaxed);
+        let times = JOB_TIMES.try_with(Arc::clone).ok();
+        let queued = Instant::now();
         let job: Job = Box::new(move || {
             let started = Instant::now();
             let result = token.check().and_then(|()| {
@@ -180,6 +211,9 @@ impl Pool {
             });
             load.record(started.elapsed());
             load.in_pool.fetch_sub(1, Ordering::Relaxed);
+            if let Some(t) = &times {
+                t.add(started - queued, started.elapsed());
+            }
             let _ = tx.send(result);
         });
         {

@@ -7,6 +7,7 @@
 //! the pool; [`error`] maps errors to status codes in one place. Health (tonic-health) and
 //! reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
 
+pub mod call;
 pub mod cli;
 pub mod convert;
 pub mod engine;

@@ -2,6 +2,7 @@
 //! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
 //! the inference core and builds the reply, and `finish` logs and maps the result once.
 
+use super::call::Call;
 use super::convert::{
     self, DecodeCommand, EncodeCommand, ModelShape, PlanCommand, PredictCommand, Rollout, Start,
 };
@@ -71,29 +72,10 @@ fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     Instant::now().checked_add(d)
 }
 
-/// Logs one line per request: method, status, latency and the reply's encoded size (never payloads).
-fn finish<T: prost::Message>(
-    method: &'static str,
-    started: Instant,
-    result: Result<T>,
-) -> std::result::Result<Response<T>, Status> {
-    let micros = started.elapsed().as_micros() as u64;
-    match result {
-        Ok(v) => {
-            tracing::debug!(
-                method,
-                micros,
-                status = "OK",
-                reply_bytes = v.encoded_len(),
-                "request"
-            );
-            Ok(Response::new(v))
-        }
-        Err(e) => {
-            let status: Status = e.into();
-            tracing::info!(method, micros, status = ?status.code(), message = status.message(), "request failed");
-            Err(status)
-        }
+/// Puts the call's request id in a streaming reply's headers.
+fn echo_request_id(call: &Call, md: &mut tonic::metadata::MetadataMap) {
+    if let Ok(v) = tonic::metadata::MetadataValue::try_from(call.id()) {
+        md.insert(super::call::REQUEST_ID, v);
     }
 }
 
@@ -247,9 +229,9 @@ fn plan_job(
 impl pb::cknet_server::Cknet for CknetService {
     async fn get_model_info(
         &self,
-        _req: Request<pb::GetModelInfoRequest>,
+        req: Request<pb::GetModelInfoRequest>,
     ) -> std::result::Result<Response<pb::ModelInfo>, Status> {
-        let started = Instant::now();
+        let call = Call::start("GetModelInfo", &req);
         let c = &self.model.config;
         let m = &c.model;
         let p = &self.model.provenance;
@@ -295,52 +277,55 @@ impl pb::cknet_server::Cknet for CknetService {
                 d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
             }),
         };
-        finish("GetModelInfo", started, Ok(info))
+        call.finish(Ok(info))
     }
 
     async fn encode(
         &self,
         req: Request<pb::EncodeRequest>,
     ) -> std::result::Result<Response<pb::EncodeResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("Encode", &req);
         let deadline = deadline(&req);
-        let result = async {
-            let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
-            let (model, decode) = (self.model.clone(), self.decode.clone());
-            self.pool
-                .run(deadline, move |token| {
-                    encode_job(&model, &decode, cmd, token)
-                })
-                .await
-        }
-        .await;
-        finish("Encode", started, result)
+        let result = call
+            .timed(async {
+                let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
+                let (model, decode) = (self.model.clone(), self.decode.clone());
+                self.pool
+                    .run(deadline, move |token| {
+                        encode_job(&model, &decode, cmd, token)
+                    })
+                    .await
+            })
+            .await;
+        call.finish(result)
     }
 
     async fn decode(
         &self,
         req: Request<pb::DecodeRequest>,
     ) -> std::result::Result<Response<pb::DecodeResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("Decode", &req);
         let deadline = deadline(&req);
-        let result = async {
-            let cmd = convert::decode_command(req.get_ref(), &self.shape, &self.limits)?;
-            let model = self.model.clone();
-            self.pool
-                .run(deadline, move |token| decode_job(&model, cmd, token))
-                .await
-        }
-        .await;
-        finish("Decode", started, result)
+        let result = call
+            .timed(async {
+                let cmd = convert::decode_command(req.get_ref(), &self.shape, &self.limits)?;
+                let model = self.model.clone();
+                self.pool
+                    .run(deadline, move |token| decode_job(&model, cmd, token))
+                    .await
+            })
+            .await;
+        call.finish(result)
     }
 
     async fn predict(
         &self,
         req: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("Predict", &req);
         let deadline = deadline(&req);
-        let result = async {
+        let result = call
+            .timed(async {
             let PredictCommand { start, rollout } =
                 convert::predict_command(req.get_ref(), &self.shape, &self.limits)?;
             let reply_bytes = convert::predict_reply_bytes(&rollout, &self.shape);
@@ -374,9 +359,9 @@ impl pb::cknet_server::Cknet for CknetService {
                         .await
                 }
             }
-        }
+        })
         .await;
-        finish("Predict", started, result)
+        call.finish(result)
     }
 
     type PredictStreamStream =
@@ -386,12 +371,13 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
-        let started = Instant::now();
+        let call = Call::start("PredictStream", &req);
         let deadline = deadline(&req);
         let cmd = match convert::predict_command(req.get_ref(), &self.shape, &self.limits) {
             Ok(cmd) => cmd,
             Err(e) => {
-                return Err(finish::<pb::PredictChunk>("PredictStream", started, Err(e))
+                return Err(call
+                    .finish::<pb::PredictChunk>(Err(e))
                     .expect_err("an error stays an error"))
             }
         };
@@ -404,33 +390,40 @@ impl pb::cknet_server::Cknet for CknetService {
                 let _ = tx.try_send(Err(e.into()));
             }
         });
-        tracing::debug!(method = "PredictStream", "stream started");
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-        )))
+        tracing::debug!(
+            method = "PredictStream",
+            request_id = call.id(),
+            "stream started"
+        );
+        let mut response =
+            Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+                as Self::PredictStreamStream);
+        echo_request_id(&call, response.metadata_mut());
+        Ok(response)
     }
 
     async fn plan(
         &self,
         req: Request<pb::PlanRequest>,
     ) -> std::result::Result<Response<pb::PlanResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("Plan", &req);
         let deadline = deadline(&req);
-        let result = async {
-            if self.model.readout.is_none() {
-                return Err(crate::control::Error::NoReadout.into());
-            }
-            let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
-            let (model, regulators) = (self.model.clone(), self.regulators.clone());
-            let decode = self.decode.clone();
-            self.pool
-                .run(deadline, move |token| {
-                    plan_job(&model, &regulators, &decode, cmd, token)
-                })
-                .await
-        }
-        .await;
-        finish("Plan", started, result)
+        let result = call
+            .timed(async {
+                if self.model.readout.is_none() {
+                    return Err(crate::control::Error::NoReadout.into());
+                }
+                let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
+                let (model, regulators) = (self.model.clone(), self.regulators.clone());
+                let decode = self.decode.clone();
+                self.pool
+                    .run(deadline, move |token| {
+                        plan_job(&model, &regulators, &decode, cmd, token)
+                    })
+                    .await
+            })
+            .await;
+        call.finish(result)
     }
 
     type ControlStream =
@@ -453,31 +446,41 @@ impl pb::cknet_server::Cknet for CknetService {
             shape: self.shape.clone(),
             limits: self.limits,
         };
+        let call = Call::start("Control", &req);
+        let request_id = call.id().to_string();
         let inbound = req.into_inner();
         tokio::spawn(async move {
             let started = Instant::now();
             let result = session.run(inbound, &tx).await;
             let micros = started.elapsed().as_micros() as u64;
             match result {
-                Ok(steps) => tracing::debug!(method = "Control", micros, steps, "session ended"),
+                Ok(steps) => tracing::debug!(
+                    method = "Control",
+                    request_id,
+                    micros,
+                    steps,
+                    "session ended"
+                ),
                 Err(e) => {
                     let status: Status = e.into();
-                    tracing::info!(method = "Control", micros, status = ?status.code(), message = status.message(), "session failed");
+                    tracing::info!(method = "Control", request_id, micros, status = ?status.code(), message = status.message(), "session failed");
                     // Never wait on a client that does not read.
                     let _ = tx.try_send(Err(status));
                 }
             }
         });
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-        )))
+        let mut response = Response::new(
+            Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as Self::ControlStream
+        );
+        echo_request_id(&call, response.metadata_mut());
+        Ok(response)
     }
 
     async fn get_eigenvalues(
         &self,
         req: Request<pb::GetEigenvaluesRequest>,
     ) -> std::result::Result<Response<pb::GetEigenvaluesResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("GetEigenvalues", &req);
         let with_vectors = req.get_ref().eigenvectors;
         let eigenvalues = self
             .model
@@ -504,21 +507,17 @@ impl pb::cknet_server::Cknet for CknetService {
                 },
             })
             .collect();
-        finish(
-            "GetEigenvalues",
-            started,
-            Ok(pb::GetEigenvaluesResponse {
-                eigenvalues,
-                dt: self.model.config.model.dt,
-            }),
-        )
+        call.finish(Ok(pb::GetEigenvaluesResponse {
+            eigenvalues,
+            dt: self.model.config.model.dt,
+        }))
     }
 
     async fn get_controllability(
         &self,
-        _req: Request<pb::GetControllabilityRequest>,
+        req: Request<pb::GetControllabilityRequest>,
     ) -> std::result::Result<Response<pb::GetControllabilityResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("GetControllability", &req);
         let c = &self.model.facts.controllability;
         let reply = pb::GetControllabilityResponse {
             dim: c.dim as u32,
@@ -538,21 +537,21 @@ impl pb::cknet_server::Cknet for CknetService {
                 .collect(),
             controllable: c.pbh_controllable,
         };
-        finish("GetControllability", started, Ok(reply))
+        call.finish(Ok(reply))
     }
 
     async fn get_system_matrices(
         &self,
-        _req: Request<pb::GetSystemMatricesRequest>,
+        req: Request<pb::GetSystemMatricesRequest>,
     ) -> std::result::Result<Response<pb::GetSystemMatricesResponse>, Status> {
-        let started = Instant::now();
+        let call = Call::start("GetSystemMatrices", &req);
         let (l, n) = (self.model.latent(), self.model.controls());
         let reply = pb::GetSystemMatricesResponse {
             a: Some(convert::tensor(&[l, l], &self.model.a)),
             b: Some(convert::tensor(&[l, n], &self.model.b)),
             dt: self.model.config.model.dt,
         };
-        finish("GetSystemMatrices", started, Ok(reply))
+        call.finish(Ok(reply))
     }
 }
 
