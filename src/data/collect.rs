@@ -9,6 +9,7 @@
 //! Episodes are generated in parallel; each has its own RNG seeded from (seed, episode index), so the
 //! bytes do not depend on the thread count.
 
+pub use super::dataset::HoldSegments;
 use super::dataset::{write_split, DatasetMeta, EpisodeData, Split, FORMAT_VERSION};
 use super::{Error, Result};
 use crate::env::{cartpole, mountaincar::MountainCar, EnvKind, Preprocess, Simulator};
@@ -32,57 +33,6 @@ pub struct CollectOptions {
     /// Held ±1 segments mixed into the controller's actions; `None` keeps Table I's data byte for byte.
     pub holds: Option<HoldSegments>,
     pub progress: bool,
-}
-
-/// Segments in which the control is held at +1 or −1 (chosen at random) instead of the controller's
-/// action: they make the control's effect visible over a window (a MountainCar car moves many pixels
-/// under a held push, and barely under the controller's noisy one). Recorded in the dataset metadata.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct HoldSegments {
-    /// Expected share of steps inside a held segment, in (0, 1).
-    pub share: f64,
-    /// Segment length range in steps (inclusive).
-    pub min_steps: usize,
-    pub max_steps: usize,
-}
-
-impl HoldSegments {
-    /// Per-env segment lengths: long enough to move the car across the MountainCar frame; short enough
-    /// that a CartPole pole can be caught again.
-    pub fn default_for(env: EnvKind, share: f64) -> Self {
-        let (min_steps, max_steps) = match env {
-            EnvKind::MountainCar => (30, 60),
-            EnvKind::CartPole => (4, 10),
-        };
-        Self {
-            share,
-            min_steps,
-            max_steps,
-        }
-    }
-
-    pub fn validate(&self) -> Result<()> {
-        if !(self.share > 0.0 && self.share < 1.0) {
-            return Err(Error::Options(format!(
-                "--hold-share must be in (0, 1), got {}",
-                self.share
-            )));
-        }
-        if self.min_steps == 0 || self.min_steps > self.max_steps {
-            return Err(Error::Options(format!(
-                "--hold-steps range {}..={} is empty",
-                self.min_steps, self.max_steps
-            )));
-        }
-        Ok(())
-    }
-
-    /// Per-step chance of starting a segment, so that `share` of the steps are held on average:
-    /// segments of mean length m starting with chance p per free step hold p·m / (1 + p·m) of them.
-    fn start_chance(&self) -> f64 {
-        let mean = (self.min_steps + self.max_steps) as f64 / 2.0;
-        self.share / (mean * (1.0 - self.share))
-    }
 }
 
 /// The hold schedule of one episode, drawn from its own RNG so that episodes without holds keep the

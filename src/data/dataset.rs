@@ -54,7 +54,58 @@ pub struct DatasetMeta {
     pub controller: String,
     /// Held ±1 segments mixed into the controls, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub holds: Option<super::collect::HoldSegments>,
+    pub holds: Option<HoldSegments>,
+}
+
+/// Segments in which the control is held at +1 or −1 (chosen at random) instead of the controller's
+/// action: they make the control's effect visible over a window (a MountainCar car moves many pixels
+/// under a held push, and barely under the controller's noisy one). Recorded in the dataset metadata.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HoldSegments {
+    /// Expected share of steps inside a held segment, in (0, 1).
+    pub share: f64,
+    /// Segment length range in steps (inclusive).
+    pub min_steps: usize,
+    pub max_steps: usize,
+}
+
+impl HoldSegments {
+    /// Per-env segment lengths: long enough to move the car across the MountainCar frame; short enough
+    /// that a CartPole pole can be caught again.
+    pub fn default_for(env: EnvKind, share: f64) -> Self {
+        let (min_steps, max_steps) = match env {
+            EnvKind::MountainCar => (30, 60),
+            EnvKind::CartPole => (4, 10),
+        };
+        Self {
+            share,
+            min_steps,
+            max_steps,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if !(self.share > 0.0 && self.share < 1.0) {
+            return Err(Error::Options(format!(
+                "--hold-share must be in (0, 1), got {}",
+                self.share
+            )));
+        }
+        if self.min_steps == 0 || self.min_steps > self.max_steps {
+            return Err(Error::Options(format!(
+                "--hold-steps range {}..={} is empty",
+                self.min_steps, self.max_steps
+            )));
+        }
+        Ok(())
+    }
+
+    /// Per-step chance of starting a segment, so that `share` of the steps are held on average:
+    /// segments of mean length m starting with chance p per free step hold p·m / (1 + p·m) of them.
+    pub(super) fn start_chance(&self) -> f64 {
+        let mean = (self.min_steps + self.max_steps) as f64 / 2.0;
+        self.share / (mean * (1.0 - self.share))
+    }
 }
 
 /// One recorded episode, as collection produces it.
