@@ -708,16 +708,19 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         assert_eq!(values(&gain), want);
     }
     // Encode and Predict carry the read-out too.
+    let predict = pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(
+            &[4],
+            &[1.0, 2.0, 3.0, 0.0],
+        ))),
+        horizon: 2,
+        controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
+        ..Default::default()
+    };
     let p = client
         .predict(pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(tensor(
-                &[4],
-                &[1.0, 2.0, 3.0, 0.0],
-            ))),
-            horizon: 2,
-            controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
             readouts: true,
-            ..Default::default()
+            ..predict.clone()
         })
         .await
         .unwrap()
@@ -726,19 +729,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
     assert_eq!(y.shape, vec![1, 3, 2]);
     assert_eq!(&values(&y)[..2], &[3.0, 3.0]);
     // Unasked, Predict spends nothing on them.
-    let plain = client
-        .predict(pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(tensor(
-                &[4],
-                &[1.0, 2.0, 3.0, 0.0],
-            ))),
-            horizon: 2,
-            controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let plain = client.predict(predict).await.unwrap().into_inner();
     assert!(plain.readouts.is_none());
 
     let bad = |mutate: fn(&mut pb::PlanRequest)| {

@@ -65,14 +65,6 @@ pub struct ResponseReport {
     pub object: ObjectResponse,
 }
 
-impl ResponseReport {
-    /// model separation / true separation of the first output (position, or cart position).
-    pub fn separation_ratio(&self) -> f64 {
-        let o = &self.outputs[0];
-        o.model_separation / o.true_separation
-    }
-}
-
 /// Per start: the true and the read-out state at the horizon under each held control, and the
 /// object's centroid in the true and the predicted frame.
 struct Outcome {
@@ -94,11 +86,11 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             ),
         ));
     }
-    if opts.starts == 0 || opts.horizon == 0 {
-        return Err(Error::invalid(
-            "starts",
-            "starts and horizon must be positive",
-        ));
+    if opts.starts == 0 {
+        return Err(Error::invalid("starts", "must be at least 1"));
+    }
+    if opts.horizon == 0 {
+        return Err(Error::invalid("horizon", "must be at least 1"));
     }
     let m = &model.config.model;
     let preprocess = m

@@ -8,8 +8,8 @@
 //! frames, scored three ways: its mean where both objects are found (`centroid_error_px`), the share of
 //! windows with the predicted object within 3 px and 1 px (`within_3px`, `within_1px`; a vanished
 //! object is a miss, so a baseline that loses the object cannot look good), and the median distance
-//! with a vanished object infinitely far (`centroid_distance_px`). Baselines on the same windows: hold-last-frame, the train split's mean frame, and DMDc on
-//! PCA-projected pixels.
+//! with a vanished object infinitely far (`centroid_distance_px`). Baselines on the same windows:
+//! hold-last-frame, the train split's mean frame, and DMDc on PCA-projected pixels.
 
 pub mod ablate;
 pub mod baselines;
@@ -102,7 +102,7 @@ pub const WITHIN_PX: [f64; 2] = [3.0, 1.0];
 /// Records the object metrics of one predicted frame against the true object position: the error
 /// where both are found, the distance with a vanished object counted as infinitely far, and whether
 /// it lies within each of [`WITHIN_PX`] (a vanished object is a miss). Frames without a true object
-/// score nothing but the missing share.
+/// score nothing.
 fn object_metrics(
     predicted: Option<(f64, f64)>,
     truth: Option<(f64, f64)>,

@@ -99,10 +99,15 @@ impl Call {
         }
     }
 
-    fn stamp(&self, md: &mut tonic::metadata::MetadataMap, queue_us: u64, compute_us: u64) {
+    /// Puts the request id in `md` (all a streaming reply's headers carry).
+    pub fn echo_id(&self, md: &mut tonic::metadata::MetadataMap) {
         if let Ok(v) = MetadataValue::try_from(self.id.as_str()) {
             md.insert(REQUEST_ID, v);
         }
+    }
+
+    fn stamp(&self, md: &mut tonic::metadata::MetadataMap, queue_us: u64, compute_us: u64) {
+        self.echo_id(md);
         md.insert("cknet-queue-us", MetadataValue::from(queue_us));
         md.insert("cknet-compute-us", MetadataValue::from(compute_us));
     }

@@ -187,7 +187,8 @@ impl States {
             } => {
                 let headers = image_headers(&images, &field, limits)?;
                 preprocess_all(&preprocess, images.len(), stop, |i| {
-                    let _held = limits
+                    // Held until the frame is preprocessed: the RGB copy lives that long.
+                    let held = limits
                         .budget
                         .try_reserve(headers[i].decoded_bytes)
                         .ok_or_else(|| {
@@ -196,8 +197,9 @@ impl States {
                                 limits.budget.capacity() >> 20
                             ))
                         })?;
-                    images::decode(&images[i])
-                        .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))
+                    let rgb = images::decode(&images[i])
+                        .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))?;
+                    Ok((rgb, Some(held)))
                 })
             }
             StatesSource::Rgb {
@@ -210,10 +212,10 @@ impl States {
                 let per_frame = height * width * 3;
                 preprocess_all(&preprocess, count, stop, |i| {
                     let frame = data[i * per_frame..(i + 1) * per_frame].to_vec();
-                    Ok(
-                        image::RgbImage::from_raw(width as u32, height as u32, frame)
-                            .expect("sizes checked when the command was built"),
-                    )
+                    let rgb = image::RgbImage::from_raw(width as u32, height as u32, frame)
+                        .expect("sizes checked when the command was built");
+                    // Already in the message: nothing to hold from the budget.
+                    Ok((rgb, None))
                 })
             }
         }
@@ -264,19 +266,20 @@ fn image_headers(
     Ok(headers)
 }
 
-/// Preprocesses `count` frames, fetching each with `frame(i)`; `stop` is asked before each.
-fn preprocess_all(
+/// Preprocesses `count` frames, fetching each with `frame(i)` together with the budget reservation it
+/// holds, released once the frame is preprocessed; `stop` is asked before each.
+fn preprocess_all<'a>(
     preprocess: &Preprocess,
     count: usize,
     stop: &dyn Fn() -> bool,
-    frame: impl Fn(usize) -> Result<image::RgbImage>,
+    frame: impl Fn(usize) -> Result<(image::RgbImage, Option<images::Reservation<'a>>)>,
 ) -> Result<Vec<f32>> {
     let mut out = Vec::with_capacity(count * preprocess.height * preprocess.width);
     for i in 0..count {
         if stop() {
             return Err(ServeError::Cancelled);
         }
-        let rgb = frame(i)?;
+        let (rgb, _held) = frame(i)?;
         out.extend(preprocess.apply(&rgb).into_iter().map(|v| v as f32 / 255.0));
     }
     Ok(out)

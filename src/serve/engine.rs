@@ -127,6 +127,23 @@ struct Load {
     mean_job_us: AtomicU64,
 }
 
+/// A job's place in [`Load::in_pool`], given back when dropped: after the job ran, or when it was
+/// refused or discarded unrun.
+struct InPool(Arc<Load>);
+
+impl InPool {
+    fn enter(load: &Arc<Load>) -> Self {
+        load.in_pool.fetch_add(1, Ordering::Relaxed);
+        Self(load.clone())
+    }
+}
+
+impl Drop for InPool {
+    fn drop(&mut self) {
+        self.0.in_pool.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 impl Load {
     fn record(&self, ran: Duration) {
         let sample = ran.as_micros().min(u64::MAX as u128) as u64;
@@ -198,8 +215,7 @@ impl Pool {
         };
         let guard = CancelOnDrop(token.clone());
         let (tx, rx) = tokio::sync::oneshot::channel();
-        let load = self.load.clone();
-        load.in_pool.fetch_add(1, Ordering::Relaxed);
+        let place = InPool::enter(&self.load);
         let times = JOB_TIMES.try_with(Arc::clone).ok();
         let queued = Instant::now();
         let job: Job = Box::new(move || {
@@ -209,10 +225,11 @@ impl Pool {
                     |_| Err(ServeError::Internal("the computation panicked".into())),
                 )
             });
-            load.record(started.elapsed());
-            load.in_pool.fetch_sub(1, Ordering::Relaxed);
+            let ran = started.elapsed();
+            place.0.record(ran);
+            drop(place);
             if let Some(t) = &times {
-                t.add(started - queued, started.elapsed());
+                t.add(started - queued, ran);
             }
             let _ = tx.send(result);
         });
@@ -221,15 +238,12 @@ impl Pool {
             let Some(sender) = queue.as_ref() else {
                 return Err(ServeError::Unavailable);
             };
-            sender.try_send(job).map_err(|e| {
-                self.load.in_pool.fetch_sub(1, Ordering::Relaxed);
-                match e {
-                    mpsc::TrySendError::Full(_) => ServeError::ResourceExhausted(format!(
-                        "{} requests are already queued for compute; retry with backoff",
-                        self.capacity
-                    )),
-                    mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
-                }
+            sender.try_send(job).map_err(|e| match e {
+                mpsc::TrySendError::Full(_) => ServeError::ResourceExhausted(format!(
+                    "{} requests are already queued for compute; retry with backoff",
+                    self.capacity
+                )),
+                mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
             })?;
         }
         let result = rx
@@ -313,5 +327,14 @@ mod tests {
         busy.await.unwrap().unwrap();
         second.await.unwrap().unwrap();
         pool.run(None, sleeper(1)).await.unwrap();
+        // Every place was given back, shed jobs' included.
+        assert_eq!(pool.load.in_pool.load(Ordering::Relaxed), 0);
+        // A job refused after shutdown gives its place back too.
+        pool.shutdown();
+        assert!(matches!(
+            pool.run(None, sleeper(1)).await,
+            Err(ServeError::Unavailable)
+        ));
+        assert_eq!(pool.load.in_pool.load(Ordering::Relaxed), 0);
     }
 }

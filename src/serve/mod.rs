@@ -199,7 +199,7 @@ pub async fn serve(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(cknet);
-    let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
+    let mut server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = stop_rx.await;
     }));
     let m = &model.config.model;
@@ -227,7 +227,6 @@ pub async fn serve(
         .set_not_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
         .await;
     let _ = stop_tx.send(());
-    let mut server = server;
     match tokio::time::timeout(options.drain_timeout, &mut server).await {
         Ok(joined) => joined.map_err(|e| std::io::Error::other(e.to_string()))??,
         Err(_) => {

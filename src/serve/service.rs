@@ -1,6 +1,6 @@
 //! The `cknet.v1.Cknet` service. Each handler is an adapter: `convert` builds a typed command from the
 //! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
-//! the inference core and builds the reply, and `finish` logs and maps the result once.
+//! the inference core and builds the reply, and [`Call::finish`] logs and maps the result once.
 
 use super::call::Call;
 use super::convert::{
@@ -70,13 +70,6 @@ fn deadline<T>(req: &Request<T>) -> Option<Instant> {
         _ => return None,
     };
     Instant::now().checked_add(d)
-}
-
-/// Puts the call's request id in a streaming reply's headers.
-fn echo_request_id(call: &Call, md: &mut tonic::metadata::MetadataMap) {
-    if let Ok(v) = tonic::metadata::MetadataValue::try_from(call.id()) {
-        md.insert(super::call::REQUEST_ID, v);
-    }
 }
 
 /// The pool job of an Encode: resolve the states (decoding images), encode, build the reply.
@@ -398,7 +391,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let mut response =
             Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
                 as Self::PredictStreamStream);
-        echo_request_id(&call, response.metadata_mut());
+        call.echo_id(response.metadata_mut());
         Ok(response)
     }
 
@@ -472,7 +465,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let mut response = Response::new(
             Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as Self::ControlStream
         );
-        echo_request_id(&call, response.metadata_mut());
+        call.echo_id(response.metadata_mut());
         Ok(response)
     }
 
