@@ -14,12 +14,8 @@ pub const FORMAT_VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
-    #[error("{path}: {error}")]
-    Io {
-        path: PathBuf,
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::fsio::PathError),
     #[error("{path}: not a cknet checkpoint ({reason})")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: the weights do not fit the config: {error}")]
@@ -83,7 +79,7 @@ pub fn encode_tensors(
     format: &str,
     payload: &serde_json::Value,
 ) -> Result<Vec<u8>> {
-    let metadata = HashMap::from([(format.to_string(), payload.to_string())]);
+    let metadata = crate::tensorfile::metadata(format, payload);
     let mut bytes = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
         let data: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
@@ -111,15 +107,8 @@ pub fn decode_tensors(
         path: path.to_path_buf(),
         reason,
     };
+    let payload = crate::tensorfile::read_header(bytes, format).map_err(bad)?.payload;
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-    let (_, meta) =
-        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
-    let metadata = meta.metadata().clone().unwrap_or_default();
-    let payload = metadata
-        .get(format)
-        .ok_or_else(|| bad(format!("no '{format}' entry in the header")))?;
-    let payload: serde_json::Value =
-        serde_json::from_str(payload).map_err(|e| bad(format!("{format}: {e}")))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
@@ -162,17 +151,11 @@ impl Checkpoint {
 
     pub fn save(&self, path: &Path) -> Result<()> {
         let bytes = self.to_bytes()?;
-        crate::fsio::atomic_write(path, &bytes).map_err(|error| Error::Io {
-            path: path.to_path_buf(),
-            error,
-        })
+        crate::fsio::atomic_write(path, &bytes).map_err(crate::fsio::at::<Error>(path))
     }
 
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|error| Error::Io {
-            path: path.to_path_buf(),
-            error,
-        })?;
+        let bytes = std::fs::read(path).map_err(crate::fsio::at::<Error>(path))?;
         Self::from_bytes(path, &bytes, device)
     }
 

@@ -3,6 +3,26 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// An io error with the path it happened on: every layer's `Io` variant wraps this one.
+// The io error is part of the message, not a `source`, so that chained reports do not repeat it.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {error}", path.display())]
+pub struct PathError {
+    pub path: PathBuf,
+    pub error: std::io::Error,
+}
+
+/// `map_err(at(path))`: names the path an io error happened on.
+pub fn at<E: From<PathError>>(path: &Path) -> impl FnOnce(std::io::Error) -> E + '_ {
+    move |error| {
+        PathError {
+            path: path.to_path_buf(),
+            error,
+        }
+        .into()
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same folder, fsyncs it and renames it over
 /// the target, so a crash or a full disk leaves the previous file (if any) intact.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

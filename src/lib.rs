@@ -23,7 +23,8 @@
 //! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`client`]: clients of the daemon (a controller that plans through it).
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary, one file per command family.
-//! - [`fsio`], [`imageio`], [`plot`], [`progress`]: atomic writes, PNG helpers, plots, progress bars.
+//! - [`fsio`], [`tensorfile`], [`imageio`], [`plot`], [`progress`]: atomic writes, the one-entry
+//!   safetensors header, PNG helpers, plots, progress bars.
 
 pub mod analysis;
 pub mod bench;
@@ -41,6 +42,7 @@ pub mod model;
 pub mod plot;
 pub mod progress;
 pub mod serve;
+pub mod tensorfile;
 pub mod train;
 
 /// Keeps freed tensor memory in the process instead of returning it to the kernel.

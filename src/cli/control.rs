@@ -35,16 +35,7 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
     let device = candle_core::Device::Cpu;
     let mut ckpt = Checkpoint::load(&args.model, &device)?;
     let data = Dataset::open_split(&args.data, args.split)?;
-    let m = &ckpt.config.model;
-    if data.frame_size() != (m.height, m.width) {
-        bail!(
-            "{}: frames are {:?}, the model takes {}x{}",
-            args.data.display(),
-            data.frame_size(),
-            m.height,
-            m.width
-        );
-    }
+    data.check_fits(&ckpt.config.model)?;
     let model = Inference::from_checkpoint(ckpt.clone())?;
     let fit = crate::eval::fit_readout(&model, &data)?;
     for (name, r2) in fit.names.iter().zip(&fit.r2) {

@@ -143,10 +143,7 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
             "episode length range {min_steps}..={max_steps} is empty"
         )));
     }
-    std::fs::create_dir_all(&opts.out).map_err(|error| Error::Io {
-        path: opts.out.clone(),
-        error,
-    })?;
+    std::fs::create_dir_all(&opts.out).map_err(crate::fsio::at::<Error>(&opts.out))?;
     let started = std::time::Instant::now();
     let bar = crate::progress::bar(total as u64, "episodes", opts.progress);
     let episodes: Vec<(EpisodeData, bool)> = (0..total)
@@ -397,12 +394,8 @@ pub fn preview(dataset: &super::Dataset, rows: usize, cols: usize, out: &Path) -
             }
         }
     }
-    crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out).map_err(|error| {
-        Error::Io {
-            path: out.to_path_buf(),
-            error,
-        }
-    })
+    crate::imageio::save_png_atomic(&image::DynamicImage::ImageLuma8(sheet), out)
+        .map_err(crate::fsio::at(out))
 }
 
 #[cfg(test)]

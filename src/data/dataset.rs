@@ -4,7 +4,6 @@ use super::{Error, Result};
 use crate::env::{EnvKind, Preprocess};
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub const FORMAT_NAME: &str = "cknet-dataset";
@@ -156,12 +155,10 @@ pub fn encode_split(meta: &DatasetMeta, episodes: &[EpisodeData]) -> Result<Vec<
             view(Dtype::I64, vec![episodes.len() + 1], &offset_bytes)?,
         ),
     ];
-    // One metadata entry, keyed by the format's name: a HashMap with more keys would serialise in
-    // random order and make identical datasets differ byte for byte.
-    let info = HashMap::from([(
-        FORMAT_NAME.to_string(),
-        serde_json::to_string(&meta).expect("meta serialises"),
-    )]);
+    let info = crate::tensorfile::metadata(
+        FORMAT_NAME,
+        &serde_json::to_value(&meta).expect("meta serialises"),
+    );
     safetensors::serialize(tensors, Some(info)).map_err(|e| Error::Options(e.to_string()))
 }
 
@@ -169,7 +166,7 @@ pub fn encode_split(meta: &DatasetMeta, episodes: &[EpisodeData]) -> Result<Vec<
 pub fn write_split(dir: &Path, meta: &DatasetMeta, episodes: &[EpisodeData]) -> Result<u64> {
     let bytes = encode_split(meta, episodes)?;
     let path = meta.split.file_in(dir);
-    crate::fsio::atomic_write(&path, &bytes).map_err(|error| Error::Io { path, error })?;
+    crate::fsio::atomic_write(&path, &bytes).map_err(crate::fsio::at::<Error>(&path))?;
     Ok(bytes.len() as u64)
 }
 
@@ -201,25 +198,18 @@ impl Dataset {
 
     /// Opens and checks a split file: a truncated, foreign or inconsistent file is a [`Error::Format`].
     pub fn open(path: &Path) -> Result<Self> {
-        let io = |error| Error::Io {
-            path: path.to_path_buf(),
-            error,
-        };
         let bad = |reason: String| Error::Format {
             path: path.to_path_buf(),
             reason,
         };
-        let file = std::fs::File::open(path).map_err(io)?;
+        let file = std::fs::File::open(path).map_err(crate::fsio::at::<Error>(path))?;
         // SAFETY: the map is read-only; cknet writes datasets by rename, never in place.
-        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
-        let (header_len, st_meta) =
-            safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| bad(e.to_string()))?;
-        let info = st_meta.metadata().clone().unwrap_or_default();
-        let meta_json = info
-            .get(FORMAT_NAME)
-            .ok_or_else(|| bad(format!("no '{FORMAT_NAME}' entry in the header")))?;
-        let raw: serde_json::Value =
-            serde_json::from_str(meta_json).map_err(|e| bad(format!("meta: {e}")))?;
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(crate::fsio::at::<Error>(path))?;
+        let crate::tensorfile::Header {
+            header_len,
+            meta: st_meta,
+            payload: raw,
+        } = crate::tensorfile::read_header(&mmap, FORMAT_NAME).map_err(bad)?;
         let found = raw.get("format_version").and_then(|v| v.as_u64());
         if found != Some(FORMAT_VERSION as u64) {
             return Err(Error::Version {
@@ -306,6 +296,29 @@ impl Dataset {
 
     pub fn frame_size(&self) -> (usize, usize) {
         (self.meta.preprocess.height, self.meta.preprocess.width)
+    }
+
+    /// Refuses a split whose frames or controls are not what `model` takes: the one check that
+    /// training, evaluation and read-out fitting make before they read windows.
+    pub fn check_fits(&self, model: &crate::model::ModelConfig) -> Result<()> {
+        let mismatch = |reason: String| Error::DoesNotFit {
+            dataset: self.path.clone(),
+            reason,
+        };
+        let (h, w) = self.frame_size();
+        if (h, w) != (model.height, model.width) {
+            return Err(mismatch(format!(
+                "frames are {h}x{w}, the model takes {}x{} (set model.height/width or collect with --height/--width)",
+                model.height, model.width
+            )));
+        }
+        if model.controls != 0 && model.controls != self.meta.control_dim {
+            return Err(mismatch(format!(
+                "{} control values per step, the model takes {}",
+                self.meta.control_dim, model.controls
+            )));
+        }
+        Ok(())
     }
 
     /// Frames in episode `e`.

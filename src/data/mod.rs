@@ -16,12 +16,8 @@ use std::path::PathBuf;
 /// Errors of the data layer.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
-    #[error("{path}: {error}")]
-    Io {
-        path: PathBuf,
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::fsio::PathError),
     #[error("{path}: not a cknet dataset ({reason})")]
     Format { path: PathBuf, reason: String },
     #[error("{path}: dataset format version {found}, this build reads version {expected}")]
@@ -30,6 +26,8 @@ pub enum Error {
         found: String,
         expected: u32,
     },
+    #[error("dataset {dataset} does not fit the model: {reason}")]
+    DoesNotFit { dataset: PathBuf, reason: String },
     #[error("invalid collection options: {0}")]
     Options(String),
     #[error(transparent)]

@@ -379,21 +379,9 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     let cfg = &model.config.model;
     let test = Dataset::open_split(&opts.data, opts.split)?;
     let train = Dataset::open_split(&opts.data, Split::Train)?;
+    test.check_fits(cfg)?;
+    train.check_fits(cfg)?;
     let (h, w) = test.frame_size();
-    if (h, w) != (cfg.height, cfg.width) {
-        bail!(
-            "dataset frames are {h}x{w}, the model takes {}x{}",
-            cfg.height,
-            cfg.width
-        );
-    }
-    if cfg.controls != test.meta.control_dim && cfg.controls != 0 {
-        bail!(
-            "dataset has {} controls per step, the model takes {}",
-            test.meta.control_dim,
-            cfg.controls
-        );
-    }
     if opts.horizon == 0 {
         bail!("--horizon must be at least 1");
     }

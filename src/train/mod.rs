@@ -45,12 +45,8 @@ pub enum Error {
     Checkpoint(#[from] checkpoint::Error),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
-    // The io error is part of the message, not a `source`, so that chained reports do not repeat it.
-    #[error("{path}: {error}")]
-    Io {
-        path: PathBuf,
-        error: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::fsio::PathError),
     #[error("invalid config: {0}")]
     Config(String),
     #[error("analysis of the learned (A, B): {0}")]
@@ -249,33 +245,8 @@ fn step_rng(seed: u64, step: usize) -> StdRng {
     StdRng::seed_from_u64(seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
-fn check_dataset(data: &Dataset, config: &Config) -> Result<()> {
-    let m = &config.model;
-    let mismatch = |reason: String| Error::DatasetMismatch {
-        dataset: data.path.clone(),
-        reason,
-    };
-    let (h, w) = data.frame_size();
-    if (h, w) != (m.height, m.width) {
-        return Err(mismatch(format!(
-            "frames are {h}x{w}, the model takes {}x{} (set model.height/width or collect with --height/--width)",
-            m.height, m.width
-        )));
-    }
-    if m.controls != 0 && m.controls != data.meta.control_dim {
-        return Err(mismatch(format!(
-            "{} control values per step, the model takes {}",
-            data.meta.control_dim, m.controls
-        )));
-    }
-    Ok(())
-}
-
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |error| Error::Io {
-        path: path.to_path_buf(),
-        error,
-    }
+    crate::fsio::at(path)
 }
 
 pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
@@ -321,8 +292,8 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
         (config, None)
     };
     config.validate().map_err(Error::Config)?;
-    check_dataset(&train_data, &config)?;
-    check_dataset(&val_data, &config)?;
+    train_data.check_fits(&config.model)?;
+    val_data.check_fits(&config.model)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
 
     let t = config.train.clone();
@@ -688,7 +659,7 @@ pub fn control_sensitivity(
 ) -> Result<ControlSensitivity> {
     let device = Device::Cpu;
     let data = Dataset::open_split(data_dir, split)?;
-    check_dataset(&data, &ckpt.config)?;
+    data.check_fits(&ckpt.config.model)?;
     let t = &ckpt.config.train;
     let m = &ckpt.config.model;
     let steps = t.window_steps();
