@@ -2,7 +2,8 @@
 //! the training provenance in its metadata. Written atomically.
 
 use crate::analysis::Readout;
-use crate::model::{Cknet, Config};
+use crate::config::Config;
+use crate::model::Cknet;
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
@@ -107,7 +108,9 @@ pub fn decode_tensors(
         path: path.to_path_buf(),
         reason,
     };
-    let payload = crate::tensorfile::read_header(bytes, format).map_err(bad)?.payload;
+    let payload = crate::tensorfile::read_header(bytes, format)
+        .map_err(bad)?
+        .payload;
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.tensors() {

@@ -8,7 +8,8 @@
 
 use crate::analysis::{self, Readout, SystemFacts};
 use crate::checkpoint::{self, Checkpoint, Provenance};
-use crate::model::{koopman, Cknet, Config};
+use crate::config::Config;
+use crate::model::{koopman, Cknet};
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
@@ -189,7 +190,7 @@ fn rows(len: usize, width: usize, what: &str) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Preset;
+    use crate::config::Preset;
 
     fn tiny() -> Inference {
         Inference::from_checkpoint(Checkpoint::fresh(Preset::Tiny.config(), 3).unwrap()).unwrap()

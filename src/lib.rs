@@ -8,6 +8,7 @@
 //! Module map (data flows top to bottom):
 //! - [`env`](mod@env): CartPole and MountainCar physics (Gymnasium's), their 600×400 renderer, frame preprocessing.
 //! - [`data`]: `cknet collect` (exploring controllers), the safetensors dataset format, the window reader.
+//! - [`config`]: what a run is configured with (model sizes, Algorithm 1's hyperparameters, presets).
 //! - [`model`]: the network in candle (config, fast CPU convolutions, encoder, decoder, Koopman rollout);
 //!   no I/O.
 //! - [`analysis`]: eigenvalues, Kalman rank and PBH test of (A, B) with nalgebra.
@@ -31,6 +32,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod client;
+pub mod config;
 pub mod control;
 pub mod data;
 pub mod env;

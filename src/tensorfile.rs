@@ -47,8 +47,7 @@ mod tests {
         let raw = [0u8; 8];
         let view = TensorView::new(Dtype::F32, vec![2], &raw).unwrap();
         let payload = serde_json::json!({ "step": 7 });
-        let bytes =
-            safetensors::serialize([("t", view)], Some(metadata("fmt", &payload))).unwrap();
+        let bytes = safetensors::serialize([("t", view)], Some(metadata("fmt", &payload))).unwrap();
         let header = read_header(&bytes, "fmt").unwrap();
         assert_eq!(header.payload, payload);
         assert_eq!(header.meta.tensors()["t"].data_offsets, (0, 8));

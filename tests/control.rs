@@ -4,9 +4,9 @@ mod common;
 
 use cknet::analysis::{Readout, SystemFacts};
 use cknet::checkpoint::Checkpoint;
+use cknet::config::Preset;
 use cknet::control::{lqr, CemSettings, Error, Method, NamedCost, Planner, Task};
 use cknet::infer::Inference;
-use cknet::model::Preset;
 use nalgebra::DMatrix;
 use std::sync::Arc;
 

@@ -2,9 +2,9 @@
 
 mod common;
 
+use cknet::config::Preset;
 use cknet::data::{Dataset, Split};
 use cknet::eval::{evaluate, EvalOptions};
-use cknet::model::Preset;
 use cknet::train::CHECKPOINT_FILE;
 
 #[test]

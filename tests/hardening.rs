@@ -37,7 +37,7 @@ fn non_finite_weights_are_refused_at_load_naming_the_tensor() {
         ("koopman.A", f32::NAN),
         ("decoder.deconv0.weight", f32::INFINITY),
     ] {
-        let mut ckpt = Checkpoint::fresh(cknet::model::Preset::Tiny.config(), 1).unwrap();
+        let mut ckpt = Checkpoint::fresh(cknet::config::Preset::Tiny.config(), 1).unwrap();
         let t = &ckpt.tensors[name];
         let mut v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
         v[1] = value;

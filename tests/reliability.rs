@@ -136,7 +136,7 @@ fn an_unwritable_output_is_an_error_and_the_previous_checkpoint_survives() {
     // A run whose next checkpoint write fails: block the temp-file path the writer will use.
     let run = tempfile::tempdir().unwrap();
     let options = |steps: usize, resume: bool| {
-        let mut config = cknet::model::Preset::Tiny.config();
+        let mut config = cknet::config::Preset::Tiny.config();
         config.train.steps = steps;
         config.train.checkpoint_every = 5;
         cknet::train::TrainOptions {

@@ -4,7 +4,8 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use cknet::checkpoint::Checkpoint;
-use cknet::model::{init::fresh_model, EncoderKind, Preset};
+use cknet::config::Preset;
+use cknet::model::{init::fresh_model, EncoderKind};
 use cknet::train::{train, ScheduleChanges, TrainOptions, CHECKPOINT_FILE, METRICS_FILE};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -301,7 +302,7 @@ fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume
     // 1/2 (allowed: min_scale 0.5), 3 would cut it to 1/4, so the run converges at step 30 of 60.
     let opts = |out: &Path| {
         let mut o = options(data.path(), out, 60);
-        o.config.train.plateau = cknet::model::Plateau {
+        o.config.train.plateau = cknet::config::Plateau {
             patience: 1,
             min_improvement: 0.99,
             factor: 0.5,

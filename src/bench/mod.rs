@@ -5,8 +5,9 @@
 mod rpc;
 
 use crate::checkpoint::Checkpoint;
+use crate::config::{Config, Preset};
 use crate::infer::Inference;
-use crate::model::{init::fresh_model, Config, Preset};
+use crate::model::init::fresh_model;
 use crate::train::{loss, optim::Adam};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var};

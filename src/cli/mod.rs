@@ -103,8 +103,8 @@ pub struct AblateArgs {
     /// Training steps per cell.
     #[arg(long)]
     pub steps: usize,
-    #[arg(long, value_enum, default_value_t = crate::model::Preset::Mountaincar)]
-    pub preset: crate::model::Preset,
+    #[arg(long, value_enum, default_value_t = crate::config::Preset::Mountaincar)]
+    pub preset: crate::config::Preset,
     /// The three τ values (0, small, larger), comma separated.
     #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.05, 0.2])]
     pub taus: Vec<f64>,

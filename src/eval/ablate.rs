@@ -3,8 +3,9 @@
 //! windows, drawn on one plot per metric and tabulated.
 
 use super::{evaluate, summary_table, EvalOptions, Report};
+use crate::config::Config;
 use crate::data::Split;
-use crate::model::{Config, EncoderKind};
+use crate::model::EncoderKind;
 use crate::plot;
 use crate::train::{train, ScheduleChanges, TrainOptions, CHECKPOINT_FILE};
 use anyhow::{Context, Result};

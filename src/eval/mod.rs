@@ -148,7 +148,7 @@ pub struct Report {
 /// learned linear system.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelFacts {
-    pub config: crate::model::Config,
+    pub config: crate::config::Config,
     pub parameters: usize,
     pub file_bytes: u64,
     pub provenance: crate::checkpoint::Provenance,

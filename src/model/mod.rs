@@ -9,9 +9,7 @@ pub mod fused;
 pub mod init;
 pub mod koopman;
 
-pub use config::{
-    Config, EncoderKind, GrowthPenalty, LatentActivation, ModelConfig, Plateau, Preset, TrainConfig,
-};
+pub use config::{EncoderKind, LatentActivation, ModelConfig};
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};

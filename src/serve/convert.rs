@@ -128,7 +128,7 @@ pub struct ModelShape {
 }
 
 impl ModelShape {
-    pub fn of(config: &crate::model::Config) -> Self {
+    pub fn of(config: &crate::config::Config) -> Self {
         let m = &config.model;
         Self {
             input: InputGeometry {

@@ -1,7 +1,8 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use super::{train as run_training, ScheduleChanges, TrainOptions};
-use crate::model::{Config, EncoderKind, LatentActivation, Preset};
+use crate::config::{Config, Preset};
+use crate::model::{EncoderKind, LatentActivation};
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -179,7 +180,7 @@ impl TrainArgs {
 pub fn train(args: TrainArgs) -> Result<()> {
     if let Some(p) = args.show_preset {
         print!("{}", toml::to_string(&p.config())?);
-        println!("# {}", crate::model::config::preset_notes());
+        println!("# {}", crate::config::preset_notes());
         return Ok(());
     }
     let config = args.config()?;

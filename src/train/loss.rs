@@ -1,6 +1,7 @@
 //! The CKNet losses of eqs. 10 and 12-16 on a batch of windows.
 
-use crate::model::{Cknet, TrainConfig};
+use crate::config::TrainConfig;
+use crate::model::Cknet;
 use candle_core::{Result, Tensor, D};
 
 /// Eq. 14: `1 + tanh(τ i)` for i = 1..=steps.
@@ -181,7 +182,7 @@ pub fn losses(
 const POWER_ITERATIONS: usize = 12;
 
 /// `max(ln σ(A^k) / k − ln(1 + margin), 0)` with k = `steps` rounded up to a power of two (see
-/// [`crate::model::GrowthPenalty`]). σ comes from power iteration on MᵀM with the vector detached, the
+/// [`crate::config::GrowthPenalty`]). σ comes from power iteration on MᵀM with the vector detached, the
 /// spectral-normalisation trick: the gradient flows through ‖M v‖ only.
 pub fn growth_penalty(a: &Tensor, steps: usize, margin: f64) -> Result<Tensor> {
     let squarings = steps.max(1).next_power_of_two().trailing_zeros() as usize;

@@ -8,8 +8,9 @@ pub mod optim;
 pub mod schedule;
 
 use crate::checkpoint::{self, Checkpoint, Provenance};
+use crate::config::Config;
 use crate::data::{Dataset, Split};
-use crate::model::{init::fresh_model, Cknet, Config};
+use crate::model::{init::fresh_model, Cknet};
 use candle_core::{Device, Tensor, Var};
 use loss::{losses, Batch};
 use optim::Adam;
@@ -628,7 +629,7 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
 fn validation_loss(
     trainee: &Trainee,
     batches: &[Batch],
-    t: &crate::model::TrainConfig,
+    t: &crate::config::TrainConfig,
 ) -> Result<f64> {
     let mut sum = 0.0;
     for batch in batches {

@@ -1,7 +1,7 @@
 //! The learning rate of each step: a linear warm-up, then the base rate scaled down on validation
 //! plateaus until the run counts as converged (`train.plateau`).
 
-use crate::model::Plateau;
+use crate::config::Plateau;
 use serde::{Deserialize, Serialize};
 
 /// Where the plateau schedule stands; saved beside the optimizer state so that a resumed run

@@ -2,12 +2,12 @@
 #![allow(dead_code)]
 
 use cknet::checkpoint::Checkpoint;
+use cknet::config::Preset;
 use cknet::data::dataset::{write_split, DatasetMeta, EpisodeData, FORMAT_VERSION};
 use cknet::data::Split;
 use cknet::env::EnvKind;
 use cknet::env::Preprocess;
 use cknet::infer::Inference;
-use cknet::model::Preset;
 use cknet::serve::pb::cknet_client::CknetClient;
 use cknet::serve::{serve, ServeOptions};
 use std::path::Path;
@@ -127,7 +127,7 @@ pub fn images_request(images: Vec<bytes::Bytes>) -> cknet::serve::pb::EncodeRequ
 }
 
 /// A randomly initialised checkpoint of `config`.
-pub fn fresh_checkpoint(config: cknet::model::Config, seed: u64) -> Checkpoint {
+pub fn fresh_checkpoint(config: cknet::config::Config, seed: u64) -> Checkpoint {
     Checkpoint::fresh(config, seed).unwrap()
 }
 

@@ -1,0 +1,344 @@
+//! What a run is configured with: the model's sizes ([`ModelConfig`]) and Algorithm 1's
+//! hyperparameters ([`TrainConfig`]), the presets and their validation. Stored in TOML files and in
+//! every checkpoint's metadata.
+//!
+//! It sits below `train/` (not in it) because the checkpoint, which the daemon and evaluation read
+//! too, records the whole config; under `train/` it would make the checkpoint import the trainer.
+//! The paper's Tables II and III did not survive text extraction; the presets below are this project's
+//! choices (see `preset_notes`), every value overridable from a TOML file or the command line.
+
+use crate::env::{EnvKind, Preprocess};
+use crate::model::{EncoderKind, LatentActivation, ModelConfig};
+use serde::{Deserialize, Serialize};
+
+/// Algorithm 1's hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// p: reconstructed steps of each window.
+    pub recon_steps: usize,
+    /// p_l: steps of the linearity loss.
+    pub linear_steps: usize,
+    /// p_p: steps of the prediction loss.
+    pub pred_steps: usize,
+    /// τ_l: auxiliary weight ρ_i = 1 + tanh(τ_l i) on the linearity loss (eq. 14).
+    pub tau_linear: f64,
+    /// τ_p: auxiliary weight ι_i = 1 + tanh(τ_p i) on the prediction loss (eq. 14).
+    pub tau_pred: f64,
+    /// α1..α4 of eq. 16: linearity, reconstruction, prediction, L2.
+    pub alpha: [f64; 4],
+    /// Weight of the optional KL term of the variational encoder (the paper uses none).
+    pub kl_weight: f64,
+    pub learning_rate: f64,
+    /// Linear learning-rate warm-up from 0 over this many steps.
+    pub warmup_steps: usize,
+    pub batch_size: usize,
+    pub steps: usize,
+    pub seed: u64,
+    /// Validation every this many steps, on this many batches of the val split.
+    pub val_every: usize,
+    pub val_batches: usize,
+    /// Checkpoint every this many steps (and at the end).
+    pub checkpoint_every: usize,
+    /// Relative tolerance of the Kalman rank: singular values below `tol * σ_max` count as zero.
+    pub rank_tolerance: f64,
+    /// Learning-rate decay on validation plateaus and the convergence stop it ends in.
+    #[serde(default)]
+    pub plateau: Plateau,
+    /// A penalty on A's growth over long horizons (off by default; not in the paper).
+    #[serde(default)]
+    pub growth: GrowthPenalty,
+}
+
+/// `weight · max(ln σ(A^k) / k − ln(1 + margin), 0)`, σ the largest singular value: σ(A^k)^(1/k) tends
+/// to A's spectral radius as k grows (Gelfand), and at k near the prediction horizon it is the growth
+/// a k-step rollout can show. A model whose modes have |λ| > 1 drifts off over long rollouts while
+/// scoring well on short windows; this pushes those modes back inside the margin.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrowthPenalty {
+    /// 0 turns the penalty off.
+    pub weight: f64,
+    /// k, rounded up to a power of two (A^k by repeated squaring).
+    pub steps: usize,
+    /// Growth per step allowed without penalty: σ(A^k)^(1/k) ≤ 1 + margin.
+    pub margin: f64,
+}
+
+impl Default for GrowthPenalty {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            steps: 128,
+            margin: 0.0,
+        }
+    }
+}
+
+/// When a run is done. Not in the paper, which trains at a fixed rate for a fixed budget: here the
+/// rate is cut by `factor` after `patience` validations in a row that miss the best loss so far by
+/// less than `min_improvement` (relative), and the run has converged, and stops with a checkpoint,
+/// when the next cut would take the rate below `min_scale` × `learning_rate`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plateau {
+    /// Validations without enough improvement before a cut; 0 keeps the rate constant until `steps`.
+    pub patience: usize,
+    pub min_improvement: f64,
+    pub factor: f64,
+    pub min_scale: f64,
+}
+
+impl Default for Plateau {
+    /// Four validations (1 000 steps at the presets' `val_every`) without a 1 % gain halve the rate;
+    /// three halvings (1/8) are allowed, the fourth plateau ends the run.
+    fn default() -> Self {
+        Self {
+            patience: 4,
+            min_improvement: 0.01,
+            factor: 0.5,
+            min_scale: 0.1,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// ms = max(p, p_l, p_p): the window's number of transitions.
+    pub fn window_steps(&self) -> usize {
+        self.recon_steps.max(self.linear_steps).max(self.pred_steps)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// A name for the model (checkpoint metadata, the daemon's model info).
+    pub name: String,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    Cartpole,
+    Mountaincar,
+    Tiny,
+}
+
+impl Preset {
+    pub fn config(self) -> Config {
+        match self {
+            Preset::Cartpole => cartpole(),
+            Preset::Mountaincar => mountaincar(),
+            Preset::Tiny => tiny(),
+        }
+    }
+}
+
+/// Why the presets are what they are.
+pub fn preset_notes() -> &'static str {
+    "cartpole: 40x120 input, c=2, c'=1, four convolutions 32-32-64-64 (the paper's CartPole net has one \
+more than MountainCar's) down to 64x2x7, MLP 896-256-32. mountaincar: 64x64, c=2, c'=1, three convolutions \
+32-32-64 down to 64x8x8, MLP 4096-256-32. Both: L=32, p=p_l=p_p=10, tau_l=tau_p=0.05, alpha=(1,1,1,1e-7), \
+Adam lr 1e-3 with 100 warm-up steps, halved after 4 validations (1000 steps) without a 1% gain, \
+converged (stop) at the plateau after the third halving, batch 32. Sizes were picked so that a training step fits a 2-core CPU \
+budget (see `cknet bench train`) and a checkpoint stays a few MB; p=10 rather than the reference run's 20 \
+halves the step cost. tiny: 16x16, c=2, two convolutions 4-8, L=4, for tests."
+}
+
+fn base_train() -> TrainConfig {
+    TrainConfig {
+        recon_steps: 10,
+        linear_steps: 10,
+        pred_steps: 10,
+        tau_linear: 0.05,
+        tau_pred: 0.05,
+        alpha: [1.0, 1.0, 1.0, 1e-7],
+        kl_weight: 0.0,
+        learning_rate: 1e-3,
+        warmup_steps: 100,
+        batch_size: 32,
+        steps: 20_000,
+        seed: 0,
+        val_every: 250,
+        val_batches: 4,
+        checkpoint_every: 250,
+        rank_tolerance: 1e-7,
+        plateau: Plateau::default(),
+        growth: GrowthPenalty::default(),
+    }
+}
+
+fn cartpole() -> Config {
+    Config {
+        name: "cartpole".into(),
+        model: ModelConfig {
+            env: Some(EnvKind::CartPole),
+            height: 40,
+            width: 120,
+            stack: 2,
+            out_channels: 1,
+            latent: 32,
+            controls: 1,
+            conv_channels: vec![32, 32, 64, 64],
+            mlp_hidden: vec![256],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 4.0,
+            dt: EnvKind::CartPole.dt(),
+            preprocess: Some(Preprocess::cartpole()),
+        },
+        train: base_train(),
+    }
+}
+
+fn mountaincar() -> Config {
+    Config {
+        name: "mountaincar".into(),
+        model: ModelConfig {
+            env: Some(EnvKind::MountainCar),
+            height: 64,
+            width: 64,
+            stack: 2,
+            out_channels: 1,
+            latent: 32,
+            controls: 1,
+            conv_channels: vec![32, 32, 64],
+            mlp_hidden: vec![256],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 4.0,
+            dt: EnvKind::MountainCar.dt(),
+            preprocess: Some(Preprocess::mountaincar()),
+        },
+        train: base_train(),
+    }
+}
+
+fn tiny() -> Config {
+    Config {
+        name: "tiny".into(),
+        model: ModelConfig {
+            env: None,
+            height: 16,
+            width: 16,
+            stack: 2,
+            out_channels: 1,
+            latent: 4,
+            controls: 1,
+            conv_channels: vec![4, 8],
+            mlp_hidden: vec![16],
+            encoder: EncoderKind::Deterministic,
+            latent_activation: LatentActivation::None,
+            decoder_last_bias: 0.0,
+            dt: 0.1,
+            preprocess: None,
+        },
+        train: TrainConfig {
+            recon_steps: 3,
+            linear_steps: 3,
+            pred_steps: 3,
+            batch_size: 4,
+            steps: 30,
+            warmup_steps: 0,
+            val_every: 10,
+            val_batches: 1,
+            checkpoint_every: 10,
+            learning_rate: 3e-3,
+            ..base_train()
+        },
+    }
+}
+
+impl Config {
+    pub fn validate(&self) -> Result<(), String> {
+        self.model.validate()?;
+        let t = &self.train;
+        if t.recon_steps == 0 || t.linear_steps == 0 || t.pred_steps == 0 {
+            return Err("train.recon_steps, linear_steps and pred_steps must be at least 1".into());
+        }
+        if t.batch_size == 0 || t.val_every == 0 || t.checkpoint_every == 0 {
+            return Err(
+                "train.batch_size, val_every and checkpoint_every must be at least 1".into(),
+            );
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return Err(format!(
+                "train.learning_rate must be positive, got {}",
+                t.learning_rate
+            ));
+        }
+        if t.alpha.iter().any(|a| !a.is_finite() || *a < 0.0) {
+            return Err(format!(
+                "train.alpha must be non-negative, got {:?}",
+                t.alpha
+            ));
+        }
+        let p = &t.plateau;
+        if !(p.factor > 0.0 && p.factor < 1.0) {
+            return Err(format!(
+                "train.plateau.factor must be in (0, 1), got {}",
+                p.factor
+            ));
+        }
+        if !(p.min_scale > 0.0 && p.min_scale <= 1.0) {
+            return Err(format!(
+                "train.plateau.min_scale must be in (0, 1], got {}",
+                p.min_scale
+            ));
+        }
+        if !(0.0..1.0).contains(&p.min_improvement) {
+            return Err(format!(
+                "train.plateau.min_improvement must be in [0, 1), got {}",
+                p.min_improvement
+            ));
+        }
+        let g = &t.growth;
+        if !(g.weight.is_finite() && g.weight >= 0.0) {
+            return Err(format!(
+                "train.growth.weight must be non-negative, got {}",
+                g.weight
+            ));
+        }
+        if !(1..=4096).contains(&g.steps) {
+            return Err(format!(
+                "train.growth.steps must be in 1..=4096, got {}",
+                g.steps
+            ));
+        }
+        if !(g.margin.is_finite() && g.margin >= 0.0) {
+            return Err(format!(
+                "train.growth.margin must be non-negative, got {}",
+                g.margin
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_round_trip_through_toml() {
+        for p in [Preset::Cartpole, Preset::Mountaincar, Preset::Tiny] {
+            let c = p.config();
+            c.validate().unwrap();
+            let text = toml::to_string(&c).unwrap();
+            assert_eq!(toml::from_str::<Config>(&text).unwrap(), c);
+        }
+        assert_eq!(Preset::Cartpole.config().model.flat_features(), 64 * 2 * 7);
+        assert_eq!(
+            Preset::Mountaincar.config().model.flat_features(),
+            64 * 8 * 8
+        );
+    }
+
+    #[test]
+    fn rejects_bad_out_channels() {
+        let mut c = Preset::Tiny.config();
+        c.model.out_channels = 3;
+        assert!(c.validate().unwrap_err().contains("out_channels"));
+    }
+}
