@@ -5,26 +5,23 @@ pub mod cli;
 pub mod curves;
 pub mod loss;
 pub mod optim;
+mod run;
 pub mod schedule;
 
-use crate::checkpoint::{self, Checkpoint, Provenance};
+use crate::checkpoint::{self, Checkpoint};
 use crate::config::Config;
 use crate::data::{Dataset, Split};
 use crate::model::{init::fresh_model, Cknet};
 use candle_core::{Device, Tensor, Var};
 use loss::{losses, Batch};
-use optim::Adam;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
-use schedule::{learning_rate, PlateauState, Verdict};
+use run::Run;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
 
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// Optimizer state of the checkpoint at `step`. Each save writes a new one and deletes the older ones
@@ -36,7 +33,6 @@ pub fn optimizer_file(step: usize) -> String {
 pub const METRICS_FILE: &str = "metrics.jsonl";
 /// The run's training curves, redrawn at every validation.
 pub const CURVES_FILE: &str = "curves.png";
-const OPTIMIZER_FORMAT: &str = "cknet-optimizer";
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -200,9 +196,9 @@ impl Trainee {
     }
 }
 
-/// Draws a batch of windows and (for variational models) the noise ξ.
-struct Sampler<'a> {
-    data: &'a Dataset,
+/// Draws batches of windows from one split.
+struct Sampler {
+    data: Dataset,
     starts: Vec<(usize, usize)>,
     steps: usize,
     stack: usize,
@@ -210,7 +206,43 @@ struct Sampler<'a> {
     device: Device,
 }
 
-impl Sampler<'_> {
+impl Sampler {
+    /// Windows of `steps` transitions of `model`'s stacks; refuses a split without one.
+    fn new(
+        data: Dataset,
+        steps: usize,
+        model: &crate::model::ModelConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        data.check_fits(model)?;
+        let starts = data.window_starts(steps, model.stack);
+        if starts.is_empty() {
+            return Err(Error::DatasetMismatch {
+                dataset: data.path.clone(),
+                reason: format!(
+                    "no episode has the {} frames a window needs",
+                    steps + model.stack
+                ),
+            });
+        }
+        Ok(Self {
+            data,
+            starts,
+            steps,
+            stack: model.stack,
+            controls: model.controls,
+            device: device.clone(),
+        })
+    }
+
+    /// `count` batches of fixed windows, drawn from `seed`: the same ones at every call.
+    fn fixed_batches(&self, seed: u64, count: usize, batch_size: usize) -> Result<Vec<Batch>> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        (0..count)
+            .map(|_| self.batch(&self.random_windows(&mut rng, batch_size)))
+            .collect()
+    }
+
     fn batch(&self, windows: &[(usize, usize)]) -> Result<Batch> {
         let (h, w) = self.data.frame_size();
         let (b, frames_per) = (windows.len(), self.steps + self.stack);
@@ -240,362 +272,39 @@ impl Sampler<'_> {
     }
 }
 
-/// The RNG of step `step`: batches and noise depend only on (seed, step), so a resumed run draws what an
-/// uninterrupted one would.
-fn step_rng(seed: u64, step: usize) -> StdRng {
-    StdRng::seed_from_u64(seed ^ (step as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
-}
-
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     crate::fsio::at(path)
 }
 
 pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
-    let device = Device::Cpu;
-    let ckpt_path = opts.out.join(CHECKPOINT_FILE);
-
-    let metrics_path = opts.out.join(METRICS_FILE);
-
-    let train_data = Dataset::open_split(&opts.data, Split::Train)?;
-    let val_data = Dataset::open_split(&opts.data, Split::Val)?;
-
-    let (config, resumed) = if opts.resume {
-        if !ckpt_path.exists() {
-            return Err(Error::NothingToResume(opts.out.clone()));
-        }
-        let ckpt = Checkpoint::load(&ckpt_path, &device)?;
-        let trained_on = ckpt.provenance.dataset_id.as_deref();
-        if trained_on.is_some_and(|id| id != train_data.meta.dataset_id) {
-            return Err(Error::DatasetMismatch {
-                dataset: train_data.path.clone(),
-                reason: format!(
-                    "the run was trained on dataset {}, this is {}; resume with the same data",
-                    trained_on.unwrap_or("-"),
-                    train_data.meta.dataset_id
-                ),
-            });
-        }
-        let mut config = ckpt.config.clone();
-        opts.schedule.apply(&mut config);
-        (config, Some(ckpt))
-    } else {
-        if ckpt_path.exists() {
-            return Err(Error::RunExists {
-                out: opts.out.clone(),
-            });
-        }
-        let mut config = opts.config.clone();
-        opts.schedule.apply(&mut config);
-        // The data decide what the model's frames mean.
-        config.model.env = Some(train_data.meta.env);
-        config.model.dt = train_data.meta.dt;
-        config.model.preprocess = Some(train_data.meta.preprocess);
-        (config, None)
-    };
-    config.validate().map_err(Error::Config)?;
-    train_data.check_fits(&config.model)?;
-    val_data.check_fits(&config.model)?;
-    std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
-
-    let t = config.train.clone();
-    let m = config.model.clone();
-    let ms = t.window_steps();
-    let trainee = Trainee::new(&config, &device)?;
-    let mut adam = Adam::new(&trainee.vars)?;
-    let mut plateau = PlateauState::default();
-    let mut provenance = Provenance {
-        dataset_id: Some(train_data.meta.dataset_id.clone()),
-        cknet_version: env!("CARGO_PKG_VERSION").into(),
-        ..Default::default()
-    };
-    if let Some(ckpt) = &resumed {
-        trainee.load(&ckpt.tensors)?;
-        let optim_path = opts.out.join(optimizer_file(ckpt.provenance.steps));
-        let bytes = std::fs::read(&optim_path).map_err(io_err(&optim_path))?;
-        let (state, meta) =
-            checkpoint::decode_tensors(&optim_path, &bytes, OPTIMIZER_FORMAT, &device)?;
-        let saved_step = meta
-            .get("step")
-            .and_then(|s| s.as_u64())
-            .map_or(usize::MAX, |s| s as usize);
-        if saved_step != ckpt.provenance.steps {
-            return Err(Error::Config(format!(
-                "optimizer state is for step {saved_step}, the checkpoint for step {}",
-                ckpt.provenance.steps
-            )));
-        }
-        adam.load_state(&state, saved_step)?;
-        // Optimizer files from before the schedule existed have no state: it starts afresh.
-        if let Some(saved) = meta.get("plateau") {
-            plateau = serde_json::from_value(saved.clone()).map_err(|e| {
-                Error::Config(format!("{}: plateau state: {e}", optim_path.display()))
-            })?;
-        }
-        provenance = ckpt.provenance.clone();
-        truncate_metrics(&metrics_path, saved_step)?;
-    } else {
-        if let Some(init) = &opts.init_from {
-            let ckpt = Checkpoint::load(init, &device)?;
-            let differing = differing_fields(&ckpt.config.model, &config.model);
-            if !differing.is_empty() {
-                return Err(Error::InitMismatch {
-                    checkpoint: init.clone(),
-                    fields: differing.join(", "),
-                });
-            }
-            trainee.load(&ckpt.tensors)?;
-            provenance.init_from = Some(format!(
-                "{} (model {}, step {}, {:.0} s of training)",
-                recorded_path(init),
-                ckpt.config.name,
-                ckpt.provenance.steps,
-                ckpt.provenance.wall_seconds
-            ));
-        }
-        let _ = std::fs::remove_file(&metrics_path);
-    }
-    // The effective config, schedule changes of a resume included (the checkpoint holds it too).
-    let config_path = opts.out.join("config.toml");
-    crate::fsio::atomic_write(
-        &config_path,
-        toml::to_string(&config).expect("serialisable").as_bytes(),
-    )
-    .map_err(io_err(&config_path))?;
-
-    fn make_sampler<'d>(
-        data: &'d Dataset,
-        ms: usize,
-        m: &crate::model::ModelConfig,
-        device: &Device,
-    ) -> Result<Sampler<'d>> {
-        let starts = data.window_starts(ms, m.stack);
-        if starts.is_empty() {
-            return Err(Error::DatasetMismatch {
-                dataset: data.path.clone(),
-                reason: format!("no episode has the {} frames a window needs", ms + m.stack),
-            });
-        }
-        Ok(Sampler {
-            data,
-            starts,
-            steps: ms,
-            stack: m.stack,
-            controls: m.controls,
-            device: device.clone(),
-        })
-    }
-    let train_sampler = make_sampler(&train_data, ms, &m, &device)?;
-    let val_sampler = make_sampler(&val_data, ms, &m, &device)?;
-    let val_batches: Vec<Batch> = {
-        let mut rng = StdRng::seed_from_u64(t.seed ^ 0x005E_ED0F_7A11);
-        (0..t.val_batches)
-            .map(|_| val_sampler.batch(&val_sampler.random_windows(&mut rng, t.batch_size)))
-            .collect::<Result<_>>()?
-    };
-
-    let start_step = adam.step;
-    // A converged run stays done, unless its plateau settings now allow another cut.
-    let mut converged =
-        resumed.as_ref().is_some_and(|c| c.provenance.converged) && plateau.at_floor(&t.plateau);
+    let mut run = Run::open(&opts)?;
+    let t = run.config.train.clone();
+    let start_step = run.step();
     let end_step = match opts.max_steps_this_run {
-        _ if converged => start_step,
+        _ if run.converged => start_step,
         Some(k) => (start_step + k).min(t.steps),
         None => t.steps,
     };
-    // Every step's metrics so far, for the curves.
-    let mut history = if resumed.is_some() {
-        curves::read_metrics(&opts.out)?
-    } else {
-        Vec::new()
-    };
-    let mut metrics_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .map_err(io_err(&metrics_path))?;
     let bar = crate::progress::bar(t.steps as u64, "steps", opts.progress);
     bar.set_position(start_step as u64);
-    let wall_before = provenance.wall_seconds;
-    let run_started = Instant::now();
     let mut last = None;
     let mut interrupted = false;
-    let encoded_states = t.recon_steps.max(t.linear_steps) + 1;
-
-    let save = |provenance: &mut Provenance,
-                adam: &Adam,
-                plateau: &PlateauState,
-                step: usize,
-                val_loss: Option<f64>,
-                converged: bool|
-     -> Result<()> {
-        provenance.steps = step;
-        provenance.converged = converged;
-        provenance.val_loss = val_loss.or(provenance.val_loss);
-        provenance.created_unix = unix_now();
-        provenance.wall_seconds = wall_before + run_started.elapsed().as_secs_f64();
-        // Optimizer state first, under its step's name; older ones go once the checkpoint is written.
-        let optim_path = opts.out.join(optimizer_file(step));
-        let bytes = checkpoint::encode_tensors(
-            &adam.state(),
-            OPTIMIZER_FORMAT,
-            &serde_json::json!({ "step": step, "plateau": plateau }),
-        )?;
-        crate::fsio::atomic_write(&optim_path, &bytes).map_err(io_err(&optim_path))?;
-        Checkpoint {
-            config: config.clone(),
-            provenance: provenance.clone(),
-            tensors: trainee.tensors(),
-            readout: None,
-        }
-        .save(&ckpt_path)?;
-        remove_stale_optimizer_files(&opts.out, step);
-        Ok(())
-    };
-
-    let mut latest_val = provenance.val_loss;
     for step in start_step..end_step {
-        let step_started = Instant::now();
-        let mut rng = step_rng(t.seed, step);
-        let batch = train_sampler.batch(&train_sampler.random_windows(&mut rng, t.batch_size))?;
-        let noise = match m.encoder {
-            crate::model::EncoderKind::Variational => {
-                let count = t.batch_size * encoded_states * m.latent;
-                let v: Vec<f32> = (0..count)
-                    .map(|_| StandardNormal.sample(&mut rng))
-                    .collect();
-                Some(Tensor::from_vec(
-                    v,
-                    (t.batch_size * encoded_states, m.latent),
-                    &device,
-                )?)
-            }
-            crate::model::EncoderKind::Deterministic => None,
-        };
-        let l = losses(
-            &trainee.model,
-            &batch,
-            noise.as_ref(),
-            &t,
-            &trainee.l2_params,
-        )?;
-        let scalar = |x: &Tensor| x.to_scalar::<f32>();
-        let (linear, recon, pred, l2, total) = (
-            scalar(&l.linear)?,
-            scalar(&l.recon)?,
-            scalar(&l.pred)?,
-            scalar(&l.l2)?,
-            scalar(&l.total)?,
-        );
-        for (term, value) in [
-            ("linearity", linear),
-            ("reconstruction", recon),
-            ("prediction", pred),
-            ("total", total),
-        ] {
-            if !value.is_finite() {
-                bar.abandon();
-                return Err(Error::NonFinite {
-                    step: step + 1,
-                    term,
-                    value,
-                    checkpoint: if ckpt_path.exists() {
-                        format!("{} at step {}", ckpt_path.display(), provenance.steps)
-                    } else {
-                        "none was written yet".into()
-                    },
-                });
-            }
-        }
-        let grads = l.total.backward()?;
-        let lr = learning_rate(t.learning_rate, t.warmup_steps, step, plateau.scale);
-        adam.step(&grads, lr)?;
-        let done = step + 1;
-
-        let mut record = StepMetrics {
-            step: done,
-            linear,
-            recon,
-            pred,
-            l2,
-            kl: l.kl.as_ref().map(scalar).transpose()?,
-            growth: l.growth.as_ref().map(scalar).transpose()?,
-            total,
-            mean_frame_mse: l.mean_frame_mse,
-            lr,
-            samples_per_s: t.batch_size as f64 / step_started.elapsed().as_secs_f64(),
-            val_loss: None,
-            kalman_rank: None,
-            pbh_controllable: None,
-            wall_seconds: wall_before + run_started.elapsed().as_secs_f64(),
-        };
-        let is_last = done == end_step;
+        let mut record = run.train_step(step).inspect_err(|_| bar.abandon())?;
+        let done = record.step;
         // Validation depends only on the step number, so an interrupted run logs what an uninterrupted one would.
         if done % t.val_every == 0 || done == t.steps {
-            let val = validation_loss(&trainee, &val_batches, &t)?;
-            let (a, b) = trainee.model.flat_matrices()?;
-            let m = &trainee.model.config;
-            let (a, b) = crate::analysis::matrices_from_rows(&a, &b, m.latent, m.controls);
-            let c = crate::analysis::controllability(&a, &b, t.rank_tolerance)?;
-            record.val_loss = Some(val);
-            record.kalman_rank = Some(c.kalman_rank);
-            record.pbh_controllable = Some(c.pbh_controllable);
-            latest_val = Some(val);
-            tracing::debug!(step = done, val, rank = c.kalman_rank, "validation");
-            match plateau.observe(val, &t.plateau) {
-                Verdict::Decayed => tracing::info!(
-                    step = done,
-                    val,
-                    lr = t.learning_rate * plateau.scale,
-                    "validation plateau: learning rate cut"
-                ),
-                Verdict::Converged => {
-                    tracing::info!(
-                        step = done,
-                        val,
-                        "validation plateau at the lowest rate: converged"
-                    );
-                    converged = true;
-                }
-                Verdict::Improved | Verdict::Stale => {}
-            }
+            run.validate(&mut record)?;
         }
-        writeln!(
-            metrics_file,
-            "{}",
-            serde_json::to_string(&record).expect("serialisable")
-        )
-        .map_err(io_err(&metrics_path))?;
-        let validated = record.val_loss.is_some();
-        history.push(record.clone());
-        if validated {
-            let path = opts.out.join(CURVES_FILE);
-            if let Err(error) = curves::draw(&path, &[(&config.name, &history)]) {
-                // A picture is not worth stopping a run for.
-                tracing::warn!(path = %path.display(), %error, "could not draw the training curves");
-            }
-        }
+        run.log(&record)?;
         bar.set_position(done as u64);
-        bar.set_message(format!(
-            "lin {linear:.2e} rec {recon:.2e} (mean frame {:.2e}) pred {pred:.2e} val {} rank {}",
-            l.mean_frame_mse,
-            latest_val.map_or("-".into(), |v| format!("{v:.2e}")),
-            record
-                .kalman_rank
-                .map_or("-".into(), |r| format!("{r}/{}", m.latent)),
-        ));
+        bar.set_message(run.progress_message(&record));
         let stop = opts.stop.load(Ordering::SeqCst);
-        if done % t.checkpoint_every == 0 || is_last || stop || converged {
-            save(
-                &mut provenance,
-                &adam,
-                &plateau,
-                done,
-                latest_val,
-                converged,
-            )?;
+        if done % t.checkpoint_every == 0 || done == end_step || stop || run.converged {
+            run.save()?;
         }
         last = Some(record);
-        if converged {
+        if run.converged {
             break;
         }
         if stop {
@@ -603,42 +312,18 @@ pub fn train(opts: TrainOptions) -> Result<TrainSummary> {
             break;
         }
     }
-    if start_step == end_step && !ckpt_path.exists() {
-        save(
-            &mut provenance,
-            &adam,
-            &plateau,
-            start_step,
-            latest_val,
-            false,
-        )?;
+    if start_step == end_step && !run.checkpoint_path().exists() {
+        run.save()?;
     }
     bar.finish_and_clear();
     Ok(TrainSummary {
-        steps: adam.step,
+        steps: run.step(),
         last,
-        val_loss: latest_val,
+        val_loss: run.latest_val,
         interrupted,
-        converged,
-        checkpoint: ckpt_path,
+        converged: run.converged,
+        checkpoint: run.checkpoint_path(),
     })
-}
-
-/// Mean over the fixed validation batches of `α1 L_linear + α2 L_recon + α3 L_pred` (the data terms),
-/// with the encoder's mean as the latent.
-fn validation_loss(
-    trainee: &Trainee,
-    batches: &[Batch],
-    t: &crate::config::TrainConfig,
-) -> Result<f64> {
-    let mut sum = 0.0;
-    for batch in batches {
-        let l = losses(&trainee.model, batch, None, t, &[])?;
-        let [a1, a2, a3, _] = t.alpha;
-        let v = |x: &Tensor| x.to_scalar::<f32>().map(|v| v as f64);
-        sum += a1 * v(&l.linear)? + a2 * v(&l.recon)? + a3 * v(&l.pred)?;
-    }
-    Ok(sum / batches.len().max(1) as f64)
 }
 
 /// The data terms (linearity, reconstruction, prediction) of a checkpoint on `batches` fixed batches
@@ -660,28 +345,16 @@ pub fn control_sensitivity(
 ) -> Result<ControlSensitivity> {
     let device = Device::Cpu;
     let data = Dataset::open_split(data_dir, split)?;
-    data.check_fits(&ckpt.config.model)?;
     let t = &ckpt.config.train;
     let m = &ckpt.config.model;
-    let steps = t.window_steps();
-    let sampler = Sampler {
-        starts: data.window_starts(steps, m.stack),
-        data: &data,
-        steps,
-        stack: m.stack,
-        controls: m.controls,
-        device: device.clone(),
-    };
-    if sampler.starts.is_empty() || m.controls == 0 {
-        return Err(Error::DatasetMismatch {
-            dataset: data.path.clone(),
-            reason: "no windows, or a model without controls".into(),
-        });
+    if m.controls == 0 {
+        return Err(Error::Config(format!(
+            "{}: the model takes no controls",
+            ckpt.config.name
+        )));
     }
-    let mut rng = StdRng::seed_from_u64(0x5E_4517);
-    let fixed: Vec<Batch> = (0..batches.max(1))
-        .map(|_| sampler.batch(&sampler.random_windows(&mut rng, t.batch_size)))
-        .collect::<Result<_>>()?;
+    let sampler = Sampler::new(data, t.window_steps(), m, &device)?;
+    let fixed = sampler.fixed_batches(0x5E_4517, batches.max(1), t.batch_size)?;
     let terms = |model: &Cknet| -> Result<[f64; 3]> {
         let mut sum = [0.0; 3];
         for batch in &fixed {
@@ -705,71 +378,4 @@ pub fn control_sensitivity(
         with_b,
         without_b,
     })
-}
-
-/// Deletes `optimizer-<k>.safetensors` for every `k != step` (best effort: a leftover costs disk only).
-fn remove_stale_optimizer_files(dir: &Path, step: usize) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    let keep = optimizer_file(step);
-    for entry in entries.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if name.starts_with("optimizer-") && name.ends_with(".safetensors") && name != keep {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-}
-
-/// The top-level fields in which two model configs differ.
-fn differing_fields(a: &crate::model::ModelConfig, b: &crate::model::ModelConfig) -> Vec<String> {
-    let (a, b) = (serde_json::to_value(a), serde_json::to_value(b));
-    match (a, b) {
-        (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) => a
-            .iter()
-            .filter(|(k, v)| b.get(*k) != Some(v))
-            .map(|(k, _)| k.clone())
-            .collect(),
-        _ => vec!["(unserialisable config)".into()],
-    }
-}
-
-/// Drops metric lines after `step` (and any torn last line) so that a resumed run continues the file.
-fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let kept: String = text
-        .lines()
-        .filter(|line| {
-            serde_json::from_str::<serde_json::Value>(line)
-                .ok()
-                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
-                .is_some_and(|s| s as usize <= step)
-        })
-        .map(|line| format!("{line}\n"))
-        .collect();
-    crate::fsio::atomic_write(path, kept.as_bytes()).map_err(io_err(path))
-}
-
-/// Seconds since the Unix epoch (0 if the clock is before it), for checkpoint provenance.
-fn unix_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
-}
-
-/// A path as a checkpoint records it: relative paths as given, absolute ones by their last two
-/// components (run folder and file), so that no build machine's layout ends up in a shipped file.
-fn recorded_path(path: &std::path::Path) -> String {
-    if path.is_relative() {
-        return path.display().to_string();
-    }
-    let tail: Vec<_> = path.components().rev().take(2).collect();
-    tail.iter()
-        .rev()
-        .map(|c| c.as_os_str().to_string_lossy())
-        .collect::<Vec<_>>()
-        .join("/")
 }
