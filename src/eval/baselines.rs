@@ -1,7 +1,102 @@
 //! Baselines that give CKNet's errors a scale: hold the last frame, the mean frame, and DMDc on
 //! PCA-projected pixels (`s' = A s + B u` in the span of the top principal components).
 
+use crate::data::Dataset;
 use nalgebra::{DMatrix, DVector};
+
+/// The baselines of one evaluation, fitted on the train split: its mean frame, and PCA + DMDc on
+/// stacks of `stack` frames (hold-last needs no fitting).
+pub struct Fitted {
+    pub mean_frame: Vec<f32>,
+    pca: Pca,
+    dmdc: Dmdc,
+    stack: usize,
+}
+
+impl Fitted {
+    /// PCA on 1 000 frames and DMDc on 4 000 transitions, spread evenly over the split.
+    pub fn fit(train: &Dataset, stack: usize, pca_rank: usize) -> Self {
+        let (h, w) = train.frame_size();
+        let hw = h * w;
+        let every: Vec<(usize, usize)> = (0..train.episodes())
+            .flat_map(|e| (0..train.episode_len(e)).map(move |t| (e, t)))
+            .collect();
+        let mut mean_frame = vec![0f64; hw];
+        for &(e, t) in &every {
+            for (m, &p) in mean_frame.iter_mut().zip(train.frame(e, t)) {
+                *m += p as f64 / 255.0;
+            }
+        }
+        let mean_frame = mean_frame
+            .iter()
+            .map(|v| (v / every.len() as f64) as f32)
+            .collect();
+        let pick = |count: usize| -> Vec<(usize, usize)> {
+            let stride = (every.len() / count.max(1)).max(1);
+            every.iter().copied().step_by(stride).take(count).collect()
+        };
+        let pca_frames = pick(1000);
+        let pca_matrix = DMatrix::from_fn(hw, pca_frames.len(), |i, j| {
+            let (e, t) = pca_frames[j];
+            train.frame(e, t)[i] as f64 / 255.0
+        });
+        let pca = Pca::fit(&pca_matrix, pca_rank);
+        let n = train.meta.control_dim;
+        let (mut xs, mut ys, mut us) = (Vec::new(), Vec::new(), Vec::new());
+        for (e, t) in pick(4000)
+            .into_iter()
+            .filter(|&(e, t)| t + stack < train.episode_len(e))
+        {
+            xs.push(stacked(&pca, stack, train, e, t));
+            ys.push(stacked(&pca, stack, train, e, t + 1));
+            us.push(control(train, e, t + stack - 1, n));
+        }
+        let dmdc = Dmdc::fit(
+            &DMatrix::from_columns(&xs),
+            &DMatrix::from_columns(&ys),
+            &DMatrix::from_columns(&us),
+        );
+        Self {
+            mean_frame,
+            pca,
+            dmdc,
+            stack,
+        }
+    }
+
+    /// Principal components kept per frame.
+    pub fn pca_rank(&self) -> usize {
+        self.pca.rank()
+    }
+
+    /// DMDc's newest frame at steps 1..=`horizon` of the window whose first stack starts at frame
+    /// `t` of episode `e`, driven by the recorded controls.
+    pub fn dmdc_frames(&self, data: &Dataset, e: usize, t: usize, horizon: usize) -> Vec<Vec<f32>> {
+        let (c, r, n) = (self.stack, self.pca.rank(), data.meta.control_dim);
+        let mut s = stacked(&self.pca, c, data, e, t);
+        (0..horizon)
+            .map(|i| {
+                s = self.dmdc.step(&s, &control(data, e, t + c - 1 + i, n));
+                self.pca.reconstruct(&s.rows((c - 1) * r, r).into_owned())
+            })
+            .collect()
+    }
+}
+
+/// The PCA coefficients of the `stack` frames from frame `t` of episode `e`, stacked.
+fn stacked(pca: &Pca, stack: usize, d: &Dataset, e: usize, t: usize) -> DVector<f64> {
+    let r = pca.rank();
+    let mut v = DVector::zeros(stack * r);
+    for j in 0..stack {
+        v.rows_mut(j * r, r)
+            .copy_from(&pca.project(&d.frame_unit(e, t + j)));
+    }
+    v
+}
+
+fn control(d: &Dataset, e: usize, t: usize, n: usize) -> DVector<f64> {
+    DVector::from_iterator(n, d.control(e, t).iter().map(|&v| v as f64))
+}
 
 /// Principal components of frames, from the Gram matrix of a sample (cheap when samples ≪ pixels).
 pub struct Pca {
