@@ -8,7 +8,6 @@
 //! reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
 
 pub mod call;
-pub mod cli;
 pub mod convert;
 pub mod engine;
 pub mod error;

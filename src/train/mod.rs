@@ -1,7 +1,6 @@
 //! Algorithm 1: mini-batch training of CKNet on dataset windows, with validation, controllability
 //! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
 
-pub mod cli;
 pub mod curves;
 pub mod loss;
 pub mod optim;

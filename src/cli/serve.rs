@@ -1,8 +1,8 @@
-//! `cknet serve` arguments.
+//! `cknet serve` and `cknet health`.
 
-use super::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use crate::checkpoint::Checkpoint;
 use crate::infer::Inference;
+use crate::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use anyhow::{Context, Result};
 use std::net::SocketAddr;
 use std::path::PathBuf;

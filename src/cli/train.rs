@@ -1,8 +1,8 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
-use super::{train as run_training, ScheduleChanges, TrainOptions};
 use crate::config::{Config, Preset};
 use crate::model::{EncoderKind, LatentActivation};
+use crate::train::{train as run_training, ScheduleChanges, TrainOptions};
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -247,7 +247,7 @@ pub fn curves(args: CurvesArgs) -> Result<()> {
             || run.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let rows = super::curves::read_metrics(run)?;
+        let rows = crate::train::curves::read_metrics(run)?;
         anyhow::ensure!(!rows.is_empty(), "{}: no metrics yet", run.display());
         stages.push((name, rows));
     }
@@ -255,13 +255,14 @@ pub fn curves(args: CurvesArgs) -> Result<()> {
         args.runs
             .last()
             .expect("clap requires a run")
-            .join(super::CURVES_FILE)
+            .join(crate::train::CURVES_FILE)
     });
-    let borrowed: Vec<(&str, &[super::StepMetrics])> = stages
+    let borrowed: Vec<(&str, &[crate::train::StepMetrics])> = stages
         .iter()
         .map(|(name, rows)| (name.as_str(), rows.as_slice()))
         .collect();
-    super::curves::draw(&out, &borrowed).with_context(|| format!("writing {}", out.display()))?;
+    crate::train::curves::draw(&out, &borrowed)
+        .with_context(|| format!("writing {}", out.display()))?;
     println!("{}", out.display());
     Ok(())
 }

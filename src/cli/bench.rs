@@ -1,0 +1,99 @@
+//! `cknet bench`: timings of training steps, inference, loopback RPC latency and a mixed load.
+
+use crate::bench;
+use crate::config::{Config, Preset};
+use anyhow::Result;
+use clap::{Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum BenchNet {
+    Cartpole,
+    Mountaincar,
+    Tiny,
+    /// The PyTorch comparison's reference net (convs 32-64-64-128, MLP 256) at 32x32.
+    Reference32,
+    /// The PyTorch comparison's reference net at 64x64.
+    Reference64,
+}
+
+impl BenchNet {
+    pub fn config(self) -> Config {
+        match self {
+            BenchNet::Cartpole => Preset::Cartpole.config(),
+            BenchNet::Mountaincar => Preset::Mountaincar.config(),
+            BenchNet::Tiny => Preset::Tiny.config(),
+            BenchNet::Reference32 => bench::reference_net(32),
+            BenchNet::Reference64 => bench::reference_net(64),
+        }
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Time training steps (forward, backward, Adam) on a synthetic batch.
+    Train {
+        #[arg(long, value_enum, default_value_t = BenchNet::Mountaincar)]
+        preset: BenchNet,
+        /// Timed steps (after one untimed warm-up step).
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        #[arg(long)]
+        batch_size: Option<usize>,
+    },
+    /// Time inference: encode + 120-step rollout + 120 decoded frames, and latent-only rollouts.
+    Predict {
+        #[arg(long, value_enum, default_value_t = BenchNet::Mountaincar)]
+        preset: BenchNet,
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+        #[arg(long, default_value_t = 120)]
+        horizon: usize,
+        /// Candidate control sequences for the latent-only batch rollout.
+        #[arg(long, default_value_t = 64)]
+        candidates: usize,
+    },
+    /// Predict latency over loopback against an in-process daemon (p50/p99).
+    Serve {
+        /// Checkpoint [default: the shipped default model].
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value_t = 2000)]
+        calls: usize,
+    },
+    /// Mixed load from many concurrent clients against an in-process daemon.
+    Load {
+        /// Checkpoint [default: the shipped default model].
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+    },
+}
+
+pub fn run(cmd: BenchCommand) -> Result<()> {
+    let default_model = || PathBuf::from(super::serve::DEFAULT_MODEL);
+    match cmd {
+        BenchCommand::Train {
+            preset,
+            steps,
+            batch_size,
+        } => bench::train_steps(preset.config(), steps, batch_size),
+        BenchCommand::Predict {
+            preset,
+            repeats,
+            horizon,
+            candidates,
+        } => bench::predict(preset.config(), repeats, horizon, candidates),
+        BenchCommand::Serve { model, calls } => {
+            bench::rpc::serve_latency(&model.unwrap_or_else(default_model), calls)
+        }
+        BenchCommand::Load {
+            model,
+            clients,
+            seconds,
+        } => bench::rpc::load(&model.unwrap_or_else(default_model), clients, seconds),
+    }
+}

@@ -1,0 +1,240 @@
+//! `cknet collect` and `cknet env`.
+
+use crate::data::{self, CollectOptions, Split};
+use crate::env::{CropBand, EnvKind, Preprocess};
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use std::io::BufRead;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    #[arg(long, value_enum)]
+    pub env: EnvKind,
+    /// Output folder (created); gets train/val/test.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Total episodes, split in Table I's proportions [default: 250 for cartpole, 240 for mountaincar].
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Episode length range in steps, e.g. 200..300 [default: Table I's range for the env].
+    #[arg(long, value_parser = parse_range)]
+    pub steps: Option<(usize, usize)>,
+    #[command(flatten)]
+    pub preprocess: PreprocessArgs,
+    /// Share of steps in which the control is held at +1 or -1 instead of the controller's action,
+    /// e.g. 0.3: makes the control's effect visible to training (recorded in the dataset metadata).
+    #[arg(long)]
+    pub hold_share: Option<f64>,
+    /// Length range of a held segment in steps [default: 30..60 mountaincar, 4..10 cartpole].
+    #[arg(long, value_parser = parse_range, requires = "hold_share")]
+    pub hold_steps: Option<(usize, usize)>,
+    /// Also write a contact sheet of frames from a few training episodes.
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Overrides of an environment's default preprocessing.
+#[derive(Debug, Args, Clone)]
+pub struct PreprocessArgs {
+    /// Model input height in pixels [default: 40 cartpole, 64 mountaincar].
+    #[arg(long)]
+    pub height: Option<usize>,
+    /// Model input width in pixels [default: 120 cartpole, 64 mountaincar].
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// Crop band as fractions top,bottom,left,right of the raw frame.
+    #[arg(long, value_parser = parse_crop)]
+    pub crop: Option<CropBand>,
+}
+
+impl PreprocessArgs {
+    pub fn resolve(&self, env: EnvKind) -> Result<Preprocess> {
+        let mut p = env.default_preprocess();
+        p.height = self.height.unwrap_or(p.height);
+        p.width = self.width.unwrap_or(p.width);
+        p.crop = self.crop.unwrap_or(p.crop);
+        p.validate()?;
+        Ok(p)
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EnvCommand {
+    /// Integrate from a state under a control sequence; prints one JSON object per step.
+    Rollout {
+        #[arg(long, value_enum)]
+        env: EnvKind,
+        /// Start state, comma separated (cartpole: x,x_dot,theta,theta_dot; mountaincar: position,velocity).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        state: Vec<f64>,
+        /// File with one control per line, or - for stdin.
+        #[arg(long)]
+        actions: PathBuf,
+        /// Stop after the first step that terminates.
+        #[arg(long)]
+        stop_on_terminate: bool,
+    },
+    /// Render a state to PNG: the raw 600x400 frame, or the model input with --preprocessed.
+    Render {
+        #[arg(long, value_enum)]
+        env: EnvKind,
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        state: Vec<f64>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        preprocessed: bool,
+        #[command(flatten)]
+        preprocess: PreprocessArgs,
+    },
+}
+
+fn parse_range(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("expected MIN..MAX, got '{s}'"))?;
+    let a = a.trim().parse().map_err(|e| format!("{a}: {e}"))?;
+    let b = b
+        .trim()
+        .trim_start_matches('=')
+        .parse()
+        .map_err(|e| format!("{b}: {e}"))?;
+    Ok((a, b))
+}
+
+fn parse_crop(s: &str) -> std::result::Result<CropBand, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x}: {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [top, bottom, left, right] => Ok(CropBand {
+            top,
+            bottom,
+            left,
+            right,
+        }),
+        _ => Err(format!(
+            "expected 4 fractions top,bottom,left,right, got {}",
+            v.len()
+        )),
+    }
+}
+
+pub fn collect(args: CollectArgs) -> Result<()> {
+    let opts = CollectOptions {
+        env: args.env,
+        out: args.out.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        preprocess: args.preprocess.resolve(args.env)?,
+        steps: args.steps,
+        holds: args.hold_share.map(|share| {
+            let mut h = data::collect::HoldSegments::default_for(args.env, share);
+            if let Some((lo, hi)) = args.hold_steps {
+                (h.min_steps, h.max_steps) = (lo, hi);
+            }
+            h
+        }),
+        progress: !args.quiet,
+    };
+    let s = data::collect(&opts)?;
+    println!(
+        "{}: {} episodes (test {}, val {}, train {}), {} frames in {:.1} s ({:.0} frames/s), {:.1} MB on disk; {} episodes {}",
+        args.out.display(),
+        s.episodes.iter().sum::<usize>(),
+        s.episodes[0],
+        s.episodes[1],
+        s.episodes[2],
+        s.frames,
+        s.seconds,
+        s.frames as f64 / s.seconds,
+        s.bytes_on_disk as f64 / 1e6,
+        s.notable_episodes,
+        s.notable_label
+    );
+    if let Some(path) = args.preview {
+        let train = data::Dataset::open_split(&args.out, Split::Train)?;
+        data::collect::preview(&train, 6, 10, &path)?;
+        println!("preview: {}", path.display());
+    }
+    Ok(())
+}
+
+pub fn env(cmd: EnvCommand) -> Result<()> {
+    match cmd {
+        EnvCommand::Rollout {
+            env,
+            state,
+            actions,
+            stop_on_terminate,
+        } => {
+            let mut sim = env.simulator(&state)?;
+            let reader: Box<dyn BufRead> = if actions.as_os_str() == "-" {
+                Box::new(std::io::stdin().lock())
+            } else {
+                Box::new(std::io::BufReader::new(
+                    std::fs::File::open(&actions)
+                        .with_context(|| format!("opening actions file {}", actions.display()))?,
+                ))
+            };
+            let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+            let mut step = 0;
+            for (line_no, line) in reader.lines().enumerate() {
+                let line = line?;
+                let text = line.trim();
+                if text.is_empty() || text.starts_with('#') {
+                    continue;
+                }
+                let u: f64 = text.parse().with_context(|| {
+                    format!("actions line {}: '{text}' is not a number", line_no + 1)
+                })?;
+                if !u.is_finite() {
+                    Err(crate::env::Error::NonFiniteControl { step, value: u })?;
+                }
+                let outcome = sim.step(u);
+                step += 1;
+                let record = serde_json::json!({
+                    "step": step,
+                    "state": sim.state(),
+                    "reward": outcome.reward,
+                    "terminated": outcome.terminated,
+                });
+                use std::io::Write;
+                writeln!(out, "{record}")?;
+                if outcome.terminated && stop_on_terminate {
+                    break;
+                }
+            }
+            Ok(())
+        }
+        EnvCommand::Render {
+            env,
+            state,
+            out,
+            preprocessed,
+            preprocess,
+        } => {
+            let sim = env.simulator(&state)?;
+            let frame = sim.render();
+            let img = if preprocessed {
+                let p = preprocess.resolve(env)?;
+                image::DynamicImage::ImageLuma8(
+                    image::GrayImage::from_raw(p.width as u32, p.height as u32, p.apply(&frame))
+                        .expect("size matches"),
+                )
+            } else {
+                image::DynamicImage::ImageRgb8(frame)
+            };
+            crate::imageio::save_png_atomic(&img, &out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            Ok(())
+        }
+    }
+}
