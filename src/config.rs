@@ -118,7 +118,7 @@ pub struct Config {
     pub train: TrainConfig,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preset {
     Cartpole,
     Mountaincar,

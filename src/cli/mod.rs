@@ -6,6 +6,7 @@ pub mod data;
 pub mod eval;
 pub mod serve;
 pub mod train;
+mod values;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};

@@ -43,12 +43,10 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 /// Which built-in simulator.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EnvKind {
-    #[value(name = "cartpole")]
     CartPole,
-    #[value(name = "mountaincar")]
     MountainCar,
 }
 
