@@ -119,6 +119,6 @@ mod tests {
     fn conv_out_halves_with_kernel_4_stride_2_padding_1() {
         assert_eq!(conv_out(64), 32);
         assert_eq!(conv_out(5), 2);
-        assert_eq!(conv_out(1), 0);
+        assert_eq!(conv_out(2), 1);
     }
 }

@@ -41,12 +41,29 @@ impl ConvGeometry {
     }
 }
 
-fn uniform_init(fan_in: usize) -> Init {
+/// PyTorch's default initialisation of weights and biases: U(±1/√fan_in).
+pub(crate) fn uniform_init(fan_in: usize) -> Init {
     let bound = 1.0 / (fan_in as f64).sqrt();
     Init::Uniform {
         lo: -bound,
         up: bound,
     }
+}
+
+/// A layer's weight of `shape` and its bias of `shape.1` or `shape.0` values (`bias_len`), both
+/// U(±1/√fan_in); the bias is the constant `bias` instead when one is given.
+fn parameters(
+    vb: &VarBuilder,
+    shape: (usize, usize, usize, usize),
+    bias_len: usize,
+    fan_in: usize,
+    bias: Option<f32>,
+) -> Result<(Tensor, Tensor)> {
+    let init = uniform_init(fan_in);
+    let weight = vb.get_with_hints(shape, "weight", init)?;
+    let bias_init = bias.map_or(init, |b| Init::Const(b as f64));
+    let bias = vb.get_with_hints(bias_len, "bias", bias_init)?;
+    Ok((weight, bias))
 }
 
 /// 2-D convolution, weight `[OC, IC, K, K]` as in candle and PyTorch.
@@ -66,9 +83,13 @@ impl Conv2d {
         geometry: ConvGeometry,
     ) -> Result<Self> {
         let k = geometry.kernel;
-        let init = uniform_init(in_channels * k * k);
-        let weight = vb.get_with_hints((out_channels, in_channels, k, k), "weight", init)?;
-        let bias = vb.get_with_hints(out_channels, "bias", init)?;
+        let (weight, bias) = parameters(
+            &vb,
+            (out_channels, in_channels, k, k),
+            out_channels,
+            in_channels * k * k,
+            None,
+        )?;
         Ok(Self {
             weight,
             bias,
@@ -655,39 +676,23 @@ pub struct ConvTranspose2d {
 }
 
 impl ConvTranspose2d {
-    /// PyTorch's default initialisation (fan-in = OC·K·K for a transposed convolution).
+    /// PyTorch's default initialisation (fan-in = OC·K·K for a transposed convolution), or the
+    /// constant `bias` for the bias (the decoder's last layer starts near the white background).
     pub fn new(
         vb: VarBuilder,
         in_channels: usize,
         out_channels: usize,
         geometry: ConvGeometry,
+        bias: Option<f32>,
     ) -> Result<Self> {
         let k = geometry.kernel;
-        let init = uniform_init(out_channels * k * k);
-        let weight = vb.get_with_hints((in_channels, out_channels, k, k), "weight", init)?;
-        let bias = vb.get_with_hints(out_channels, "bias", init)?;
-        Ok(Self {
-            weight,
-            bias,
-            geometry,
-        })
-    }
-
-    /// Same as [`Self::new`] but with the bias initialised to `bias` (the decoder's last layer).
-    pub fn with_bias_value(
-        vb: VarBuilder,
-        in_channels: usize,
-        out_channels: usize,
-        geometry: ConvGeometry,
-        bias: f32,
-    ) -> Result<Self> {
-        let k = geometry.kernel;
-        let weight = vb.get_with_hints(
+        let (weight, bias) = parameters(
+            &vb,
             (in_channels, out_channels, k, k),
-            "weight",
-            uniform_init(out_channels * k * k),
+            out_channels,
+            out_channels * k * k,
+            bias,
         )?;
-        let bias = vb.get_with_hints(out_channels, "bias", Init::Const(bias as f64))?;
         Ok(Self {
             weight,
             bias,

@@ -36,16 +36,20 @@ impl Encoded {
     }
 }
 
-fn linear(vb: VarBuilder, fan_in: usize, fan_out: usize) -> Result<Linear> {
-    // PyTorch's default initialisation, U(±1/√fan_in).
-    let bound = 1.0 / (fan_in as f64).sqrt();
-    let init = Init::Uniform {
-        lo: -bound,
-        up: bound,
-    };
-    let weight = vb.get_with_hints((fan_out, fan_in), "weight", init)?;
-    let bias = vb.get_with_hints(fan_out, "bias", init)?;
-    Ok(Linear::new(weight, Some(bias)))
+/// Fully connected layers `fc{i}` from `widths[i]` to `widths[i + 1]`, PyTorch's initialisation.
+fn mlp(vb: &VarBuilder, widths: &[usize]) -> Result<Vec<Linear>> {
+    widths
+        .windows(2)
+        .enumerate()
+        .map(|(i, w)| {
+            let (fan_in, fan_out) = (w[0], w[1]);
+            let vb = vb.pp(format!("fc{i}"));
+            let init = conv::uniform_init(fan_in);
+            let weight = vb.get_with_hints((fan_out, fan_in), "weight", init)?;
+            let bias = vb.get_with_hints(fan_out, "bias", init)?;
+            Ok(Linear::new(weight, Some(bias)))
+        })
+        .collect()
 }
 
 /// Convolutions (ReLU, no pooling), then an MLP to the latent.
@@ -79,11 +83,7 @@ impl Encoder {
             .chain(cfg.mlp_hidden.iter().copied())
             .chain(std::iter::once(outputs))
             .collect();
-        let mlp = widths
-            .windows(2)
-            .enumerate()
-            .map(|(i, w)| linear(vb.pp(format!("fc{i}")), w[0], w[1]))
-            .collect::<Result<_>>()?;
+        let mlp = mlp(&vb, &widths)?;
         Ok(Self {
             convs,
             mlp,
@@ -143,11 +143,7 @@ impl Decoder {
             .chain(cfg.mlp_hidden.iter().rev().copied())
             .chain(std::iter::once(cfg.flat_features()))
             .collect();
-        let mlp = widths
-            .windows(2)
-            .enumerate()
-            .map(|(i, w)| linear(vb.pp(format!("fc{i}")), w[0], w[1]))
-            .collect::<Result<_>>()?;
+        let mlp = mlp(&vb, &widths)?;
         let sizes = cfg.feature_sizes();
         let g = ConvGeometry::HALVING;
         let mut channels: Vec<usize> = vec![cfg.out_channels];
@@ -162,18 +158,14 @@ impl Decoder {
         let mut output_padding = Vec::new();
         for (i, j) in (0..layers).rev().enumerate() {
             let (ic, oc) = (cfg.conv_channels[j], channels[j]);
-            let layer = if j == 0 {
-                ConvTranspose2d::with_bias_value(
-                    vb.pp(format!("deconv{i}")),
-                    ic,
-                    oc,
-                    g,
-                    cfg.decoder_last_bias,
-                )?
-            } else {
-                ConvTranspose2d::new(vb.pp(format!("deconv{i}")), ic, oc, g)?
-            };
-            deconvs.push(layer);
+            let last_bias = (j == 0).then_some(cfg.decoder_last_bias);
+            deconvs.push(ConvTranspose2d::new(
+                vb.pp(format!("deconv{i}")),
+                ic,
+                oc,
+                g,
+                last_bias,
+            )?);
             let ((th, tw), (sh, sw)) = (sizes[j], sizes[j + 1]);
             output_padding.push((th - g.transpose_out(sh), tw - g.transpose_out(sw)));
         }
