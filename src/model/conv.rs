@@ -66,12 +66,34 @@ fn parameters(
     Ok((weight, bias))
 }
 
-/// 2-D convolution, weight `[OC, IC, K, K]` as in candle and PyTorch.
+/// The weights of a convolution layer; `K` says which way it runs ([`Forward`] or [`Transposed`]).
 #[derive(Debug, Clone)]
-pub struct Conv2d {
+pub struct ConvLayer<K> {
     weight: Tensor,
     bias: Tensor,
     geometry: ConvGeometry,
+    kind: std::marker::PhantomData<K>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Forward;
+#[derive(Debug, Clone)]
+pub struct Transposed;
+
+/// 2-D convolution, weight `[OC, IC, K, K]` as in candle and PyTorch.
+pub type Conv2d = ConvLayer<Forward>;
+/// 2-D transposed convolution, weight `[IC, OC, K, K]` as in candle and PyTorch.
+pub type ConvTranspose2d = ConvLayer<Transposed>;
+
+impl<K> ConvLayer<K> {
+    pub fn from_tensors(weight: Tensor, bias: Tensor, geometry: ConvGeometry) -> Self {
+        Self {
+            weight,
+            bias,
+            geometry,
+            kind: std::marker::PhantomData,
+        }
+    }
 }
 
 impl Conv2d {
@@ -90,19 +112,7 @@ impl Conv2d {
             in_channels * k * k,
             None,
         )?;
-        Ok(Self {
-            weight,
-            bias,
-            geometry,
-        })
-    }
-
-    pub fn from_tensors(weight: Tensor, bias: Tensor, geometry: ConvGeometry) -> Self {
-        Self {
-            weight,
-            bias,
-            geometry,
-        }
+        Ok(Self::from_tensors(weight, bias, geometry))
     }
 
     /// `x`: `[IC, N, H, W]` (channel-major) → `act([OC, N, OH, OW] + bias)`.
@@ -667,14 +677,6 @@ impl LayerKernel for ConvTransposeKernel {
     }
 }
 
-/// 2-D transposed convolution, weight `[IC, OC, K, K]` as in candle and PyTorch.
-#[derive(Debug, Clone)]
-pub struct ConvTranspose2d {
-    weight: Tensor,
-    bias: Tensor,
-    geometry: ConvGeometry,
-}
-
 impl ConvTranspose2d {
     /// PyTorch's default initialisation (fan-in = OC·K·K for a transposed convolution), or the
     /// constant `bias` for the bias (the decoder's last layer starts near the white background).
@@ -693,19 +695,7 @@ impl ConvTranspose2d {
             out_channels * k * k,
             bias,
         )?;
-        Ok(Self {
-            weight,
-            bias,
-            geometry,
-        })
-    }
-
-    pub fn from_tensors(weight: Tensor, bias: Tensor, geometry: ConvGeometry) -> Self {
-        Self {
-            weight,
-            bias,
-            geometry,
-        }
+        Ok(Self::from_tensors(weight, bias, geometry))
     }
 
     /// `x`: `[IC, N, H, W]` → `[OC, N, OH, OW]` with `OH = (H-1)·s - 2p + K + out_h` (`out_h`, `out_w`
