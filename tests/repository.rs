@@ -1,5 +1,6 @@
 //! Invariants of the repository itself: shipped files name no path of the machine that built them,
-//! and documentation links stay inside the repository.
+//! documentation links stay inside the repository, and the layering rules of ARCHITECTURE.md that
+//! a look at the sources can hold (who may know clap, the wire types, file I/O).
 
 use cknet::checkpoint::Checkpoint;
 use std::path::{Path, PathBuf};
@@ -94,4 +95,52 @@ fn markdown_links_stay_inside_the_repository() {
             doc.display()
         );
     }
+}
+
+/// The source files under `src/` that mention `needle`, relative to `src/`.
+fn sources_mentioning(needle: &str) -> Vec<String> {
+    let mut sources = Vec::new();
+    files(&root().join("src"), &[".rs"], &mut sources);
+    sources
+        .iter()
+        .filter(|p| std::fs::read_to_string(p).unwrap().contains(needle))
+        .map(|p| {
+            p.strip_prefix(root().join("src"))
+                .unwrap()
+                .to_string_lossy()
+                .replace('\\', "/")
+        })
+        .collect()
+}
+
+/// ARCHITECTURE.md: the command line lives in `cli/`; library types derive no clap.
+#[test]
+fn only_the_command_line_knows_clap() {
+    let outside: Vec<String> = sources_mentioning("clap")
+        .into_iter()
+        .filter(|p| !p.starts_with("cli/") && p != "main.rs")
+        .collect();
+    assert!(outside.is_empty(), "clap outside cli/: {outside:?}");
+}
+
+/// ARCHITECTURE.md: only `serve/` and the daemon's clients know the wire format.
+#[test]
+fn only_the_daemon_and_its_clients_know_the_wire_types() {
+    let allowed = |p: &str| p.starts_with("serve/") || p == "bench/rpc.rs" || p == "client.rs";
+    // Outside serve/ the generated types can only be reached as `serve::pb`.
+    let users = sources_mentioning("serve::pb");
+    assert!(users.iter().any(|p| p == "client.rs"), "{users:?}");
+    let outside: Vec<&String> = users.iter().filter(|p| !allowed(p)).collect();
+    assert!(outside.is_empty(), "wire types outside serve/: {outside:?}");
+}
+
+/// ARCHITECTURE.md: the model code does no I/O.
+#[test]
+fn the_model_code_does_no_io() {
+    let io: Vec<String> = ["std::fs", "File::", "fsio::"]
+        .iter()
+        .flat_map(|needle| sources_mentioning(needle))
+        .filter(|p| p.starts_with("model/"))
+        .collect();
+    assert!(io.is_empty(), "file I/O in model/: {io:?}");
 }
