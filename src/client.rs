@@ -85,6 +85,7 @@ impl RemoteController {
         };
         let (method, candidates, iterations, seed) = match method {
             Method::Lqr => (pb::PlanMethod::Lqr, 0, 0, 0),
+            Method::Mpc => (pb::PlanMethod::Mpc, 0, 0, 0),
             Method::Cem(s) => (
                 pb::PlanMethod::Cem,
                 s.candidates as u32,
@@ -197,6 +198,10 @@ pub struct SessionController {
         tokio::sync::mpsc::Sender<pb::Observation>,
         tonic::Streaming<pb::Action>,
     )>,
+    /// The last planned read-out, which a stale action (the daemon had no capacity) repeats.
+    last_readout: Vec<f64>,
+    /// Actions the daemon answered stale this session.
+    pub stale_actions: u64,
     pub model: RemoteModel,
 }
 
@@ -210,6 +215,8 @@ impl SessionController {
             runtime: plan.runtime,
             client: plan.client,
             session: None,
+            last_readout: Vec::new(),
+            stale_actions: 0,
         })
     }
 }
@@ -231,6 +238,7 @@ impl Controller for SessionController {
             .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
             .into_inner();
         self.session = Some((tx, actions));
+        self.last_readout.clear();
         Ok(())
     }
 
@@ -262,11 +270,16 @@ impl Controller for SessionController {
             .ok_or_else(|| transport("the daemon closed the session"))?;
         let t2 = Instant::now();
         let control = reply_tensor(action.control.as_ref(), "control")?;
-        let readouts = reply_tensor(action.readouts.as_ref(), "readouts")?;
-        let m = readouts.shape.get(1).copied().unwrap_or(0);
+        if action.stale {
+            self.stale_actions += 1;
+        } else {
+            let readouts = reply_tensor(action.readouts.as_ref(), "readouts")?;
+            let m = readouts.shape.get(1).copied().unwrap_or(0);
+            self.last_readout = readouts.values[..m].iter().map(|&v| v as f64).collect();
+        }
         Ok(Action {
             u: control.values.iter().map(|&v| v as f64).collect(),
-            readout: readouts.values[..m].iter().map(|&v| v as f64).collect(),
+            readout: self.last_readout.clone(),
             timing: StepTiming {
                 preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
                 rpc_ms: (t2 - t1).as_secs_f64() * 1e3,

@@ -76,7 +76,11 @@ fn bounds_are_respected_by_every_planner() {
     let mut tight = task(20);
     tight.u_min = -0.05;
     tight.u_max = 0.08;
-    for method in [Method::Lqr, Method::Cem(CemSettings::default())] {
+    for method in [
+        Method::Lqr,
+        Method::Cem(CemSettings::default()),
+        Method::Mpc,
+    ] {
         let mut planner = Planner::new(model.clone(), tight.clone(), method).unwrap();
         let plan = planner.plan(&[0.0; 4]).unwrap();
         assert_eq!(plan.controls.len(), 20);
@@ -97,6 +101,63 @@ fn bounds_are_respected_by_every_planner() {
             assert!(plan.controls[0] > 0.0, "{}", plan.controls[0]);
         }
     }
+}
+
+#[test]
+fn mpc_costs_no_more_than_the_lqr_law_or_cem_and_beats_clipped_lqr_under_a_binding_bound() {
+    let model = Arc::new(known_system());
+    let z0 = [0.5, -0.2, 0.1, 0.0];
+    // Unconstrained, the finite-horizon optimum with the LQR cost-to-go as terminal cost is close
+    // to the LQR law (not equal: the planners' cost weighs u², the law (u − u*)² and a tiny latent
+    // regularisation), and the QP's plan, the exact optimum of that cost, costs no more than it.
+    let mut lqr = Planner::new(model.clone(), task(15), Method::Lqr).unwrap();
+    let mut mpc = Planner::new(model.clone(), task(15), Method::Mpc).unwrap();
+    let (law, got) = (lqr.plan(&z0).unwrap(), mpc.plan(&z0).unwrap());
+    for (u, w) in got.controls.iter().zip(&law.controls) {
+        assert!(
+            (u - w).abs() < 0.01,
+            "{:?} vs {:?}",
+            got.controls,
+            law.controls
+        );
+    }
+    assert!(got.cost <= law.cost, "{} vs {}", got.cost, law.cost);
+    // Nor does any sequence CEM finds with many samples.
+    let settings = CemSettings {
+        candidates: 512,
+        iterations: 12,
+        elites: 32,
+        init_std: 0.5,
+        seed: 3,
+    };
+    let sampled = Planner::new(model.clone(), task(15), Method::Cem(settings))
+        .unwrap()
+        .plan(&z0)
+        .unwrap();
+    assert!(got.cost <= sampled.cost, "{} vs {}", got.cost, sampled.cost);
+    // With a bound that binds, the QP's optimum costs less than clipping the LQR law.
+    let mut tight = task(15);
+    (tight.u_min, tight.u_max) = (-0.3, 0.3);
+    let clipped = Planner::new(model.clone(), tight.clone(), Method::Lqr)
+        .unwrap()
+        .plan(&z0)
+        .unwrap();
+    let optimal = Planner::new(model, tight, Method::Mpc)
+        .unwrap()
+        .plan(&z0)
+        .unwrap();
+    assert!(
+        clipped.controls.contains(&0.3),
+        "{:?}",
+        clipped.controls
+    );
+    assert!(optimal.controls.iter().all(|u| u.abs() <= 0.3 + 1e-6));
+    assert!(
+        optimal.cost < clipped.cost,
+        "{} vs {}",
+        optimal.cost,
+        clipped.cost
+    );
 }
 
 #[test]
@@ -157,6 +218,7 @@ fn bad_tasks_are_refused_naming_the_field() {
     t.u_max = -1.0;
     assert_eq!(field(t, Method::Lqr), "bounds");
     assert_eq!(field(task(0), Method::Lqr), "horizon");
+    assert_eq!(field(task(0), Method::Mpc), "horizon");
     // The energy cost needs position and velocity read-outs.
     let mut t = task(5);
     t.named = Some(NamedCost::MountainCarEnergy);

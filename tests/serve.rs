@@ -944,6 +944,90 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     server.shutdown().await;
 }
 
+/// A frame the pool sheds does not end the session: it is answered with the previous plan's next
+/// control, marked stale, and the session goes on planning once the pool has room again.
+#[tokio::test]
+async fn a_control_session_outlives_shed_frames() {
+    let server = common::start_model(
+        plannable_model(),
+        ServeOptions {
+            workers: 1,
+            limits: Limits {
+                // Any job behind a running one is shed.
+                max_queue_wait: Duration::from_micros(1),
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .await;
+    let mut client = server.client().await;
+    let frame = |k: usize| pb::Observation {
+        setup: None,
+        frame: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(tensor(
+                &[1, 16, 16],
+                &ramp(256, 0.1 * k as f32),
+            ))),
+        }),
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(pb::Observation {
+        setup: Some(pb::PlanRequest {
+            goal: Some(pb::Goal {
+                target: vec![0.5, 0.0],
+                cost: String::new(),
+            }),
+            q: vec![1.0, 0.1],
+            r: 0.1,
+            horizon: 5,
+            method: pb::PlanMethod::Lqr as i32,
+            ..Default::default()
+        }),
+        frame: Some(frame(0).frame.unwrap()),
+    })
+    .await
+    .unwrap();
+    let mut actions = client
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let first = actions.message().await.unwrap().unwrap();
+    assert!(!first.stale);
+
+    // Keep the only compute thread busy decoding large images.
+    let mut loader = server.client().await;
+    let busy = tokio::spawn(async move {
+        for _ in 0..4 {
+            let _ = loader
+                .encode(common::images_request(vec![common::big_png(); 2]))
+                .await;
+        }
+    });
+    let (mut stale, mut step) = (0, 1);
+    while !busy.is_finished() {
+        tx.send(frame(step)).await.unwrap();
+        let action = actions.message().await.unwrap().unwrap();
+        assert_eq!(action.step, step as u64);
+        if action.stale {
+            stale += 1;
+            assert!(action.readouts.is_none() && action.cost.is_nan());
+            assert_eq!(values(action.control.as_ref().unwrap()).len(), 1);
+        }
+        step += 1;
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(stale > 0, "no frame was shed in {step} steps");
+    // With the pool free again the session plans as before, from every frame it was sent.
+    tx.send(frame(step)).await.unwrap();
+    let action = actions.message().await.unwrap().unwrap();
+    assert!(!action.stale && action.readouts.is_some());
+    assert_eq!(action.step, step as u64);
+    drop(tx);
+    server.shutdown().await;
+}
+
 #[tokio::test]
 async fn calls_carry_a_request_id_and_their_queue_and_compute_times() {
     let server = start(ServeOptions::default()).await;

@@ -151,6 +151,8 @@ pub enum PlannerKind {
     Lqr,
     /// Cross-entropy sampling MPC over candidate control sequences.
     Cem,
+    /// Box-constrained linear MPC solved as a QP (quadratic goals only).
+    Mpc,
 }
 
 #[derive(Debug, Args)]
@@ -205,11 +207,12 @@ pub fn control(args: ControlArgs) -> Result<()> {
         EnvKind::CartPole => PlannerKind::Lqr,
     });
     let horizon = args.horizon.unwrap_or(match kind {
-        PlannerKind::Cem => 30,
+        PlannerKind::Cem | PlannerKind::Mpc => 30,
         PlannerKind::Lqr => 10,
     });
     let method = match kind {
         PlannerKind::Lqr => Method::Lqr,
+        PlannerKind::Mpc => Method::Mpc,
         PlannerKind::Cem => Method::Cem(CemSettings {
             candidates: args.candidates,
             iterations: args.iterations,

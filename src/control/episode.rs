@@ -62,6 +62,11 @@ impl PlaneStack {
         self.planes.clear();
     }
 
+    /// c, the planes a state stacks.
+    pub fn depth(&self) -> usize {
+        self.depth
+    }
+
     /// Adds the newest plane `[H, W]`; returns the state `[c, H, W]`.
     pub fn push(&mut self, plane: Vec<f32>) -> Vec<f32> {
         while self.planes.len() < self.depth.saturating_sub(1) {

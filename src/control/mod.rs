@@ -7,6 +7,7 @@
 
 pub mod episode;
 pub mod lqr;
+pub mod mpc;
 pub mod response;
 
 use crate::analysis::Readout;
@@ -119,6 +120,9 @@ pub enum Method {
     Lqr,
     /// Cross-entropy sampling MPC with the LQR cost-to-go as terminal cost (quadratic tasks).
     Cem(CemSettings),
+    /// Box-constrained linear MPC: the quadratic task over the horizon, LQR cost-to-go as terminal
+    /// cost, solved exactly as a QP (quadratic tasks only).
+    Mpc,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -289,17 +293,17 @@ impl Planner {
                 Some(cache) => cache.get_or_solve(&model, readout, &task)?,
                 None => Arc::new(regulator(&model, readout, &task)?),
             }),
-            (Some(_), Method::Lqr) => {
+            (Some(_), Method::Lqr | Method::Mpc) => {
                 return Err(Error::invalid(
                     "planner",
-                    "LQR needs a quadratic goal; plan a named cost with cem",
+                    "LQR and MPC need a quadratic goal; plan a named cost with cem",
                 ))
             }
             (Some(_), Method::Cem(_)) => None,
         };
         let seed = match method {
             Method::Cem(s) => s.seed,
-            Method::Lqr => 0,
+            Method::Lqr | Method::Mpc => 0,
         };
         Ok(Self {
             warm: vec![0.0; task.horizon * model.controls()],
@@ -359,6 +363,7 @@ impl Planner {
         match self.method {
             Method::Lqr => self.plan_lqr(z0),
             Method::Cem(settings) => self.plan_cem(z0, settings),
+            Method::Mpc => self.plan_mpc(z0),
         }
     }
 
@@ -390,6 +395,44 @@ impl Planner {
         }
         let readouts = self.readout().apply_rows(&trajectory);
         let cost = self.cost(&readouts, &controls, &z);
+        Ok(Plan {
+            controls,
+            readouts,
+            cost,
+        })
+    }
+
+    /// The QP's optimal sequence, rolled out on the model for its read-outs and cost.
+    fn plan_mpc(&mut self, z0: &[f32]) -> Result<Plan> {
+        let regulator = self
+            .regulator
+            .as_ref()
+            .expect("MPC planners have a regulator");
+        let readout = self.readout();
+        let (c, d) = (readout.c_matrix(), readout.d_vector());
+        let (target, q) = (
+            DVector::from_column_slice(&self.task.target),
+            DVector::from_column_slice(&self.task.q),
+        );
+        let problem = mpc::Problem {
+            a: &self.model.facts.a,
+            b: &self.model.facts.b,
+            c: &c,
+            d: &d,
+            target: &target,
+            q: &q,
+            r: self.task.r,
+            regulator,
+            horizon: self.task.horizon,
+            u_min: self.task.u_min,
+            u_max: self.task.u_max,
+        };
+        let z = DVector::from_iterator(z0.len(), z0.iter().map(|&v| v as f64));
+        let controls: Vec<f32> = problem.solve(&z)?.iter().map(|&u| u as f32).collect();
+        let trajectory = self.model.rollout(z0, &controls, self.task.horizon)?;
+        let l = z0.len();
+        let readouts = self.readout().apply_rows(&trajectory);
+        let cost = self.cost(&readouts, &controls, &trajectory[self.task.horizon * l..]);
         Ok(Plan {
             controls,
             readouts,

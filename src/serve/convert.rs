@@ -766,6 +766,7 @@ pub fn plan_task(
     let method = match method_field {
         pb::PlanMethod::Lqr => Method::Lqr,
         pb::PlanMethod::Cem => cem,
+        pb::PlanMethod::Mpc => Method::Mpc,
         pb::PlanMethod::Unspecified if named.is_some() => cem,
         pb::PlanMethod::Unspecified => Method::Lqr,
     };

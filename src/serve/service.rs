@@ -665,11 +665,56 @@ struct ControlSession {
     limits: Limits,
 }
 
-/// The state a Control session carries from frame to frame; moved into each pool job and back.
+/// The state a Control session carries from frame to frame, shared with the one pool job at a time
+/// that works on it, so that a job the pool sheds loses nothing.
 struct SessionState {
     planner: Planner,
     planes: PlaneStack,
+    /// Frames answered so far.
     step: u64,
+    /// Frames received and not yet in the stack (a shed job leaves its frame here); only the newest
+    /// `c` can matter.
+    backlog: std::collections::VecDeque<convert::States>,
+    /// The last plan's controls `[h, n]` and how many of its steps were answered since: what a shed
+    /// frame is answered with.
+    last_plan: Option<(Vec<f32>, usize)>,
+}
+
+impl SessionState {
+    fn new(planner: Planner, depth: usize) -> Self {
+        Self {
+            planner,
+            planes: PlaneStack::new(depth),
+            step: 0,
+            backlog: Default::default(),
+            last_plan: None,
+        }
+    }
+
+    fn receive(&mut self, frame: convert::States) {
+        if self.backlog.len() == self.planes.depth() {
+            self.backlog.pop_front();
+        }
+        self.backlog.push_back(frame);
+    }
+
+    /// The answer to a frame the pool had no room for: the previous plan's next control, or `None`
+    /// before any plan.
+    fn stale_action(&mut self, n: usize) -> Option<pb::Action> {
+        let (controls, used) = self.last_plan.as_mut()?;
+        let steps = controls.len() / n;
+        let i = (*used).min(steps - 1);
+        *used += 1;
+        let action = pb::Action {
+            step: self.step,
+            control: Some(convert::tensor(&[n], &controls[i * n..(i + 1) * n])),
+            readouts: None,
+            cost: f64::NAN,
+            stale: true,
+        };
+        self.step += 1;
+        Some(action)
+    }
 }
 
 impl ControlSession {
@@ -705,43 +750,41 @@ impl ControlSession {
         let (model, regulators) = (self.model.clone(), self.regulators.clone());
         let depth = self.shape.input.stack;
         // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.
-        let mut state = Some(
-            self.pool
-                .run(None, move |_| {
-                    let mut planner = Planner::with_cache(model, task, method, Some(&regulators))?;
-                    if let Some(w) = warm {
-                        planner.warm_start(&w)?;
-                    }
-                    Ok(SessionState {
-                        planner,
-                        planes: PlaneStack::new(depth),
-                        step: 0,
-                    })
-                })
-                .await?,
-        );
+        let state = self
+            .pool
+            .run(None, move |_| {
+                let mut planner = Planner::with_cache(model, task, method, Some(&regulators))?;
+                if let Some(w) = warm {
+                    planner.warm_start(&w)?;
+                }
+                Ok(SessionState::new(planner, depth))
+            })
+            .await?;
+        let state = Arc::new(std::sync::Mutex::new(state));
         let mut pending = first.frame.is_some().then_some(first);
         loop {
             let obs = match pending.take() {
                 Some(obs) => obs,
                 None => match self.next(&mut inbound).await? {
                     Some(obs) => obs,
-                    None => return Ok(state.map_or(0, |s| s.step)),
+                    None => return Ok(lock_session(&state)?.step),
                 },
             };
-            let frame = convert::control_frame(&obs, &self.shape)?;
-            let (model, decode, session) = (
-                self.model.clone(),
-                self.decode.clone(),
-                state.take().expect("returned by the last job"),
-            );
-            let (session, action) = self
+            lock_session(&state)?.receive(convert::control_frame(&obs, &self.shape)?);
+            let (model, decode, shared) = (self.model.clone(), self.decode.clone(), state.clone());
+            let action = match self
                 .pool
                 .run(None, move |token| {
-                    control_step(&model, &decode, session, frame, token)
+                    control_step(&model, &decode, &mut *lock_session(&shared)?, token)
                 })
-                .await?;
-            state = Some(session);
+                .await
+            {
+                Ok(action) => action,
+                Err(ServeError::ResourceExhausted(reason)) => lock_session(&state)?
+                    .stale_action(self.model.controls())
+                    .ok_or(ServeError::ResourceExhausted(reason))?,
+                Err(e) => return Err(e),
+            };
             match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(action))).await {
                 Ok(Ok(())) => {}
                 Ok(Err(_)) => return Err(ServeError::Cancelled),
@@ -756,16 +799,32 @@ impl ControlSession {
     }
 }
 
-/// One frame of a Control session: preprocess, stack, encode, plan.
+/// The session's state; no job holds the lock when the runtime takes it (at most one runs per
+/// session, and it is awaited).
+fn lock_session(
+    state: &std::sync::Mutex<SessionState>,
+) -> Result<std::sync::MutexGuard<'_, SessionState>> {
+    state
+        .lock()
+        .map_err(|_| ServeError::Internal("a Control step panicked".into()))
+}
+
+/// One frame of a Control session: preprocess the frames received since the last step into the
+/// stack, encode, plan.
 fn control_step(
     model: &Inference,
     decode: &DecodeLimits,
-    mut session: SessionState,
-    frame: convert::States,
+    session: &mut SessionState,
     token: &CancelToken,
-) -> Result<(SessionState, pb::Action)> {
-    let plane = frame.resolve(decode, &|| token.stopped())?;
-    let state = session.planes.push(plane);
+) -> Result<pb::Action> {
+    let mut state = None;
+    // An error here ends the session, so a frame taken from the backlog need not go back.
+    while let Some(frame) = session.backlog.pop_front() {
+        let plane = frame.resolve(decode, &|| token.stopped())?;
+        state = Some(session.planes.push(plane));
+    }
+    let state =
+        state.ok_or_else(|| ServeError::Internal("a Control step without a frame".into()))?;
     let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
     let plan = session.planner.plan(&z)?;
     let n = model.controls();
@@ -775,7 +834,9 @@ fn control_step(
         control: Some(convert::tensor(&[n], &plan.controls[..n])),
         readouts: Some(readouts),
         cost: plan.cost,
+        stale: false,
     };
+    session.last_plan = Some((plan.controls, 1));
     session.step += 1;
-    Ok((session, action))
+    Ok(action)
 }
