@@ -146,11 +146,7 @@ fn mpc_costs_no_more_than_the_lqr_law_or_cem_and_beats_clipped_lqr_under_a_bindi
         .unwrap()
         .plan(&z0)
         .unwrap();
-    assert!(
-        clipped.controls.contains(&0.3),
-        "{:?}",
-        clipped.controls
-    );
+    assert!(clipped.controls.contains(&0.3), "{:?}", clipped.controls);
     assert!(optimal.controls.iter().all(|u| u.abs() <= 0.3 + 1e-6));
     assert!(
         optimal.cost < clipped.cost,

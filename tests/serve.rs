@@ -13,6 +13,7 @@ use cknet::serve::{convert, Limits, ServeOptions};
 use std::time::Duration;
 use tonic::transport::Channel;
 use tonic::Code;
+use tonic_types::StatusExt;
 
 fn values(t: &pb::Tensor) -> Vec<f32> {
     convert::dense(t, "reply").unwrap().values
@@ -944,10 +945,132 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     server.shutdown().await;
 }
 
+/// `GET path` against a plain-HTTP endpoint: (status line, body).
+async fn http_get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
+    socket
+        .write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut reply = String::new();
+    socket.read_to_string(&mut reply).await.unwrap();
+    let (head, body) = reply.split_once("\r\n\r\n").unwrap();
+    (head.lines().next().unwrap().to_string(), body.to_string())
+}
+
+/// The value of the sample of `name` whose labels include every one of `labels`.
+fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
+    text.lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter(|l| l.starts_with(&format!("{name}{{")) || l.starts_with(&format!("{name} ")))
+        .find(|l| labels.iter().all(|want| l.contains(want)))
+        .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+}
+
+#[tokio::test]
+async fn metrics_count_calls_by_method_and_status() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let metrics_addr = listener.local_addr().unwrap();
+    let server = start(ServeOptions {
+        metrics_listener: Some(std::sync::Arc::new(listener)),
+        ..Default::default()
+    })
+    .await;
+    let mut client = server.client().await;
+    let frames = convert::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
+    for _ in 0..2 {
+        client
+            .encode(pb::EncodeRequest {
+                frames: Some(pb::Frames {
+                    source: Some(pb::frames::Source::Tensor(frames.clone())),
+                }),
+            })
+            .await
+            .unwrap();
+    }
+    let bad = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(tensor(&[4], &[0.0; 4]))),
+            horizon: 0,
+            ..Default::default()
+        })
+        .await;
+    assert!(bad.is_err());
+
+    let (status, text) = http_get(metrics_addr, "/metrics").await;
+    assert!(status.contains("200"), "{status}");
+    let requests = |method: &str, code: &str| {
+        sample(
+            &text,
+            "cknet_requests_total",
+            &[&format!("method=\"{method}\""), &format!("code=\"{code}\"")],
+        )
+    };
+    assert_eq!(requests("Encode", "OK"), Some(2.0), "{text}");
+    assert_eq!(requests("Predict", "INVALID_ARGUMENT"), Some(1.0));
+    assert_eq!(requests("Predict", "OK"), None);
+    let encode = ["method=\"Encode\""];
+    assert_eq!(
+        sample(&text, "cknet_request_duration_seconds_count", &encode),
+        Some(2.0)
+    );
+    assert_eq!(
+        sample(&text, "cknet_compute_seconds_count", &encode),
+        Some(2.0)
+    );
+    assert!(sample(&text, "cknet_compute_seconds_sum", &encode).unwrap() > 0.0);
+    assert_eq!(
+        sample(&text, "cknet_in_flight_requests", &encode),
+        Some(0.0)
+    );
+    assert_eq!(sample(&text, "cknet_pool_jobs", &[]), Some(0.0));
+    assert_eq!(
+        sample(
+            &text,
+            "cknet_model_info",
+            &["name=\"tiny\"", "latent=\"4\""]
+        ),
+        Some(1.0),
+        "{text}"
+    );
+    let (status, _) = http_get(metrics_addr, "/other").await;
+    assert!(status.contains("404"), "{status}");
+    server.shutdown().await;
+}
+
+/// Every error carries an ErrorInfo; INVALID_ARGUMENT also a BadRequest naming the field.
+#[tokio::test]
+async fn errors_carry_structured_details() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let status = client
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(tensor(&[4], &[0.0; 4]))),
+            horizon: 0,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    let details = status.get_error_details();
+    assert_eq!(details.error_info().unwrap().reason, "INVALID_FIELD");
+    let violations = &details.bad_request().unwrap().field_violations;
+    assert_eq!(violations.len(), 1);
+    assert_eq!(violations[0].field, "horizon");
+    assert!(
+        status.message().starts_with("horizon: "),
+        "{}",
+        status.message()
+    );
+    assert!(details.retry_info().is_none());
+    server.shutdown().await;
+}
+
 /// A frame the pool sheds does not end the session: it is answered with the previous plan's next
 /// control, marked stale, and the session goes on planning once the pool has room again.
 #[tokio::test]
-async fn a_control_session_outlives_shed_frames() {
+async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames() {
     let server = common::start_model(
         plannable_model(),
         ServeOptions {
@@ -1005,8 +1128,32 @@ async fn a_control_session_outlives_shed_frames() {
                 .await;
         }
     });
-    let (mut stale, mut step) = (0, 1);
+    let (mut stale, mut step, mut shed_calls) = (0, 1, 0);
+    let small = pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(tensor(
+                &[2, 16, 16],
+                &ramp(512, 0.0),
+            ))),
+        }),
+    };
     while !busy.is_finished() {
+        // A unary call shed meanwhile says why, and when to retry (AIP-193 details).
+        if let Err(status) = client.encode(small.clone()).await {
+            assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+            let details = status.get_error_details();
+            let info = details.error_info().expect("ErrorInfo");
+            assert_eq!(
+                (info.reason.as_str(), info.domain.as_str()),
+                ("OVERLOADED", "cknet.v1")
+            );
+            let retry = details.retry_info().expect("RetryInfo").retry_delay;
+            assert!(
+                retry.is_some_and(|d| d >= Duration::from_millis(10)),
+                "{retry:?}"
+            );
+            shed_calls += 1;
+        }
         tx.send(frame(step)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
         assert_eq!(action.step, step as u64);
@@ -1019,6 +1166,7 @@ async fn a_control_session_outlives_shed_frames() {
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     assert!(stale > 0, "no frame was shed in {step} steps");
+    assert!(shed_calls > 0, "no Encode call was shed");
     // With the pool free again the session plans as before, from every frame it was sent.
     tx.send(frame(step)).await.unwrap();
     let action = actions.message().await.unwrap().unwrap();

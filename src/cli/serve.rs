@@ -76,6 +76,10 @@ pub struct ServeArgs {
     /// PEM private key for TLS (with --tls-cert).
     #[arg(long, env = "CKNET_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP, no auth) on this address, e.g.
+    /// 127.0.0.1:9090; off by default.
+    #[arg(long, env = "CKNET_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 /// A duration flag in seconds: finite and not negative (`Duration::from_secs_f64` would panic).
@@ -123,6 +127,14 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         auth_token,
         tls,
         max_connections: args.max_connections,
+        metrics_listener: args
+            .metrics_addr
+            .map(|addr| {
+                std::net::TcpListener::bind(addr)
+                    .map(Arc::new)
+                    .with_context(|| format!("binding --metrics-addr {addr}"))
+            })
+            .transpose()?,
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()

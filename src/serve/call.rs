@@ -5,6 +5,7 @@
 
 use super::engine::JobTimes;
 use super::error::Result;
+use super::metrics::{InFlight, Metrics};
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -21,6 +22,8 @@ pub struct Call {
     id: String,
     started: Instant,
     times: Arc<JobTimes>,
+    metrics: Arc<Metrics>,
+    _in_flight: InFlight,
 }
 
 /// A process-unique id: start time and a counter, hex.
@@ -46,12 +49,14 @@ pub fn request_id<T>(req: &Request<T>) -> String {
 }
 
 impl Call {
-    pub fn start<T>(method: &'static str, req: &Request<T>) -> Self {
+    pub fn start<T>(metrics: &Arc<Metrics>, method: &'static str, req: &Request<T>) -> Self {
         Self {
             method,
             id: request_id(req),
             started: Instant::now(),
             times: Arc::default(),
+            _in_flight: metrics.started(method),
+            metrics: metrics.clone(),
         }
     }
 
@@ -71,9 +76,18 @@ impl Call {
         self,
         result: Result<T>,
     ) -> std::result::Result<Response<T>, Status> {
-        let micros = self.started.elapsed().as_micros() as u64;
+        let elapsed = self.started.elapsed();
+        let micros = elapsed.as_micros() as u64;
         let (queue_us, compute_us) = self.times.get();
         let (method, id) = (self.method, self.id.as_str());
+        let pool_times = Some((
+            std::time::Duration::from_micros(queue_us),
+            std::time::Duration::from_micros(compute_us),
+        ));
+        let code = result
+            .as_ref()
+            .map_or_else(|e| e.code(), |_| tonic::Code::Ok);
+        self.metrics.finished(method, code, elapsed, pool_times);
         match result {
             Ok(v) => {
                 tracing::debug!(
@@ -95,6 +109,25 @@ impl Call {
                 tracing::info!(method, request_id = id, micros, queue_us, compute_us, status = ?status.code(), message = status.message(), "request failed");
                 self.stamp(status.metadata_mut(), queue_us, compute_us);
                 Err(status)
+            }
+        }
+    }
+
+    /// The end of a stream: its log line and metrics (no pool times: they belong to many jobs).
+    pub fn finish_stream(self, result: &Result<u64>) {
+        let elapsed = self.started.elapsed();
+        let micros = elapsed.as_micros() as u64;
+        let (method, request_id) = (self.method, self.id.as_str());
+        match result {
+            Ok(messages) => {
+                tracing::debug!(method, request_id, micros, messages, "stream ended");
+                self.metrics
+                    .finished(method, tonic::Code::Ok, elapsed, None);
+            }
+            Err(e) => {
+                let code = e.code();
+                tracing::info!(method, request_id, micros, status = ?code, message = %e, "stream failed");
+                self.metrics.finished(method, code, elapsed, None);
             }
         }
     }

@@ -192,10 +192,13 @@ impl States {
                         .budget
                         .try_reserve(headers[i].decoded_bytes)
                         .ok_or_else(|| {
-                            ServeError::ResourceExhausted(format!(
-                                "other calls hold the daemon's decoded-image budget ({} MiB); retry",
-                                limits.budget.capacity() >> 20
-                            ))
+                            ServeError::busy(
+                                format!(
+                                    "other calls hold the daemon's decoded-image budget ({} MiB); retry",
+                                    limits.budget.capacity() >> 20
+                                ),
+                                std::time::Duration::from_millis(100),
+                            )
                         })?;
                     let rgb = images::decode(&images[i])
                         .map_err(|reason| ServeError::invalid(format!("{field}[{i}]"), reason))?;

@@ -7,6 +7,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// The shortest retry delay a shed call is told to wait (`RetryInfo`).
+const MIN_RETRY: Duration = Duration::from_millis(10);
+
 /// Set when the caller went away (its future was dropped), its deadline passed, or the server's drain
 /// ran out of time.
 #[derive(Clone)]
@@ -170,6 +173,14 @@ impl Load {
 }
 
 impl Pool {
+    /// Jobs in the pool now (queued or running) and the moving average of a job's run time.
+    pub fn load(&self) -> (usize, Duration) {
+        (
+            self.load.in_pool.load(Ordering::Relaxed),
+            Duration::from_micros(self.load.mean_job_us.load(Ordering::Relaxed)),
+        )
+    }
+
     /// `workers` threads; at most `queue` jobs wait beyond the running ones, and none is queued whose
     /// expected wait exceeds `max_wait` (or its own deadline).
     pub fn new(workers: usize, queue: usize, max_wait: Duration) -> Self {
@@ -239,10 +250,13 @@ impl Pool {
                 return Err(ServeError::Unavailable);
             };
             sender.try_send(job).map_err(|e| match e {
-                mpsc::TrySendError::Full(_) => ServeError::ResourceExhausted(format!(
-                    "{} requests are already queued for compute; retry with backoff",
-                    self.capacity
-                )),
+                mpsc::TrySendError::Full(_) => ServeError::busy(
+                    format!(
+                        "{} requests are already queued for compute; retry with backoff",
+                        self.capacity
+                    ),
+                    self.load.expected_wait(self.threads).max(MIN_RETRY),
+                ),
                 mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
             })?;
         }
@@ -258,18 +272,25 @@ impl Pool {
         let wait = self.load.expected_wait(self.threads);
         if let Some(d) = deadline {
             if Instant::now() + wait > d {
-                return Err(ServeError::ResourceExhausted(format!(
-                    "the expected wait for a compute thread ({} ms) is longer than the call's deadline",
-                    wait.as_millis()
-                )));
+                return Err(ServeError::busy(
+                    format!(
+                        "the expected wait for a compute thread ({} ms) is longer than the call's deadline",
+                        wait.as_millis()
+                    ),
+                    wait.max(MIN_RETRY),
+                ));
             }
         }
         if wait > self.max_wait {
-            return Err(ServeError::ResourceExhausted(format!(
-                "the expected wait for a compute thread is {} ms, over the daemon's {} ms; retry with backoff",
-                wait.as_millis(),
-                self.max_wait.as_millis()
-            )));
+            return Err(ServeError::busy(
+                format!(
+                    "the expected wait for a compute thread is {} ms, over the daemon's {} ms; retry with backoff",
+                    wait.as_millis(),
+                    self.max_wait.as_millis()
+                ),
+                // Until the queue ahead has drained below the bound, at this pace.
+                (wait - self.max_wait).max(MIN_RETRY),
+            ));
         }
         Ok(())
     }
@@ -318,7 +339,7 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(30)).await;
         // Two ahead: 200 ms expected, over 150 ms, shed with far fewer than 64 queued.
         let err = pool.run(None, sleeper(10)).await.unwrap_err();
-        assert!(matches!(err, ServeError::ResourceExhausted(_)), "{err}");
+        assert!(matches!(err, ServeError::ResourceExhausted { .. }), "{err}");
         assert!(err.to_string().contains("expected wait"), "{err}");
         // A deadline nearer than the expected wait is shed too.
         let soon = Instant::now() + Duration::from_millis(50);

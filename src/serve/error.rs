@@ -1,6 +1,13 @@
-//! The daemon's errors and their one mapping to gRPC status codes.
+//! The daemon's errors and their one mapping to gRPC statuses, with AIP-193 details: every status
+//! carries a `google.rpc.ErrorInfo` (reason, domain `cknet.v1`), INVALID_ARGUMENT a `BadRequest`
+//! naming the field, RESOURCE_EXHAUSTED a `RetryInfo` with the delay worth waiting.
 
+use std::time::Duration;
 use tonic::{Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
+
+/// The `ErrorInfo.domain` of every error the daemon returns.
+pub const ERROR_DOMAIN: &str = "cknet.v1";
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
@@ -9,8 +16,11 @@ pub enum ServeError {
     InvalidArgument { field: String, reason: String },
     #[error("{0}")]
     FailedPrecondition(String),
-    #[error("server busy: {0}")]
-    ResourceExhausted(String),
+    #[error("server busy: {reason}")]
+    ResourceExhausted {
+        reason: String,
+        retry_after: Duration,
+    },
     #[error("the call was cancelled")]
     Cancelled,
     #[error("deadline exceeded after {0}")]
@@ -26,6 +36,40 @@ impl ServeError {
         Self::InvalidArgument {
             field: field.into(),
             reason: reason.into(),
+        }
+    }
+
+    /// No capacity now; a retry after `retry_after` has a fair chance.
+    pub fn busy(reason: impl Into<String>, retry_after: Duration) -> Self {
+        Self::ResourceExhausted {
+            reason: reason.into(),
+            retry_after,
+        }
+    }
+
+    /// The gRPC status code this error maps to.
+    pub fn code(&self) -> Code {
+        match self {
+            ServeError::InvalidArgument { .. } => Code::InvalidArgument,
+            ServeError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ServeError::ResourceExhausted { .. } => Code::ResourceExhausted,
+            ServeError::Cancelled => Code::Cancelled,
+            ServeError::DeadlineExceeded(_) => Code::DeadlineExceeded,
+            ServeError::Unavailable => Code::Unavailable,
+            ServeError::Internal(_) => Code::Internal,
+        }
+    }
+
+    /// `ErrorInfo.reason`: a constant per kind of failure, for clients to branch on.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            ServeError::InvalidArgument { .. } => "INVALID_FIELD",
+            ServeError::FailedPrecondition(_) => "FAILED_PRECONDITION",
+            ServeError::ResourceExhausted { .. } => "OVERLOADED",
+            ServeError::Cancelled => "CANCELLED",
+            ServeError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
+            ServeError::Unavailable => "SHUTTING_DOWN",
+            ServeError::Internal(_) => "INTERNAL",
         }
     }
 }
@@ -59,22 +103,30 @@ impl From<candle_core::Error> for ServeError {
 
 impl From<ServeError> for Status {
     fn from(e: ServeError) -> Self {
-        let code = match &e {
-            ServeError::InvalidArgument { .. } => Code::InvalidArgument,
-            ServeError::FailedPrecondition(_) => Code::FailedPrecondition,
-            ServeError::ResourceExhausted(_) => Code::ResourceExhausted,
-            ServeError::Cancelled => Code::Cancelled,
-            ServeError::DeadlineExceeded(_) => Code::DeadlineExceeded,
-            ServeError::Unavailable => Code::Unavailable,
-            ServeError::Internal(_) => Code::Internal,
-        };
-        Status::new(code, truncate(e.to_string(), MAX_MESSAGE_BYTES))
+        let code = e.code();
+        let mut details = ErrorDetails::new();
+        details.set_error_info(e.reason(), ERROR_DOMAIN, std::collections::HashMap::new());
+        match &e {
+            ServeError::InvalidArgument { field, reason } => {
+                details.add_bad_request_violation(
+                    truncate(field.clone(), MAX_FIELD_BYTES),
+                    truncate(reason.clone(), MAX_MESSAGE_BYTES),
+                );
+            }
+            ServeError::ResourceExhausted { retry_after, .. } => {
+                details.set_retry_info(Some(*retry_after));
+            }
+            _ => {}
+        }
+        Status::with_error_details(code, truncate(e.to_string(), MAX_MESSAGE_BYTES), details)
     }
 }
 
 /// Longest status message (it travels as a header and is logged): a message that echoes a
 /// 5-million-entry shape must not become a 50 MB header.
 pub const MAX_MESSAGE_BYTES: usize = 1024;
+/// Longest field name a `BadRequest` violation echoes.
+const MAX_FIELD_BYTES: usize = 128;
 
 /// `text` cut to at most `max` bytes at a character boundary, marked when cut.
 pub fn truncate(mut text: String, max: usize) -> String {

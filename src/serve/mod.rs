@@ -13,6 +13,7 @@ pub mod engine;
 pub mod error;
 pub mod images;
 pub mod incoming;
+pub mod metrics;
 pub mod pb;
 pub mod service;
 
@@ -82,6 +83,8 @@ pub struct ServeOptions {
     pub max_connections: usize,
     /// A connection that sends nothing this long after being accepted is closed.
     pub first_byte_timeout: Duration,
+    /// Where `GET /metrics` (Prometheus text format) is answered; none: no metrics endpoint.
+    pub metrics_listener: Option<Arc<std::net::TcpListener>>,
 }
 
 impl Default for ServeOptions {
@@ -94,6 +97,7 @@ impl Default for ServeOptions {
             tls: None,
             max_connections: 1024,
             first_byte_timeout: incoming::FIRST_BYTE_TIMEOUT,
+            metrics_listener: None,
         }
     }
 }
@@ -140,7 +144,22 @@ pub async fn serve(
         options.limits.queue,
         options.limits.max_queue_wait,
     ));
-    let service = service::CknetService::new(model.clone(), pool.clone(), options.limits);
+    let metrics = metrics::Metrics::new(&model_labels(&model));
+    let metrics_task = match &options.metrics_listener {
+        Some(listener) => {
+            let listener = listener.try_clone()?;
+            listener.set_nonblocking(true)?;
+            let listener = tokio::net::TcpListener::from_std(listener)?;
+            tracing::info!(addr = %listener.local_addr()?, "metrics on GET /metrics");
+            Some(tokio::spawn(metrics::serve_metrics(
+                listener,
+                metrics.clone(),
+                pool.clone(),
+            )))
+        }
+        None => None,
+    };
+    let service = service::CknetService::new(model.clone(), pool.clone(), options.limits, metrics);
     let max = options.limits.max_message_bytes;
     let token = options.auth_token.clone().map(String::into_bytes);
     let auth = move |req: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
@@ -236,12 +255,29 @@ pub async fn serve(
             server.abort();
         }
     }
+    if let Some(task) = metrics_task {
+        task.abort();
+    }
     let pool_for_join = pool.clone();
     let joined = tokio::task::spawn_blocking(move || pool_for_join.shutdown());
     if tokio::time::timeout(POOL_JOIN_GRACE, joined).await.is_err() {
         tracing::warn!("a compute thread did not stop in time; leaving it to the process exit");
     }
     Ok(())
+}
+
+/// The `cknet_model_info` labels of a model.
+fn model_labels(model: &Inference) -> Vec<(&'static str, String)> {
+    let m = &model.config.model;
+    vec![
+        ("name", model.config.name.clone()),
+        ("env", m.env.map_or("-", |e| e.name()).to_string()),
+        ("encoder", format!("{:?}", m.encoder).to_lowercase()),
+        ("latent", m.latent.to_string()),
+        ("controls", m.controls.to_string()),
+        ("steps", model.provenance.steps.to_string()),
+        ("cknet_version", env!("CARGO_PKG_VERSION").to_string()),
+    ]
 }
 
 /// How long the compute threads get, after the drain, to notice they were cancelled.

@@ -9,6 +9,7 @@ use super::convert::{
 use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
 use super::images::DecodeLimits;
+use super::metrics::Metrics;
 use super::pb;
 use super::Limits;
 use crate::control::episode::PlaneStack;
@@ -34,14 +35,21 @@ pub struct CknetService {
     pub regulators: Arc<RegulatorCache>,
     /// Per-request and process-wide limits on decoding images.
     pub decode: Arc<DecodeLimits>,
+    pub metrics: Arc<Metrics>,
 }
 
 /// Distinct Plan tasks whose LQR solution the daemon keeps.
 const REGULATOR_CACHE: usize = 16;
 
 impl CknetService {
-    pub fn new(model: Arc<Inference>, pool: Arc<Pool>, limits: Limits) -> Self {
+    pub fn new(
+        model: Arc<Inference>,
+        pool: Arc<Pool>,
+        limits: Limits,
+        metrics: Arc<Metrics>,
+    ) -> Self {
         Self {
+            metrics,
             shape: ModelShape::of(&model.config),
             model,
             pool,
@@ -224,7 +232,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::GetModelInfoRequest>,
     ) -> std::result::Result<Response<pb::ModelInfo>, Status> {
-        let call = Call::start("GetModelInfo", &req);
+        let call = Call::start(&self.metrics, "GetModelInfo", &req);
         let c = &self.model.config;
         let m = &c.model;
         let p = &self.model.provenance;
@@ -277,7 +285,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::EncodeRequest>,
     ) -> std::result::Result<Response<pb::EncodeResponse>, Status> {
-        let call = Call::start("Encode", &req);
+        let call = Call::start(&self.metrics, "Encode", &req);
         let deadline = deadline(&req);
         let result = call
             .timed(async {
@@ -297,7 +305,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::DecodeRequest>,
     ) -> std::result::Result<Response<pb::DecodeResponse>, Status> {
-        let call = Call::start("Decode", &req);
+        let call = Call::start(&self.metrics, "Decode", &req);
         let deadline = deadline(&req);
         let result = call
             .timed(async {
@@ -315,7 +323,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<pb::PredictResponse>, Status> {
-        let call = Call::start("Predict", &req);
+        let call = Call::start(&self.metrics, "Predict", &req);
         let deadline = deadline(&req);
         let result = call
             .timed(async {
@@ -364,7 +372,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::PredictRequest>,
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
-        let call = Call::start("PredictStream", &req);
+        let call = Call::start(&self.metrics, "PredictStream", &req);
         let deadline = deadline(&req);
         let cmd = match convert::predict_command(req.get_ref(), &self.shape, &self.limits) {
             Ok(cmd) => cmd,
@@ -377,21 +385,18 @@ impl pb::cknet_server::Cknet for CknetService {
         let (tx, rx) =
             tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(4);
         let (model, pool, decode) = (self.model.clone(), self.pool.clone(), self.decode.clone());
-        tokio::spawn(async move {
-            if let Err(e) = stream_chunks(model, pool, decode, cmd, deadline, &tx).await {
-                // Never wait on a client that does not read: the error is dropped if the buffer is full.
-                let _ = tx.try_send(Err(e.into()));
-            }
-        });
-        tracing::debug!(
-            method = "PredictStream",
-            request_id = call.id(),
-            "stream started"
-        );
         let mut response =
             Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
                 as Self::PredictStreamStream);
         call.echo_id(response.metadata_mut());
+        tokio::spawn(async move {
+            let result = stream_chunks(model, pool, decode, cmd, deadline, &tx).await;
+            call.finish_stream(&result);
+            if let Err(e) = result {
+                // Never wait on a client that does not read: the error is dropped if the buffer is full.
+                let _ = tx.try_send(Err(e.into()));
+            }
+        });
         Ok(response)
     }
 
@@ -399,7 +404,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::PlanRequest>,
     ) -> std::result::Result<Response<pb::PlanResponse>, Status> {
-        let call = Call::start("Plan", &req);
+        let call = Call::start(&self.metrics, "Plan", &req);
         let deadline = deadline(&req);
         let result = call
             .timed(async {
@@ -438,34 +443,22 @@ impl pb::cknet_server::Cknet for CknetService {
             decode: self.decode.clone(),
             shape: self.shape.clone(),
             limits: self.limits,
+            metrics: self.metrics.clone(),
         };
-        let call = Call::start("Control", &req);
-        let request_id = call.id().to_string();
+        let call = Call::start(&self.metrics, "Control", &req);
         let inbound = req.into_inner();
-        tokio::spawn(async move {
-            let started = Instant::now();
-            let result = session.run(inbound, &tx).await;
-            let micros = started.elapsed().as_micros() as u64;
-            match result {
-                Ok(steps) => tracing::debug!(
-                    method = "Control",
-                    request_id,
-                    micros,
-                    steps,
-                    "session ended"
-                ),
-                Err(e) => {
-                    let status: Status = e.into();
-                    tracing::info!(method = "Control", request_id, micros, status = ?status.code(), message = status.message(), "session failed");
-                    // Never wait on a client that does not read.
-                    let _ = tx.try_send(Err(status));
-                }
-            }
-        });
         let mut response = Response::new(
             Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as Self::ControlStream
         );
         call.echo_id(response.metadata_mut());
+        tokio::spawn(async move {
+            let result = session.run(inbound, &tx).await;
+            call.finish_stream(&result);
+            if let Err(e) = result {
+                // Never wait on a client that does not read.
+                let _ = tx.try_send(Err(e.into()));
+            }
+        });
         Ok(response)
     }
 
@@ -473,7 +466,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::GetEigenvaluesRequest>,
     ) -> std::result::Result<Response<pb::GetEigenvaluesResponse>, Status> {
-        let call = Call::start("GetEigenvalues", &req);
+        let call = Call::start(&self.metrics, "GetEigenvalues", &req);
         let with_vectors = req.get_ref().eigenvectors;
         let eigenvalues = self
             .model
@@ -510,7 +503,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::GetControllabilityRequest>,
     ) -> std::result::Result<Response<pb::GetControllabilityResponse>, Status> {
-        let call = Call::start("GetControllability", &req);
+        let call = Call::start(&self.metrics, "GetControllability", &req);
         let c = &self.model.facts.controllability;
         let reply = pb::GetControllabilityResponse {
             dim: c.dim as u32,
@@ -537,7 +530,7 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<pb::GetSystemMatricesRequest>,
     ) -> std::result::Result<Response<pb::GetSystemMatricesResponse>, Status> {
-        let call = Call::start("GetSystemMatrices", &req);
+        let call = Call::start(&self.metrics, "GetSystemMatrices", &req);
         let (l, n) = (self.model.latent(), self.model.controls());
         let reply = pb::GetSystemMatricesResponse {
             a: Some(convert::tensor(&[l, l], &self.model.a)),
@@ -595,7 +588,7 @@ async fn stream_chunks(
     cmd: PredictCommand,
     deadline: Option<Instant>,
     tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::PredictChunk, Status>>,
-) -> Result<()> {
+) -> Result<u64> {
     let PredictCommand { start, rollout } = cmd;
     let rollout = Arc::new(rollout);
     let (m, r) = (model.clone(), rollout.clone());
@@ -607,7 +600,7 @@ async fn stream_chunks(
         .await?,
     );
     let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
-    let mut first = 0;
+    let (mut first, mut sent) = (0, 0);
     while first <= h {
         let last = (first + rollout.chunk_steps).min(h + 1);
         let len = last - first;
@@ -651,8 +644,9 @@ async fn stream_chunks(
             }
         }
         first = last;
+        sent += 1;
     }
-    Ok(())
+    Ok(sent)
 }
 
 /// What a Control session needs from the service.
@@ -663,6 +657,7 @@ struct ControlSession {
     decode: Arc<DecodeLimits>,
     shape: ModelShape,
     limits: Limits,
+    metrics: Arc<Metrics>,
 }
 
 /// The state a Control session carries from frame to frame, shared with the one pool job at a time
@@ -780,9 +775,13 @@ impl ControlSession {
                 .await
             {
                 Ok(action) => action,
-                Err(ServeError::ResourceExhausted(reason)) => lock_session(&state)?
-                    .stale_action(self.model.controls())
-                    .ok_or(ServeError::ResourceExhausted(reason))?,
+                Err(busy @ ServeError::ResourceExhausted { .. }) => {
+                    let action = lock_session(&state)?
+                        .stale_action(self.model.controls())
+                        .ok_or(busy)?;
+                    self.metrics.shed_frame("Control");
+                    action
+                }
                 Err(e) => return Err(e),
             };
             match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(action))).await {

@@ -147,7 +147,8 @@ class CknetServicer:
 
     def Plan(self, request, context):
         """Controls toward a goal stated in the task read-out y = C z + d, from frames or a latent: LQR on
-        (A, B), or sampling MPC (CEM) over candidate sequences. Needs a model with a read-out.
+        (A, B), box-constrained linear MPC (a QP), or sampling MPC (CEM) over candidate sequences. Needs
+        a model with a read-out.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
