@@ -1,5 +1,5 @@
-# Build: docker build -f docker/Dockerfile -t cknet .
-# Run:   docker run --rm -p 50051:50051 cknet
+# Build: docker build -f docker/Dockerfile -t cknet:0.1.0 .   (the tag docker/k8s/deployment.yaml pulls)
+# Run:   docker run --rm -p 50051:50051 cknet:0.1.0
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
 # Dependencies first, so that code changes do not rebuild them.

@@ -9,3 +9,4 @@ spec:
   selector: {app: cknet}
   ports:
     - {name: grpc, port: 50051, targetPort: grpc, appProtocol: grpc}
+    - {name: metrics, port: 9090, targetPort: metrics}
