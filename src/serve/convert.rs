@@ -1,5 +1,6 @@
 //! Wire ↔ model conversions with validation: every malformed field becomes `INVALID_ARGUMENT` naming it.
 
+use super::engine::Lane;
 use super::error::{Result, ServeError};
 use super::images::{self, DecodeLimits, MAX_IMAGE_SIDE};
 use super::pb;
@@ -175,6 +176,14 @@ enum StatesSource {
 }
 
 impl States {
+    /// The pool lane its work belongs in: PNG/JPEG decoding is the slow kind.
+    pub fn lane(&self) -> Lane {
+        match self.source {
+            StatesSource::Images { .. } => Lane::Images,
+            StatesSource::Values(_) | StatesSource::Rgb { .. } => Lane::Fast,
+        }
+    }
+
     /// The `[N, c, H, W]` values in [0, 1]. Decodes and preprocesses images (CPU work: call it on a
     /// compute thread) within `limits`; `stop` is asked between images.
     pub fn resolve(self, limits: &DecodeLimits, stop: &dyn Fn() -> bool) -> Result<Vec<f32>> {
@@ -516,6 +525,15 @@ pub enum Start {
     Latent(Vec<f32>),
     /// One state, still to be encoded.
     States(States),
+}
+
+impl Start {
+    pub fn lane(&self) -> Lane {
+        match self {
+            Start::Latent(_) => Lane::Fast,
+            Start::States(s) => s.lane(),
+        }
+    }
 }
 
 /// A validated Predict (or PredictStream): where it starts and what to roll out from there.

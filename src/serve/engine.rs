@@ -1,11 +1,30 @@
-//! The compute pool: model work runs on dedicated threads fed by a bounded queue, never on the async
+//! The compute pool: model work runs on dedicated threads fed by bounded queues, never on the async
 //! runtime; a full queue sheds load instead of growing. Jobs get a [`CancelToken`] that says when the
 //! caller went away or its deadline passed.
+//!
+//! Two lanes: jobs that decode PNG/JPEG images (up to seconds each) wait apart from everything else
+//! (tensor input, latents, plans, control steps: milliseconds). Threads take the fast lane first, but
+//! never more than [`FAST_STREAK`] fast jobs in a row while an image job waits, and each lane is
+//! admitted by its own expected wait: a controller's call passes a queue of image decodes instead of
+//! being shed behind it, and image calls still progress.
 
 use super::error::{Result, ServeError};
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
+
+/// Which queue a job waits in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lane {
+    /// Milliseconds of work: tensors, latents, plans, control steps.
+    Fast = 0,
+    /// Decoding PNG/JPEG images: up to seconds per call.
+    Images = 1,
+}
+
+/// Fast jobs a thread takes in a row while an image job waits.
+pub const FAST_STREAK: usize = 4;
 
 /// The shortest retry delay a shed call is told to wait (`RetryInfo`).
 const MIN_RETRY: Duration = Duration::from_millis(10);
@@ -110,15 +129,57 @@ tokio::task_local! {
     pub static JOB_TIMES: Arc<JobTimes>;
 }
 
-/// A fixed set of compute threads behind a bounded queue.
+/// A fixed set of compute threads behind two bounded queues.
 pub struct Pool {
-    queue: Mutex<Option<mpsc::SyncSender<Job>>>,
+    queue: Arc<Queue>,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
     threads: usize,
     capacity: usize,
     closing: Arc<AtomicBool>,
-    load: Arc<Load>,
+    /// Per lane ([`Lane`] as index).
+    loads: [Arc<Load>; 2],
     max_wait: Duration,
+}
+
+/// The jobs waiting for a thread, by lane.
+struct Queue {
+    state: Mutex<Lanes>,
+    ready: Condvar,
+}
+
+struct Lanes {
+    jobs: [VecDeque<Job>; 2],
+    /// Fast jobs taken in a row while an image job waited.
+    streak: usize,
+    open: bool,
+}
+
+impl Queue {
+    /// The next job for a thread, or `None` once the queue is closed and empty.
+    fn take(&self) -> Option<Job> {
+        let mut lanes = self.state.lock().expect("queue lock");
+        loop {
+            let (fast, images) = (Lane::Fast as usize, Lane::Images as usize);
+            let images_waiting = !lanes.jobs[images].is_empty();
+            let lane =
+                if images_waiting && (lanes.jobs[fast].is_empty() || lanes.streak >= FAST_STREAK) {
+                    lanes.streak = 0;
+                    Some(images)
+                } else if !lanes.jobs[fast].is_empty() {
+                    lanes.streak += usize::from(images_waiting);
+                    Some(fast)
+                } else {
+                    None
+                };
+            if let Some(job) = lane.and_then(|l| lanes.jobs[l].pop_front()) {
+                return Some(job);
+            }
+            if !lanes.open {
+                return None;
+            }
+            lanes = self.ready.wait(lanes).expect("queue lock");
+        }
+    }
 }
 
 /// What the pool knows of its load: jobs queued or running, and a moving average of how long a job
@@ -162,71 +223,110 @@ impl Load {
             });
     }
 
-    /// The expected wait of a job queued now on `threads` threads: none while a thread is free, else
-    /// one mean job time per `threads` jobs ahead of it.
-    fn expected_wait(&self, threads: usize) -> Duration {
-        let threads = threads.max(1) as u64;
-        let ahead = (self.in_pool.load(Ordering::Relaxed) as u64 + 1).saturating_sub(threads);
-        let mean = self.mean_job_us.load(Ordering::Relaxed);
-        Duration::from_micros(ahead.saturating_mul(mean) / threads)
+    fn jobs(&self) -> usize {
+        self.in_pool.load(Ordering::Relaxed)
+    }
+
+    fn mean_us(&self) -> u64 {
+        self.mean_job_us.load(Ordering::Relaxed)
     }
 }
 
 impl Pool {
-    /// Jobs in the pool now (queued or running) and the moving average of a job's run time.
+    /// Jobs in the pool now (queued or running, both lanes) and the moving average of a job's run
+    /// time over both.
     pub fn load(&self) -> (usize, Duration) {
-        (
-            self.load.in_pool.load(Ordering::Relaxed),
-            Duration::from_micros(self.load.mean_job_us.load(Ordering::Relaxed)),
-        )
+        let jobs: usize = self.loads.iter().map(|l| l.jobs()).sum();
+        let mean = self
+            .loads
+            .iter()
+            .map(|l| l.mean_job_us.load(Ordering::Relaxed))
+            .max()
+            .unwrap_or(0);
+        (jobs, Duration::from_micros(mean))
     }
 
-    /// `workers` threads; at most `queue` jobs wait beyond the running ones, and none is queued whose
-    /// expected wait exceeds `max_wait` (or its own deadline).
+    /// `workers` threads; at most `queue` jobs wait in each lane beyond the running ones, and none is
+    /// queued whose expected wait exceeds `max_wait` (or its own deadline).
     pub fn new(workers: usize, queue: usize, max_wait: Duration) -> Self {
-        let (tx, rx) = mpsc::sync_channel::<Job>(queue);
-        let rx = Arc::new(Mutex::new(rx));
+        let shared = Arc::new(Queue {
+            state: Mutex::new(Lanes {
+                jobs: [VecDeque::new(), VecDeque::new()],
+                streak: 0,
+                open: true,
+            }),
+            ready: Condvar::new(),
+        });
         let handles = (0..workers.max(1))
             .map(|i| {
-                let rx = rx.clone();
+                let queue = shared.clone();
                 std::thread::Builder::new()
                     .name(format!("cknet-compute-{i}"))
-                    .spawn(move || loop {
-                        let job = match rx.lock().expect("queue lock").recv() {
-                            Ok(job) => job,
-                            Err(_) => return,
-                        };
-                        job();
+                    .spawn(move || {
+                        while let Some(job) = queue.take() {
+                            job();
+                        }
                     })
                     .expect("spawning a compute thread")
             })
             .collect();
         Self {
-            queue: Mutex::new(Some(tx)),
+            queue: shared,
             workers: Mutex::new(handles),
             threads: workers.max(1),
             capacity: queue,
             closing: Arc::new(AtomicBool::new(false)),
-            load: Arc::default(),
+            loads: Default::default(),
             max_wait,
         }
     }
 
-    /// Runs `f` on a compute thread. `RESOURCE_EXHAUSTED` when the queue is full; the job is cancelled
-    /// through its token if this future is dropped.
+    /// The expected wait of a job queued now in `lane`: none while a thread is free. A fast job waits
+    /// for the fast jobs ahead and, when image jobs hold every thread, for the first of them to end
+    /// (a fraction of one's mean time); an image job waits for everything ahead of it.
+    fn expected_wait(&self, lane: Lane) -> Duration {
+        let [fast, images] = &self.loads;
+        let threads = self.threads as u64;
+        let (nf, ni) = (fast.jobs() as u64, images.jobs() as u64);
+        if nf + ni < threads {
+            return Duration::ZERO;
+        }
+        let (mf, mi) = (fast.mean_us(), images.mean_us());
+        let us = match lane {
+            Lane::Fast => {
+                let behind_images = if ni >= threads { mi / (threads + 1) } else { 0 };
+                (nf + 1).saturating_sub(threads.saturating_sub(ni.min(threads))) * mf / threads
+                    + behind_images
+            }
+            Lane::Images => ((ni + 1).saturating_sub(threads) * mi + nf * mf) / threads,
+        };
+        Duration::from_micros(us)
+    }
+
+    /// Runs `f` on a compute thread from the fast lane (see [`Pool::run_in`]).
     pub async fn run<T, F>(&self, deadline: Option<Instant>, f: F) -> Result<T>
     where
         T: Send + 'static,
         F: FnOnce(&CancelToken) -> Result<T> + Send + 'static,
     {
-        self.admit(deadline)?;
+        self.run_in(Lane::Fast, deadline, f).await
+    }
+
+    /// Runs `f` on a compute thread, queued in `lane`. `RESOURCE_EXHAUSTED` when the lane is full or
+    /// its expected wait too long; the job is cancelled through its token if this future is dropped.
+    pub async fn run_in<T, F>(&self, lane: Lane, deadline: Option<Instant>, f: F) -> Result<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(&CancelToken) -> Result<T> + Send + 'static,
+    {
+        self.admit(lane, deadline)?;
         let token = CancelToken {
             closing: Some(self.closing.clone()),
             ..CancelToken::new(deadline)
         };
         let guard = CancelOnDrop(token.clone());
         let (tx, rx) = tokio::sync::oneshot::channel();
-        let place = InPool::enter(&self.load);
+        let place = InPool::enter(&self.loads[lane as usize]);
         let times = JOB_TIMES.try_with(Arc::clone).ok();
         let queued = Instant::now();
         let job: Job = Box::new(move || {
@@ -245,21 +345,24 @@ impl Pool {
             let _ = tx.send(result);
         });
         {
-            let queue = self.queue.lock().expect("queue lock");
-            let Some(sender) = queue.as_ref() else {
+            let mut lanes = self.queue.state.lock().expect("queue lock");
+            if !lanes.open {
                 return Err(ServeError::Unavailable);
-            };
-            sender.try_send(job).map_err(|e| match e {
-                mpsc::TrySendError::Full(_) => ServeError::busy(
+            }
+            let waiting = &mut lanes.jobs[lane as usize];
+            if waiting.len() >= self.capacity {
+                drop(lanes);
+                return Err(ServeError::busy(
                     format!(
                         "{} requests are already queued for compute; retry with backoff",
                         self.capacity
                     ),
-                    self.load.expected_wait(self.threads).max(MIN_RETRY),
-                ),
-                mpsc::TrySendError::Disconnected(_) => ServeError::Unavailable,
-            })?;
+                    self.expected_wait(lane).max(MIN_RETRY),
+                ));
+            }
+            waiting.push_back(job);
         }
+        self.queue.ready.notify_one();
         let result = rx
             .await
             .unwrap_or(Err(ServeError::Internal("compute thread stopped".into())));
@@ -268,8 +371,8 @@ impl Pool {
     }
 
     /// Sheds a job that would wait longer than the pool allows or than its caller has left.
-    fn admit(&self, deadline: Option<Instant>) -> Result<()> {
-        let wait = self.load.expected_wait(self.threads);
+    fn admit(&self, lane: Lane, deadline: Option<Instant>) -> Result<()> {
+        let wait = self.expected_wait(lane);
         if let Some(d) = deadline {
             if Instant::now() + wait > d {
                 return Err(ServeError::busy(
@@ -303,7 +406,8 @@ impl Pool {
 
     /// Stops accepting work and waits for the queued and running jobs.
     pub fn shutdown(&self) {
-        self.queue.lock().expect("queue lock").take();
+        self.queue.state.lock().expect("queue lock").open = false;
+        self.queue.ready.notify_all();
         for h in self.workers.lock().expect("workers lock").drain(..) {
             let _ = h.join();
         }
@@ -319,6 +423,92 @@ mod tests {
             std::thread::sleep(Duration::from_millis(ms));
             Ok(())
         }
+    }
+
+    /// A job that records its name in `order` after sleeping `ms`.
+    fn named(
+        order: &Arc<Mutex<Vec<&'static str>>>,
+        name: &'static str,
+        ms: u64,
+    ) -> impl FnOnce(&CancelToken) -> Result<()> + Send + 'static {
+        let order = order.clone();
+        move |_| {
+            std::thread::sleep(Duration::from_millis(ms));
+            order.lock().unwrap().push(name);
+            Ok(())
+        }
+    }
+
+    #[tokio::test]
+    async fn fast_jobs_pass_queued_image_jobs_but_do_not_starve_them() {
+        let pool = Arc::new(Pool::new(1, 64, Duration::from_secs(1)));
+        let order = Arc::new(Mutex::new(Vec::new()));
+        // Teach the lanes their job times: images ~200 ms, fast ~1 ms.
+        pool.run_in(Lane::Images, None, sleeper(200)).await.unwrap();
+        pool.run(None, sleeper(1)).await.unwrap();
+        let spawn = |lane, name, ms| {
+            let (pool, job) = (pool.clone(), named(&order, name, ms));
+            tokio::spawn(async move { pool.run_in(lane, None, job).await })
+        };
+        let mut jobs = vec![spawn(Lane::Images, "image-running", 200)];
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        jobs.push(spawn(Lane::Images, "image-queued", 10));
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        // Fast jobs arrive behind a queued image job; each waits only for the running image job.
+        for name in ["fast-1", "fast-2", "fast-3", "fast-4", "fast-5", "fast-6"] {
+            jobs.push(spawn(Lane::Fast, name, 1));
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        for j in jobs {
+            j.await.unwrap().unwrap();
+        }
+        let order = order.lock().unwrap().clone();
+        assert_eq!(
+            order,
+            [
+                "image-running",
+                "fast-1",
+                "fast-2",
+                "fast-3",
+                "fast-4",
+                "image-queued",
+                "fast-5",
+                "fast-6"
+            ],
+            "fast jobs first, but at most FAST_STREAK in a row while an image job waits"
+        );
+        assert_eq!(pool.load().0, 0);
+    }
+
+    #[tokio::test]
+    async fn each_lane_is_admitted_by_its_own_expected_wait() {
+        let pool = Arc::new(Pool::new(1, 64, Duration::from_millis(250)));
+        pool.run_in(Lane::Images, None, sleeper(200)).await.unwrap();
+        pool.run(None, sleeper(1)).await.unwrap();
+        let busy = {
+            let pool = pool.clone();
+            tokio::spawn(async move { pool.run_in(Lane::Images, None, sleeper(300)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        let queued = {
+            let pool = pool.clone();
+            tokio::spawn(async move { pool.run_in(Lane::Images, None, sleeper(10)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        // Two image jobs ahead: ~400 ms for another image job, over 250 ms: shed.
+        let err = pool
+            .run_in(Lane::Images, None, sleeper(10))
+            .await
+            .unwrap_err();
+        assert!(matches!(err, ServeError::ResourceExhausted { .. }), "{err}");
+        // A fast job waits for the running image job only (~100 ms): admitted, and done before the
+        // queued image job.
+        let started = Instant::now();
+        pool.run(None, sleeper(1)).await.unwrap();
+        assert!(!queued.is_finished());
+        assert!(started.elapsed() < Duration::from_millis(400));
+        busy.await.unwrap().unwrap();
+        queued.await.unwrap().unwrap();
     }
 
     #[tokio::test]
@@ -349,13 +539,13 @@ mod tests {
         second.await.unwrap().unwrap();
         pool.run(None, sleeper(1)).await.unwrap();
         // Every place was given back, shed jobs' included.
-        assert_eq!(pool.load.in_pool.load(Ordering::Relaxed), 0);
+        assert_eq!(pool.load().0, 0);
         // A job refused after shutdown gives its place back too.
         pool.shutdown();
         assert!(matches!(
             pool.run(None, sleeper(1)).await,
             Err(ServeError::Unavailable)
         ));
-        assert_eq!(pool.load.in_pool.load(Ordering::Relaxed), 0);
+        assert_eq!(pool.load().0, 0);
     }
 }

@@ -292,7 +292,7 @@ impl pb::cknet_server::Cknet for CknetService {
                 let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
                 let (model, decode) = (self.model.clone(), self.decode.clone());
                 self.pool
-                    .run(deadline, move |token| {
+                    .run_in(cmd.states.lane(), deadline, move |token| {
                         encode_job(&model, &decode, cmd, token)
                     })
                     .await
@@ -354,9 +354,12 @@ impl pb::cknet_server::Cknet for CknetService {
                 }
                 start => {
                     let cmd = PredictCommand { start, rollout };
+                    let lane = cmd.start.lane();
                     let decode = self.decode.clone();
                     self.pool
-                        .run(deadline, move |token| predict_job(&model, &decode, cmd, token))
+                        .run_in(lane, deadline, move |token| {
+                            predict_job(&model, &decode, cmd, token)
+                        })
                         .await
                 }
             }
@@ -412,10 +415,11 @@ impl pb::cknet_server::Cknet for CknetService {
                     return Err(crate::control::Error::NoReadout.into());
                 }
                 let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
+                let lane = cmd.start.lane();
                 let (model, regulators) = (self.model.clone(), self.regulators.clone());
                 let decode = self.decode.clone();
                 self.pool
-                    .run(deadline, move |token| {
+                    .run_in(lane, deadline, move |token| {
                         plan_job(&model, &regulators, &decode, cmd, token)
                     })
                     .await
@@ -592,8 +596,9 @@ async fn stream_chunks(
     let PredictCommand { start, rollout } = cmd;
     let rollout = Arc::new(rollout);
     let (m, r) = (model.clone(), rollout.clone());
+    let lane = start.lane();
     let latents = Arc::new(
-        pool.run(deadline, move |token| {
+        pool.run_in(lane, deadline, move |token| {
             let z0 = start_latent(&m, &decode, start, token)?;
             trajectories(&m, &r, &z0)
         })
@@ -765,11 +770,13 @@ impl ControlSession {
                     None => return Ok(lock_session(&state)?.step),
                 },
             };
-            lock_session(&state)?.receive(convert::control_frame(&obs, &self.shape)?);
+            let frame = convert::control_frame(&obs, &self.shape)?;
+            let lane = frame.lane();
+            lock_session(&state)?.receive(frame);
             let (model, decode, shared) = (self.model.clone(), self.decode.clone(), state.clone());
             let action = match self
                 .pool
-                .run(None, move |token| {
+                .run_in(lane, None, move |token| {
                     control_step(&model, &decode, &mut *lock_session(&shared)?, token)
                 })
                 .await
