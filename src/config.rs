@@ -48,6 +48,42 @@ pub struct TrainConfig {
     /// A penalty on A's growth over long horizons (off by default; not in the paper).
     #[serde(default)]
     pub growth: GrowthPenalty,
+    /// Open-loop validation over long horizons, beside the window loss (off by default).
+    #[serde(default)]
+    pub long_validation: LongValidation,
+}
+
+/// At every validation, `windows` fixed windows of the val split rolled out `steps` steps from their
+/// first state with the recorded controls and scored as `cknet eval` scores them: latent MAE against
+/// the encoded true states and the share of windows whose decoded object lies within 3 px of the true
+/// one (a vanished object a miss), at steps 10, 30, 60, 120 up to `steps`. 0 steps: off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LongValidation {
+    pub steps: usize,
+    pub windows: usize,
+}
+
+impl Default for LongValidation {
+    fn default() -> Self {
+        Self {
+            steps: 0,
+            windows: 32,
+        }
+    }
+}
+
+/// Which validation figure the plateau rule watches (lower is better for each).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlateauMetric {
+    /// The data terms of the loss on the validation windows.
+    #[default]
+    Val,
+    /// The long-horizon latent MAE, averaged over its steps.
+    LongLatent,
+    /// One minus the long-horizon share of windows with the object within 3 px, averaged over steps.
+    LongObject,
 }
 
 /// `weight · max(ln σ(A^k) / k − ln(1 + margin), 0)`, σ the largest singular value: σ(A^k)^(1/k) tends
@@ -87,6 +123,9 @@ pub struct Plateau {
     pub min_improvement: f64,
     pub factor: f64,
     pub min_scale: f64,
+    /// The figure whose plateaus cut the rate.
+    #[serde(default)]
+    pub metric: PlateauMetric,
 }
 
 impl Default for Plateau {
@@ -98,6 +137,7 @@ impl Default for Plateau {
             min_improvement: 0.01,
             factor: 0.5,
             min_scale: 0.1,
+            metric: PlateauMetric::Val,
         }
     }
 }
@@ -166,6 +206,7 @@ fn base_train() -> TrainConfig {
         rank_tolerance: 1e-7,
         plateau: Plateau::default(),
         growth: GrowthPenalty::default(),
+        long_validation: LongValidation::default(),
     }
 }
 
@@ -292,6 +333,16 @@ impl Config {
                 "train.plateau.min_improvement must be in [0, 1), got {}",
                 p.min_improvement
             ));
+        }
+        if p.metric != PlateauMetric::Val && t.long_validation.steps == 0 {
+            return Err(format!(
+                "train.plateau.metric {:?} watches the long-horizon validation: set train.long_validation.steps",
+                p.metric
+            ));
+        }
+        let lv = &t.long_validation;
+        if lv.steps > 0 && lv.windows == 0 {
+            return Err("train.long_validation.windows must be at least 1".into());
         }
         let g = &t.growth;
         if !(g.weight.is_finite() && g.weight >= 0.0) {

@@ -307,6 +307,7 @@ fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume
             min_improvement: 0.99,
             factor: 0.5,
             min_scale: 0.5,
+            ..Default::default()
         };
         o
     };
@@ -390,4 +391,57 @@ fn curves_draws_stages_one_after_the_other_and_names_a_run_without_metrics() {
         err.contains(&*empty.path().to_string_lossy()) && err.contains("metrics.jsonl"),
         "{err}"
     );
+}
+
+#[test]
+fn long_horizon_validation_is_logged_and_can_decide_the_plateau() {
+    use cknet::config::{LongValidation, PlateauMetric};
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    let mut o = options(data.path(), out.path(), 20);
+    o.config.train.val_every = 10;
+    o.config.train.long_validation = LongValidation {
+        steps: 20,
+        windows: 4,
+    };
+    o.config.train.plateau.metric = PlateauMetric::LongLatent;
+    train(o).unwrap();
+    let m = metrics(out.path());
+    assert!(m[8].get("long").is_none(), "only validations carry it");
+    let mut means = Vec::new();
+    for row in [&m[9], &m[19]] {
+        let long = &row["long"];
+        assert_eq!(long["steps"], serde_json::json!([10, 20]), "{long}");
+        let mae: Vec<f64> = long["latent_mae"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(mae.iter().all(|v| v.is_finite() && *v > 0.0), "{mae:?}");
+        for share in long["within_3px"].as_array().unwrap() {
+            assert!((0.0..=1.0).contains(&share.as_f64().unwrap()));
+        }
+        means.push(mae.iter().sum::<f64>() / mae.len() as f64);
+    }
+    // The plateau rule watched the long-horizon latent MAE: its best is the lowest of those means.
+    let bytes = std::fs::read(out.path().join("optimizer-20.safetensors")).unwrap();
+    let header = cknet::tensorfile::read_header(&bytes, "cknet-optimizer").unwrap();
+    let best = header.payload["plateau"]["best"].as_f64().unwrap();
+    let lowest = means.iter().copied().fold(f64::INFINITY, f64::min);
+    assert!((best - lowest).abs() < 1e-12, "{best} vs {means:?}");
+
+    // Watching a long-horizon figure without the long validation is refused; so is a horizon no val
+    // episode is long enough for.
+    let refused = |change: &dyn Fn(&mut TrainOptions)| {
+        let out = tempfile::tempdir().unwrap();
+        let mut o = options(data.path(), out.path(), 5);
+        change(&mut o);
+        train(o).unwrap_err().to_string()
+    };
+    let err = refused(&|o| o.config.train.plateau.metric = PlateauMetric::LongObject);
+    assert!(err.contains("long_validation.steps"), "{err}");
+    let err = refused(&|o| o.config.train.long_validation.steps = 500);
+    assert!(err.contains("no val episode"), "{err}");
 }

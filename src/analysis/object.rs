@@ -16,3 +16,14 @@ pub fn centroid(frame: &[f32], width: usize) -> Option<(f64, f64)> {
     }
     (n > 0).then(|| (r / n as f64, c / n as f64))
 }
+
+/// The horizons at which long predictions are reported (eval's tables, training's long validation):
+/// the paper's 120 steps and three stops on the way.
+pub const HORIZON_STEPS: [usize; 4] = [10, 30, 60, 120];
+
+/// Whether a predicted frame's object lies within `px` of the true frame's (`w` pixels wide): `None`
+/// when the true frame shows no object (nothing to score); a vanished predicted object is a miss.
+pub fn object_within(predicted: &[f32], truth: &[f32], w: usize, px: f64) -> Option<bool> {
+    let b = centroid(truth, w)?;
+    Some(centroid(predicted, w).is_some_and(|a| (a.0 - b.0).hypot(a.1 - b.1) <= px))
+}

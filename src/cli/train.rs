@@ -1,6 +1,6 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
-use crate::config::{Config, Preset};
+use crate::config::{Config, PlateauMetric, Preset};
 use crate::model::{EncoderKind, LatentActivation};
 use crate::train::{train as run_training, ScheduleChanges, TrainOptions};
 use anyhow::{Context, Result};
@@ -111,6 +111,17 @@ pub struct TrainArgs {
     /// [default: 0.1, i.e. three halvings].
     #[arg(long)]
     pub plateau_min_scale: Option<f64>,
+    /// Which validation figure the plateau rule watches: the window loss, or (with --long-val-steps)
+    /// the long-horizon latent MAE or object miss rate [default: val].
+    #[arg(long, value_enum)]
+    pub plateau_metric: Option<PlateauMetric>,
+    /// Also validate open-loop rollouts of this many steps (e.g. 120) on fixed val windows: latent
+    /// MAE and the share within 3 px at steps 10/30/60/120, logged in metrics.jsonl [default: 0, off].
+    #[arg(long)]
+    pub long_val_steps: Option<usize>,
+    /// Windows of the long-horizon validation [default: 32].
+    #[arg(long)]
+    pub long_val_windows: Option<usize>,
     /// A name for the model (the daemon's model info) [default: the preset's, or the resumed run's].
     #[arg(long)]
     pub name: Option<String>,
@@ -173,6 +184,9 @@ impl TrainArgs {
             checkpoint_every: self.checkpoint_every,
             plateau_patience: self.plateau_patience,
             plateau_min_scale: self.plateau_min_scale,
+            plateau_metric: self.plateau_metric,
+            long_val_steps: self.long_val_steps,
+            long_val_windows: self.long_val_windows,
         }
     }
 }

@@ -1,7 +1,7 @@
 //! How the library's enums are spelled on the command line. The types themselves know nothing of
 //! clap; the names are the same as in config files and checkpoints (serde's lowercase).
 
-use crate::config::Preset;
+use crate::config::{PlateauMetric, Preset};
 use crate::data::Split;
 use crate::env::EnvKind;
 use crate::model::{EncoderKind, LatentActivation};
@@ -47,6 +47,12 @@ value_enum!(EncoderKind {
     Variational => "variational": "The MLP outputs mean and ln σ; training samples (eq. 5), inference uses the mean",
 });
 
+value_enum!(PlateauMetric {
+    Val => "val": "The data terms of the loss on the validation windows",
+    LongLatent => "long-latent": "The long-horizon latent MAE (needs --long-val-steps)",
+    LongObject => "long-object": "The long-horizon share of windows with the object off by more than 3 px",
+});
+
 value_enum!(LatentActivation {
     None => "none",
     Tanh => "tanh",
@@ -70,6 +76,7 @@ mod tests {
         check::<Split>();
         check::<EncoderKind>();
         check::<LatentActivation>();
+        check::<PlateauMetric>();
         for p in Preset::value_variants() {
             let name = p.to_possible_value().unwrap().get_name().to_string();
             assert!(p.config().name.starts_with(&name), "{name}");

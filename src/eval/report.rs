@@ -13,7 +13,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 /// Steps at which the summary table reports.
-pub const SUMMARY_STEPS: [usize; 4] = [10, 30, 60, 120];
+pub use crate::analysis::object::HORIZON_STEPS as SUMMARY_STEPS;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {

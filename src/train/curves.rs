@@ -22,7 +22,7 @@ pub fn read_metrics(run: &Path) -> Result<Vec<StepMetrics>> {
 /// from the last step of the stage before.
 pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<()> {
     let mut offset = 0.0;
-    let mut series: [Vec<(f64, f64)>; 5] = Default::default();
+    let mut series: [Vec<(f64, f64)>; 6] = Default::default();
     for &(_, rows) in stages {
         let x = |m: &StepMetrics| offset + m.step as f64;
         let terms: [fn(&StepMetrics) -> f64; 4] = [
@@ -39,6 +39,10 @@ pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<(
             }));
         }
         series[4].extend(rows.iter().filter_map(|m| m.val_loss.map(|v| (x(m), v))));
+        series[5].extend(
+            rows.iter()
+                .filter_map(|m| m.long.as_ref().map(|l| (x(m), l.mean_latent_mae()))),
+        );
         offset += rows.last().map_or(0.0, |m| m.step as f64);
     }
     let names = [
@@ -47,6 +51,7 @@ pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<(
         "mean frame (reconstruction baseline)".into(),
         "prediction".into(),
         "validation (data terms)".into(),
+        "long-horizon latent MAE (val)".into(),
     ];
     let lines: Vec<Line> = names
         .into_iter()

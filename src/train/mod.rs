@@ -2,6 +2,7 @@
 //! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
 
 pub mod curves;
+pub mod long_val;
 pub mod loss;
 pub mod optim;
 mod run;
@@ -45,6 +46,8 @@ pub enum Error {
     Io(#[from] crate::fsio::PathError),
     #[error("invalid config: {0}")]
     Config(String),
+    #[error("long-horizon validation: {0}")]
+    Infer(#[from] crate::infer::Error),
     #[error("analysis of the learned (A, B): {0}")]
     Analysis(#[from] crate::analysis::Error),
     #[error("dataset {dataset} does not fit the model: {reason}")]
@@ -102,6 +105,9 @@ pub struct StepMetrics {
     pub val_loss: Option<f64>,
     pub kalman_rank: Option<usize>,
     pub pbh_controllable: Option<bool>,
+    /// The long-horizon validation, when `train.long_validation` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub long: Option<long_val::LongScores>,
     pub wall_seconds: f64,
 }
 
@@ -116,8 +122,8 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
 }
 
-/// What a resumed run may change of its config: its name, when it stops, validates and saves, and its
-/// learning-rate schedule. The model and the objective stay as they were trained (a new objective is
+/// What a resumed run may change of its config: its name, when it stops, validates and saves, what it
+/// validates, and its learning-rate schedule. The model and the objective stay as they were trained (a new objective is
 /// a new stage: `init_from`). Applied to fresh runs too, so one set of flags means the same either way.
 #[derive(Debug, Clone, Default)]
 pub struct ScheduleChanges {
@@ -128,6 +134,9 @@ pub struct ScheduleChanges {
     pub checkpoint_every: Option<usize>,
     pub plateau_patience: Option<usize>,
     pub plateau_min_scale: Option<f64>,
+    pub plateau_metric: Option<crate::config::PlateauMetric>,
+    pub long_val_steps: Option<usize>,
+    pub long_val_windows: Option<usize>,
 }
 
 impl ScheduleChanges {
@@ -145,6 +154,9 @@ impl ScheduleChanges {
         set(&mut t.checkpoint_every, &self.checkpoint_every);
         set(&mut t.plateau.patience, &self.plateau_patience);
         set(&mut t.plateau.min_scale, &self.plateau_min_scale);
+        set(&mut t.plateau.metric, &self.plateau_metric);
+        set(&mut t.long_validation.steps, &self.long_val_steps);
+        set(&mut t.long_validation.windows, &self.long_val_windows);
     }
 }
 

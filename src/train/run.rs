@@ -1,6 +1,7 @@
 //! One training run in its folder: opened fresh, resumed from its own checkpoint or started from
 //! another's weights; it steps, validates, logs and saves. [`super::train`] is the loop around it.
 
+use super::long_val::LongValidator;
 use super::loss::{losses, Batch};
 use super::optim::Adam;
 use super::schedule::{learning_rate, PlateauState, Verdict};
@@ -9,7 +10,7 @@ use super::{
     CHECKPOINT_FILE, CURVES_FILE, METRICS_FILE,
 };
 use crate::checkpoint::{self, Checkpoint, Provenance};
-use crate::config::Config;
+use crate::config::{Config, PlateauMetric};
 use crate::data::{Dataset, Split};
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
@@ -30,6 +31,7 @@ pub(super) struct Run {
     provenance: Provenance,
     train: Sampler,
     val_batches: Vec<Batch>,
+    long_validator: Option<LongValidator>,
     /// Every step's metrics so far, for the curves.
     history: Vec<StepMetrics>,
     metrics: std::fs::File,
@@ -71,6 +73,12 @@ impl Run {
         let t = &config.train;
         let val_batches =
             val.fixed_batches(t.seed ^ 0x005E_ED0F_7A11, t.val_batches, t.batch_size)?;
+        let long_validator = (t.long_validation.steps > 0)
+            .then(|| {
+                let data = Dataset::open_split(&opts.data, Split::Val)?;
+                LongValidator::new(data, &t.long_validation, config.model.stack, t.seed)
+            })
+            .transpose()?;
         std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
 
         let trainee = Trainee::new(&config, &device)?;
@@ -86,6 +94,7 @@ impl Run {
             },
             train,
             val_batches,
+            long_validator,
             history: Vec::new(),
             metrics: open_append(&metrics_path)?,
             wall_before: 0.0,
@@ -256,6 +265,7 @@ impl Run {
             val_loss: None,
             kalman_rank: None,
             pbh_controllable: None,
+            long: None,
             wall_seconds: self.wall_seconds(),
         })
     }
@@ -271,10 +281,18 @@ impl Run {
         record.val_loss = Some(val);
         record.kalman_rank = Some(c.kalman_rank);
         record.pbh_controllable = Some(c.pbh_controllable);
+        if let Some(lv) = &self.long_validator {
+            record.long = Some(lv.score(&self.config, self.trainee.tensors())?);
+        }
         self.latest_val = Some(val);
         let done = record.step;
-        tracing::debug!(step = done, val, rank = c.kalman_rank, "validation");
-        match self.plateau.observe(val, &t.plateau) {
+        tracing::debug!(step = done, val, rank = c.kalman_rank, long = ?record.long, "validation");
+        let watched = match (t.plateau.metric, &record.long) {
+            (PlateauMetric::LongLatent, Some(long)) => long.mean_latent_mae(),
+            (PlateauMetric::LongObject, Some(long)) => long.object_miss(),
+            _ => val,
+        };
+        match self.plateau.observe(watched, &t.plateau) {
             Verdict::Decayed => tracing::info!(
                 step = done,
                 val,

@@ -87,6 +87,7 @@ mod tests {
             min_improvement: 0.01,
             factor: 0.5,
             min_scale: 0.25,
+            ..Default::default()
         }
     }
 
