@@ -859,6 +859,19 @@ async fn raw_rgb_frames_encode_as_their_png_images_do() {
     server.shutdown().await;
 }
 
+/// The `k`-th frame of a Control session on the tiny model: a ramp that moves with `k`.
+fn control_frame(k: usize) -> pb::Observation {
+    pb::Observation {
+        setup: None,
+        frame: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(tensor(
+                &[1, 16, 16],
+                &ramp(256, 0.1 * k as f32),
+            ))),
+        }),
+    }
+}
+
 #[tokio::test]
 async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     let server = common::start_model(
@@ -884,15 +897,6 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
         method: pb::PlanMethod::Cem as i32,
         ..Default::default()
     };
-    let frame = |k: usize| pb::Observation {
-        setup: None,
-        frame: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(tensor(
-                &[1, 16, 16],
-                &ramp(256, 0.1 * k as f32),
-            ))),
-        }),
-    };
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     tx.send(pb::Observation {
         setup: Some(setup.clone()),
@@ -906,7 +910,7 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
         .unwrap()
         .into_inner();
     for k in 0..3 {
-        tx.send(frame(k)).await.unwrap();
+        tx.send(control_frame(k)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
         assert_eq!(action.step, k as u64);
         let u = values(action.control.as_ref().unwrap());
@@ -1085,15 +1089,6 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
     )
     .await;
     let mut client = server.client().await;
-    let frame = |k: usize| pb::Observation {
-        setup: None,
-        frame: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(tensor(
-                &[1, 16, 16],
-                &ramp(256, 0.1 * k as f32),
-            ))),
-        }),
-    };
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     tx.send(pb::Observation {
         setup: Some(pb::PlanRequest {
@@ -1107,7 +1102,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
             method: pb::PlanMethod::Lqr as i32,
             ..Default::default()
         }),
-        frame: Some(frame(0).frame.unwrap()),
+        frame: Some(control_frame(0).frame.unwrap()),
     })
     .await
     .unwrap();
@@ -1154,7 +1149,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
             );
             shed_calls += 1;
         }
-        tx.send(frame(step)).await.unwrap();
+        tx.send(control_frame(step)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
         assert_eq!(action.step, step as u64);
         if action.stale {
@@ -1168,7 +1163,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
     assert!(stale > 0, "no frame was shed in {step} steps");
     assert!(shed_calls > 0, "no Encode call was shed");
     // With the pool free again the session plans as before, from every frame it was sent.
-    tx.send(frame(step)).await.unwrap();
+    tx.send(control_frame(step)).await.unwrap();
     let action = actions.message().await.unwrap().unwrap();
     assert!(!action.stale && action.readouts.is_some());
     assert_eq!(action.step, step as u64);

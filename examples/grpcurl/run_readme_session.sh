@@ -34,15 +34,8 @@ fi
 
 out=target/grpcurl/run
 rm -rf "$out" && mkdir -p "$out"
-port=$("$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-"$bin" serve --addr "127.0.0.1:$port" > "$out/server.log" 2>&1 &
-server=$!
-trap 'kill $server 2>/dev/null || true; wait $server 2>/dev/null || true' EXIT
-for _ in $(seq 1 100); do
-  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then break; fi
-  if ! kill -0 $server 2>/dev/null; then cat "$out/server.log"; exit 1; fi
-  sleep 0.1
-done
+. examples/serve_on_free_port.sh
+serve_on_free_port "$bin" "$out/server.log" "$py"
 echo "${session//127.0.0.1:50051/127.0.0.1:$port}" > "$out/session.sh"
 PATH="$PWD/$dir:$PATH" bash -euo pipefail "$out/session.sh" > "$out/session.out"
 # What each command must have said.

@@ -25,15 +25,8 @@ for f in cknet_pb2.py cknet_pb2_grpc.py; do
     exit 1
   fi
 done
-port=$("$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-"$bin" serve --addr "127.0.0.1:$port" > "$out/server.log" 2>&1 &
-server=$!
-trap 'kill $server 2>/dev/null || true; wait $server 2>/dev/null || true' EXIT
-for _ in $(seq 1 100); do
-  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then break; fi
-  if ! kill -0 $server 2>/dev/null; then cat "$out/server.log"; exit 1; fi
-  sleep 0.1
-done
+. examples/serve_on_free_port.sh
+serve_on_free_port "$bin" "$out/server.log" "$py"
 CKNET_ADDR="127.0.0.1:$port" CKNET_MODEL=models/mountaincar.safetensors "$py" -m pytest -q python/tests
 "$py" examples/python/client.py "127.0.0.1:$port"
 "$py" examples/python/control.py "127.0.0.1:$port" --episodes 2

@@ -2,25 +2,13 @@
 status carries a google.rpc.ErrorInfo, INVALID_ARGUMENT a BadRequest naming the field. Needs a live
 `cknet serve` (address in CKNET_ADDR)."""
 
-import os
-
 import grpc
 import pytest
 from google.rpc import error_details_pb2
 from grpc_status import rpc_status
 
 from cknet import to_tensor
-from cknet.v1 import cknet_pb2, cknet_pb2_grpc
-
-
-@pytest.fixture(scope="module")
-def stub():
-    addr = os.environ.get("CKNET_ADDR")
-    if not addr:
-        pytest.skip("CKNET_ADDR is not set (run through examples/python/run_against_server.sh)")
-    channel = grpc.insecure_channel(addr)
-    yield cknet_pb2_grpc.CknetStub(channel)
-    channel.close()
+from cknet.v1 import cknet_pb2
 
 
 def details(err):

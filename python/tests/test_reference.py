@@ -5,12 +5,11 @@ encode / rollout / decode against a live `cknet serve` (address in CKNET_ADDR) o
 import os
 import pathlib
 
-import grpc
 import numpy as np
 import pytest
 
 from cknet import Checkpoint, from_tensor, to_tensor
-from cknet.v1 import cknet_pb2, cknet_pb2_grpc
+from cknet.v1 import cknet_pb2
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 VECTORS = ROOT / "docs" / "vectors"
@@ -26,16 +25,6 @@ def frame_rgb():
 @pytest.fixture(scope="module")
 def ckpt():
     return Checkpoint(os.environ.get("CKNET_MODEL", ROOT / "models" / "mountaincar.safetensors"))
-
-
-@pytest.fixture(scope="module")
-def stub():
-    addr = os.environ.get("CKNET_ADDR")
-    if not addr:
-        pytest.skip("CKNET_ADDR is not set (run through examples/python/run_against_server.sh)")
-    channel = grpc.insecure_channel(addr)
-    yield cknet_pb2_grpc.CknetStub(channel)
-    channel.close()
 
 
 def state(ckpt):
