@@ -58,6 +58,10 @@ pub struct ServeArgs {
     /// refused with RESOURCE_EXHAUSTED (retryable) instead of risking the memory limit.
     #[arg(long, env = "CKNET_DECODE_BUDGET_MIB", default_value_t = Limits::default().decode_budget_bytes >> 20)]
     pub decode_budget_mib: u64,
+    /// Compute threads that calls decoding PNG/JPEG images may hold at once [default: all but one,
+    /// so that tensor calls (a controller's) never wait for an image decode].
+    #[arg(long, env = "CKNET_IMAGE_THREADS")]
+    pub image_threads: Option<usize>,
     /// Seconds a Control session may stay silent before the server closes it.
     #[arg(long, env = "CKNET_CONTROL_IDLE", default_value_t = Limits::default().control_idle.as_secs_f64())]
     pub control_idle: f64,
@@ -121,6 +125,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             control_idle: seconds(args.control_idle, "--control-idle")?,
             max_request_pixels: args.max_request_pixels,
             decode_budget_bytes: args.decode_budget_mib << 20,
+            image_threads: args.image_threads,
         },
         workers: args.workers,
         drain_timeout: seconds(args.drain_timeout, "--drain-timeout")?,

@@ -26,6 +26,12 @@ pub enum Lane {
 /// Fast jobs a thread takes in a row while an image job waits.
 pub const FAST_STREAK: usize = 4;
 
+/// Threads image jobs may hold at once by default: all but one (at least one), so that a fast call
+/// never waits for an image decode to end.
+pub fn default_image_threads(workers: usize) -> usize {
+    workers.saturating_sub(1).max(1)
+}
+
 /// The shortest retry delay a shed call is told to wait (`RetryInfo`).
 const MIN_RETRY: Duration = Duration::from_millis(10);
 
@@ -134,6 +140,8 @@ pub struct Pool {
     queue: Arc<Queue>,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
     threads: usize,
+    /// Threads image jobs may hold at once.
+    image_threads: usize,
     capacity: usize,
     closing: Arc<AtomicBool>,
     /// Per lane ([`Lane`] as index).
@@ -152,33 +160,46 @@ struct Lanes {
     /// Fast jobs taken in a row while an image job waited.
     streak: usize,
     open: bool,
+    images_running: usize,
+    image_threads: usize,
 }
 
 impl Queue {
-    /// The next job for a thread, or `None` once the queue is closed and empty.
-    fn take(&self) -> Option<Job> {
+    /// The next job for a thread and its lane, or `None` once the queue is closed and empty.
+    fn take(&self) -> Option<(Job, Lane)> {
         let mut lanes = self.state.lock().expect("queue lock");
         loop {
             let (fast, images) = (Lane::Fast as usize, Lane::Images as usize);
-            let images_waiting = !lanes.jobs[images].is_empty();
+            let images_ready =
+                !lanes.jobs[images].is_empty() && lanes.images_running < lanes.image_threads;
             let lane =
-                if images_waiting && (lanes.jobs[fast].is_empty() || lanes.streak >= FAST_STREAK) {
+                if images_ready && (lanes.jobs[fast].is_empty() || lanes.streak >= FAST_STREAK) {
                     lanes.streak = 0;
-                    Some(images)
+                    lanes.images_running += 1;
+                    Some(Lane::Images)
                 } else if !lanes.jobs[fast].is_empty() {
-                    lanes.streak += usize::from(images_waiting);
-                    Some(fast)
+                    lanes.streak += usize::from(images_ready);
+                    Some(Lane::Fast)
                 } else {
                     None
                 };
-            if let Some(job) = lane.and_then(|l| lanes.jobs[l].pop_front()) {
-                return Some(job);
+            if let Some(lane) = lane {
+                let job = lanes.jobs[lane as usize]
+                    .pop_front()
+                    .expect("checked non-empty");
+                return Some((job, lane));
             }
-            if !lanes.open {
+            if !lanes.open && lanes.jobs.iter().all(VecDeque::is_empty) {
                 return None;
             }
             lanes = self.ready.wait(lanes).expect("queue lock");
         }
+    }
+
+    /// An image job ended: its place among the image threads is free again.
+    fn image_done(&self) {
+        self.state.lock().expect("queue lock").images_running -= 1;
+        self.ready.notify_all();
     }
 }
 
@@ -246,25 +267,33 @@ impl Pool {
         (jobs, Duration::from_micros(mean))
     }
 
-    /// `workers` threads; at most `queue` jobs wait in each lane beyond the running ones, and none is
-    /// queued whose expected wait exceeds `max_wait` (or its own deadline).
-    pub fn new(workers: usize, queue: usize, max_wait: Duration) -> Self {
+    /// `workers` threads, of which image jobs may hold `image_threads` at once; at most `queue` jobs
+    /// wait in each lane beyond the running ones, and none is queued whose expected wait exceeds
+    /// `max_wait` (or its own deadline).
+    pub fn new(workers: usize, image_threads: usize, queue: usize, max_wait: Duration) -> Self {
+        let workers = workers.max(1);
+        let image_threads = image_threads.clamp(1, workers);
         let shared = Arc::new(Queue {
             state: Mutex::new(Lanes {
                 jobs: [VecDeque::new(), VecDeque::new()],
                 streak: 0,
                 open: true,
+                images_running: 0,
+                image_threads,
             }),
             ready: Condvar::new(),
         });
-        let handles = (0..workers.max(1))
+        let handles = (0..workers)
             .map(|i| {
                 let queue = shared.clone();
                 std::thread::Builder::new()
                     .name(format!("cknet-compute-{i}"))
                     .spawn(move || {
-                        while let Some(job) = queue.take() {
+                        while let Some((job, lane)) = queue.take() {
                             job();
+                            if lane == Lane::Images {
+                                queue.image_done();
+                            }
                         }
                     })
                     .expect("spawning a compute thread")
@@ -273,7 +302,8 @@ impl Pool {
         Self {
             queue: shared,
             workers: Mutex::new(handles),
-            threads: workers.max(1),
+            threads: workers,
+            image_threads,
             capacity: queue,
             closing: Arc::new(AtomicBool::new(false)),
             loads: Default::default(),
@@ -281,24 +311,22 @@ impl Pool {
         }
     }
 
-    /// The expected wait of a job queued now in `lane`: none while a thread is free. A fast job waits
-    /// for the fast jobs ahead and, when image jobs hold every thread, for the first of them to end
-    /// (a fraction of one's mean time); an image job waits for everything ahead of it.
+    /// The expected wait of a job queued now in `lane`. A fast job has the threads image jobs do
+    /// not hold: it waits for the fast jobs ahead beyond those, and for the first image job to end
+    /// when image jobs hold every thread. An image job has `image_threads`: it waits for the image
+    /// jobs ahead beyond those.
     fn expected_wait(&self, lane: Lane) -> Duration {
         let [fast, images] = &self.loads;
-        let threads = self.threads as u64;
+        let (threads, image_threads) = (self.threads as u64, self.image_threads as u64);
         let (nf, ni) = (fast.jobs() as u64, images.jobs() as u64);
-        if nf + ni < threads {
-            return Duration::ZERO;
-        }
         let (mf, mi) = (fast.mean_us(), images.mean_us());
         let us = match lane {
             Lane::Fast => {
-                let behind_images = if ni >= threads { mi / (threads + 1) } else { 0 };
-                (nf + 1).saturating_sub(threads.saturating_sub(ni.min(threads))) * mf / threads
-                    + behind_images
+                let free = threads - ni.min(image_threads);
+                let behind_images = if free == 0 { mi / (threads + 1) } else { 0 };
+                (nf + 1).saturating_sub(free) * mf / free.max(1) + behind_images
             }
-            Lane::Images => ((ni + 1).saturating_sub(threads) * mi + nf * mf) / threads,
+            Lane::Images => (ni + 1).saturating_sub(image_threads) * mi / image_threads,
         };
         Duration::from_micros(us)
     }
@@ -441,7 +469,7 @@ mod tests {
 
     #[tokio::test]
     async fn fast_jobs_pass_queued_image_jobs_but_do_not_starve_them() {
-        let pool = Arc::new(Pool::new(1, 64, Duration::from_secs(1)));
+        let pool = Arc::new(Pool::new(1, 1, 64, Duration::from_secs(1)));
         let order = Arc::new(Mutex::new(Vec::new()));
         // Teach the lanes their job times: images ~200 ms, fast ~1 ms.
         pool.run_in(Lane::Images, None, sleeper(200)).await.unwrap();
@@ -481,8 +509,43 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn image_jobs_leave_a_thread_to_fast_ones() {
+        // Two threads, image jobs may hold one: with image jobs queued, a fast job starts at once.
+        let pool = Arc::new(Pool::new(2, 1, 64, Duration::from_secs(5)));
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let spawn = |lane, name, ms| {
+            let (pool, job) = (pool.clone(), named(&order, name, ms));
+            tokio::spawn(async move { pool.run_in(lane, None, job).await })
+        };
+        let begun = Instant::now();
+        let images = [
+            spawn(Lane::Images, "image-1", 150),
+            spawn(Lane::Images, "image-2", 150),
+        ];
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let started = Instant::now();
+        pool.run(None, sleeper(1)).await.unwrap();
+        assert!(
+            started.elapsed() < Duration::from_millis(100),
+            "a fast job waited {:?} beside image jobs",
+            started.elapsed()
+        );
+        for j in images {
+            j.await.unwrap().unwrap();
+        }
+        // The image jobs ran one after the other, on one thread: 2 × 150 ms, not 150.
+        assert!(
+            begun.elapsed() >= Duration::from_millis(290),
+            "{:?}",
+            begun.elapsed()
+        );
+        assert_eq!(*order.lock().unwrap(), ["image-1", "image-2"]);
+        assert_eq!(pool.load().0, 0);
+    }
+
+    #[tokio::test]
     async fn each_lane_is_admitted_by_its_own_expected_wait() {
-        let pool = Arc::new(Pool::new(1, 64, Duration::from_millis(250)));
+        let pool = Arc::new(Pool::new(1, 1, 64, Duration::from_millis(250)));
         pool.run_in(Lane::Images, None, sleeper(200)).await.unwrap();
         pool.run(None, sleeper(1)).await.unwrap();
         let busy = {
@@ -513,7 +576,7 @@ mod tests {
 
     #[tokio::test]
     async fn jobs_are_shed_by_their_expected_wait_not_only_by_queue_length() {
-        let pool = Arc::new(Pool::new(1, 64, Duration::from_millis(150)));
+        let pool = Arc::new(Pool::new(1, 1, 64, Duration::from_millis(150)));
         // Teach the pool that a job takes about 100 ms; an idle pool admits at once.
         pool.run(None, sleeper(100)).await.unwrap();
         let busy = {

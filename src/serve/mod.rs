@@ -48,6 +48,8 @@ pub struct Limits {
     pub max_request_pixels: u64,
     /// Decoded image bytes all calls together may hold; a decode beyond it is `RESOURCE_EXHAUSTED`.
     pub decode_budget_bytes: u64,
+    /// Compute threads calls that decode PNG/JPEG images may hold at once [default: all but one].
+    pub image_threads: Option<usize>,
 }
 
 impl Default for Limits {
@@ -63,6 +65,7 @@ impl Default for Limits {
             // 200 camera frames of 600×400 (100 states of c = 2).
             max_request_pixels: 48_000_000,
             decode_budget_bytes: 256 << 20,
+            image_threads: None,
         }
     }
 }
@@ -141,6 +144,10 @@ pub async fn serve(
 ) -> Result<(), Error> {
     let pool = Arc::new(engine::Pool::new(
         options.workers,
+        options
+            .limits
+            .image_threads
+            .unwrap_or_else(|| engine::default_image_threads(options.workers)),
         options.limits.queue,
         options.limits.max_queue_wait,
     ));
