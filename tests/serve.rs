@@ -1001,6 +1001,10 @@ async fn metrics_count_calls_by_method_and_status() {
         })
         .await;
     assert!(bad.is_err());
+    client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap();
 
     let (status, text) = http_get(metrics_addr, "/metrics").await;
     assert!(status.contains("200"), "{status}");
@@ -1028,7 +1032,18 @@ async fn metrics_count_calls_by_method_and_status() {
         sample(&text, "cknet_in_flight_requests", &encode),
         Some(0.0)
     );
-    assert_eq!(sample(&text, "cknet_pool_jobs", &[]), Some(0.0));
+    // A call answered without the pool has no pool times.
+    assert_eq!(requests("GetModelInfo", "OK"), Some(1.0));
+    let info = ["method=\"GetModelInfo\""];
+    assert_eq!(sample(&text, "cknet_compute_seconds_count", &info), None);
+    for lane in ["lane=\"fast\"", "lane=\"images\""] {
+        assert_eq!(
+            sample(&text, "cknet_pool_jobs", &[lane]),
+            Some(0.0),
+            "{text}"
+        );
+    }
+    assert!(sample(&text, "cknet_pool_mean_job_seconds", &["lane=\"fast\""]).unwrap() > 0.0);
     assert_eq!(
         sample(
             &text,

@@ -114,6 +114,13 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
         _ => None,
     };
+    if let Some(n) = args.image_threads {
+        anyhow::ensure!(
+            (1..=args.workers.max(1)).contains(&n),
+            "--image-threads must be within 1..=--workers ({}), got {n}",
+            args.workers.max(1)
+        );
+    }
     let options = ServeOptions {
         limits: Limits {
             max_horizon: args.max_horizon,

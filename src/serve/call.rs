@@ -80,10 +80,12 @@ impl Call {
         let micros = elapsed.as_micros() as u64;
         let (queue_us, compute_us) = self.times.get();
         let (method, id) = (self.method, self.id.as_str());
-        let pool_times = Some((
-            std::time::Duration::from_micros(queue_us),
-            std::time::Duration::from_micros(compute_us),
-        ));
+        let pool_times = self.times.any().then(|| {
+            (
+                std::time::Duration::from_micros(queue_us),
+                std::time::Duration::from_micros(compute_us),
+            )
+        });
         let code = result
             .as_ref()
             .map_or_else(|e| e.code(), |_| tonic::Code::Ok);

@@ -151,13 +151,13 @@ impl ModelShape {
 
 /// Validated input states, `count` of them. Tensors arrive as values; images are only checked for
 /// count here and are decoded and preprocessed by [`States::resolve`], on a compute thread.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct States {
     pub count: usize,
     source: StatesSource,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 enum StatesSource {
     Values(Vec<f32>),
     Images {

@@ -109,16 +109,23 @@ type Job = Box<dyn FnOnce() + Send>;
 /// Microseconds a call's pool jobs spent waiting for a thread and running, summed over its jobs.
 #[derive(Debug, Default)]
 pub struct JobTimes {
+    jobs: AtomicU64,
     queue_us: AtomicU64,
     compute_us: AtomicU64,
 }
 
 impl JobTimes {
     fn add(&self, queued: Duration, ran: Duration) {
+        self.jobs.fetch_add(1, Ordering::Relaxed);
         self.queue_us
             .fetch_add(queued.as_micros() as u64, Ordering::Relaxed);
         self.compute_us
             .fetch_add(ran.as_micros() as u64, Ordering::Relaxed);
+    }
+
+    /// Whether any pool job of the call ran (calls answered on the runtime have no pool times).
+    pub fn any(&self) -> bool {
+        self.jobs.load(Ordering::Relaxed) > 0
     }
 
     /// (queue µs, compute µs).
@@ -140,8 +147,6 @@ pub struct Pool {
     queue: Arc<Queue>,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
     threads: usize,
-    /// Threads image jobs may hold at once.
-    image_threads: usize,
     capacity: usize,
     closing: Arc<AtomicBool>,
     /// Per lane ([`Lane`] as index).
@@ -153,6 +158,8 @@ pub struct Pool {
 struct Queue {
     state: Mutex<Lanes>,
     ready: Condvar,
+    /// Threads image jobs may hold at once.
+    image_threads: usize,
 }
 
 struct Lanes {
@@ -161,7 +168,6 @@ struct Lanes {
     streak: usize,
     open: bool,
     images_running: usize,
-    image_threads: usize,
 }
 
 impl Queue {
@@ -171,7 +177,7 @@ impl Queue {
         loop {
             let (fast, images) = (Lane::Fast as usize, Lane::Images as usize);
             let images_ready =
-                !lanes.jobs[images].is_empty() && lanes.images_running < lanes.image_threads;
+                !lanes.jobs[images].is_empty() && lanes.images_running < self.image_threads;
             let lane =
                 if images_ready && (lanes.jobs[fast].is_empty() || lanes.streak >= FAST_STREAK) {
                     lanes.streak = 0;
@@ -254,17 +260,10 @@ impl Load {
 }
 
 impl Pool {
-    /// Jobs in the pool now (queued or running, both lanes) and the moving average of a job's run
-    /// time over both.
-    pub fn load(&self) -> (usize, Duration) {
-        let jobs: usize = self.loads.iter().map(|l| l.jobs()).sum();
-        let mean = self
-            .loads
-            .iter()
-            .map(|l| l.mean_job_us.load(Ordering::Relaxed))
-            .max()
-            .unwrap_or(0);
-        (jobs, Duration::from_micros(mean))
+    /// Jobs of `lane` in the pool now (queued or running) and the moving average of their run time.
+    pub fn load(&self, lane: Lane) -> (usize, Duration) {
+        let load = &self.loads[lane as usize];
+        (load.jobs(), Duration::from_micros(load.mean_us()))
     }
 
     /// `workers` threads, of which image jobs may hold `image_threads` at once; at most `queue` jobs
@@ -279,9 +278,9 @@ impl Pool {
                 streak: 0,
                 open: true,
                 images_running: 0,
-                image_threads,
             }),
             ready: Condvar::new(),
+            image_threads,
         });
         let handles = (0..workers)
             .map(|i| {
@@ -303,7 +302,6 @@ impl Pool {
             queue: shared,
             workers: Mutex::new(handles),
             threads: workers,
-            image_threads,
             capacity: queue,
             closing: Arc::new(AtomicBool::new(false)),
             loads: Default::default(),
@@ -317,7 +315,7 @@ impl Pool {
     /// jobs ahead beyond those.
     fn expected_wait(&self, lane: Lane) -> Duration {
         let [fast, images] = &self.loads;
-        let (threads, image_threads) = (self.threads as u64, self.image_threads as u64);
+        let (threads, image_threads) = (self.threads as u64, self.queue.image_threads as u64);
         let (nf, ni) = (fast.jobs() as u64, images.jobs() as u64);
         let (mf, mi) = (fast.mean_us(), images.mean_us());
         let us = match lane {
@@ -505,7 +503,7 @@ mod tests {
             ],
             "fast jobs first, but at most FAST_STREAK in a row while an image job waits"
         );
-        assert_eq!(pool.load().0, 0);
+        assert_eq!(pool.load(Lane::Fast).0 + pool.load(Lane::Images).0, 0);
     }
 
     #[tokio::test]
@@ -540,7 +538,7 @@ mod tests {
             begun.elapsed()
         );
         assert_eq!(*order.lock().unwrap(), ["image-1", "image-2"]);
-        assert_eq!(pool.load().0, 0);
+        assert_eq!(pool.load(Lane::Fast).0 + pool.load(Lane::Images).0, 0);
     }
 
     #[tokio::test]
@@ -602,13 +600,13 @@ mod tests {
         second.await.unwrap().unwrap();
         pool.run(None, sleeper(1)).await.unwrap();
         // Every place was given back, shed jobs' included.
-        assert_eq!(pool.load().0, 0);
+        assert_eq!(pool.load(Lane::Fast).0 + pool.load(Lane::Images).0, 0);
         // A job refused after shutdown gives its place back too.
         pool.shutdown();
         assert!(matches!(
             pool.run(None, sleeper(1)).await,
             Err(ServeError::Unavailable)
         ));
-        assert_eq!(pool.load().0, 0);
+        assert_eq!(pool.load(Lane::Fast).0 + pool.load(Lane::Images).0, 0);
     }
 }

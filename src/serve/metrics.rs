@@ -2,9 +2,9 @@
 //! method and status, their latency, queue and compute time, calls in flight, shed work, the compute
 //! pool's load and the served model.
 
-use super::engine::Pool;
+use super::engine::{Lane, Pool};
 use prometheus::{
-    Encoder, Gauge, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Encoder, GaugeVec, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
     Registry, TextEncoder,
 };
 use std::sync::Arc;
@@ -24,8 +24,8 @@ pub struct Metrics {
     compute: HistogramVec,
     in_flight: IntGaugeVec,
     shed: IntCounterVec,
-    pool_jobs: IntGauge,
-    pool_mean_job: Gauge,
+    pool_jobs: IntGaugeVec,
+    pool_mean_job: GaugeVec,
 }
 
 /// A call in flight, counted until dropped.
@@ -79,14 +79,20 @@ impl Metrics {
             &["method"],
         )
         .expect("valid metric");
-        let pool_jobs = IntGauge::new(
-            "cknet_pool_jobs",
-            "Jobs in the compute pool, queued or running.",
+        let pool_jobs = IntGaugeVec::new(
+            Opts::new(
+                "cknet_pool_jobs",
+                "Jobs in the compute pool, queued or running, by lane (fast, images).",
+            ),
+            &["lane"],
         )
         .expect("valid metric");
-        let pool_mean_job = Gauge::new(
-            "cknet_pool_mean_job_seconds",
-            "Moving average of a pool job's run time (what shedding by expected wait uses).",
+        let pool_mean_job = GaugeVec::new(
+            Opts::new(
+                "cknet_pool_mean_job_seconds",
+                "Moving average of a pool job's run time by lane (what shedding by expected wait uses).",
+            ),
+            &["lane"],
         )
         .expect("valid metric");
         let labels: Vec<&str> = model_labels.iter().map(|(k, _)| *k).collect();
@@ -159,9 +165,13 @@ impl Metrics {
 
     /// The text exposition format, with the pool's load read now.
     pub fn render(&self, pool: &Pool) -> String {
-        let (jobs, mean_job) = pool.load();
-        self.pool_jobs.set(jobs as i64);
-        self.pool_mean_job.set(mean_job.as_secs_f64());
+        for (lane, name) in [(Lane::Fast, "fast"), (Lane::Images, "images")] {
+            let (jobs, mean_job) = pool.load(lane);
+            self.pool_jobs.with_label_values(&[name]).set(jobs as i64);
+            self.pool_mean_job
+                .with_label_values(&[name])
+                .set(mean_job.as_secs_f64());
+        }
         let mut out = Vec::new();
         TextEncoder::new()
             .encode(&self.registry.gather(), &mut out)

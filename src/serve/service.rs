@@ -824,9 +824,11 @@ fn control_step(
     token: &CancelToken,
 ) -> Result<pb::Action> {
     let mut state = None;
-    // An error here ends the session, so a frame taken from the backlog need not go back.
-    while let Some(frame) = session.backlog.pop_front() {
-        let plane = frame.resolve(decode, &|| token.stopped())?;
+    // A frame leaves the backlog once it is in the stack: one whose decode is refused for lack of
+    // budget (answered stale) is tried again with the next frame.
+    while let Some(frame) = session.backlog.front() {
+        let plane = frame.clone().resolve(decode, &|| token.stopped())?;
+        session.backlog.pop_front();
         state = Some(session.planes.push(plane));
     }
     let state =

@@ -351,12 +351,13 @@ impl Run {
     /// checkpoint a crash leaves has its optimiser state beside it.
     pub fn save(&mut self) -> Result<()> {
         let step = self.adam.step;
+        let wall_seconds = self.wall_seconds();
         let p = &mut self.provenance;
         p.steps = step;
         p.converged = self.converged;
         p.val_loss = self.latest_val.or(p.val_loss);
         p.created_unix = unix_now();
-        p.wall_seconds = self.wall_before + self.started.elapsed().as_secs_f64();
+        p.wall_seconds = wall_seconds;
         let optim_path = self.out.join(optimizer_file(step));
         let bytes = checkpoint::encode_tensors(
             &self.adam.state(),
