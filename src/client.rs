@@ -40,8 +40,9 @@ fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::serve::conv
 }
 
 impl RemoteController {
-    /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task`.
-    pub fn connect(addr: &str, task: &Task, method: Method) -> Result<Self> {
+    /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task` on the served
+    /// model `model` (`""`: the daemon's default).
+    pub fn connect(addr: &str, model: &str, task: &Task, method: Method) -> Result<Self> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -60,7 +61,9 @@ impl RemoteController {
                 .map_err(transport)?;
             let mut client = CknetClient::new(channel);
             let info = client
-                .get_model_info(pb::GetModelInfoRequest {})
+                .get_model_info(pb::GetModelInfoRequest {
+                    model: model.to_string(),
+                })
                 .await
                 .map_err(transport)?
                 .into_inner();
@@ -109,6 +112,7 @@ impl RemoteController {
             iterations,
             seed,
             warm_start: None,
+            model: model.to_string(),
         };
         Ok(Self {
             runtime,
@@ -206,8 +210,8 @@ pub struct SessionController {
 }
 
 impl SessionController {
-    pub fn connect(addr: &str, task: &Task, method: Method) -> Result<Self> {
-        let plan = RemoteController::connect(addr, task, method)?;
+    pub fn connect(addr: &str, model: &str, task: &Task, method: Method) -> Result<Self> {
+        let plan = RemoteController::connect(addr, model, task, method)?;
         Ok(Self {
             preprocess: plan.stack.preprocess(),
             setup: plan.request,

@@ -288,9 +288,9 @@ fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
     };
     let task = Task::default_for(cknet::env::EnvKind::MountainCar, 30);
     let plan =
-        cknet::client::RemoteController::connect(&addr, &task, Method::Cem(settings)).unwrap();
+        cknet::client::RemoteController::connect(&addr, "", &task, Method::Cem(settings)).unwrap();
     let session =
-        cknet::client::SessionController::connect(&addr, &task, Method::Cem(settings)).unwrap();
+        cknet::client::SessionController::connect(&addr, "", &task, Method::Cem(settings)).unwrap();
     let controllers: Vec<Box<dyn cknet::control::episode::Controller>> =
         vec![Box::new(plan), Box::new(session)];
     for (i, mut controller) in controllers.into_iter().enumerate() {

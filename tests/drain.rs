@@ -18,7 +18,7 @@ async fn drain_ends_within_its_timeout_despite_idle_silent_and_busy_connections(
     .await;
     // An idle client that made one call and keeps its connection.
     let mut idle = server.client().await;
-    idle.get_model_info(pb::GetModelInfoRequest {})
+    idle.get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap();
     // A TCP connection that never says anything.
@@ -59,8 +59,12 @@ async fn connections_beyond_the_cap_wait_until_one_closes() {
     })
     .await;
     let (mut a, mut b) = (server.client().await, server.client().await);
-    a.get_model_info(pb::GetModelInfoRequest {}).await.unwrap();
-    b.get_model_info(pb::GetModelInfoRequest {}).await.unwrap();
+    a.get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap();
+    b.get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap();
     // A third connection is accepted by the kernel but not served while two are open.
     let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
         .unwrap()
@@ -68,7 +72,7 @@ async fn connections_beyond_the_cap_wait_until_one_closes() {
     let third = endpoint.connect_lazy();
     let mut c = pb::cknet_client::CknetClient::new(third);
     let status = c
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap_err();
     assert!(
@@ -81,7 +85,7 @@ async fn connections_beyond_the_cap_wait_until_one_closes() {
     drop(a);
     let started = Instant::now();
     loop {
-        match c.get_model_info(pb::GetModelInfoRequest {}).await {
+        match c.get_model_info(pb::GetModelInfoRequest::default()).await {
             Ok(_) => break,
             Err(e) if started.elapsed() < Duration::from_secs(5) => {
                 let _ = e;
@@ -122,7 +126,7 @@ async fn a_connection_that_never_speaks_is_closed_and_frees_its_place() {
     let mut client = server.client().await;
     tokio::time::timeout(
         Duration::from_secs(3),
-        client.get_model_info(pb::GetModelInfoRequest {}),
+        client.get_model_info(pb::GetModelInfoRequest::default()),
     )
     .await
     .expect("the freed place was not given to the next client")

@@ -21,6 +21,7 @@ async fn a_grpc_timeout_too_large_to_represent_means_no_deadline() {
         let mut req = tonic::Request::new(pb::DecodeRequest {
             latent: Some(convert::tensor(&[4], &[0.1; 4])),
             format: 0,
+            ..Default::default()
         });
         req.metadata_mut()
             .insert("grpc-timeout", raw.parse().unwrap());
@@ -155,7 +156,7 @@ async fn the_bearer_scheme_is_case_insensitive() {
         ("Basic s3cret", false),
         ("Bearer", false),
     ] {
-        let mut req = tonic::Request::new(pb::GetModelInfoRequest {});
+        let mut req = tonic::Request::new(pb::GetModelInfoRequest::default());
         req.metadata_mut()
             .insert("authorization", value.parse().unwrap());
         let reply = client.get_model_info(req).await;
@@ -189,6 +190,7 @@ async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
                 images: images.into_iter().map(bytes::Bytes::from).collect(),
             })),
         }),
+        ..Default::default()
     };
     client
         .encode(encode(vec![jpeg.clone(), jpeg.clone()]))
@@ -254,6 +256,7 @@ async fn errors_do_not_echo_unbounded_input() {
                 ..Default::default()
             }),
             format: 0,
+            ..Default::default()
         })
         .await
         .unwrap_err();

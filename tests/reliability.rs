@@ -282,11 +282,12 @@ async fn oversized_messages_are_refused() {
     let big = pb::DecodeRequest {
         latent: Some(convert::tensor(&[20_000, 4], &vec![0.0; 80_000])),
         format: 0,
+        ..Default::default()
     };
     let err = client.decode(big).await.unwrap_err();
     assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
     assert!(client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .is_ok());
     server.shutdown().await;
@@ -313,7 +314,7 @@ async fn tls_with_a_self_signed_certificate() {
         .unwrap();
     let mut client = pb::cknet_client::CknetClient::new(channel);
     let info = client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -334,7 +335,7 @@ async fn tls_with_a_self_signed_certificate() {
     // Plain text to a TLS port does not get an answer.
     let mut plain = server.client().await;
     assert!(plain
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .is_err());
     server.shutdown().await;
@@ -355,6 +356,7 @@ async fn shutdown_under_load_completes_or_refuses_every_call_within_the_drain_ti
                 let request = pb::DecodeRequest {
                     latent: Some(convert::tensor(&[128, 4], &vec![0.01 * i as f32; 512])),
                     format: 0,
+                    ..Default::default()
                 };
                 tokio::time::timeout(Duration::from_secs(10), c.decode(request)).await
             })

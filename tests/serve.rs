@@ -91,7 +91,7 @@ async fn model_info_health_and_reflection() {
     let server = start(ServeOptions::default()).await;
     let mut client = server.client().await;
     let info = client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -160,6 +160,7 @@ async fn encode_decode_and_predict_match_the_model() {
             frames: Some(pb::Frames {
                 source: Some(pb::frames::Source::Tensor(tensor(&[2, 2, 16, 16], &states))),
             }),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -172,6 +173,7 @@ async fn encode_decode_and_predict_match_the_model() {
         .decode(pb::DecodeRequest {
             latent: Some(tensor(&[2, l], &z)),
             format: pb::FrameFormat::F32 as i32,
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -221,6 +223,7 @@ async fn encode_decode_and_predict_match_the_model() {
         .decode(pb::DecodeRequest {
             latent: Some(tensor(&[l], &z[..l])),
             format: pb::FrameFormat::Png as i32,
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -393,6 +396,7 @@ async fn bad_input_gets_invalid_argument_naming_the_field() {
                 images: list.into_iter().map(bytes::Bytes::from).collect(),
             })),
         }),
+        ..Default::default()
     };
     let ok = client
         .encode(images(vec![png.clone(), png.clone()]))
@@ -424,6 +428,7 @@ async fn bad_input_gets_invalid_argument_naming_the_field() {
                 ..Default::default()
             }),
             format: 0,
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -444,11 +449,11 @@ async fn auth_rejects_a_missing_or_wrong_token() {
     .await;
     let mut client = server.client().await;
     let err = client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);
-    let mut wrong = tonic::Request::new(pb::GetModelInfoRequest {});
+    let mut wrong = tonic::Request::new(pb::GetModelInfoRequest::default());
     wrong
         .metadata_mut()
         .insert("authorization", "Bearer nope".parse().unwrap());
@@ -456,7 +461,7 @@ async fn auth_rejects_a_missing_or_wrong_token() {
         client.get_model_info(wrong).await.unwrap_err().code(),
         Code::Unauthenticated
     );
-    let mut right = tonic::Request::new(pb::GetModelInfoRequest {});
+    let mut right = tonic::Request::new(pb::GetModelInfoRequest::default());
     right
         .metadata_mut()
         .insert("authorization", "Bearer s3cret".parse().unwrap());
@@ -469,6 +474,7 @@ fn slow_decode() -> pb::DecodeRequest {
     pb::DecodeRequest {
         latent: Some(tensor(&[256, 4], &ramp(256 * 4, 1.0))),
         format: 0,
+        ..Default::default()
     }
 }
 
@@ -520,7 +526,7 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
     let mut client = server.client().await;
     let model = server.model.clone();
     let m = client
-        .get_system_matrices(pb::GetSystemMatricesRequest {})
+        .get_system_matrices(pb::GetSystemMatricesRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -530,7 +536,10 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
     assert_eq!(m.dt, model.config.model.dt);
 
     let e = client
-        .get_eigenvalues(pb::GetEigenvaluesRequest { eigenvectors: true })
+        .get_eigenvalues(pb::GetEigenvaluesRequest {
+            eigenvectors: true,
+            ..Default::default()
+        })
         .await
         .unwrap()
         .into_inner();
@@ -567,7 +576,7 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
     assert!(plain.eigenvalues[0].eigenvector_re.is_empty());
 
     let c = client
-        .get_controllability(pb::GetControllabilityRequest {})
+        .get_controllability(pb::GetControllabilityRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -617,6 +626,7 @@ async fn a_cancelled_stream_frees_the_compute_thread() {
         client.decode(pb::DecodeRequest {
             latent: Some(tensor(&[4], &[0.0; 4])),
             format: 0,
+            ..Default::default()
         }),
     )
     .await
@@ -660,7 +670,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
     let server = common::start_model(plannable_model(), ServeOptions::default()).await;
     let mut client = server.client().await;
     let info = client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -797,6 +807,7 @@ async fn raw_rgb_frames_encode_as_their_png_images_do() {
         frames: Some(pb::Frames {
             source: Some(source),
         }),
+        ..Default::default()
     };
     let pngs = frames
         .iter()
@@ -989,6 +1000,7 @@ async fn metrics_count_calls_by_method_and_status() {
                 frames: Some(pb::Frames {
                     source: Some(pb::frames::Source::Tensor(frames.clone())),
                 }),
+                ..Default::default()
             })
             .await
             .unwrap();
@@ -1002,7 +1014,7 @@ async fn metrics_count_calls_by_method_and_status() {
         .await;
     assert!(bad.is_err());
     client
-        .get_model_info(pb::GetModelInfoRequest {})
+        .get_model_info(pb::GetModelInfoRequest::default())
         .await
         .unwrap();
 
@@ -1146,6 +1158,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
                 &ramp(512, 0.0),
             ))),
         }),
+        ..Default::default()
     };
     while !busy.is_finished() {
         // A unary call shed meanwhile says why, and when to retry (AIP-193 details).
@@ -1195,6 +1208,7 @@ async fn calls_carry_a_request_id_and_their_queue_and_compute_times() {
         frames: Some(pb::Frames {
             source: Some(pb::frames::Source::Tensor(frames)),
         }),
+        ..Default::default()
     });
     req.metadata_mut()
         .insert("x-request-id", "controller-7".parse().unwrap());
@@ -1212,7 +1226,10 @@ async fn calls_carry_a_request_id_and_their_queue_and_compute_times() {
     let ids: Vec<String> = model_info_ids(&mut client).await;
     assert!(!ids[0].is_empty() && ids[0] != ids[1], "{ids:?}");
     // Errors carry it too.
-    let mut bad = tonic::Request::new(pb::EncodeRequest { frames: None });
+    let mut bad = tonic::Request::new(pb::EncodeRequest {
+        frames: None,
+        ..Default::default()
+    });
     bad.metadata_mut()
         .insert("x-request-id", "bad-1".parse().unwrap());
     let status = client.encode(bad).await.unwrap_err();
@@ -1227,7 +1244,7 @@ async fn model_info_ids(
     let mut ids = Vec::new();
     for _ in 0..2 {
         let reply = client
-            .get_model_info(pb::GetModelInfoRequest {})
+            .get_model_info(pb::GetModelInfoRequest::default())
             .await
             .unwrap();
         ids.push(

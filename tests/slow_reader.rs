@@ -96,6 +96,7 @@ async fn zero_window_readers_do_not_stall_the_compute_threads() {
                 frames: Some(pb::Frames {
                     source: Some(pb::frames::Source::Tensor(frames)),
                 }),
+                ..Default::default()
             }),
         )
         .await

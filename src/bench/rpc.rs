@@ -3,6 +3,7 @@
 use crate::checkpoint::Checkpoint;
 use crate::infer::Inference;
 use crate::serve::pb::{self, cknet_client::CknetClient};
+use crate::serve::repository::Repository;
 use crate::serve::{convert, serve, Limits, ServeOptions};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
@@ -47,7 +48,8 @@ async fn start(model_path: &Path, options: ServeOptions) -> Result<Harness> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(serve(model.clone(), options, listener, async {
+    let models = Arc::new(Repository::single(model.clone()));
+    let server = tokio::spawn(serve(models, options, listener, async {
         let _ = rx.await;
     }));
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
@@ -167,6 +169,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
                     &frame,
                 ))),
             }),
+            ..Default::default()
         };
         let tasks: Vec<_> = (0..clients)
             .map(|i| {

@@ -172,6 +172,10 @@ pub struct ControlArgs {
     /// of a Plan call with the whole frame stack per step.
     #[arg(long, requires = "server")]
     pub session: bool,
+    /// With --server: which of the daemon's models to plan with (`cknet serve --model-dir`)
+    /// [default: the daemon's default].
+    #[arg(long, requires = "server", default_value = "")]
+    pub server_model: String,
     /// Planner [default: cem for mountaincar (its energy cost), lqr for cartpole].
     #[arg(long, value_enum)]
     pub planner: Option<PlannerKind>,
@@ -226,12 +230,12 @@ pub fn control(args: ControlArgs) -> Result<()> {
         .server
     {
         Some(addr) if args.session => {
-            let remote = SessionController::connect(addr, &task, method)?;
+            let remote = SessionController::connect(addr, &args.server_model, &task, method)?;
             let m = remote.model.clone();
             (Box::new(remote), m.readout_names, m.name, m.env)
         }
         Some(addr) => {
-            let remote = RemoteController::connect(addr, &task, method)?;
+            let remote = RemoteController::connect(addr, &args.server_model, &task, method)?;
             let m = remote.model.clone();
             (Box::new(remote), m.readout_names, m.name, m.env)
         }

@@ -1,7 +1,6 @@
 //! `cknet serve` and `cknet health`.
 
-use crate::checkpoint::Checkpoint;
-use crate::infer::Inference;
+use crate::serve::repository::Repository;
 use crate::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use anyhow::{Context, Result};
 use std::net::SocketAddr;
@@ -22,9 +21,23 @@ pub const DEFAULT_MODEL: &str = concat!(
 grpcurl -plaintext 127.0.0.1:50051 list\n  grpcurl -plaintext 127.0.0.1:50051 cknet.v1.Cknet/GetModelInfo"
 )]
 pub struct ServeArgs {
-    /// Checkpoint to serve [default: models/mountaincar.safetensors of this crate].
-    #[arg(long, env = "CKNET_MODEL")]
+    /// Checkpoint to serve [default: models/mountaincar.safetensors of this crate]. Requests reach it
+    /// by its file stem or by naming no model.
+    #[arg(long, env = "CKNET_MODEL", conflicts_with = "model_dir")]
     pub model: Option<PathBuf>,
+    /// Serve every *.safetensors checkpoint in this folder, each under its file stem (the `model`
+    /// field of a request; `ListModels` names them). Files that appear, change or go are picked up
+    /// by the reload.
+    #[arg(long, env = "CKNET_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// With --model-dir: the model of requests that name none [default: the first by name].
+    #[arg(long, env = "CKNET_DEFAULT_MODEL", requires = "model_dir")]
+    pub default_model: Option<String>,
+    /// Seconds between looks at the model files; a changed file is loaded beside the old version and
+    /// swapped in atomically (calls in flight finish on the old one), a file that fails to load leaves
+    /// the old version serving. 0: only on SIGHUP, which always reloads.
+    #[arg(long, env = "CKNET_RELOAD_INTERVAL", default_value_t = 2.0)]
+    pub reload_interval: f64,
     /// Listen address; loopback unless you say otherwise.
     #[arg(long, env = "CKNET_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
@@ -94,13 +107,19 @@ fn seconds(value: f64, flag: &str) -> Result<Duration> {
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
-    let path = args
-        .model
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
-    let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)
-        .with_context(|| format!("loading the model to serve ({})", path.display()))?;
-    let model = Arc::new(Inference::from_checkpoint(ckpt)?);
+    let models = Arc::new(match &args.model_dir {
+        Some(dir) => Repository::open_dir(dir, args.default_model.as_deref())
+            .with_context(|| format!("loading the models to serve ({})", dir.display()))?,
+        None => {
+            let path = args
+                .model
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
+            Repository::open_file(&path)
+                .with_context(|| format!("loading the model to serve ({})", path.display()))?
+        }
+    });
+    let reload_interval = seconds(args.reload_interval, "--reload-interval")?;
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     let auth_token = args
         .auth_token_file
@@ -147,6 +166,8 @@ pub fn serve(args: ServeArgs) -> Result<()> {
                     .with_context(|| format!("binding --metrics-addr {addr}"))
             })
             .transpose()?,
+        reload_interval: (!reload_interval.is_zero()).then_some(reload_interval),
+        reload_on_sighup: true,
         ..ServeOptions::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -156,7 +177,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         let listener = tokio::net::TcpListener::bind(args.addr)
             .await
             .with_context(|| format!("binding {}", args.addr))?;
-        run_server(model, options, listener, shutdown_signal()).await?;
+        run_server(models, options, listener, shutdown_signal()).await?;
         Ok(())
     });
     // Dropping a runtime waits for its blocking tasks without limit; the drain is already bounded.

@@ -1,6 +1,7 @@
 //! The daemon's errors and their one mapping to gRPC statuses, with AIP-193 details: every status
 //! carries a `google.rpc.ErrorInfo` (reason, domain `cknet.v1`), INVALID_ARGUMENT a `BadRequest`
-//! naming the field, RESOURCE_EXHAUSTED a `RetryInfo` with the delay worth waiting.
+//! naming the field, RESOURCE_EXHAUSTED a `RetryInfo` with the delay worth waiting, NOT_FOUND (an
+//! unknown model) a `ResourceInfo`.
 
 use std::time::Duration;
 use tonic::{Code, Status};
@@ -16,6 +17,9 @@ pub enum ServeError {
     InvalidArgument { field: String, reason: String },
     #[error("{0}")]
     FailedPrecondition(String),
+    /// A request names a model the daemon does not serve.
+    #[error("model `{name}` is not served here; this daemon serves: {known}")]
+    ModelNotFound { name: String, known: String },
     #[error("server busy: {reason}")]
     ResourceExhausted {
         reason: String,
@@ -52,6 +56,7 @@ impl ServeError {
         match self {
             ServeError::InvalidArgument { .. } => Code::InvalidArgument,
             ServeError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ServeError::ModelNotFound { .. } => Code::NotFound,
             ServeError::ResourceExhausted { .. } => Code::ResourceExhausted,
             ServeError::Cancelled => Code::Cancelled,
             ServeError::DeadlineExceeded(_) => Code::DeadlineExceeded,
@@ -65,6 +70,7 @@ impl ServeError {
         match self {
             ServeError::InvalidArgument { .. } => "INVALID_FIELD",
             ServeError::FailedPrecondition(_) => "FAILED_PRECONDITION",
+            ServeError::ModelNotFound { .. } => "MODEL_NOT_FOUND",
             ServeError::ResourceExhausted { .. } => "OVERLOADED",
             ServeError::Cancelled => "CANCELLED",
             ServeError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
@@ -115,6 +121,9 @@ impl From<ServeError> for Status {
             }
             ServeError::ResourceExhausted { retry_after, .. } => {
                 details.set_retry_info(Some(*retry_after));
+            }
+            ServeError::ModelNotFound { name, known } => {
+                details.set_resource_info("cknet.v1.Model", name, "", format!("served: {known}"));
             }
             _ => {}
         }

@@ -26,7 +26,23 @@ pub struct Metrics {
     shed: IntCounterVec,
     pool_jobs: IntGaugeVec,
     pool_mean_job: GaugeVec,
+    model_info: IntGaugeVec,
+    reloads: IntCounterVec,
 }
+
+/// The labels of `cknet_model_info`, one series per served model.
+pub const MODEL_LABELS: [&str; 10] = [
+    "model",
+    "default",
+    "name",
+    "sha256",
+    "env",
+    "encoder",
+    "latent",
+    "controls",
+    "steps",
+    "cknet_version",
+];
 
 /// A call in flight, counted until dropped.
 pub struct InFlight(IntGauge);
@@ -38,8 +54,8 @@ impl Drop for InFlight {
 }
 
 impl Metrics {
-    /// The daemon's metrics; `model_labels` become the `cknet_model_info` gauge's labels.
-    pub fn new(model_labels: &[(&str, String)]) -> Arc<Self> {
+    /// The daemon's metrics (the served models are set with [`Metrics::set_models`]).
+    pub fn new() -> Arc<Self> {
         let registry = Registry::new();
         let counter = |name: &str, help: &str, labels: &[&str]| {
             let c = IntCounterVec::new(Opts::new(name, help), labels).expect("valid metric");
@@ -95,19 +111,24 @@ impl Metrics {
             &["lane"],
         )
         .expect("valid metric");
-        let labels: Vec<&str> = model_labels.iter().map(|(k, _)| *k).collect();
+        let reloads = counter(
+            "cknet_model_reloads_total",
+            "Checkpoint files looked at again by a reload, by outcome (loaded, removed, failed).",
+            &["outcome"],
+        );
         let model_info = IntGaugeVec::new(
-            Opts::new("cknet_model_info", "The served model (always 1)."),
-            &labels,
+            Opts::new(
+                "cknet_model_info",
+                "One series per served model (always 1; `default` says which one requests naming no model get).",
+            ),
+            &MODEL_LABELS,
         )
         .expect("valid metric");
-        let values: Vec<&str> = model_labels.iter().map(|(_, v)| v.as_str()).collect();
-        model_info.with_label_values(&values).set(1);
         for m in [
             Box::new(in_flight.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(pool_jobs.clone()),
             Box::new(pool_mean_job.clone()),
-            Box::new(model_info),
+            Box::new(model_info.clone()),
         ] {
             registry.register(m).expect("unique");
         }
@@ -121,7 +142,25 @@ impl Metrics {
             shed,
             pool_jobs,
             pool_mean_job,
+            model_info,
+            reloads,
         })
+    }
+
+    /// Replaces the `cknet_model_info` series: one per model, its labels in [`MODEL_LABELS`] order.
+    pub fn set_models(&self, models: &[[String; MODEL_LABELS.len()]]) {
+        self.model_info.reset();
+        for labels in models {
+            let values: Vec<&str> = labels.iter().map(String::as_str).collect();
+            self.model_info.with_label_values(&values).set(1);
+        }
+    }
+
+    /// Counts what a reload did with the files it looked at.
+    pub fn reloaded(&self, loaded: usize, removed: usize, failed: usize) {
+        for (outcome, n) in [("loaded", loaded), ("removed", removed), ("failed", failed)] {
+            self.reloads.with_label_values(&[outcome]).inc_by(n as u64);
+        }
     }
 
     /// Counts a call of `method` in flight until the guard is dropped.

@@ -15,9 +15,10 @@ pub mod images;
 pub mod incoming;
 pub mod metrics;
 pub mod pb;
+pub mod repository;
 pub mod service;
 
-use crate::infer::Inference;
+use repository::{Repository, Served};
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
@@ -88,6 +89,11 @@ pub struct ServeOptions {
     pub first_byte_timeout: Duration,
     /// Where `GET /metrics` (Prometheus text format) is answered; none: no metrics endpoint.
     pub metrics_listener: Option<Arc<std::net::TcpListener>>,
+    /// How often the model files are looked at for changes; none: only on SIGHUP (if enabled).
+    pub reload_interval: Option<Duration>,
+    /// Reload the models on SIGHUP (the CLI turns it on; an embedding process may have its own use
+    /// for the signal).
+    pub reload_on_sighup: bool,
 }
 
 impl Default for ServeOptions {
@@ -101,6 +107,8 @@ impl Default for ServeOptions {
             max_connections: 1024,
             first_byte_timeout: incoming::FIRST_BYTE_TIMEOUT,
             metrics_listener: None,
+            reload_interval: None,
+            reload_on_sighup: false,
         }
     }
 }
@@ -109,6 +117,8 @@ impl Default for ServeOptions {
 pub enum Error {
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::Error),
+    #[error(transparent)]
+    Repository(#[from] repository::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
     #[error("reflection: {0}")]
@@ -134,10 +144,10 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// Serves `model` on `listener` until `shutdown` resolves, then drains: health turns NOT_SERVING, new
+/// Serves `models` on `listener` until `shutdown` resolves, then drains: health turns NOT_SERVING, new
 /// connections are refused, in-flight calls get `drain_timeout` to finish.
 pub async fn serve(
-    model: Arc<Inference>,
+    models: Arc<Repository>,
     options: ServeOptions,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
@@ -151,7 +161,20 @@ pub async fn serve(
         options.limits.queue,
         options.limits.max_queue_wait,
     ));
-    let metrics = metrics::Metrics::new(&model_labels(&model));
+    let metrics = metrics::Metrics::new();
+    metrics.set_models(&model_labels(&models));
+    // The handler is installed before the first connection is accepted: a SIGHUP from then on
+    // reloads instead of killing the process.
+    let hangups = options
+        .reload_on_sighup
+        .then(Hangups::install)
+        .transpose()?;
+    let reload_task = tokio::spawn(watch_models(
+        models.clone(),
+        metrics.clone(),
+        options.reload_interval,
+        hangups,
+    ));
     let metrics_task = match &options.metrics_listener {
         Some(listener) => {
             let listener = listener.try_clone()?;
@@ -166,7 +189,7 @@ pub async fn serve(
         }
         None => None,
     };
-    let service = service::CknetService::new(model.clone(), pool.clone(), options.limits, metrics);
+    let service = service::CknetService::new(models.clone(), pool.clone(), options.limits, metrics);
     let max = options.limits.max_message_bytes;
     let token = options.auth_token.clone().map(String::into_bytes);
     let auth = move |req: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
@@ -227,9 +250,11 @@ pub async fn serve(
     let mut server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = stop_rx.await;
     }));
-    let m = &model.config.model;
+    let default = models.default_model();
+    let m = &default.model.config.model;
     tracing::info!(
-        model = %model.config.name,
+        models = models.list().len(),
+        default = %default.name,
         env = m.env.map(|e| e.name()).unwrap_or("-"),
         latent = m.latent,
         controls = m.controls,
@@ -265,6 +290,7 @@ pub async fn serve(
     if let Some(task) = metrics_task {
         task.abort();
     }
+    reload_task.abort();
     let pool_for_join = pool.clone();
     let joined = tokio::task::spawn_blocking(move || pool_for_join.shutdown());
     if tokio::time::timeout(POOL_JOIN_GRACE, joined).await.is_err() {
@@ -273,18 +299,101 @@ pub async fn serve(
     Ok(())
 }
 
-/// The `cknet_model_info` labels of a model.
-fn model_labels(model: &Inference) -> Vec<(&'static str, String)> {
-    let m = &model.config.model;
-    vec![
-        ("name", model.config.name.clone()),
-        ("env", m.env.map_or("-", |e| e.name()).to_string()),
-        ("encoder", format!("{:?}", m.encoder).to_lowercase()),
-        ("latent", m.latent.to_string()),
-        ("controls", m.controls.to_string()),
-        ("steps", model.provenance.steps.to_string()),
-        ("cknet_version", env!("CARGO_PKG_VERSION").to_string()),
-    ]
+/// The `cknet_model_info` labels of every served model, in [`metrics::MODEL_LABELS`] order.
+fn model_labels(models: &Repository) -> Vec<[String; metrics::MODEL_LABELS.len()]> {
+    let labels = |s: &Served| {
+        let m = &s.model.config.model;
+        [
+            s.name.clone(),
+            (s.name == models.default_name()).to_string(),
+            s.model.config.name.clone(),
+            s.sha256.clone(),
+            m.env.map_or("-", |e| e.name()).to_string(),
+            format!("{:?}", m.encoder).to_lowercase(),
+            m.latent.to_string(),
+            m.controls.to_string(),
+            s.model.provenance.steps.to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ]
+    };
+    models.list().iter().map(|s| labels(s)).collect()
+}
+
+/// SIGHUPs received since installation (on other platforms: none ever arrive).
+struct Hangups {
+    #[cfg(unix)]
+    signal: tokio::signal::unix::Signal,
+}
+
+impl Hangups {
+    fn install() -> std::io::Result<Self> {
+        Ok(Self {
+            #[cfg(unix)]
+            signal: tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?,
+        })
+    }
+
+    async fn next(&mut self) {
+        #[cfg(unix)]
+        self.signal.recv().await;
+        #[cfg(not(unix))]
+        std::future::pending::<()>().await;
+    }
+}
+
+/// Reloads the models every `interval` and on SIGHUP (if `hangups`), off the runtime's threads;
+/// logs and counts what each reload did. Runs until aborted.
+async fn watch_models(
+    models: Arc<Repository>,
+    metrics: Arc<metrics::Metrics>,
+    interval: Option<Duration>,
+    mut hangups: Option<Hangups>,
+) {
+    if !models.reloadable() || (interval.is_none() && hangups.is_none()) {
+        return;
+    }
+    loop {
+        let tick = async {
+            match interval {
+                Some(d) => tokio::time::sleep(d).await,
+                None => std::future::pending().await,
+            }
+        };
+        let signal = async {
+            match hangups.as_mut() {
+                Some(h) => h.next().await,
+                None => std::future::pending().await,
+            }
+        };
+        let by_signal = tokio::select! {
+            _ = tick => false,
+            _ = signal => true,
+        };
+        let repo = models.clone();
+        let Ok(report) = tokio::task::spawn_blocking(move || repo.reload()).await else {
+            continue;
+        };
+        for (name, reason) in &report.failed {
+            tracing::error!(model = %name, %reason, "reload failed; the previous version keeps serving");
+        }
+        if report.changed() || by_signal {
+            tracing::info!(
+                loaded = ?report.loaded,
+                removed = ?report.removed,
+                failed = report.failed.len(),
+                by_signal,
+                "models reloaded"
+            );
+        }
+        metrics.reloaded(
+            report.loaded.len(),
+            report.removed.len(),
+            report.failed.len(),
+        );
+        if report.changed() {
+            metrics.set_models(&model_labels(&models));
+        }
+    }
 }
 
 /// How long the compute threads get, after the drain, to notice they were cancelled.

@@ -4,13 +4,14 @@
 
 use super::call::Call;
 use super::convert::{
-    self, DecodeCommand, EncodeCommand, ModelShape, PlanCommand, PredictCommand, Rollout, Start,
+    self, DecodeCommand, EncodeCommand, PlanCommand, PredictCommand, Rollout, Start,
 };
 use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
 use super::images::DecodeLimits;
 use super::metrics::Metrics;
 use super::pb;
+use super::repository::{Repository, Served};
 use super::Limits;
 use crate::control::episode::PlaneStack;
 use crate::control::{Planner, RegulatorCache};
@@ -27,38 +28,83 @@ const INLINE_ROLLOUT_STEPS: usize = 64 * 128;
 const STREAM_SEND_TIMEOUT: Duration = Duration::from_secs(10);
 
 pub struct CknetService {
-    pub model: Arc<Inference>,
-    pub shape: ModelShape,
+    pub models: Arc<Repository>,
     pub pool: Arc<Pool>,
     pub limits: Limits,
-    /// LQR solutions of recent Plan tasks.
-    pub regulators: Arc<RegulatorCache>,
     /// Per-request and process-wide limits on decoding images.
     pub decode: Arc<DecodeLimits>,
     pub metrics: Arc<Metrics>,
 }
 
-/// Distinct Plan tasks whose LQR solution the daemon keeps.
-const REGULATOR_CACHE: usize = 16;
-
 impl CknetService {
     pub fn new(
-        model: Arc<Inference>,
+        models: Arc<Repository>,
         pool: Arc<Pool>,
         limits: Limits,
         metrics: Arc<Metrics>,
     ) -> Self {
         Self {
             metrics,
-            shape: ModelShape::of(&model.config),
-            model,
+            models,
             pool,
             limits,
-            regulators: Arc::new(RegulatorCache::new(REGULATOR_CACHE)),
             decode: Arc::new(DecodeLimits::new(
                 limits.decode_budget_bytes,
                 limits.max_request_pixels,
             )),
+        }
+    }
+
+    /// What a reply says of one served model.
+    fn model_info(&self, served: &Served) -> pb::ModelInfo {
+        let c = &served.model.config;
+        let m = &c.model;
+        let p = &served.model.provenance;
+        pb::ModelInfo {
+            name: c.name.clone(),
+            server_version: env!("CARGO_PKG_VERSION").into(),
+            env: m.env.map(|e| e.name().to_string()).unwrap_or_default(),
+            latent_dim: m.latent as u32,
+            control_dim: m.controls as u32,
+            input_shape: vec![m.stack as u32, m.height as u32, m.width as u32],
+            output_channels: m.out_channels as u32,
+            dt: m.dt,
+            encoder: format!("{:?}", m.encoder).to_lowercase(),
+            preprocessing: m.preprocess.map(|pre| pb::Preprocessing {
+                threshold: pre.threshold,
+                crop_top: pre.crop.top,
+                crop_bottom: pre.crop.bottom,
+                crop_left: pre.crop.left,
+                crop_right: pre.crop.right,
+                height: pre.height as u32,
+                width: pre.width as u32,
+            }),
+            provenance: Some(pb::Provenance {
+                dataset_id: p.dataset_id.clone().unwrap_or_default(),
+                steps: p.steps as u64,
+                val_loss: p.val_loss,
+                created_unix: p.created_unix,
+                wall_seconds: p.wall_seconds,
+                cknet_version: p.cknet_version.clone(),
+            }),
+            limits: Some(pb::Limits {
+                max_horizon: self.limits.max_horizon as u32,
+                max_candidates: self.limits.max_candidates as u32,
+                max_batch: self.limits.max_batch as u32,
+                max_message_bytes: self.limits.max_message_bytes as u64,
+                max_concurrent_requests: self.limits.queue as u32,
+            }),
+            parameters: served.model.parameters as u64,
+            readout: served.model.readout.as_ref().map(|r| pb::Readout {
+                names: r.names.clone(),
+                r2: r.r2.clone(),
+                c: Some(convert::tensor_f64(&[r.outputs(), r.latent], &r.c)),
+                d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
+            }),
+            model: served.name.clone(),
+            sha256: served.sha256.clone(),
+            is_default: served.name == self.models.default_name(),
+            loaded_unix: served.loaded_unix,
         }
     }
 }
@@ -233,52 +279,23 @@ impl pb::cknet_server::Cknet for CknetService {
         req: Request<pb::GetModelInfoRequest>,
     ) -> std::result::Result<Response<pb::ModelInfo>, Status> {
         let call = Call::start(&self.metrics, "GetModelInfo", &req);
-        let c = &self.model.config;
-        let m = &c.model;
-        let p = &self.model.provenance;
-        let info = pb::ModelInfo {
-            name: c.name.clone(),
-            server_version: env!("CARGO_PKG_VERSION").into(),
-            env: m.env.map(|e| e.name().to_string()).unwrap_or_default(),
-            latent_dim: m.latent as u32,
-            control_dim: m.controls as u32,
-            input_shape: vec![m.stack as u32, m.height as u32, m.width as u32],
-            output_channels: m.out_channels as u32,
-            dt: m.dt,
-            encoder: format!("{:?}", m.encoder).to_lowercase(),
-            preprocessing: m.preprocess.map(|pre| pb::Preprocessing {
-                threshold: pre.threshold,
-                crop_top: pre.crop.top,
-                crop_bottom: pre.crop.bottom,
-                crop_left: pre.crop.left,
-                crop_right: pre.crop.right,
-                height: pre.height as u32,
-                width: pre.width as u32,
-            }),
-            provenance: Some(pb::Provenance {
-                dataset_id: p.dataset_id.clone().unwrap_or_default(),
-                steps: p.steps as u64,
-                val_loss: p.val_loss,
-                created_unix: p.created_unix,
-                wall_seconds: p.wall_seconds,
-                cknet_version: p.cknet_version.clone(),
-            }),
-            limits: Some(pb::Limits {
-                max_horizon: self.limits.max_horizon as u32,
-                max_candidates: self.limits.max_candidates as u32,
-                max_batch: self.limits.max_batch as u32,
-                max_message_bytes: self.limits.max_message_bytes as u64,
-                max_concurrent_requests: self.limits.queue as u32,
-            }),
-            parameters: self.model.parameters as u64,
-            readout: self.model.readout.as_ref().map(|r| pb::Readout {
-                names: r.names.clone(),
-                r2: r.r2.clone(),
-                c: Some(convert::tensor_f64(&[r.outputs(), r.latent], &r.c)),
-                d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
-            }),
-        };
-        call.finish(Ok(info))
+        let info = self
+            .models
+            .get(&req.get_ref().model)
+            .map(|served| self.model_info(&served));
+        call.finish(info)
+    }
+
+    async fn list_models(
+        &self,
+        req: Request<pb::ListModelsRequest>,
+    ) -> std::result::Result<Response<pb::ListModelsResponse>, Status> {
+        let call = Call::start(&self.metrics, "ListModels", &req);
+        let models = self.models.list();
+        call.finish(Ok(pb::ListModelsResponse {
+            models: models.iter().map(|s| self.model_info(s)).collect(),
+            default_model: self.models.default_name().to_string(),
+        }))
     }
 
     async fn encode(
@@ -289,8 +306,9 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = call
             .timed(async {
-                let cmd = convert::encode_command(req.get_ref(), &self.shape, &self.limits)?;
-                let (model, decode) = (self.model.clone(), self.decode.clone());
+                let served = self.models.get(&req.get_ref().model)?;
+                let cmd = convert::encode_command(req.get_ref(), &served.shape, &self.limits)?;
+                let (model, decode) = (served.model.clone(), self.decode.clone());
                 self.pool
                     .run_in(cmd.states.lane(), deadline, move |token| {
                         encode_job(&model, &decode, cmd, token)
@@ -309,8 +327,9 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = call
             .timed(async {
-                let cmd = convert::decode_command(req.get_ref(), &self.shape, &self.limits)?;
-                let model = self.model.clone();
+                let served = self.models.get(&req.get_ref().model)?;
+                let cmd = convert::decode_command(req.get_ref(), &served.shape, &self.limits)?;
+                let model = served.model.clone();
                 self.pool
                     .run(deadline, move |token| decode_job(&model, cmd, token))
                     .await
@@ -327,9 +346,10 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = call
             .timed(async {
+            let served = self.models.get(&req.get_ref().model)?;
             let PredictCommand { start, rollout } =
-                convert::predict_command(req.get_ref(), &self.shape, &self.limits)?;
-            let reply_bytes = convert::predict_reply_bytes(&rollout, &self.shape);
+                convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
+            let reply_bytes = convert::predict_reply_bytes(&rollout, &served.shape);
             if reply_bytes > self.limits.max_message_bytes {
                 return Err(ServeError::invalid(
                     "horizon",
@@ -341,7 +361,7 @@ impl pb::cknet_server::Cknet for CknetService {
                     ),
                 ));
             }
-            let model = self.model.clone();
+            let model = served.model.clone();
             match start {
                 // Small latent-only predictions are microseconds of work: answer on this thread and skip
                 // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
@@ -377,7 +397,11 @@ impl pb::cknet_server::Cknet for CknetService {
     ) -> std::result::Result<Response<Self::PredictStreamStream>, Status> {
         let call = Call::start(&self.metrics, "PredictStream", &req);
         let deadline = deadline(&req);
-        let cmd = match convert::predict_command(req.get_ref(), &self.shape, &self.limits) {
+        let cmd = self.models.get(&req.get_ref().model).and_then(|served| {
+            let cmd = convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
+            Ok((served, cmd))
+        });
+        let (served, cmd) = match cmd {
             Ok(cmd) => cmd,
             Err(e) => {
                 return Err(call
@@ -387,7 +411,7 @@ impl pb::cknet_server::Cknet for CknetService {
         };
         let (tx, rx) =
             tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(4);
-        let (model, pool, decode) = (self.model.clone(), self.pool.clone(), self.decode.clone());
+        let (model, pool, decode) = (served.model.clone(), self.pool.clone(), self.decode.clone());
         let mut response =
             Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
                 as Self::PredictStreamStream);
@@ -411,12 +435,13 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = call
             .timed(async {
-                if self.model.readout.is_none() {
+                let served = self.models.get(&req.get_ref().model)?;
+                if served.model.readout.is_none() {
                     return Err(crate::control::Error::NoReadout.into());
                 }
-                let cmd = convert::plan_command(req.get_ref(), &self.shape, &self.limits)?;
+                let cmd = convert::plan_command(req.get_ref(), &served.shape, &self.limits)?;
                 let lane = cmd.start.lane();
-                let (model, regulators) = (self.model.clone(), self.regulators.clone());
+                let (model, regulators) = (served.model.clone(), served.regulators.clone());
                 let decode = self.decode.clone();
                 self.pool
                     .run_in(lane, deadline, move |token| {
@@ -435,17 +460,11 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<tonic::Streaming<pb::Observation>>,
     ) -> std::result::Result<Response<Self::ControlStream>, Status> {
-        if self.model.readout.is_none() {
-            let e: ServeError = crate::control::Error::NoReadout.into();
-            return Err(e.into());
-        }
         let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::Action, Status>>(4);
         let session = ControlSession {
-            model: self.model.clone(),
+            models: self.models.clone(),
             pool: self.pool.clone(),
-            regulators: self.regulators.clone(),
             decode: self.decode.clone(),
-            shape: self.shape.clone(),
             limits: self.limits,
             metrics: self.metrics.clone(),
         };
@@ -471,13 +490,17 @@ impl pb::cknet_server::Cknet for CknetService {
         req: Request<pb::GetEigenvaluesRequest>,
     ) -> std::result::Result<Response<pb::GetEigenvaluesResponse>, Status> {
         let call = Call::start(&self.metrics, "GetEigenvalues", &req);
+        let served = match self.models.get(&req.get_ref().model) {
+            Ok(served) => served,
+            Err(e) => return call.finish(Err(e)),
+        };
+        let model = &served.model;
         let with_vectors = req.get_ref().eigenvectors;
-        let eigenvalues = self
-            .model
+        let eigenvalues = model
             .facts
             .eigenvalues
             .iter()
-            .zip(&self.model.facts.eigenvectors)
+            .zip(&model.facts.eigenvectors)
             .map(|(e, v)| pb::Eigenvalue {
                 re: e.re,
                 im: e.im,
@@ -499,7 +522,7 @@ impl pb::cknet_server::Cknet for CknetService {
             .collect();
         call.finish(Ok(pb::GetEigenvaluesResponse {
             eigenvalues,
-            dt: self.model.config.model.dt,
+            dt: model.config.model.dt,
         }))
     }
 
@@ -508,7 +531,11 @@ impl pb::cknet_server::Cknet for CknetService {
         req: Request<pb::GetControllabilityRequest>,
     ) -> std::result::Result<Response<pb::GetControllabilityResponse>, Status> {
         let call = Call::start(&self.metrics, "GetControllability", &req);
-        let c = &self.model.facts.controllability;
+        let served = match self.models.get(&req.get_ref().model) {
+            Ok(served) => served,
+            Err(e) => return call.finish(Err(e)),
+        };
+        let c = &served.model.facts.controllability;
         let reply = pb::GetControllabilityResponse {
             dim: c.dim as u32,
             kalman_rank: c.kalman_rank as u32,
@@ -535,11 +562,16 @@ impl pb::cknet_server::Cknet for CknetService {
         req: Request<pb::GetSystemMatricesRequest>,
     ) -> std::result::Result<Response<pb::GetSystemMatricesResponse>, Status> {
         let call = Call::start(&self.metrics, "GetSystemMatrices", &req);
-        let (l, n) = (self.model.latent(), self.model.controls());
+        let served = match self.models.get(&req.get_ref().model) {
+            Ok(served) => served,
+            Err(e) => return call.finish(Err(e)),
+        };
+        let model = &served.model;
+        let (l, n) = (model.latent(), model.controls());
         let reply = pb::GetSystemMatricesResponse {
-            a: Some(convert::tensor(&[l, l], &self.model.a)),
-            b: Some(convert::tensor(&[l, n], &self.model.b)),
-            dt: self.model.config.model.dt,
+            a: Some(convert::tensor(&[l, l], &model.a)),
+            b: Some(convert::tensor(&[l, n], &model.b)),
+            dt: model.config.model.dt,
         };
         call.finish(Ok(reply))
     }
@@ -654,13 +686,12 @@ async fn stream_chunks(
     Ok(sent)
 }
 
-/// What a Control session needs from the service.
+/// What a Control session needs from the service; its model is the one its setup names, for the
+/// whole session.
 struct ControlSession {
-    model: Arc<Inference>,
+    models: Arc<Repository>,
     pool: Arc<Pool>,
-    regulators: Arc<RegulatorCache>,
     decode: Arc<DecodeLimits>,
-    shape: ModelShape,
     limits: Limits,
     metrics: Arc<Metrics>,
 }
@@ -746,9 +777,13 @@ impl ControlSession {
             .setup
             .as_ref()
             .ok_or_else(|| ServeError::invalid("setup", "the first message sets the task"))?;
-        let (task, method, warm) = convert::plan_task(setup, &self.shape, &self.limits)?;
-        let (model, regulators) = (self.model.clone(), self.regulators.clone());
-        let depth = self.shape.input.stack;
+        let served = self.models.get(&setup.model)?;
+        if served.model.readout.is_none() {
+            return Err(crate::control::Error::NoReadout.into());
+        }
+        let (task, method, warm) = convert::plan_task(setup, &served.shape, &self.limits)?;
+        let (model, regulators) = (served.model.clone(), served.regulators.clone());
+        let depth = served.shape.input.stack;
         // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.
         let state = self
             .pool
@@ -770,10 +805,11 @@ impl ControlSession {
                     None => return Ok(lock_session(&state)?.step),
                 },
             };
-            let frame = convert::control_frame(&obs, &self.shape)?;
+            let frame = convert::control_frame(&obs, &served.shape)?;
             let lane = frame.lane();
             lock_session(&state)?.receive(frame);
-            let (model, decode, shared) = (self.model.clone(), self.decode.clone(), state.clone());
+            let (model, decode, shared) =
+                (served.model.clone(), self.decode.clone(), state.clone());
             let action = match self
                 .pool
                 .run_in(lane, None, move |token| {
@@ -784,7 +820,7 @@ impl ControlSession {
                 Ok(action) => action,
                 Err(busy @ ServeError::ResourceExhausted { .. }) => {
                     let action = lock_session(&state)?
-                        .stale_action(self.model.controls())
+                        .stale_action(served.model.controls())
                         .ok_or(busy)?;
                     self.metrics.shed_frame("Control");
                     action

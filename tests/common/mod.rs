@@ -9,6 +9,7 @@ use cknet::env::EnvKind;
 use cknet::env::Preprocess;
 use cknet::infer::Inference;
 use cknet::serve::pb::cknet_client::CknetClient;
+use cknet::serve::repository::Repository;
 use cknet::serve::{serve, ServeOptions};
 use std::path::Path;
 use std::sync::Arc;
@@ -123,6 +124,7 @@ pub fn images_request(images: Vec<bytes::Bytes>) -> cknet::serve::pb::EncodeRequ
         frames: Some(pb::Frames {
             source: Some(pb::frames::Source::Images(pb::EncodedImages { images })),
         }),
+        ..Default::default()
     }
 }
 
@@ -168,12 +170,17 @@ pub async fn start(options: ServeOptions) -> Running {
 
 /// Serves `model` in-process on 127.0.0.1:0.
 pub async fn start_model(model: Arc<Inference>, options: ServeOptions) -> Running {
+    start_models(Arc::new(Repository::single(model)), options).await
+}
+
+/// Serves a repository in-process on 127.0.0.1:0 (`Running::model` is its default model at start).
+pub async fn start_models(models: Arc<Repository>, options: ServeOptions) -> Running {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let m = model.clone();
+    let model = models.default_model().model.clone();
     let server = tokio::spawn(async move {
-        serve(m, options, listener, async {
+        serve(models, options, listener, async {
             let _ = rx.await;
         })
         .await

@@ -39,6 +39,11 @@ class CknetStub:
                 request_serializer=cknet_dot_v1_dot_cknet__pb2.GetModelInfoRequest.SerializeToString,
                 response_deserializer=cknet_dot_v1_dot_cknet__pb2.ModelInfo.FromString,
                 _registered_method=True)
+        self.ListModels = channel.unary_unary(
+                '/cknet.v1.Cknet/ListModels',
+                request_serializer=cknet_dot_v1_dot_cknet__pb2.ListModelsRequest.SerializeToString,
+                response_deserializer=cknet_dot_v1_dot_cknet__pb2.ListModelsResponse.FromString,
+                _registered_method=True)
         self.Encode = channel.unary_unary(
                 '/cknet.v1.Cknet/Encode',
                 request_serializer=cknet_dot_v1_dot_cknet__pb2.EncodeRequest.SerializeToString,
@@ -91,6 +96,13 @@ class CknetServicer:
 
     def GetModelInfo(self, request, context):
         """What the model is: sizes, frame period, preprocessing, provenance, server limits.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ListModels(self, request, context):
+        """Every model this daemon serves (one, or each checkpoint of `--model-dir`), with its sha256.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -172,6 +184,11 @@ def add_CknetServicer_to_server(servicer, server):
                     request_deserializer=cknet_dot_v1_dot_cknet__pb2.GetModelInfoRequest.FromString,
                     response_serializer=cknet_dot_v1_dot_cknet__pb2.ModelInfo.SerializeToString,
             ),
+            'ListModels': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListModels,
+                    request_deserializer=cknet_dot_v1_dot_cknet__pb2.ListModelsRequest.FromString,
+                    response_serializer=cknet_dot_v1_dot_cknet__pb2.ListModelsResponse.SerializeToString,
+            ),
             'Encode': grpc.unary_unary_rpc_method_handler(
                     servicer.Encode,
                     request_deserializer=cknet_dot_v1_dot_cknet__pb2.EncodeRequest.FromString,
@@ -245,6 +262,33 @@ class Cknet:
             '/cknet.v1.Cknet/GetModelInfo',
             cknet_dot_v1_dot_cknet__pb2.GetModelInfoRequest.SerializeToString,
             cknet_dot_v1_dot_cknet__pb2.ModelInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListModels(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/cknet.v1.Cknet/ListModels',
+            cknet_dot_v1_dot_cknet__pb2.ListModelsRequest.SerializeToString,
+            cknet_dot_v1_dot_cknet__pb2.ListModelsResponse.FromString,
             options,
             channel_credentials,
             insecure,
