@@ -15,6 +15,12 @@ if [ ! -x "$py" ]; then
 fi
 # grpcio-tools is pinned: the committed stubs are its output, and a different version writes other bytes.
 "$venv/bin/pip" install --quiet --disable-pip-version-check grpcio-tools==1.86.0 "gymnasium[classic-control]" ./python[test]
+# tritonclient (the Open Inference Protocol test) pins protobuf 6, the stubs above need 7: its own venv.
+oip_venv=target/oip-venv
+if [ ! -x "$oip_venv/bin/python" ]; then
+  python3 -m venv "$oip_venv"
+fi
+"$oip_venv/bin/pip" install --quiet --disable-pip-version-check "tritonclient[grpc]==2.75.0"
 out=target/py-client
 rm -rf "$out" && mkdir -p "$out"
 "$py" -m grpc_tools.protoc -I proto --python_out="$out" --grpc_python_out="$out" proto/cknet/v1/cknet.proto
@@ -27,9 +33,11 @@ for f in cknet_pb2.py cknet_pb2_grpc.py; do
 done
 . examples/serve_on_free_port.sh
 serve_on_free_port "$bin" "$out/server.log" "$py"
-CKNET_ADDR="127.0.0.1:$port" CKNET_MODEL=models/mountaincar.safetensors "$py" -m pytest -q python/tests
+CKNET_ADDR="127.0.0.1:$port" CKNET_MODEL=models/mountaincar.safetensors CKNET_OIP_PYTHON="$oip_venv/bin/python" \
+  "$py" -m pytest -q python/tests
 "$py" examples/python/client.py "127.0.0.1:$port"
 "$py" examples/python/control.py "127.0.0.1:$port" --episodes 2
+"$oip_venv/bin/python" examples/python/oip_client.py "127.0.0.1:$port"
 kill -TERM $server
 wait $server
-echo "python: reference tests, client and control passed"
+echo "python: reference tests, client, control and the Triton client passed"

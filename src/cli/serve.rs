@@ -84,7 +84,8 @@ pub struct ServeArgs {
     /// Seconds in-flight calls get to finish after SIGTERM or Ctrl-C.
     #[arg(long, env = "CKNET_DRAIN_TIMEOUT", default_value_t = 10.0)]
     pub drain_timeout: f64,
-    /// File holding a bearer token that cknet.v1 calls must present (`authorization: Bearer <token>`).
+    /// File holding a bearer token that cknet.v1 and OIP v2 (`inference`) calls must present
+    /// (`authorization: Bearer <token>`); health and reflection stay open.
     #[arg(long, env = "CKNET_AUTH_TOKEN_FILE")]
     pub auth_token_file: Option<PathBuf>,
     /// PEM certificate chain for TLS (with --tls-key).

@@ -70,7 +70,7 @@ impl Metrics {
         };
         let requests = counter(
             "cknet_requests_total",
-            "Finished cknet.v1 calls by method and gRPC status code (streams when they end).",
+            "Finished cknet.v1 and OIP v2 calls by method and gRPC status code (streams when they end).",
             &["method", "code"],
         );
         let shed = counter(

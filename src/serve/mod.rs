@@ -4,8 +4,9 @@
 //! bad field is `INVALID_ARGUMENT` naming it) and builds replies; [`engine`] is the compute pool
 //! (dedicated threads behind a bounded queue: a full queue answers `RESOURCE_EXHAUSTED`); [`service`]
 //! has one short adapter per RPC that runs a command through the inference core ([`crate::infer`]) on
-//! the pool; [`error`] maps errors to status codes in one place. Health (tonic-health) and
-//! reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
+//! the pool; [`error`] maps errors to status codes in one place; [`repository`] holds the served
+//! models by name and reloads them; [`oip`] puts KServe's Open Inference Protocol v2 in front of the
+//! same code. Health (tonic-health) and reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
 
 pub mod call;
 pub mod convert;
@@ -14,6 +15,7 @@ pub mod error;
 pub mod images;
 pub mod incoming;
 pub mod metrics;
+pub mod oip;
 pub mod pb;
 pub mod repository;
 pub mod service;
@@ -78,8 +80,8 @@ pub struct ServeOptions {
     pub workers: usize,
     /// After a shutdown signal, how long in-flight calls may take to finish.
     pub drain_timeout: Duration,
-    /// Require `authorization: Bearer <token>` on `cknet.v1` calls (health and reflection stay open
-    /// for probes and tooling).
+    /// Require `authorization: Bearer <token>` on `cknet.v1` and `inference` (OIP v2) calls (health
+    /// and reflection stay open for probes and tooling).
     pub auth_token: Option<String>,
     /// PEM certificate chain and key.
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
@@ -189,7 +191,14 @@ pub async fn serve(
         }
         None => None,
     };
-    let service = service::CknetService::new(models.clone(), pool.clone(), options.limits, metrics);
+    let service = Arc::new(service::CknetService::new(
+        models.clone(),
+        pool.clone(),
+        options.limits,
+        metrics,
+    ));
+    let ready = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let inference = oip::OipService::new(service.clone(), ready.clone());
     let max = options.limits.max_message_bytes;
     let token = options.auth_token.clone().map(String::into_bytes);
     let auth = move |req: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
@@ -205,7 +214,13 @@ pub async fn serve(
         }
     };
     let cknet = tonic::service::interceptor::InterceptedService::new(
-        pb::cknet_server::CknetServer::new(service)
+        pb::cknet_server::CknetServer::from_arc(service)
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max),
+        auth.clone(),
+    );
+    let inference = tonic::service::interceptor::InterceptedService::new(
+        pb::oip::grpc_inference_service_server::GrpcInferenceServiceServer::new(inference)
             .max_decoding_message_size(max)
             .max_encoding_message_size(max),
         auth,
@@ -246,7 +261,8 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(cknet);
+        .add_service(cknet)
+        .add_service(inference);
     let mut server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = stop_rx.await;
     }));
@@ -276,6 +292,7 @@ pub async fn serve(
     health
         .set_not_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
         .await;
+    ready.store(false, std::sync::atomic::Ordering::Relaxed);
     let _ = stop_tx.send(());
     match tokio::time::timeout(options.drain_timeout, &mut server).await {
         Ok(joined) => joined.map_err(|e| std::io::Error::other(e.to_string()))??,

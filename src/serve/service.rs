@@ -107,10 +107,71 @@ impl CknetService {
             loaded_unix: served.loaded_unix,
         }
     }
+
+    /// An Encode of `served` (what the Encode handler and OIP's ModelInfer run).
+    pub async fn encode_reply(
+        &self,
+        served: &Served,
+        req: &pb::EncodeRequest,
+        deadline: Option<Instant>,
+    ) -> Result<pb::EncodeResponse> {
+        let cmd = convert::encode_command(req, &served.shape, &self.limits)?;
+        let (model, decode) = (served.model.clone(), self.decode.clone());
+        self.pool
+            .run_in(cmd.states.lane(), deadline, move |token| {
+                encode_job(&model, &decode, cmd, token)
+            })
+            .await
+    }
+
+    /// A Predict of `served` (what the Predict handler and OIP's ModelInfer run).
+    pub async fn predict_reply(
+        &self,
+        served: &Served,
+        req: &pb::PredictRequest,
+        deadline: Option<Instant>,
+    ) -> Result<pb::PredictResponse> {
+        let PredictCommand { start, rollout } =
+            convert::predict_command(req, &served.shape, &self.limits)?;
+        let reply_bytes = convert::predict_reply_bytes(&rollout, &served.shape);
+        if reply_bytes > self.limits.max_message_bytes {
+            return Err(ServeError::invalid(
+                "horizon",
+                format!(
+                    "the reply would take at least {:.1} MiB, above the message limit of {:.1} MiB; \
+                     ask for fewer candidates, steps or frames, or use PredictStream",
+                    reply_bytes as f64 / (1 << 20) as f64,
+                    self.limits.max_message_bytes as f64 / (1 << 20) as f64
+                ),
+            ));
+        }
+        let model = served.model.clone();
+        match start {
+            // Small latent-only predictions are microseconds of work: answer on this thread and skip
+            // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
+            // request holds an async worker for milliseconds.
+            Start::Latent(z0)
+                if rollout.frame_steps.is_empty()
+                    && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS =>
+            {
+                predict_reply(&model, &rollout, &z0, &CancelToken::new(deadline))
+            }
+            start => {
+                let cmd = PredictCommand { start, rollout };
+                let lane = cmd.start.lane();
+                let decode = self.decode.clone();
+                self.pool
+                    .run_in(lane, deadline, move |token| {
+                        predict_job(&model, &decode, cmd, token)
+                    })
+                    .await
+            }
+        }
+    }
 }
 
 /// Parses `grpc-timeout` (e.g. `200m`, `5S`) into a deadline; one too far to represent is none.
-fn deadline<T>(req: &Request<T>) -> Option<Instant> {
+pub fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     let raw = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = raw.split_at(raw.len().checked_sub(1)?);
     let value: u64 = digits.parse().ok()?;
@@ -307,13 +368,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let result = call
             .timed(async {
                 let served = self.models.get(&req.get_ref().model)?;
-                let cmd = convert::encode_command(req.get_ref(), &served.shape, &self.limits)?;
-                let (model, decode) = (served.model.clone(), self.decode.clone());
-                self.pool
-                    .run_in(cmd.states.lane(), deadline, move |token| {
-                        encode_job(&model, &decode, cmd, token)
-                    })
-                    .await
+                self.encode_reply(&served, req.get_ref(), deadline).await
             })
             .await;
         call.finish(result)
@@ -346,45 +401,10 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let result = call
             .timed(async {
-            let served = self.models.get(&req.get_ref().model)?;
-            let PredictCommand { start, rollout } =
-                convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
-            let reply_bytes = convert::predict_reply_bytes(&rollout, &served.shape);
-            if reply_bytes > self.limits.max_message_bytes {
-                return Err(ServeError::invalid(
-                    "horizon",
-                    format!(
-                        "the reply would take at least {:.1} MiB, above the message limit of {:.1} MiB; \
-                         ask for fewer candidates, steps or frames, or use PredictStream",
-                        reply_bytes as f64 / (1 << 20) as f64,
-                        self.limits.max_message_bytes as f64 / (1 << 20) as f64
-                    ),
-                ));
-            }
-            let model = served.model.clone();
-            match start {
-                // Small latent-only predictions are microseconds of work: answer on this thread and skip
-                // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
-                // request holds an async worker for milliseconds.
-                Start::Latent(z0)
-                    if rollout.frame_steps.is_empty()
-                        && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS =>
-                {
-                    predict_reply(&model, &rollout, &z0, &CancelToken::new(deadline))
-                }
-                start => {
-                    let cmd = PredictCommand { start, rollout };
-                    let lane = cmd.start.lane();
-                    let decode = self.decode.clone();
-                    self.pool
-                        .run_in(lane, deadline, move |token| {
-                            predict_job(&model, &decode, cmd, token)
-                        })
-                        .await
-                }
-            }
-        })
-        .await;
+                let served = self.models.get(&req.get_ref().model)?;
+                self.predict_reply(&served, req.get_ref(), deadline).await
+            })
+            .await;
         call.finish(result)
     }
 
