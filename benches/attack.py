@@ -3,7 +3,8 @@
     cknet serve --addr 127.0.0.1:50071 --drain-timeout 2 &
     python benches/attack.py --addr 127.0.0.1:50071 --pid $! --seconds 20
 
-For `--seconds`, at once: 4 clients sending Encode calls of 8 large PNGs (3000x2000) in a loop, 2
+For `--seconds`, at once: `--big-clients` clients sending ~60 MiB Encode calls of raw camera frames (if
+asked), 4 clients sending Encode calls of 8 large PNGs (3000x2000) in a loop, 2
 clients sending image bombs (tiny PNGs whose headers declare 16-bit 6000x6000), 4 PredictStreams of
 400 decoded frames that are never read (slow readers), while a prober asks health and a small Encode
 every 50 ms. Prints the probes' latency percentiles, the daemon's peak RSS, the status codes seen,
@@ -63,6 +64,8 @@ def main():
     ap.add_argument("--addr", default="127.0.0.1:50051")
     ap.add_argument("--pid", type=int, required=True)
     ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--big-clients", type=int, default=0,
+                    help="also this many clients sending ~60 MiB Encode calls of raw RGB camera frames")
     args = ap.parse_args()
     opts = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
     stop = threading.Event()
@@ -97,6 +100,13 @@ def main():
             frame_selection=cknet_pb2.FRAME_SELECTION_EVERY, frame_stride=1, chunk_steps=8)))
     workers = [threading.Thread(target=encoder, args=(images,), daemon=True) for _ in range(4)]
     workers += [threading.Thread(target=encoder, args=(bombs,), daemon=True) for _ in range(2)]
+    if args.big_clients:
+        # One state of c frames of 2500x2000 RGB per call, repeated to ~60 MiB (within the 64 MiB limit).
+        c = info.input_shape[0]
+        states = max(1, (60 << 20) // (c * 2000 * 2500 * 3))
+        rgb = np.random.default_rng(0).integers(0, 256, (states * c, 2000, 2500, 3), dtype=np.uint8)
+        big = cknet_pb2.Frames(rgb=cknet_pb2.Tensor(shape=list(rgb.shape), dtype=cknet_pb2.DTYPE_U8, data=rgb.tobytes()))
+        workers += [threading.Thread(target=encoder, args=(big,), daemon=True) for _ in range(args.big_clients)]
     for w in workers:
         w.start()
 

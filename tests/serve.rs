@@ -641,33 +641,10 @@ async fn a_cancelled_stream_frees_the_compute_thread() {
 }
 
 /// The tiny model with a read-out y = (z₀ + z₁, z₂) and stable dynamics, for Plan.
-fn plannable_model() -> std::sync::Arc<Inference> {
-    let mut model = std::sync::Arc::try_unwrap(common::tiny_model())
-        .ok()
-        .unwrap();
-    let a: Vec<f32> = (0..16)
-        .map(|i| if i % 5 == 0 { 0.95 } else { 0.0 })
-        .collect();
-    let b = vec![1.0, 0.5, 0.25, 0.0];
-    let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
-    model.a = a;
-    model.b = b;
-    model.facts = cknet::analysis::SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
-    model.readout = Some(cknet::analysis::Readout {
-        names: vec!["position".into(), "velocity".into()],
-        latent: 4,
-        c: vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
-        d: vec![0.0, 0.0],
-        r2: vec![1.0, 1.0],
-        samples: 0,
-        fitted_on: "synthetic".into(),
-    });
-    std::sync::Arc::new(model)
-}
 
 #[tokio::test]
 async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
-    let server = common::start_model(plannable_model(), ServeOptions::default()).await;
+    let server = common::start_model(common::plannable_model(), ServeOptions::default()).await;
     let mut client = server.client().await;
     let info = client
         .get_model_info(pb::GetModelInfoRequest::default())
@@ -871,22 +848,11 @@ async fn raw_rgb_frames_encode_as_their_png_images_do() {
 }
 
 /// The `k`-th frame of a Control session on the tiny model: a ramp that moves with `k`.
-fn control_frame(k: usize) -> pb::Observation {
-    pb::Observation {
-        setup: None,
-        frame: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(tensor(
-                &[1, 16, 16],
-                &ramp(256, 0.1 * k as f32),
-            ))),
-        }),
-    }
-}
 
 #[tokio::test]
 async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     let server = common::start_model(
-        plannable_model(),
+        common::plannable_model(),
         ServeOptions {
             limits: Limits {
                 control_idle: Duration::from_millis(300),
@@ -921,7 +887,7 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
         .unwrap()
         .into_inner();
     for k in 0..3 {
-        tx.send(control_frame(k)).await.unwrap();
+        tx.send(common::control_frame(k)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
         assert_eq!(action.step, k as u64);
         let u = values(action.control.as_ref().unwrap());
@@ -960,29 +926,6 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     server.shutdown().await;
 }
 
-/// `GET path` against a plain-HTTP endpoint: (status line, body).
-async fn http_get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
-    socket
-        .write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\n\r\n").as_bytes())
-        .await
-        .unwrap();
-    let mut reply = String::new();
-    socket.read_to_string(&mut reply).await.unwrap();
-    let (head, body) = reply.split_once("\r\n\r\n").unwrap();
-    (head.lines().next().unwrap().to_string(), body.to_string())
-}
-
-/// The value of the sample of `name` whose labels include every one of `labels`.
-fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
-    text.lines()
-        .filter(|l| !l.starts_with('#'))
-        .filter(|l| l.starts_with(&format!("{name}{{")) || l.starts_with(&format!("{name} ")))
-        .find(|l| labels.iter().all(|want| l.contains(want)))
-        .and_then(|l| l.rsplit(' ').next()?.parse().ok())
-}
-
 #[tokio::test]
 async fn metrics_count_calls_by_method_and_status() {
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -1018,10 +961,10 @@ async fn metrics_count_calls_by_method_and_status() {
         .await
         .unwrap();
 
-    let (status, text) = http_get(metrics_addr, "/metrics").await;
+    let (status, text) = common::http_get(metrics_addr, "/metrics").await;
     assert!(status.contains("200"), "{status}");
     let requests = |method: &str, code: &str| {
-        sample(
+        common::sample(
             &text,
             "cknet_requests_total",
             &[&format!("method=\"{method}\""), &format!("code=\"{code}\"")],
@@ -1032,32 +975,37 @@ async fn metrics_count_calls_by_method_and_status() {
     assert_eq!(requests("Predict", "OK"), None);
     let encode = ["method=\"Encode\""];
     assert_eq!(
-        sample(&text, "cknet_request_duration_seconds_count", &encode),
+        common::sample(&text, "cknet_request_duration_seconds_count", &encode),
         Some(2.0)
     );
     assert_eq!(
-        sample(&text, "cknet_compute_seconds_count", &encode),
+        common::sample(&text, "cknet_compute_seconds_count", &encode),
         Some(2.0)
     );
-    assert!(sample(&text, "cknet_compute_seconds_sum", &encode).unwrap() > 0.0);
+    assert!(common::sample(&text, "cknet_compute_seconds_sum", &encode).unwrap() > 0.0);
     assert_eq!(
-        sample(&text, "cknet_in_flight_requests", &encode),
+        common::sample(&text, "cknet_in_flight_requests", &encode),
         Some(0.0)
     );
     // A call answered without the pool has no pool times.
     assert_eq!(requests("GetModelInfo", "OK"), Some(1.0));
     let info = ["method=\"GetModelInfo\""];
-    assert_eq!(sample(&text, "cknet_compute_seconds_count", &info), None);
+    assert_eq!(
+        common::sample(&text, "cknet_compute_seconds_count", &info),
+        None
+    );
     for lane in ["lane=\"fast\"", "lane=\"images\""] {
         assert_eq!(
-            sample(&text, "cknet_pool_jobs", &[lane]),
+            common::sample(&text, "cknet_pool_jobs", &[lane]),
             Some(0.0),
             "{text}"
         );
     }
-    assert!(sample(&text, "cknet_pool_mean_job_seconds", &["lane=\"fast\""]).unwrap() > 0.0);
+    assert!(
+        common::sample(&text, "cknet_pool_mean_job_seconds", &["lane=\"fast\""]).unwrap() > 0.0
+    );
     assert_eq!(
-        sample(
+        common::sample(
             &text,
             "cknet_model_info",
             &["name=\"tiny\"", "latent=\"4\""]
@@ -1065,7 +1013,7 @@ async fn metrics_count_calls_by_method_and_status() {
         Some(1.0),
         "{text}"
     );
-    let (status, _) = http_get(metrics_addr, "/other").await;
+    let (status, _) = common::http_get(metrics_addr, "/other").await;
     assert!(status.contains("404"), "{status}");
     server.shutdown().await;
 }
@@ -1103,7 +1051,7 @@ async fn errors_carry_structured_details() {
 #[tokio::test]
 async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames() {
     let server = common::start_model(
-        plannable_model(),
+        common::plannable_model(),
         ServeOptions {
             workers: 1,
             limits: Limits {
@@ -1129,7 +1077,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
             method: pb::PlanMethod::Lqr as i32,
             ..Default::default()
         }),
-        frame: Some(control_frame(0).frame.unwrap()),
+        frame: Some(common::control_frame(0).frame.unwrap()),
     })
     .await
     .unwrap();
@@ -1177,7 +1125,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
             );
             shed_calls += 1;
         }
-        tx.send(control_frame(step)).await.unwrap();
+        tx.send(common::control_frame(step)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
         assert_eq!(action.step, step as u64);
         if action.stale {
@@ -1191,7 +1139,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
     assert!(stale > 0, "no frame was shed in {step} steps");
     assert!(shed_calls > 0, "no Encode call was shed");
     // With the pool free again the session plans as before, from every frame it was sent.
-    tx.send(control_frame(step)).await.unwrap();
+    tx.send(common::control_frame(step)).await.unwrap();
     let action = actions.message().await.unwrap().unwrap();
     assert!(!action.stale && action.readouts.is_some());
     assert_eq!(action.step, step as u64);

@@ -71,6 +71,11 @@ pub struct ServeArgs {
     /// refused with RESOURCE_EXHAUSTED (retryable) instead of risking the memory limit.
     #[arg(long, env = "CKNET_DECODE_BUDGET_MIB", default_value_t = Limits::default().decode_budget_bytes >> 20)]
     pub decode_budget_mib: u64,
+    /// MiB of request bytes all calls together may hold, from their arrival to the end of the call;
+    /// a request beyond it is refused with RESOURCE_EXHAUSTED (retryable). At least
+    /// --max-message-mib.
+    #[arg(long, env = "CKNET_REQUEST_BUDGET_MIB", default_value_t = Limits::default().request_budget_bytes >> 20)]
+    pub request_budget_mib: usize,
     /// Compute threads that calls decoding PNG/JPEG images may hold at once [default: all but one,
     /// so that tensor calls (a controller's) never wait for an image decode].
     #[arg(long, env = "CKNET_IMAGE_THREADS")]
@@ -134,6 +139,13 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
         _ => None,
     };
+    anyhow::ensure!(
+        args.request_budget_mib >= args.max_message_mib,
+        "--request-budget-mib ({}) must be at least --max-message-mib ({}), or no message of the \
+         largest size could ever be accepted",
+        args.request_budget_mib,
+        args.max_message_mib
+    );
     if let Some(n) = args.image_threads {
         anyhow::ensure!(
             (1..=args.workers.max(1)).contains(&n),
@@ -153,6 +165,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             max_request_pixels: args.max_request_pixels,
             decode_budget_bytes: args.decode_budget_mib << 20,
             image_threads: args.image_threads,
+            request_budget_bytes: args.request_budget_mib << 20,
         },
         workers: args.workers,
         drain_timeout: seconds(args.drain_timeout, "--drain-timeout")?,

@@ -2,6 +2,7 @@
 //! method and status, their latency, queue and compute time, calls in flight, shed work, the compute
 //! pool's load and the served model.
 
+use super::budget::Budget;
 use super::engine::{Lane, Pool};
 use prometheus::{
     Encoder, GaugeVec, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
@@ -26,6 +27,7 @@ pub struct Metrics {
     shed: IntCounterVec,
     pool_jobs: IntGaugeVec,
     pool_mean_job: GaugeVec,
+    request_bytes: IntGauge,
     model_info: IntGaugeVec,
     reloads: IntCounterVec,
 }
@@ -111,6 +113,11 @@ impl Metrics {
             &["lane"],
         )
         .expect("valid metric");
+        let request_bytes = IntGauge::new(
+            "cknet_request_bytes_held",
+            "Request bytes held by calls in progress (against --request-budget-mib).",
+        )
+        .expect("valid metric");
         let reloads = counter(
             "cknet_model_reloads_total",
             "Checkpoint files looked at again by a reload, by outcome (loaded, removed, failed).",
@@ -128,6 +135,7 @@ impl Metrics {
             Box::new(in_flight.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(pool_jobs.clone()),
             Box::new(pool_mean_job.clone()),
+            Box::new(request_bytes.clone()),
             Box::new(model_info.clone()),
         ] {
             registry.register(m).expect("unique");
@@ -142,6 +150,7 @@ impl Metrics {
             shed,
             pool_jobs,
             pool_mean_job,
+            request_bytes,
             model_info,
             reloads,
         })
@@ -202,10 +211,11 @@ impl Metrics {
         self.shed.with_label_values(&[method]).inc();
     }
 
-    /// The text exposition format, with the pool's load read now.
-    pub fn render(&self, pool: &Pool) -> String {
+    /// The text exposition format, with the pool's load and the held request bytes read now.
+    pub fn render(&self, load: &Load) -> String {
+        self.request_bytes.set(load.request_bytes.used() as i64);
         for (lane, name) in [(Lane::Fast, "fast"), (Lane::Images, "images")] {
-            let (jobs, mean_job) = pool.load(lane);
+            let (jobs, mean_job) = load.pool.load(lane);
             self.pool_jobs.with_label_values(&[name]).set(jobs as i64);
             self.pool_mean_job
                 .with_label_values(&[name])
@@ -243,6 +253,12 @@ fn code_name(code: tonic::Code) -> &'static str {
     }
 }
 
+/// What the gauges read at scrape time.
+pub struct Load {
+    pub pool: Arc<Pool>,
+    pub request_bytes: Arc<Budget>,
+}
+
 /// Longest request head the endpoint reads; a scrape is one short GET.
 const MAX_REQUEST_HEAD: usize = 8 * 1024;
 /// A scraper that has not sent its request head by then is dropped.
@@ -253,7 +269,7 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 pub async fn serve_metrics(
     listener: tokio::net::TcpListener,
     metrics: Arc<Metrics>,
-    pool: Arc<Pool>,
+    load: Arc<Load>,
 ) {
     loop {
         let Ok((mut socket, _)) = listener.accept().await else {
@@ -261,7 +277,7 @@ pub async fn serve_metrics(
             tokio::time::sleep(Duration::from_millis(100)).await;
             continue;
         };
-        let (metrics, pool) = (metrics.clone(), pool.clone());
+        let (metrics, load) = (metrics.clone(), load.clone());
         tokio::spawn(async move {
             let Ok(Some(path)) =
                 tokio::time::timeout(REQUEST_TIMEOUT, read_path(&mut socket)).await
@@ -269,7 +285,7 @@ pub async fn serve_metrics(
                 return;
             };
             let (status, body) = if path == "/metrics" {
-                ("200 OK", metrics.render(&pool))
+                ("200 OK", metrics.render(&load))
             } else {
                 (
                     "404 Not Found",

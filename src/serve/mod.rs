@@ -8,6 +8,7 @@
 //! models by name and reloads them; [`oip`] puts KServe's Open Inference Protocol v2 in front of the
 //! same code. Health (tonic-health) and reflection (v1 and v1alpha) are served beside `cknet.v1.Cknet`.
 
+pub mod budget;
 pub mod call;
 pub mod convert;
 pub mod engine;
@@ -53,6 +54,9 @@ pub struct Limits {
     pub decode_budget_bytes: u64,
     /// Compute threads calls that decode PNG/JPEG images may hold at once [default: all but one].
     pub image_threads: Option<usize>,
+    /// Request bytes all calls together may hold (from arrival to the end of the call); a request
+    /// beyond it is `RESOURCE_EXHAUSTED`. At least `max_message_bytes`.
+    pub request_budget_bytes: usize,
 }
 
 impl Default for Limits {
@@ -69,6 +73,7 @@ impl Default for Limits {
             max_request_pixels: 48_000_000,
             decode_budget_bytes: 256 << 20,
             image_threads: None,
+            request_budget_bytes: 128 << 20,
         }
     }
 }
@@ -177,16 +182,26 @@ pub async fn serve(
         options.reload_interval,
         hangups,
     ));
+    let request_bytes = budget::Budget::new(
+        options
+            .limits
+            .request_budget_bytes
+            .max(options.limits.max_message_bytes),
+    );
     let metrics_task = match &options.metrics_listener {
         Some(listener) => {
             let listener = listener.try_clone()?;
             listener.set_nonblocking(true)?;
             let listener = tokio::net::TcpListener::from_std(listener)?;
             tracing::info!(addr = %listener.local_addr()?, "metrics on GET /metrics");
+            let load = Arc::new(metrics::Load {
+                pool: pool.clone(),
+                request_bytes: request_bytes.clone(),
+            });
             Some(tokio::spawn(metrics::serve_metrics(
                 listener,
                 metrics.clone(),
-                pool.clone(),
+                load,
             )))
         }
         None => None,
@@ -241,6 +256,7 @@ pub async fn serve(
     // Keepalive pings find dead peers; the connection age makes long-lived clients reconnect, so that
     // a balancer can spread them over new replicas.
     let mut builder = tonic::transport::Server::builder()
+        .layer(budget::BudgetLayer::new(request_bytes))
         .http2_keepalive_interval(Some(Duration::from_secs(20)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .max_connection_age(MAX_CONNECTION_AGE)

@@ -194,3 +194,66 @@ pub async fn start_models(models: Arc<Repository>, options: ServeOptions) -> Run
         server,
     }
 }
+
+/// The tiny model with a stable (A, B) and a two-output read-out, so that it can plan.
+pub fn plannable_model() -> Arc<Inference> {
+    let mut model = Arc::try_unwrap(tiny_model()).ok().unwrap();
+    let a: Vec<f32> = (0..16)
+        .map(|i| if i % 5 == 0 { 0.95 } else { 0.0 })
+        .collect();
+    let b = vec![1.0, 0.5, 0.25, 0.0];
+    let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
+    model.a = a;
+    model.b = b;
+    model.facts = cknet::analysis::SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
+    model.readout = Some(cknet::analysis::Readout {
+        names: vec!["position".into(), "velocity".into()],
+        latent: 4,
+        c: vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        d: vec![0.0, 0.0],
+        r2: vec![1.0, 1.0],
+        samples: 0,
+        fitted_on: "synthetic".into(),
+    });
+    Arc::new(model)
+}
+
+/// The `k`-th frame of a Control session of the tiny model (one 16×16 plane).
+pub fn control_frame(k: usize) -> cknet::serve::pb::Observation {
+    use cknet::serve::pb;
+    let plane: Vec<f32> = (0..256)
+        .map(|i| ((i * 37 % 101) as f32 / 101.0) * 0.1 * k as f32)
+        .collect();
+    pb::Observation {
+        setup: None,
+        frame: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(cknet::serve::convert::tensor(
+                &[1, 16, 16],
+                &plane,
+            ))),
+        }),
+    }
+}
+
+/// `GET path` against a plain-HTTP endpoint (the metrics): (status line, body).
+pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut socket = tokio::net::TcpStream::connect(addr).await.unwrap();
+    socket
+        .write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut reply = String::new();
+    socket.read_to_string(&mut reply).await.unwrap();
+    let (head, body) = reply.split_once("\r\n\r\n").unwrap();
+    (head.lines().next().unwrap().to_string(), body.to_string())
+}
+
+/// The value of the sample of `name` whose labels include every one of `labels`.
+pub fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
+    text.lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter(|l| l.starts_with(&format!("{name}{{")) || l.starts_with(&format!("{name} ")))
+        .find(|l| labels.iter().all(|want| l.contains(want)))
+        .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+}

@@ -1,0 +1,180 @@
+//! Request bytes have a process-wide budget: clients that send large messages slowly (or never finish
+//! them) hold it, and beyond it calls are refused with RESOURCE_EXHAUSTED instead of the daemon's
+//! memory growing with connections × streams × the message limit. Raw `h2` clients, because grpc
+//! clients always finish the messages they start.
+
+mod common;
+
+use cknet::serve::pb;
+use cknet::serve::{convert, Limits, ServeOptions};
+use std::time::{Duration, Instant};
+use tonic::Code;
+
+const MIB: usize = 1 << 20;
+
+/// A raw HTTP/2 connection with one Encode call that sent `sent` bytes of a `declared`-byte
+/// message and then stopped.
+struct Unfinished {
+    conn: tokio::task::JoinHandle<()>,
+    _response: h2::client::ResponseFuture,
+    _send: h2::SendStream<bytes::Bytes>,
+    _client: h2::client::SendRequest<bytes::Bytes>,
+}
+
+impl Drop for Unfinished {
+    fn drop(&mut self) {
+        self.conn.abort();
+    }
+}
+
+async fn unfinished_encode(addr: std::net::SocketAddr, declared: usize, sent: usize) -> Unfinished {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (client, conn) = h2::client::handshake(tcp).await.unwrap();
+    let conn = tokio::spawn(async move {
+        let _ = conn.await;
+    });
+    let request = http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{addr}/cknet.v1.Cknet/Encode"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let mut client = client.ready().await.unwrap();
+    let (response, mut send) = client.send_request(request, false).unwrap();
+    let mut frame = vec![0u8];
+    frame.extend((declared as u32).to_be_bytes());
+    frame.resize(5 + sent, 0x0a);
+    send.reserve_capacity(frame.len());
+    send.send_data(bytes::Bytes::from(frame), false).unwrap();
+    Unfinished {
+        conn,
+        _response: response,
+        _send: send,
+        _client: client,
+    }
+}
+
+/// An Encode of `n` states of the tiny model (n × 2 KiB of f32).
+fn encode(n: usize) -> pb::EncodeRequest {
+    let state = 2 * 16 * 16;
+    pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(convert::tensor(
+                &[n, 2, 16, 16],
+                &vec![0.5f32; n * state],
+            ))),
+        }),
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unfinished_large_requests_hold_the_budget_and_further_ones_are_refused() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let metrics = listener.local_addr().unwrap();
+    let options = ServeOptions {
+        limits: Limits {
+            max_message_bytes: MIB,
+            request_budget_bytes: 2 * MIB,
+            ..Default::default()
+        },
+        metrics_listener: Some(std::sync::Arc::new(listener)),
+        ..Default::default()
+    };
+    let held_bytes = || async move {
+        let (_, text) = common::http_get(metrics, "/metrics").await;
+        common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() as usize
+    };
+    let server = common::start(options).await;
+    let mut client = server.client().await;
+    // 256 states: half a MiB, within the message limit; answered while nobody holds the budget.
+    client.encode(encode(256)).await.unwrap();
+
+    let held: Vec<Unfinished> = vec![
+        unfinished_encode(server.addr, MIB - 16, 900 * 1024).await,
+        unfinished_encode(server.addr, MIB - 16, 900 * 1024).await,
+    ];
+    // Once their bytes have arrived, a half-MiB call no longer fits (1.76 + 0.5 > 2 MiB).
+    let started = Instant::now();
+    while held_bytes().await < 2 * 900 * 1024 {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the unfinished requests' bytes are not counted"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let refused = client.encode(encode(256)).await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(
+        refused.message().contains("request bytes"),
+        "{}",
+        refused.message()
+    );
+    // Small calls still fit.
+    client.encode(encode(1)).await.unwrap();
+    client
+        .get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap();
+
+    // The clients go away: their bytes come back and the large call is answered again.
+    drop(held);
+    let started = Instant::now();
+    while held_bytes().await > 0 {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the budget was not given back"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    client.encode(encode(256)).await.unwrap();
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_control_session_holds_only_its_last_messages() {
+    // Many frames through one session never add up against a budget of a few frames.
+    let options = ServeOptions {
+        limits: Limits {
+            max_message_bytes: 64 * 1024,
+            request_budget_bytes: 64 * 1024,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let server = common::start_model(common::plannable_model(), options).await;
+    let mut client = server.client().await;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::Observation {
+        setup: Some(pb::PlanRequest {
+            goal: Some(pb::Goal {
+                target: vec![0.5, 0.0],
+                cost: String::new(),
+            }),
+            q: vec![1.0, 0.1],
+            r: 0.1,
+            horizon: 5,
+            method: pb::PlanMethod::Lqr as i32,
+            ..Default::default()
+        }),
+        frame: None,
+    })
+    .await
+    .unwrap();
+    let mut actions = client
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    // 200 frames of 1 KiB (plus framing) through a 64 KiB budget: each is given back.
+    for k in 0..200 {
+        tx.send(common::control_frame(k)).await.unwrap();
+        let action = actions.message().await.unwrap().unwrap();
+        assert_eq!(action.step, k as u64);
+        assert!(!action.stale);
+    }
+    drop(tx);
+    assert!(actions.message().await.unwrap().is_none());
+    server.shutdown().await;
+}
