@@ -52,6 +52,15 @@ def bomb_png(width=6000, height=6000):
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
 
 
+def alive(pid):
+    """Whether the process runs (a zombie, or one gone between two reads, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
 def rss_peak_mib(pid):
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -131,7 +140,7 @@ def main():
     peak = rss_peak_mib(args.pid)
     os.kill(args.pid, signal.SIGTERM)
     t_term = time.perf_counter()
-    while os.path.exists(f"/proc/{args.pid}") and open(f"/proc/{args.pid}/stat").read().split()[2] != "Z":
+    while alive(args.pid):
         time.sleep(0.02)
     exit_s = time.perf_counter() - t_term
     stop.set()

@@ -178,3 +178,58 @@ async fn a_control_session_holds_only_its_last_messages() {
     assert!(actions.message().await.unwrap().is_none());
     server.shutdown().await;
 }
+
+/// The daemon binary under test (`CKNET_BIN` to measure another build).
+fn daemon_binary() -> String {
+    std::env::var("CKNET_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_cknet").to_string())
+}
+
+/// The peak resident set of a process, MiB.
+fn peak_rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_stays_under_512_mib_with_sixteen_unfinished_60_mib_requests() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let model = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/mountaincar.safetensors"
+    );
+    let mut child = std::process::Command::new(daemon_binary())
+        .args(["serve", "--model", model, "--addr", &addr.to_string()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while tokio::net::TcpStream::connect(addr).await.is_err() {
+        assert!(started.elapsed() < Duration::from_secs(30), "no daemon");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let baseline = peak_rss_mib(child.id());
+    // 16 × 60 MiB would be 960 MiB held if every byte that arrives were kept.
+    let mut held = Vec::new();
+    for _ in 0..16 {
+        held.push(unfinished_encode(addr, 62 * MIB, 60 * MIB).await);
+    }
+    // Give the bytes time to arrive (or to be refused).
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let peak = peak_rss_mib(child.id());
+    drop(held);
+    eprintln!("daemon RSS: {baseline:.0} MiB at start, peak {peak:.0} MiB with 16 unfinished 60 MiB requests");
+    // SAFETY: signalling a child process we own.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    child.wait().unwrap();
+    assert!(peak < 512.0, "peak RSS {peak:.0} MiB");
+}

@@ -329,6 +329,7 @@ pub async fn serve(
     if tokio::time::timeout(POOL_JOIN_GRACE, joined).await.is_err() {
         tracing::warn!("a compute thread did not stop in time; leaving it to the process exit");
     }
+    tracing::info!("stopped");
     Ok(())
 }
 
