@@ -62,3 +62,30 @@ pub fn tune_allocator() {
         libc::mallopt(libc::M_TOP_PAD, 256 << 20);
     }
 }
+
+/// Flushes subnormal floats to zero on this thread (x86-64: MXCSR's FTZ and DAZ bits; elsewhere a
+/// no-op).
+///
+/// The decoder's activations can sink into the subnormal range, where every multiply-add takes a
+/// microcode assist: decoding 121 latents took 255 ms instead of 64 ms on the same thread, depending
+/// only on the input values. Values below 1.2e-38 carry nothing a frame or a latent needs.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: only sets the flush-to-zero (bit 15) and denormals-are-zero (bit 6) modes of this
+    // thread's SSE control register; no memory is touched.
+    #[allow(deprecated)]
+    unsafe {
+        use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+        _mm_setcsr(_mm_getcsr() | 0x8040);
+    }
+}
+
+/// Makes every compute thread flush subnormals: this one and rayon's global pool (which the
+/// convolutions and candle use). Call before any parallel work; later calls leave the pool as built.
+pub fn init_compute_threads() {
+    flush_denormals();
+    // Fails only if the global pool exists already, in which case its threads keep their mode.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .start_handler(|_| flush_denormals())
+        .build_global();
+}

@@ -2,6 +2,7 @@ use clap::Parser;
 
 fn main() -> std::process::ExitCode {
     cknet::tune_allocator();
+    cknet::init_compute_threads();
     let cli = cknet::cli::Cli::parse();
     cknet::cli::init_logging(cli.log_format);
     match cknet::cli::run(cli) {

@@ -288,6 +288,7 @@ impl Pool {
                 std::thread::Builder::new()
                     .name(format!("cknet-compute-{i}"))
                     .spawn(move || {
+                        crate::flush_denormals();
                         while let Some((job, lane)) = queue.take() {
                             job();
                             if lane == Lane::Images {
@@ -462,6 +463,23 @@ mod tests {
             std::thread::sleep(Duration::from_millis(ms));
             order.lock().unwrap().push(name);
             Ok(())
+        }
+    }
+
+    /// 1e-30 · 1e-10 is subnormal (1e-40): zero where subnormals are flushed.
+    fn subnormal_product() -> f32 {
+        std::hint::black_box(1e-30f32) * std::hint::black_box(1e-10f32)
+    }
+
+    #[tokio::test]
+    async fn compute_threads_flush_subnormals_to_zero() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let plain = std::thread::spawn(subnormal_product).join().unwrap();
+            assert!(plain > 0.0, "a plain thread keeps subnormals");
+            let pool = Pool::new(1, 1, 4, Duration::from_secs(1));
+            let product = pool.run(None, |_| Ok(subnormal_product())).await.unwrap();
+            assert_eq!(product, 0.0);
         }
     }
 
