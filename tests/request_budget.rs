@@ -33,13 +33,7 @@ async fn unfinished_encode(addr: std::net::SocketAddr, declared: usize, sent: us
     let conn = tokio::spawn(async move {
         let _ = conn.await;
     });
-    let request = http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{addr}/cknet.v1.Cknet/Encode"))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .body(())
-        .unwrap();
+    let request = common::grpc_head(addr, "Encode");
     let mut client = client.ready().await.unwrap();
     let (response, mut send) = client.send_request(request, false).unwrap();
     let mut frame = vec![0u8];
@@ -145,28 +139,11 @@ async fn a_control_session_holds_only_its_last_messages() {
     };
     let server = common::start_model(common::plannable_model(), options).await;
     let mut client = server.client().await;
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(pb::Observation {
-        setup: Some(pb::PlanRequest {
-            goal: Some(pb::Goal {
-                target: vec![0.5, 0.0],
-                cost: String::new(),
-            }),
-            q: vec![1.0, 0.1],
-            r: 0.1,
-            horizon: 5,
-            method: pb::PlanMethod::Lqr as i32,
-            ..Default::default()
-        }),
+    let first = pb::Observation {
+        setup: Some(common::control_setup(pb::PlanMethod::Lqr)),
         frame: None,
-    })
-    .await
-    .unwrap();
-    let mut actions = client
-        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    };
+    let (tx, mut actions) = common::open_control(&mut client, first).await;
     // 200 frames of 1 KiB (plus framing) through a 64 KiB budget: each is given back.
     for k in 0..200 {
         tx.send(common::control_frame(k)).await.unwrap();

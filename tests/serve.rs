@@ -863,29 +863,12 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     )
     .await;
     let mut client = server.client().await;
-    let setup = pb::PlanRequest {
-        goal: Some(pb::Goal {
-            target: vec![0.5, 0.0],
-            cost: String::new(),
-        }),
-        q: vec![1.0, 0.1],
-        r: 0.1,
-        horizon: 5,
-        method: pb::PlanMethod::Cem as i32,
-        ..Default::default()
-    };
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    tx.send(pb::Observation {
+    let setup = common::control_setup(pb::PlanMethod::Cem);
+    let first = pb::Observation {
         setup: Some(setup.clone()),
         frame: None,
-    })
-    .await
-    .unwrap();
-    let mut actions = client
-        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    };
+    let (tx, mut actions) = common::open_control(&mut client, first).await;
     for k in 0..3 {
         tx.send(common::control_frame(k)).await.unwrap();
         let action = actions.message().await.unwrap().unwrap();
@@ -1064,28 +1047,11 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
     )
     .await;
     let mut client = server.client().await;
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    tx.send(pb::Observation {
-        setup: Some(pb::PlanRequest {
-            goal: Some(pb::Goal {
-                target: vec![0.5, 0.0],
-                cost: String::new(),
-            }),
-            q: vec![1.0, 0.1],
-            r: 0.1,
-            horizon: 5,
-            method: pb::PlanMethod::Lqr as i32,
-            ..Default::default()
-        }),
+    let first = pb::Observation {
+        setup: Some(common::control_setup(pb::PlanMethod::Lqr)),
         frame: Some(common::control_frame(0).frame.unwrap()),
-    })
-    .await
-    .unwrap();
-    let mut actions = client
-        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    };
+    let (tx, mut actions) = common::open_control(&mut client, first).await;
     let first = actions.message().await.unwrap().unwrap();
     assert!(!first.stale);
 

@@ -43,13 +43,7 @@ async fn stalled_stream(addr: std::net::SocketAddr) -> Stalled {
     let conn = tokio::spawn(async move {
         let _ = conn.await;
     });
-    let request = http::Request::builder()
-        .method("POST")
-        .uri(format!("http://{addr}/cknet.v1.Cknet/PredictStream"))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .body(())
-        .unwrap();
+    let request = common::grpc_head(addr, "PredictStream");
     let (response, mut send) = client.send_request(request, false).unwrap();
     let horizon = 400;
     let msg = pb::PredictRequest {

@@ -257,3 +257,49 @@ pub fn sample(text: &str, name: &str, labels: &[&str]) -> Option<f64> {
         .find(|l| labels.iter().all(|want| l.contains(want)))
         .and_then(|l| l.rsplit(' ').next()?.parse().ok())
 }
+
+/// The plannable model's Control task: position 0.5 at rest, horizon 5, planned with `method`.
+pub fn control_setup(method: cknet::serve::pb::PlanMethod) -> cknet::serve::pb::PlanRequest {
+    use cknet::serve::pb;
+    pb::PlanRequest {
+        goal: Some(pb::Goal {
+            target: vec![0.5, 0.0],
+            cost: String::new(),
+        }),
+        q: vec![1.0, 0.1],
+        r: 0.1,
+        horizon: 5,
+        method: method as i32,
+        ..Default::default()
+    }
+}
+
+/// Opens a Control session whose first message is `first`: the sender of further observations and
+/// the stream of actions.
+pub async fn open_control(
+    client: &mut CknetClient<Channel>,
+    first: cknet::serve::pb::Observation,
+) -> (
+    tokio::sync::mpsc::Sender<cknet::serve::pb::Observation>,
+    tonic::Streaming<cknet::serve::pb::Action>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(first).await.unwrap();
+    let actions = client
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    (tx, actions)
+}
+
+/// The head of a gRPC call to `/cknet.v1.Cknet/{method}`, for raw `h2` clients.
+pub fn grpc_head(addr: std::net::SocketAddr, method: &str) -> http::Request<()> {
+    http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{addr}/cknet.v1.Cknet/{method}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap()
+}
