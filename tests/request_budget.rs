@@ -172,8 +172,8 @@ fn peak_rss_mib(pid: u32) -> f64 {
     kb / 1024.0
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_daemon_stays_under_512_mib_with_sixteen_unfinished_60_mib_requests() {
+/// `cknet serve` with default flags and the shipped MountainCar model (L = 32) on a free port.
+async fn spawn_daemon() -> (std::process::Child, std::net::SocketAddr) {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -184,7 +184,7 @@ async fn the_daemon_stays_under_512_mib_with_sixteen_unfinished_60_mib_requests(
         env!("CARGO_MANIFEST_DIR"),
         "/models/mountaincar.safetensors"
     );
-    let mut child = std::process::Command::new(daemon_binary())
+    let child = std::process::Command::new(daemon_binary())
         .args(["serve", "--model", model, "--addr", &addr.to_string()])
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -194,19 +194,151 @@ async fn the_daemon_stays_under_512_mib_with_sixteen_unfinished_60_mib_requests(
         assert!(started.elapsed() < Duration::from_secs(30), "no daemon");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    (child, addr)
+}
+
+/// Peak RSS of the daemon after `load` has had 3 s to arrive; the daemon is stopped after.
+async fn peak_under<T>(child: std::process::Child, baseline: f64, load: T, what: &str) -> f64 {
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let peak = peak_rss_mib(child.id());
+    drop(load);
+    eprintln!("daemon RSS: {baseline:.0} MiB at start, peak {peak:.0} MiB with {what}");
+    // SAFETY: signalling a child process we own.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let mut child = child;
+    child.wait().unwrap();
+    peak
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_stays_under_512_mib_with_sixteen_unfinished_60_mib_requests() {
+    let (child, addr) = spawn_daemon().await;
     let baseline = peak_rss_mib(child.id());
     // 16 × 60 MiB would be 960 MiB held if every byte that arrives were kept.
     let mut held = Vec::new();
     for _ in 0..16 {
         held.push(unfinished_encode(addr, 62 * MIB, 60 * MIB).await);
     }
-    // Give the bytes time to arrive (or to be refused).
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    let peak = peak_rss_mib(child.id());
-    drop(held);
-    eprintln!("daemon RSS: {baseline:.0} MiB at start, peak {peak:.0} MiB with 16 unfinished 60 MiB requests");
-    // SAFETY: signalling a child process we own.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    child.wait().unwrap();
+    let peak = peak_under(child, baseline, held, "16 unfinished 60 MiB requests").await;
     assert!(peak < 512.0, "peak RSS {peak:.0} MiB");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_stays_under_512_mib_with_sixteen_60_mib_replies_nobody_reads() {
+    let (child, addr) = spawn_daemon().await;
+    let baseline = peak_rss_mib(child.id());
+    // 1024 candidates × 480 steps × 32 latents × 4 bytes = 60 MiB of reply each, 960 MiB in all.
+    let mut held = Vec::new();
+    for _ in 0..16 {
+        held.push(never_read_predict(addr, 32, 1024, 479).await);
+    }
+    let peak = peak_under(child, baseline, held, "16 unread 60 MiB replies").await;
+    assert!(peak < 512.0, "peak RSS {peak:.0} MiB");
+}
+
+/// A raw HTTP/2 connection that sends a whole Predict for a `candidates` × `horizon` latent reply
+/// of the tiny model and never opens its receive window, so the reply can never leave.
+async fn never_read_predict(
+    addr: std::net::SocketAddr,
+    latent: usize,
+    candidates: usize,
+    horizon: usize,
+) -> Unfinished {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (client, conn) = h2::client::Builder::new()
+        .initial_window_size(0)
+        .initial_connection_window_size(0)
+        .handshake::<_, bytes::Bytes>(tcp)
+        .await
+        .unwrap();
+    let conn = tokio::spawn(async move {
+        let _ = conn.await;
+    });
+    let mut client = client.ready().await.unwrap();
+    let (response, mut send) = client
+        .send_request(common::grpc_head(addr, "Predict"), false)
+        .unwrap();
+    let body = prost::Message::encode_to_vec(&predict(latent, candidates, horizon));
+    let mut frame = vec![0u8];
+    frame.extend((body.len() as u32).to_be_bytes());
+    frame.extend(body);
+    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    Unfinished {
+        conn,
+        _response: response,
+        _send: send,
+        _client: client,
+    }
+}
+
+/// A latent-only Predict of a model with `latent` dimensions and one control: its reply is
+/// K·(h + 1)·L·4 bytes.
+fn predict(latent: usize, candidates: usize, horizon: usize) -> pb::PredictRequest {
+    pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(convert::tensor(
+            &[latent],
+            &vec![0.1; latent],
+        ))),
+        horizon: horizon as u32,
+        controls: Some(convert::tensor(
+            &[candidates, horizon, 1],
+            &vec![0.5; candidates * horizon],
+        )),
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let metrics = listener.local_addr().unwrap();
+    let options = ServeOptions {
+        limits: Limits {
+            max_message_bytes: MIB,
+            request_budget_bytes: 3 * MIB,
+            ..Default::default()
+        },
+        metrics_listener: Some(std::sync::Arc::new(listener)),
+        ..Default::default()
+    };
+    let server = common::start(options).await;
+    let mut client = server.client().await;
+    // 1024 × 56 × 16 = 896 KiB of reply (and 220 KiB of request) each.
+    let (k, h) = (1024, 55);
+    client.predict(predict(4, k, h)).await.unwrap();
+    let held: Vec<Unfinished> = vec![
+        never_read_predict(server.addr, 4, k, h).await,
+        never_read_predict(server.addr, 4, k, h).await,
+    ];
+    let started = Instant::now();
+    loop {
+        let (_, text) = common::http_get(metrics, "/metrics").await;
+        if common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() as usize >= 2 * 1_100_000
+        {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the unread replies are not counted"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let refused = client.predict(predict(4, k, h)).await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(
+        refused.message().contains("reply bytes"),
+        "{}",
+        refused.message()
+    );
+    client.predict(predict(4, 1, h)).await.unwrap();
+    drop(held);
+    let started = Instant::now();
+    while client.predict(predict(4, k, h)).await.is_err() {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the unread replies' bytes were not given back"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.shutdown().await;
 }

@@ -1,6 +1,8 @@
 //! A process-wide bound on request bytes held in memory. Every request body's bytes are counted as
 //! they arrive and held until the call is over (the decoded message lives that long); a client stream
-//! (Control) holds only its last two messages (the one being handled and the one arriving). A body that would take the
+//! (Control) holds only its last two messages (the one being handled and the one arriving). A large
+//! reply is reserved against the same budget before it is computed ([`CallBytes::reserve`]), so that
+//! replies waiting for slow readers are bounded too. A body that would take the
 //! total past the budget fails at once with `RESOURCE_EXHAUSTED` and a retry delay, instead of the
 //! process growing by `connections × streams × --max-message-mib`.
 
@@ -57,7 +59,7 @@ impl Budget {
 
 /// What one call holds; given back when the request body and the response are both gone.
 #[derive(Debug)]
-struct Held {
+pub struct Held {
     budget: Arc<Budget>,
     bytes: AtomicUsize,
 }
@@ -133,6 +135,35 @@ impl Framing {
             }
         }
         release
+    }
+}
+
+/// A call's share of the budget, in its request extensions: handlers reserve their reply with it.
+#[derive(Debug, Clone)]
+pub struct CallBytes(Arc<Held>);
+
+impl CallBytes {
+    /// Reserves `bytes` of reply until the call is over, or refuses the call (RESOURCE_EXHAUSTED)
+    /// when they do not fit beside what other calls hold.
+    pub fn reserve(&self, bytes: usize) -> Result<(), ServeError> {
+        if self.0.take(bytes) {
+            return Ok(());
+        }
+        let b = &self.0.budget;
+        Err(ServeError::busy(
+            format!(
+                "reply bytes: {:.1} MiB would not fit beside the {:.1} of {:.1} MiB held by calls in progress",
+                bytes as f64 / (1 << 20) as f64,
+                b.used() as f64 / (1 << 20) as f64,
+                b.limit() as f64 / (1 << 20) as f64
+            ),
+            RETRY_AFTER,
+        ))
+    }
+
+    /// The call's share, when the server put one in the request (not for calls made in-process).
+    pub fn of<T>(req: &tonic::Request<T>) -> Option<&CallBytes> {
+        req.extensions().get::<CallBytes>()
     }
 }
 
@@ -263,6 +294,8 @@ where
             bytes: AtomicUsize::new(0),
         });
         let for_response = held.clone();
+        let mut req = req;
+        req.extensions_mut().insert(CallBytes(held.clone()));
         let req = req.map(|inner| {
             Body::new(Counted {
                 inner,

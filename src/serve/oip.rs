@@ -260,6 +260,7 @@ impl OipService {
         &self,
         req: &oip::ModelInferRequest,
         deadline: Option<std::time::Instant>,
+        bytes: Option<&super::budget::CallBytes>,
         call: &Call,
     ) -> Result<oip::ModelInferResponse> {
         let served = self.cknet.models.get(&req.model_name)?;
@@ -276,7 +277,7 @@ impl OipService {
             }
             Native::Predict(r) => {
                 let reply = call
-                    .timed(self.cknet.predict_reply(&served, &r, deadline))
+                    .timed(self.cknet.predict_reply(&served, &r, deadline, bytes))
                     .await?;
                 let mut out = vec![];
                 out.extend(reply.latents.map(|t| output("latents", t)));
@@ -373,7 +374,8 @@ impl oip::grpc_inference_service_server::GrpcInferenceService for OipService {
     ) -> std::result::Result<Response<oip::ModelInferResponse>, Status> {
         let call = Call::start(&self.cknet.metrics, "ModelInfer", &req);
         let deadline = super::service::deadline(&req);
-        let reply = self.infer(req.get_ref(), deadline, &call).await;
+        let bytes = super::budget::CallBytes::of(&req);
+        let reply = self.infer(req.get_ref(), deadline, bytes, &call).await;
         call.finish(reply)
     }
 }

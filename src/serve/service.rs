@@ -2,6 +2,7 @@
 //! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
 //! the inference core and builds the reply, and [`Call::finish`] logs and maps the result once.
 
+use super::budget::CallBytes;
 use super::call::Call;
 use super::convert::{
     self, DecodeCommand, EncodeCommand, PlanCommand, PredictCommand, Rollout, Start,
@@ -124,12 +125,14 @@ impl CknetService {
             .await
     }
 
-    /// A Predict of `served` (what the Predict handler and OIP's ModelInfer run).
+    /// A Predict of `served` (what the Predict handler and OIP's ModelInfer run); its reply is
+    /// reserved against the request-bytes budget (`bytes`) before anything is computed.
     pub async fn predict_reply(
         &self,
         served: &Served,
         req: &pb::PredictRequest,
         deadline: Option<Instant>,
+        bytes: Option<&CallBytes>,
     ) -> Result<pb::PredictResponse> {
         let PredictCommand { start, rollout } =
             convert::predict_command(req, &served.shape, &self.limits)?;
@@ -144,6 +147,9 @@ impl CknetService {
                     self.limits.max_message_bytes as f64 / (1 << 20) as f64
                 ),
             ));
+        }
+        if let Some(bytes) = bytes {
+            bytes.reserve(reply_bytes)?;
         }
         let model = served.model.clone();
         match start {
@@ -402,7 +408,8 @@ impl pb::cknet_server::Cknet for CknetService {
         let result = call
             .timed(async {
                 let served = self.models.get(&req.get_ref().model)?;
-                self.predict_reply(&served, req.get_ref(), deadline).await
+                self.predict_reply(&served, req.get_ref(), deadline, CallBytes::of(&req))
+                    .await
             })
             .await;
         call.finish(result)
