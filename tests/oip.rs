@@ -200,6 +200,17 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
             "inputs[0].shape",
         ),
         (
+            bad(
+                vec![
+                    input("latent", "FP32", &[1, l as i64]),
+                    input("controls", "FP32", &[3, 5]),
+                ],
+                vec![f32_bytes(&vec![0.0; l]), f32_bytes(&[0.0; 15])],
+            ),
+            Code::InvalidArgument,
+            "controls.shape",
+        ),
+        (
             oip::ModelInferRequest {
                 model_name: "nope".into(),
                 ..Default::default()

@@ -28,13 +28,8 @@ impl Drop for Unfinished {
 }
 
 async fn unfinished_encode(addr: std::net::SocketAddr, declared: usize, sent: usize) -> Unfinished {
-    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (client, conn) = h2::client::handshake(tcp).await.unwrap();
-    let conn = tokio::spawn(async move {
-        let _ = conn.await;
-    });
+    let (mut client, conn) = common::raw_h2(addr, false).await;
     let request = common::grpc_head(addr, "Encode");
-    let mut client = client.ready().await.unwrap();
     let (response, mut send) = client.send_request(request, false).unwrap();
     let mut frame = vec![0u8];
     frame.extend((declared as u32).to_be_bytes());
@@ -244,17 +239,7 @@ async fn never_read_predict(
     candidates: usize,
     horizon: usize,
 ) -> Unfinished {
-    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (client, conn) = h2::client::Builder::new()
-        .initial_window_size(0)
-        .initial_connection_window_size(0)
-        .handshake::<_, bytes::Bytes>(tcp)
-        .await
-        .unwrap();
-    let conn = tokio::spawn(async move {
-        let _ = conn.await;
-    });
-    let mut client = client.ready().await.unwrap();
+    let (mut client, conn) = common::raw_h2(addr, true).await;
     let (response, mut send) = client
         .send_request(common::grpc_head(addr, "Predict"), false)
         .unwrap();

@@ -33,16 +33,7 @@ impl Drop for Stalled {
 /// Opens a PredictStream asking for every frame of a long rollout, with a receive window of 0 bytes,
 /// and never reads.
 async fn stalled_stream(addr: std::net::SocketAddr) -> Stalled {
-    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (mut client, conn) = h2::client::Builder::new()
-        .initial_window_size(0)
-        .initial_connection_window_size(0)
-        .handshake::<_, bytes::Bytes>(tcp)
-        .await
-        .unwrap();
-    let conn = tokio::spawn(async move {
-        let _ = conn.await;
-    });
+    let (mut client, conn) = common::raw_h2(addr, true).await;
     let request = common::grpc_head(addr, "PredictStream");
     let (response, mut send) = client.send_request(request, false).unwrap();
     let horizon = 400;

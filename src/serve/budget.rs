@@ -65,6 +65,24 @@ pub struct Held {
 }
 
 impl Held {
+    /// Takes `n` bytes of `what` (request, reply), or says why not with a retry delay.
+    fn take_or_refuse(&self, n: usize, what: &str) -> Result<(), ServeError> {
+        if self.take(n) {
+            return Ok(());
+        }
+        let mib = |b: usize| b as f64 / (1 << 20) as f64;
+        let b = &self.budget;
+        Err(ServeError::busy(
+            format!(
+                "{what} bytes: {:.1} MiB do not fit beside the {:.1} of {:.1} MiB held by calls in progress",
+                mib(n),
+                mib(b.used()),
+                mib(b.limit())
+            ),
+            RETRY_AFTER,
+        ))
+    }
+
     fn take(&self, n: usize) -> bool {
         let ok = self.budget.try_take(n);
         if ok {
@@ -146,19 +164,7 @@ impl CallBytes {
     /// Reserves `bytes` of reply until the call is over, or refuses the call (RESOURCE_EXHAUSTED)
     /// when they do not fit beside what other calls hold.
     pub fn reserve(&self, bytes: usize) -> Result<(), ServeError> {
-        if self.0.take(bytes) {
-            return Ok(());
-        }
-        let b = &self.0.budget;
-        Err(ServeError::busy(
-            format!(
-                "reply bytes: {:.1} MiB would not fit beside the {:.1} of {:.1} MiB held by calls in progress",
-                bytes as f64 / (1 << 20) as f64,
-                b.used() as f64 / (1 << 20) as f64,
-                b.limit() as f64 / (1 << 20) as f64
-            ),
-            RETRY_AFTER,
-        ))
+        self.0.take_or_refuse(bytes, "reply")
     }
 
     /// The call's share, when the server put one in the request (not for calls made in-process).
@@ -191,17 +197,8 @@ impl http_body::Body for Counted {
                     if release > 0 {
                         this.held.give(release);
                     }
-                    if !this.held.take(n) {
-                        let b = &this.held.budget;
-                        return Poll::Ready(Some(Err(ServeError::busy(
-                            format!(
-                                "request bytes: {:.1} of {:.1} MiB held by calls in progress",
-                                b.used() as f64 / (1 << 20) as f64,
-                                b.limit() as f64 / (1 << 20) as f64
-                            ),
-                            RETRY_AFTER,
-                        )
-                        .into())));
+                    if let Err(refused) = this.held.take_or_refuse(n, "request") {
+                        return Poll::Ready(Some(Err(refused.into())));
                     }
                 }
                 Poll::Ready(Some(Ok(frame)))

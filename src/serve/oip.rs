@@ -164,7 +164,12 @@ fn native(mut inputs: Vec<Input>, served: &Served) -> Result<Native> {
                     ))
                 }
             };
-            let horizon = controls.shape.get(1).copied().unwrap_or(0);
+            let [_, horizon, _] = controls.shape[..] else {
+                return Err(ServeError::invalid(
+                    "controls.shape",
+                    format!("{:?}: controls are [K, h, n]", controls.shape),
+                ));
+            };
             Ok(Native::Predict(pb::PredictRequest {
                 start: Some(start),
                 horizon,

@@ -303,3 +303,26 @@ pub fn grpc_head(addr: std::net::SocketAddr, method: &str) -> http::Request<()> 
         .body(())
         .unwrap()
 }
+
+/// A raw HTTP/2 client connection to `addr` (its driver task is returned to be aborted); with
+/// `zero_window` it never lets the server send it any data.
+pub async fn raw_h2(
+    addr: std::net::SocketAddr,
+    zero_window: bool,
+) -> (
+    h2::client::SendRequest<bytes::Bytes>,
+    tokio::task::JoinHandle<()>,
+) {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let mut builder = h2::client::Builder::new();
+    if zero_window {
+        builder
+            .initial_window_size(0)
+            .initial_connection_window_size(0);
+    }
+    let (client, conn) = builder.handshake::<_, bytes::Bytes>(tcp).await.unwrap();
+    let conn = tokio::spawn(async move {
+        let _ = conn.await;
+    });
+    (client.ready().await.unwrap(), conn)
+}
