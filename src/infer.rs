@@ -15,6 +15,9 @@ use std::path::Path;
 
 /// Latents decoded per candle call; the stop closure is asked between chunks.
 const DECODE_CHUNK: usize = 64;
+/// States encoded per candle call: the encoder's column buffers take ~0.7 MB a state, so a whole
+/// batch of 256 at once would hold ~170 MB of temporaries on one thread.
+const ENCODE_CHUNK: usize = 32;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -103,15 +106,24 @@ impl Inference {
     pub fn encode(&self, states: &[f32]) -> Result<Encoding> {
         let n = rows(states.len(), self.state_len(), "states")?;
         let m = &self.config.model;
-        let x = Tensor::from_slice(states, (n, m.stack, m.height, m.width), self.net.device())?;
-        let enc = self.net.encode_cm(&Cknet::to_channel_major(&x)?)?;
-        Ok(Encoding {
-            mean: enc.mean.flatten_all()?.to_vec1()?,
-            log_variance: enc
-                .log_sigma
-                .map(|ls| (ls * 2.0)?.flatten_all()?.to_vec1())
-                .transpose()?,
-        })
+        let mut out = Encoding {
+            mean: Vec::with_capacity(n * self.latent()),
+            log_variance: None,
+        };
+        for chunk in states.chunks(ENCODE_CHUNK * self.state_len()) {
+            let rows = chunk.len() / self.state_len();
+            let x =
+                Tensor::from_slice(chunk, (rows, m.stack, m.height, m.width), self.net.device())?;
+            let enc = self.net.encode_cm(&Cknet::to_channel_major(&x)?)?;
+            out.mean.extend(enc.mean.flatten_all()?.to_vec1::<f32>()?);
+            if let Some(ls) = enc.log_sigma {
+                let log_variance = (ls * 2.0)?.flatten_all()?.to_vec1::<f32>()?;
+                out.log_variance
+                    .get_or_insert_with(|| Vec::with_capacity(n * self.latent()))
+                    .extend(log_variance);
+            }
+        }
+        Ok(out)
     }
 
     /// Latents `[N, L]` → frames `[N, c', H, W]`, in chunks; `stop` is asked before each chunk.

@@ -97,26 +97,21 @@ impl Preprocess {
         let col1 = ((self.crop.right * fw as f64).round() as usize).clamp(col0 + 1, fw);
         let (cw, ch) = (col1 - col0, row1 - row0);
         let raw = frame.as_raw();
-        let mut gray = vec![0f32; cw * ch];
+        let columns = area_weights(cw, self.width);
+        let rows = area_weights(ch, self.height);
+        // Gray and the horizontal pass one row at a time (a whole f32 plane of a camera-sized image
+        // would be 4 bytes a pixel on top of the RGB), then the vertical pass.
+        let mut gray = vec![0f32; cw];
+        let mut half = vec![0f32; ch * self.width];
         for r in 0..ch {
             let src = &raw[((row0 + r) * fw + col0) * 3..((row0 + r) * fw + col1) * 3];
-            for (dst, px) in gray[r * cw..(r + 1) * cw]
-                .iter_mut()
-                .zip(src.chunks_exact(3))
-            {
+            for (dst, px) in gray.iter_mut().zip(src.chunks_exact(3)) {
                 let y =
                     (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) / 255.0;
                 *dst = if y > self.threshold { 1.0 } else { y };
             }
-        }
-        let columns = area_weights(cw, self.width);
-        let rows = area_weights(ch, self.height);
-        // Horizontal pass, then vertical.
-        let mut half = vec![0f32; ch * self.width];
-        for r in 0..ch {
-            let src = &gray[r * cw..(r + 1) * cw];
             for (o, taps) in columns.iter().enumerate() {
-                half[r * self.width + o] = taps.iter().map(|&(i, w)| src[i] * w).sum();
+                half[r * self.width + o] = taps.iter().map(|&(i, w)| gray[i] * w).sum();
             }
         }
         let mut out = vec![0u8; self.height * self.width];

@@ -14,7 +14,7 @@ pub const MAX_IMAGE_ALLOC: u64 = 128 << 20;
 pub struct Header {
     pub width: u32,
     pub height: u32,
-    /// Peak bytes of decoding it: the decoder's buffer plus the RGB8 copy.
+    /// Peak bytes of decoding it: the decoder's buffer plus the RGB8 copy when it needs one.
     pub decoded_bytes: u64,
 }
 
@@ -52,7 +52,12 @@ pub fn header(bytes: &[u8]) -> Result<Header, String> {
     use image::ImageDecoder;
     let decoder = reader(bytes)?.into_decoder().map_err(|e| e.to_string())?;
     let (width, height) = decoder.dimensions();
-    let decoded_bytes = decoder.total_bytes() + 3 * width as u64 * height as u64;
+    // An RGB8 image is used as decoded; any other layout is converted into an RGB8 copy beside it.
+    let copy = match decoder.color_type() {
+        image::ColorType::Rgb8 => 0,
+        _ => 3 * width as u64 * height as u64,
+    };
+    let decoded_bytes = decoder.total_bytes() + copy;
     if decoder.total_bytes() > MAX_IMAGE_ALLOC {
         return Err(format!(
             "{width}x{height} {:?} decodes to {} MiB, more than the {} MiB an image may take",
@@ -73,7 +78,7 @@ pub fn decode(bytes: &[u8]) -> Result<image::RgbImage, String> {
     let decoder = reader(bytes)?.into_decoder().map_err(|e| e.to_string())?;
     Ok(image::DynamicImage::from_decoder(decoder)
         .map_err(|e| e.to_string())?
-        .to_rgb8())
+        .into_rgb8())
 }
 
 /// Whether a JPEG ends with its EOI marker `FF D9` (trailing padding allowed).
@@ -170,6 +175,14 @@ mod tests {
         let h = header(&png).unwrap();
         assert_eq!((h.width, h.height, h.pixels()), (50, 20, 1000));
         assert_eq!(h.decoded_bytes, 1000 * 8 + 1000 * 3);
+        // RGB8 is used as decoded: no copy to count.
+        let rgb = image::DynamicImage::ImageRgb8(image::RgbImage::new(50, 20));
+        assert_eq!(
+            header(&crate::imageio::png_bytes(&rgb))
+                .unwrap()
+                .decoded_bytes,
+            1000 * 3
+        );
     }
 
     #[test]
