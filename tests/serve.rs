@@ -299,6 +299,63 @@ async fn k_candidates_equal_k_single_calls_and_the_stream_equals_predict() {
 }
 
 #[tokio::test]
+async fn f16_latents_halve_the_reply_and_round_the_f32_ones() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let model = server.model.clone();
+    let (l, n, h, k) = (model.latent(), model.controls(), 30, 8);
+    let request = |dtype: pb::Dtype| pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(
+            &[l],
+            &ramp(l, 0.5),
+        ))),
+        horizon: h as u32,
+        controls: Some(tensor(&[k, h, n], &ramp(k * h * n, 1.0))),
+        latent_dtype: dtype as i32,
+        ..Default::default()
+    };
+    let f32_reply = client
+        .predict(request(pb::Dtype::Unspecified))
+        .await
+        .unwrap()
+        .into_inner();
+    let f16_reply = client
+        .predict(request(pb::Dtype::F16))
+        .await
+        .unwrap()
+        .into_inner();
+    let (wide, narrow) = (f32_reply.latents.unwrap(), f16_reply.latents.unwrap());
+    assert_eq!(wide.dtype, pb::Dtype::F32 as i32);
+    assert_eq!(narrow.dtype, pb::Dtype::F16 as i32);
+    assert_eq!(narrow.shape, wide.shape);
+    assert_eq!(narrow.data.len() * 2, wide.data.len());
+    for (a, b) in values(&wide).iter().zip(values(&narrow)) {
+        assert_eq!(
+            b,
+            half::f16::from_f32(*a).to_f32(),
+            "f16 is the f32 value rounded"
+        );
+    }
+    // The stream's chunks come in the same dtype.
+    let mut stream = client
+        .predict_stream(request(pb::Dtype::F16))
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(chunk) = stream.message().await.unwrap() {
+        assert_eq!(chunk.latents.unwrap().dtype, pb::Dtype::F16 as i32);
+    }
+    let err = client.predict(request(pb::Dtype::U8)).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("latent_dtype"),
+        "{}",
+        err.message()
+    );
+    server.shutdown().await;
+}
+
+#[tokio::test]
 async fn bad_input_gets_invalid_argument_naming_the_field() {
     let server = start(ServeOptions::default()).await;
     let mut client = server.client().await;

@@ -15,10 +15,12 @@ def to_tensor(array) -> "cknet_pb2.Tensor":
 
 
 def from_tensor(tensor) -> np.ndarray:
-    """The tensor's values as a numpy array of its shape (f32; u8 tensors scaled to [0, 1])."""
+    """The tensor's values as a numpy array of its shape (f32; u8 tensors scaled to [0, 1], f16 widened)."""
     shape = tuple(tensor.shape)
     if tensor.dtype == cknet_pb2.DTYPE_U8:
         return np.frombuffer(tensor.data, dtype=np.uint8).reshape(shape).astype(np.float32) / 255.0
+    if tensor.dtype == cknet_pb2.DTYPE_F16:
+        return np.frombuffer(tensor.data, dtype="<f2").reshape(shape).astype(np.float32)
     if tensor.data:
         return np.frombuffer(tensor.data, dtype="<f4").reshape(shape).copy()
     return np.asarray(tensor.values, dtype=np.float32).reshape(shape)

@@ -99,23 +99,33 @@ impl Harness {
     }
 }
 
-/// Sequential Predict latencies (µs, sorted) for one request shape.
-async fn latencies(
-    client: &mut CknetClient<Channel>,
-    request: &pb::PredictRequest,
-    calls: usize,
-) -> Result<Vec<f64>> {
+/// Sequential latencies (µs, sorted) of `calls` calls, after a warm-up.
+async fn latencies<F, Fut>(calls: usize, mut call: F) -> Result<Vec<f64>>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<()>>,
+{
     for _ in 0..calls.min(20) {
-        client.predict(request.clone()).await?;
+        call().await?;
     }
     let mut out = Vec::with_capacity(calls);
     for _ in 0..calls {
         let t = Instant::now();
-        client.predict(request.clone()).await?;
+        call().await?;
         out.push(t.elapsed().as_secs_f64() * 1e6);
     }
     out.sort_by(f64::total_cmp);
     Ok(out)
+}
+
+fn print_latencies(what: &str, t: &[f64]) {
+    println!(
+        "bench serve {what}: p50 {:.0} us, p99 {:.0} us, min {:.0} us over {} calls (loopback, in-process server)",
+        percentile(t, 0.5),
+        percentile(t, 0.99),
+        t[0],
+        t.len()
+    );
 }
 
 pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
@@ -124,21 +134,47 @@ pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
         .build()?;
     rt.block_on(async {
         let h = start(model_path, ServeOptions::default()).await?;
-        let mut client = CknetClient::new(h.channel.clone());
+        // The floor: a health check crosses the same transport, layers and runtime with no work.
+        let health = tonic_health::pb::health_client::HealthClient::new(h.channel.clone());
+        let t = latencies(calls, || {
+            let mut health = health.clone();
+            async move {
+                health
+                    .check(tonic_health::pb::HealthCheckRequest::default())
+                    .await?;
+                Ok(())
+            }
+        })
+        .await?;
+        print_latencies("transport floor (grpc.health.v1 Check)", &t);
+        let client = CknetClient::new(h.channel.clone());
         let cases = [
-            ("latent-only h=120, K=1", h.predict_request(1, 120, false), calls),
-            ("latent-only h=120, K=64", h.predict_request(64, 120, false), calls),
-            ("h=120 with 120 decoded frames, K=1", h.predict_request(1, 120, true), (calls / 20).max(10)),
+            (
+                "latent-only h=120, K=1",
+                h.predict_request(1, 120, false),
+                calls,
+            ),
+            (
+                "latent-only h=120, K=64",
+                h.predict_request(64, 120, false),
+                calls,
+            ),
+            (
+                "h=120 with 120 decoded frames, K=1",
+                h.predict_request(1, 120, true),
+                (calls / 20).max(10),
+            ),
         ];
         for (name, request, n) in cases {
-            let t = latencies(&mut client, &request, n).await?;
-            println!(
-                "bench serve {} {name}: p50 {:.0} us, p99 {:.0} us, min {:.0} us over {n} calls (loopback, in-process server)",
-                h.model.config.name,
-                percentile(&t, 0.5),
-                percentile(&t, 0.99),
-                t[0]
-            );
+            let t = latencies(n, || {
+                let (mut client, request) = (client.clone(), request.clone());
+                async move {
+                    client.predict(request).await?;
+                    Ok(())
+                }
+            })
+            .await?;
+            print_latencies(&format!("{} {name}", h.model.config.name), &t);
         }
         h.stop().await
     })

@@ -59,6 +59,22 @@ pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
                     .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
                     .collect()
             }
+            pb::Dtype::F16 => {
+                if t.data.len() != count * 2 {
+                    return Err(ServeError::invalid(
+                        format!("{field}.data"),
+                        format!(
+                            "{} bytes, shape {shape:?} of f16 needs {}",
+                            t.data.len(),
+                            count * 2
+                        ),
+                    ));
+                }
+                t.data
+                    .chunks_exact(2)
+                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                    .collect()
+            }
             pb::Dtype::U8 => {
                 if t.data.len() != count {
                     return Err(ServeError::invalid(
@@ -73,10 +89,10 @@ pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
             }
         }
     } else {
-        if dtype == pb::Dtype::U8 {
+        if matches!(dtype, pb::Dtype::U8 | pb::Dtype::F16) {
             return Err(ServeError::invalid(
                 format!("{field}.values"),
-                "u8 tensors go in `data`",
+                "u8 and f16 tensors go in `data`",
             ));
         }
         if t.values.len() != count {
@@ -98,15 +114,56 @@ pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
 
 /// An f32 wire tensor (packed `data`).
 pub fn tensor(shape: &[usize], values: &[f32]) -> pb::Tensor {
-    let mut data = Vec::with_capacity(values.len() * 4);
-    for v in values {
-        data.extend_from_slice(&v.to_le_bytes());
-    }
+    tensor_owned(shape, values.to_vec())
+}
+
+/// An f32 wire tensor whose bytes are the vector's own buffer: a large reply is not copied once
+/// more than it must be.
+pub fn tensor_owned(shape: &[usize], values: Vec<f32>) -> pb::Tensor {
     pb::Tensor {
         shape: shape.iter().map(|&d| d as u32).collect(),
         dtype: pb::Dtype::F32 as i32,
-        data: Bytes::from(data),
+        data: f32_le_bytes(values),
         values: vec![],
+    }
+}
+
+/// A wire tensor of `dtype` (F32 or F16; validated by the caller).
+pub fn tensor_as(dtype: pb::Dtype, shape: &[usize], values: Vec<f32>) -> pb::Tensor {
+    if dtype != pb::Dtype::F16 {
+        return tensor_owned(shape, values);
+    }
+    pb::Tensor {
+        shape: shape.iter().map(|&d| d as u32).collect(),
+        dtype: pb::Dtype::F16 as i32,
+        data: values
+            .iter()
+            .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+            .collect(),
+        values: vec![],
+    }
+}
+
+/// The little-endian bytes of `values`: on a little-endian target, the vector's own buffer.
+fn f32_le_bytes(values: Vec<f32>) -> Bytes {
+    #[cfg(target_endian = "little")]
+    {
+        struct Le(Vec<f32>);
+        impl AsRef<[u8]> for Le {
+            fn as_ref(&self) -> &[u8] {
+                bytemuck::cast_slice(&self.0)
+            }
+        }
+        Bytes::from_owner(Le(values))
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        Bytes::from(
+            values
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        )
     }
 }
 
@@ -557,6 +614,8 @@ pub struct Rollout {
     pub chunk_steps: usize,
     /// Unary Predict: return the read-out along each trajectory.
     pub readouts: bool,
+    /// The reply's latents: F32 or F16.
+    pub latent_dtype: pb::Dtype,
 }
 
 impl Rollout {
@@ -639,6 +698,16 @@ pub fn predict_command(
     };
     let selection: pb::FrameSelection = enum_field(req.frame_selection, "frame_selection")?;
     let format: pb::FrameFormat = enum_field(req.format, "format")?;
+    let latent_dtype = match enum_field(req.latent_dtype, "latent_dtype")? {
+        pb::Dtype::Unspecified | pb::Dtype::F32 => pb::Dtype::F32,
+        pb::Dtype::F16 => pb::Dtype::F16,
+        pb::Dtype::U8 => {
+            return Err(ServeError::invalid(
+                "latent_dtype",
+                "latents come as F32 or F16, not U8",
+            ))
+        }
+    };
     let frame_steps: Vec<usize> = match selection {
         pb::FrameSelection::Unspecified | pb::FrameSelection::None => vec![],
         pb::FrameSelection::Last => vec![horizon],
@@ -662,6 +731,7 @@ pub fn predict_command(
             c => c as usize,
         },
         readouts: req.readouts,
+        latent_dtype,
     };
     let frames_out = rollout.frames_out();
     if frames_out > limits.max_batch * 16 {
@@ -845,7 +915,11 @@ pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
 /// Bytes a unary Predict reply takes at least: the latents as f32 and the frames as u8 (PNG of these
 /// mostly-white frames can be smaller, so frames count only when sent raw).
 pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
-    let latents = rollout.candidates * (rollout.horizon + 1) * model.latent * 4;
+    let latent_bytes = match rollout.latent_dtype {
+        pb::Dtype::F16 => 2,
+        _ => 4,
+    };
+    let latents = rollout.candidates * (rollout.horizon + 1) * model.latent * latent_bytes;
     let per_value = match rollout.format {
         pb::FrameFormat::U8 => 1,
         pb::FrameFormat::Png => 0,
@@ -871,13 +945,13 @@ pub fn finite_result(values: &[f32], field: &str) -> Result<()> {
 pub fn decoded_frames(
     format: pb::FrameFormat,
     shape: &[usize],
-    values: &[f32],
+    values: Vec<f32>,
 ) -> pb::DecodedFrames {
     let n = shape.len();
     let (h, w) = (shape[n - 2], shape[n - 1]);
     match format {
         pb::FrameFormat::Unspecified | pb::FrameFormat::F32 => pb::DecodedFrames {
-            tensor: Some(tensor(shape, values)),
+            tensor: Some(tensor_owned(shape, values)),
             png: vec![],
         },
         pb::FrameFormat::U8 => pb::DecodedFrames {

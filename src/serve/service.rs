@@ -206,8 +206,8 @@ fn encode_job(
     convert::finite_result(&enc.mean, "frames")?;
     Ok(pb::EncodeResponse {
         readout: readouts(model, &enc.mean, &[n]),
-        latent: Some(convert::tensor(&[n, l], &enc.mean)),
-        log_variance: enc.log_variance.map(|v| convert::tensor(&[n, l], &v)),
+        latent: Some(convert::tensor_owned(&[n, l], enc.mean)),
+        log_variance: enc.log_variance.map(|v| convert::tensor_owned(&[n, l], v)),
     })
 }
 
@@ -226,7 +226,7 @@ fn decode_job(
         frames: Some(convert::decoded_frames(
             cmd.format,
             &[cmd.count, m.out_channels, m.height, m.width],
-            &values,
+            values,
         )),
     })
 }
@@ -279,9 +279,10 @@ fn predict_reply(
             .readouts
             .then(|| readouts(model, &latents, &lead))
             .flatten(),
-        latents: Some(convert::tensor(
+        latents: Some(convert::tensor_as(
+            rollout.latent_dtype,
             &[lead[0], lead[1], model.latent()],
-            &latents,
+            latents,
         )),
         frame_steps: rollout.frame_steps.iter().map(|&s| s as u32).collect(),
         frames,
@@ -637,7 +638,7 @@ fn decode_steps(
     Ok(Some(convert::decoded_frames(
         rollout.format,
         &shape,
-        &values,
+        values,
     )))
 }
 
@@ -693,7 +694,11 @@ async fn stream_chunks(
         };
         let message = pb::PredictChunk {
             first_step: first as u32,
-            latents: Some(convert::tensor(&[k, len, l], &chunk)),
+            latents: Some(convert::tensor_as(
+                rollout.latent_dtype,
+                &[k, len, l],
+                chunk,
+            )),
             frame_steps: steps.iter().map(|&s| s as u32).collect(),
             frames,
         };
