@@ -231,6 +231,97 @@ async fn the_daemon_stays_under_512_mib_with_sixteen_60_mib_replies_nobody_reads
     assert!(peak < 512.0, "peak RSS {peak:.0} MiB");
 }
 
+/// Every kind of large call at once: a 40 MiB request that never finishes and a 30 MiB reply nobody
+/// reads (counted twice: together most of the request-bytes budget), and beside them clients calling
+/// in a loop with PNGs of 23 MiB decoded each, Encode batches of 128 states and Predicts of 480
+/// decoded frames. The budget's remaining ~25 MiB decides which of them run at a time.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_stays_under_512_mib_with_every_large_call_at_once() {
+    let (child, addr) = spawn_daemon().await;
+    let baseline = peak_rss_mib(child.id());
+    let mut held = Vec::new();
+    held.push(unfinished_encode(addr, 42 * MIB, 40 * MIB).await);
+    held.push(never_read_predict(addr, 32, 1024, 239).await);
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    // 3800×2100 RGB: 23 MiB decoded, within the default 64 MiB budget.
+    let png = {
+        let img = image::RgbImage::from_fn(3800, 2100, |x, y| {
+            image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
+        });
+        bytes::Bytes::from(cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(
+            img,
+        )))
+    };
+    let state = 2 * 64 * 64;
+    let mut frames = predict(32, 4, 120);
+    frames.frame_selection = pb::FrameSelection::Every as i32;
+    // As u8: 1.9 MiB of reply, which fits beside the others in what the budget has left.
+    frames.format = pb::FrameFormat::U8 as i32;
+    let calls = [
+        ("images", Call::Encode(common::images_request(vec![png; 4]))),
+        (
+            "batch",
+            Call::Encode(pb::EncodeRequest {
+                frames: Some(pb::Frames {
+                    source: Some(pb::frames::Source::Tensor(convert::tensor(
+                        &[128, 2, 64, 64],
+                        &vec![0.5f32; 128 * state],
+                    ))),
+                }),
+                ..Default::default()
+            }),
+        ),
+        ("frames", Call::Predict(frames)),
+    ];
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut loops = Vec::new();
+    for (what, call) in calls {
+        for _ in 0..2 {
+            let (stop, channel, call) = (stop.clone(), channel.clone(), call.clone());
+            loops.push(tokio::spawn(async move {
+                let mut client =
+                    pb::cknet_client::CknetClient::new(channel).max_decoding_message_size(64 * MIB);
+                let mut answered = 0;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let ok = match call.clone() {
+                        Call::Encode(r) => client.encode(r).await.map(drop),
+                        Call::Predict(r) => client.predict(r).await.map(drop),
+                    };
+                    match ok {
+                        Ok(()) => answered += 1,
+                        Err(s) if s.code() == Code::ResourceExhausted => {
+                            tokio::time::sleep(Duration::from_millis(20)).await
+                        }
+                        Err(s) => panic!("{what}: {s:?}"),
+                    }
+                }
+                (what, answered)
+            }));
+        }
+    }
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut answered = std::collections::BTreeMap::new();
+    for l in loops {
+        let (what, n) = l.await.unwrap();
+        *answered.entry(what).or_insert(0) += n;
+    }
+    let peak = peak_under(child, baseline, held, "every large call at once").await;
+    eprintln!("answered meanwhile: {answered:?}");
+    assert!(peak < 512.0, "peak RSS {peak:.0} MiB");
+    assert!(answered.values().all(|&n| n > 0), "{answered:?}");
+}
+
+#[derive(Clone)]
+enum Call {
+    Encode(pb::EncodeRequest),
+    Predict(pb::PredictRequest),
+}
+
 /// A raw HTTP/2 connection that sends a whole Predict for a `candidates` × `horizon` latent reply
 /// of the tiny model and never opens its receive window, so the reply can never leave.
 async fn never_read_predict(
@@ -280,7 +371,7 @@ async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
     let options = ServeOptions {
         limits: Limits {
             max_message_bytes: MIB,
-            request_budget_bytes: 3 * MIB,
+            request_budget_bytes: 5 * MIB,
             ..Default::default()
         },
         metrics_listener: Some(std::sync::Arc::new(listener)),
@@ -288,7 +379,8 @@ async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
     };
     let server = common::start(options).await;
     let mut client = server.client().await;
-    // 1024 × 56 × 16 = 896 KiB of reply (and 220 KiB of request) each.
+    // 1024 × 56 × 16 = 896 KiB of reply, counted twice (the message and its encoding), and 220 KiB
+    // of request: 2 MiB each.
     let (k, h) = (1024, 55);
     client.predict(predict(4, k, h)).await.unwrap();
     let held: Vec<Unfinished> = vec![
@@ -298,7 +390,7 @@ async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
     let started = Instant::now();
     loop {
         let (_, text) = common::http_get(metrics, "/metrics").await;
-        if common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() as usize >= 2 * 1_100_000
+        if common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() as usize >= 2 * 2_000_000
         {
             break;
         }

@@ -71,8 +71,9 @@ pub struct ServeArgs {
     /// refused with RESOURCE_EXHAUSTED (retryable) instead of risking the memory limit.
     #[arg(long, env = "CKNET_DECODE_BUDGET_MIB", default_value_t = Limits::default().decode_budget_bytes >> 20)]
     pub decode_budget_mib: u64,
-    /// MiB of request bytes all calls together may hold, from their arrival to the end of the call;
-    /// a request beyond it is refused with RESOURCE_EXHAUSTED (retryable). At least
+    /// MiB of request bytes all calls together may hold, from their arrival to the end of the call,
+    /// and of Predict replies (counted twice: the message and its encoding exist at once); what
+    /// does not fit is refused with RESOURCE_EXHAUSTED (retryable). At least twice
     /// --max-message-mib.
     #[arg(long, env = "CKNET_REQUEST_BUDGET_MIB", default_value_t = Limits::default().request_budget_bytes >> 20)]
     pub request_budget_mib: usize,
@@ -140,9 +141,9 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         _ => None,
     };
     anyhow::ensure!(
-        args.request_budget_mib >= args.max_message_mib,
-        "--request-budget-mib ({}) must be at least --max-message-mib ({}), or no message of the \
-         largest size could ever be accepted",
+        args.request_budget_mib >= 2 * args.max_message_mib,
+        "--request-budget-mib ({}) must be at least twice --max-message-mib ({}), or no reply of the \
+         largest size could ever be sent (a reply counts twice: the message and its encoding)",
         args.request_budget_mib,
         args.max_message_mib
     );

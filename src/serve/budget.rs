@@ -1,8 +1,8 @@
 //! A process-wide bound on request bytes held in memory. Every request body's bytes are counted as
 //! they arrive and held until the call is over (the decoded message lives that long); a client stream
 //! (Control) holds only its last two messages (the one being handled and the one arriving). A large
-//! reply is reserved against the same budget before it is computed ([`CallBytes::reserve`]), so that
-//! replies waiting for slow readers are bounded too. A body that would take the
+//! reply is reserved against the same budget before it is computed ([`CallBytes::reserve`], twice its
+//! size: the message and its encoding), so that replies waiting for slow readers are bounded too. A body that would take the
 //! total past the budget fails at once with `RESOURCE_EXHAUSTED` and a retry delay, instead of the
 //! process growing by `connections × streams × --max-message-mib`.
 
@@ -161,10 +161,11 @@ impl Framing {
 pub struct CallBytes(Arc<Held>);
 
 impl CallBytes {
-    /// Reserves `bytes` of reply until the call is over, or refuses the call (RESOURCE_EXHAUSTED)
-    /// when they do not fit beside what other calls hold.
+    /// Reserves a reply of `bytes` until the call is over, or refuses the call (RESOURCE_EXHAUSTED)
+    /// when it does not fit beside what other calls hold. A reply counts twice: while tonic encodes
+    /// it, the message and its encoded copy exist at once.
     pub fn reserve(&self, bytes: usize) -> Result<(), ServeError> {
-        self.0.take_or_refuse(bytes, "reply")
+        self.0.take_or_refuse(bytes.saturating_mul(2), "reply")
     }
 
     /// The call's share, when the server put one in the request (not for calls made in-process).

@@ -55,7 +55,8 @@ pub struct Limits {
     /// Compute threads calls that decode PNG/JPEG images may hold at once [default: all but one].
     pub image_threads: Option<usize>,
     /// Request bytes all calls together may hold (from arrival to the end of the call); a request
-    /// beyond it is `RESOURCE_EXHAUSTED`. At least `max_message_bytes`.
+    /// beyond it is `RESOURCE_EXHAUSTED`. Predict replies count twice (the message and its encoding
+    /// exist at once). At least twice `max_message_bytes`.
     pub request_budget_bytes: usize,
 }
 
@@ -71,7 +72,9 @@ impl Default for Limits {
             control_idle: Duration::from_secs(30),
             // 200 camera frames of 600×400 (100 states of c = 2).
             max_request_pixels: 48_000_000,
-            decode_budget_bytes: 256 << 20,
+            // A 4K RGBA frame (33 MB) with its RGB copy fits; with the request budget and the
+            // compute threads' temporaries the daemon stays under 512 MiB (README, "Memory").
+            decode_budget_bytes: 64 << 20,
             image_threads: None,
             request_budget_bytes: 128 << 20,
         }
@@ -186,7 +189,7 @@ pub async fn serve(
         options
             .limits
             .request_budget_bytes
-            .max(options.limits.max_message_bytes),
+            .max(2 * options.limits.max_message_bytes),
     );
     let metrics_task = match &options.metrics_listener {
         Some(listener) => {
