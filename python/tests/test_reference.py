@@ -65,3 +65,16 @@ def test_rollout_and_decode_match_the_server(ckpt, stub):
     close(latents, ckpt.rollout(z0, u), "rollout")
     frames = from_tensor(reply.frames.tensor)[0, 0]
     close(frames, ckpt.decode(latents[-1:].astype(np.float64))[0], "decode")
+
+
+def test_f16_latents_are_the_f32_ones_rounded(ckpt, stub):
+    z0 = ckpt.encode(state(ckpt))[0].astype(np.float32)
+    u = np.zeros((8, 20, 1), np.float32)
+    u[:, :, 0] = np.linspace(-1.0, 1.0, 8)[:, None]
+    ask = lambda dtype: stub.Predict(
+        cknet_pb2.PredictRequest(latent=to_tensor(z0), horizon=20, controls=to_tensor(u), latent_dtype=dtype),
+        timeout=30,
+    ).latents
+    wide, narrow = ask(cknet_pb2.DTYPE_F32), ask(cknet_pb2.DTYPE_F16)
+    assert narrow.dtype == cknet_pb2.DTYPE_F16 and len(narrow.data) * 2 == len(wide.data)
+    assert np.array_equal(from_tensor(narrow), from_tensor(wide).astype(np.float16).astype(np.float32))
