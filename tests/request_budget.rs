@@ -330,11 +330,21 @@ async fn never_read_predict(
     candidates: usize,
     horizon: usize,
 ) -> Unfinished {
+    never_read(addr, "Predict", &predict(latent, candidates, horizon)).await
+}
+
+/// A raw HTTP/2 connection that sends a whole `request` to `method` and never opens its receive
+/// window.
+async fn never_read(
+    addr: std::net::SocketAddr,
+    method: &str,
+    request: &pb::PredictRequest,
+) -> Unfinished {
     let (mut client, conn) = common::raw_h2(addr, true).await;
     let (response, mut send) = client
-        .send_request(common::grpc_head(addr, "Predict"), false)
+        .send_request(common::grpc_head(addr, method), false)
         .unwrap();
-    let body = prost::Message::encode_to_vec(&predict(latent, candidates, horizon));
+    let body = prost::Message::encode_to_vec(request);
     let mut frame = vec![0u8];
     frame.extend((body.len() as u32).to_be_bytes());
     frame.extend(body);
@@ -416,6 +426,75 @@ async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
             "the unread replies' bytes were not given back"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_holds_its_trajectories_and_chunks_in_flight() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let metrics = listener.local_addr().unwrap();
+    let options = ServeOptions {
+        limits: Limits {
+            max_message_bytes: MIB,
+            request_budget_bytes: 6 * MIB,
+            ..Default::default()
+        },
+        metrics_listener: Some(std::sync::Arc::new(listener)),
+        ..Default::default()
+    };
+    let server = common::start(options).await;
+    let mut client = server.client().await;
+    // 1024 × 101 × 4 latents of f32 (1.6 MB) and 6 chunks of 10 steps counted twice (1.9 MB), beside
+    // its 0.4 MB request: a second such stream does not fit in 6 MiB.
+    let unread = never_read(server.addr, "PredictStream", &predict(4, 1024, 100)).await;
+    let started = Instant::now();
+    loop {
+        let (_, text) = common::http_get(metrics, "/metrics").await;
+        if common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() > 3e6 {
+            break;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "the stream holds nothing"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let refused = client
+        .predict_stream(predict(4, 1024, 100))
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(
+        refused.message().contains("stream bytes"),
+        "{}",
+        refused.message()
+    );
+    // One that could never fit is a bad request, not a busy server: chunks of 1000 steps × 64
+    // candidates, 12 times 1 MB.
+    let mut whole = predict(4, 64, 1000);
+    whole.chunk_steps = 1000;
+    let never = client.predict_stream(whole).await.unwrap_err();
+    assert_eq!(never.code(), Code::InvalidArgument, "{never:?}");
+    assert!(
+        never.message().starts_with("horizon"),
+        "{}",
+        never.message()
+    );
+    drop(unread);
+    let started = Instant::now();
+    loop {
+        match client.predict_stream(predict(4, 1024, 100)).await {
+            Ok(_) => break,
+            Err(s) if s.code() == Code::ResourceExhausted => {
+                assert!(
+                    started.elapsed() < Duration::from_secs(10),
+                    "never given back"
+                );
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Err(s) => panic!("{s:?}"),
+        }
     }
     server.shutdown().await;
 }

@@ -168,6 +168,11 @@ impl CallBytes {
         self.0.take_or_refuse(bytes.saturating_mul(2), "reply")
     }
 
+    /// Holds `bytes` until the call is over (what a stream may buffer), or refuses the call.
+    pub fn hold(&self, bytes: usize) -> Result<(), ServeError> {
+        self.0.take_or_refuse(bytes, "stream")
+    }
+
     /// The call's share, when the server put one in the request (not for calls made in-process).
     pub fn of<T>(req: &tonic::Request<T>) -> Option<&CallBytes> {
         req.extensions().get::<CallBytes>()

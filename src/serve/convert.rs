@@ -912,20 +912,44 @@ pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
     tensor(shape, &narrow)
 }
 
-/// Bytes a unary Predict reply takes at least: the latents as f32 and the frames as u8 (PNG of these
-/// mostly-white frames can be smaller, so frames count only when sent raw).
+/// Bytes a unary Predict reply takes: the latents in their dtype and the frames as u8 (or PNG, counted
+/// as raw u8: an upper bound for 8-bit gray) or f32.
 pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
+    wire_bytes(
+        rollout,
+        model,
+        rollout.candidates * (rollout.horizon + 1),
+        rollout.frames_out(),
+    )
+}
+
+/// Bytes of `latents` latent rows and `frames` frames in `rollout`'s dtype and frame format.
+fn wire_bytes(rollout: &Rollout, model: &ModelShape, latents: usize, frames: usize) -> usize {
     let latent_bytes = match rollout.latent_dtype {
         pb::Dtype::F16 => 2,
         _ => 4,
     };
-    let latents = rollout.candidates * (rollout.horizon + 1) * model.latent * latent_bytes;
-    let per_value = match rollout.format {
-        pb::FrameFormat::U8 => 1,
-        pb::FrameFormat::Png => 0,
+    let frame_bytes = match rollout.format {
+        pb::FrameFormat::U8 | pb::FrameFormat::Png => 1,
         _ => 4,
     };
-    latents + rollout.frames_out() * model.frame_values() * per_value
+    latents * model.latent * latent_bytes + frames * model.frame_values() * frame_bytes
+}
+
+/// PredictStream chunks that may exist at once: the channel's, the one being sent and the one being
+/// built.
+pub const STREAM_CHUNKS_HELD: usize = STREAM_BUFFER + 2;
+/// Chunks a PredictStream buffers for a slow reader.
+pub const STREAM_BUFFER: usize = 4;
+
+/// Bytes a PredictStream holds at most: the whole latent trajectories (computed first, kept to the
+/// end, f32) and [`STREAM_CHUNKS_HELD`] chunks, each counted twice (the message and its encoding).
+pub fn predict_stream_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
+    let trajectories = rollout.candidates * (rollout.horizon + 1) * model.latent * 4;
+    let steps = rollout.chunk_steps.min(rollout.horizon + 1);
+    let frames = rollout.candidates * rollout.frame_steps.len().min(steps);
+    let chunk = wire_bytes(rollout, model, rollout.candidates * steps, frames);
+    trajectories + STREAM_CHUNKS_HELD * 2 * chunk
 }
 
 /// Refuses results that left f32's range: finite inputs (e.g. latents of 3e38) can overflow.

@@ -60,6 +60,14 @@ pub struct Limits {
     pub request_budget_bytes: usize,
 }
 
+impl Limits {
+    /// The request-bytes budget in force: at least twice the message limit, so that a reply of the
+    /// largest size (counted twice) can be sent.
+    pub fn request_budget(&self) -> usize {
+        self.request_budget_bytes.max(2 * self.max_message_bytes)
+    }
+}
+
 impl Default for Limits {
     fn default() -> Self {
         Self {
@@ -185,12 +193,7 @@ pub async fn serve(
         options.reload_interval,
         hangups,
     ));
-    let request_bytes = budget::Budget::new(
-        options
-            .limits
-            .request_budget_bytes
-            .max(2 * options.limits.max_message_bytes),
-    );
+    let request_bytes = budget::Budget::new(options.limits.request_budget());
     let metrics_task = match &options.metrics_listener {
         Some(listener) => {
             let listener = listener.try_clone()?;

@@ -176,6 +176,38 @@ impl CknetService {
     }
 }
 
+impl CknetService {
+    /// Holds what a PredictStream may buffer (its trajectories and the chunks in flight) against the
+    /// request-bytes budget; a stream that could never fit is `INVALID_ARGUMENT`.
+    fn hold_stream_bytes(
+        &self,
+        rollout: &Rollout,
+        shape: &convert::ModelShape,
+        bytes: Option<&CallBytes>,
+    ) -> Result<()> {
+        let held = convert::predict_stream_bytes(rollout, shape);
+        let budget = self.limits.request_budget();
+        if held > budget {
+            let mib = |b: usize| b as f64 / (1 << 20) as f64;
+            return Err(ServeError::invalid(
+                "horizon",
+                format!(
+                    "the stream would hold {:.1} MiB (its latent trajectories and {} chunks in \
+                     flight), more than the request-bytes budget of {:.1} MiB; ask for fewer \
+                     candidates, steps or chunk_steps",
+                    mib(held),
+                    convert::STREAM_CHUNKS_HELD,
+                    mib(budget)
+                ),
+            ));
+        }
+        match bytes {
+            Some(bytes) => bytes.hold(held),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Parses `grpc-timeout` (e.g. `200m`, `5S`) into a deadline; one too far to represent is none.
 pub fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     let raw = req.metadata().get("grpc-timeout")?.to_str().ok()?;
@@ -427,6 +459,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let cmd = self.models.get(&req.get_ref().model).and_then(|served| {
             let cmd = convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
+            self.hold_stream_bytes(&cmd.rollout, &served.shape, CallBytes::of(&req))?;
             Ok((served, cmd))
         });
         let (served, cmd) = match cmd {
@@ -437,8 +470,9 @@ impl pb::cknet_server::Cknet for CknetService {
                     .expect_err("an error stays an error"))
             }
         };
-        let (tx, rx) =
-            tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(4);
+        let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(
+            convert::STREAM_BUFFER,
+        );
         let (model, pool, decode) = (served.model.clone(), self.pool.clone(), self.decode.clone());
         let mut response =
             Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
