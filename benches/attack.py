@@ -140,6 +140,9 @@ def main():
     peak = rss_peak_mib(args.pid)
     os.kill(args.pid, signal.SIGTERM)
     t_term = time.perf_counter()
+    # This process's own threads can delay the poll below: a watcher in another process can time the
+    # exit against this stamp instead.
+    print(f"SIGTERM sent at unix time {time.time():.3f}", flush=True)
     while alive(args.pid):
         time.sleep(0.02)
     exit_s = time.perf_counter() - t_term
