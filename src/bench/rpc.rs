@@ -160,6 +160,14 @@ pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
                 calls,
             ),
             (
+                "latent-only h=120, K=64, f16 latents",
+                pb::PredictRequest {
+                    latent_dtype: pb::Dtype::F16 as i32,
+                    ..h.predict_request(64, 120, false)
+                },
+                calls,
+            ),
+            (
                 "h=120 with 120 decoded frames, K=1",
                 h.predict_request(1, 120, true),
                 (calls / 20).max(10),

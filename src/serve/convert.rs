@@ -123,7 +123,7 @@ pub fn tensor_owned(shape: &[usize], values: Vec<f32>) -> pb::Tensor {
     pb::Tensor {
         shape: shape.iter().map(|&d| d as u32).collect(),
         dtype: pb::Dtype::F32 as i32,
-        data: f32_le_bytes(values),
+        data: le_bytes(values),
         values: vec![],
     }
 }
@@ -133,39 +133,33 @@ pub fn tensor_as(dtype: pb::Dtype, shape: &[usize], values: Vec<f32>) -> pb::Ten
     if dtype != pb::Dtype::F16 {
         return tensor_owned(shape, values);
     }
+    use half::slice::HalfFloatSliceExt;
+    use half::vec::HalfFloatVecExt;
+    // The slice conversion uses the CPU's F16C instructions where it has them.
+    let mut halves = vec![half::f16::ZERO; values.len()];
+    halves.convert_from_f32_slice(&values);
     pb::Tensor {
         shape: shape.iter().map(|&d| d as u32).collect(),
         dtype: pb::Dtype::F16 as i32,
-        data: values
-            .iter()
-            .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
-            .collect(),
+        data: le_bytes::<u16>(halves.reinterpret_into()),
         values: vec![],
     }
 }
 
-/// The little-endian bytes of `values`: on a little-endian target, the vector's own buffer.
-fn f32_le_bytes(values: Vec<f32>) -> Bytes {
-    #[cfg(target_endian = "little")]
-    {
-        struct Le(Vec<f32>);
-        impl AsRef<[u8]> for Le {
-            fn as_ref(&self) -> &[u8] {
-                bytemuck::cast_slice(&self.0)
-            }
+/// The little-endian bytes of plain numbers: the vector's own buffer, lent without a copy.
+fn le_bytes<T: bytemuck::Pod + Send + Sync>(values: Vec<T>) -> Bytes {
+    struct Le<T>(Vec<T>);
+    impl<T: bytemuck::Pod> AsRef<[u8]> for Le<T> {
+        fn as_ref(&self) -> &[u8] {
+            bytemuck::cast_slice(&self.0)
         }
-        Bytes::from_owner(Le(values))
     }
-    #[cfg(not(target_endian = "little"))]
-    {
-        Bytes::from(
-            values
-                .iter()
-                .flat_map(|v| v.to_le_bytes())
-                .collect::<Vec<u8>>(),
-        )
-    }
+    Bytes::from_owner(Le(values))
 }
+
+// Wire tensors are little-endian and `le_bytes` lends memory as it is.
+#[cfg(not(target_endian = "little"))]
+compile_error!("cknet's wire format is little-endian; big-endian targets are not supported");
 
 /// The model's input geometry.
 #[derive(Debug, Clone, Copy)]
