@@ -1,0 +1,190 @@
+"""A PyTorch twin of cknet's reference net and loss, timed interleaved with `cknet bench` on the same
+machine, so that the ratios compare like with like (a figure from another run or machine does not).
+
+The twin follows docs/FORMAT.md and src/train/loss.rs: convolutions 2→32→64→64→128 (kernel 4,
+stride 2, padding 1, ReLU), MLP 256 → L = 32, the mirrored decoder with a sigmoid last, z' = Az + Bu
+with n = 1; the loss of eqs. 10 and 12-16 (p = p_l = p_p = 10, τ = 0.05, α = (1, 1, 1, 1e-7)) on a
+batch of 32 windows of 11 stacks, then one Adam step. Inference: encode one state, roll out 120 steps,
+decode the 120 predicted latents. PyTorch runs in fp32 and under bf16 autocast (CPU), with as many
+threads as cknet uses.
+
+    python benches/pytorch_twin.py --cknet target/release/cknet [--sizes 64 32] [--rounds 3]
+
+Needs torch (not in CI: `pip install torch`). Each round runs cknet, then PyTorch fp32, then bf16, and
+prints every median; the summary gives cknet's speed relative to each (PyTorch time / cknet time:
+above 1 means cknet is faster)."""
+
+import argparse
+import re
+import statistics
+import subprocess
+import time
+
+import torch
+from torch import nn
+
+STACK, LATENT, CONTROLS, OUT = 2, 32, 1, 1
+CONVS, HIDDEN = (32, 64, 64, 128), (256,)
+P = PL = PP = 10
+TAU = 0.05
+ALPHA = (1.0, 1.0, 1.0, 1e-7)
+BATCH = 32
+
+
+class Twin(nn.Module):
+    def __init__(self, size):
+        super().__init__()
+        chans = [STACK, *CONVS]
+        sizes = [size]
+        for _ in CONVS:
+            sizes.append((sizes[-1] + 2 - 4) // 2 + 1)
+        self.last = (CONVS[-1], sizes[-1], sizes[-1])
+        features = CONVS[-1] * sizes[-1] ** 2
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 4, 2, 1) for a, b in zip(chans, chans[1:]))
+        dims = [features, *HIDDEN, LATENT]
+        self.enc_fc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims, dims[1:]))
+        back = dims[::-1]
+        self.dec_fc = nn.ModuleList(nn.Linear(a, b) for a, b in zip(back, back[1:]))
+        dchans = [*CONVS[::-1], OUT]
+        deconvs = []
+        for i, (a, b) in enumerate(zip(dchans, dchans[1:])):
+            j = len(CONVS) - 1 - i  # maps size sizes[j + 1] back to sizes[j]
+            pad = sizes[j] - ((sizes[j + 1] - 1) * 2 + 4 - 2)
+            deconvs.append(nn.ConvTranspose2d(a, b, 4, 2, 1, output_padding=pad))
+        self.deconvs = nn.ModuleList(deconvs)
+        self.A = nn.Parameter(torch.eye(LATENT) + 0.01 * torch.randn(LATENT, LATENT))
+        self.B = nn.Parameter(0.1 * torch.randn(LATENT, CONTROLS))
+
+    def encode(self, x):
+        for conv in self.convs:
+            x = torch.relu(conv(x))
+        x = x.flatten(1)
+        for i, fc in enumerate(self.enc_fc):
+            x = fc(x)
+            if i + 1 < len(self.enc_fc):
+                x = torch.relu(x)
+        return x
+
+    def decode(self, z):
+        for fc in self.dec_fc:
+            z = torch.relu(fc(z))
+        z = z.reshape(z.shape[0], *self.last)
+        for i, deconv in enumerate(self.deconvs):
+            z = deconv(z)
+            z = torch.sigmoid(z) if i + 1 == len(self.deconvs) else torch.relu(z)
+        return z
+
+    def rollout(self, z, controls, horizon):
+        traj = [z]
+        for t in range(horizon):
+            z = z @ self.A.T + controls[:, t] @ self.B.T
+            traj.append(z)
+        return torch.stack(traj, 1)
+
+    def weights(self):
+        return [p for name, p in self.named_parameters() if not name.endswith("bias")]
+
+
+def weighted(steps):
+    return 1.0 + torch.tanh(TAU * torch.arange(1, steps + 1, dtype=torch.float32))
+
+
+def per_step_mse(out, target):
+    return ((out - target) ** 2).mean(dim=(0, 2, 3, 4))
+
+
+def loss(net, frames, controls):
+    b, _, h, w = frames.shape
+    states = max(P, PL) + 1
+    x = torch.stack([frames[:, j : j + states] for j in range(STACK)], 2).reshape(b * states, STACK, h, w)
+    phi = net.encode(x).reshape(b, states, LATENT)
+    horizon = max(PL, PP)
+    traj = net.rollout(phi[:, 0], controls[:, :horizon], horizon)
+    lin_err = ((traj[:, 1 : PL + 1] - phi[:, 1 : PL + 1]) ** 2).mean(-1).mean(0)
+    linear = (lin_err * weighted(PL)).sum() / PL
+    dec_in = torch.cat([phi[:, 1 : P + 1].reshape(b * P, LATENT), traj[:, 1 : PP + 1].reshape(b * PP, LATENT)])
+    decoded = net.decode(dec_in)
+    recon_out = decoded[: b * P].reshape(b, P, OUT, h, w)
+    pred_out = decoded[b * P :].reshape(b, PP, OUT, h, w)
+    # The newest frame of states x_1..x_k is frames[:, i + STACK - 1].
+    target = lambda k: frames[:, STACK : STACK + k].unsqueeze(2)
+    recon = per_step_mse(recon_out, target(P)).mean()
+    pred = (per_step_mse(pred_out, target(PP)) * weighted(PP)).sum() / PP
+    l2 = sum((p**2).sum() for p in net.weights())
+    return ALPHA[0] * linear + ALPHA[1] * recon + ALPHA[2] * pred + ALPHA[3] * l2
+
+
+def train_median(size, bf16, steps):
+    torch.manual_seed(0)
+    net = Twin(size)
+    adam = torch.optim.Adam(net.parameters(), lr=1e-4)
+    frames = torch.rand(BATCH, max(P, PL, PP) + STACK, size, size)
+    controls = torch.rand(BATCH, max(P, PL, PP), CONTROLS) * 2 - 1
+    times = []
+    for i in range(steps + 1):
+        started = time.perf_counter()
+        adam.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            total = loss(net, frames, controls)
+        total.backward()
+        adam.step()
+        if i > 0:
+            times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def predict_median(size, bf16, repeats, horizon=120):
+    torch.manual_seed(0)
+    net = Twin(size).eval()
+    state = torch.rand(1, STACK, size, size)
+    controls = torch.rand(1, horizon, CONTROLS) * 2 - 1
+    times = []
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        for i in range(repeats + 1):
+            started = time.perf_counter()
+            z = net.encode(state)
+            traj = net.rollout(z, controls, horizon)
+            frames = net.decode(traj[0, 1:])
+            frames.float().sum().item()
+            if i > 0:
+                times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def cknet_median(binary, what, size, count):
+    args = {"train": ["--steps", str(count)], "predict": ["--repeats", str(count)]}[what]
+    out = subprocess.run(
+        [binary, "bench", what, "--preset", f"reference{size}", *args], capture_output=True, text=True, check=True
+    ).stdout
+    if what == "train":
+        return float(re.search(r"step median ([0-9.]+) s", out).group(1))
+    return float(re.search(r"decoded frames: median ([0-9.]+) ms", out).group(1)) / 1e3
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cknet", default="target/release/cknet")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 32])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2, help="PyTorch threads (cknet uses the machine's cores)")
+    parser.add_argument("--steps", type=int, default=5, help="timed training steps per measurement")
+    parser.add_argument("--repeats", type=int, default=20, help="timed inferences per measurement")
+    a = parser.parse_args()
+    torch.set_num_threads(a.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, oneDNN {torch.backends.mkldnn.is_available()}")
+    for size in a.sizes:
+        for what, count in [("train", a.steps), ("predict", a.repeats)]:
+            runs = {"cknet": [], "torch fp32": [], "torch bf16": []}
+            for r in range(a.rounds):
+                runs["cknet"].append(cknet_median(a.cknet, what, size, count))
+                measure = train_median if what == "train" else predict_median
+                runs["torch fp32"].append(measure(size, False, count))
+                runs["torch bf16"].append(measure(size, True, count))
+                print(f"{size}x{size} {what} round {r + 1}: " + ", ".join(f"{k} {v[-1] * 1e3:.1f} ms" for k, v in runs.items()))
+            ck = statistics.median(runs["cknet"])
+            ratios = ", ".join(f"{statistics.median(runs[k]) / ck:.2f}x {k}" for k in ["torch fp32", "torch bf16"])
+            print(f"== {size}x{size} {what}: cknet median {ck * 1e3:.1f} ms; cknet's speed relative to {ratios}")
+
+
+if __name__ == "__main__":
+    main()
