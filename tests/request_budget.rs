@@ -44,6 +44,23 @@ async fn unfinished_encode(addr: std::net::SocketAddr, declared: usize, sent: us
     }
 }
 
+/// Server options with a 1 MiB message limit, a request-bytes budget of `budget` and a metrics
+/// endpoint (its address returned beside them).
+fn small_budget(budget: usize) -> (ServeOptions, std::net::SocketAddr) {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let metrics = listener.local_addr().unwrap();
+    let options = ServeOptions {
+        limits: Limits {
+            max_message_bytes: MIB,
+            request_budget_bytes: budget,
+            ..Default::default()
+        },
+        metrics_listener: Some(std::sync::Arc::new(listener)),
+        ..Default::default()
+    };
+    (options, metrics)
+}
+
 /// An Encode of `n` states of the tiny model (n × 2 KiB of f32).
 fn encode(n: usize) -> pb::EncodeRequest {
     let state = 2 * 16 * 16;
@@ -60,17 +77,7 @@ fn encode(n: usize) -> pb::EncodeRequest {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unfinished_large_requests_hold_the_budget_and_further_ones_are_refused() {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let metrics = listener.local_addr().unwrap();
-    let options = ServeOptions {
-        limits: Limits {
-            max_message_bytes: MIB,
-            request_budget_bytes: 2 * MIB,
-            ..Default::default()
-        },
-        metrics_listener: Some(std::sync::Arc::new(listener)),
-        ..Default::default()
-    };
+    let (options, metrics) = small_budget(2 * MIB);
     let held_bytes = || async move {
         let (_, text) = common::http_get(metrics, "/metrics").await;
         common::sample(&text, "cknet_request_bytes_held", &[]).unwrap() as usize
@@ -376,17 +383,7 @@ fn predict(latent: usize, candidates: usize, horizon: usize) -> pb::PredictReque
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let metrics = listener.local_addr().unwrap();
-    let options = ServeOptions {
-        limits: Limits {
-            max_message_bytes: MIB,
-            request_budget_bytes: 5 * MIB,
-            ..Default::default()
-        },
-        metrics_listener: Some(std::sync::Arc::new(listener)),
-        ..Default::default()
-    };
+    let (options, metrics) = small_budget(5 * MIB);
     let server = common::start(options).await;
     let mut client = server.client().await;
     // 1024 × 56 × 16 = 896 KiB of reply, counted twice (the message and its encoding), and 220 KiB
@@ -432,17 +429,7 @@ async fn replies_that_wait_for_a_reader_hold_the_budget_too() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stream_holds_its_trajectories_and_chunks_in_flight() {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let metrics = listener.local_addr().unwrap();
-    let options = ServeOptions {
-        limits: Limits {
-            max_message_bytes: MIB,
-            request_budget_bytes: 6 * MIB,
-            ..Default::default()
-        },
-        metrics_listener: Some(std::sync::Arc::new(listener)),
-        ..Default::default()
-    };
+    let (options, metrics) = small_budget(6 * MIB);
     let server = common::start(options).await;
     let mut client = server.client().await;
     // 1024 × 101 × 4 latents of f32 (1.6 MB) and 6 chunks of 10 steps counted twice (1.9 MB), beside

@@ -42,51 +42,33 @@ pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
         )
     })?;
     let values: Vec<f32> = if !t.data.is_empty() {
+        let (width, name) = match dtype {
+            pb::Dtype::U8 => (1, "u8"),
+            pb::Dtype::F16 => (2, "f16"),
+            pb::Dtype::Unspecified | pb::Dtype::F32 => (4, "f32"),
+        };
+        if t.data.len() != count * width {
+            return Err(ServeError::invalid(
+                format!("{field}.data"),
+                format!(
+                    "{} bytes, shape {shape:?} of {name} needs {}",
+                    t.data.len(),
+                    count * width
+                ),
+            ));
+        }
         match dtype {
-            pb::Dtype::Unspecified | pb::Dtype::F32 => {
-                if t.data.len() != count * 4 {
-                    return Err(ServeError::invalid(
-                        format!("{field}.data"),
-                        format!(
-                            "{} bytes, shape {shape:?} of f32 needs {}",
-                            t.data.len(),
-                            count * 4
-                        ),
-                    ));
-                }
-                t.data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
-                    .collect()
-            }
-            pb::Dtype::F16 => {
-                if t.data.len() != count * 2 {
-                    return Err(ServeError::invalid(
-                        format!("{field}.data"),
-                        format!(
-                            "{} bytes, shape {shape:?} of f16 needs {}",
-                            t.data.len(),
-                            count * 2
-                        ),
-                    ));
-                }
-                t.data
-                    .chunks_exact(2)
-                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                    .collect()
-            }
-            pb::Dtype::U8 => {
-                if t.data.len() != count {
-                    return Err(ServeError::invalid(
-                        format!("{field}.data"),
-                        format!(
-                            "{} bytes, shape {shape:?} of u8 needs {count}",
-                            t.data.len()
-                        ),
-                    ));
-                }
-                t.data.iter().map(|&b| b as f32 / 255.0).collect()
-            }
+            pb::Dtype::U8 => t.data.iter().map(|&b| b as f32 / 255.0).collect(),
+            pb::Dtype::F16 => t
+                .data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            pb::Dtype::Unspecified | pb::Dtype::F32 => t
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                .collect(),
         }
     } else {
         if matches!(dtype, pb::Dtype::U8 | pb::Dtype::F16) {
@@ -1010,6 +992,23 @@ pub fn enum_field<E: TryFrom<i32>>(value: i32, field: &str) -> Result<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f16_tensors_round_trip_and_their_length_is_checked() {
+        let t = tensor_as(pb::Dtype::F16, &[3], vec![0.5, -1.25, 1e-3]);
+        assert_eq!(t.data.len(), 6);
+        let back = dense(&t, "x").unwrap().values;
+        assert_eq!(back[..2], [0.5, -1.25]);
+        assert!((back[2] - 1e-3).abs() < 1e-6);
+        let short = pb::Tensor {
+            data: t.data.slice(..5),
+            ..t
+        };
+        assert!(dense(&short, "x")
+            .unwrap_err()
+            .to_string()
+            .starts_with("x.data"));
+    }
 
     #[test]
     fn rejects_mismatched_lengths_nan_and_unknown_dtype() {
