@@ -174,9 +174,7 @@ impl CknetService {
             }
         }
     }
-}
 
-impl CknetService {
     /// Holds what a PredictStream may buffer (its trajectories and the chunks in flight) against the
     /// request-bytes budget; a stream that could never fit is `INVALID_ARGUMENT`.
     fn hold_stream_bytes(
