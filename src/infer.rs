@@ -15,8 +15,8 @@ use std::path::Path;
 
 /// Latents decoded per candle call; the stop closure is asked between chunks.
 const DECODE_CHUNK: usize = 64;
-/// States encoded per candle call: the encoder's column buffers take ~0.7 MB a state, so a whole
-/// batch of 256 at once would hold ~170 MB of temporaries on one thread.
+/// States encoded per candle call, for the temporaries' sake: a whole batch of 256 at once added
+/// 352 MiB to the daemon's peak RSS, in chunks of 32 it adds 100 (`benches/job_memory.py`).
 const ENCODE_CHUNK: usize = 32;
 
 #[derive(Debug, thiserror::Error)]

@@ -72,9 +72,9 @@ pub struct ServeArgs {
     #[arg(long, env = "CKNET_DECODE_BUDGET_MIB", default_value_t = Limits::default().decode_budget_bytes >> 20)]
     pub decode_budget_mib: u64,
     /// MiB of request bytes all calls together may hold, from their arrival to the end of the call,
-    /// and of Predict replies (counted twice: the message and its encoding exist at once); what
-    /// does not fit is refused with RESOURCE_EXHAUSTED (retryable). At least twice
-    /// --max-message-mib.
+    /// of Predict replies (counted twice: the message and its encoding exist at once) and of what
+    /// PredictStreams may buffer; what does not fit is refused with RESOURCE_EXHAUSTED (retryable).
+    /// At least twice --max-message-mib.
     #[arg(long, env = "CKNET_REQUEST_BUDGET_MIB", default_value_t = Limits::default().request_budget_bytes >> 20)]
     pub request_budget_mib: usize,
     /// Compute threads that calls decoding PNG/JPEG images may hold at once [default: all but one,

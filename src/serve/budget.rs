@@ -2,7 +2,8 @@
 //! they arrive and held until the call is over (the decoded message lives that long); a client stream
 //! (Control) holds only its last two messages (the one being handled and the one arriving). A large
 //! reply is reserved against the same budget before it is computed ([`CallBytes::reserve`], twice its
-//! size: the message and its encoding), so that replies waiting for slow readers are bounded too. A body that would take the
+//! size: the message and its encoding), and a PredictStream holds what it may buffer
+//! ([`CallBytes::hold`]), so that replies waiting for slow readers are bounded too. A body that would take the
 //! total past the budget fails at once with `RESOURCE_EXHAUSTED` and a retry delay, instead of the
 //! process growing by `connections × streams × --max-message-mib`.
 
@@ -59,7 +60,7 @@ impl Budget {
 
 /// What one call holds; given back when the request body and the response are both gone.
 #[derive(Debug)]
-pub struct Held {
+struct Held {
     budget: Arc<Budget>,
     bytes: AtomicUsize,
 }

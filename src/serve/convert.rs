@@ -229,7 +229,7 @@ impl States {
             } => {
                 let headers = image_headers(&images, &field, limits)?;
                 preprocess_all(&preprocess, images.len(), stop, |i| {
-                    // Held until the frame is preprocessed: the RGB copy lives that long.
+                    // Held until the frame is preprocessed: the decoded image lives that long.
                     let held = limits
                         .budget
                         .try_reserve(headers[i].decoded_bytes)
