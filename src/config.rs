@@ -51,6 +51,33 @@ pub struct TrainConfig {
     /// Open-loop validation over long horizons, beside the window loss (off by default).
     #[serde(default)]
     pub long_validation: LongValidation,
+    /// The paired-branch difference loss (off by default; not in the paper).
+    #[serde(default)]
+    pub pairs: PairLoss,
+}
+
+/// `weight · mean ‖(ẑ⁺_i − ẑ⁻_i) − (φ(x⁺_i) − φ(x⁻_i))‖² / mean ‖φ(x⁺_i) − φ(x⁻_i)‖²` over `batch`
+/// paired branches of the train split (`cknet collect --pairs`) and their first `steps` steps: two
+/// rollouts of the same start under opposite pushes against the encodings of what the simulator did,
+/// relative to the size of the true difference (1: no response predicted; 0: exact). The difference of two rollouts
+/// from one start is `Σ A^(i−1−j) B Δu_j`, the control's effect alone, which the window losses see
+/// only beside the (much larger) drift error both rollouts share. 0 weight: off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairLoss {
+    pub weight: f64,
+    pub batch: usize,
+    pub steps: usize,
+}
+
+impl Default for PairLoss {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            batch: 8,
+            steps: 30,
+        }
+    }
 }
 
 /// At every validation, `windows` fixed windows of the val split rolled out `steps` steps from their
@@ -206,6 +233,7 @@ fn base_train() -> TrainConfig {
         rank_tolerance: 1e-7,
         plateau: Plateau::default(),
         growth: GrowthPenalty::default(),
+        pairs: PairLoss::default(),
         long_validation: LongValidation::default(),
     }
 }
@@ -361,6 +389,19 @@ impl Config {
             return Err(format!(
                 "train.growth.margin must be non-negative, got {}",
                 g.margin
+            ));
+        }
+        let pl = &t.pairs;
+        if !(pl.weight.is_finite() && pl.weight >= 0.0) {
+            return Err(format!(
+                "train.pairs.weight must be non-negative, got {}",
+                pl.weight
+            ));
+        }
+        if pl.batch == 0 || pl.steps == 0 {
+            return Err(format!(
+                "train.pairs.batch and train.pairs.steps must be at least 1, got {} and {}",
+                pl.batch, pl.steps
             ));
         }
         Ok(())

@@ -243,7 +243,23 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
     ckpt.readout = Some(fit.clone());
     ckpt.save(&path).unwrap();
     let back = Checkpoint::load(&path, &candle_core::Device::Cpu).unwrap();
-    assert_eq!(back.readout, Some(fit));
+    assert_eq!(back.readout, Some(fit.clone()));
+    // `cknet inspect` shows it, as text and as JSON.
+    let inspect = |json: bool| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"));
+        c.arg("inspect").arg(&path);
+        if json {
+            c.arg("--json");
+        }
+        let out = c.output().unwrap();
+        assert!(out.status.success());
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let line = format!("{} R² {:.3}", fit.names[0], fit.r2[0]);
+    assert!(inspect(false).contains(&line), "{line} not in\n{}", inspect(false));
+    let json: serde_json::Value = serde_json::from_str(&inspect(true)).unwrap();
+    assert_eq!(json["readout"]["names"], serde_json::json!(fit.names));
+    assert_eq!(json["readout"]["samples"], fit.samples);
 }
 
 #[test]

@@ -166,6 +166,7 @@ fn tiny_collect(dir: &std::path::Path, env: EnvKind, seed: u64) -> CollectOption
         preprocess: p,
         steps: Some((20, 30)),
         holds: None,
+        pairs: None,
         progress: false,
     }
 }
@@ -294,6 +295,7 @@ fn windows_hold_the_right_frames_and_controls() {
         dt: 0.02,
         controller: "test".into(),
         holds: None,
+        pairs: None,
     };
     dataset::write_split(dir.path(), &meta, &episodes).unwrap();
     let ds = Dataset::open_split(dir.path(), Split::Train).unwrap();
@@ -342,4 +344,96 @@ fn bad_collect_options_leave_no_files() {
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     assert!(EnvKind::CartPole.simulator(&[0.0, 1.0]).is_err());
     assert!(EnvKind::MountainCar.simulator(&[f64::NAN, 0.0]).is_err());
+}
+
+#[test]
+fn paired_branches_share_their_start_and_differ_by_the_push() {
+    let (plain, paired) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut opts = tiny_collect(plain.path(), EnvKind::MountainCar, 3);
+    collect(&opts).unwrap();
+    let spec = cknet::data::collect::PairBranches {
+        count: 3,
+        steps: 12,
+        min_hold: 5,
+        max_hold: 8,
+        prefix: 4,
+    };
+    opts.out = paired.path().to_path_buf();
+    opts.pairs = Some(spec);
+    collect(&opts).unwrap();
+    // The ordinary episodes are the same with or without pairs, in every split.
+    let open = |dir: &std::path::Path, split| Dataset::open_split(dir, split).unwrap();
+    for split in Split::ALL {
+        let (a, b) = (open(plain.path(), split), open(paired.path(), split));
+        let added = if split == Split::Train {
+            2 * spec.count
+        } else {
+            0
+        };
+        assert_eq!(b.episodes(), a.episodes() + added, "{split:?}");
+        assert_eq!(
+            b.meta.pairs,
+            (added > 0).then_some(spec),
+            "pairs live in train only"
+        );
+        for e in 0..a.episodes() {
+            assert_eq!(a.episode_len(e), b.episode_len(e));
+            for t in 0..a.episode_len(e) {
+                assert_eq!(
+                    a.frame(e, t),
+                    b.frame(e, t),
+                    "{split:?} episode {e} frame {t}"
+                );
+                assert_eq!(a.state(e, t), b.state(e, t));
+            }
+        }
+    }
+    let b = open(paired.path(), Split::Train);
+    assert!(
+        b.meta.dataset_id.contains("-pairs3x12"),
+        "{}",
+        b.meta.dataset_id
+    );
+    for k in 0..spec.count {
+        let (plus, minus) = spec.episodes_of(b.episodes(), k);
+        let len = b.episode_len(plus);
+        assert_eq!(len, spec.prefix + spec.steps, "a car never ends its branch");
+        assert_eq!(len, b.episode_len(minus));
+        for t in 0..spec.prefix {
+            assert_eq!(b.frame(plus, t), b.frame(minus, t), "pair {k} frame {t}");
+            assert_eq!(b.state(plus, t), b.state(minus, t));
+        }
+        for t in 0..spec.prefix - 1 {
+            assert_eq!(b.control(plus, t), b.control(minus, t));
+        }
+        // The pushes: +1 and -1 for the same number of steps, at least min_hold.
+        let pushed = |e: usize, sign: f32| {
+            (spec.prefix - 1..len - 1)
+                .take_while(|&t| b.control(e, t)[0] == sign)
+                .count()
+        };
+        let hold = pushed(plus, 1.0);
+        assert!(
+            (spec.min_hold..=spec.steps).contains(&hold),
+            "pair {k}: {hold}"
+        );
+        assert!(pushed(minus, -1.0) >= spec.min_hold);
+        // Opposite pushes leave the car faster to the right in the plus branch.
+        let v = |e: usize| b.state(e, spec.prefix - 1 + spec.min_hold)[1];
+        assert!(v(plus) > v(minus), "pair {k}: {} vs {}", v(plus), v(minus));
+        // Each branch replays in the simulator from the shared state.
+        let mut sim = EnvKind::MountainCar
+            .simulator(b.state(minus, spec.prefix - 1))
+            .unwrap();
+        for t in spec.prefix - 1..len - 1 {
+            sim.step(b.control(minus, t)[0] as f64);
+            assert_eq!(sim.state(), b.state(minus, t + 1));
+        }
+    }
+    opts.pairs = Some(cknet::data::collect::PairBranches {
+        max_hold: 13,
+        ..spec
+    });
+    let err = collect(&opts).unwrap_err().to_string();
+    assert!(err.contains("--pair-hold"), "{err}");
 }

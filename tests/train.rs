@@ -445,3 +445,118 @@ fn long_horizon_validation_is_logged_and_can_decide_the_plateau() {
     let err = refused(&|o| o.config.train.long_validation.steps = 500);
     assert!(err.contains("no val episode"), "{err}");
 }
+
+/// A MountainCar dataset from the simulator at the tiny preset's 16×16, with paired branches.
+fn paired_dataset(dir: &Path, pairs: Option<cknet::data::collect::PairBranches>) {
+    let mut preprocess = cknet::env::EnvKind::MountainCar.default_preprocess();
+    (preprocess.height, preprocess.width) = (16, 16);
+    cknet::data::collect(&cknet::data::CollectOptions {
+        env: cknet::env::EnvKind::MountainCar,
+        out: dir.to_path_buf(),
+        episodes: Some(5),
+        seed: 1,
+        preprocess,
+        steps: Some((20, 30)),
+        holds: None,
+        pairs,
+        progress: false,
+    })
+    .unwrap();
+}
+
+#[test]
+fn the_pair_loss_is_the_unexplained_share_of_the_control_effect() {
+    use cknet::train::loss::{pair_difference, Batch};
+    let dev = Device::Cpu;
+    let cfg = Preset::Tiny.config().model;
+    let (vars, model) = fresh_model(&cfg, 3, &dev).unwrap();
+    let (p, k) = (3, 6);
+    let frames = |seed: f64| {
+        let start = Tensor::rand(0f32, 1.0, (p, cfg.stack, 16, 16), &dev).unwrap();
+        let rest = (Tensor::rand(0f32, 1.0, (p, k, 16, 16), &dev).unwrap() * seed).unwrap();
+        Tensor::cat(&[start, rest], 1).unwrap()
+    };
+    let plus_frames = frames(1.0);
+    // The minus branch shares the first stacked state and differs after it.
+    let minus_frames = Tensor::cat(
+        &[
+            plus_frames.narrow(1, 0, cfg.stack).unwrap(),
+            frames(0.5).narrow(1, cfg.stack, k).unwrap(),
+        ],
+        1,
+    )
+    .unwrap();
+    let controls = |v: f32| Some(Tensor::full(v, (p, k, 1), &dev).unwrap());
+    let plus = Batch {
+        frames: plus_frames.clone(),
+        controls: controls(1.0),
+    };
+    let minus = Batch {
+        frames: minus_frames,
+        controls: controls(-1.0),
+    };
+    let value = |m: &cknet::model::Cknet, a: &Batch, b: &Batch| {
+        pair_difference(m, a, b)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let trained = value(&model, &plus, &minus);
+    assert!(
+        trained.is_finite() && (trained - 1.0).abs() > 1e-3,
+        "{trained}"
+    );
+    // With B = 0 both rollouts coincide: the model predicts no response, the loss is exactly 1.
+    let b = vars.data().lock().unwrap()[cknet::model::B_NAME].clone();
+    b.set(&b.zeros_like().unwrap()).unwrap();
+    assert!((value(&model, &plus, &minus) - 1.0).abs() < 1e-5);
+    // The same frames under the same controls: nothing to explain, nothing unexplained.
+    let same = Batch {
+        frames: plus_frames,
+        controls: controls(1.0),
+    };
+    assert_eq!(value(&model, &plus, &same), 0.0);
+}
+
+#[test]
+fn the_pair_loss_trains_on_paired_branches_and_is_refused_without_them() {
+    let spec = cknet::data::collect::PairBranches {
+        count: 6,
+        steps: 10,
+        min_hold: 4,
+        max_hold: 8,
+        prefix: 4,
+    };
+    let data = tempfile::tempdir().unwrap();
+    paired_dataset(data.path(), Some(spec));
+    let out = tempfile::tempdir().unwrap();
+    let mut o = options(data.path(), out.path(), 40);
+    o.config.train.pairs.weight = 1.0;
+    o.config.train.pairs.steps = 8;
+    train(o).unwrap();
+    let m = metrics(out.path());
+    let pair: Vec<f64> = m.iter().map(|r| r["pair"].as_f64().unwrap()).collect();
+    assert!(pair.iter().all(|v| v.is_finite() && *v >= 0.0), "{pair:?}");
+    let (first, last) = (
+        pair[..5].iter().sum::<f64>() / 5.0,
+        pair[35..].iter().sum::<f64>() / 5.0,
+    );
+    assert!(last < 0.8 * first, "pair loss went from {first} to {last}");
+    let config = std::fs::read_to_string(out.path().join("config.toml")).unwrap();
+    assert!(config.contains("[train.pairs]"), "{config}");
+
+    // Data without pairs, or a window longer than the branches, is refused naming the flag.
+    let plain = tempfile::tempdir().unwrap();
+    paired_dataset(plain.path(), None);
+    for (dir, steps, says) in [
+        (plain.path(), 8, "collect with --pairs"),
+        (data.path(), 11, "lower --pair-steps"),
+    ] {
+        let out = tempfile::tempdir().unwrap();
+        let mut o = options(dir, out.path(), 5);
+        o.config.train.pairs.weight = 1.0;
+        o.config.train.pairs.steps = steps;
+        let err = train(o).unwrap_err().to_string();
+        assert!(err.contains("--pair-weight") && err.contains(says), "{err}");
+    }
+}

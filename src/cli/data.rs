@@ -31,6 +31,17 @@ pub struct CollectArgs {
     /// Length range of a held segment in steps [default: 30..60 mountaincar, 4..10 cartpole].
     #[arg(long, value_parser = parse_range, requires = "hold_share")]
     pub hold_steps: Option<(usize, usize)>,
+    /// Also append this many paired branches to the train split: two episodes from one simulator
+    /// state, one pushed at +1 and the other at -1 for the same number of steps, then the same
+    /// controller. Their difference is the control's effect alone (`cknet train --pair-weight`).
+    #[arg(long)]
+    pub pairs: Option<usize>,
+    /// Steps of each branch after the branch point [default: 60 mountaincar, 30 cartpole].
+    #[arg(long, requires = "pairs")]
+    pub pair_steps: Option<usize>,
+    /// Length range of the opposite pushes, e.g. 30..60 [default: 30..60 mountaincar, 4..10 cartpole].
+    #[arg(long, value_parser = parse_range, requires = "pairs")]
+    pub pair_hold: Option<(usize, usize)>,
     /// Also write a contact sheet of frames from a few training episodes.
     #[arg(long)]
     pub preview: Option<PathBuf>,
@@ -142,16 +153,28 @@ pub fn collect(args: CollectArgs) -> Result<()> {
             }
             h
         }),
+        pairs: args.pairs.map(|count| {
+            let mut p = data::collect::PairBranches::default_for(args.env, count);
+            p.steps = args.pair_steps.unwrap_or(p.steps);
+            if let Some((lo, hi)) = args.pair_hold {
+                (p.min_hold, p.max_hold) = (lo, hi);
+            }
+            p
+        }),
         progress: !args.quiet,
     };
     let s = data::collect(&opts)?;
     println!(
-        "{}: {} episodes (test {}, val {}, train {}), {} frames in {:.1} s ({:.0} frames/s), {:.1} MB on disk; {} episodes {}",
+        "{}: {} episodes (test {}, val {}, train {}{}), {} frames in {:.1} s ({:.0} frames/s), {:.1} MB on disk; {} episodes {}",
         args.out.display(),
         s.episodes.iter().sum::<usize>(),
         s.episodes[0],
         s.episodes[1],
         s.episodes[2],
+        match s.pairs {
+            0 => String::new(),
+            n => format!(" and {n} paired branches"),
+        },
         s.frames,
         s.seconds,
         s.frames as f64 / s.seconds,

@@ -97,6 +97,18 @@ pub struct TrainArgs {
     /// Growth per step allowed without penalty [default: 0].
     #[arg(long, conflicts_with = "resume")]
     pub growth_margin: Option<f64>,
+    /// Weight of the paired-branch difference loss: from the same start under opposite pushes, the
+    /// difference of the two rollouts against the difference of the two encoded outcomes, which fits
+    /// the control's effect B (needs data from `cknet collect --pairs`; 0 = off, the paper's loss;
+    /// try 1).
+    #[arg(long, conflicts_with = "resume")]
+    pub pair_weight: Option<f64>,
+    /// Pairs per training step [default: 8].
+    #[arg(long, conflicts_with = "resume")]
+    pub pair_batch: Option<usize>,
+    /// Steps after the branch point that the pair loss compares [default: 30].
+    #[arg(long, conflicts_with = "resume")]
+    pub pair_steps: Option<usize>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -161,6 +173,9 @@ impl TrainArgs {
         set!(t.growth.weight, self.growth_weight);
         set!(t.growth.steps, self.growth_steps);
         set!(t.growth.margin, self.growth_margin);
+        set!(t.pairs.weight, self.pair_weight);
+        set!(t.pairs.batch, self.pair_batch);
+        set!(t.pairs.steps, self.pair_steps);
         if let Some(a) = &self.alpha {
             t.alpha = a
                 .as_slice()
@@ -300,6 +315,12 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
             "provenance": model.provenance,
             "eigenvalues": eig,
             "controllability": ctrl,
+            "readout": model.readout.as_ref().map(|r| serde_json::json!({
+                "names": r.names,
+                "r2": r.r2,
+                "samples": r.samples,
+                "fitted_on": r.fitted_on,
+            })),
         });
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
@@ -348,6 +369,23 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         },
         ctrl.condition_number
     );
+    match &model.readout {
+        Some(r) => {
+            let fits: Vec<String> = r
+                .names
+                .iter()
+                .zip(&r.r2)
+                .map(|(name, r2)| format!("{name} R² {r2:.3}"))
+                .collect();
+            println!(
+                "read-out   y = C z + d: {} ({} samples of {})",
+                fits.join(", "),
+                r.samples,
+                r.fitted_on
+            );
+        }
+        None => println!("read-out   none (fit one with `cknet readout`)"),
+    }
     println!("eigenvalues of A (|λ|, angle rad, ln(λ)/dt):");
     for e in eig {
         println!(

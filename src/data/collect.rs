@@ -9,8 +9,8 @@
 //! Episodes are generated in parallel; each has its own RNG seeded from (seed, episode index), so the
 //! bytes do not depend on the thread count.
 
-pub use super::dataset::HoldSegments;
 use super::dataset::{write_split, DatasetMeta, EpisodeData, Split, FORMAT_VERSION};
+pub use super::dataset::{HoldSegments, PairBranches};
 use super::{Error, Result};
 use crate::env::{cartpole, mountaincar::MountainCar, EnvKind, Preprocess, Simulator};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector4};
@@ -32,6 +32,8 @@ pub struct CollectOptions {
     pub steps: Option<(usize, usize)>,
     /// Held ±1 segments mixed into the controller's actions; `None` keeps Table I's data byte for byte.
     pub holds: Option<HoldSegments>,
+    /// Paired branches appended to the train split; `None` adds none.
+    pub pairs: Option<PairBranches>,
     pub progress: bool,
 }
 
@@ -71,7 +73,10 @@ impl Holder {
 
 #[derive(Debug, Clone)]
 pub struct CollectSummary {
+    /// Ordinary episodes of (test, val, train).
     pub episodes: [usize; 3],
+    /// Paired branches in the train split (two episodes each, beside `episodes`).
+    pub pairs: usize,
     pub frames: usize,
     pub bytes_on_disk: u64,
     pub seconds: f64,
@@ -132,6 +137,9 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     if let Some(h) = &opts.holds {
         h.validate()?;
     }
+    if let Some(p) = &opts.pairs {
+        p.validate()?;
+    }
     let total = opts.episodes.unwrap_or_else(|| {
         let (a, b, c) = opts.env.table_one_split();
         a + b + c
@@ -156,18 +164,31 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
         .collect();
     bar.finish_and_clear();
     let notable_episodes = episodes.iter().filter(|e| e.1).count();
-    let episodes: Vec<EpisodeData> = episodes.into_iter().map(|e| e.0).collect();
+    let mut episodes: Vec<EpisodeData> = episodes.into_iter().map(|e| e.0).collect();
+    if let Some(spec) = &opts.pairs {
+        let bar = crate::progress::bar(spec.count as u64, "pairs", opts.progress);
+        let pairs: Vec<[EpisodeData; 2]> = (0..spec.count)
+            .into_par_iter()
+            .map(|k| {
+                let pair = run_pair(opts, spec, k, min_steps);
+                bar.inc(1);
+                pair
+            })
+            .collect();
+        bar.finish_and_clear();
+        episodes.extend(pairs.into_iter().flatten());
+    }
 
     let mut bytes_on_disk = 0;
     let bounds = [
         (Split::Test, 0, test),
         (Split::Val, test, test + val),
-        (Split::Train, test + val, total),
+        (Split::Train, test + val, episodes.len()),
     ];
     for (split, a, b) in bounds {
         let meta = DatasetMeta {
             format_version: FORMAT_VERSION,
-            dataset_id: dataset_id(opts.env, opts.seed, total, &opts.preprocess, opts.holds),
+            dataset_id: dataset_id(opts, total),
             env: opts.env,
             split,
             seed: opts.seed,
@@ -179,11 +200,13 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
             dt: opts.env.dt(),
             controller: opts.env.controller_description().into(),
             holds: opts.holds,
+            pairs: opts.pairs.filter(|_| split == Split::Train),
         };
         bytes_on_disk += write_split(&opts.out, &meta, &episodes[a..b])?;
     }
     Ok(CollectSummary {
         episodes: [test, val, train],
+        pairs: opts.pairs.map_or(0, |p| p.count),
         frames: episodes
             .iter()
             .map(|e| e.states.len() / opts.env.state_dim())
@@ -198,18 +221,23 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     })
 }
 
-pub fn dataset_id(
-    env: EnvKind,
-    seed: u64,
-    episodes: usize,
-    p: &Preprocess,
-    holds: Option<HoldSegments>,
-) -> String {
-    let base = format!("{env}-s{seed}-e{episodes}-{}x{}", p.height, p.width);
-    match holds {
-        None => base,
-        Some(h) => format!("{base}-hold{}x{}-{}", h.share, h.min_steps, h.max_steps),
+/// Names the collection: env, seed, episodes, frame size, and holds and pairs when there are any.
+pub fn dataset_id(opts: &CollectOptions, episodes: usize) -> String {
+    let p = &opts.preprocess;
+    let mut id = format!(
+        "{}-s{}-e{episodes}-{}x{}",
+        opts.env, opts.seed, p.height, p.width
+    );
+    if let Some(h) = opts.holds {
+        id += &format!("-hold{}x{}-{}", h.share, h.min_steps, h.max_steps);
     }
+    if let Some(b) = opts.pairs {
+        id += &format!(
+            "-pairs{}x{}-hold{}-{}",
+            b.count, b.steps, b.min_hold, b.max_hold
+        );
+    }
+    id
 }
 
 /// One episode; the flag is [`CollectSummary::notable_episodes`]'s criterion.
@@ -251,6 +279,87 @@ fn run_episode(
     (ep, flag)
 }
 
+/// Pair `k`: the data controller runs from a reset for a random warm-up (as long as an episode at
+/// most), then the simulator state is branched; each branch holds its sign for the same number of
+/// steps and then follows the same controller with the same noise. Seeded from (seed, k) apart from
+/// the episodes' seeds.
+fn run_pair(
+    opts: &CollectOptions,
+    spec: &PairBranches,
+    k: usize,
+    max_warmup: usize,
+) -> [EpisodeData; 2] {
+    let pair_seed =
+        (opts.seed ^ 0x5041_4952_0000_0000) ^ (k as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
+    let mut rng = StdRng::seed_from_u64(pair_seed);
+    let record = |sim: &dyn Simulator, ep: &mut EpisodeData| {
+        ep.frames.extend(opts.preprocess.apply(&sim.render()));
+        ep.states.extend(sim.state());
+    };
+    // The warm-up renders only the frames the pair shares. A CartPole warm-up whose pole falls is
+    // drawn again.
+    let (shared, controller, hold) = loop {
+        let warmup = rng.random_range(spec.prefix - 1..=max_warmup.max(spec.prefix - 1));
+        let mut sim = opts.env.reset(&mut rng);
+        let mut controller = Controller::new(opts.env, &mut rng);
+        let mut shared = EpisodeData::default();
+        let first_kept = warmup + 1 - spec.prefix;
+        let mut fell = false;
+        for t in 0..=warmup {
+            if t >= first_kept {
+                record(sim.as_ref(), &mut shared);
+            }
+            if t == warmup {
+                break;
+            }
+            let u = controller.act(&sim.state(), &mut rng) as f32;
+            if t >= first_kept {
+                shared.controls.push(u);
+            }
+            fell |= sim.step(u as f64).terminated && opts.env == EnvKind::CartPole;
+        }
+        if !fell {
+            break (
+                shared,
+                controller,
+                rng.random_range(spec.min_hold..=spec.max_hold),
+            );
+        }
+    };
+    let n = opts.env.state_dim();
+    let branch_state = shared.states[shared.states.len() - n..].to_vec();
+    let branch = |sign: f64| {
+        let mut sim = opts
+            .env
+            .simulator(&branch_state)
+            .expect("a recorded state rebuilds its simulator");
+        let (mut controller, mut rng) = (controller.clone(), rng.clone());
+        let mut ep = shared.clone();
+        for j in 0..spec.steps {
+            let action = controller.act(&sim.state(), &mut rng);
+            let u = if j < hold { sign } else { action } as f32;
+            let outcome = sim.step(u as f64);
+            ep.controls.push(u);
+            record(sim.as_ref(), &mut ep);
+            if outcome.terminated && opts.env == EnvKind::CartPole {
+                break;
+            }
+        }
+        ep
+    };
+    let (mut plus, mut minus) = (branch(1.0), branch(-1.0));
+    // Both branches keep the length of the shorter one, so that every window fits both.
+    let frames = plus.controls.len().min(minus.controls.len()) + 1;
+    for ep in [&mut plus, &mut minus] {
+        let frame_bytes = ep.frames.len() / (ep.controls.len() + 1);
+        ep.frames.truncate(frames * frame_bytes);
+        ep.states.truncate(frames * n);
+        ep.controls.truncate(frames - 1);
+    }
+    [plus, minus]
+}
+
+#[derive(Clone)]
 enum Controller {
     CartPole {
         gain: RowVector4<f64>,

@@ -54,6 +54,67 @@ pub struct DatasetMeta {
     /// Held ±1 segments mixed into the controls, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub holds: Option<HoldSegments>,
+    /// Paired branches appended to the train split (its last `2 · count` episodes), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pairs: Option<PairBranches>,
+}
+
+/// Pairs of episodes that start from one simulator state and differ only in the control: the first
+/// `hold` steps push at +1 in one and at −1 in the other, then the same controller (with the same
+/// noise) goes on in both. Both episodes of a pair share their first [`PairBranches::prefix`] frames,
+/// so a window of any stack up to it starts from the same stacked state; the difference between the
+/// two is the control's effect alone, which [`crate::train`]'s pair loss fits.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PairBranches {
+    /// Pairs in the train split.
+    pub count: usize,
+    /// Steps after the branch point (fewer where a CartPole pole fell in either branch).
+    pub steps: usize,
+    /// Length range of the opposite holds, in steps (inclusive).
+    pub min_hold: usize,
+    pub max_hold: usize,
+    /// Frames both episodes of a pair share, up to and including the branch point.
+    pub prefix: usize,
+}
+
+impl PairBranches {
+    /// Frames shared before the branch: the largest frame stack a pair serves.
+    pub const PREFIX: usize = 4;
+
+    /// Per-env lengths: MountainCar's car needs a long push to move many pixels; a CartPole pole
+    /// pushed for more than about 10 steps falls before the controller can catch it.
+    pub fn default_for(env: EnvKind, count: usize) -> Self {
+        let (steps, min_hold, max_hold) = match env {
+            EnvKind::MountainCar => (60, 30, 60),
+            EnvKind::CartPole => (30, 4, 10),
+        };
+        Self {
+            count,
+            steps,
+            min_hold,
+            max_hold,
+            prefix: Self::PREFIX,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.count == 0 {
+            return Err(Error::Options("--pairs must be at least 1".into()));
+        }
+        if self.min_hold == 0 || self.min_hold > self.max_hold || self.max_hold > self.steps {
+            return Err(Error::Options(format!(
+                "--pair-hold range {}..={} must be non-empty and within --pair-steps {}",
+                self.min_hold, self.max_hold, self.steps
+            )));
+        }
+        Ok(())
+    }
+
+    /// The episode indices of pair `k` in a split of `episodes` episodes.
+    pub fn episodes_of(&self, episodes: usize, k: usize) -> (usize, usize) {
+        let first = episodes - 2 * self.count + 2 * k;
+        (first, first + 1)
+    }
 }
 
 /// Segments in which the control is held at +1 or −1 (chosen at random) instead of the controller's

@@ -178,6 +178,37 @@ pub fn losses(
     })
 }
 
+/// The paired-branch difference loss of [`crate::config::PairLoss`] (unweighted), relative to the
+/// power of the encoded difference: `plus` and `minus`
+/// hold the same windows' frames (`[P, k + c, H, W]`, the first stacked state the same) under
+/// different controls (`[P, k, n]`). One encoder pass covers both, one rollout both; the encoder
+/// means are the targets, so a variational encoder's noise stays out of the difference.
+pub fn pair_difference(model: &Cknet, plus: &Batch, minus: &Batch) -> Result<Tensor> {
+    let m = &model.config;
+    let (p, frames, _, _) = plus.frames.dims4()?;
+    let k = frames - m.stack;
+    let both = Tensor::cat(&[&plus.frames, &minus.frames], 0)?;
+    let phi = model
+        .encode_cm(&stacked_states(&both, k + 1, m.stack)?)?
+        .mean
+        .reshape((2 * p, k + 1, m.latent))?;
+    let start = phi.narrow(1, 0, 1)?.squeeze(1)?.narrow(0, 0, p)?;
+    let controls = match (&plus.controls, &minus.controls) {
+        (Some(a), Some(b)) => Tensor::cat(&[a, b], 0)?,
+        _ => candle_core::bail!("the pair loss needs a model with controls"),
+    };
+    let traj = model.rollout(&Tensor::cat(&[&start, &start], 0)?, Some(&controls), k)?;
+    let difference = |x: &Tensor| -> Result<Tensor> {
+        let x = x.narrow(1, 1, k)?;
+        x.narrow(0, 0, p)? - x.narrow(0, p, p)?
+    };
+    let truth = difference(&phi)?;
+    // Relative to the true difference's power, so that shrinking the latent scale (which the
+    // decoder can undo) does not lower it: 1 is a model that predicts no response, 0 the exact one.
+    let power = truth.sqr()?.mean_all()?;
+    (difference(&traj)? - truth)?.sqr()?.mean_all()? / (power + 1e-12)?
+}
+
 /// Power iterations for σ(M); a few suffice since only the penalty's direction matters.
 const POWER_ITERATIONS: usize = 12;
 

@@ -98,6 +98,9 @@ pub struct StepMetrics {
     /// The growth penalty (unweighted), when `train.growth` is on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub growth: Option<f32>,
+    /// The paired-branch difference loss (unweighted), when `train.pairs` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pair: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,
@@ -280,6 +283,78 @@ impl Sampler {
         (0..count)
             .map(|_| self.starts[rng.random_range(0..self.starts.len())])
             .collect()
+    }
+}
+
+/// Draws batches of paired branches (`cknet collect --pairs`) from the train split: the `plus` and
+/// `minus` episodes' windows that start at the same stacked state, the branch point's.
+struct PairSampler {
+    windows: Sampler,
+    pairs: Vec<(usize, usize)>,
+    /// The windows' first frame: the stack ends at the branch point.
+    first: usize,
+}
+
+impl PairSampler {
+    /// Pairs with `steps` steps after the branch; refuses a split without any (naming the flag).
+    fn new(
+        data: Dataset,
+        steps: usize,
+        model: &crate::model::ModelConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        let refuse = |data: &Dataset, reason: String| Error::DatasetMismatch {
+            dataset: data.path.clone(),
+            reason: format!("--pair-weight: {reason}"),
+        };
+        let Some(spec) = data.meta.pairs else {
+            return Err(refuse(
+                &data,
+                "the split has no paired branches (collect with --pairs)".into(),
+            ));
+        };
+        if model.controls == 0 {
+            return Err(refuse(&data, "the model takes no controls".into()));
+        }
+        if model.stack > spec.prefix {
+            return Err(refuse(
+                &data,
+                format!(
+                    "the pairs share {} frames before the branch, the model stacks {}",
+                    spec.prefix, model.stack
+                ),
+            ));
+        }
+        let first = spec.prefix - model.stack;
+        let pairs: Vec<(usize, usize)> = (0..spec.count)
+            .map(|k| spec.episodes_of(data.episodes(), k))
+            .filter(|&(a, _)| data.episode_len(a) >= first + model.stack + steps)
+            .collect();
+        if pairs.is_empty() {
+            return Err(refuse(
+                &data,
+                format!("no pair has {steps} steps after the branch (lower --pair-steps)"),
+            ));
+        }
+        Ok(Self {
+            windows: Sampler::new(data, steps, model, device)?,
+            pairs,
+            first,
+        })
+    }
+
+    /// `count` random pairs as (plus, minus) batches.
+    fn batch(&self, rng: &mut StdRng, count: usize) -> Result<(Batch, Batch)> {
+        let picked: Vec<(usize, usize)> = (0..count)
+            .map(|_| self.pairs[rng.random_range(0..self.pairs.len())])
+            .collect();
+        let side = |pick: fn(&(usize, usize)) -> usize| -> Vec<(usize, usize)> {
+            picked.iter().map(|p| (pick(p), self.first)).collect()
+        };
+        Ok((
+            self.windows.batch(&side(|p| p.0))?,
+            self.windows.batch(&side(|p| p.1))?,
+        ))
     }
 }
 

@@ -2,12 +2,12 @@
 //! another's weights; it steps, validates, logs and saves. [`super::train`] is the loop around it.
 
 use super::long_val::LongValidator;
-use super::loss::{losses, Batch};
+use super::loss::{losses, pair_difference, Batch};
 use super::optim::Adam;
 use super::schedule::{learning_rate, PlateauState, Verdict};
 use super::{
-    curves, io_err, optimizer_file, Error, Result, Sampler, StepMetrics, TrainOptions, Trainee,
-    CHECKPOINT_FILE, CURVES_FILE, METRICS_FILE,
+    curves, io_err, optimizer_file, Error, PairSampler, Result, Sampler, StepMetrics, TrainOptions,
+    Trainee, CHECKPOINT_FILE, CURVES_FILE, METRICS_FILE,
 };
 use crate::checkpoint::{self, Checkpoint, Provenance};
 use crate::config::{Config, PlateauMetric};
@@ -30,6 +30,8 @@ pub(super) struct Run {
     plateau: PlateauState,
     provenance: Provenance,
     train: Sampler,
+    /// The paired branches of the train split, when the pair loss is on.
+    pairs: Option<PairSampler>,
     val_batches: Vec<Batch>,
     long_validator: Option<LongValidator>,
     /// Every step's metrics so far, for the curves.
@@ -71,6 +73,12 @@ impl Run {
         let train = Sampler::new(train_data, ms, &config.model, &device)?;
         let val = Sampler::new(val_data, ms, &config.model, &device)?;
         let t = &config.train;
+        let pairs = (t.pairs.weight > 0.0)
+            .then(|| {
+                let data = Dataset::open_split(&opts.data, Split::Train)?;
+                PairSampler::new(data, t.pairs.steps, &config.model, &device)
+            })
+            .transpose()?;
         let val_batches =
             val.fixed_batches(t.seed ^ 0x005E_ED0F_7A11, t.val_batches, t.batch_size)?;
         let long_validator = (t.long_validation.steps > 0)
@@ -93,6 +101,7 @@ impl Run {
                 ..Default::default()
             },
             train,
+            pairs,
             val_batches,
             long_validator,
             history: Vec::new(),
@@ -219,18 +228,33 @@ impl Run {
             t,
             &self.trainee.l2_params,
         )?;
+        // Drawn after the window batch and its noise, so that runs without pairs keep their batches.
+        let pair = self
+            .pairs
+            .as_ref()
+            .map(|pairs| {
+                let (plus, minus) = pairs.batch(&mut rng, t.pairs.batch)?;
+                Ok::<_, Error>(pair_difference(&self.trainee.model, &plus, &minus)?)
+            })
+            .transpose()?;
+        let objective = match &pair {
+            Some(d) => (&l.total + d.affine(t.pairs.weight, 0.0)?)?,
+            None => l.total.clone(),
+        };
         let scalar = |x: &Tensor| x.to_scalar::<f32>();
         let (linear, recon, pred, l2, total) = (
             scalar(&l.linear)?,
             scalar(&l.recon)?,
             scalar(&l.pred)?,
             scalar(&l.l2)?,
-            scalar(&l.total)?,
+            scalar(&objective)?,
         );
+        let pair = pair.as_ref().map(scalar).transpose()?;
         for (term, value) in [
             ("linearity", linear),
             ("reconstruction", recon),
             ("prediction", pred),
+            ("pair difference", pair.unwrap_or(0.0)),
             ("total", total),
         ] {
             if !value.is_finite() {
@@ -247,7 +271,7 @@ impl Run {
                 });
             }
         }
-        let grads = l.total.backward()?;
+        let grads = objective.backward()?;
         let lr = learning_rate(t.learning_rate, t.warmup_steps, step, self.plateau.scale);
         self.adam.step(&grads, lr)?;
         Ok(StepMetrics {
@@ -258,6 +282,7 @@ impl Run {
             l2,
             kl: l.kl.as_ref().map(scalar).transpose()?,
             growth: l.growth.as_ref().map(scalar).transpose()?,
+            pair,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,

@@ -68,6 +68,7 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
             dt: 0.1,
             controller: "synthetic".into(),
             holds: None,
+            pairs: None,
         };
         write_split(dir, &meta, &eps).unwrap();
     }
