@@ -256,7 +256,11 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
         String::from_utf8(out.stdout).unwrap()
     };
     let line = format!("{} R² {:.3}", fit.names[0], fit.r2[0]);
-    assert!(inspect(false).contains(&line), "{line} not in\n{}", inspect(false));
+    assert!(
+        inspect(false).contains(&line),
+        "{line} not in\n{}",
+        inspect(false)
+    );
     let json: serde_json::Value = serde_json::from_str(&inspect(true)).unwrap();
     assert_eq!(json["readout"]["names"], serde_json::json!(fit.names));
     assert_eq!(json["readout"]["samples"], fit.samples);
@@ -285,6 +289,16 @@ fn the_mountaincar_model_pumps_the_car_to_the_flag_from_pixels() {
     let mut sim = cknet::env::EnvKind::MountainCar.reset(&mut rng);
     let ep = cknet::control::episode::run(sim.as_mut(), &mut controller, 400, None).unwrap();
     assert!(ep.success, "not at the flag after {} steps", ep.steps);
+}
+
+#[test]
+fn rank_correlation_is_spearmans() {
+    use cknet::control::response::rank_correlation;
+    let a = [0.1, 0.5, 0.3, 0.9];
+    assert!((rank_correlation(&a, &[1.0, 3.0, 2.0, 8.0]) - 1.0).abs() < 1e-12);
+    assert!((rank_correlation(&a, &[4.0, 2.0, 3.0, 1.0]) + 1.0).abs() < 1e-12);
+    // Ranks 0 2 1 3 against 1 0 3 2: Σd² = 1 + 4 + 4 + 1 = 10, ρ = 1 − 6·10 / (4·15) = 0.
+    assert!(rank_correlation(&a, &[2.0, 1.0, 4.0, 3.0]).abs() < 1e-12);
 }
 
 #[test]

@@ -65,6 +65,10 @@ pub struct ResponseArgs {
     pub horizon: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Random plans per start (three constant pushes each): the model must rank their outcomes at
+    /// the horizon as the simulator does (Spearman's correlation, the `rank` column).
+    #[arg(long, default_value_t = 16)]
+    pub plans: usize,
     /// Also score the model's loss terms on fixed batches of this dataset's validation split with
     /// its B and with B = 0: how much the control matters to each loss.
     #[arg(long)]
@@ -82,6 +86,7 @@ pub fn response(args: ResponseArgs) -> Result<()> {
             starts: args.starts,
             horizon: args.horizon,
             seed: args.seed,
+            plans: args.plans,
         },
     )?;
     println!(
@@ -91,19 +96,20 @@ pub fn response(args: ResponseArgs) -> Result<()> {
         report.starts
     );
     println!(
-        "{:>10}  {:>12} {:>12} {:>10}  {:>9} {:>9}  {:>5}",
-        "output", "separation", "model", "sep. err", "err(+1)", "err(-1)", "sign"
+        "{:>10}  {:>12} {:>12} {:>10}  {:>9} {:>9}  {:>5}  {:>5}",
+        "output", "separation", "model", "sep. err", "err(+1)", "err(-1)", "sign", "rank"
     );
     for o in &report.outputs {
         println!(
-            "{:>10}  {:>12.4} {:>12.4} {:>10.4}  {:>9.4} {:>9.4}  {:>4.0}%",
+            "{:>10}  {:>12.4} {:>12.4} {:>10.4}  {:>9.4} {:>9.4}  {:>4.0}%  {:>+5.2}",
             o.name,
             o.true_separation,
             o.model_separation,
             o.separation_error,
             o.error_plus,
             o.error_minus,
-            100.0 * o.sign_agreement
+            100.0 * o.sign_agreement,
+            o.plan_rank_correlation
         );
     }
     let o = &report.object;

@@ -22,6 +22,8 @@ pub struct ResponseOptions {
     pub starts: usize,
     pub horizon: usize,
     pub seed: u64,
+    /// Random plans per start whose outcomes the model must rank as the simulator does (0: none).
+    pub plans: usize,
 }
 
 /// One read-out component's figures at the horizon, averaged over the starts.
@@ -39,6 +41,10 @@ pub struct OutputResponse {
     pub error_minus: f64,
     /// Share of starts where the model's separation has the simulator's sign.
     pub sign_agreement: f64,
+    /// Mean over starts of the Spearman correlation between the model's and the simulator's
+    /// values at the horizon under random plans: 1 ranks every plan as the simulator does, −1
+    /// backwards (what a planner needs). NaN without plans.
+    pub plan_rank_correlation: f64,
 }
 
 /// The same comparison on the object's column in the frames: the true frame at the horizon against
@@ -72,6 +78,9 @@ struct Outcome {
     model: [Vec<f64>; 2],
     true_object: [Option<(f64, f64)>; 2],
     model_object: [Option<(f64, f64)>; 2],
+    /// Under each random plan: the true and the read-out state at the horizon.
+    plan_truth: Vec<Vec<f64>>,
+    plan_model: Vec<Vec<f64>>,
 }
 
 pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Result<ResponseReport> {
@@ -97,6 +106,8 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         .preprocess
         .ok_or_else(|| Error::invalid("model", "the model records no image preprocessing"))?;
     let mut rng = StdRng::seed_from_u64(opts.seed);
+    // Plans have their own RNG, so that the starts do not depend on how many plans there are.
+    let mut plan_rng = StdRng::seed_from_u64(opts.seed ^ 0x504C_414E);
     let mut outcomes = Vec::with_capacity(opts.starts);
     for _ in 0..opts.starts {
         let mut sim = env.reset(&mut rng);
@@ -129,11 +140,32 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             let newest = &decoded[decoded.len() - m.height * m.width..];
             model_object[i] = centroid(newest, m.width);
         }
+        let plans: Vec<Vec<f32>> = (0..opts.plans)
+            .map(|_| random_plan(opts.horizon, model.controls(), &mut plan_rng))
+            .collect();
+        let mut plan_truth = Vec::with_capacity(plans.len());
+        for plan in &plans {
+            let mut branch = env
+                .simulator(&start)
+                .map_err(|e| Error::Planner(e.to_string()))?;
+            for &u in plan.iter().step_by(model.controls()) {
+                branch.step(u as f64);
+            }
+            plan_truth.push(branch.state());
+        }
+        let traj = model.predict(&z0, &plans.concat(), plans.len(), opts.horizon)?;
+        let per_plan = (opts.horizon + 1) * model.latent();
+        let plan_model = traj
+            .chunks_exact(per_plan)
+            .map(|t| readout.apply(&t[per_plan - model.latent()..]))
+            .collect();
         outcomes.push(Outcome {
             truth,
             model: predicted,
             true_object,
             model_object,
+            plan_truth,
+            plan_model,
         });
     }
     let outputs = readout
@@ -149,6 +181,38 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         outputs,
         object: summarise_object(&outcomes),
     })
+}
+
+/// A plan of three equal segments, each a constant push drawn from U(−1, 1) (the first control
+/// value of each step; further ones, if any, the same).
+fn random_plan(horizon: usize, controls: usize, rng: &mut StdRng) -> Vec<f32> {
+    let pushes: [f32; 3] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0));
+    (0..horizon)
+        .flat_map(|t| std::iter::repeat_n(pushes[t * 3 / horizon], controls))
+        .collect()
+}
+
+/// Spearman's correlation of two samples (ties ranked in order; NaN if either is constant).
+pub fn rank_correlation(a: &[f64], b: &[f64]) -> f64 {
+    let ranks = |x: &[f64]| {
+        let mut order: Vec<usize> = (0..x.len()).collect();
+        order.sort_by(|&i, &j| x[i].total_cmp(&x[j]));
+        let mut r = vec![0.0; x.len()];
+        for (rank, &i) in order.iter().enumerate() {
+            r[i] = rank as f64;
+        }
+        r
+    };
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = a.len() as f64;
+    let mean = (n - 1.0) / 2.0;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in ra.iter().zip(&rb) {
+        sab += (x - mean) * (y - mean);
+        saa += (x - mean).powi(2);
+        sbb += (y - mean).powi(2);
+    }
+    sab / (saa * sbb).sqrt()
 }
 
 /// Drives `sim` to a start state and returns the model state `[c, H, W]` of its last c frames.
@@ -216,5 +280,9 @@ fn summarise(name: &str, j: usize, outcomes: &[Outcome]) -> OutputResponse {
         error_plus: mean(&|o| (o.model[0][j] - o.truth[0][j]).abs()),
         error_minus: mean(&|o| (o.model[1][j] - o.truth[1][j]).abs()),
         sign_agreement: mean(&|o| f64::from(model_sep(o) * true_sep(o) > 0.0)),
+        plan_rank_correlation: mean(&|o| {
+            let column = |rows: &[Vec<f64>]| rows.iter().map(|y| y[j]).collect::<Vec<_>>();
+            rank_correlation(&column(&o.plan_model), &column(&o.plan_truth))
+        }),
     }
 }
