@@ -560,3 +560,63 @@ fn the_pair_loss_trains_on_paired_branches_and_is_refused_without_them() {
         assert!(err.contains("--pair-weight") && err.contains(says), "{err}");
     }
 }
+
+#[test]
+fn a_curriculum_trains_its_stages_in_order_and_resumes_where_it_stopped() {
+    use cknet::train::curriculum::{stage_dir, train_curriculum};
+    use std::sync::atomic::Ordering;
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let out = tempfile::tempdir().unwrap();
+    let windows = [2, 4];
+    let steps = 6;
+    // Stopped at once: the first stage takes one step, saves and the curriculum says so.
+    let o = options(data.path(), out.path(), steps);
+    o.stop.store(true, Ordering::SeqCst);
+    let first = train_curriculum(o, &windows).unwrap();
+    assert!(first.interrupted);
+    assert_eq!(first.stages.len(), 1);
+    assert_eq!(first.stages[0].run.steps, 1);
+    // Without --resume the folder is not overwritten; with other windows it is not continued.
+    let err = train_curriculum(options(data.path(), out.path(), steps), &windows).unwrap_err();
+    assert!(err.to_string().contains("--resume"), "{err}");
+    let mut o = options(data.path(), out.path(), steps);
+    o.resume = true;
+    let err = train_curriculum(o, &[2, 8]).unwrap_err();
+    assert!(err.to_string().contains("[2, 4]"), "{err}");
+    // Resumed: the first stage finishes, the second starts from its weights.
+    let mut o = options(data.path(), out.path(), steps);
+    o.resume = true;
+    let done = train_curriculum(o, &windows).unwrap();
+    assert!(!done.interrupted);
+    assert_eq!(done.stages.len(), 2);
+    let load = |i: usize| {
+        let dir = stage_dir(out.path(), i, windows[i]);
+        assert_eq!(metrics(&dir).len(), steps, "stage {i}: one line per step");
+        Checkpoint::load(&dir.join(CHECKPOINT_FILE), &Device::Cpu).unwrap()
+    };
+    let (one, two) = (load(0), load(1));
+    assert_eq!(one.provenance.steps, steps);
+    assert_eq!(two.provenance.steps, steps);
+    assert_eq!(
+        (one.config.train.pred_steps, one.config.train.linear_steps),
+        (2, 2)
+    );
+    assert_eq!(
+        (two.config.train.pred_steps, two.config.train.linear_steps),
+        (4, 4)
+    );
+    // The batch keeps the frames per step: 4 windows of 2 steps, then 2 of 4.
+    assert_eq!(one.config.train.batch_size, 4);
+    assert_eq!(two.config.train.batch_size, 2);
+    let init = two.provenance.init_from.as_deref().unwrap();
+    assert!(init.contains("stage1-p2"), "{init}");
+    assert!(out.path().join(cknet::train::CURVES_FILE).exists());
+    let last = stage_dir(out.path(), 1, 4).join(CHECKPOINT_FILE);
+    assert_eq!(done.checkpoint(), Some(last.as_path()));
+    // Resuming a finished curriculum trains nothing more.
+    let mut o = options(data.path(), out.path(), steps);
+    o.resume = true;
+    let again = train_curriculum(o, &windows).unwrap();
+    assert!(again.stages.iter().all(|s| s.run.last.is_none()));
+}

@@ -39,6 +39,12 @@ pub struct TrainArgs {
     /// longer prediction windows after a short-window run.
     #[arg(long, conflicts_with = "resume")]
     pub init_from: Option<PathBuf>,
+    /// Train in stages of these window lengths, e.g. 10,20,40,120: stage i sets p_l = p_p to the i-th
+    /// value, starts from the previous stage's weights and runs to --steps or until it converges, in
+    /// OUT/stage<i>-p<w>/; its batch keeps the first stage's frames per step (batch × first / w).
+    /// With --resume, continues the stage it stopped in (the same list is required).
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["linear_steps", "pred_steps"])]
+    pub curriculum: Option<Vec<usize>>,
     /// Print a preset's config as TOML and exit.
     #[arg(long, value_enum)]
     pub show_preset: Option<Preset>,
@@ -227,7 +233,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         .context("installing the Ctrl-C handler")?;
     }
     let out = args.out.clone().expect("clap requires --out");
-    let summary = run_training(TrainOptions {
+    let opts = TrainOptions {
         config,
         data: args.data.clone().expect("clap requires --data"),
         out: out.clone(),
@@ -237,7 +243,24 @@ pub fn train(args: TrainArgs) -> Result<()> {
         stop,
         max_steps_this_run: None,
         init_from: args.init_from.clone(),
-    })?;
+    };
+    if let Some(windows) = &args.curriculum {
+        let summary = crate::train::curriculum::train_curriculum(opts, windows)?;
+        for stage in &summary.stages {
+            print_summary(&stage.run);
+        }
+        if summary.interrupted {
+            println!("curriculum interrupted; the same command with --resume continues it");
+        } else if let Some(path) = summary.checkpoint() {
+            println!("curriculum done: the model is {}", path.display());
+        }
+        return Ok(());
+    }
+    print_summary(&run_training(opts)?);
+    Ok(())
+}
+
+fn print_summary(summary: &crate::train::TrainSummary) {
     let last = summary.last.as_ref();
     println!(
         "{} at step {}{}: total {} val {} rank {}",
@@ -255,7 +278,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
         last.and_then(|m| m.kalman_rank)
             .map_or("-".into(), |r| r.to_string()),
     );
-    Ok(())
 }
 
 #[derive(Debug, Args)]

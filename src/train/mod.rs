@@ -1,6 +1,7 @@
 //! Algorithm 1: mini-batch training of CKNet on dataset windows, with validation, controllability
 //! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
 
+pub mod curriculum;
 pub mod curves;
 pub mod long_val;
 pub mod loss;
