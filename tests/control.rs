@@ -302,6 +302,35 @@ fn rank_correlation_is_spearmans() {
 }
 
 #[test]
+fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
+    use cknet::control::response::{measure, ResponseOptions};
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mountaincar.safetensors");
+    let model = Inference::load(&path).unwrap();
+    let opts = ResponseOptions {
+        starts: 6,
+        horizon: 30,
+        seed: 0,
+        plans: 8,
+    };
+    let report = measure(&model, cknet::env::EnvKind::MountainCar, &opts).unwrap();
+    assert_eq!(report.outputs.len(), 2);
+    let position = &report.outputs[0];
+    assert_eq!(position.name, "position");
+    assert!(position.true_separation > 0.5, "{position:?}");
+    assert_eq!(position.sign_agreement, 1.0);
+    // Within a quarter of the true separation (the model shipped before the pair loss: 3.1×).
+    assert!(
+        position.separation_error < 0.25 * position.true_separation,
+        "{position:?}"
+    );
+    assert!(position.plan_rank_correlation > 0.8, "{position:?}");
+    let bad = ResponseOptions { starts: 0, ..opts };
+    let err = measure(&model, cknet::env::EnvKind::MountainCar, &bad).unwrap_err();
+    assert!(err.to_string().contains("starts"), "{err}");
+}
+
+#[test]
 fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
     // The daemon on its own runtime, the blocking clients of `cknet control --server` on this thread.
     let runtime = tokio::runtime::Runtime::new().unwrap();
