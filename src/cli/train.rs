@@ -41,7 +41,7 @@ pub struct TrainArgs {
     pub init_from: Option<PathBuf>,
     /// Train in stages of these window lengths, e.g. 10,20,40,120: stage i sets p_l = p_p to the i-th
     /// value, starts from the previous stage's weights and runs to --steps or until it converges, in
-    /// OUT/stage<i>-p<w>/; its batch keeps the first stage's frames per step (batch × first / w).
+    /// `OUT/stage<i>-p<w>/`; its batch keeps the first stage's frames per step (batch × first / w).
     /// With --resume, continues the stage it stopped in (the same list is required).
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["linear_steps", "pred_steps"])]
     pub curriculum: Option<Vec<usize>>,
