@@ -179,9 +179,8 @@ pub fn losses(
 }
 
 /// The paired-branch difference loss of [`crate::config::PairLoss`] (unweighted), relative to the
-/// power of the encoded difference: `plus` and `minus`
-/// hold the same windows' frames (`[P, k + c, H, W]`, the first stacked state the same) under
-/// different controls (`[P, k, n]`). One encoder pass covers both, one rollout both; the encoder
+/// power of the encoded difference: `plus` and `minus` hold the same windows' frames
+/// (`[P, k + c, H, W]`, the first stacked state the same) under different controls (`[P, k, n]`). One encoder pass covers both, one rollout both; the encoder
 /// means are the targets, so a variational encoder's noise stays out of the difference.
 pub fn pair_difference(model: &Cknet, plus: &Batch, minus: &Batch) -> Result<Tensor> {
     let m = &model.config;
