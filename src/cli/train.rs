@@ -105,14 +105,16 @@ pub struct TrainArgs {
     pub growth_margin: Option<f64>,
     /// Weight of the paired-branch difference loss: from the same start under opposite pushes, the
     /// difference of the two rollouts against the difference of the two encoded outcomes, which fits
-    /// the control's effect B (needs data from `cknet collect --pairs`; 0 = off, the paper's loss;
-    /// try 1).
+    /// the control's effect B (needs data from `cknet collect --pairs`; 0 = off, the paper's loss).
+    /// The loss is relative (1 predicts no response) while the window losses are about 1e-4, so try
+    /// 1e-3, as the shipped MountainCar model was trained.
     #[arg(long, conflicts_with = "resume")]
     pub pair_weight: Option<f64>,
     /// Pairs per training step [default: 8].
     #[arg(long, conflicts_with = "resume")]
     pub pair_batch: Option<usize>,
-    /// Steps after the branch point that the pair loss compares [default: 30].
+    /// Steps after the branch point that the pair loss compares; pairs shorter than that are skipped
+    /// (CartPole branches end when the pole falls, often within 10 steps: try 8) [default: 30].
     #[arg(long, conflicts_with = "resume")]
     pub pair_steps: Option<usize>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
