@@ -570,6 +570,12 @@ fn a_curriculum_trains_its_stages_in_order_and_resumes_where_it_stopped() {
     let out = tempfile::tempdir().unwrap();
     let windows = [2, 4];
     let steps = 6;
+    // Nothing to resume in an empty folder, and the error says so.
+    let empty = tempfile::tempdir().unwrap();
+    let mut o = options(data.path(), empty.path(), steps);
+    o.resume = true;
+    let err = train_curriculum(o, &windows).unwrap_err().to_string();
+    assert!(err.contains("no curriculum to resume"), "{err}");
     // Stopped at once: the first stage takes one step, saves and the curriculum says so.
     let o = options(data.path(), out.path(), steps);
     o.stop.store(true, Ordering::SeqCst);

@@ -130,7 +130,11 @@ fn recorded_base(opts: &TrainOptions, windows: &[usize]) -> Result<Config> {
             }
             Ok(found.base)
         }
-        Err(_) if opts.resume => Err(Error::NothingToResume(opts.out.clone())),
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(super::io_err(&path)(e)),
+        Err(_) if opts.resume => Err(Error::Config(format!(
+            "{}: no curriculum to resume here; start without --resume",
+            path.display()
+        ))),
         Err(_) => {
             let listing = Listing {
                 windows: windows.to_vec(),
