@@ -10,9 +10,10 @@ threads as cknet uses.
 
     python benches/pytorch_twin.py --cknet target/release/cknet [--sizes 64 32] [--rounds 3]
 
-Needs torch (not in CI: `pip install torch`). Each round runs cknet, then PyTorch fp32, then bf16, and
-prints every median; the summary gives cknet's speed relative to each (PyTorch time / cknet time:
-above 1 means cknet is faster)."""
+Needs torch (not in CI: `pip install torch`). Each round runs cknet in each of `--precisions` (f32 and
+bf16; bf16 needs libdnnl.so.2), then PyTorch fp32, then bf16, and prints every median; the summary
+gives each cknet precision's speed relative to each PyTorch one (PyTorch time / cknet time: above 1
+means cknet is faster)."""
 
 import argparse
 import re
@@ -151,10 +152,13 @@ def predict_median(size, bf16, repeats, horizon=120):
     return statistics.median(times)
 
 
-def cknet_median(binary, what, size, count):
+def cknet_median(binary, what, size, count, precision):
     args = {"train": ["--steps", str(count)], "predict": ["--repeats", str(count)]}[what]
     out = subprocess.run(
-        [binary, "bench", what, "--preset", f"reference{size}", *args], capture_output=True, text=True, check=True
+        [binary, "bench", what, "--preset", f"reference{size}", "--precision", precision, *args],
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     if what == "train":
         return float(re.search(r"step median ([0-9.]+) s", out).group(1))
@@ -169,22 +173,30 @@ def main():
     parser.add_argument("--threads", type=int, default=2, help="PyTorch threads (cknet uses the machine's cores)")
     parser.add_argument("--steps", type=int, default=5, help="timed training steps per measurement")
     parser.add_argument("--repeats", type=int, default=20, help="timed inferences per measurement")
+    parser.add_argument(
+        "--precisions",
+        nargs="+",
+        default=["f32", "bf16"],
+        help="cknet precisions to time (bf16 needs libdnnl.so.2, Debian's libdnnl2)",
+    )
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, oneDNN {torch.backends.mkldnn.is_available()}")
     for size in a.sizes:
         for what, count in [("train", a.steps), ("predict", a.repeats)]:
-            runs = {"cknet": [], "torch fp32": [], "torch bf16": []}
+            ours = [f"cknet {p}" for p in a.precisions]
+            runs = {k: [] for k in [*ours, "torch fp32", "torch bf16"]}
             for r in range(a.rounds):
-                runs["cknet"].append(cknet_median(a.cknet, what, size, count))
+                for p, k in zip(a.precisions, ours):
+                    runs[k].append(cknet_median(a.cknet, what, size, count, p))
                 measure = train_median if what == "train" else predict_median
                 runs["torch fp32"].append(measure(size, False, count))
                 runs["torch bf16"].append(measure(size, True, count))
                 print(f"{size}x{size} {what} round {r + 1}: " + ", ".join(f"{k} {v[-1] * 1e3:.1f} ms" for k, v in runs.items()))
-            ck = statistics.median(runs["cknet"])
-            ratios = ", ".join(f"{statistics.median(runs[k]) / ck:.2f}x {k}" for k in ["torch fp32", "torch bf16"])
-            print(f"== {size}x{size} {what}: cknet median {ck * 1e3:.1f} ms; cknet's speed relative to {ratios}")
-
+            for k in ours:
+                ck = statistics.median(runs[k])
+                ratios = ", ".join(f"{statistics.median(runs[t]) / ck:.2f}x {t}" for t in ["torch fp32", "torch bf16"])
+                print(f"== {size}x{size} {what}: {k} median {ck * 1e3:.1f} ms; its speed relative to {ratios}")
 
 if __name__ == "__main__":
     main()

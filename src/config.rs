@@ -54,6 +54,9 @@ pub struct TrainConfig {
     /// The paired-branch difference loss (off by default; not in the paper).
     #[serde(default)]
     pub pairs: PairLoss,
+    /// The convolutions' products: f32, or bf16 on oneDNN (f32 by default).
+    #[serde(default)]
+    pub precision: crate::model::conv::Precision,
 }
 
 /// `weight · mean ‖(ẑ⁺_i − ẑ⁻_i) − (φ(x⁺_i) − φ(x⁻_i))‖² / mean ‖φ(x⁺_i) − φ(x⁻_i)‖²` over `batch`
@@ -235,6 +238,7 @@ fn base_train() -> TrainConfig {
         growth: GrowthPenalty::default(),
         pairs: PairLoss::default(),
         long_validation: LongValidation::default(),
+        precision: Default::default(),
     }
 }
 

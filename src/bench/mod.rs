@@ -7,6 +7,7 @@ pub mod rpc;
 use crate::checkpoint::Checkpoint;
 use crate::config::{Config, Preset};
 use crate::infer::Inference;
+use crate::model::conv::Precision;
 use crate::model::init::fresh_model;
 use crate::train::{loss, optim::Adam};
 use anyhow::Result;
@@ -48,14 +49,20 @@ fn uniform(shape: &[usize], device: &Device) -> Result<Tensor> {
 
 /// `cknet bench train`: times `steps` training steps (after one untimed warm-up) of `config` on a
 /// synthetic batch and prints the spread.
-pub fn train_steps(mut config: Config, steps: usize, batch_size: Option<usize>) -> Result<()> {
+pub fn train_steps(
+    mut config: Config,
+    steps: usize,
+    batch_size: Option<usize>,
+    precision: Precision,
+) -> Result<()> {
     let device = Device::Cpu;
     let threads = candle_core::utils::get_num_threads();
     if let Some(b) = batch_size {
         config.train.batch_size = b;
     }
     let (m, t) = (&config.model, &config.train);
-    let (varmap, model) = fresh_model(m, 0, &device)?;
+    let (varmap, mut model) = fresh_model(m, 0, &device)?;
+    model.set_precision(precision)?;
     let vars: BTreeMap<String, Var> = varmap
         .data()
         .lock()
@@ -87,7 +94,7 @@ pub fn train_steps(mut config: Config, steps: usize, batch_size: Option<usize>) 
     }
     let s = spread(times);
     println!(
-                "bench train {}: {}x{} c={} batch {} windows of {} stacks, {threads} threads: step median {:.3} s (min {:.3}, max {:.3}), {:.1} windows/s",
+                "bench train {}: {}x{} c={} batch {} windows of {} stacks, {precision}, {threads} threads: step median {:.3} s (min {:.3}, max {:.3}), {:.1} windows/s",
                 config.name, m.height, m.width, m.stack, t.batch_size, ms + 1, s.median, s.min, s.max,
                 t.batch_size as f64 / s.median
             );
@@ -96,9 +103,16 @@ pub fn train_steps(mut config: Config, steps: usize, batch_size: Option<usize>) 
 
 /// `cknet bench predict`: times encode + `horizon`-step rollout + decoded frames, and latent-only
 /// rollouts of `candidates` control sequences, on fresh weights of `config`.
-pub fn predict(config: Config, repeats: usize, horizon: usize, candidates: usize) -> Result<()> {
+pub fn predict(
+    config: Config,
+    repeats: usize,
+    horizon: usize,
+    candidates: usize,
+    precision: Precision,
+) -> Result<()> {
     let threads = candle_core::utils::get_num_threads();
-    let model = Inference::from_checkpoint(Checkpoint::fresh(config.clone(), 0)?)?;
+    let mut model = Inference::from_checkpoint(Checkpoint::fresh(config.clone(), 0)?)?;
+    model.net.set_precision(precision)?;
     let m = &config.model;
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let state: Vec<f32> = (0..model.state_len()).map(|_| rng.random()).collect();
@@ -127,7 +141,7 @@ pub fn predict(config: Config, repeats: usize, horizon: usize, candidates: usize
     }
     let (f, l) = (spread(full), spread(latent));
     println!(
-                "bench predict {}: encode + {horizon}-step rollout + {horizon} decoded frames: median {:.2} ms (min {:.2}, max {:.2}); latent-only {candidates} candidates x {horizon} steps: median {:.1} us (min {:.1}, max {:.1}); {threads} threads",
+                "bench predict {}: encode + {horizon}-step rollout + {horizon} decoded frames: median {:.2} ms (min {:.2}, max {:.2}); latent-only {candidates} candidates x {horizon} steps: median {:.1} us (min {:.1}, max {:.1}); {precision}, {threads} threads",
                 config.name, f.median * 1e3, f.min * 1e3, f.max * 1e3, l.median * 1e6, l.min * 1e6, l.max * 1e6
             );
     Ok(())

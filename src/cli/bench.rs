@@ -2,6 +2,7 @@
 
 use crate::bench;
 use crate::config::{Config, Preset};
+use crate::model::conv::Precision;
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use std::path::PathBuf;
@@ -40,6 +41,10 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long)]
         batch_size: Option<usize>,
+        /// The convolutions' products: f32, or bf16 on oneDNN (AMX where the CPU has it; needs
+        /// libdnnl.so.2, Debian's libdnnl2).
+        #[arg(long, default_value_t = Precision::F32)]
+        precision: Precision,
     },
     /// Time inference: encode + 120-step rollout + 120 decoded frames, and latent-only rollouts.
     Predict {
@@ -52,6 +57,10 @@ pub enum BenchCommand {
         /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
+        /// The convolutions' products: f32, or bf16 on oneDNN (AMX where the CPU has it; needs
+        /// libdnnl.so.2, Debian's libdnnl2).
+        #[arg(long, default_value_t = Precision::F32)]
+        precision: Precision,
     },
     /// Predict latency over loopback against an in-process daemon (p50/p99).
     Serve {
@@ -80,13 +89,15 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             preset,
             steps,
             batch_size,
-        } => bench::train_steps(preset.config(), steps, batch_size),
+            precision,
+        } => bench::train_steps(preset.config(), steps, batch_size, precision),
         BenchCommand::Predict {
             preset,
             repeats,
             horizon,
             candidates,
-        } => bench::predict(preset.config(), repeats, horizon, candidates),
+            precision,
+        } => bench::predict(preset.config(), repeats, horizon, candidates, precision),
         BenchCommand::Serve { model, calls } => {
             bench::rpc::serve_latency(&model.unwrap_or_else(default_model), calls)
         }

@@ -1,6 +1,7 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use crate::config::{Config, PlateauMetric, Preset};
+use crate::model::conv::Precision;
 use crate::model::{EncoderKind, LatentActivation};
 use crate::train::{train as run_training, ScheduleChanges, TrainOptions};
 use anyhow::{Context, Result};
@@ -142,6 +143,11 @@ pub struct TrainArgs {
     /// Windows of the long-horizon validation [default: 32].
     #[arg(long)]
     pub long_val_windows: Option<usize>,
+    /// The convolutions' products: f32, or bf16 on oneDNN (AMX-BF16 where the CPU has it; needs
+    /// libdnnl.so.2, Debian's libdnnl2). Weights and the optimiser stay f32. A resumed run may
+    /// switch [default: f32, or the resumed run's].
+    #[arg(long)]
+    pub precision: Option<Precision>,
     /// A name for the model (the daemon's model info) [default: the preset's, or the resumed run's].
     #[arg(long)]
     pub name: Option<String>,
@@ -210,6 +216,7 @@ impl TrainArgs {
             plateau_metric: self.plateau_metric,
             long_val_steps: self.long_val_steps,
             long_val_windows: self.long_val_windows,
+            precision: self.precision,
         }
     }
 }

@@ -10,6 +10,7 @@
 //! On other devices (a `cuda` build) the layers call candle's own kernels.
 
 use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
+use super::onednn::{self, Bf16Matrix};
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -66,12 +67,55 @@ fn parameters(
     Ok((weight, bias))
 }
 
+/// The arithmetic of the layers' matrix products on the CPU.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 operands and sums (the gemm crate).
+    #[default]
+    F32,
+    /// Operands rounded to bf16, sums in f32, on oneDNN (AMX-BF16 where the CPU has it); weights,
+    /// activations and gradients stay f32 between the products. Needs `libdnnl.so.2`.
+    Bf16,
+}
+
+impl Precision {
+    /// Whether this precision can run here: bf16 says which library is missing when it cannot.
+    pub fn check_available(self) -> Result<()> {
+        match self {
+            Precision::F32 => Ok(()),
+            Precision::Bf16 => onednn::available(),
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            other => Err(format!("unknown precision {other:?}: f32 or bf16")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
 /// The weights of a convolution layer; `K` says which way it runs ([`Forward`] or [`Transposed`]).
 #[derive(Debug, Clone)]
 pub struct ConvLayer<K> {
     weight: Tensor,
     bias: Tensor,
     geometry: ConvGeometry,
+    precision: Precision,
     kind: std::marker::PhantomData<K>,
 }
 
@@ -91,8 +135,14 @@ impl<K> ConvLayer<K> {
             weight,
             bias,
             geometry,
+            precision: Precision::F32,
             kind: std::marker::PhantomData,
         }
+    }
+
+    /// The arithmetic of this layer's products on the CPU (f32 unless set).
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
     }
 }
 
@@ -134,6 +184,7 @@ impl Conv2d {
             let kernel = ConvKernel {
                 unfold,
                 out_channels: oc,
+                precision: self.precision,
                 cols: Mutex::new(None),
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
@@ -427,7 +478,7 @@ trait LayerKernel: Send + Sync + 'static {
     const NAME: &'static str;
     fn out_shape(&self) -> Shape;
     /// The layer before bias and activation.
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T>;
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>>;
     /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
     /// the weight.
     fn backward<T: Real>(
@@ -488,7 +539,7 @@ impl<K: LayerKernel> FusedLayer<K> {
         (lx, lw, lb): (&Layout, &Layout, &Layout),
     ) -> Result<CpuStorage> {
         let (x, w, b) = (cpu_slice::<T>(x, lx)?, cpu_slice(w, lw)?, cpu_slice(b, lb)?);
-        let mut y = self.kernel.forward(x, w);
+        let mut y = self.kernel.forward(x, w)?;
         bias_act_in_place(&mut y, b, self.act);
         Ok(T::to_cpu_storage_owned(y))
     }
@@ -568,12 +619,107 @@ impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
     }
 }
 
+/// The f32 slice behind a `T` slice, for the bf16 products (which round f32 operands).
+fn as_f32<T: Real>(x: &[T]) -> Result<&[f32]> {
+    if T::DTYPE != DType::F32 {
+        candle_core::bail!("bf16 precision runs on f32 tensors, not {:?}", T::DTYPE);
+    }
+    // SAFETY: T is f32 (its dtype says so), so the slice is one of f32s.
+    Ok(unsafe { std::slice::from_raw_parts(x.as_ptr().cast(), x.len()) })
+}
+
+/// `v` as `T`s; `T` is f32 wherever bf16 products ran ([`as_f32`] checked it).
+fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
+    v.into_iter().map(|x| T::from_f64(x as f64)).collect()
+}
+
+/// `x`, a row-major `[rows, cols]` f32 matrix, rounded to bf16.
+fn bf16_rows(x: &[u16], cols: usize) -> Bf16Matrix<'_> {
+    Bf16Matrix {
+        data: x,
+        strides: (cols, 1),
+    }
+}
+
+/// The transpose of `x`, a row-major `[cols, rows]` bf16 matrix: no copy, only strides.
+fn bf16_transposed(x: &[u16], rows: usize) -> Bf16Matrix<'_> {
+    Bf16Matrix {
+        data: x,
+        strides: (1, rows),
+    }
+}
+
+/// The column matrix a convolution's forward pass keeps for its weight gradient, in the
+/// precision of its products.
+enum Columns {
+    Full(CpuStorage),
+    Bf16(Vec<u16>),
+}
+
 /// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
 struct ConvKernel {
     unfold: Unfold,
     out_channels: usize,
+    precision: Precision,
     /// The column matrix of the forward pass, kept for the weight gradient.
-    cols: Mutex<Option<CpuStorage>>,
+    cols: Mutex<Option<Columns>>,
+}
+
+impl ConvKernel {
+    fn keep(&self, cols: Columns) {
+        *self.cols.lock().expect("not poisoned") = Some(cols);
+    }
+
+    fn kept(&self) -> Option<Columns> {
+        self.cols.lock().expect("not poisoned").take()
+    }
+
+    /// The forward pass with bf16 products: the image is rounded before the unfold, so the column
+    /// matrix (4x the image) is built in bf16 directly.
+    fn forward_bf16(&self, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
+        let cols = self.unfold.im2col(&onednn::to_bf16(x));
+        let (rows, pixels) = self.unfold.cols_shape();
+        let y = onednn::matmul(
+            bf16_rows(&onednn::to_bf16(weight), rows),
+            bf16_rows(&cols, pixels),
+            (self.out_channels, pixels, rows),
+        )?;
+        self.keep(Columns::Bf16(cols));
+        Ok(y)
+    }
+
+    fn backward_bf16(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        gy: &[f32],
+        need_x: bool,
+    ) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let cols = match self.kept() {
+            Some(Columns::Bf16(cols)) => cols,
+            _ => self.unfold.im2col(&onednn::to_bf16(x)),
+        };
+        let gy = onednn::to_bf16(gy);
+        let gw = onednn::matmul(
+            bf16_rows(&gy, pixels),
+            bf16_transposed(&cols, pixels),
+            (self.out_channels, rows, pixels),
+        )?;
+        drop(cols);
+        let gx = need_x
+            .then(|| {
+                let weight = onednn::to_bf16(weight);
+                let gcols = onednn::matmul(
+                    bf16_transposed(&weight, rows),
+                    bf16_rows(&gy, pixels),
+                    (rows, pixels, self.out_channels),
+                )?;
+                Ok::<_, candle_core::Error>(self.unfold.col2im(&gcols))
+            })
+            .transpose()?;
+        Ok((gx, gw))
+    }
 }
 
 impl LayerKernel for ConvKernel {
@@ -584,7 +730,10 @@ impl LayerKernel for ConvKernel {
         (self.out_channels, u.n, u.oh, u.ow).into()
     }
 
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T> {
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
+        if self.precision == Precision::Bf16 {
+            return Ok(from_f32(self.forward_bf16(as_f32(x)?, as_f32(weight)?)?));
+        }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
         let y = gemm(
@@ -592,8 +741,8 @@ impl LayerKernel for ConvKernel {
             Operand::row_major(&cols, pixels),
             (self.out_channels, pixels, rows),
         );
-        *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
-        y
+        self.keep(Columns::Full(T::to_cpu_storage_owned(cols)));
+        Ok(y)
     }
 
     fn backward<T: Real>(
@@ -603,11 +752,14 @@ impl LayerKernel for ConvKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        if self.precision == Precision::Bf16 {
+            let (gx, gw) = self.backward_bf16(as_f32(x)?, as_f32(weight)?, as_f32(gy)?, need_x)?;
+            return Ok((gx.map(from_f32), from_f32(gw)));
+        }
         let (rows, pixels) = self.unfold.cols_shape();
-        let cached = self.cols.lock().expect("not poisoned").take();
-        let cols = match cached {
-            Some(storage) => T::cpu_storage_data(storage)?,
-            None => self.unfold.im2col(x),
+        let cols = match self.kept() {
+            Some(Columns::Full(storage)) => T::cpu_storage_data(storage)?,
+            _ => self.unfold.im2col(x),
         };
         let gw = gemm(
             Operand::row_major(gy, pixels),
@@ -632,6 +784,46 @@ impl LayerKernel for ConvKernel {
 struct ConvTransposeKernel {
     unfold: Unfold,
     in_channels: usize,
+    precision: Precision,
+}
+
+impl ConvTransposeKernel {
+    fn forward_bf16(&self, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let cols = onednn::matmul(
+            bf16_transposed(&onednn::to_bf16(weight), rows),
+            bf16_rows(&onednn::to_bf16(x), pixels),
+            (rows, pixels, self.in_channels),
+        )?;
+        Ok(self.unfold.col2im(&cols))
+    }
+
+    /// The backward pass with bf16 products: the output gradient is rounded before the unfold.
+    fn backward_bf16(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        gy: &[f32],
+        need_x: bool,
+    ) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
+        let (rows, pixels) = self.unfold.cols_shape();
+        let gcols = self.unfold.im2col(&onednn::to_bf16(gy));
+        let gw = onednn::matmul(
+            bf16_rows(&onednn::to_bf16(x), pixels),
+            bf16_transposed(&gcols, pixels),
+            (self.in_channels, rows, pixels),
+        )?;
+        let gx = need_x
+            .then(|| {
+                onednn::matmul(
+                    bf16_rows(&onednn::to_bf16(weight), rows),
+                    bf16_rows(&gcols, pixels),
+                    (self.in_channels, pixels, rows),
+                )
+            })
+            .transpose()?;
+        Ok((gx, gw))
+    }
 }
 
 impl LayerKernel for ConvTransposeKernel {
@@ -642,14 +834,17 @@ impl LayerKernel for ConvTransposeKernel {
         (u.c, u.n, u.h, u.w).into()
     }
 
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Vec<T> {
+    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
+        if self.precision == Precision::Bf16 {
+            return Ok(from_f32(self.forward_bf16(as_f32(x)?, as_f32(weight)?)?));
+        }
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
             Operand::transposed(weight, rows),
             Operand::row_major(x, pixels),
             (rows, pixels, self.in_channels),
         );
-        self.unfold.col2im(&cols)
+        Ok(self.unfold.col2im(&cols))
     }
 
     fn backward<T: Real>(
@@ -659,6 +854,10 @@ impl LayerKernel for ConvTransposeKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        if self.precision == Precision::Bf16 {
+            let (gx, gw) = self.backward_bf16(as_f32(x)?, as_f32(weight)?, as_f32(gy)?, need_x)?;
+            return Ok((gx.map(from_f32), from_f32(gw)));
+        }
         let (rows, pixels) = self.unfold.cols_shape();
         let gcols = self.unfold.im2col(gy);
         let gw = gemm(
@@ -724,6 +923,7 @@ impl ConvTranspose2d {
             let kernel = ConvTransposeKernel {
                 unfold,
                 in_channels: ic,
+                precision: self.precision,
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }
@@ -787,6 +987,116 @@ mod tests {
                 assert!(worst < 1e-9, "({m}, {n}, {k}): {worst}");
             }
         }
+    }
+
+    /// Whether oneDNN is here for the bf16 tests; where it is not, they are skipped with a notice
+    /// unless `CKNET_REQUIRE_ONEDNN` is set (CI sets it where it installed the library).
+    fn onednn_here(test: &str) -> bool {
+        match onednn::available() {
+            Ok(()) => true,
+            Err(e) if std::env::var_os("CKNET_REQUIRE_ONEDNN").is_some() => {
+                panic!("{test}: CKNET_REQUIRE_ONEDNN is set but {e}")
+            }
+            Err(e) => {
+                eprintln!("{test}: skipped, {e}");
+                false
+            }
+        }
+    }
+
+    /// A layer run in a precision.
+    type LayerIn<'a> = &'a dyn Fn(&Tensor, Precision) -> Tensor;
+
+    /// A layer's output and the gradients of a random functional of it with respect to x, the
+    /// weight and the bias, in `precision`.
+    fn output_and_gradients(
+        forward: LayerIn,
+        x: &Var,
+        weight: &Var,
+        bias: &Var,
+        precision: Precision,
+    ) -> Vec<Tensor> {
+        let y = forward(x.as_tensor(), precision);
+        let probe = rand(y.dims(), 77);
+        let grads = (&y * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let mut out = vec![y];
+        out.extend([x, weight, bias].map(|v| grads.get(v).unwrap().clone()));
+        out
+    }
+
+    #[test]
+    fn bf16_layers_agree_with_f32_within_bf16_rounding() {
+        if !onednn_here("bf16_layers_agree_with_f32_within_bf16_rounding") {
+            return;
+        }
+        let g = ConvGeometry::HALVING;
+        // (N, IC, OC, H, W): a small odd one and one whose products oneDNN blocks.
+        for (i, (n, ic, oc, h, w)) in [(2, 3, 5, 7, 9), (4, 16, 32, 16, 16)]
+            .into_iter()
+            .enumerate()
+        {
+            let seed = 10 * i as u64;
+            let x = Var::from_tensor(&rand(&[ic, n, h, w], seed)).unwrap();
+            let conv_w = Var::from_tensor(&rand(&[oc, ic, 4, 4], seed + 1)).unwrap();
+            let deconv_w = Var::from_tensor(&rand(&[ic, oc, 4, 4], seed + 2)).unwrap();
+            let b = Var::from_tensor(&rand(&[oc], seed + 3)).unwrap();
+            let conv = |x: &Tensor, p: Precision| {
+                let mut layer =
+                    Conv2d::from_tensors(conv_w.as_tensor().clone(), b.as_tensor().clone(), g);
+                layer.set_precision(p);
+                // Smooth activations: a ReLU's gradient flips where rounding moves an output across 0.
+                layer.forward_cm(x, Activation::Identity).unwrap()
+            };
+            let deconv = |x: &Tensor, p: Precision| {
+                let mut layer = ConvTranspose2d::from_tensors(
+                    deconv_w.as_tensor().clone(),
+                    b.as_tensor().clone(),
+                    g,
+                );
+                layer.set_precision(p);
+                layer.forward_cm(x, (1, 0), Activation::Sigmoid).unwrap()
+            };
+            let cases: [(&str, LayerIn, &Var); 2] =
+                [("conv", &conv, &conv_w), ("deconv", &deconv, &deconv_w)];
+            for (name, forward, weight) in cases {
+                let exact = output_and_gradients(forward, &x, weight, &b, Precision::F32);
+                let rounded = output_and_gradients(forward, &x, weight, &b, Precision::Bf16);
+                for (what, (r, e)) in ["output", "grad x", "grad weight", "grad bias"]
+                    .iter()
+                    .zip(rounded.iter().zip(&exact))
+                {
+                    let rel = max_rel(r, e);
+                    // bf16 keeps 8 significant bits: each operand is off by up to 2^-9 relative.
+                    assert!(rel < 1e-2, "{name} {what} {:?}: {rel}", (n, ic, oc, h, w));
+                    // The bias gradient is a sum of f32 gradients; everything else went through bf16.
+                    if *what != "grad bias" || name == "deconv" {
+                        assert!(rel > 0.0, "{name} {what}: bf16 gave f32's result exactly");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bf16_rounding_is_to_nearest_even() {
+        let bits = onednn::to_bf16(&[
+            1.0,
+            -2.5,
+            f32::from_bits(0x3f80_8000), // halfway, even below: stays
+            f32::from_bits(0x3f81_8000), // halfway, odd below: up
+            f32::from_bits(0x3f80_8001), // above halfway: up
+            f32::INFINITY,
+            f32::NAN,
+        ]);
+        assert_eq!(
+            bits,
+            [0x3f80, 0xc020, 0x3f80, 0x3f82, 0x3f81, 0x7f80, 0x7fc0]
+        );
     }
 
     const ACTIVATIONS: [Activation; 3] =

@@ -8,6 +8,7 @@ pub mod conv;
 pub mod fused;
 pub mod init;
 pub mod koopman;
+pub mod onednn;
 
 pub use config::{EncoderKind, LatentActivation, ModelConfig};
 
@@ -255,6 +256,19 @@ impl Cknet {
 
     pub fn device(&self) -> &Device {
         self.a.device()
+    }
+
+    /// The arithmetic of every convolution's products on the CPU; refuses bf16 where oneDNN cannot
+    /// be loaded, saying why.
+    pub fn set_precision(&mut self, precision: conv::Precision) -> Result<()> {
+        precision.check_available()?;
+        for conv in &mut self.encoder.convs {
+            conv.set_precision(precision);
+        }
+        for deconv in &mut self.decoder.deconvs {
+            deconv.set_precision(precision);
+        }
+        Ok(())
     }
 
     /// Encodes stacked frames `[c, N, H, W]`.

@@ -127,7 +127,7 @@ pub struct TrainSummary {
 }
 
 /// What a resumed run may change of its config: its name, when it stops, validates and saves, what it
-/// validates, and its learning-rate schedule. The model and the objective stay as they were trained (a new objective is
+/// validates, its learning-rate schedule and the arithmetic of its products. The model and the objective stay as they were trained (a new objective is
 /// a new stage: `init_from`). Applied to fresh runs too, so one set of flags means the same either way.
 #[derive(Debug, Clone, Default)]
 pub struct ScheduleChanges {
@@ -141,6 +141,7 @@ pub struct ScheduleChanges {
     pub plateau_metric: Option<crate::config::PlateauMetric>,
     pub long_val_steps: Option<usize>,
     pub long_val_windows: Option<usize>,
+    pub precision: Option<crate::model::conv::Precision>,
 }
 
 impl ScheduleChanges {
@@ -161,6 +162,7 @@ impl ScheduleChanges {
         set(&mut t.plateau.metric, &self.plateau_metric);
         set(&mut t.long_validation.steps, &self.long_val_steps);
         set(&mut t.long_validation.windows, &self.long_val_windows);
+        set(&mut t.precision, &self.precision);
     }
 }
 
@@ -173,7 +175,8 @@ struct Trainee {
 
 impl Trainee {
     fn new(config: &Config, device: &Device) -> Result<Self> {
-        let (varmap, model) = fresh_model(&config.model, config.train.seed, device)?;
+        let (varmap, mut model) = fresh_model(&config.model, config.train.seed, device)?;
+        model.set_precision(config.train.precision)?;
         let vars: BTreeMap<String, Var> = varmap
             .data()
             .lock()
