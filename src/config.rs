@@ -71,6 +71,14 @@ pub struct PairLoss {
     pub weight: f64,
     pub batch: usize,
     pub steps: usize,
+    /// Whether the paired branches also feed the ordinary windows of the other losses (they are
+    /// episodes of the train split like any other; off keeps those losses on the controller's data).
+    #[serde(default = "yes")]
+    pub in_windows: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for PairLoss {
@@ -79,6 +87,7 @@ impl Default for PairLoss {
             weight: 0.0,
             batch: 8,
             steps: 30,
+            in_windows: true,
         }
     }
 }

@@ -118,6 +118,11 @@ pub struct TrainArgs {
     /// (CartPole branches end when the pole falls, often within 10 steps: try 8) [default: 30].
     #[arg(long, conflicts_with = "resume")]
     pub pair_steps: Option<usize>,
+    /// Keep the paired branches out of the ordinary windows of the linearity, reconstruction and
+    /// prediction losses (by default they are train episodes like any other): those losses then see
+    /// only the controller's data, and the branches only the pair loss.
+    #[arg(long, conflicts_with = "resume")]
+    pub no_pair_windows: bool,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -190,6 +195,9 @@ impl TrainArgs {
         set!(t.pairs.weight, self.pair_weight);
         set!(t.pairs.batch, self.pair_batch);
         set!(t.pairs.steps, self.pair_steps);
+        if self.no_pair_windows {
+            t.pairs.in_windows = false;
+        }
         if let Some(a) = &self.alpha {
             t.alpha = a
                 .as_slice()

@@ -232,13 +232,34 @@ impl Sampler {
         model: &crate::model::ModelConfig,
         device: &Device,
     ) -> Result<Self> {
+        Self::with_pairs(data, steps, model, device, true)
+    }
+
+    /// The same, with or without windows from the split's paired branches (`cknet collect --pairs`).
+    fn with_pairs(
+        data: Dataset,
+        steps: usize,
+        model: &crate::model::ModelConfig,
+        device: &Device,
+        pair_windows: bool,
+    ) -> Result<Self> {
         data.check_fits(model)?;
-        let starts = data.window_starts(steps, model.stack);
+        let mut starts = data.window_starts(steps, model.stack);
+        let first_pair = match data.meta.pairs {
+            Some(spec) if !pair_windows => spec.episodes_of(data.episodes(), 0).0,
+            _ => data.episodes(),
+        };
+        starts.retain(|&(e, _)| e < first_pair);
         if starts.is_empty() {
+            let which = if first_pair < data.episodes() {
+                "outside the paired branches (--no-pair-windows) "
+            } else {
+                ""
+            };
             return Err(Error::DatasetMismatch {
                 dataset: data.path.clone(),
                 reason: format!(
-                    "no episode has the {} frames a window needs",
+                    "no episode {which}has the {} frames a window needs",
                     steps + model.stack
                 ),
             });
@@ -468,4 +489,51 @@ pub fn control_sensitivity(
         with_b,
         without_b,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paired_branches_can_be_kept_out_of_the_ordinary_windows() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut preprocess = crate::env::EnvKind::MountainCar.default_preprocess();
+        (preprocess.height, preprocess.width) = (16, 16);
+        let pairs = crate::data::collect::PairBranches {
+            count: 2,
+            steps: 12,
+            min_hold: 4,
+            max_hold: 8,
+            prefix: 4,
+        };
+        crate::data::collect(&crate::data::CollectOptions {
+            env: crate::env::EnvKind::MountainCar,
+            out: dir.path().to_path_buf(),
+            episodes: Some(5),
+            seed: 1,
+            preprocess,
+            steps: Some((20, 30)),
+            holds: None,
+            pairs: Some(pairs),
+            progress: false,
+        })
+        .unwrap();
+        let model = crate::config::Preset::Tiny.config().model;
+        let sampler = |pair_windows: bool| {
+            let data = Dataset::open_split(dir.path(), Split::Train).unwrap();
+            Sampler::with_pairs(data, 4, &model, &Device::Cpu, pair_windows)
+                .unwrap()
+                .starts
+        };
+        let data = Dataset::open_split(dir.path(), Split::Train).unwrap();
+        let first_pair = pairs.episodes_of(data.episodes(), 0).0;
+        let (with, without) = (sampler(true), sampler(false));
+        assert!(with.iter().any(|&(e, _)| e >= first_pair), "{with:?}");
+        assert!(without.iter().all(|&(e, _)| e < first_pair), "{without:?}");
+        // The ordinary episodes' windows are the same either way.
+        let ordinary: Vec<_> = with.into_iter().filter(|&(e, _)| e < first_pair).collect();
+        assert_eq!(ordinary, without);
+        assert!(!without.is_empty());
+    }
 }

@@ -70,7 +70,13 @@ impl Run {
         };
         let config = effective_config(opts, resumed.as_ref(), &train_data)?;
         let ms = config.train.window_steps();
-        let train = Sampler::new(train_data, ms, &config.model, &device)?;
+        let train = Sampler::with_pairs(
+            train_data,
+            ms,
+            &config.model,
+            &device,
+            config.train.pairs.in_windows,
+        )?;
         let val = Sampler::new(val_data, ms, &config.model, &device)?;
         let t = &config.train;
         let pairs = (t.pairs.weight > 0.0)
