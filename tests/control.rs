@@ -331,6 +331,29 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
 }
 
 #[test]
+fn the_shipped_cartpole_model_pushes_cart_and_pole_the_simulators_way() {
+    use cknet::control::response::{measure, ResponseOptions};
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
+    let model = Inference::load(&path).unwrap();
+    // 8 steps: most pushed poles have not fallen yet.
+    let opts = ResponseOptions {
+        starts: 6,
+        horizon: 8,
+        seed: 0,
+        plans: 8,
+    };
+    let report = measure(&model, cknet::env::EnvKind::CartPole, &opts).unwrap();
+    for name in ["x", "theta"] {
+        let o = report.outputs.iter().find(|o| o.name == name).unwrap();
+        // The model shipped before the pair loss: sign agreement 0 for both, errors 1.8x and 1.3x the
+        // true separation.
+        assert_eq!(o.sign_agreement, 1.0, "{o:?}");
+        assert!(o.separation_error < 0.6 * o.true_separation.abs(), "{o:?}");
+        assert!(o.plan_rank_correlation > 0.6, "{o:?}");
+    }
+}
+
+#[test]
 fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
     // The daemon on its own runtime, the blocking clients of `cknet control --server` on this thread.
     let runtime = tokio::runtime::Runtime::new().unwrap();
