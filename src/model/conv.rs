@@ -7,10 +7,12 @@
 //! intermediate tensors and the zero-fill + add with which candle accumulates every gradient.
 //! Activations are kept channel-major, `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]`.
 //! The gemms are cut across threads here rather than by the gemm crate (see [`gemm`]).
+//! In the bf16 [`Precision`] the same layers call oneDNN's convolutions instead (see [`onednn`]);
+//! bias, activation and their gradients stay here.
 //! On other devices (a `cuda` build) the layers call candle's own kernels.
 
 use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
-use super::onednn::{self, Bf16Matrix};
+use super::onednn;
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -74,8 +76,8 @@ pub enum Precision {
     /// f32 operands and sums (the gemm crate).
     #[default]
     F32,
-    /// Operands rounded to bf16, sums in f32, on oneDNN (AMX-BF16 where the CPU has it); weights,
-    /// activations and gradients stay f32 between the products. Needs `libdnnl.so.2`.
+    /// oneDNN's convolutions on operands rounded to bf16, sums in f32 (AMX-BF16 where the CPU has
+    /// it); weights, activations and gradients stay f32 between the layers. Needs `libdnnl.so.2`.
     Bf16,
 }
 
@@ -210,6 +212,22 @@ struct Unfold {
 }
 
 impl Unfold {
+    /// The convolution from this image to `out_channels` channels at the column positions.
+    fn conv_shape(&self, out_channels: usize) -> onednn::ConvShape {
+        onednn::ConvShape {
+            n: self.n,
+            ic: self.c,
+            oc: out_channels,
+            h: self.h,
+            w: self.w,
+            oh: self.oh,
+            ow: self.ow,
+            kernel: self.g.kernel,
+            stride: self.g.stride,
+            padding: self.g.padding,
+        }
+    }
+
     fn cols_shape(&self) -> (usize, usize) {
         let k = self.g.kernel;
         (self.c * k * k, self.n * self.oh * self.ow)
@@ -633,92 +651,19 @@ fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
 }
 
-/// `x`, a row-major `[rows, cols]` f32 matrix, rounded to bf16.
-fn bf16_rows(x: &[u16], cols: usize) -> Bf16Matrix<'_> {
-    Bf16Matrix {
-        data: x,
-        strides: (cols, 1),
-    }
-}
-
-/// The transpose of `x`, a row-major `[cols, rows]` bf16 matrix: no copy, only strides.
-fn bf16_transposed(x: &[u16], rows: usize) -> Bf16Matrix<'_> {
-    Bf16Matrix {
-        data: x,
-        strides: (1, rows),
-    }
-}
-
-/// The column matrix a convolution's forward pass keeps for its weight gradient, in the
-/// precision of its products.
-enum Columns {
-    Full(CpuStorage),
-    Bf16(Vec<u16>),
-}
-
 /// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
 struct ConvKernel {
     unfold: Unfold,
     out_channels: usize,
     precision: Precision,
-    /// The column matrix of the forward pass, kept for the weight gradient.
-    cols: Mutex<Option<Columns>>,
+    /// The column matrix of the f32 forward pass, kept for the weight gradient.
+    cols: Mutex<Option<CpuStorage>>,
 }
 
 impl ConvKernel {
-    fn keep(&self, cols: Columns) {
-        *self.cols.lock().expect("not poisoned") = Some(cols);
-    }
-
-    fn kept(&self) -> Option<Columns> {
-        self.cols.lock().expect("not poisoned").take()
-    }
-
-    /// The forward pass with bf16 products: the image is rounded before the unfold, so the column
-    /// matrix (4x the image) is built in bf16 directly.
-    fn forward_bf16(&self, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-        let cols = self.unfold.im2col(&onednn::to_bf16(x));
-        let (rows, pixels) = self.unfold.cols_shape();
-        let y = onednn::matmul(
-            bf16_rows(&onednn::to_bf16(weight), rows),
-            bf16_rows(&cols, pixels),
-            (self.out_channels, pixels, rows),
-        )?;
-        self.keep(Columns::Bf16(cols));
-        Ok(y)
-    }
-
-    fn backward_bf16(
-        &self,
-        x: &[f32],
-        weight: &[f32],
-        gy: &[f32],
-        need_x: bool,
-    ) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
-        let (rows, pixels) = self.unfold.cols_shape();
-        let cols = match self.kept() {
-            Some(Columns::Bf16(cols)) => cols,
-            _ => self.unfold.im2col(&onednn::to_bf16(x)),
-        };
-        let gy = onednn::to_bf16(gy);
-        let gw = onednn::matmul(
-            bf16_rows(&gy, pixels),
-            bf16_transposed(&cols, pixels),
-            (self.out_channels, rows, pixels),
-        )?;
-        drop(cols);
-        let gx = need_x
-            .then(|| {
-                let weight = onednn::to_bf16(weight);
-                let gcols = onednn::matmul(
-                    bf16_transposed(&weight, rows),
-                    bf16_rows(&gy, pixels),
-                    (rows, pixels, self.out_channels),
-                )?;
-                Ok::<_, candle_core::Error>(self.unfold.col2im(&gcols))
-            })
-            .transpose()?;
-        Ok((gx, gw))
+    /// This layer as oneDNN's convolution (the bf16 precision).
+    fn shape(&self) -> onednn::ConvShape {
+        self.unfold.conv_shape(self.out_channels)
     }
 }
 
@@ -732,7 +677,8 @@ impl LayerKernel for ConvKernel {
 
     fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
         if self.precision == Precision::Bf16 {
-            return Ok(from_f32(self.forward_bf16(as_f32(x)?, as_f32(weight)?)?));
+            let y = onednn::conv_forward(self.shape(), as_f32(x)?, as_f32(weight)?)?;
+            return Ok(from_f32(y));
         }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
@@ -741,7 +687,7 @@ impl LayerKernel for ConvKernel {
             Operand::row_major(&cols, pixels),
             (self.out_channels, pixels, rows),
         );
-        self.keep(Columns::Full(T::to_cpu_storage_owned(cols)));
+        *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
         Ok(y)
     }
 
@@ -753,13 +699,18 @@ impl LayerKernel for ConvKernel {
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
         if self.precision == Precision::Bf16 {
-            let (gx, gw) = self.backward_bf16(as_f32(x)?, as_f32(weight)?, as_f32(gy)?, need_x)?;
+            let (x, gy) = (as_f32(x)?, as_f32(gy)?);
+            let gw = onednn::conv_backward_weights(self.shape(), x, gy)?;
+            let gx = need_x
+                .then(|| onednn::conv_backward_data(self.shape(), gy, as_f32(weight)?))
+                .transpose()?;
             return Ok((gx.map(from_f32), from_f32(gw)));
         }
         let (rows, pixels) = self.unfold.cols_shape();
-        let cols = match self.kept() {
-            Some(Columns::Full(storage)) => T::cpu_storage_data(storage)?,
-            _ => self.unfold.im2col(x),
+        let cached = self.cols.lock().expect("not poisoned").take();
+        let cols = match cached {
+            Some(storage) => T::cpu_storage_data(storage)?,
+            None => self.unfold.im2col(x),
         };
         let gw = gemm(
             Operand::row_major(gy, pixels),
@@ -788,41 +739,10 @@ struct ConvTransposeKernel {
 }
 
 impl ConvTransposeKernel {
-    fn forward_bf16(&self, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-        let (rows, pixels) = self.unfold.cols_shape();
-        let cols = onednn::matmul(
-            bf16_transposed(&onednn::to_bf16(weight), rows),
-            bf16_rows(&onednn::to_bf16(x), pixels),
-            (rows, pixels, self.in_channels),
-        )?;
-        Ok(self.unfold.col2im(&cols))
-    }
-
-    /// The backward pass with bf16 products: the output gradient is rounded before the unfold.
-    fn backward_bf16(
-        &self,
-        x: &[f32],
-        weight: &[f32],
-        gy: &[f32],
-        need_x: bool,
-    ) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
-        let (rows, pixels) = self.unfold.cols_shape();
-        let gcols = self.unfold.im2col(&onednn::to_bf16(gy));
-        let gw = onednn::matmul(
-            bf16_rows(&onednn::to_bf16(x), pixels),
-            bf16_transposed(&gcols, pixels),
-            (self.in_channels, rows, pixels),
-        )?;
-        let gx = need_x
-            .then(|| {
-                onednn::matmul(
-                    bf16_rows(&onednn::to_bf16(weight), rows),
-                    bf16_rows(&gcols, pixels),
-                    (self.in_channels, pixels, rows),
-                )
-            })
-            .transpose()?;
-        Ok((gx, gw))
+    /// The convolution whose adjoint this layer is, as oneDNN's (the bf16 precision): from the
+    /// output (the unfold's image) to the input (its column positions).
+    fn shape(&self) -> onednn::ConvShape {
+        self.unfold.conv_shape(self.in_channels)
     }
 }
 
@@ -836,7 +756,8 @@ impl LayerKernel for ConvTransposeKernel {
 
     fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
         if self.precision == Precision::Bf16 {
-            return Ok(from_f32(self.forward_bf16(as_f32(x)?, as_f32(weight)?)?));
+            let y = onednn::conv_backward_data(self.shape(), as_f32(x)?, as_f32(weight)?)?;
+            return Ok(from_f32(y));
         }
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
@@ -855,7 +776,12 @@ impl LayerKernel for ConvTransposeKernel {
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
         if self.precision == Precision::Bf16 {
-            let (gx, gw) = self.backward_bf16(as_f32(x)?, as_f32(weight)?, as_f32(gy)?, need_x)?;
+            let (x, gy) = (as_f32(x)?, as_f32(gy)?);
+            // The image of the adjoint convolution is this layer's output, its output this input.
+            let gw = onednn::conv_backward_weights(self.shape(), gy, x)?;
+            let gx = need_x
+                .then(|| onednn::conv_forward(self.shape(), gy, as_f32(weight)?))
+                .transpose()?;
             return Ok((gx.map(from_f32), from_f32(gw)));
         }
         let (rows, pixels) = self.unfold.cols_shape();
@@ -1080,23 +1006,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn bf16_rounding_is_to_nearest_even() {
-        let bits = onednn::to_bf16(&[
-            1.0,
-            -2.5,
-            f32::from_bits(0x3f80_8000), // halfway, even below: stays
-            f32::from_bits(0x3f81_8000), // halfway, odd below: up
-            f32::from_bits(0x3f80_8001), // above halfway: up
-            f32::INFINITY,
-            f32::NAN,
-        ]);
-        assert_eq!(
-            bits,
-            [0x3f80, 0xc020, 0x3f80, 0x3f82, 0x3f81, 0x7f80, 0x7fc0]
-        );
     }
 
     const ACTIVATIONS: [Activation; 3] =

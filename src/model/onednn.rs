@@ -1,15 +1,16 @@
-//! bf16 matrix products on oneDNN's matmul primitive, which runs them on AMX-BF16 tiles (or
-//! AVX512-BF16) where the CPU has them: the `bf16` precision of the convolution layers.
+//! The `bf16` precision of the convolution layers: oneDNN's convolution primitives (forward,
+//! backward data, backward weights), which run on AMX-BF16 tiles (or AVX512-BF16) where the CPU has
+//! them.
 //!
 //! oneDNN 2.x (`libdnnl.so.2`, Debian's `libdnnl2`) is loaded at run time, on first use, so the
 //! binary neither links nor needs it: without it the f32 path is all there is, and asking for bf16
-//! says which library is missing. Operands are rounded to bf16 (to nearest even) and products are
-//! accumulated in f32 — what PyTorch's CPU autocast does. Primitives are built once per operand
-//! shape and layout and kept (oneDNN's primitives may run on several threads at once); each thread
-//! keeps its own stream.
+//! says which library is missing. The layers' f32 operands (channel-major images, `[oc, ic, k, k]`
+//! weights) are reordered into bf16 in the layouts the primitive picks, the sums are f32 and the
+//! result is reordered back to a channel-major f32 — what PyTorch's CPU autocast does for a
+//! convolution. Primitives are built once per shape (and reorders once per pair of layouts) and kept:
+//! oneDNN's primitives may run on several threads at once; each thread keeps its own stream.
 
 use candle_core::{Error, Result};
-use rayon::prelude::*;
 use std::collections::HashMap;
 use std::ffi::c_void;
 use std::sync::{Mutex, OnceLock};
@@ -29,13 +30,29 @@ const DATA_F32: i32 = 3;
 const ARG_SRC: i32 = 1;
 const ARG_DST: i32 = 17;
 const ARG_WEIGHTS: i32 = 33;
+const ARG_FROM: i32 = 1;
+const ARG_TO: i32 = 17;
+const ARG_DIFF_SRC: i32 = 129;
+const ARG_DIFF_DST: i32 = 145;
+const ARG_DIFF_WEIGHTS: i32 = 161;
+const FORMAT_ANY: i32 = 1;
+const PROP_FORWARD_TRAINING: i32 = 64;
+const CONVOLUTION_DIRECT: i32 = 1;
+const QUERY_SRC_MD: i32 = 129;
+const QUERY_DIFF_SRC_MD: i32 = 130;
+const QUERY_WEIGHTS_MD: i32 = 131;
+const QUERY_DIFF_WEIGHTS_MD: i32 = 132;
+const QUERY_DST_MD: i32 = 133;
+const QUERY_DIFF_DST_MD: i32 = 134;
+/// `DNNL_MEMORY_ALLOCATE`: the library allocates the buffer.
+const ALLOCATE: *mut c_void = usize::MAX as *mut c_void;
 
 /// `dnnl_memory_desc_t` of oneDNN 2.x: 696 bytes, 8-aligned, filled in by the library only.
 #[repr(C, align(8))]
 struct MemoryDesc([u8; 696]);
-/// `dnnl_matmul_desc_t` of oneDNN 2.x: 2800 bytes.
+/// `dnnl_convolution_desc_t` of oneDNN 2.x: 5976 bytes.
 #[repr(C, align(8))]
-struct MatmulDesc([u8; 2800]);
+struct ConvDesc([u8; 5976]);
 
 #[repr(C)]
 struct ExecArg {
@@ -50,13 +67,6 @@ struct Api {
     stream_wait: unsafe extern "C" fn(Handle) -> Status,
     memory_desc_init_by_strides:
         unsafe extern "C" fn(*mut MemoryDesc, i32, *const i64, i32, *const i64) -> Status,
-    matmul_desc_init: unsafe extern "C" fn(
-        *mut MatmulDesc,
-        *const MemoryDesc,
-        *const MemoryDesc,
-        *const MemoryDesc,
-        *const MemoryDesc,
-    ) -> Status,
     primitive_desc_create:
         unsafe extern "C" fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status,
     primitive_desc_destroy: unsafe extern "C" fn(Handle) -> Status,
@@ -65,44 +75,67 @@ struct Api {
     memory_create:
         unsafe extern "C" fn(*mut Handle, *const MemoryDesc, Handle, *mut c_void) -> Status,
     memory_destroy: unsafe extern "C" fn(Handle) -> Status,
+    memory_desc_init_by_tag:
+        unsafe extern "C" fn(*mut MemoryDesc, i32, *const i64, i32, i32) -> Status,
+    primitive_desc_query_md: unsafe extern "C" fn(Handle, i32, i32) -> *const MemoryDesc,
+    reorder_primitive_desc_create: unsafe extern "C" fn(
+        *mut Handle,
+        *const MemoryDesc,
+        Handle,
+        *const MemoryDesc,
+        Handle,
+        Handle,
+    ) -> Status,
+    convolution_forward_desc_init: unsafe extern "C" fn(
+        *mut ConvDesc,
+        i32,
+        i32,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const i64,
+        *const i64,
+        *const i64,
+    ) -> Status,
+    convolution_backward_data_desc_init: unsafe extern "C" fn(
+        *mut ConvDesc,
+        i32,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const i64,
+        *const i64,
+        *const i64,
+    ) -> Status,
+    convolution_backward_weights_desc_init: unsafe extern "C" fn(
+        *mut ConvDesc,
+        i32,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const MemoryDesc,
+        *const i64,
+        *const i64,
+        *const i64,
+    ) -> Status,
     /// Keeps the entry points valid.
     _library: libloading::Library,
-}
-
-/// One matmul: its primitive and its operands' descriptors.
-struct Matmul {
-    primitive: Handle,
-    src: MemoryDesc,
-    weights: MemoryDesc,
-    dst: MemoryDesc,
 }
 
 /// The loaded library, its CPU engine and the primitives built so far.
 struct OneDnn {
     api: Api,
     engine: Handle,
-    matmuls: Mutex<HashMap<Key, &'static Matmul>>,
 }
 
 // SAFETY: oneDNN's engines and primitives may be used from any thread and concurrently (its
 // documented thread-safety model); streams, which may not, are kept per thread.
 unsafe impl Send for OneDnn {}
 unsafe impl Sync for OneDnn {}
-unsafe impl Send for Matmul {}
-unsafe impl Sync for Matmul {}
-
-/// A product's shape and its operands' (row, column) strides.
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
-struct Key {
-    m: usize,
-    n: usize,
-    k: usize,
-    a: (usize, usize),
-    b: (usize, usize),
-}
 
 /// Primitives kept at most; a serving process that sees ever new batch sizes starts over past it.
-const MAX_MATMULS: usize = 256;
+const MAX_PRIMITIVES: usize = 256;
 
 fn check(status: Status, what: &str) -> Result<()> {
     match status {
@@ -137,13 +170,20 @@ impl OneDnn {
             stream_create: entry!("dnnl_stream_create"),
             stream_wait: entry!("dnnl_stream_wait"),
             memory_desc_init_by_strides: entry!("dnnl_memory_desc_init_by_strides"),
-            matmul_desc_init: entry!("dnnl_matmul_desc_init"),
             primitive_desc_create: entry!("dnnl_primitive_desc_create"),
             primitive_desc_destroy: entry!("dnnl_primitive_desc_destroy"),
             primitive_create: entry!("dnnl_primitive_create"),
             primitive_execute: entry!("dnnl_primitive_execute"),
             memory_create: entry!("dnnl_memory_create"),
             memory_destroy: entry!("dnnl_memory_destroy"),
+            memory_desc_init_by_tag: entry!("dnnl_memory_desc_init_by_tag"),
+            primitive_desc_query_md: entry!("dnnl_primitive_desc_query_md"),
+            reorder_primitive_desc_create: entry!("dnnl_reorder_primitive_desc_create"),
+            convolution_forward_desc_init: entry!("dnnl_convolution_forward_desc_init"),
+            convolution_backward_data_desc_init: entry!("dnnl_convolution_backward_data_desc_init"),
+            convolution_backward_weights_desc_init: entry!(
+                "dnnl_convolution_backward_weights_desc_init"
+            ),
             _library: library,
         };
         let mut engine = std::ptr::null_mut();
@@ -152,84 +192,7 @@ impl OneDnn {
             unsafe { (api.engine_create)(&mut engine, ENGINE_CPU, 0) },
             "engine creation",
         )?;
-        Ok(Self {
-            api,
-            engine,
-            matmuls: Mutex::new(HashMap::new()),
-        })
-    }
-
-    fn desc(
-        &self,
-        (rows, cols): (usize, usize),
-        (rs, cs): (usize, usize),
-        dtype: i32,
-    ) -> Result<MemoryDesc> {
-        let mut dims: Dims = [0; MAX_NDIMS];
-        let mut strides: Dims = [0; MAX_NDIMS];
-        (dims[0], dims[1]) = (rows as i64, cols as i64);
-        (strides[0], strides[1]) = (rs as i64, cs as i64);
-        let mut desc = MemoryDesc([0; 696]);
-        // SAFETY: `desc` is a dnnl_memory_desc_t-sized out-parameter; dims and strides have MAX_NDIMS entries.
-        check(
-            unsafe {
-                (self.api.memory_desc_init_by_strides)(
-                    &mut desc,
-                    2,
-                    dims.as_ptr(),
-                    dtype,
-                    strides.as_ptr(),
-                )
-            },
-            "memory descriptor",
-        )?;
-        Ok(desc)
-    }
-
-    fn matmul(&self, key: Key) -> Result<&'static Matmul> {
-        let mut cache = self.matmuls.lock().expect("not poisoned");
-        if let Some(m) = cache.get(&key) {
-            return Ok(m);
-        }
-        let src = self.desc((key.m, key.k), key.a, DATA_BF16)?;
-        let weights = self.desc((key.k, key.n), key.b, DATA_BF16)?;
-        let dst = self.desc((key.m, key.n), (key.n, 1), DATA_F32)?;
-        let mut op = MatmulDesc([0; 2800]);
-        let null = std::ptr::null();
-        let (mut pd, mut primitive) = (std::ptr::null_mut(), std::ptr::null_mut());
-        // SAFETY: valid descriptors and out-pointers; the primitive descriptor is destroyed once the
-        // primitive (which keeps what it needs) is built.
-        unsafe {
-            check(
-                (self.api.matmul_desc_init)(&mut op, &src, &weights, null, &dst),
-                "matmul descriptor",
-            )?;
-            check(
-                (self.api.primitive_desc_create)(
-                    &mut pd,
-                    (&op as *const MatmulDesc).cast(),
-                    std::ptr::null_mut(),
-                    self.engine,
-                    std::ptr::null_mut(),
-                ),
-                "matmul primitive descriptor",
-            )?;
-            let built = (self.api.primitive_create)(&mut primitive, pd);
-            (self.api.primitive_desc_destroy)(pd);
-            check(built, "matmul primitive")?;
-        }
-        if cache.len() >= MAX_MATMULS {
-            // The leaked primitives stay valid for whoever still runs one; a bounded loss.
-            cache.clear();
-        }
-        let matmul: &'static Matmul = Box::leak(Box::new(Matmul {
-            primitive,
-            src,
-            weights,
-            dst,
-        }));
-        cache.insert(key, matmul);
-        Ok(matmul)
+        Ok(Self { api, engine })
     }
 
     /// This thread's stream.
@@ -252,64 +215,6 @@ impl OneDnn {
             Ok(s.get())
         })
     }
-
-    /// Runs `matmul` on the three buffers.
-    ///
-    /// # Safety
-    /// The buffers must hold what the matmul's descriptors say: `a` and `b` readable through
-    /// their strides, `dst` writable for `m·n` floats.
-    unsafe fn execute(
-        &self,
-        matmul: &Matmul,
-        a: *const u16,
-        b: *const u16,
-        dst: *mut f32,
-    ) -> Result<()> {
-        let api = &self.api;
-        let mut memories = [std::ptr::null_mut(); 3];
-        let operands = [
-            (&matmul.src, a as *mut c_void),
-            (&matmul.weights, b as *mut c_void),
-            (&matmul.dst, dst as *mut c_void),
-        ];
-        let mut status = Ok(());
-        for (memory, (desc, data)) in memories.iter_mut().zip(operands) {
-            status = check(
-                (api.memory_create)(memory, desc, self.engine, data),
-                "memory",
-            );
-            if status.is_err() {
-                break;
-            }
-        }
-        if status.is_ok() {
-            let args = [
-                ExecArg {
-                    arg: ARG_SRC,
-                    memory: memories[0],
-                },
-                ExecArg {
-                    arg: ARG_WEIGHTS,
-                    memory: memories[1],
-                },
-                ExecArg {
-                    arg: ARG_DST,
-                    memory: memories[2],
-                },
-            ];
-            status = self.stream().and_then(|stream| {
-                check(
-                    (api.primitive_execute)(matmul.primitive, stream, 3, args.as_ptr()),
-                    "matmul",
-                )?;
-                check((api.stream_wait)(stream), "stream wait")
-            });
-        }
-        for memory in memories.into_iter().filter(|m| !m.is_null()) {
-            (api.memory_destroy)(memory);
-        }
-        status
-    }
 }
 
 fn library() -> Result<&'static OneDnn> {
@@ -325,58 +230,469 @@ pub fn available() -> Result<()> {
     library().map(|_| ())
 }
 
-/// `x` rounded to bf16, to nearest even (NaN stays NaN), as bits.
-pub fn to_bf16(x: &[f32]) -> Vec<u16> {
-    fn round(x: f32) -> u16 {
-        let bits = x.to_bits();
-        if bits & 0x7fff_ffff > 0x7f80_0000 {
-            return 0x7fc0;
+/// A convolution's sizes: channel-major images `[ic, n, h, w]` to `[oc, n, oh, ow]`, a square kernel,
+/// one stride and one left padding (the right padding follows from the sizes, so output paddings are
+/// covered).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ConvShape {
+    pub n: usize,
+    pub ic: usize,
+    pub oc: usize,
+    pub h: usize,
+    pub w: usize,
+    pub oh: usize,
+    pub ow: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+/// A memory object, destroyed on drop.
+struct Memory {
+    handle: Handle,
+    api: &'static Api,
+}
+
+impl Drop for Memory {
+    fn drop(&mut self) {
+        // SAFETY: the handle came from memory_create and is destroyed once.
+        unsafe { (self.api.memory_destroy)(self.handle) };
+    }
+}
+
+/// One of a convolution's three primitives and the layouts it chose for its operands.
+struct Pass {
+    primitive: Handle,
+    /// The operands' descriptors in the order of `ARGS` of the pass.
+    operands: [MemoryDesc; 3],
+}
+
+/// The three passes of one convolution shape, and the plain layouts of its operands as the layers
+/// keep them: the image and the output channel-major f32, the weight `[oc, ic, k, k]` f32.
+struct Convolution {
+    forward: Pass,
+    backward_data: Pass,
+    backward_weights: Pass,
+    image: MemoryDesc,
+    weight: MemoryDesc,
+    output: MemoryDesc,
+}
+
+// SAFETY: as for OneDnn: primitives may run on any thread and concurrently.
+unsafe impl Send for Convolution {}
+unsafe impl Sync for Convolution {}
+
+impl OneDnn {
+    fn conv_cache(&self) -> &Mutex<HashMap<ConvShape, &'static Convolution>> {
+        static CACHE: OnceLock<Mutex<HashMap<ConvShape, &'static Convolution>>> = OnceLock::new();
+        CACHE.get_or_init(Default::default)
+    }
+
+    fn reorder_cache(&self) -> &Mutex<HashMap<Vec<u8>, usize>> {
+        static CACHE: OnceLock<Mutex<HashMap<Vec<u8>, usize>>> = OnceLock::new();
+        CACHE.get_or_init(Default::default)
+    }
+
+    /// `[a, b, c, d]` with `strides`, or in the layout the primitive picks (`strides` None) in `dtype`.
+    fn desc4(
+        &self,
+        dims: [usize; 4],
+        strides: Option<[usize; 4]>,
+        dtype: i32,
+    ) -> Result<MemoryDesc> {
+        let mut d: Dims = [0; MAX_NDIMS];
+        for (x, v) in d.iter_mut().zip(dims) {
+            *x = v as i64;
         }
-        ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
+        let mut desc = MemoryDesc([0; 696]);
+        // SAFETY: a descriptor-sized out-parameter and MAX_NDIMS-long arrays.
+        let status = unsafe {
+            match strides {
+                Some(st) => {
+                    let mut s: Dims = [0; MAX_NDIMS];
+                    for (x, v) in s.iter_mut().zip(st) {
+                        *x = v as i64;
+                    }
+                    (self.api.memory_desc_init_by_strides)(
+                        &mut desc,
+                        4,
+                        d.as_ptr(),
+                        dtype,
+                        s.as_ptr(),
+                    )
+                }
+                None => {
+                    (self.api.memory_desc_init_by_tag)(&mut desc, 4, d.as_ptr(), dtype, FORMAT_ANY)
+                }
+            }
+        };
+        check(status, "memory descriptor")?;
+        Ok(desc)
     }
-    const CHUNK: usize = 1 << 15;
-    let mut out = vec![0u16; x.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .for_each(|(out, x)| out.iter_mut().zip(x).for_each(|(o, &v)| *o = round(v)));
-    out
+
+    /// The primitive of `op` (a filled-in operation descriptor) with the operand layouts it chose.
+    fn pass(&self, op: &ConvDesc, hint: Handle, queries: [i32; 3]) -> Result<(Pass, Handle)> {
+        let (mut pd, mut primitive) = (std::ptr::null_mut(), std::ptr::null_mut());
+        // SAFETY: a valid operation descriptor and out-pointers; the queried descriptors are copied
+        // out before the primitive descriptor is destroyed (by the caller, after the passes that
+        // take it as their hint).
+        unsafe {
+            check(
+                (self.api.primitive_desc_create)(
+                    &mut pd,
+                    (op as *const ConvDesc).cast(),
+                    std::ptr::null_mut(),
+                    self.engine,
+                    hint,
+                ),
+                "convolution primitive descriptor",
+            )?;
+            let operands = queries.map(|q| {
+                let md = (self.api.primitive_desc_query_md)(pd, q, 0);
+                MemoryDesc((*md).0)
+            });
+            check(
+                (self.api.primitive_create)(&mut primitive, pd),
+                "convolution primitive",
+            )?;
+            Ok((
+                Pass {
+                    primitive,
+                    operands,
+                },
+                pd,
+            ))
+        }
+    }
+
+    fn convolution(&self, shape: ConvShape) -> Result<&'static Convolution> {
+        let mut cache = self.conv_cache().lock().expect("not poisoned");
+        if let Some(c) = cache.get(&shape) {
+            return Ok(c);
+        }
+        let ConvShape {
+            n,
+            ic,
+            oc,
+            h,
+            w,
+            oh,
+            ow,
+            kernel: k,
+            stride: s,
+            padding: p,
+        } = shape;
+        let right = |out: usize, size: usize| ((out - 1) * s + k).checked_sub(size + p);
+        let (Some(pr_h), Some(pr_w)) = (right(oh, h), right(ow, w)) else {
+            return Err(Error::msg(format!(
+                "oneDNN convolution: inconsistent sizes {shape:?}"
+            )));
+        };
+        let image = self.desc4([n, ic, h, w], Some([h * w, n * h * w, w, 1]), DATA_F32)?;
+        let output = self.desc4(
+            [n, oc, oh, ow],
+            Some([oh * ow, n * oh * ow, ow, 1]),
+            DATA_F32,
+        )?;
+        let weight = self.desc4([oc, ic, k, k], Some([ic * k * k, k * k, k, 1]), DATA_F32)?;
+        let any_image = self.desc4([n, ic, h, w], None, DATA_BF16)?;
+        let any_output = self.desc4([n, oc, oh, ow], None, DATA_BF16)?;
+        let any_weight = self.desc4([oc, ic, k, k], None, DATA_BF16)?;
+        let mut strides: Dims = [0; MAX_NDIMS];
+        let (mut left, mut right_pad) = ([0i64; MAX_NDIMS], [0i64; MAX_NDIMS]);
+        (strides[0], strides[1]) = (s as i64, s as i64);
+        (left[0], left[1]) = (p as i64, p as i64);
+        (right_pad[0], right_pad[1]) = (pr_h as i64, pr_w as i64);
+        let geometry = (strides.as_ptr(), left.as_ptr(), right_pad.as_ptr());
+        let null = std::ptr::null();
+        let api = &self.api;
+        let mut op = ConvDesc([0; 5976]);
+        // SAFETY: descriptors filled in by the library, MAX_NDIMS-long geometry arrays.
+        unsafe {
+            check(
+                (api.convolution_forward_desc_init)(
+                    &mut op,
+                    PROP_FORWARD_TRAINING,
+                    CONVOLUTION_DIRECT,
+                    &any_image,
+                    &any_weight,
+                    null,
+                    &any_output,
+                    geometry.0,
+                    geometry.1,
+                    geometry.2,
+                ),
+                "convolution descriptor",
+            )?;
+        }
+        let (forward, hint) = self.pass(
+            &op,
+            std::ptr::null_mut(),
+            [QUERY_SRC_MD, QUERY_WEIGHTS_MD, QUERY_DST_MD],
+        )?;
+        let built = (|| {
+            let mut op = ConvDesc([0; 5976]);
+            // SAFETY: as above.
+            unsafe {
+                check(
+                    (api.convolution_backward_data_desc_init)(
+                        &mut op,
+                        CONVOLUTION_DIRECT,
+                        &any_image,
+                        &any_weight,
+                        &any_output,
+                        geometry.0,
+                        geometry.1,
+                        geometry.2,
+                    ),
+                    "convolution backward-data descriptor",
+                )?;
+            }
+            let (backward_data, pd) = self.pass(
+                &op,
+                hint,
+                [QUERY_DIFF_DST_MD, QUERY_WEIGHTS_MD, QUERY_DIFF_SRC_MD],
+            )?;
+            // SAFETY: the primitive keeps what it needs of its descriptor.
+            unsafe { (api.primitive_desc_destroy)(pd) };
+            let mut op = ConvDesc([0; 5976]);
+            // SAFETY: as above.
+            unsafe {
+                check(
+                    (api.convolution_backward_weights_desc_init)(
+                        &mut op,
+                        CONVOLUTION_DIRECT,
+                        &any_image,
+                        &any_weight,
+                        null,
+                        &any_output,
+                        geometry.0,
+                        geometry.1,
+                        geometry.2,
+                    ),
+                    "convolution backward-weights descriptor",
+                )?;
+            }
+            let (backward_weights, pd) = self.pass(
+                &op,
+                hint,
+                [QUERY_SRC_MD, QUERY_DIFF_DST_MD, QUERY_DIFF_WEIGHTS_MD],
+            )?;
+            // SAFETY: as above.
+            unsafe { (api.primitive_desc_destroy)(pd) };
+            Ok::<_, Error>((backward_data, backward_weights))
+        })();
+        // SAFETY: the forward primitive descriptor was only needed as the backward passes' hint.
+        unsafe { (api.primitive_desc_destroy)(hint) };
+        let (backward_data, backward_weights) = built?;
+        if cache.len() >= MAX_PRIMITIVES {
+            cache.clear();
+        }
+        let conv: &'static Convolution = Box::leak(Box::new(Convolution {
+            forward,
+            backward_data,
+            backward_weights,
+            image,
+            weight,
+            output,
+        }));
+        cache.insert(shape, conv);
+        Ok(conv)
+    }
+
+    /// A memory object of `desc` over `data`, or over a buffer the library allocates (`data` None).
+    fn memory(&'static self, desc: &MemoryDesc, data: Option<*mut c_void>) -> Result<Memory> {
+        let mut handle = std::ptr::null_mut();
+        // SAFETY: a valid descriptor; `data`, when given, holds what the descriptor says (callers).
+        check(
+            unsafe {
+                (self.api.memory_create)(&mut handle, desc, self.engine, data.unwrap_or(ALLOCATE))
+            },
+            "memory",
+        )?;
+        Ok(Memory {
+            handle,
+            api: &self.api,
+        })
+    }
+
+    /// `from` in `to_desc`'s layout and type: `from` itself when the layouts agree.
+    fn reorder(
+        &'static self,
+        from: Memory,
+        from_desc: &MemoryDesc,
+        to_desc: &MemoryDesc,
+    ) -> Result<Memory> {
+        if from_desc.0 == to_desc.0 {
+            return Ok(from);
+        }
+        let to = self.memory(to_desc, None)?;
+        self.reorder_into(&from, from_desc, &to, to_desc)?;
+        Ok(to)
+    }
+
+    /// Copies `from` into `to`, converting layout and type, with a reorder primitive built once per pair
+    /// of layouts.
+    fn reorder_into(
+        &self,
+        from: &Memory,
+        from_desc: &MemoryDesc,
+        to: &Memory,
+        to_desc: &MemoryDesc,
+    ) -> Result<()> {
+        let key = [&from_desc.0[..], &to_desc.0[..]].concat();
+        let primitive = {
+            let mut cache = self.reorder_cache().lock().expect("not poisoned");
+            match cache.get(&key) {
+                Some(&p) => p as Handle,
+                None => {
+                    let (mut pd, mut p) = (std::ptr::null_mut(), std::ptr::null_mut());
+                    // SAFETY: valid descriptors and out-pointers.
+                    unsafe {
+                        check(
+                            (self.api.reorder_primitive_desc_create)(
+                                &mut pd,
+                                from_desc,
+                                self.engine,
+                                to_desc,
+                                self.engine,
+                                std::ptr::null_mut(),
+                            ),
+                            "reorder descriptor",
+                        )?;
+                        let built = (self.api.primitive_create)(&mut p, pd);
+                        (self.api.primitive_desc_destroy)(pd);
+                        check(built, "reorder")?;
+                    }
+                    if cache.len() >= 4 * MAX_PRIMITIVES {
+                        cache.clear();
+                    }
+                    cache.insert(key, p as usize);
+                    p
+                }
+            }
+        };
+        self.run(primitive, &[(ARG_FROM, from), (ARG_TO, to)])
+    }
+
+    fn run(&self, primitive: Handle, args: &[(i32, &Memory)]) -> Result<()> {
+        let args: Vec<ExecArg> = args
+            .iter()
+            .map(|&(arg, m)| ExecArg {
+                arg,
+                memory: m.handle,
+            })
+            .collect();
+        let stream = self.stream()?;
+        // SAFETY: the primitive and the memory objects are alive; the stream is this thread's.
+        unsafe {
+            check(
+                (self.api.primitive_execute)(primitive, stream, args.len() as i32, args.as_ptr()),
+                "convolution",
+            )?;
+            check((self.api.stream_wait)(stream), "stream wait")
+        }
+    }
+
+    /// Runs `pass` on two inputs (plain layouts `plain[0]`, `plain[1]`, as f32 slices) into a new f32
+    /// buffer of `out_len` values in the plain layout `plain[2]`.
+    fn convolve(
+        &'static self,
+        pass: &Pass,
+        args: [i32; 3],
+        inputs: [&[f32]; 2],
+        plain: [&MemoryDesc; 3],
+        out_len: usize,
+    ) -> Result<Vec<f32>> {
+        let mut ins = Vec::with_capacity(2);
+        for i in 0..2 {
+            // The library only reads an input memory; the pointer is mutable in its API alone.
+            let m = self.memory(plain[i], Some(inputs[i].as_ptr() as *mut c_void))?;
+            ins.push(self.reorder(m, plain[i], &pass.operands[i])?);
+        }
+        let mut out = Vec::<f32>::with_capacity(out_len);
+        let target = self.memory(plain[2], Some(out.as_mut_ptr().cast()))?;
+        if pass.operands[2].0 == plain[2].0 {
+            self.run(
+                pass.primitive,
+                &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &target)],
+            )?;
+        } else {
+            let result = self.memory(&pass.operands[2], None)?;
+            self.run(
+                pass.primitive,
+                &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &result)],
+            )?;
+            drop(ins);
+            self.reorder_into(&result, &pass.operands[2], &target, plain[2])?;
+        }
+        // SAFETY: the primitive or the reorder wrote all out_len floats of the plain layout.
+        unsafe { out.set_len(out_len) };
+        Ok(out)
+    }
 }
 
-/// A bf16 matrix operand: the `[rows, cols]` matrix read from `data` through `(row, column)` strides.
-#[derive(Clone, Copy)]
-pub struct Bf16Matrix<'a> {
-    pub data: &'a [u16],
-    pub strides: (usize, usize),
+/// The plain lengths of a convolution's image, weight and output.
+fn lengths(s: &ConvShape) -> (usize, usize, usize) {
+    (
+        s.ic * s.n * s.h * s.w,
+        s.oc * s.ic * s.kernel * s.kernel,
+        s.oc * s.n * s.oh * s.ow,
+    )
 }
 
-/// `a [m, k] · b [k, n]` in f32 from bf16 operands, as a new row-major `[m, n]` matrix.
-pub fn matmul(a: Bf16Matrix, b: Bf16Matrix, (m, n, k): (usize, usize, usize)) -> Result<Vec<f32>> {
-    let reaches = |op: &Bf16Matrix, rows: usize, cols: usize| {
-        rows == 0
-            || cols == 0
-            || (rows - 1) * op.strides.0 + (cols - 1) * op.strides.1 < op.data.len()
-    };
+/// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])` (no bias), in
+/// bf16 with f32 sums; all three f32, channel-major.
+pub fn conv_forward(shape: ConvShape, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
+    let (lx, lw, ly) = lengths(&shape);
     assert!(
-        reaches(&a, m, k) && reaches(&b, k, n),
-        "operands smaller than their shapes"
+        x.len() == lx && weight.len() == lw,
+        "operands of other sizes than {shape:?}"
     );
-    if m == 0 || n == 0 || k == 0 {
-        return Ok(vec![0.0; m * n]);
-    }
     let dnn = library()?;
-    let matmul = dnn.matmul(Key {
-        m,
-        n,
-        k,
-        a: a.strides,
-        b: b.strides,
-    })?;
-    let mut dst = Vec::<f32>::with_capacity(m * n);
-    // SAFETY: the operands reach every element their descriptors name (checked above); dst has room
-    // for the m·n floats the primitive writes, and is only read after it wrote them all.
-    unsafe {
-        dnn.execute(matmul, a.data.as_ptr(), b.data.as_ptr(), dst.as_mut_ptr())?;
-        dst.set_len(m * n);
-    }
-    Ok(dst)
+    let c = dnn.convolution(shape)?;
+    dnn.convolve(
+        &c.forward,
+        [ARG_SRC, ARG_WEIGHTS, ARG_DST],
+        [x, weight],
+        [&c.image, &c.weight, &c.output],
+        ly,
+    )
+}
+
+/// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
+/// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`.
+pub fn conv_backward_data(shape: ConvShape, gy: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
+    let (lx, lw, ly) = lengths(&shape);
+    assert!(
+        gy.len() == ly && weight.len() == lw,
+        "operands of other sizes than {shape:?}"
+    );
+    let dnn = library()?;
+    let c = dnn.convolution(shape)?;
+    dnn.convolve(
+        &c.backward_data,
+        [ARG_DIFF_DST, ARG_WEIGHTS, ARG_DIFF_SRC],
+        [gy, weight],
+        [&c.output, &c.weight, &c.image],
+        lx,
+    )
+}
+
+/// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient.
+pub fn conv_backward_weights(shape: ConvShape, x: &[f32], gy: &[f32]) -> Result<Vec<f32>> {
+    let (lx, lw, ly) = lengths(&shape);
+    assert!(
+        x.len() == lx && gy.len() == ly,
+        "operands of other sizes than {shape:?}"
+    );
+    let dnn = library()?;
+    let c = dnn.convolution(shape)?;
+    dnn.convolve(
+        &c.backward_weights,
+        [ARG_SRC, ARG_DIFF_DST, ARG_DIFF_WEIGHTS],
+        [x, gy],
+        [&c.image, &c.output, &c.weight],
+        lw,
+    )
 }
