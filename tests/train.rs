@@ -111,6 +111,49 @@ fn loss_decreases_on_a_short_run() {
 }
 
 #[test]
+fn a_bf16_run_trains_as_the_f32_run_does() {
+    use cknet::model::conv::Precision;
+    if let Err(e) = Precision::Bf16.check_available() {
+        assert!(
+            std::env::var_os("CKNET_REQUIRE_ONEDNN").is_none(),
+            "CKNET_REQUIRE_ONEDNN is set but {e}"
+        );
+        eprintln!("a_bf16_run_trains_as_the_f32_run_does: skipped, {e}");
+        return;
+    }
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let run = |precision: Precision| {
+        let out = tempfile::tempdir().unwrap();
+        let mut o = options(data.path(), out.path(), 40);
+        o.config.train.precision = precision;
+        train(o).unwrap();
+        let m = metrics(out.path());
+        let config = std::fs::read_to_string(out.path().join("config.toml")).unwrap();
+        let mean = |r: std::ops::Range<usize>| {
+            r.clone()
+                .map(|i| m[i]["total"].as_f64().unwrap())
+                .sum::<f64>()
+                / r.len() as f64
+        };
+        (mean(0..5), mean(35..40), config)
+    };
+    let (f32_first, f32_last, _) = run(Precision::F32);
+    let (first, last, config) = run(Precision::Bf16);
+    assert!(config.contains("precision = \"bf16\""), "{config}");
+    assert!(last < 0.7 * first, "bf16 loss went from {first} to {last}");
+    // The same start; the end within 10 % of the f32 run's.
+    assert!(
+        (first - f32_first).abs() < 0.01 * f32_first,
+        "{first} vs {f32_first}"
+    );
+    assert!(
+        (last - f32_last).abs() < 0.1 * f32_last,
+        "{last} vs {f32_last}"
+    );
+}
+
+#[test]
 fn checkpoint_round_trip_is_bit_exact_and_resume_matches_an_uninterrupted_run() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);
