@@ -632,67 +632,64 @@ impl OneDnn {
     }
 }
 
-/// The plain lengths of a convolution's image, weight and output.
-fn lengths(s: &ConvShape) -> (usize, usize, usize) {
-    (
-        s.ic * s.n * s.h * s.w,
-        s.oc * s.ic * s.kernel * s.kernel,
-        s.oc * s.n * s.oh * s.ow,
-    )
+/// Which of a convolution's passes to run.
+#[derive(Clone, Copy)]
+enum Which {
+    Forward,
+    BackwardData,
+    BackwardWeights,
+}
+
+/// Runs pass `which` of `shape`'s convolution on its two f32 inputs in their plain layouts.
+fn convolve(shape: ConvShape, which: Which, inputs: [&[f32]; 2]) -> Result<Vec<f32>> {
+    let (image, weight, output) = (
+        shape.ic * shape.n * shape.h * shape.w,
+        shape.oc * shape.ic * shape.kernel * shape.kernel,
+        shape.oc * shape.n * shape.oh * shape.ow,
+    );
+    let dnn = library()?;
+    let c = dnn.convolution(shape)?;
+    // Per pass: the primitive, its arguments, and the plain layouts and lengths of its operands.
+    let (pass, args, plain, lens) = match which {
+        Which::Forward => (
+            &c.forward,
+            [ARG_SRC, ARG_WEIGHTS, ARG_DST],
+            [&c.image, &c.weight, &c.output],
+            [image, weight, output],
+        ),
+        Which::BackwardData => (
+            &c.backward_data,
+            [ARG_DIFF_DST, ARG_WEIGHTS, ARG_DIFF_SRC],
+            [&c.output, &c.weight, &c.image],
+            [output, weight, image],
+        ),
+        Which::BackwardWeights => (
+            &c.backward_weights,
+            [ARG_SRC, ARG_DIFF_DST, ARG_DIFF_WEIGHTS],
+            [&c.image, &c.output, &c.weight],
+            [image, output, weight],
+        ),
+    };
+    assert!(
+        inputs[0].len() == lens[0] && inputs[1].len() == lens[1],
+        "operands of other sizes than {shape:?}"
+    );
+    dnn.convolve(pass, args, inputs, plain, lens[2])
 }
 
 /// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])` (no bias), in
 /// bf16 with f32 sums; all three f32, channel-major.
 pub fn conv_forward(shape: ConvShape, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-    let (lx, lw, ly) = lengths(&shape);
-    assert!(
-        x.len() == lx && weight.len() == lw,
-        "operands of other sizes than {shape:?}"
-    );
-    let dnn = library()?;
-    let c = dnn.convolution(shape)?;
-    dnn.convolve(
-        &c.forward,
-        [ARG_SRC, ARG_WEIGHTS, ARG_DST],
-        [x, weight],
-        [&c.image, &c.weight, &c.output],
-        ly,
-    )
+    convolve(shape, Which::Forward, [x, weight])
 }
 
 /// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
 /// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`.
 pub fn conv_backward_data(shape: ConvShape, gy: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-    let (lx, lw, ly) = lengths(&shape);
-    assert!(
-        gy.len() == ly && weight.len() == lw,
-        "operands of other sizes than {shape:?}"
-    );
-    let dnn = library()?;
-    let c = dnn.convolution(shape)?;
-    dnn.convolve(
-        &c.backward_data,
-        [ARG_DIFF_DST, ARG_WEIGHTS, ARG_DIFF_SRC],
-        [gy, weight],
-        [&c.output, &c.weight, &c.image],
-        lx,
-    )
+    convolve(shape, Which::BackwardData, [gy, weight])
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient.
 pub fn conv_backward_weights(shape: ConvShape, x: &[f32], gy: &[f32]) -> Result<Vec<f32>> {
-    let (lx, lw, ly) = lengths(&shape);
-    assert!(
-        x.len() == lx && gy.len() == ly,
-        "operands of other sizes than {shape:?}"
-    );
-    let dnn = library()?;
-    let c = dnn.convolution(shape)?;
-    dnn.convolve(
-        &c.backward_weights,
-        [ARG_SRC, ARG_DIFF_DST, ARG_DIFF_WEIGHTS],
-        [x, gy],
-        [&c.image, &c.output, &c.weight],
-        lw,
-    )
+    convolve(shape, Which::BackwardWeights, [x, gy])
 }
