@@ -6,6 +6,7 @@ mod common;
 use cknet::checkpoint::Checkpoint;
 use cknet::config::Preset;
 use cknet::infer::Inference;
+use cknet::model::conv::Precision;
 use cknet::serve::pb;
 use cknet::serve::repository::Repository;
 use cknet::serve::{convert, ServeOptions};
@@ -70,7 +71,7 @@ async fn a_model_dir_serves_every_checkpoint_by_name_with_its_sha256() {
     );
     let (sha_a, sha_b) = (write_checkpoint(&a, 1), write_checkpoint(&b, 2));
     std::fs::write(dir.path().join("notes.txt"), "not a model").unwrap();
-    let models = Arc::new(Repository::open_dir(dir.path(), Some("beta")).unwrap());
+    let models = Arc::new(Repository::open_dir(dir.path(), Some("beta"), Precision::F32).unwrap());
     let server = common::start_models(models, ServeOptions::default()).await;
     let mut client = server.client().await;
 
@@ -146,18 +147,22 @@ async fn a_model_dir_serves_every_checkpoint_by_name_with_its_sha256() {
 #[test]
 fn a_bad_model_dir_is_refused_at_start_naming_the_problem() {
     let empty = tempfile::tempdir().unwrap();
-    let err = Repository::open_dir(empty.path(), None).err().unwrap();
+    let err = Repository::open_dir(empty.path(), None, Precision::F32)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("no *.safetensors"), "{err}");
 
     let dir = tempfile::tempdir().unwrap();
     write_checkpoint(&dir.path().join("alpha.safetensors"), 1);
-    let err = Repository::open_dir(dir.path(), Some("beta"))
+    let err = Repository::open_dir(dir.path(), Some("beta"), Precision::F32)
         .err()
         .unwrap();
     assert!(err.to_string().contains("`beta`") && err.to_string().contains("alpha"));
 
     std::fs::write(dir.path().join("broken.safetensors"), b"not a checkpoint").unwrap();
-    let err = Repository::open_dir(dir.path(), None).err().unwrap();
+    let err = Repository::open_dir(dir.path(), None, Precision::F32)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("broken"), "{err}");
 }
 
@@ -170,7 +175,7 @@ fn a_reload_swaps_changed_files_keeps_the_old_version_of_broken_ones_and_spares_
     );
     let sha_a = write_checkpoint(&a, 1);
     let sha_b = write_checkpoint(&b, 2);
-    let repo = Repository::open_dir(dir.path(), Some("alpha")).unwrap();
+    let repo = Repository::open_dir(dir.path(), Some("alpha"), Precision::F32).unwrap();
     assert_eq!(repo.reload(), Default::default(), "nothing changed");
 
     // A call that started on alpha keeps its version through the reload.
@@ -207,7 +212,7 @@ async fn reloading_under_load_fails_no_call() {
     let path = dir.path().join("m.safetensors");
     write_checkpoint(&path, 1);
     let before = expected_latent(&path);
-    let models = Arc::new(Repository::open_dir(dir.path(), None).unwrap());
+    let models = Arc::new(Repository::open_dir(dir.path(), None, Precision::F32).unwrap());
     let options = ServeOptions {
         reload_interval: Some(Duration::from_millis(20)),
         ..Default::default()
@@ -340,4 +345,34 @@ fn sighup_makes_the_daemon_reload() {
     }
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     child.wait().unwrap();
+}
+
+#[test]
+fn a_repository_in_bf16_serves_the_f32_models_frames_within_bf16_rounding() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.safetensors");
+    write_checkpoint(&path, 4);
+    let frames = |precision: Precision| {
+        let repo = Repository::open_file(&path, precision)?;
+        let model = repo.get("tiny").unwrap().model.clone();
+        let z = vec![0.3f32; model.latent() * 2];
+        Ok::<_, cknet::serve::repository::Error>(model.decode(&z, &|| false).unwrap())
+    };
+    let exact = frames(Precision::F32).unwrap();
+    let rounded = match frames(Precision::Bf16) {
+        Ok(f) => f,
+        // Without oneDNN, loading in bf16 is refused with the library's name (CI requires it).
+        Err(e) => {
+            assert!(std::env::var_os("CKNET_REQUIRE_ONEDNN").is_none(), "{e}");
+            assert!(format!("{e:?}").contains("libdnnl"), "{e:?}");
+            eprintln!("bf16 part skipped: {e}");
+            return;
+        }
+    };
+    let worst = exact
+        .iter()
+        .zip(&rounded)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst > 0.0 && worst < 0.01, "{worst}");
 }

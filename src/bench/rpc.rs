@@ -2,6 +2,7 @@
 
 use crate::checkpoint::Checkpoint;
 use crate::infer::Inference;
+use crate::model::conv::Precision;
 use crate::serve::pb::{self, cknet_client::CknetClient};
 use crate::serve::repository::Repository;
 use crate::serve::{convert, serve, Limits, ServeOptions};
@@ -41,10 +42,12 @@ struct Harness {
     server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
 }
 
-async fn start(model_path: &Path, options: ServeOptions) -> Result<Harness> {
+async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -> Result<Harness> {
     let ckpt = Checkpoint::load(model_path, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", model_path.display()))?;
-    let model = Arc::new(Inference::from_checkpoint(ckpt)?);
+    let mut model = Inference::from_checkpoint(ckpt)?;
+    model.net.set_precision(precision)?;
+    let model = Arc::new(model);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop, rx) = tokio::sync::oneshot::channel::<()>();
@@ -128,12 +131,12 @@ fn print_latencies(what: &str, t: &[f64]) {
     );
 }
 
-pub fn serve_latency(model_path: &Path, calls: usize) -> Result<()> {
+pub fn serve_latency(model_path: &Path, calls: usize, precision: Precision) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let h = start(model_path, ServeOptions::default()).await?;
+        let h = start(model_path, ServeOptions::default(), precision).await?;
         // The floor: a health check crosses the same transport, layers and runtime with no work.
         let health = tonic_health::pb::health_client::HealthClient::new(h.channel.clone());
         let t = latencies(calls, || {
@@ -202,7 +205,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
             },
             ..Default::default()
         };
-        let h = Arc::new(start(model_path, options).await?);
+        let h = Arc::new(start(model_path, options, Precision::F32).await?);
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
         let m = &h.model.config.model;
         let frame = vec![1.0f32; m.stack * m.height * m.width];

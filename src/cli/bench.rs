@@ -69,6 +69,10 @@ pub enum BenchCommand {
         model: Option<PathBuf>,
         #[arg(long, default_value_t = 2000)]
         calls: usize,
+        /// The daemon's convolutions (Encode, frames of Predict): f32 or bf16 (as `cknet serve
+        /// --precision`).
+        #[arg(long, default_value_t = Precision::F32)]
+        precision: Precision,
     },
     /// Mixed load from many concurrent clients against an in-process daemon.
     Load {
@@ -98,9 +102,11 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             candidates,
             precision,
         } => bench::predict(preset.config(), repeats, horizon, candidates, precision),
-        BenchCommand::Serve { model, calls } => {
-            bench::rpc::serve_latency(&model.unwrap_or_else(default_model), calls)
-        }
+        BenchCommand::Serve {
+            model,
+            calls,
+            precision,
+        } => bench::rpc::serve_latency(&model.unwrap_or_else(default_model), calls, precision),
         BenchCommand::Load {
             model,
             clients,

@@ -1,5 +1,6 @@
 //! `cknet serve` and `cknet health`.
 
+use crate::model::conv::Precision;
 use crate::serve::repository::Repository;
 use crate::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use anyhow::{Context, Result};
@@ -104,6 +105,11 @@ pub struct ServeArgs {
     /// 127.0.0.1:9090; off by default.
     #[arg(long, env = "CKNET_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,
+    /// The convolutions (Encode, Decode, frames of Predict): f32, or bf16 on oneDNN (AMX-BF16 where
+    /// the CPU has it; needs libdnnl.so.2, Debian's libdnnl2). Decoded frames then differ from f32's
+    /// by bf16 rounding (~0.5 % of the largest value); latents of Predict's rollouts stay f32.
+    #[arg(long, env = "CKNET_PRECISION", default_value_t = Precision::F32)]
+    pub precision: Precision,
 }
 
 /// A duration flag in seconds: finite and not negative (`Duration::from_secs_f64` would panic).
@@ -115,14 +121,14 @@ fn seconds(value: f64, flag: &str) -> Result<Duration> {
 
 pub fn serve(args: ServeArgs) -> Result<()> {
     let models = Arc::new(match &args.model_dir {
-        Some(dir) => Repository::open_dir(dir, args.default_model.as_deref())
+        Some(dir) => Repository::open_dir(dir, args.default_model.as_deref(), args.precision)
             .with_context(|| format!("loading the models to serve ({})", dir.display()))?,
         None => {
             let path = args
                 .model
                 .clone()
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
-            Repository::open_file(&path)
+            Repository::open_file(&path, args.precision)
                 .with_context(|| format!("loading the model to serve ({})", path.display()))?
         }
     });

@@ -9,6 +9,7 @@ use super::error::ServeError;
 use crate::checkpoint::{self, Checkpoint};
 use crate::control::RegulatorCache;
 use crate::infer::Inference;
+use crate::model::conv::Precision;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
@@ -118,6 +119,8 @@ type Catalogue = BTreeMap<String, Arc<Served>>;
 pub struct Repository {
     source: Source,
     default: String,
+    /// The arithmetic of the convolutions of every model loaded from disk (at start and on reload).
+    precision: Precision,
     current: RwLock<Arc<Catalogue>>,
     /// One reload at a time.
     reloading: Mutex<()>,
@@ -143,25 +146,32 @@ impl Repository {
         Some(Self::with(Source::Memory, default, catalogue))
     }
 
-    /// Loads one checkpoint file.
-    pub fn open_file(path: &Path) -> Result<Self, Error> {
+    /// Loads one checkpoint file, its convolutions in `precision`.
+    pub fn open_file(path: &Path, precision: Precision) -> Result<Self, Error> {
         let name = name_of(path)?;
-        let served = load(&name, path)?;
-        Ok(Self::with(
-            Source::File(path.to_path_buf()),
-            name.clone(),
-            BTreeMap::from([(name, Arc::new(served))]),
-        ))
+        let served = load(&name, path, precision)?;
+        Ok(Self {
+            precision,
+            ..Self::with(
+                Source::File(path.to_path_buf()),
+                name.clone(),
+                BTreeMap::from([(name, Arc::new(served))]),
+            )
+        })
     }
 
     /// Loads every checkpoint in `dir`; any that fails to load is an error here (at start-up an
     /// operator wants to know), unlike on reload. The default is `default`, or the only model, or
     /// the first by name.
-    pub fn open_dir(dir: &Path, default: Option<&str>) -> Result<Self, Error> {
+    pub fn open_dir(
+        dir: &Path,
+        default: Option<&str>,
+        precision: Precision,
+    ) -> Result<Self, Error> {
         let mut catalogue = Catalogue::new();
         for path in checkpoint_files(dir)? {
             let name = name_of(&path)?;
-            catalogue.insert(name.clone(), Arc::new(load(&name, &path)?));
+            catalogue.insert(name.clone(), Arc::new(load(&name, &path, precision)?));
         }
         let first = catalogue
             .keys()
@@ -189,6 +199,7 @@ impl Repository {
         Self {
             source,
             default,
+            precision: Precision::F32,
             current: RwLock::new(Arc::new(catalogue)),
             reloading: Mutex::new(()),
         }
@@ -263,7 +274,7 @@ impl Repository {
                     continue;
                 }
             }
-            match load(&name, &path) {
+            match load(&name, &path, self.precision) {
                 // A rewrite with the same bytes (touch, copy) keeps the loaded model and its caches.
                 Ok(fresh) => match old.get(&name) {
                     Some(served) if served.sha256 == fresh.sha256 => {
@@ -332,13 +343,18 @@ fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
     Ok(files)
 }
 
-/// Reads, hashes and loads one checkpoint (hash and weights from the same bytes).
-fn load(name: &str, path: &Path) -> Result<Served, Error> {
+/// Reads, hashes and loads one checkpoint (hash and weights from the same bytes), its convolutions
+/// in `precision`.
+fn load(name: &str, path: &Path, precision: Precision) -> Result<Served, Error> {
     let stamp = Stamp::of(path).ok();
     let bytes = std::fs::read(path).map_err(crate::fsio::at::<Error>(path))?;
     let sha256 = hex(ring::digest::digest(&ring::digest::SHA256, &bytes).as_ref());
     let model = Checkpoint::from_bytes(path, &bytes, &candle_core::Device::Cpu)
         .and_then(Inference::from_checkpoint)
+        .and_then(|mut model| {
+            model.net.set_precision(precision)?;
+            Ok(model)
+        })
         .map_err(|source| Error::Load {
             name: name.to_string(),
             source: Box::new(source),
