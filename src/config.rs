@@ -54,7 +54,7 @@ pub struct TrainConfig {
     /// The paired-branch difference loss (off by default; not in the paper).
     #[serde(default)]
     pub pairs: PairLoss,
-    /// The convolutions' products: f32, or bf16 on oneDNN (f32 by default).
+    /// The convolutions: f32, or bf16 on oneDNN's convolutions (f32 by default).
     #[serde(default)]
     pub precision: crate::model::conv::Precision,
 }

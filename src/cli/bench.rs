@@ -41,7 +41,7 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long)]
         batch_size: Option<usize>,
-        /// The convolutions' products: f32, or bf16 on oneDNN (AMX where the CPU has it; needs
+        /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX where the CPU has it; needs
         /// libdnnl.so.2, Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
@@ -57,7 +57,7 @@ pub enum BenchCommand {
         /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
-        /// The convolutions' products: f32, or bf16 on oneDNN (AMX where the CPU has it; needs
+        /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX where the CPU has it; needs
         /// libdnnl.so.2, Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,

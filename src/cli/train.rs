@@ -148,7 +148,7 @@ pub struct TrainArgs {
     /// Windows of the long-horizon validation [default: 32].
     #[arg(long)]
     pub long_val_windows: Option<usize>,
-    /// The convolutions' products: f32, or bf16 on oneDNN (AMX-BF16 where the CPU has it; needs
+    /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX-BF16 where the CPU has it; needs
     /// libdnnl.so.2, Debian's libdnnl2). Weights and the optimiser stay f32. A resumed run may
     /// switch [default: f32, or the resumed run's].
     #[arg(long)]

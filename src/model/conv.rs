@@ -69,7 +69,7 @@ fn parameters(
     Ok((weight, bias))
 }
 
-/// The arithmetic of the layers' matrix products on the CPU.
+/// The arithmetic of the convolution layers on the CPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -142,7 +142,7 @@ impl<K> ConvLayer<K> {
         }
     }
 
-    /// The arithmetic of this layer's products on the CPU (f32 unless set).
+    /// The arithmetic of this layer on the CPU (f32 unless set).
     pub fn set_precision(&mut self, precision: Precision) {
         self.precision = precision;
     }
@@ -637,7 +637,7 @@ impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
     }
 }
 
-/// The f32 slice behind a `T` slice, for the bf16 products (which round f32 operands).
+/// The f32 slice behind a `T` slice, for the bf16 path (oneDNN takes f32 operands and rounds them).
 fn as_f32<T: Real>(x: &[T]) -> Result<&[f32]> {
     if T::DTYPE != DType::F32 {
         candle_core::bail!("bf16 precision runs on f32 tensors, not {:?}", T::DTYPE);

@@ -258,8 +258,8 @@ impl Cknet {
         self.a.device()
     }
 
-    /// The arithmetic of every convolution's products on the CPU; refuses bf16 where oneDNN cannot
-    /// be loaded, saying why.
+    /// The arithmetic of every convolution on the CPU; refuses bf16 where oneDNN cannot be loaded,
+    /// saying why.
     pub fn set_precision(&mut self, precision: conv::Precision) -> Result<()> {
         precision.check_available()?;
         for conv in &mut self.encoder.convs {

@@ -152,8 +152,9 @@ impl OneDnn {
             ))
         };
         // oneDNN runs on OpenMP, whose idle threads spin by default and then take the cores from
-        // the rayon pool that does everything between the products (measured: predict with frames
-        // 110 ms spinning, 79 ms passive). libgomp reads this once, when it is loaded below.
+        // the rayon pool that does everything between the convolutions (measured on the first bf16
+        // path, im2col + oneDNN matmul: predict with frames 110 ms spinning, 79 ms passive). libgomp
+        // reads this once, when it is loaded below.
         if std::env::var_os("OMP_WAIT_POLICY").is_none() {
             std::env::set_var("OMP_WAIT_POLICY", "passive");
         }
