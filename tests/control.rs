@@ -301,19 +301,36 @@ fn rank_correlation_is_spearmans() {
     assert!(rank_correlation(&a, &[2.0, 1.0, 4.0, 3.0]).abs() < 1e-12);
 }
 
-#[test]
-fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
+/// A shipped model's response to held pushes from 6 starts over `horizon` steps, with 8 plans each.
+fn shipped_response(
+    file: &str,
+    env: cknet::env::EnvKind,
+    horizon: usize,
+) -> (
+    Inference,
+    cknet::control::response::ResponseOptions,
+    cknet::control::response::ResponseReport,
+) {
     use cknet::control::response::{measure, ResponseOptions};
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mountaincar.safetensors");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(file);
     let model = Inference::load(&path).unwrap();
     let opts = ResponseOptions {
         starts: 6,
-        horizon: 30,
+        horizon,
         seed: 0,
         plans: 8,
     };
-    let report = measure(&model, cknet::env::EnvKind::MountainCar, &opts).unwrap();
+    let report = measure(&model, env, &opts).unwrap();
+    (model, opts, report)
+}
+
+#[test]
+fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
+    use cknet::control::response::{measure, ResponseOptions};
+    let env = cknet::env::EnvKind::MountainCar;
+    let (model, opts, report) = shipped_response("mountaincar.safetensors", env, 30);
     assert_eq!(report.outputs.len(), 2);
     let position = &report.outputs[0];
     assert_eq!(position.name, "position");
@@ -326,23 +343,14 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
     );
     assert!(position.plan_rank_correlation > 0.8, "{position:?}");
     let bad = ResponseOptions { starts: 0, ..opts };
-    let err = measure(&model, cknet::env::EnvKind::MountainCar, &bad).unwrap_err();
+    let err = measure(&model, env, &bad).unwrap_err();
     assert!(err.to_string().contains("starts"), "{err}");
 }
 
 #[test]
 fn the_shipped_cartpole_model_pushes_cart_and_pole_the_simulators_way() {
-    use cknet::control::response::{measure, ResponseOptions};
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
-    let model = Inference::load(&path).unwrap();
     // 8 steps: most pushed poles have not fallen yet.
-    let opts = ResponseOptions {
-        starts: 6,
-        horizon: 8,
-        seed: 0,
-        plans: 8,
-    };
-    let report = measure(&model, cknet::env::EnvKind::CartPole, &opts).unwrap();
+    let (_, _, report) = shipped_response("cartpole.safetensors", cknet::env::EnvKind::CartPole, 8);
     for name in ["x", "theta"] {
         let o = report.outputs.iter().find(|o| o.name == name).unwrap();
         // The model shipped before the pair loss: sign agreement 0 for both, errors 1.8x and 1.3x the
