@@ -13,7 +13,7 @@
 use candle_core::{Error, Result};
 use std::collections::HashMap;
 use std::ffi::c_void;
-use std::sync::{Mutex, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The library file, oneDNN 2.x's soname: the C API below is 2.x's (v3 changed the descriptors).
 pub const LIBRARY: &str = "libdnnl.so.2";
@@ -70,6 +70,7 @@ struct Api {
     primitive_desc_create:
         unsafe extern "C" fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status,
     primitive_desc_destroy: unsafe extern "C" fn(Handle) -> Status,
+    primitive_destroy: unsafe extern "C" fn(Handle) -> Status,
     primitive_create: unsafe extern "C" fn(*mut Handle, Handle) -> Status,
     primitive_execute: unsafe extern "C" fn(Handle, Handle, i32, *const ExecArg) -> Status,
     memory_create:
@@ -127,6 +128,9 @@ struct Api {
 struct OneDnn {
     api: Api,
     engine: Handle,
+    convolutions: Mutex<HashMap<ConvShape, Arc<Convolution>>>,
+    /// Reorder primitives by their two descriptors' bytes.
+    reorders: Mutex<HashMap<Vec<u8>, Arc<Primitive>>>,
 }
 
 // SAFETY: oneDNN's engines and primitives may be used from any thread and concurrently (its
@@ -134,7 +138,8 @@ struct OneDnn {
 unsafe impl Send for OneDnn {}
 unsafe impl Sync for OneDnn {}
 
-/// Primitives kept at most; a serving process that sees ever new batch sizes starts over past it.
+/// Convolution shapes kept at most; a serving process that sees ever new batch sizes starts over
+/// past it (a primitive still running elsewhere lives until that call drops it).
 const MAX_PRIMITIVES: usize = 256;
 
 fn check(status: Status, what: &str) -> Result<()> {
@@ -173,6 +178,7 @@ impl OneDnn {
             memory_desc_init_by_strides: entry!("dnnl_memory_desc_init_by_strides"),
             primitive_desc_create: entry!("dnnl_primitive_desc_create"),
             primitive_desc_destroy: entry!("dnnl_primitive_desc_destroy"),
+            primitive_destroy: entry!("dnnl_primitive_destroy"),
             primitive_create: entry!("dnnl_primitive_create"),
             primitive_execute: entry!("dnnl_primitive_execute"),
             memory_create: entry!("dnnl_memory_create"),
@@ -193,7 +199,12 @@ impl OneDnn {
             unsafe { (api.engine_create)(&mut engine, ENGINE_CPU, 0) },
             "engine creation",
         )?;
-        Ok(Self { api, engine })
+        Ok(Self {
+            api,
+            engine,
+            convolutions: Mutex::default(),
+            reorders: Mutex::default(),
+        })
     }
 
     /// This thread's stream.
@@ -261,10 +272,27 @@ impl Drop for Memory {
     }
 }
 
+/// A primitive, destroyed when its last user drops it.
+struct Primitive {
+    handle: Handle,
+    api: &'static Api,
+}
+
+impl Drop for Primitive {
+    fn drop(&mut self) {
+        // SAFETY: the handle came from primitive_create and is destroyed once, unused.
+        unsafe { (self.api.primitive_destroy)(self.handle) };
+    }
+}
+
+// SAFETY: oneDNN's primitives may run on any thread and concurrently.
+unsafe impl Send for Primitive {}
+unsafe impl Sync for Primitive {}
+
 /// One of a convolution's three primitives and the layouts it chose for its operands.
 struct Pass {
-    primitive: Handle,
-    /// The operands' descriptors in the order of `ARGS` of the pass.
+    primitive: Primitive,
+    /// The operands' descriptors in the order of the pass's arguments (see [`convolve`]).
     operands: [MemoryDesc; 3],
 }
 
@@ -279,19 +307,19 @@ struct Convolution {
     output: MemoryDesc,
 }
 
-// SAFETY: as for OneDnn: primitives may run on any thread and concurrently.
-unsafe impl Send for Convolution {}
-unsafe impl Sync for Convolution {}
-
 impl OneDnn {
-    fn conv_cache(&self) -> &Mutex<HashMap<ConvShape, &'static Convolution>> {
-        static CACHE: OnceLock<Mutex<HashMap<ConvShape, &'static Convolution>>> = OnceLock::new();
-        CACHE.get_or_init(Default::default)
-    }
-
-    fn reorder_cache(&self) -> &Mutex<HashMap<Vec<u8>, usize>> {
-        static CACHE: OnceLock<Mutex<HashMap<Vec<u8>, usize>>> = OnceLock::new();
-        CACHE.get_or_init(Default::default)
+    /// A primitive from `pd`, which is destroyed here either way.
+    fn primitive(&'static self, pd: Handle, what: &str) -> Result<Primitive> {
+        let mut handle = std::ptr::null_mut();
+        // SAFETY: a valid primitive descriptor; the primitive keeps what it needs of it.
+        let built = unsafe { (self.api.primitive_create)(&mut handle, pd) };
+        // SAFETY: created by the caller, used no more.
+        unsafe { (self.api.primitive_desc_destroy)(pd) };
+        check(built, what)?;
+        Ok(Primitive {
+            handle,
+            api: &self.api,
+        })
     }
 
     /// `[a, b, c, d]` with `strides`, or in the layout the primitive picks (`strides` None) in `dtype`.
@@ -331,12 +359,17 @@ impl OneDnn {
         Ok(desc)
     }
 
-    /// The primitive of `op` (a filled-in operation descriptor) with the operand layouts it chose.
-    fn pass(&self, op: &ConvDesc, hint: Handle, queries: [i32; 3]) -> Result<(Pass, Handle)> {
-        let (mut pd, mut primitive) = (std::ptr::null_mut(), std::ptr::null_mut());
-        // SAFETY: a valid operation descriptor and out-pointers; the queried descriptors are copied
-        // out before the primitive descriptor is destroyed (by the caller, after the passes that
-        // take it as their hint).
+    /// The primitive descriptor of `op` (a filled-in operation descriptor) and the operand layouts
+    /// it chose; the caller destroys the descriptor.
+    fn descriptor(
+        &self,
+        op: &ConvDesc,
+        hint: Handle,
+        queries: [i32; 3],
+    ) -> Result<(Handle, [MemoryDesc; 3])> {
+        let mut pd = std::ptr::null_mut();
+        // SAFETY: a valid operation descriptor and out-pointer; the queried descriptors are copied
+        // out while the primitive descriptor lives.
         unsafe {
             check(
                 (self.api.primitive_desc_create)(
@@ -352,24 +385,24 @@ impl OneDnn {
                 let md = (self.api.primitive_desc_query_md)(pd, q, 0);
                 MemoryDesc((*md).0)
             });
-            check(
-                (self.api.primitive_create)(&mut primitive, pd),
-                "convolution primitive",
-            )?;
-            Ok((
-                Pass {
-                    primitive,
-                    operands,
-                },
-                pd,
-            ))
+            Ok((pd, operands))
         }
     }
 
-    fn convolution(&self, shape: ConvShape) -> Result<&'static Convolution> {
-        let mut cache = self.conv_cache().lock().expect("not poisoned");
+    /// The pass of `op` (a filled-in operation descriptor), built with `hint`.
+    fn pass(&'static self, op: &ConvDesc, hint: Handle, queries: [i32; 3]) -> Result<Pass> {
+        let (pd, operands) = self.descriptor(op, hint, queries)?;
+        let primitive = self.primitive(pd, "convolution primitive")?;
+        Ok(Pass {
+            primitive,
+            operands,
+        })
+    }
+
+    fn convolution(&'static self, shape: ConvShape) -> Result<Arc<Convolution>> {
+        let mut cache = self.convolutions.lock().expect("not poisoned");
         if let Some(c) = cache.get(&shape) {
-            return Ok(c);
+            return Ok(c.clone());
         }
         let ConvShape {
             n,
@@ -426,7 +459,8 @@ impl OneDnn {
                 "convolution descriptor",
             )?;
         }
-        let (forward, hint) = self.pass(
+        // The forward descriptor is the backward passes' hint; its primitive is built after them.
+        let (hint, forward_operands) = self.descriptor(
             &op,
             std::ptr::null_mut(),
             [QUERY_SRC_MD, QUERY_WEIGHTS_MD, QUERY_DST_MD],
@@ -449,13 +483,11 @@ impl OneDnn {
                     "convolution backward-data descriptor",
                 )?;
             }
-            let (backward_data, pd) = self.pass(
+            let backward_data = self.pass(
                 &op,
                 hint,
                 [QUERY_DIFF_DST_MD, QUERY_WEIGHTS_MD, QUERY_DIFF_SRC_MD],
             )?;
-            // SAFETY: the primitive keeps what it needs of its descriptor.
-            unsafe { (api.primitive_desc_destroy)(pd) };
             let mut op = ConvDesc([0; 5976]);
             // SAFETY: as above.
             unsafe {
@@ -474,30 +506,30 @@ impl OneDnn {
                     "convolution backward-weights descriptor",
                 )?;
             }
-            let (backward_weights, pd) = self.pass(
+            let backward_weights = self.pass(
                 &op,
                 hint,
                 [QUERY_SRC_MD, QUERY_DIFF_DST_MD, QUERY_DIFF_WEIGHTS_MD],
             )?;
-            // SAFETY: as above.
-            unsafe { (api.primitive_desc_destroy)(pd) };
             Ok::<_, Error>((backward_data, backward_weights))
         })();
-        // SAFETY: the forward primitive descriptor was only needed as the backward passes' hint.
-        unsafe { (api.primitive_desc_destroy)(hint) };
+        let forward = Pass {
+            primitive: self.primitive(hint, "convolution primitive")?,
+            operands: forward_operands,
+        };
         let (backward_data, backward_weights) = built?;
         if cache.len() >= MAX_PRIMITIVES {
             cache.clear();
         }
-        let conv: &'static Convolution = Box::leak(Box::new(Convolution {
+        let conv = Arc::new(Convolution {
             forward,
             backward_data,
             backward_weights,
             image,
             weight,
             output,
-        }));
-        cache.insert(shape, conv);
+        });
+        cache.insert(shape, conv.clone());
         Ok(conv)
     }
 
@@ -535,7 +567,7 @@ impl OneDnn {
     /// Copies `from` into `to`, converting layout and type, with a reorder primitive built once per pair
     /// of layouts.
     fn reorder_into(
-        &self,
+        &'static self,
         from: &Memory,
         from_desc: &MemoryDesc,
         to: &Memory,
@@ -543,14 +575,14 @@ impl OneDnn {
     ) -> Result<()> {
         let key = [&from_desc.0[..], &to_desc.0[..]].concat();
         let primitive = {
-            let mut cache = self.reorder_cache().lock().expect("not poisoned");
+            let mut cache = self.reorders.lock().expect("not poisoned");
             match cache.get(&key) {
-                Some(&p) => p as Handle,
+                Some(p) => p.clone(),
                 None => {
-                    let (mut pd, mut p) = (std::ptr::null_mut(), std::ptr::null_mut());
-                    // SAFETY: valid descriptors and out-pointers.
-                    unsafe {
-                        check(
+                    let mut pd = std::ptr::null_mut();
+                    // SAFETY: valid descriptors and out-pointer.
+                    check(
+                        unsafe {
                             (self.api.reorder_primitive_desc_create)(
                                 &mut pd,
                                 from_desc,
@@ -558,25 +590,23 @@ impl OneDnn {
                                 to_desc,
                                 self.engine,
                                 std::ptr::null_mut(),
-                            ),
-                            "reorder descriptor",
-                        )?;
-                        let built = (self.api.primitive_create)(&mut p, pd);
-                        (self.api.primitive_desc_destroy)(pd);
-                        check(built, "reorder")?;
-                    }
+                            )
+                        },
+                        "reorder descriptor",
+                    )?;
+                    let p = Arc::new(self.primitive(pd, "reorder")?);
                     if cache.len() >= 4 * MAX_PRIMITIVES {
                         cache.clear();
                     }
-                    cache.insert(key, p as usize);
+                    cache.insert(key, p.clone());
                     p
                 }
             }
         };
-        self.run(primitive, &[(ARG_FROM, from), (ARG_TO, to)])
+        self.run(&primitive, &[(ARG_FROM, from), (ARG_TO, to)])
     }
 
-    fn run(&self, primitive: Handle, args: &[(i32, &Memory)]) -> Result<()> {
+    fn run(&self, primitive: &Primitive, args: &[(i32, &Memory)]) -> Result<()> {
         let args: Vec<ExecArg> = args
             .iter()
             .map(|&(arg, m)| ExecArg {
@@ -588,7 +618,12 @@ impl OneDnn {
         // SAFETY: the primitive and the memory objects are alive; the stream is this thread's.
         unsafe {
             check(
-                (self.api.primitive_execute)(primitive, stream, args.len() as i32, args.as_ptr()),
+                (self.api.primitive_execute)(
+                    primitive.handle,
+                    stream,
+                    args.len() as i32,
+                    args.as_ptr(),
+                ),
                 "convolution",
             )?;
             check((self.api.stream_wait)(stream), "stream wait")
@@ -615,13 +650,13 @@ impl OneDnn {
         let target = self.memory(plain[2], Some(out.as_mut_ptr().cast()))?;
         if pass.operands[2].0 == plain[2].0 {
             self.run(
-                pass.primitive,
+                &pass.primitive,
                 &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &target)],
             )?;
         } else {
             let result = self.memory(&pass.operands[2], None)?;
             self.run(
-                pass.primitive,
+                &pass.primitive,
                 &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &result)],
             )?;
             drop(ins);
