@@ -54,6 +54,9 @@ pub struct TrainConfig {
     /// The paired-branch difference loss (off by default; not in the paper).
     #[serde(default)]
     pub pairs: PairLoss,
+    /// The sparse long-horizon prediction loss (off by default; not in the paper).
+    #[serde(default)]
+    pub long_prediction: LongPrediction,
     /// The convolutions: f32, or bf16 on oneDNN's convolutions (f32 by default).
     #[serde(default)]
     pub precision: crate::model::conv::Precision,
@@ -88,6 +91,32 @@ impl Default for PairLoss {
             batch: 8,
             steps: 30,
             in_windows: true,
+        }
+    }
+}
+
+/// `weight · mean_k (α1 ‖ẑ_k − φ(x_k)‖² + α3 ‖ψ(ẑ_k) − x_k‖²)` over `windows` train windows of `steps`
+/// steps each, rolled out open loop from their first state with the recorded controls: the
+/// linearity (eq. 10) and prediction (eq. 13) terms at `frames` steps k drawn afresh every step, one
+/// in each of `frames` equal stretches of 1..=steps. The window losses see p_l, p_p ≈ 10–20 steps;
+/// this reaches the horizon a controller plans over for the price of `frames` encodes and decodes per
+/// window instead of `steps`. 0 weight: off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LongPrediction {
+    pub weight: f64,
+    pub windows: usize,
+    pub steps: usize,
+    pub frames: usize,
+}
+
+impl Default for LongPrediction {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            windows: 8,
+            steps: 120,
+            frames: 8,
         }
     }
 }
@@ -246,6 +275,7 @@ fn base_train() -> TrainConfig {
         plateau: Plateau::default(),
         growth: GrowthPenalty::default(),
         pairs: PairLoss::default(),
+        long_prediction: LongPrediction::default(),
         long_validation: LongValidation::default(),
         precision: Default::default(),
     }
@@ -415,6 +445,19 @@ impl Config {
             return Err(format!(
                 "train.pairs.batch and train.pairs.steps must be at least 1, got {} and {}",
                 pl.batch, pl.steps
+            ));
+        }
+        let lp = &t.long_prediction;
+        if !(lp.weight.is_finite() && lp.weight >= 0.0) {
+            return Err(format!(
+                "train.long_prediction.weight must be non-negative, got {}",
+                lp.weight
+            ));
+        }
+        if lp.windows == 0 || lp.frames == 0 || lp.frames > lp.steps {
+            return Err(format!(
+                "train.long_prediction needs windows ≥ 1 and 1 ≤ frames ≤ steps, got windows {}, frames {}, steps {}",
+                lp.windows, lp.frames, lp.steps
             ));
         }
         Ok(())

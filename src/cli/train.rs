@@ -123,6 +123,21 @@ pub struct TrainArgs {
     /// only the controller's data, and the branches only the pair loss.
     #[arg(long, conflicts_with = "resume")]
     pub no_pair_windows: bool,
+    /// Weight of the sparse long-horizon prediction loss: windows rolled out open loop over
+    /// --long-pred-steps steps and scored (latent and image, as the linearity and prediction losses
+    /// score theirs) at --long-pred-frames steps drawn across the horizon at every training step, so
+    /// that training sees the horizons a controller plans over (0 = off, the paper's loss; try 1).
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_weight: Option<f64>,
+    /// Horizon of the long prediction loss [default: 120].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_steps: Option<usize>,
+    /// Steps of each long rollout that are scored (each one encode and one decode per window) [default: 8].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_frames: Option<usize>,
+    /// Windows of the long prediction loss per training step [default: 8].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_windows: Option<usize>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -195,6 +210,10 @@ impl TrainArgs {
         set!(t.pairs.weight, self.pair_weight);
         set!(t.pairs.batch, self.pair_batch);
         set!(t.pairs.steps, self.pair_steps);
+        set!(t.long_prediction.weight, self.long_pred_weight);
+        set!(t.long_prediction.steps, self.long_pred_steps);
+        set!(t.long_prediction.frames, self.long_pred_frames);
+        set!(t.long_prediction.windows, self.long_pred_windows);
         if self.no_pair_windows {
             t.pairs.in_windows = false;
         }

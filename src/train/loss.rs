@@ -208,6 +208,64 @@ pub fn pair_difference(model: &Cknet, plus: &Batch, minus: &Batch) -> Result<Ten
     (difference(&traj)? - truth)?.sqr()?.mean_all()? / (power + 1e-12)?
 }
 
+/// The two parts of [`crate::config::LongPrediction`], unweighted.
+pub struct LongTerms {
+    /// Mean ‖ẑ_k − φ(x_k)‖² over the picked steps (eq. 10's error, at long horizons).
+    pub latent: Tensor,
+    /// Mean ‖ψ(ẑ_k) − x_k‖² per pixel over the picked steps (eq. 13's error).
+    pub image: Tensor,
+}
+
+/// `picks` steps (each in 1..=steps of the windows in `batch`, `[B, steps + c, H, W]`): one open-loop
+/// rollout from every window's first state, scored at those steps only against the encoded and the
+/// true states. One encoder pass covers the starts and the targets.
+pub fn long_prediction(model: &Cknet, batch: &Batch, picks: &[usize]) -> Result<LongTerms> {
+    let m = &model.config;
+    let (b, frames, _, _) = batch.frames.dims4()?;
+    let steps = frames - m.stack;
+    let k = picks.len();
+    let starts = stacked_states(&batch.frames, 1, m.stack)?;
+    let picked = picked_states(&batch.frames, picks, m.stack)?;
+    let phi = model.encode_cm(&Tensor::cat(&[&starts, &picked], 1)?)?.mean;
+    let traj = model.rollout(&phi.narrow(0, 0, b)?, batch.controls.as_ref(), steps)?;
+    let index = Tensor::new(
+        picks.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+        phi.device(),
+    )?;
+    let predicted = traj.index_select(&index, 1)?.reshape((b * k, m.latent))?;
+    let latent = (&predicted - phi.narrow(0, b, b * k)?)?.sqr()?.mean_all()?;
+    let decoded = model.decode_cm(&predicted)?;
+    let target = picked.narrow(0, m.stack - m.out_channels, m.out_channels)?;
+    let image = (decoded - target)?.sqr()?.mean_all()?;
+    Ok(LongTerms { latent, image })
+}
+
+/// Stacked states `x_i` for i in `picks` of every window, channel-major: `[c, B·picks, H, W]`.
+fn picked_states(frames: &Tensor, picks: &[usize], stack: usize) -> Result<Tensor> {
+    let (b, _, h, w) = frames.dims4()?;
+    let channels: Vec<Tensor> = (0..stack)
+        .map(|j| {
+            let index: Vec<u32> = picks.iter().map(|&i| (i + j) as u32).collect();
+            let index = Tensor::new(index, frames.device())?;
+            frames
+                .index_select(&index, 1)?
+                .reshape((b * picks.len(), h, w))
+        })
+        .collect::<Result<_>>()?;
+    Tensor::stack(&channels, 0)
+}
+
+/// `count` steps of 1..=`steps`, one drawn uniformly from each of `count` equal stretches (the last
+/// stretches take the remainder), so that every horizon is scored at every training step.
+pub fn stratified_steps(rng: &mut impl rand::Rng, steps: usize, count: usize) -> Vec<usize> {
+    (0..count)
+        .map(|i| {
+            let (lo, hi) = (i * steps / count, (i + 1) * steps / count);
+            1 + rng.random_range(lo..hi)
+        })
+        .collect()
+}
+
 /// Power iterations for σ(M); a few suffice since only the penalty's direction matters.
 const POWER_ITERATIONS: usize = 12;
 
@@ -277,6 +335,53 @@ mod tests {
         let grads = g.backward().unwrap();
         let da = grads.get(v.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
         assert!(da[0][0] > 0.0, "{da:?}");
+    }
+
+    #[test]
+    fn the_long_prediction_at_every_step_is_the_unweighted_window_losses() {
+        use crate::config::Preset;
+        use rand::SeedableRng;
+        let dev = candle_core::Device::Cpu;
+        let mut c = Preset::Tiny.config();
+        let t = &mut c.train;
+        let steps = 6;
+        (t.recon_steps, t.linear_steps, t.pred_steps) = (2, steps, steps);
+        (t.tau_linear, t.tau_pred) = (0.0, 0.0);
+        let m = &c.model;
+        let (_, model) = crate::model::init::fresh_model(m, 3, &dev).unwrap();
+        let b = 3;
+        let frames =
+            Tensor::rand(0f32, 1.0, (b, steps + m.stack, m.height, m.width), &dev).unwrap();
+        let controls = (m.controls > 0)
+            .then(|| Tensor::randn(0f32, 1.0, (b, steps, m.controls), &dev).unwrap());
+        let batch = Batch { frames, controls };
+        let window = losses(&model, &batch, None, &c.train, &[]).unwrap();
+        let every: Vec<usize> = (1..=steps).collect();
+        let long = long_prediction(&model, &batch, &every).unwrap();
+        let close = |a: &Tensor, b: &Tensor| {
+            let (a, b) = (a.to_scalar::<f32>().unwrap(), b.to_scalar::<f32>().unwrap());
+            assert!(a > 0.0 && (a - b).abs() <= 1e-5 * b.abs(), "{a} vs {b}");
+        };
+        // With τ = 0 the window losses are the plain means over steps 1..=p_l (p_p).
+        close(&long.latent, &window.linear);
+        close(&long.image, &window.pred);
+        // A subset of the steps scores those steps alone: step 1 is the one-step error.
+        let one = long_prediction(&model, &batch, &[1]).unwrap();
+        let mut first = c.train.clone();
+        (first.linear_steps, first.pred_steps) = (1, 1);
+        let window1 = losses(&model, &batch, None, &first, &[]).unwrap();
+        close(&one.latent, &window1.linear);
+        close(&one.image, &window1.pred);
+
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for _ in 0..50 {
+            let picks = stratified_steps(&mut rng, 120, 8);
+            assert_eq!(picks.len(), 8);
+            for (i, &k) in picks.iter().enumerate() {
+                assert!((i * 15 + 1..=(i + 1) * 15).contains(&k), "{picks:?}");
+            }
+        }
+        assert_eq!(stratified_steps(&mut rng, 3, 3), vec![1, 2, 3]);
     }
 
     #[test]

@@ -102,6 +102,10 @@ pub struct StepMetrics {
     /// The paired-branch difference loss (unweighted), when `train.pairs` is on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pair: Option<f32>,
+    /// The long prediction loss (α1 latent + α3 image, before its weight), when
+    /// `train.long_prediction` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub long_prediction: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,

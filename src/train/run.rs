@@ -2,7 +2,7 @@
 //! another's weights; it steps, validates, logs and saves. [`super::train`] is the loop around it.
 
 use super::long_val::LongValidator;
-use super::loss::{losses, pair_difference, Batch};
+use super::loss::{long_prediction, losses, pair_difference, stratified_steps, Batch};
 use super::optim::Adam;
 use super::schedule::{learning_rate, PlateauState, Verdict};
 use super::{
@@ -32,6 +32,8 @@ pub(super) struct Run {
     train: Sampler,
     /// The paired branches of the train split, when the pair loss is on.
     pairs: Option<PairSampler>,
+    /// Windows of `train.long_prediction.steps` steps, when the long prediction loss is on.
+    long_windows: Option<Sampler>,
     val_batches: Vec<Batch>,
     long_validator: Option<LongValidator>,
     /// Every step's metrics so far, for the curves.
@@ -85,6 +87,18 @@ impl Run {
                 PairSampler::new(data, t.pairs.steps, &config.model, &device)
             })
             .transpose()?;
+        let long_windows = (t.long_prediction.weight > 0.0)
+            .then(|| {
+                let data = Dataset::open_split(&opts.data, Split::Train)?;
+                Sampler::with_pairs(
+                    data,
+                    t.long_prediction.steps,
+                    &config.model,
+                    &device,
+                    t.pairs.in_windows,
+                )
+            })
+            .transpose()?;
         let val_batches =
             val.fixed_batches(t.seed ^ 0x005E_ED0F_7A11, t.val_batches, t.batch_size)?;
         let long_validator = (t.long_validation.steps > 0)
@@ -108,6 +122,7 @@ impl Run {
             },
             train,
             pairs,
+            long_windows,
             val_batches,
             long_validator,
             history: Vec::new(),
@@ -243,10 +258,26 @@ impl Run {
                 Ok::<_, Error>(pair_difference(&self.trainee.model, &plus, &minus)?)
             })
             .transpose()?;
-        let objective = match &pair {
-            Some(d) => (&l.total + d.affine(t.pairs.weight, 0.0)?)?,
-            None => l.total.clone(),
-        };
+        // Drawn after the pairs, so that runs without it keep their batches and pairs.
+        let long = self
+            .long_windows
+            .as_ref()
+            .map(|windows| {
+                let lp = &t.long_prediction;
+                let batch = windows.batch(&windows.random_windows(&mut rng, lp.windows))?;
+                let picks = stratified_steps(&mut rng, lp.steps, lp.frames);
+                let terms = long_prediction(&self.trainee.model, &batch, &picks)?;
+                let [a1, _, a3, _] = t.alpha;
+                Ok::<_, Error>((terms.latent.affine(a1, 0.0)? + terms.image.affine(a3, 0.0)?)?)
+            })
+            .transpose()?;
+        let mut objective = l.total.clone();
+        if let Some(d) = &pair {
+            objective = (&objective + d.affine(t.pairs.weight, 0.0)?)?;
+        }
+        if let Some(g) = &long {
+            objective = (&objective + g.affine(t.long_prediction.weight, 0.0)?)?;
+        }
         let scalar = |x: &Tensor| x.to_scalar::<f32>();
         let (linear, recon, pred, l2, total) = (
             scalar(&l.linear)?,
@@ -256,11 +287,13 @@ impl Run {
             scalar(&objective)?,
         );
         let pair = pair.as_ref().map(scalar).transpose()?;
+        let long_prediction = long.as_ref().map(scalar).transpose()?;
         for (term, value) in [
             ("linearity", linear),
             ("reconstruction", recon),
             ("prediction", pred),
             ("pair difference", pair.unwrap_or(0.0)),
+            ("long prediction", long_prediction.unwrap_or(0.0)),
             ("total", total),
         ] {
             if !value.is_finite() {
@@ -289,6 +322,7 @@ impl Run {
             kl: l.kl.as_ref().map(scalar).transpose()?,
             growth: l.growth.as_ref().map(scalar).transpose()?,
             pair,
+            long_prediction,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,
