@@ -37,6 +37,7 @@ fn rss_mib() -> (f64, f64) {
 
 struct Harness {
     model: Arc<Inference>,
+    addr: std::net::SocketAddr,
     channel: Channel,
     stop: tokio::sync::oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
@@ -55,46 +56,54 @@ async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -
     let server = tokio::spawn(serve(models, options, listener, async {
         let _ = rx.await;
     }));
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
-        .tcp_nodelay(true)
-        .connect()
-        .await?;
+    let channel = connect(addr).await?;
     Ok(Harness {
         model,
+        addr,
         channel,
         stop,
         server,
     })
 }
 
-impl Harness {
-    fn predict_request(
-        &self,
-        candidates: usize,
-        horizon: usize,
-        frames: bool,
-    ) -> pb::PredictRequest {
-        let (l, n) = (self.model.latent(), self.model.controls());
-        let controls: Vec<f32> = (0..candidates * horizon * n)
-            .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
-            .collect();
-        pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(convert::tensor(
-                &[l],
-                &vec![0.05; l],
-            ))),
-            horizon: horizon as u32,
-            controls: (n > 0).then(|| convert::tensor(&[candidates, horizon, n], &controls)),
-            frame_selection: if frames {
-                pb::FrameSelection::Every as i32
-            } else {
-                pb::FrameSelection::None as i32
-            },
-            frame_stride: 1,
-            ..Default::default()
-        }
-    }
+async fn connect(addr: std::net::SocketAddr) -> Result<Channel> {
+    Ok(
+        tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
+            .tcp_nodelay(true)
+            .connect()
+            .await?,
+    )
+}
 
+/// A Predict from a fixed latent with `candidates` control sequences of `horizon` steps.
+fn predict_request(
+    model: &Inference,
+    candidates: usize,
+    horizon: usize,
+    frames: bool,
+) -> pb::PredictRequest {
+    let (l, n) = (model.latent(), model.controls());
+    let controls: Vec<f32> = (0..candidates * horizon * n)
+        .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
+        .collect();
+    pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(convert::tensor(
+            &[l],
+            &vec![0.05; l],
+        ))),
+        horizon: horizon as u32,
+        controls: (n > 0).then(|| convert::tensor(&[candidates, horizon, n], &controls)),
+        frame_selection: if frames {
+            pb::FrameSelection::Every as i32
+        } else {
+            pb::FrameSelection::None as i32
+        },
+        frame_stride: 1,
+        ..Default::default()
+    }
+}
+
+impl Harness {
     async fn stop(self) -> Result<()> {
         let _ = self.stop.send(());
         self.server.await??;
@@ -131,64 +140,92 @@ fn print_latencies(what: &str, t: &[f64]) {
     );
 }
 
-pub fn serve_latency(model_path: &Path, calls: usize, precision: Precision) -> Result<()> {
+pub fn serve_latency(
+    model_path: &Path,
+    calls: usize,
+    precision: Precision,
+    only: Option<&str>,
+) -> Result<()> {
+    // The daemon's runtime, as `cknet serve` builds it; the client gets its own single-threaded
+    // runtime on another thread, as a controller in its own process would have, so that its tasks
+    // neither queue behind the daemon's nor hop between the daemon's workers.
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    rt.block_on(async {
-        let h = start(model_path, ServeOptions::default(), precision).await?;
-        // The floor: a health check crosses the same transport, layers and runtime with no work.
-        let health = tonic_health::pb::health_client::HealthClient::new(h.channel.clone());
-        let t = latencies(calls, || {
-            let mut health = health.clone();
+    let h = rt.block_on(start(model_path, ServeOptions::default(), precision))?;
+    let (addr, model, only) = (h.addr, h.model.clone(), only.map(str::to_owned));
+    let client = std::thread::spawn(move || -> Result<()> {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?
+            .block_on(measure(addr, &model, calls, only.as_deref()))
+    });
+    let measured = client.join().expect("the bench client panicked");
+    rt.block_on(h.stop())?;
+    measured
+}
+
+async fn measure(
+    addr: std::net::SocketAddr,
+    model: &Inference,
+    calls: usize,
+    only: Option<&str>,
+) -> Result<()> {
+    let channel = connect(addr).await?;
+    // The floor: a health check crosses the same transport, layers and runtime with no work.
+    let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let t = latencies(calls, || {
+        let mut health = health.clone();
+        async move {
+            health
+                .check(tonic_health::pb::HealthCheckRequest::default())
+                .await?;
+            Ok(())
+        }
+    })
+    .await?;
+    print_latencies("transport floor (grpc.health.v1 Check)", &t);
+    let client = CknetClient::new(channel);
+    let cases = [
+        (
+            "latent-only h=120, K=1",
+            predict_request(model, 1, 120, false),
+            calls,
+        ),
+        (
+            "latent-only h=120, K=64",
+            predict_request(model, 64, 120, false),
+            calls,
+        ),
+        (
+            "latent-only h=120, K=64, f16 latents",
+            pb::PredictRequest {
+                latent_dtype: pb::Dtype::F16 as i32,
+                ..predict_request(model, 64, 120, false)
+            },
+            calls,
+        ),
+        (
+            "h=120 with 120 decoded frames, K=1",
+            predict_request(model, 1, 120, true),
+            (calls / 20).max(10),
+        ),
+    ];
+    for (name, request, n) in cases {
+        if only.is_some_and(|o| !name.contains(o)) {
+            continue;
+        }
+        let t = latencies(n, || {
+            let (mut client, request) = (client.clone(), request.clone());
             async move {
-                health
-                    .check(tonic_health::pb::HealthCheckRequest::default())
-                    .await?;
+                client.predict(request).await?;
                 Ok(())
             }
         })
         .await?;
-        print_latencies("transport floor (grpc.health.v1 Check)", &t);
-        let client = CknetClient::new(h.channel.clone());
-        let cases = [
-            (
-                "latent-only h=120, K=1",
-                h.predict_request(1, 120, false),
-                calls,
-            ),
-            (
-                "latent-only h=120, K=64",
-                h.predict_request(64, 120, false),
-                calls,
-            ),
-            (
-                "latent-only h=120, K=64, f16 latents",
-                pb::PredictRequest {
-                    latent_dtype: pb::Dtype::F16 as i32,
-                    ..h.predict_request(64, 120, false)
-                },
-                calls,
-            ),
-            (
-                "h=120 with 120 decoded frames, K=1",
-                h.predict_request(1, 120, true),
-                (calls / 20).max(10),
-            ),
-        ];
-        for (name, request, n) in cases {
-            let t = latencies(n, || {
-                let (mut client, request) = (client.clone(), request.clone());
-                async move {
-                    client.predict(request).await?;
-                    Ok(())
-                }
-            })
-            .await?;
-            print_latencies(&format!("{} {name}", h.model.config.name), &t);
-        }
-        h.stop().await
-    })
+        print_latencies(&format!("{} {name}", model.config.name), &t);
+    }
+    Ok(())
 }
 
 /// Mixed traffic from `clients` concurrent clients for `seconds`.
@@ -224,9 +261,9 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
                 let encode = encode.clone();
                 tokio::spawn(async move {
                     let mut client = CknetClient::new(h.channel.clone());
-                    let latent = h.predict_request(1, 120, false);
-                    let batch = h.predict_request(64, 120, false);
-                    let frames = h.predict_request(1, 30, true);
+                    let latent = predict_request(&h.model, 1, 120, false);
+                    let batch = predict_request(&h.model, 64, 120, false);
+                    let frames = predict_request(&h.model, 1, 30, true);
                     let mut samples: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
                     let (mut shed, mut errors) = (0usize, Vec::new());
                     let mut k = i;

@@ -73,6 +73,10 @@ pub enum BenchCommand {
         /// --precision`).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
+        /// Time only the Predict cases whose name contains this, e.g. "K=1" or "frames" (the
+        /// transport floor always runs) [default: all].
+        #[arg(long)]
+        only: Option<String>,
     },
     /// Mixed load from many concurrent clients against an in-process daemon.
     Load {
@@ -106,7 +110,13 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             model,
             calls,
             precision,
-        } => bench::rpc::serve_latency(&model.unwrap_or_else(default_model), calls, precision),
+            only,
+        } => bench::rpc::serve_latency(
+            &model.unwrap_or_else(default_model),
+            calls,
+            precision,
+            only.as_deref(),
+        ),
         BenchCommand::Load {
             model,
             clients,

@@ -58,8 +58,12 @@ pub fn rollout_f32(
         k * horizon * n,
         "controls must be [K, h, n]"
     );
+    let (at, bt) = (transpose(a, l, l), transpose(b, l, n));
+    if let Some(out) = super::rollout_simd::rollout(&at, &bt, l, n, z0, controls, horizon) {
+        return out;
+    }
     if k < GEMM_MIN_CANDIDATES {
-        return rollout_axpy(a, b, l, n, z0, controls, horizon);
+        return rollout_axpy(&at, &bt, l, n, z0, controls, horizon);
     }
     let row = ((horizon + 1) * l) as isize;
     let mut out = vec![0f32; k * (horizon + 1) * l];
@@ -115,9 +119,10 @@ pub fn rollout_f32(
     out
 }
 
+/// `at` = Aᵀ, `bt` = Bᵀ.
 fn rollout_axpy(
-    a: &[f32],
-    b: &[f32],
+    at: &[f32],
+    bt: &[f32],
     l: usize,
     n: usize,
     z0: &[f32],
@@ -125,8 +130,6 @@ fn rollout_axpy(
     horizon: usize,
 ) -> Vec<f32> {
     let k = z0.len() / l;
-    let at = transpose(a, l, l);
-    let bt = transpose(b, l, n);
     let mut out = vec![0f32; k * (horizon + 1) * l];
     for c in 0..k {
         let traj = &mut out[c * (horizon + 1) * l..(c + 1) * (horizon + 1) * l];
@@ -153,7 +156,7 @@ fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
     }
 }
 
-fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+pub(super) fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     let mut t = vec![0f32; m.len()];
     for r in 0..rows {
         for c in 0..cols {

@@ -9,6 +9,7 @@ pub mod fused;
 pub mod init;
 pub mod koopman;
 pub mod onednn;
+mod rollout_simd;
 
 pub use config::{EncoderKind, LatentActivation, ModelConfig};
 

@@ -930,6 +930,12 @@ pub fn predict_stream_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
 
 /// Refuses results that left f32's range: finite inputs (e.g. latents of 3e38) can overflow.
 pub fn finite_result(values: &[f32], field: &str) -> Result<()> {
+    // Whole chunks without an early exit vectorise (a 64 × 120-step reply is 250 000 values); the
+    // position is looked for only when there is something to report.
+    let finite = |chunk: &[f32]| chunk.iter().fold(true, |ok, v| ok & v.is_finite());
+    if values.chunks(256).all(finite) {
+        return Ok(());
+    }
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
         Some(i) => Err(ServeError::invalid(

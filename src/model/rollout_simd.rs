@@ -1,0 +1,300 @@
+//! Register-blocked latent rollouts for the daemon's latent-only Predict, for latent sizes known at
+//! compile time (16, 32, 64 on AVX-512; 8, 16, 32 on AVX2). The latent of a step lives in registers: `z_{i+1} = Σ_j z_i[j] Aᵀ_j +
+//! Σ_j u_i[j] Bᵀ_j`, a broadcast and one fused multiply-add per register and j, with four
+//! independent accumulators in flight (four candidates, or one candidate's four partial sums) to hide
+//! the FMA latency. At L = 32, n = 1, h = 120 on AVX-512 one candidate took 7.7 µs against the generic
+//! axpy loop's 22.5 µs, and 64 candidates 162 µs against the gemm's 268 µs (best of 2000, same
+//! minutes). Other sizes and CPUs without AVX2 + FMA take the generic code.
+
+/// Accumulators in flight: candidates advanced together, or one candidate's partial sums over j.
+const GROUP: usize = 4;
+
+/// `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`, or `None` where no kernel fits (the caller
+/// takes the generic code). `at` is Aᵀ row-major (row j is A's column j), `bt` Bᵀ `[n, L]`.
+pub fn rollout(
+    at: &[f32],
+    bt: &[f32],
+    l: usize,
+    n: usize,
+    z0: &[f32],
+    controls: &[f32],
+    horizon: usize,
+) -> Option<Vec<f32>> {
+    let cols = [at, bt].concat();
+    let args = Args {
+        cols: &cols,
+        l,
+        n,
+        z0,
+        controls,
+        horizon,
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        let avx2 = std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma");
+        // SAFETY (each arm): the CPU has the features the variant is compiled for, and `args`' slices
+        // have the sizes the kernels index (asserted by the caller, `rollout_f32`).
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            match l {
+                16 => return Some(unsafe { x86::avx512::<1>(&args) }),
+                32 => return Some(unsafe { x86::avx512::<2>(&args) }),
+                64 => return Some(unsafe { x86::avx512::<4>(&args) }),
+                _ => {}
+            }
+        }
+        if avx2 {
+            match l {
+                8 => return Some(unsafe { x86::avx2::<1>(&args) }),
+                16 => return Some(unsafe { x86::avx2::<2>(&args) }),
+                32 => return Some(unsafe { x86::avx2::<4>(&args) }),
+                _ => {}
+            }
+        }
+    }
+    let _ = args;
+    None
+}
+
+#[allow(dead_code)] // every field is read on x86_64 only
+struct Args<'a> {
+    /// `[Aᵀ; Bᵀ]`, `[L + n, L]` row-major.
+    cols: &'a [f32],
+    l: usize,
+    n: usize,
+    z0: &'a [f32],
+    controls: &'a [f32],
+    horizon: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Args, GROUP};
+    use std::arch::x86_64::*;
+
+    /// One kernel per instruction set: `V` registers of `$width` lanes hold a latent (L = V · width).
+    macro_rules! kernel {
+        ($name:ident, $features:literal, $vec:ty, $width:literal, $zero:ident, $set1:ident,
+         $loadu:ident, $storeu:ident, $fmadd:ident, $add:ident) => {
+            #[target_feature(enable = $features)]
+            pub unsafe fn $name<const V: usize>(args: &Args) -> Vec<f32> {
+                // Dereferencing the trajectory pointer and the loads and stores need `unsafe`.
+                unsafe {
+                    let &Args {
+                        cols,
+                        l,
+                        n,
+                        z0,
+                        controls,
+                        horizon,
+                    } = args;
+                    debug_assert_eq!(l, V * $width);
+                    debug_assert_eq!(cols.len(), (l + n) * l);
+                    let k = z0.len() / l;
+                    let traj = (horizon + 1) * l;
+                    let mut out = vec![0f32; k * traj];
+                    for c in 0..k {
+                        out[c * traj..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+                    }
+                    let o = out.as_mut_ptr();
+                    // Rows j < L of [Aᵀ; Bᵀ] are scaled by z_i[j] (read back from the trajectory),
+                    // the others by u_i[j − L] (a branch per row of columns, not per element).
+                    let mut c = 0;
+                    // GROUP candidates at once: GROUP · V independent accumulators.
+                    while c + GROUP <= k {
+                        for i in 0..horizon {
+                            let mut acc = [[$zero(); V]; GROUP];
+                            for j in 0..l + n {
+                                let row = cols.as_ptr().add(j * l);
+                                let mut col = [$zero(); V];
+                                for v in 0..V {
+                                    col[v] = $loadu(row.add(v * $width));
+                                }
+                                let mut s = [$zero(); GROUP];
+                                if j < l {
+                                    for g in 0..GROUP {
+                                        s[g] = $set1(*o.add((c + g) * traj + i * l + j));
+                                    }
+                                } else {
+                                    for g in 0..GROUP {
+                                        s[g] = $set1(controls[((c + g) * horizon + i) * n + j - l]);
+                                    }
+                                }
+                                for g in 0..GROUP {
+                                    for v in 0..V {
+                                        acc[g][v] = $fmadd(s[g], col[v], acc[g][v]);
+                                    }
+                                }
+                            }
+                            for (g, a) in acc.iter().enumerate() {
+                                let dst = o.add((c + g) * traj + (i + 1) * l);
+                                for v in 0..V {
+                                    $storeu(dst.add(v * $width), a[v]);
+                                }
+                            }
+                        }
+                        c += GROUP;
+                    }
+                    // The rest one at a time, its sum over j split GROUP ways.
+                    for c in c..k {
+                        for i in 0..horizon {
+                            let mut part = [[$zero(); V]; GROUP];
+                            let z = o.add(c * traj + i * l) as *const f32;
+                            let u = &controls[(c * horizon + i) * n..][..n];
+                            for j in 0..l + n {
+                                let row = cols.as_ptr().add(j * l);
+                                let s = $set1(if j < l { *z.add(j) } else { u[j - l] });
+                                let a = &mut part[j % GROUP];
+                                for v in 0..V {
+                                    a[v] = $fmadd(s, $loadu(row.add(v * $width)), a[v]);
+                                }
+                            }
+                            let dst = o.add(c * traj + (i + 1) * l);
+                            for v in 0..V {
+                                let sum = $add(
+                                    $add(part[0][v], part[1][v]),
+                                    $add(part[2][v], part[3][v]),
+                                );
+                                $storeu(dst.add(v * $width), sum);
+                            }
+                        }
+                    }
+                    out
+                }
+            }
+        };
+    }
+
+    kernel!(
+        avx512,
+        "avx512f",
+        __m512,
+        16,
+        _mm512_setzero_ps,
+        _mm512_set1_ps,
+        _mm512_loadu_ps,
+        _mm512_storeu_ps,
+        _mm512_fmadd_ps,
+        _mm512_add_ps
+    );
+    kernel!(
+        avx2,
+        "avx2,fma",
+        __m256,
+        8,
+        _mm256_setzero_ps,
+        _mm256_set1_ps,
+        _mm256_loadu_ps,
+        _mm256_storeu_ps,
+        _mm256_fmadd_ps,
+        _mm256_add_ps
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    /// The rollout in f64, term by term.
+    fn reference(
+        a: &[f32],
+        b: &[f32],
+        l: usize,
+        n: usize,
+        z0: &[f32],
+        u: &[f32],
+        h: usize,
+    ) -> Vec<f64> {
+        let k = z0.len() / l;
+        let mut out = Vec::with_capacity(k * (h + 1) * l);
+        for c in 0..k {
+            let mut z: Vec<f64> = z0[c * l..(c + 1) * l].iter().map(|&v| v as f64).collect();
+            out.extend(&z);
+            for i in 0..h {
+                z = (0..l)
+                    .map(|r| {
+                        let az: f64 = (0..l).map(|j| a[r * l + j] as f64 * z[j]).sum();
+                        let bu: f64 = (0..n)
+                            .map(|j| b[r * n + j] as f64 * u[(c * h + i) * n + j] as f64)
+                            .sum();
+                        az + bu
+                    })
+                    .collect();
+                out.extend(&z);
+            }
+        }
+        out
+    }
+
+    /// The AVX2 kernel of `args.l`, where the CPU has AVX2 (the dispatch prefers AVX-512's).
+    fn avx2(args: &super::Args) -> Option<Vec<f32>> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the features are there; the slices have the sizes of `l`, `n`, K and h.
+            return match args.l {
+                8 => Some(unsafe { super::x86::avx2::<1>(args) }),
+                16 => Some(unsafe { super::x86::avx2::<2>(args) }),
+                32 => Some(unsafe { super::x86::avx2::<4>(args) }),
+                _ => None,
+            };
+        }
+        let _ = args;
+        None
+    }
+
+    #[test]
+    fn every_kernel_rolls_out_as_the_f64_reference() {
+        let value = |i: usize, scale: f32| ((i * 7919 % 101) as f32 / 101.0 - 0.5) * scale;
+        let mut checked = 0;
+        for l in [8, 16, 32, 64] {
+            // A stable A (a scaled near-identity with small couplings), so 40 steps stay in range.
+            let a: Vec<f32> = (0..l * l)
+                .map(|i| {
+                    if i / l == i % l {
+                        0.97
+                    } else {
+                        value(i, 0.4 / l as f32)
+                    }
+                })
+                .collect();
+            for (n, k) in [(1, 1), (2, 5), (0, 4), (1, 9)] {
+                let h = 40;
+                let b: Vec<f32> = (0..l * n).map(|i| value(i + 3, 1.0)).collect();
+                let z0: Vec<f32> = (0..k * l).map(|i| value(i + 11, 2.0)).collect();
+                let u: Vec<f32> = (0..k * h * n).map(|i| value(i + 5, 2.0)).collect();
+                let at = super::super::koopman::transpose(&a, l, l);
+                let bt = super::super::koopman::transpose(&b, l, n);
+                let want = reference(&a, &b, l, n, &z0, &u, h);
+                let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+                let cols = [at.as_slice(), bt.as_slice()].concat();
+                let args = super::Args {
+                    cols: &cols,
+                    l,
+                    n,
+                    z0: &z0,
+                    controls: &u,
+                    horizon: h,
+                };
+                for got in [super::rollout(&at, &bt, l, n, &z0, &u, h), avx2(&args)]
+                    .into_iter()
+                    .flatten()
+                {
+                    assert_eq!(got.len(), want.len());
+                    for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g as f64 - w).abs() <= 1e-5 * scale,
+                            "L {l} n {n} K {k} [{i}]: {g} vs {w}"
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        // On x86_64 with AVX2 (every CI machine so far) at least the AVX2 sizes run.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            assert!(checked >= 24, "only {checked} kernels ran");
+        }
+        let _ = checked;
+    }
+}
