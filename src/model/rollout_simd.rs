@@ -92,11 +92,13 @@ mod x86 {
                     debug_assert_eq!(cols.len(), (l + n) * l);
                     let k = z0.len() / l;
                     let traj = (horizon + 1) * l;
-                    let mut out = vec![0f32; k * traj];
-                    for c in 0..k {
-                        out[c * traj..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
-                    }
+                    // Every element is written below (each start, then each step), so the buffer is
+                    // not zeroed first: at 64 × 120 steps that is a megabyte of memset.
+                    let mut out = Vec::<f32>::with_capacity(k * traj);
                     let o = out.as_mut_ptr();
+                    for c in 0..k {
+                        std::ptr::copy_nonoverlapping(z0.as_ptr().add(c * l), o.add(c * traj), l);
+                    }
                     // Rows j < L of [Aᵀ; Bᵀ] are scaled by z_i[j] (read back from the trajectory),
                     // the others by u_i[j − L] (a branch per row of columns, not per element).
                     let mut c = 0;
@@ -159,6 +161,7 @@ mod x86 {
                             }
                         }
                     }
+                    out.set_len(k * traj);
                     out
                 }
             }
@@ -239,6 +242,41 @@ mod tests {
         }
         let _ = args;
         None
+    }
+
+    #[test]
+    fn a_trajectory_that_overflows_anywhere_ends_outside_f32s_range() {
+        // What `convert::finite_trajectories` relies on: inf times any entry of A (zero included)
+        // is ±inf or NaN, so one bad coordinate spoils every coordinate of every later state.
+        for l in [5, 16, 32] {
+            let a: Vec<f32> = (0..l * l)
+                .map(|i| match i % 3 {
+                    0 => 0.0,
+                    1 => 2.0,
+                    _ => -0.5,
+                })
+                .collect();
+            let (n, h, k) = (1, 30, 5);
+            let b = vec![0.1f32; l * n];
+            let mut z0 = vec![0.01f32; k * l];
+            z0[3 * l + 1] = 3e37;
+            let u = vec![1.0f32; k * h * n];
+            let traj = super::super::koopman::rollout_f32(&a, &b, l, n, &z0, &u, h);
+            let last = |c: usize| &traj[(c + 1) * (h + 1) * l - l..(c + 1) * (h + 1) * l];
+            assert!(traj[..].iter().any(|v| !v.is_finite()));
+            assert!(
+                last(3).iter().all(|v| !v.is_finite()),
+                "L {l}: {:?}",
+                last(3)
+            );
+            // And so for every candidate: a bad element anywhere means a bad last state.
+            for c in 0..k {
+                let bad = traj[c * (h + 1) * l..(c + 1) * (h + 1) * l]
+                    .iter()
+                    .any(|v| !v.is_finite());
+                assert_eq!(bad, last(c).iter().any(|v| !v.is_finite()), "L {l} c {c}");
+            }
+        }
     }
 
     #[test]

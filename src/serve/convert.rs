@@ -928,6 +928,27 @@ pub fn predict_stream_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
     trajectories + STREAM_CHUNKS_HELD * 2 * chunk
 }
 
+/// [`finite_result`] for `candidates` trajectories of the linear system, `[K, h + 1, L]`, looking at
+/// each one's last state only: a non-finite z_i makes every coordinate of A z_i + B u_i non-finite
+/// (inf times any entry of A, zero included, is ±inf or NaN, and sums with them stay so), so a
+/// trajectory that left f32's range anywhere ends outside it. The full scan runs only to name the
+/// first bad element.
+pub fn finite_trajectories(
+    latents: &[f32],
+    candidates: usize,
+    latent: usize,
+    field: &str,
+) -> Result<()> {
+    let traj = latents.len() / candidates.max(1);
+    let ends_finite = latents
+        .chunks_exact(traj.max(1))
+        .all(|t| t[traj - latent.min(traj)..].iter().all(|v| v.is_finite()));
+    if ends_finite {
+        return Ok(());
+    }
+    finite_result(latents, field)
+}
+
 /// Refuses results that left f32's range: finite inputs (e.g. latents of 3e38) can overflow.
 pub fn finite_result(values: &[f32], field: &str) -> Result<()> {
     // Whole chunks without an early exit vectorise (a 64 × 120-step reply is 250 000 values); the

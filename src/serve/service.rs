@@ -301,7 +301,7 @@ fn predict_reply(
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
     let latents = trajectories(model, rollout, z0)?;
-    convert::finite_result(&latents, "latent")?;
+    convert::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
     let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
     let lead = [rollout.candidates, rollout.horizon + 1];
     Ok(pb::PredictResponse {
