@@ -22,24 +22,27 @@ pub fn read_metrics(run: &Path) -> Result<Vec<StepMetrics>> {
 /// from the last step of the stage before.
 pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<()> {
     let mut offset = 0.0;
-    let mut series: [Vec<(f64, f64)>; 6] = Default::default();
+    let mut series: [Vec<(f64, f64)>; 8] = Default::default();
     for &(_, rows) in stages {
         let x = |m: &StepMetrics| offset + m.step as f64;
-        let terms: [fn(&StepMetrics) -> f64; 4] = [
-            |m| m.linear as f64,
-            |m| m.recon as f64,
-            |m| m.mean_frame_mse as f64,
-            |m| m.pred as f64,
+        // The optional terms (pair and long prediction losses) are drawn where a run has them.
+        let terms: [fn(&StepMetrics) -> Option<f32>; 6] = [
+            |m| Some(m.linear),
+            |m| Some(m.recon),
+            |m| Some(m.mean_frame_mse),
+            |m| Some(m.pred),
+            |m| m.pair,
+            |m| m.long_prediction,
         ];
         for (line, term) in series.iter_mut().zip(terms) {
-            line.extend(rows.iter().enumerate().map(|(i, m)| {
+            line.extend(rows.iter().enumerate().filter_map(|(i, m)| {
                 let window = &rows[i.saturating_sub(SMOOTHING - 1)..=i];
-                let mean = window.iter().map(term).sum::<f64>() / window.len() as f64;
-                (x(m), mean)
+                let values: Vec<f64> = window.iter().filter_map(term).map(f64::from).collect();
+                term(m).map(|_| (x(m), values.iter().sum::<f64>() / values.len() as f64))
             }));
         }
-        series[4].extend(rows.iter().filter_map(|m| m.val_loss.map(|v| (x(m), v))));
-        series[5].extend(
+        series[6].extend(rows.iter().filter_map(|m| m.val_loss.map(|v| (x(m), v))));
+        series[7].extend(
             rows.iter()
                 .filter_map(|m| m.long.as_ref().map(|l| (x(m), l.mean_latent_mae()))),
         );
@@ -50,12 +53,15 @@ pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<(
         "reconstruction".into(),
         "mean frame (reconstruction baseline)".into(),
         "prediction".into(),
+        "pair difference (relative, unweighted)".into(),
+        "long prediction (unweighted)".into(),
         "validation (data terms)".into(),
         "long-horizon latent MAE (val)".into(),
     ];
     let lines: Vec<Line> = names
         .into_iter()
         .zip(series)
+        .filter(|(_, points)| !points.is_empty())
         .map(|(name, points)| Line { name, points })
         .collect();
     let title = format!(
