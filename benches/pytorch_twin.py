@@ -9,6 +9,11 @@ decode the 120 predicted latents. PyTorch runs in fp32 and under bf16 autocast (
 threads as cknet uses.
 
     python benches/pytorch_twin.py --cknet target/release/cknet [--sizes 64 32] [--rounds 3]
+    python benches/pytorch_twin.py --cknet target/release/cknet --check   # the same loss, first
+
+`--check` has cknet write its fresh weights, its synthetic batch and its loss terms on them
+(`cknet bench train --dump DIR`) at each size, loads both into the twin and compares the terms: the
+timings compare like with like only if the twin computes what cknet computes.
 
 Needs torch (not in CI: `pip install torch`). Each round runs cknet in each of `--precisions` (f32 and
 bf16; bf16 needs libdnnl.so.2), then PyTorch fp32, then bf16, and prints every median; the summary
@@ -16,6 +21,7 @@ gives each cknet precision's speed relative to each PyTorch one (PyTorch time / 
 means cknet is faster)."""
 
 import argparse
+import json
 import re
 import statistics
 import subprocess
@@ -94,7 +100,7 @@ def per_step_mse(out, target):
     return ((out - target) ** 2).mean(dim=(0, 2, 3, 4))
 
 
-def loss(net, frames, controls):
+def loss(net, frames, controls, terms=False):
     b, _, h, w = frames.shape
     states = max(P, PL) + 1
     x = torch.stack([frames[:, j : j + states] for j in range(STACK)], 2).reshape(b * states, STACK, h, w)
@@ -112,7 +118,58 @@ def loss(net, frames, controls):
     recon = per_step_mse(recon_out, target(P)).mean()
     pred = (per_step_mse(pred_out, target(PP)) * weighted(PP)).sum() / PP
     l2 = sum((p**2).sum() for p in net.weights())
-    return ALPHA[0] * linear + ALPHA[1] * recon + ALPHA[2] * pred + ALPHA[3] * l2
+    total = ALPHA[0] * linear + ALPHA[1] * recon + ALPHA[2] * pred + ALPHA[3] * l2
+    if terms:
+        return {k: float(v) for k, v in dict(linear=linear, recon=recon, pred=pred, l2=l2, total=total).items()}
+    return total
+
+
+def read_safetensors(path):
+    """The tensors of a safetensors file (f32 only, as cknet writes them)."""
+    raw = open(path, "rb").read()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + n])
+    body = raw[8 + n :]
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        assert info["dtype"] == "F32", (name, info["dtype"])
+        start, end = info["data_offsets"]
+        out[name] = torch.frombuffer(bytearray(body[start:end]), dtype=torch.float32).reshape(info["shape"])
+    return out
+
+
+def load_cknet_weights(net, weights):
+    """cknet's names onto the twin's parameters (both keep PyTorch's layouts: conv [out, in, k, k],
+    transposed conv [in, out, k, k], linear [out, in])."""
+    names = {"koopman.A": net.A, "koopman.B": net.B}
+    for group, prefix in [(net.convs, "encoder.conv"), (net.enc_fc, "encoder.fc"), (net.dec_fc, "decoder.fc"), (net.deconvs, "decoder.deconv")]:
+        for i, layer in enumerate(group):
+            names[f"{prefix}{i}.weight"] = layer.weight
+            names[f"{prefix}{i}.bias"] = layer.bias
+    assert set(names) == set(weights), sorted(set(names) ^ set(weights))
+    with torch.no_grad():
+        for name, param in names.items():
+            assert tuple(param.shape) == tuple(weights[name].shape), (name, param.shape, weights[name].shape)
+            param.copy_(weights[name])
+
+
+def check(binary, size, folder):
+    """cknet's loss terms on its own weights and batch against the twin's; returns the worst relative gap."""
+    subprocess.run([binary, "bench", "train", "--preset", f"reference{size}", "--dump", folder], check=True, capture_output=True)
+    ours = json.load(open(f"{folder}/loss.json"))
+    batch = read_safetensors(f"{folder}/batch.safetensors")
+    net = Twin(size)
+    load_cknet_weights(net, read_safetensors(f"{folder}/weights.safetensors"))
+    with torch.no_grad():
+        theirs = loss(net, batch["frames"], batch["controls"], terms=True)
+    worst = 0.0
+    for name in ["linear", "recon", "pred", "l2", "total"]:
+        gap = abs(theirs[name] - ours[name]) / abs(ours[name])
+        worst = max(worst, gap)
+        print(f"check {size}x{size} {name}: cknet {ours[name]:.7g}, twin {theirs[name]:.7g}, relative gap {gap:.1e}")
+    return worst
 
 
 def train_median(size, bf16, steps):
@@ -179,8 +236,15 @@ def main():
         default=["f32", "bf16"],
         help="cknet precisions to time (bf16 needs libdnnl.so.2, Debian's libdnnl2)",
     )
+    parser.add_argument("--check", action="store_true", help="only compare the twin's loss with cknet's on cknet's weights and batch")
+    parser.add_argument("--check-dir", default="target/twin-check", help="where cknet writes them for --check")
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
+    if a.check:
+        worst = max(check(a.cknet, size, f"{a.check_dir}/{size}") for size in a.sizes)
+        # f32 sums in a different order: a few parts in a million.
+        print(f"check: worst relative gap {worst:.1e}")
+        raise SystemExit(0 if worst < 1e-4 else 1)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, oneDNN {torch.backends.mkldnn.is_available()}")
     for size in a.sizes:
         for what, count in [("train", a.steps), ("predict", a.repeats)]:

@@ -47,19 +47,15 @@ fn uniform(shape: &[usize], device: &Device) -> Result<Tensor> {
     Ok(Tensor::rand(0f32, 1.0, shape, device)?)
 }
 
-/// `cknet bench train`: times `steps` training steps (after one untimed warm-up) of `config` on a
-/// synthetic batch and prints the spread.
-pub fn train_steps(
-    mut config: Config,
-    steps: usize,
-    batch_size: Option<usize>,
-    precision: Precision,
-) -> Result<()> {
+/// A fresh model of `config` (seed 0) in `precision`, its variables by name, and a synthetic batch.
+struct Bench {
+    model: crate::model::Cknet,
+    vars: BTreeMap<String, Var>,
+    batch: loss::Batch,
+}
+
+fn bench_setup(config: &Config, precision: Precision) -> Result<Bench> {
     let device = Device::Cpu;
-    let threads = candle_core::utils::get_num_threads();
-    if let Some(b) = batch_size {
-        config.train.batch_size = b;
-    }
     let (m, t) = (&config.model, &config.train);
     let (varmap, mut model) = fresh_model(m, 0, &device)?;
     model.set_precision(precision)?;
@@ -70,8 +66,6 @@ pub fn train_steps(
         .clone()
         .into_iter()
         .collect();
-    let l2: Vec<Tensor> = vars.values().map(|v| v.as_tensor().clone()).collect();
-    let mut adam = Adam::new(&vars)?;
     let ms = t.window_steps();
     let batch = loss::Batch {
         frames: uniform(&[t.batch_size, ms + m.stack, m.height, m.width], &device)?,
@@ -82,6 +76,26 @@ pub fn train_steps(
             &device,
         )?),
     };
+    Ok(Bench { model, vars, batch })
+}
+
+/// `cknet bench train`: times `steps` training steps (after one untimed warm-up) of `config` on a
+/// synthetic batch and prints the spread.
+pub fn train_steps(
+    mut config: Config,
+    steps: usize,
+    batch_size: Option<usize>,
+    precision: Precision,
+) -> Result<()> {
+    let threads = candle_core::utils::get_num_threads();
+    if let Some(b) = batch_size {
+        config.train.batch_size = b;
+    }
+    let Bench { model, vars, batch } = bench_setup(&config, precision)?;
+    let (m, t) = (&config.model, &config.train);
+    let l2 = crate::train::l2_parameters(&vars);
+    let mut adam = Adam::new(&vars)?;
+    let ms = t.window_steps();
     let mut times = Vec::new();
     for i in 0..=steps {
         let started = Instant::now();
@@ -98,6 +112,54 @@ pub fn train_steps(
                 config.name, m.height, m.width, m.stack, t.batch_size, ms + 1, s.median, s.min, s.max,
                 t.batch_size as f64 / s.median
             );
+    Ok(())
+}
+
+/// `cknet bench train --dump DIR`: the fresh weights, the synthetic batch and the loss terms on it,
+/// so that the PyTorch twin can show it computes the same loss (`benches/pytorch_twin.py --check`).
+pub fn dump_loss(
+    mut config: Config,
+    batch_size: Option<usize>,
+    precision: Precision,
+    dir: &std::path::Path,
+) -> Result<()> {
+    use anyhow::Context;
+    if let Some(b) = batch_size {
+        config.train.batch_size = b;
+    }
+    let Bench { model, vars, batch } = bench_setup(&config, precision)?;
+    let l = loss::losses(
+        &model,
+        &batch,
+        None,
+        &config.train,
+        &crate::train::l2_parameters(&vars),
+    )?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let weights: std::collections::HashMap<String, Tensor> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    candle_core::safetensors::save(&weights, dir.join("weights.safetensors"))?;
+    let mut data = std::collections::HashMap::from([("frames".to_string(), batch.frames.clone())]);
+    if let Some(u) = &batch.controls {
+        data.insert("controls".into(), u.clone());
+    }
+    candle_core::safetensors::save(&data, dir.join("batch.safetensors"))?;
+    let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
+    let terms = serde_json::json!({
+        "net": config.name,
+        "precision": precision.to_string(),
+        "linear": scalar(&l.linear)?,
+        "recon": scalar(&l.recon)?,
+        "pred": scalar(&l.pred)?,
+        "l2": scalar(&l.l2)?,
+        "total": scalar(&l.total)?,
+    });
+    let path = dir.join("loss.json");
+    crate::fsio::atomic_write(&path, serde_json::to_string_pretty(&terms)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("bench train --dump: {} ({terms})", dir.display());
     Ok(())
 }
 

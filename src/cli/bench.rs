@@ -45,6 +45,11 @@ pub enum BenchCommand {
         /// libdnnl.so.2, Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
+        /// Instead of timing, write the fresh weights, the synthetic batch and the loss terms on it
+        /// (weights.safetensors, batch.safetensors, loss.json) to this folder, for
+        /// `benches/pytorch_twin.py --check DIR` to recompute in PyTorch.
+        #[arg(long)]
+        dump: Option<PathBuf>,
     },
     /// Time inference: encode + 120-step rollout + 120 decoded frames, and latent-only rollouts.
     Predict {
@@ -95,9 +100,17 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Train {
             preset,
+            batch_size,
+            precision,
+            dump: Some(dir),
+            ..
+        } => bench::dump_loss(preset.config(), batch_size, precision, &dir),
+        BenchCommand::Train {
+            preset,
             steps,
             batch_size,
             precision,
+            dump: None,
         } => bench::train_steps(preset.config(), steps, batch_size, precision),
         BenchCommand::Predict {
             preset,

@@ -170,6 +170,14 @@ impl ScheduleChanges {
     }
 }
 
+/// The tensors of eq. 15's L2 term: every weight (biases excluded) of encoder, decoder, A and B.
+pub fn l2_parameters(vars: &BTreeMap<String, Var>) -> Vec<Tensor> {
+    vars.iter()
+        .filter(|(name, _)| name.ends_with(".weight") || name.starts_with("koopman."))
+        .map(|(_, v)| v.as_tensor().clone())
+        .collect()
+}
+
 /// The model being trained: its variables by name and the model built over them.
 struct Trainee {
     vars: BTreeMap<String, Var>,
@@ -188,11 +196,7 @@ impl Trainee {
             .clone()
             .into_iter()
             .collect();
-        let l2_params = vars
-            .iter()
-            .filter(|(name, _)| name.ends_with(".weight") || name.starts_with("koopman."))
-            .map(|(_, v)| v.as_tensor().clone())
-            .collect();
+        let l2_params = l2_parameters(&vars);
         Ok(Self {
             vars,
             model,
