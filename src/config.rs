@@ -95,7 +95,7 @@ impl Default for PairLoss {
     }
 }
 
-/// `weight · mean_k (α1 ‖ẑ_k − φ(x_k)‖² + α3 ‖ψ(ẑ_k) − x_k‖²)` over `windows` train windows of `steps`
+/// `weight · mean_k (α1 ‖ẑ_k − φ(x_k)‖² + image · α3 ‖ψ(ẑ_k) − x_k‖²)` over `windows` train windows of `steps`
 /// steps each, rolled out open loop from their first state with the recorded controls: the
 /// linearity (eq. 10) and prediction (eq. 13) terms at `frames` steps k drawn afresh every step, one
 /// in each of `frames` equal stretches of 1..=steps. The window losses see p_l, p_p ≈ 10–20 steps;
@@ -108,6 +108,14 @@ pub struct LongPrediction {
     pub windows: usize,
     pub steps: usize,
     pub frames: usize,
+    /// Scales the image term against the latent one (1: as the window losses weigh them; 0: latents
+    /// only). Pixel MSE at long horizons rewards a model that fades an object it cannot place.
+    #[serde(default = "one")]
+    pub image: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for LongPrediction {
@@ -117,6 +125,7 @@ impl Default for LongPrediction {
             windows: 8,
             steps: 120,
             frames: 8,
+            image: 1.0,
         }
     }
 }
@@ -454,6 +463,12 @@ impl Config {
                 lp.weight
             ));
         }
+        if !(lp.image.is_finite() && lp.image >= 0.0) {
+            return Err(format!(
+                "train.long_prediction.image must be non-negative, got {}",
+                lp.image
+            ));
+        }
         if lp.windows == 0 || lp.frames == 0 || lp.frames > lp.steps {
             return Err(format!(
                 "train.long_prediction needs windows ≥ 1 and 1 ≤ frames ≤ steps, got windows {}, frames {}, steps {}",
@@ -467,6 +482,29 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_long_prediction_settings_are_checked_and_old_configs_read_as_before() {
+        let mut c = Preset::Mountaincar.config();
+        c.train.long_prediction.weight = 1.0;
+        c.validate().unwrap();
+        for bad in [
+            |l: &mut LongPrediction| l.image = -1.0,
+            |l: &mut LongPrediction| l.frames = 0,
+            |l: &mut LongPrediction| l.frames = l.steps + 1,
+            |l: &mut LongPrediction| l.windows = 0,
+            |l: &mut LongPrediction| l.weight = f64::NAN,
+        ] {
+            let mut c = c.clone();
+            bad(&mut c.train.long_prediction);
+            let e = c.validate().unwrap_err();
+            assert!(e.contains("train.long_prediction"), "{e}");
+        }
+        // A run configured before `image` existed weighs its image term as it did.
+        let old: LongPrediction =
+            toml::from_str("weight = 1.0\nwindows = 16\nsteps = 120\nframes = 8").unwrap();
+        assert_eq!(old.image, 1.0);
+    }
 
     #[test]
     fn presets_are_valid_and_round_trip_through_toml() {

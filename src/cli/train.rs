@@ -138,6 +138,10 @@ pub struct TrainArgs {
     /// Windows of the long prediction loss per training step [default: 8].
     #[arg(long, conflicts_with = "resume")]
     pub long_pred_windows: Option<usize>,
+    /// Weight of the long prediction's image term against its latent term (0: latents only; pixel
+    /// error at long horizons rewards fading an object the model cannot place) [default: 1].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_image: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -214,6 +218,7 @@ impl TrainArgs {
         set!(t.long_prediction.steps, self.long_pred_steps);
         set!(t.long_prediction.frames, self.long_pred_frames);
         set!(t.long_prediction.windows, self.long_pred_windows);
+        set!(t.long_prediction.image, self.long_pred_image);
         if self.no_pair_windows {
             t.pairs.in_windows = false;
         }

@@ -268,7 +268,9 @@ impl Run {
                 let picks = stratified_steps(&mut rng, lp.steps, lp.frames);
                 let terms = long_prediction(&self.trainee.model, &batch, &picks)?;
                 let [a1, _, a3, _] = t.alpha;
-                Ok::<_, Error>((terms.latent.affine(a1, 0.0)? + terms.image.affine(a3, 0.0)?)?)
+                Ok::<_, Error>(
+                    (terms.latent.affine(a1, 0.0)? + terms.image.affine(a3 * lp.image, 0.0)?)?,
+                )
             })
             .transpose()?;
         let mut objective = l.total.clone();
