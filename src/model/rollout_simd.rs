@@ -248,7 +248,8 @@ mod tests {
     fn a_trajectory_that_overflows_anywhere_ends_outside_f32s_range() {
         // What `convert::finite_trajectories` relies on: inf times any entry of A (zero included)
         // is ±inf or NaN, so one bad coordinate spoils every coordinate of every later state.
-        for l in [5, 16, 32] {
+        // L = 5 takes the generic code (the axpy loop at K = 5, the gemm at K = 9), 16 and 32 the kernels.
+        for (l, k) in [(5, 5), (5, 9), (16, 5), (32, 5)] {
             let a: Vec<f32> = (0..l * l)
                 .map(|i| match i % 3 {
                     0 => 0.0,
@@ -256,7 +257,7 @@ mod tests {
                     _ => -0.5,
                 })
                 .collect();
-            let (n, h, k) = (1, 30, 5);
+            let (n, h) = (1, 30);
             let b = vec![0.1f32; l * n];
             let mut z0 = vec![0.01f32; k * l];
             z0[3 * l + 1] = 3e37;
