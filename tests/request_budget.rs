@@ -285,10 +285,13 @@ async fn the_daemon_stays_under_512_mib_with_every_large_call_at_once() {
         ("frames", Call::Predict(frames)),
     ];
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // Calls answered so far, per kind: the window below lasts until each kind has one.
+    let tally: std::sync::Arc<[std::sync::atomic::AtomicUsize; 3]> = Default::default();
     let mut loops = Vec::new();
-    for (what, call) in calls {
+    for (kind, (what, call)) in calls.into_iter().enumerate() {
         for _ in 0..2 {
             let (stop, channel, call) = (stop.clone(), channel.clone(), call.clone());
+            let tally = tally.clone();
             loops.push(tokio::spawn(async move {
                 let mut client =
                     pb::cknet_client::CknetClient::new(channel).max_decoding_message_size(64 * MIB);
@@ -299,7 +302,10 @@ async fn the_daemon_stays_under_512_mib_with_every_large_call_at_once() {
                         Call::Predict(r) => client.predict(r).await.map(drop),
                     };
                     match ok {
-                        Ok(()) => answered += 1,
+                        Ok(()) => {
+                            answered += 1;
+                            tally[kind].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        }
                         Err(s) if s.code() == Code::ResourceExhausted => {
                             tokio::time::sleep(Duration::from_millis(20)).await
                         }
@@ -310,7 +316,17 @@ async fn the_daemon_stays_under_512_mib_with_every_large_call_at_once() {
             }));
         }
     }
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    // At least 3 s of every large call at once; longer (up to 30 s) while some kind is still waiting
+    // for its first answer, as on a loaded 2-core machine, where a fixed 3 s once saw none for one kind.
+    let started = std::time::Instant::now();
+    while started.elapsed() < Duration::from_secs(3)
+        || (tally
+            .iter()
+            .any(|n| n.load(std::sync::atomic::Ordering::Relaxed) == 0)
+            && started.elapsed() < Duration::from_secs(30))
+    {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let mut answered = std::collections::BTreeMap::new();
     for l in loops {
