@@ -9,7 +9,7 @@
 use crate::analysis::{self, Readout, SystemFacts};
 use crate::checkpoint::{self, Checkpoint, Provenance};
 use crate::config::Config;
-use crate::model::{koopman, Cknet};
+use crate::model::{koopman::LatentSystem, Cknet};
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
@@ -42,17 +42,15 @@ pub struct Encoding {
     pub log_variance: Option<Vec<f32>>,
 }
 
-/// A loaded model: the network, A and B as plain row-major f32 for fast rollouts, and the analysis of
-/// (A, B), computed once.
+/// A loaded model: the network, A and B as plain f32 for fast rollouts, and the analysis of (A, B),
+/// computed once.
 pub struct Inference {
     pub config: Config,
     pub provenance: Provenance,
     pub net: Cknet,
     pub parameters: usize,
-    /// Row-major `[L, L]`.
-    pub a: Vec<f32>,
-    /// Row-major `[L, n]` (empty when n = 0).
-    pub b: Vec<f32>,
+    /// (A, B) as the daemon's rollouts use them.
+    pub system: LatentSystem,
     pub facts: SystemFacts,
     /// The task read-out `y = C z + d`, if the checkpoint has one.
     pub readout: Option<Readout>,
@@ -70,13 +68,13 @@ impl Inference {
         let (a64, b64) = analysis::matrices_from_rows(&a, &b, m.latent, m.controls);
         let facts = SystemFacts::of(a64, b64, m.dt, ckpt.config.train.rank_tolerance)
             .map_err(|e| checkpoint::Error::Analysis(e.to_string()))?;
+        let system = LatentSystem::new(a, b, m.latent, m.controls);
         Ok(Self {
             parameters: ckpt.parameter_count(),
             config: ckpt.config,
             provenance: ckpt.provenance,
             net,
-            a,
-            b,
+            system,
             facts,
             readout: ckpt.readout,
         })
@@ -153,15 +151,7 @@ impl Inference {
                 self.controls()
             )));
         }
-        Ok(koopman::rollout_f32(
-            &self.a,
-            &self.b,
-            self.latent(),
-            self.controls(),
-            starts,
-            controls,
-            horizon,
-        ))
+        Ok(self.system.rollout(starts, controls, horizon))
     }
 
     /// K candidate control sequences `[K, h, n]` from one start `[L]`: `[K, h + 1, L]`.

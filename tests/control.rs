@@ -7,6 +7,7 @@ use cknet::checkpoint::Checkpoint;
 use cknet::config::Preset;
 use cknet::control::{lqr, CemSettings, Error, Method, NamedCost, Planner, Task};
 use cknet::infer::Inference;
+use cknet::model::koopman::LatentSystem;
 use nalgebra::DMatrix;
 use std::sync::Arc;
 
@@ -19,8 +20,7 @@ fn known_system() -> Inference {
         1.02, 0.0, 0.0, 0.0, 0.0, 0.9, 0.0, 0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0, 0.5,
     ];
     let b = [1.0, 0.5, 0.0, 0.0];
-    model.a = a.to_vec();
-    model.b = b.to_vec();
+    model.system = LatentSystem::new(a.to_vec(), b.to_vec(), 4, 1);
     let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
     model.facts = SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
     model.readout = Some(Readout {

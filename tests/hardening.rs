@@ -219,9 +219,15 @@ async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
     let mut model = std::sync::Arc::try_unwrap(common::tiny_model())
         .ok()
         .unwrap();
-    model.a = (0..16)
-        .map(|i| if i % 5 == 0 { 2.0 } else { 0.0 })
-        .collect();
+    let b = model.system.b().to_vec();
+    model.system = cknet::model::koopman::LatentSystem::new(
+        (0..16)
+            .map(|i| if i % 5 == 0 { 2.0 } else { 0.0 })
+            .collect(),
+        b,
+        4,
+        1,
+    );
     let server = common::start_model(std::sync::Arc::new(model), ServeOptions::default()).await;
     let mut client = server.client().await;
     let status = client

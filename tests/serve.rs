@@ -207,7 +207,7 @@ async fn encode_decode_and_predict_match_the_model() {
         reply.latents.unwrap().shape,
         vec![1, h as u32 + 1, l as u32]
     );
-    let want = manual_rollout(&model.a, &model.b, l, n, &z[..l], &u, h);
+    let want = manual_rollout(model.system.a(), model.system.b(), l, n, &z[..l], &u, h);
     assert_close(&lat, &want, 1e-4);
     assert_eq!(reply.frame_steps, vec![4, 8, 12]);
     let picked: Vec<f32> = [4, 8, 12]
@@ -587,8 +587,8 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(values(m.a.as_ref().unwrap()), model.a);
-    assert_eq!(values(m.b.as_ref().unwrap()), model.b);
+    assert_eq!(values(m.a.as_ref().unwrap()), model.system.a());
+    assert_eq!(values(m.b.as_ref().unwrap()), model.system.b());
     assert_eq!(m.a.unwrap().shape, vec![4, 4]);
     assert_eq!(m.dt, model.config.model.dt);
 

@@ -37,92 +37,125 @@ pub fn rollout(
 /// Candidates from which a rollout step is worth a gemm call (below, a call's fixed cost dominates).
 const GEMM_MIN_CANDIDATES: usize = 8;
 
-/// The same rollout on plain slices, row-major: `a` `[L, L]`, `b` `[L, n]`, `z0` `[K, L]`, `controls`
-/// `[K, h, n]` → `[K, h + 1, L]`. Many candidates: each step is two small gemms over all of them,
-/// `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, in place in the trajectory buffer (64 × 120 steps at L = 32: ~0.25 ms).
-/// Few candidates: vectorised axpys over rows of Aᵀ, without the gemm's per-call cost.
-pub fn rollout_f32(
-    a: &[f32],
-    b: &[f32],
+/// The latent system (A, B) of a loaded model as plain row-major f32 (`a` `[L, L]`, `b` `[L, n]`),
+/// with `[Aᵀ; Bᵀ]`, the rows a rollout step scales, built once here rather than on every Predict.
+#[derive(Clone, Debug)]
+pub struct LatentSystem {
+    a: Vec<f32>,
+    b: Vec<f32>,
     l: usize,
     n: usize,
-    z0: &[f32],
-    controls: &[f32],
-    horizon: usize,
-) -> Vec<f32> {
-    let k = z0.len() / l;
-    assert_eq!(a.len(), l * l, "A must be [L, L]");
-    assert_eq!(b.len(), l * n, "B must be [L, n]");
-    assert_eq!(
-        controls.len(),
-        k * horizon * n,
-        "controls must be [K, h, n]"
-    );
-    let (at, bt) = (transpose(a, l, l), transpose(b, l, n));
-    if let Some(out) = super::rollout_simd::rollout(&at, &bt, l, n, z0, controls, horizon) {
-        return out;
+    /// `[Aᵀ; Bᵀ]`, `[L + n, L]` row-major.
+    columns: Vec<f32>,
+}
+
+impl LatentSystem {
+    /// # Panics
+    /// If `a` is not `[L, L]` or `b` not `[L, n]`.
+    pub fn new(a: Vec<f32>, b: Vec<f32>, l: usize, n: usize) -> Self {
+        assert_eq!(a.len(), l * l, "A must be [L, L]");
+        assert_eq!(b.len(), l * n, "B must be [L, n]");
+        let columns = [transpose(&a, l, l), transpose(&b, l, n)].concat();
+        Self {
+            a,
+            b,
+            l,
+            n,
+            columns,
+        }
     }
-    if k < GEMM_MIN_CANDIDATES {
-        return rollout_axpy(&at, &bt, l, n, z0, controls, horizon);
+
+    /// A, row-major `[L, L]`.
+    pub fn a(&self) -> &[f32] {
+        &self.a
     }
-    let row = ((horizon + 1) * l) as isize;
-    let mut out = vec![0f32; k * (horizon + 1) * l];
-    for c in 0..k {
-        out[c * (horizon + 1) * l..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+
+    /// B, row-major `[L, n]` (empty when n = 0).
+    pub fn b(&self) -> &[f32] {
+        &self.b
     }
-    for i in 0..horizon {
-        let (done, rest) = out.split_at_mut((i + 1) * l);
-        let z = done[i * l..].as_ptr();
-        let next = rest.as_mut_ptr();
-        // SAFETY: every index the strides reach lies inside `out` (rows c < K of width `row`) or inside
-        // `a`, `b`, `controls` (sizes asserted above); the read rows (step i) and the written rows
-        // (step i + 1) do not overlap.
-        unsafe {
-            matrixmultiply::sgemm(
-                k,
-                l,
-                l,
-                1.0,
-                z,
-                row,
-                1,
-                a.as_ptr(),
-                1,
-                l as isize,
-                0.0,
-                next,
-                row,
-                1,
-            );
-            if n > 0 {
-                let u = controls.as_ptr().add(i * n);
-                let u_row = (horizon * n) as isize;
+
+    /// The rollout on plain slices: `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`. Latent
+    /// sizes with a register-blocked kernel take it ([`super::rollout_simd`]); otherwise few candidates
+    /// take vectorised axpys over rows of Aᵀ, without the gemm's per-call cost, and many take two small
+    /// gemms per step over all of them, `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, in place in the trajectory buffer.
+    ///
+    /// # Panics
+    /// If `z0` is not whole rows of L or `controls` is not `[K, h, n]`.
+    pub fn rollout(&self, z0: &[f32], controls: &[f32], horizon: usize) -> Vec<f32> {
+        let (a, b, l, n) = (&self.a, &self.b, self.l, self.n);
+        assert_eq!(z0.len() % l, 0, "z0 must be [K, L]");
+        let k = z0.len() / l;
+        assert_eq!(
+            controls.len(),
+            k * horizon * n,
+            "controls must be [K, h, n]"
+        );
+        let cols = &self.columns;
+        if let Some(out) = super::rollout_simd::rollout(cols, l, n, z0, controls, horizon) {
+            return out;
+        }
+        if k < GEMM_MIN_CANDIDATES {
+            return rollout_axpy(cols, l, n, z0, controls, horizon);
+        }
+        let row = ((horizon + 1) * l) as isize;
+        let mut out = vec![0f32; k * (horizon + 1) * l];
+        for c in 0..k {
+            out[c * (horizon + 1) * l..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+        }
+        for i in 0..horizon {
+            let (done, rest) = out.split_at_mut((i + 1) * l);
+            let z = done[i * l..].as_ptr();
+            let next = rest.as_mut_ptr();
+            // SAFETY: every index the strides reach lies inside `out` (rows c < K of width `row`) or inside
+            // `a`, `b`, `controls` (sizes asserted above); the read rows (step i) and the written rows
+            // (step i + 1) do not overlap.
+            unsafe {
                 matrixmultiply::sgemm(
                     k,
-                    n,
+                    l,
                     l,
                     1.0,
-                    u,
-                    u_row,
+                    z,
+                    row,
                     1,
-                    b.as_ptr(),
+                    a.as_ptr(),
                     1,
-                    n as isize,
-                    1.0,
+                    l as isize,
+                    0.0,
                     next,
                     row,
                     1,
                 );
+                if n > 0 {
+                    let u = controls.as_ptr().add(i * n);
+                    let u_row = (horizon * n) as isize;
+                    matrixmultiply::sgemm(
+                        k,
+                        n,
+                        l,
+                        1.0,
+                        u,
+                        u_row,
+                        1,
+                        b.as_ptr(),
+                        1,
+                        n as isize,
+                        1.0,
+                        next,
+                        row,
+                        1,
+                    );
+                }
             }
         }
+        out
     }
-    out
 }
 
-/// `at` = Aᵀ, `bt` = Bᵀ.
+/// `cols` = `[Aᵀ; Bᵀ]`.
 fn rollout_axpy(
-    at: &[f32],
-    bt: &[f32],
+    cols: &[f32],
     l: usize,
     n: usize,
     z0: &[f32],
@@ -130,6 +163,7 @@ fn rollout_axpy(
     horizon: usize,
 ) -> Vec<f32> {
     let k = z0.len() / l;
+    let (at, bt) = cols.split_at(l * l);
     let mut out = vec![0f32; k * (horizon + 1) * l];
     for c in 0..k {
         let traj = &mut out[c * (horizon + 1) * l..(c + 1) * (horizon + 1) * l];
@@ -191,7 +225,7 @@ mod tests {
 
     #[test]
     fn recursive_rollout_equals_closed_form_and_plain_version() {
-        // K = 3 takes the axpy kernel of `rollout_f32`, K = 12 the gemm kernel.
+        // K = 3 takes the axpy kernel of `LatentSystem::rollout`, K = 12 the gemm kernel.
         for k in [3, 12] {
             check_rollouts(k);
         }
@@ -222,7 +256,7 @@ mod tests {
             assert!(err < 1e-4, "step {i}: {err}");
         }
         let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let plain = rollout_f32(&flat(&a), &flat(&b), l, n, &flat(&z0), &flat(&u), h);
+        let plain = LatentSystem::new(flat(&a), flat(&b), l, n).rollout(&flat(&z0), &flat(&u), h);
         let reference = flat(&traj);
         for (p, r) in plain.iter().zip(&reference) {
             assert!((p - r).abs() < 1e-4 * r.abs().max(1.0), "{p} vs {r}");

@@ -10,19 +10,17 @@
 const GROUP: usize = 4;
 
 /// `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`, or `None` where no kernel fits (the caller
-/// takes the generic code). `at` is Aᵀ row-major (row j is A's column j), `bt` Bᵀ `[n, L]`.
+/// takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is A's column j).
 pub fn rollout(
-    at: &[f32],
-    bt: &[f32],
+    cols: &[f32],
     l: usize,
     n: usize,
     z0: &[f32],
     controls: &[f32],
     horizon: usize,
 ) -> Option<Vec<f32>> {
-    let cols = [at, bt].concat();
     let args = Args {
-        cols: &cols,
+        cols,
         l,
         n,
         z0,
@@ -34,7 +32,7 @@ pub fn rollout(
         let avx2 = std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma");
         // SAFETY (each arm): the CPU has the features the variant is compiled for, and `args`' slices
-        // have the sizes the kernels index (asserted by the caller, `rollout_f32`).
+        // have the sizes the kernels index (asserted by the caller, `LatentSystem::rollout`).
         if std::arch::is_x86_feature_detected!("avx512f") {
             match l {
                 16 => return Some(unsafe { x86::avx512::<1>(&args) }),
@@ -262,7 +260,7 @@ mod tests {
             let mut z0 = vec![0.01f32; k * l];
             z0[3 * l + 1] = 3e37;
             let u = vec![1.0f32; k * h * n];
-            let traj = super::super::koopman::rollout_f32(&a, &b, l, n, &z0, &u, h);
+            let traj = super::super::koopman::LatentSystem::new(a, b, l, n).rollout(&z0, &u, h);
             let last = |c: usize| &traj[(c + 1) * (h + 1) * l - l..(c + 1) * (h + 1) * l];
             assert!(traj[..].iter().any(|v| !v.is_finite()));
             assert!(
@@ -313,7 +311,7 @@ mod tests {
                     controls: &u,
                     horizon: h,
                 };
-                for got in [super::rollout(&at, &bt, l, n, &z0, &u, h), avx2(&args)]
+                for got in [super::rollout(&cols, l, n, &z0, &u, h), avx2(&args)]
                     .into_iter()
                     .flatten()
                 {

@@ -629,8 +629,8 @@ impl pb::cknet_server::Cknet for CknetService {
         let model = &served.model;
         let (l, n) = (model.latent(), model.controls());
         let reply = pb::GetSystemMatricesResponse {
-            a: Some(convert::tensor(&[l, l], &model.a)),
-            b: Some(convert::tensor(&[l, n], &model.b)),
+            a: Some(convert::tensor(&[l, l], model.system.a())),
+            b: Some(convert::tensor(&[l, n], model.system.b())),
             dt: model.config.model.dt,
         };
         call.finish(Ok(reply))

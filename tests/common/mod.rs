@@ -204,8 +204,7 @@ pub fn plannable_model() -> Arc<Inference> {
         .collect();
     let b = vec![1.0, 0.5, 0.25, 0.0];
     let (a64, b64) = cknet::analysis::matrices_from_rows(&a, &b, 4, 1);
-    model.a = a;
-    model.b = b;
+    model.system = cknet::model::koopman::LatentSystem::new(a, b, 4, 1);
     model.facts = cknet::analysis::SystemFacts::of(a64, b64, 0.1, 1e-9).unwrap();
     model.readout = Some(cknet::analysis::Readout {
         names: vec!["position".into(), "velocity".into()],
