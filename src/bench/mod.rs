@@ -115,6 +115,9 @@ pub fn train_steps(
     Ok(())
 }
 
+/// The metadata entry of `bench train --dump`'s safetensors files.
+const DUMP_FORMAT: &str = "cknet-bench-dump";
+
 /// `cknet bench train --dump DIR`: the fresh weights, the synthetic batch and the loss terms on it,
 /// so that the PyTorch twin can show it computes the same loss (`benches/pytorch_twin.py --check`).
 pub fn dump_loss(
@@ -136,16 +139,24 @@ pub fn dump_loss(
         &crate::train::l2_parameters(&vars),
     )?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let weights: std::collections::HashMap<String, Tensor> = vars
+    // Written whole or not at all, as every file cknet writes (the twin would read a torn file).
+    let write = |name: &str, tensors: &std::collections::BTreeMap<String, Tensor>| -> Result<()> {
+        let bytes =
+            crate::checkpoint::encode_tensors(tensors, DUMP_FORMAT, &serde_json::json!({}))?;
+        let path = dir.join(name);
+        crate::fsio::atomic_write(&path, &bytes)
+            .with_context(|| format!("writing {}", path.display()))
+    };
+    let weights = vars
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
-    candle_core::safetensors::save(&weights, dir.join("weights.safetensors"))?;
-    let mut data = std::collections::HashMap::from([("frames".to_string(), batch.frames.clone())]);
+    write("weights.safetensors", &weights)?;
+    let mut data = std::collections::BTreeMap::from([("frames".to_string(), batch.frames.clone())]);
     if let Some(u) = &batch.controls {
         data.insert("controls".into(), u.clone());
     }
-    candle_core::safetensors::save(&data, dir.join("batch.safetensors"))?;
+    write("batch.safetensors", &data)?;
     let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
     let terms = serde_json::json!({
         "net": config.name,

@@ -38,7 +38,6 @@ fn rss_mib() -> (f64, f64) {
 struct Harness {
     model: Arc<Inference>,
     addr: std::net::SocketAddr,
-    channel: Channel,
     stop: tokio::sync::oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
 }
@@ -56,11 +55,9 @@ async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -
     let server = tokio::spawn(serve(models, options, listener, async {
         let _ = rx.await;
     }));
-    let channel = connect(addr).await?;
     Ok(Harness {
         model,
         addr,
-        channel,
         stop,
         server,
     })
@@ -187,6 +184,12 @@ async fn measure(
     print_latencies("transport floor (grpc.health.v1 Check)", &t);
     let client = CknetClient::new(channel);
     let cases = [
+        // One step: the reply is a few hundred bytes, so this is the floor plus a Predict's own work.
+        (
+            "latent-only h=1, K=1",
+            predict_request(model, 1, 1, false),
+            calls,
+        ),
         (
             "latent-only h=120, K=1",
             predict_request(model, 1, 120, false),
@@ -243,6 +246,8 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
             ..Default::default()
         };
         let h = Arc::new(start(model_path, options, Precision::F32).await?);
+        // The clients share one connection, as the tasks of one controller process would.
+        let channel = connect(h.addr).await?;
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
         let m = &h.model.config.model;
         let frame = vec![1.0f32; m.stack * m.height * m.width];
@@ -257,10 +262,10 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
         };
         let tasks: Vec<_> = (0..clients)
             .map(|i| {
-                let h = h.clone();
+                let (h, channel) = (h.clone(), channel.clone());
                 let encode = encode.clone();
                 tokio::spawn(async move {
-                    let mut client = CknetClient::new(h.channel.clone());
+                    let mut client = CknetClient::new(channel);
                     let latent = predict_request(&h.model, 1, 120, false);
                     let batch = predict_request(&h.model, 64, 120, false);
                     let frames = predict_request(&h.model, 1, 30, true);
