@@ -227,7 +227,39 @@ async fn measure(
         })
         .await?;
         print_latencies(&format!("{} {name}", model.config.name), &t);
+        if request.frame_selection == pb::FrameSelection::Every as i32 {
+            in_process(model, &request, &t).await?;
+        }
     }
+    Ok(())
+}
+
+/// The rollout and decoded frames of `request` (a latent start) computed here, as a compute thread of
+/// the daemon would, timed against its served latencies `served`: what the transport and the reply
+/// cost on top of the work.
+async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f64]) -> Result<()> {
+    let Some(pb::predict_request::Start::Latent(z0)) = &request.start else {
+        anyhow::bail!("the bench's frame case starts from a latent");
+    };
+    let z0 = convert::dense(z0, "latent")?.values;
+    let controls = match &request.controls {
+        Some(u) => convert::dense(u, "controls")?.values,
+        None => Vec::new(),
+    };
+    let horizon = request.horizon as usize;
+    // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
+    crate::flush_denormals();
+    let t = latencies(served.len(), || async {
+        let traj = model.predict(&z0, &controls, 1, horizon)?;
+        std::hint::black_box(model.decode(&traj, &|| false)?);
+        Ok(())
+    })
+    .await?;
+    print_latencies(&format!("{} the same in process", model.config.name), &t);
+    println!(
+        "bench serve served / in-process p50: {:.2}",
+        percentile(served, 0.5) / percentile(&t, 0.5)
+    );
     Ok(())
 }
 
