@@ -342,6 +342,13 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
         "{position:?}"
     );
     assert!(position.plan_rank_correlation > 0.8, "{position:?}");
+    // Unforced, the car rolls under gravity (about 0.29 in 30 steps); the model knows it (0.27).
+    assert!(position.true_drift > 0.1, "{position:?}");
+    assert!(
+        (position.model_drift / position.true_drift - 1.0).abs() < 0.25,
+        "{position:?}"
+    );
+    assert!(position.drift_error < 0.4 * position.true_drift, "{position:?}");
     let bad = ResponseOptions { starts: 0, ..opts };
     let err = measure(&model, env, &bad).unwrap_err();
     assert!(err.to_string().contains("starts"), "{err}");
@@ -359,6 +366,11 @@ fn the_shipped_cartpole_model_pushes_cart_and_pole_the_simulators_way() {
         assert!(o.separation_error < 0.6 * o.true_separation.abs(), "{o:?}");
         assert!(o.plan_rank_correlation > 0.6, "{o:?}");
     }
+    // Unforced, the pole falls on its own (θ moves 0.022 rad in 8 steps from these starts). The
+    // model sees a third of that (0.007): calmer than the system, but not frozen.
+    let theta = report.outputs.iter().find(|o| o.name == "theta").unwrap();
+    assert!(theta.true_drift > 0.01, "{theta:?}");
+    assert!(theta.model_drift > 0.2 * theta.true_drift, "{theta:?}");
 }
 
 #[test]

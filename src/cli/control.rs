@@ -60,7 +60,7 @@ pub struct ResponseArgs {
     /// Start states (reset, then a random warm-up).
     #[arg(long, default_value_t = 50)]
     pub starts: usize,
-    /// Steps the control is held at +1 and at -1.
+    /// Steps the control is held at +1, at -1 and at 0.
     #[arg(long, default_value_t = 30)]
     pub horizon: usize,
     #[arg(long, default_value_t = 0)]
@@ -75,7 +75,8 @@ pub struct ResponseArgs {
     pub data: Option<PathBuf>,
 }
 
-/// Prints how the model's response to held u = ±1 compares with the simulator's; JSON last.
+/// Prints how the model's response to held u = ±1, and its motion under u = 0, compare with the
+/// simulator's; JSON last.
 pub fn response(args: ResponseArgs) -> Result<()> {
     let path = args.model.unwrap_or_else(|| default_model(args.env));
     let model = Inference::load(&path).with_context(|| format!("loading {}", path.display()))?;
@@ -90,18 +91,28 @@ pub fn response(args: ResponseArgs) -> Result<()> {
         },
     )?;
     println!(
-        "{}: u held at +1 and at -1 for {} steps from {} starts; the model's read-out against the simulator",
+        "{}: u held at +1, at -1 and at 0 for {} steps from {} starts; the model's read-out against the simulator",
         path.display(),
         report.horizon,
         report.starts
     );
     println!(
-        "{:>10}  {:>12} {:>12} {:>10}  {:>9} {:>9}  {:>5}  {:>5}",
-        "output", "separation", "model", "sep. err", "err(+1)", "err(-1)", "sign", "rank"
+        "{:>10}  {:>12} {:>12} {:>10}  {:>9} {:>9}  {:>5}  {:>5}  {:>9} {:>9} {:>9}",
+        "output",
+        "separation",
+        "model",
+        "sep. err",
+        "err(+1)",
+        "err(-1)",
+        "sign",
+        "rank",
+        "drift(0)",
+        "model",
+        "err(0)"
     );
     for o in &report.outputs {
         println!(
-            "{:>10}  {:>12.4} {:>12.4} {:>10.4}  {:>9.4} {:>9.4}  {:>4.0}%  {:>+5.2}",
+            "{:>10}  {:>12.4} {:>12.4} {:>10.4}  {:>9.4} {:>9.4}  {:>4.0}%  {:>+5.2}  {:>9.4} {:>9.4} {:>9.4}",
             o.name,
             o.true_separation,
             o.model_separation,
@@ -109,7 +120,10 @@ pub fn response(args: ResponseArgs) -> Result<()> {
             o.error_plus,
             o.error_minus,
             100.0 * o.sign_agreement,
-            o.plan_rank_correlation
+            o.plan_rank_correlation,
+            o.true_drift,
+            o.model_drift,
+            o.drift_error
         );
     }
     let o = &report.object;

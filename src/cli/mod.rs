@@ -60,7 +60,7 @@ pub enum Command {
     Readout(control::ReadoutArgs),
     /// Steer a built-in simulator from its pixels with a model and a planner (LQR or sampling MPC).
     Control(control::ControlArgs),
-    /// Compare a model's response to held u = +1 / -1 with the simulator's (read-out at the horizon).
+    /// Compare a model's response to held u = +1 / -1, and its motion under u = 0, with the simulator's.
     Response(control::ResponseArgs),
     /// Timings: training steps, inference, loopback RPC latency, a mixed load test.
     #[command(subcommand)]

@@ -39,6 +39,13 @@ pub struct OutputResponse {
     /// Mean |ŷ − y| under u = +1 and under u = −1.
     pub error_plus: f64,
     pub error_minus: f64,
+    /// Mean |y(0) − y_start| under u = 0 in the simulator: how far the system moves on its own.
+    pub true_drift: f64,
+    /// The same from the model's read-outs of its rollout and of the encoded start: below
+    /// `true_drift`, the model thinks the system calmer than it is (an LQR on it acts too little).
+    pub model_drift: f64,
+    /// Mean |ŷ(0) − y(0)| at the horizon.
+    pub drift_error: f64,
     /// Share of starts where the model's separation has the simulator's sign.
     pub sign_agreement: f64,
     /// Mean over starts of the Spearman correlation between the model's and the simulator's
@@ -78,6 +85,9 @@ struct Outcome {
     model: [Vec<f64>; 2],
     true_object: [Option<(f64, f64)>; 2],
     model_object: [Option<(f64, f64)>; 2],
+    /// The true and the read-out state at the start and, under u = 0, at the horizon.
+    start: [Vec<f64>; 2],
+    unforced: [Vec<f64>; 2],
     /// Under each random plan: the true and the read-out state at the horizon.
     plan_truth: Vec<Vec<f64>>,
     plan_model: Vec<Vec<f64>>,
@@ -140,6 +150,24 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             let newest = &decoded[decoded.len() - m.height * m.width..];
             model_object[i] = centroid(newest, m.width);
         }
+        let unforced = {
+            let mut branch = env
+                .simulator(&start)
+                .map_err(|e| Error::Planner(e.to_string()))?;
+            for _ in 0..opts.horizon {
+                branch.step(0.0);
+            }
+            let traj = model.predict(
+                &z0,
+                &vec![0.0; opts.horizon * model.controls()],
+                1,
+                opts.horizon,
+            )?;
+            [
+                branch.state(),
+                readout.apply(&traj[opts.horizon * model.latent()..]),
+            ]
+        };
         let plans: Vec<Vec<f32>> = (0..opts.plans)
             .map(|_| random_plan(opts.horizon, model.controls(), &mut plan_rng))
             .collect();
@@ -164,6 +192,8 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             model: predicted,
             true_object,
             model_object,
+            start: [start.clone(), readout.apply(&z0)],
+            unforced,
             plan_truth,
             plan_model,
         });
@@ -279,6 +309,9 @@ fn summarise(name: &str, j: usize, outcomes: &[Outcome]) -> OutputResponse {
         separation_error: mean(&|o| (model_sep(o) - true_sep(o)).abs()),
         error_plus: mean(&|o| (o.model[0][j] - o.truth[0][j]).abs()),
         error_minus: mean(&|o| (o.model[1][j] - o.truth[1][j]).abs()),
+        true_drift: mean(&|o| (o.unforced[0][j] - o.start[0][j]).abs()),
+        model_drift: mean(&|o| (o.unforced[1][j] - o.start[1][j]).abs()),
+        drift_error: mean(&|o| (o.unforced[1][j] - o.unforced[0][j]).abs()),
         sign_agreement: mean(&|o| f64::from(model_sep(o) * true_sep(o) > 0.0)),
         plan_rank_correlation: mean(&|o| {
             let column = |rows: &[Vec<f64>]| rows.iter().map(|y| y[j]).collect::<Vec<_>>();
