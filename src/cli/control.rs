@@ -213,6 +213,14 @@ pub struct ControlArgs {
     /// CEM: sampling rounds per control step.
     #[arg(long, default_value_t = 3)]
     pub iterations: usize,
+    /// Quadratic tasks: weights on each read-out's distance from its target, comma-separated in the
+    /// read-out's order [default: the env's task, 1,0.1,10,0.1 on cartpole's x, x_dot, theta,
+    /// theta_dot].
+    #[arg(long, value_delimiter = ',')]
+    pub q: Option<Vec<f64>>,
+    /// The weight on u² [default: the env's task, 0.1 for cartpole, 1e-3 for mountaincar].
+    #[arg(long)]
+    pub r: Option<f64>,
     /// Steps before an episode is cut [default: Gymnasium's, 999 for mountaincar, 500 for cartpole].
     #[arg(long)]
     pub max_steps: Option<usize>,
@@ -245,7 +253,19 @@ pub fn control(args: ControlArgs) -> Result<()> {
             ..Default::default()
         }),
     };
-    let task = Task::default_for(args.env, horizon);
+    let mut task = Task::default_for(args.env, horizon);
+    if let Some(q) = &args.q {
+        if let Some(named) = task.named {
+            bail!(
+                "--q weighs a quadratic task's read-outs; {}'s task is the named cost {named:?}",
+                args.env
+            );
+        }
+        task.q.clone_from(q);
+    }
+    if let Some(r) = args.r {
+        task.r = r;
+    }
     let (mut controller, names, model_name, model_env): (Box<dyn Controller>, _, _, _) = match &args
         .server
     {
