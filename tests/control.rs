@@ -348,7 +348,10 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
         (position.model_drift / position.true_drift - 1.0).abs() < 0.25,
         "{position:?}"
     );
-    assert!(position.drift_error < 0.4 * position.true_drift, "{position:?}");
+    assert!(
+        position.drift_error < 0.4 * position.true_drift,
+        "{position:?}"
+    );
     let bad = ResponseOptions { starts: 0, ..opts };
     let err = measure(&model, env, &bad).unwrap_err();
     assert!(err.to_string().contains("starts"), "{err}");
