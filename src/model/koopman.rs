@@ -76,7 +76,7 @@ impl LatentSystem {
     }
 
     /// The rollout on plain slices: `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`. Latent
-    /// sizes with a register-blocked kernel take it ([`super::rollout_simd`]); otherwise few candidates
+    /// sizes with a register-blocked kernel take it (`rollout_simd.rs`); otherwise few candidates
     /// take vectorised axpys over rows of Aᵀ, without the gemm's per-call cost, and many take two small
     /// gemms per step over all of them, `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, in place in the trajectory buffer.
     ///
