@@ -412,3 +412,31 @@ fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
     }
     runtime.block_on(server.shutdown());
 }
+
+#[test]
+fn control_takes_the_tasks_weights_from_its_flags() {
+    let control = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+            .args(["control", "--episodes", "1", "--seed", "3"])
+            .args(args)
+            .output()
+            .unwrap();
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (out.status.success(), text(&out.stdout), text(&out.stderr))
+    };
+    let (ok, _, err) = control(&["--env", "cartpole", "--q", "1,2"]);
+    assert!(!ok && err.contains("weights.q"), "{err}");
+    let (ok, _, err) = control(&["--env", "mountaincar", "--q", "1,1"]);
+    assert!(!ok && err.contains("--q"), "{err}");
+    // An LQR for which a push costs a trillion times more does not push: the pole falls, where the
+    // default weights balance it for the whole episode.
+    let steps = |args: &[&str]| {
+        let (ok, out, err) =
+            control(&[&["--env", "cartpole", "--max-steps", "200"], args].concat());
+        assert!(ok, "{err}");
+        let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+        summary["mean_steps"].as_f64().unwrap()
+    };
+    assert_eq!(steps(&[]), 200.0);
+    assert!(steps(&["--r", "1e12", "--q", "1,0.1,10,0.1"]) < 150.0);
+}
