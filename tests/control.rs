@@ -342,7 +342,7 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
         "{position:?}"
     );
     assert!(position.plan_rank_correlation > 0.8, "{position:?}");
-    // Unforced, the car rolls under gravity (about 0.29 in 30 steps); the model knows it (0.27).
+    // Unforced, the car rolls under gravity (about 0.29 in 30 steps); the model knows it (0.25).
     assert!(position.true_drift > 0.1, "{position:?}");
     assert!(
         (position.model_drift / position.true_drift - 1.0).abs() < 0.25,
