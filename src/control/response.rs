@@ -128,13 +128,20 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         let mut truth: [Vec<f64>; 2] = Default::default();
         let mut predicted: [Vec<f64>; 2] = Default::default();
         let (mut true_object, mut model_object) = ([None; 2], [None; 2]);
-        for (i, &u) in HELD.iter().enumerate() {
+        // u held for the horizon from the start: the simulator's branch and the model's last latent.
+        let hold = |u: f64| -> Result<_> {
             let mut branch = env
                 .simulator(&start)
                 .map_err(|e| Error::Planner(e.to_string()))?;
             for _ in 0..opts.horizon {
                 branch.step(u);
             }
+            let controls = vec![u as f32; opts.horizon * model.controls()];
+            let traj = model.predict(&z0, &controls, 1, opts.horizon)?;
+            Ok((branch, traj[opts.horizon * model.latent()..].to_vec()))
+        };
+        for (i, &u) in HELD.iter().enumerate() {
+            let (branch, last) = hold(u)?;
             truth[i] = branch.state();
             let seen: Vec<f32> = preprocess
                 .apply(&branch.render())
@@ -142,31 +149,14 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
                 .map(|v| v as f32 / 255.0)
                 .collect();
             true_object[i] = centroid(&seen, m.width);
-            let controls = vec![u as f32; opts.horizon * model.controls()];
-            let traj = model.predict(&z0, &controls, 1, opts.horizon)?;
-            let last = &traj[opts.horizon * model.latent()..];
-            predicted[i] = readout.apply(last);
-            let decoded = model.decode(last, &|| false)?;
+            predicted[i] = readout.apply(&last);
+            let decoded = model.decode(&last, &|| false)?;
             let newest = &decoded[decoded.len() - m.height * m.width..];
             model_object[i] = centroid(newest, m.width);
         }
         let unforced = {
-            let mut branch = env
-                .simulator(&start)
-                .map_err(|e| Error::Planner(e.to_string()))?;
-            for _ in 0..opts.horizon {
-                branch.step(0.0);
-            }
-            let traj = model.predict(
-                &z0,
-                &vec![0.0; opts.horizon * model.controls()],
-                1,
-                opts.horizon,
-            )?;
-            [
-                branch.state(),
-                readout.apply(&traj[opts.horizon * model.latent()..]),
-            ]
+            let (branch, last) = hold(0.0)?;
+            [branch.state(), readout.apply(&last)]
         };
         let plans: Vec<Vec<f32>> = (0..opts.plans)
             .map(|_| random_plan(opts.horizon, model.controls(), &mut plan_rng))

@@ -98,59 +98,74 @@ impl LatentSystem {
         if k < GEMM_MIN_CANDIDATES {
             return rollout_axpy(cols, l, n, z0, controls, horizon);
         }
-        let row = ((horizon + 1) * l) as isize;
-        let mut out = vec![0f32; k * (horizon + 1) * l];
-        for c in 0..k {
-            out[c * (horizon + 1) * l..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
-        }
-        for i in 0..horizon {
-            let (done, rest) = out.split_at_mut((i + 1) * l);
-            let z = done[i * l..].as_ptr();
-            let next = rest.as_mut_ptr();
-            // SAFETY: every index the strides reach lies inside `out` (rows c < K of width `row`) or inside
-            // `a`, `b`, `controls` (sizes asserted above); the read rows (step i) and the written rows
-            // (step i + 1) do not overlap.
-            unsafe {
+        rollout_gemm(a, b, l, n, z0, controls, horizon)
+    }
+}
+
+/// Many candidates: two small gemms per step over all of them, `Z_{i+1} = Z_i Aᵀ + U_i Bᵀ`, in place in
+/// the trajectory buffer (`a` `[L, L]`, `b` `[L, n]` row-major).
+fn rollout_gemm(
+    a: &[f32],
+    b: &[f32],
+    l: usize,
+    n: usize,
+    z0: &[f32],
+    controls: &[f32],
+    horizon: usize,
+) -> Vec<f32> {
+    let k = z0.len() / l;
+    let row = ((horizon + 1) * l) as isize;
+    let mut out = vec![0f32; k * (horizon + 1) * l];
+    for c in 0..k {
+        out[c * (horizon + 1) * l..][..l].copy_from_slice(&z0[c * l..(c + 1) * l]);
+    }
+    for i in 0..horizon {
+        let (done, rest) = out.split_at_mut((i + 1) * l);
+        let z = done[i * l..].as_ptr();
+        let next = rest.as_mut_ptr();
+        // SAFETY: every index the strides reach lies inside `out` (rows c < K of width `row`) or
+        // inside `a`, `b`, `controls` (sizes asserted by `LatentSystem`); the read rows (step i) and the
+        // written rows (step i + 1) do not overlap.
+        unsafe {
+            matrixmultiply::sgemm(
+                k,
+                l,
+                l,
+                1.0,
+                z,
+                row,
+                1,
+                a.as_ptr(),
+                1,
+                l as isize,
+                0.0,
+                next,
+                row,
+                1,
+            );
+            if n > 0 {
+                let u = controls.as_ptr().add(i * n);
+                let u_row = (horizon * n) as isize;
                 matrixmultiply::sgemm(
                     k,
-                    l,
+                    n,
                     l,
                     1.0,
-                    z,
-                    row,
+                    u,
+                    u_row,
                     1,
-                    a.as_ptr(),
+                    b.as_ptr(),
                     1,
-                    l as isize,
-                    0.0,
+                    n as isize,
+                    1.0,
                     next,
                     row,
                     1,
                 );
-                if n > 0 {
-                    let u = controls.as_ptr().add(i * n);
-                    let u_row = (horizon * n) as isize;
-                    matrixmultiply::sgemm(
-                        k,
-                        n,
-                        l,
-                        1.0,
-                        u,
-                        u_row,
-                        1,
-                        b.as_ptr(),
-                        1,
-                        n as isize,
-                        1.0,
-                        next,
-                        row,
-                        1,
-                    );
-                }
             }
         }
-        out
     }
+    out
 }
 
 /// `cols` = `[Aᵀ; Bᵀ]`.
