@@ -57,9 +57,15 @@ pub struct TrainConfig {
     /// The sparse long-horizon prediction loss (off by default; not in the paper).
     #[serde(default)]
     pub long_prediction: LongPrediction,
-    /// The convolutions: f32, or bf16 on oneDNN's convolutions (f32 by default).
+    /// The convolutions: f32 (built in), or f32-onednn / bf16 on oneDNN's convolutions (f32 by
+    /// default).
     #[serde(default)]
     pub precision: crate::model::conv::Precision,
+    /// Keep A and B as the run started (from `--init-from`): only the encoder and decoder learn.
+    /// A fine-tune then cannot change the latent dynamics' modes (their growth and decay), only
+    /// how the frames map onto them (off by default).
+    #[serde(default)]
+    pub freeze_system: bool,
 }
 
 /// `weight · mean ‖(ẑ⁺_i − ẑ⁻_i) − (φ(x⁺_i) − φ(x⁻_i))‖² / mean ‖φ(x⁺_i) − φ(x⁻_i)‖²` over `batch`
@@ -287,6 +293,7 @@ fn base_train() -> TrainConfig {
         long_prediction: LongPrediction::default(),
         long_validation: LongValidation::default(),
         precision: Default::default(),
+        freeze_system: false,
     }
 }
 
@@ -441,6 +448,12 @@ impl Config {
             return Err(format!(
                 "train.growth.margin must be non-negative, got {}",
                 g.margin
+            ));
+        }
+        if t.freeze_system && g.weight > 0.0 {
+            return Err(format!(
+                "train.growth.weight {} penalises A, which train.freeze_system keeps fixed: set one of them",
+                g.weight
             ));
         }
         let pl = &t.pairs;

@@ -338,6 +338,51 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
 }
 
 #[test]
+fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let first = common::tiny_run(data.path(), 4);
+    let first_ckpt = first.path().join(CHECKPOINT_FILE);
+    let a = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
+
+    let second = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), second.path(), 4);
+    opts.config.train.freeze_system = true;
+    opts.init_from = Some(first_ckpt);
+    train(opts).unwrap();
+    let b = Checkpoint::load(&second.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert!(b.config.train.freeze_system, "the setting is recorded");
+    let values = |c: &Checkpoint, name: &str| {
+        c.tensors[name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let mut moved = Vec::new();
+    for name in a.tensors.keys() {
+        let same = values(&a, name) == values(&b, name);
+        if [cknet::model::A_NAME, cknet::model::B_NAME].contains(&name.as_str()) {
+            assert!(same, "{name} changed under --freeze-system");
+        } else if !same {
+            moved.push(name.clone());
+        }
+    }
+    // Four steps at the tiny preset's rate move every other weight.
+    assert_eq!(moved.len(), a.tensors.len() - 2, "moved: {moved:?}");
+
+    // A penalty on A's growth has nothing to act on then: refused, both settings named.
+    let mut config = Preset::Tiny.config();
+    config.train.freeze_system = true;
+    config.train.growth.weight = 1.0;
+    let err = config.validate().unwrap_err();
+    assert!(
+        err.contains("growth.weight") && err.contains("freeze_system"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume_continues_it() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);

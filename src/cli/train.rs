@@ -123,6 +123,11 @@ pub struct TrainArgs {
     /// only the controller's data, and the branches only the pair loss.
     #[arg(long, conflicts_with = "resume")]
     pub no_pair_windows: bool,
+    /// Keep A and B as they start (with --init-from: the model being fine-tuned); only the encoder
+    /// and decoder learn. A fine-tune then keeps the modes of the latent dynamics (an upright
+    /// pole's fall, a car's roll) and changes only how frames map onto them.
+    #[arg(long, conflicts_with = "resume")]
+    pub freeze_system: bool,
     /// Weight of the sparse long-horizon prediction loss: windows rolled out open loop over
     /// --long-pred-steps steps and scored (latent and image, as the linearity and prediction losses
     /// score theirs) at --long-pred-frames steps drawn across the horizon at every training step, so
@@ -221,6 +226,9 @@ impl TrainArgs {
         set!(t.long_prediction.image, self.long_pred_image);
         if self.no_pair_windows {
             t.pairs.in_windows = false;
+        }
+        if self.freeze_system {
+            t.freeze_system = true;
         }
         if let Some(a) = &self.alpha {
             t.alpha = a

@@ -204,6 +204,16 @@ impl Trainee {
         })
     }
 
+    /// The variables the optimiser updates: all of them, or all but A and B (`freeze_system`).
+    fn learned(&self, freeze_system: bool) -> BTreeMap<String, Var> {
+        let system = [crate::model::A_NAME, crate::model::B_NAME];
+        self.vars
+            .iter()
+            .filter(|(name, _)| !(freeze_system && system.contains(&name.as_str())))
+            .map(|(name, var)| (name.clone(), var.clone()))
+            .collect()
+    }
+
     fn tensors(&self) -> BTreeMap<String, Tensor> {
         self.vars
             .iter()

@@ -112,7 +112,7 @@ impl Run {
         let trainee = Trainee::new(&config, &device)?;
         let mut run = Self {
             out: opts.out.clone(),
-            adam: Adam::new(&trainee.vars)?,
+            adam: Adam::new(&trainee.learned(t.freeze_system))?,
             trainee,
             plateau: PlateauState::default(),
             provenance: Provenance {
