@@ -15,10 +15,10 @@ threads as cknet uses.
 (`cknet bench train --dump DIR`) at each size, loads both into the twin and compares the terms: the
 timings compare like with like only if the twin computes what cknet computes.
 
-Needs torch (not in CI: `pip install torch`). Each round runs cknet in each of `--precisions` (f32 and
-bf16; bf16 needs libdnnl.so.2), then PyTorch fp32, then bf16, and prints every median; the summary
-gives each cknet precision's speed relative to each PyTorch one (PyTorch time / cknet time: above 1
-means cknet is faster)."""
+Needs torch (not in CI: `pip install torch`). Each round runs cknet in each of `--precisions` (f32,
+f32-onednn and bf16; the last two need libdnnl.so.2), then PyTorch fp32, then bf16, and prints every
+median; the summary gives each cknet precision's speed relative to each PyTorch one (PyTorch time /
+cknet time: above 1 means cknet is faster)."""
 
 import argparse
 import json
@@ -233,8 +233,8 @@ def main():
     parser.add_argument(
         "--precisions",
         nargs="+",
-        default=["f32", "bf16"],
-        help="cknet precisions to time (bf16 needs libdnnl.so.2, Debian's libdnnl2)",
+        default=["f32", "f32-onednn", "bf16"],
+        help="cknet precisions to time (f32-onednn and bf16 need libdnnl.so.2, Debian's libdnnl2)",
     )
     parser.add_argument("--check", action="store_true", help="only compare the twin's loss with cknet's on cknet's weights and batch")
     parser.add_argument("--check-dir", default="target/twin-check", help="where cknet writes them for --check")

@@ -348,7 +348,7 @@ fn sighup_makes_the_daemon_reload() {
 }
 
 #[test]
-fn a_repository_in_bf16_serves_the_f32_models_frames_within_bf16_rounding() {
+fn a_repository_on_onednn_serves_the_f32_models_frames_within_its_rounding() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("tiny.safetensors");
     write_checkpoint(&path, 4);
@@ -359,20 +359,27 @@ fn a_repository_in_bf16_serves_the_f32_models_frames_within_bf16_rounding() {
         Ok::<_, cknet::serve::repository::Error>(model.decode(&z, &|| false).unwrap())
     };
     let exact = frames(Precision::F32).unwrap();
-    let rounded = match frames(Precision::Bf16) {
-        Ok(f) => f,
-        // Without oneDNN, loading in bf16 is refused with the library's name (CI requires it).
-        Err(e) => {
-            assert!(std::env::var_os("CKNET_REQUIRE_ONEDNN").is_none(), "{e}");
-            assert!(format!("{e:?}").contains("libdnnl"), "{e:?}");
-            eprintln!("bf16 part skipped: {e}");
-            return;
+    // bf16 rounds every operand to 8 significant bits; oneDNN's f32 only sums in another order.
+    let here = Precision::onednn_ones_here("a_repository_on_onednn_serves_the_f32_models_frames");
+    for (precision, tolerance) in [(Precision::Bf16, 0.01), (Precision::F32Onednn, 1e-5)] {
+        let other = match frames(precision) {
+            Ok(f) => f,
+            // Where it cannot run, loading is refused, saying why (the library, or the CPU).
+            Err(e) => {
+                assert!(!here.contains(&precision), "{precision} runs here but: {e}");
+                let why = format!("{e:?}");
+                assert!(why.contains("libdnnl") || why.contains("this CPU"), "{why}");
+                continue;
+            }
+        };
+        let worst = exact
+            .iter()
+            .zip(&other)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < tolerance, "{precision}: {worst}");
+        if precision == Precision::Bf16 {
+            assert!(worst > 0.0, "bf16 gave f32's frames exactly");
         }
-    };
-    let worst = exact
-        .iter()
-        .zip(&rounded)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    assert!(worst > 0.0 && worst < 0.01, "{worst}");
+    }
 }

@@ -111,14 +111,10 @@ fn loss_decreases_on_a_short_run() {
 }
 
 #[test]
-fn a_bf16_run_trains_as_the_f32_run_does() {
+fn the_onednn_runs_train_as_the_f32_run_does() {
     use cknet::model::conv::Precision;
-    if let Err(e) = Precision::Bf16.check_available() {
-        assert!(
-            std::env::var_os("CKNET_REQUIRE_ONEDNN").is_none(),
-            "CKNET_REQUIRE_ONEDNN is set but {e}"
-        );
-        eprintln!("a_bf16_run_trains_as_the_f32_run_does: skipped, {e}");
+    let here = Precision::onednn_ones_here("the_onednn_runs_train_as_the_f32_run_does");
+    if here.is_empty() {
         return;
     }
     let data = tempfile::tempdir().unwrap();
@@ -139,18 +135,33 @@ fn a_bf16_run_trains_as_the_f32_run_does() {
         (mean(0..5), mean(35..40), config)
     };
     let (f32_first, f32_last, _) = run(Precision::F32);
-    let (first, last, config) = run(Precision::Bf16);
-    assert!(config.contains("precision = \"bf16\""), "{config}");
-    assert!(last < 0.7 * first, "bf16 loss went from {first} to {last}");
-    // The same start; the end within 10 % of the f32 run's.
-    assert!(
-        (first - f32_first).abs() < 0.01 * f32_first,
-        "{first} vs {f32_first}"
-    );
-    assert!(
-        (last - f32_last).abs() < 0.1 * f32_last,
-        "{last} vs {f32_last}"
-    );
+    // (precision, start within, end within): bf16 rounds every product's operands; oneDNN's f32
+    // only sums in another order, which 40 steps of Adam amplify a little.
+    for (precision, start, end) in [
+        (Precision::Bf16, 0.01, 0.1),
+        (Precision::F32Onednn, 1e-4, 0.01),
+    ] {
+        if !here.contains(&precision) {
+            continue;
+        }
+        let (first, last, config) = run(precision);
+        assert!(
+            config.contains(&format!("precision = \"{precision}\"")),
+            "{config}"
+        );
+        assert!(
+            last < 0.7 * first,
+            "{precision} loss went from {first} to {last}"
+        );
+        assert!(
+            (first - f32_first).abs() < start * f32_first,
+            "{precision}: {first} vs {f32_first}"
+        );
+        assert!(
+            (last - f32_last).abs() < end * f32_last,
+            "{precision}: {last} vs {f32_last}"
+        );
+    }
 }
 
 #[test]

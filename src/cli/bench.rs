@@ -41,8 +41,9 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long)]
         batch_size: Option<usize>,
-        /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX where the CPU has it; needs
-        /// libdnnl.so.2, Debian's libdnnl2).
+        /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
+        /// arithmetic, faster) or bf16 (oneDNN, AMX-BF16 where the CPU has it; slower than f32 on a CPU
+        /// without bf16 instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
         /// Instead of timing, write the fresh weights, the synthetic batch and the loss terms on it
@@ -62,8 +63,9 @@ pub enum BenchCommand {
         /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
-        /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX where the CPU has it; needs
-        /// libdnnl.so.2, Debian's libdnnl2).
+        /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
+        /// arithmetic, faster) or bf16 (oneDNN, AMX-BF16 where the CPU has it; slower than f32 on a CPU
+        /// without bf16 instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
     },
@@ -74,8 +76,8 @@ pub enum BenchCommand {
         model: Option<PathBuf>,
         #[arg(long, default_value_t = 2000)]
         calls: usize,
-        /// The daemon's convolutions (Encode, frames of Predict): f32 or bf16 (as `cknet serve
-        /// --precision`).
+        /// The daemon's convolutions (Encode, frames of Predict): f32, f32-onednn or bf16 (as
+        /// `cknet serve --precision`).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
         /// Time only the Predict cases whose name contains this, e.g. "K=1" or "frames" (the

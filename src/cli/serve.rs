@@ -105,9 +105,11 @@ pub struct ServeArgs {
     /// 127.0.0.1:9090; off by default.
     #[arg(long, env = "CKNET_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,
-    /// The convolutions (Encode, Decode, frames of Predict): f32, or bf16 on oneDNN (AMX-BF16 where
-    /// the CPU has it; needs libdnnl.so.2, Debian's libdnnl2). Decoded frames then differ from f32's
-    /// by bf16 rounding (~0.5 % of the largest value); latents of Predict's rollouts stay f32.
+    /// The convolutions (Encode, Decode, frames of Predict): f32 (built in), f32-onednn (oneDNN's
+    /// f32 convolutions: the same arithmetic, faster; frames differ from f32's by ~1e-6) or bf16
+    /// (oneDNN, AMX-BF16 where the CPU has it; frames differ by bf16 rounding, ~0.5 % of the largest
+    /// value). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2); latents of Predict's rollouts
+    /// are f32 in all three.
     #[arg(long, env = "CKNET_PRECISION", default_value_t = Precision::F32)]
     pub precision: Precision,
 }

@@ -172,9 +172,10 @@ pub struct TrainArgs {
     /// Windows of the long-horizon validation [default: 32].
     #[arg(long)]
     pub long_val_windows: Option<usize>,
-    /// The convolutions: f32, or bf16 on oneDNN's convolutions (AMX-BF16 where the CPU has it; needs
-    /// libdnnl.so.2, Debian's libdnnl2). Weights and the optimiser stay f32. A resumed run may
-    /// switch [default: f32, or the resumed run's].
+    /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same arithmetic,
+    /// faster) or bf16 (oneDNN, AMX-BF16 where the CPU has it; slower than f32 on a CPU without bf16
+    /// instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the
+    /// optimiser stay f32. A resumed run may switch [default: f32, or the resumed run's].
     #[arg(long)]
     pub precision: Option<Precision>,
     /// A name for the model (the daemon's model info) [default: the preset's, or the resumed run's].

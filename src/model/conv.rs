@@ -7,8 +7,8 @@
 //! intermediate tensors and the zero-fill + add with which candle accumulates every gradient.
 //! Activations are kept channel-major, `[C, N, H, W]`, so that the im2col matrix is `[C·K·K, N·OH·OW]`.
 //! The gemms are cut across threads here rather than by the gemm crate (see [`gemm`]).
-//! In the bf16 [`Precision`] the same layers call oneDNN's convolutions instead (see [`onednn`]);
-//! bias, activation and their gradients stay here.
+//! In the `f32-onednn` and `bf16` [`Precision`]s the same layers call oneDNN's convolutions instead
+//! (see [`onednn`]); bias, activation and their gradients stay here.
 //! On other devices (a `cuda` build) the layers call candle's own kernels.
 
 use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
@@ -71,22 +71,73 @@ fn parameters(
 
 /// The arithmetic of the convolution layers on the CPU.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// f32 operands and sums (the gemm crate).
+    /// f32 operands and sums, cknet's own im2col + gemm (the gemm crate): needs no library.
     #[default]
+    #[serde(rename = "f32")]
     F32,
+    /// f32 operands and sums on oneDNN's convolutions (its AVX-512 / AVX2 JIT kernels): the same
+    /// arithmetic as `F32` up to the order of the sums, faster. Needs `libdnnl.so.2`.
+    #[serde(rename = "f32-onednn")]
+    F32Onednn,
     /// oneDNN's convolutions on operands rounded to bf16, sums in f32 (AMX-BF16 where the CPU has
     /// it); weights, activations and gradients stay f32 between the layers. Needs `libdnnl.so.2`.
+    #[serde(rename = "bf16")]
     Bf16,
 }
 
 impl Precision {
-    /// Whether this precision can run here: bf16 says which library is missing when it cannot.
+    pub const ALL: [Precision; 3] = [Precision::F32, Precision::F32Onednn, Precision::Bf16];
+
+    /// Whether this precision can run here: the oneDNN ones say why not (the library is missing, or
+    /// the CPU has no such convolutions: bf16 on a CPU without AVX-512).
     pub fn check_available(self) -> Result<()> {
+        match self.onednn() {
+            None => Ok(()),
+            Some(compute) => onednn::supports(compute),
+        }
+    }
+
+    /// The oneDNN precisions that run on this machine, for tests that compare them with f32: each
+    /// one that cannot run is skipped with a notice naming `test`, unless the library itself is
+    /// missing while `CKNET_REQUIRE_ONEDNN` is set (CI sets it where it installed the library): then
+    /// this panics. A CPU without bf16 convolutions (no AVX-512) skips bf16 either way.
+    #[doc(hidden)]
+    pub fn onednn_ones_here(test: &str) -> Vec<Precision> {
+        let required = std::env::var_os("CKNET_REQUIRE_ONEDNN").is_some();
+        if let Err(e) = onednn::available() {
+            assert!(!required, "{test}: CKNET_REQUIRE_ONEDNN is set but {e}");
+            eprintln!("{test}: the oneDNN precisions skipped, {e}");
+            return Vec::new();
+        }
+        let runs = |p: &Precision| match p.check_available() {
+            Ok(()) => true,
+            Err(e) => {
+                eprintln!("{test}: {p} skipped, {e}");
+                false
+            }
+        };
+        Precision::ALL
+            .into_iter()
+            .filter(|p| p.onednn().is_some())
+            .filter(runs)
+            .collect()
+    }
+
+    /// The operand type of oneDNN's convolutions, or None for the built-in gemm path.
+    fn onednn(self) -> Option<onednn::Compute> {
         match self {
-            Precision::F32 => Ok(()),
-            Precision::Bf16 => onednn::available(),
+            Precision::F32 => None,
+            Precision::F32Onednn => Some(onednn::Compute::F32),
+            Precision::Bf16 => Some(onednn::Compute::Bf16),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F32Onednn => "f32-onednn",
+            Precision::Bf16 => "bf16",
         }
     }
 }
@@ -94,20 +145,16 @@ impl Precision {
 impl std::str::FromStr for Precision {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            other => Err(format!("unknown precision {other:?}: f32 or bf16")),
-        }
+        Precision::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown precision {s:?}: f32, f32-onednn or bf16"))
     }
 }
 
 impl std::fmt::Display for Precision {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
+        f.write_str(self.name())
     }
 }
 
@@ -213,7 +260,7 @@ struct Unfold {
 
 impl Unfold {
     /// The convolution from this image to `out_channels` channels at the column positions.
-    fn conv_shape(&self, out_channels: usize) -> onednn::ConvShape {
+    fn conv_shape(&self, out_channels: usize, compute: onednn::Compute) -> onednn::ConvShape {
         onednn::ConvShape {
             n: self.n,
             ic: self.c,
@@ -225,6 +272,7 @@ impl Unfold {
             kernel: self.g.kernel,
             stride: self.g.stride,
             padding: self.g.padding,
+            compute,
         }
     }
 
@@ -637,16 +685,19 @@ impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
     }
 }
 
-/// The f32 slice behind a `T` slice, for the bf16 path (oneDNN takes f32 operands and rounds them).
+/// The f32 slice behind a `T` slice, for the oneDNN paths (they take f32 operands).
 fn as_f32<T: Real>(x: &[T]) -> Result<&[f32]> {
     if T::DTYPE != DType::F32 {
-        candle_core::bail!("bf16 precision runs on f32 tensors, not {:?}", T::DTYPE);
+        candle_core::bail!(
+            "the oneDNN precisions run on f32 tensors, not {:?}",
+            T::DTYPE
+        );
     }
     // SAFETY: T is f32 (its dtype says so), so the slice is one of f32s.
     Ok(unsafe { std::slice::from_raw_parts(x.as_ptr().cast(), x.len()) })
 }
 
-/// `v` as `T`s; `T` is f32 wherever bf16 products ran ([`as_f32`] checked it).
+/// `v` as `T`s; `T` is f32 wherever oneDNN ran ([`as_f32`] checked it).
 fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
 }
@@ -661,9 +712,10 @@ struct ConvKernel {
 }
 
 impl ConvKernel {
-    /// This layer as oneDNN's convolution (the bf16 precision).
-    fn shape(&self) -> onednn::ConvShape {
-        self.unfold.conv_shape(self.out_channels)
+    /// This layer as oneDNN's convolution, in the oneDNN precisions.
+    fn onednn_shape(&self) -> Option<onednn::ConvShape> {
+        let compute = self.precision.onednn()?;
+        Some(self.unfold.conv_shape(self.out_channels, compute))
     }
 }
 
@@ -676,8 +728,8 @@ impl LayerKernel for ConvKernel {
     }
 
     fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
-        if self.precision == Precision::Bf16 {
-            let y = onednn::conv_forward(self.shape(), as_f32(x)?, as_f32(weight)?)?;
+        if let Some(shape) = self.onednn_shape() {
+            let y = onednn::conv_forward(shape, as_f32(x)?, as_f32(weight)?)?;
             return Ok(from_f32(y));
         }
         let cols = self.unfold.im2col(x);
@@ -698,11 +750,11 @@ impl LayerKernel for ConvKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
-        if self.precision == Precision::Bf16 {
+        if let Some(shape) = self.onednn_shape() {
             let (x, gy) = (as_f32(x)?, as_f32(gy)?);
-            let gw = onednn::conv_backward_weights(self.shape(), x, gy)?;
+            let gw = onednn::conv_backward_weights(shape, x, gy)?;
             let gx = need_x
-                .then(|| onednn::conv_backward_data(self.shape(), gy, as_f32(weight)?))
+                .then(|| onednn::conv_backward_data(shape, gy, as_f32(weight)?))
                 .transpose()?;
             return Ok((gx.map(from_f32), from_f32(gw)));
         }
@@ -739,10 +791,11 @@ struct ConvTransposeKernel {
 }
 
 impl ConvTransposeKernel {
-    /// The convolution whose adjoint this layer is, as oneDNN's (the bf16 precision): from the
-    /// output (the unfold's image) to the input (its column positions).
-    fn shape(&self) -> onednn::ConvShape {
-        self.unfold.conv_shape(self.in_channels)
+    /// The convolution whose adjoint this layer is, as oneDNN's (in the oneDNN precisions): from
+    /// the output (the unfold's image) to the input (its column positions).
+    fn onednn_shape(&self) -> Option<onednn::ConvShape> {
+        let compute = self.precision.onednn()?;
+        Some(self.unfold.conv_shape(self.in_channels, compute))
     }
 }
 
@@ -755,8 +808,8 @@ impl LayerKernel for ConvTransposeKernel {
     }
 
     fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
-        if self.precision == Precision::Bf16 {
-            let y = onednn::conv_backward_data(self.shape(), as_f32(x)?, as_f32(weight)?)?;
+        if let Some(shape) = self.onednn_shape() {
+            let y = onednn::conv_backward_data(shape, as_f32(x)?, as_f32(weight)?)?;
             return Ok(from_f32(y));
         }
         let (rows, pixels) = self.unfold.cols_shape();
@@ -775,12 +828,12 @@ impl LayerKernel for ConvTransposeKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
-        if self.precision == Precision::Bf16 {
+        if let Some(shape) = self.onednn_shape() {
             let (x, gy) = (as_f32(x)?, as_f32(gy)?);
             // The image of the adjoint convolution is this layer's output, its output this input.
-            let gw = onednn::conv_backward_weights(self.shape(), gy, x)?;
+            let gw = onednn::conv_backward_weights(shape, gy, x)?;
             let gx = need_x
-                .then(|| onednn::conv_forward(self.shape(), gy, as_f32(weight)?))
+                .then(|| onednn::conv_forward(shape, gy, as_f32(weight)?))
                 .transpose()?;
             return Ok((gx.map(from_f32), from_f32(gw)));
         }
@@ -915,21 +968,6 @@ mod tests {
         }
     }
 
-    /// Whether oneDNN is here for the bf16 tests; where it is not, they are skipped with a notice
-    /// unless `CKNET_REQUIRE_ONEDNN` is set (CI sets it where it installed the library).
-    fn onednn_here(test: &str) -> bool {
-        match onednn::available() {
-            Ok(()) => true,
-            Err(e) if std::env::var_os("CKNET_REQUIRE_ONEDNN").is_some() => {
-                panic!("{test}: CKNET_REQUIRE_ONEDNN is set but {e}")
-            }
-            Err(e) => {
-                eprintln!("{test}: skipped, {e}");
-                false
-            }
-        }
-    }
-
     /// A layer run in a precision.
     type LayerIn<'a> = &'a dyn Fn(&Tensor, Precision) -> Tensor;
 
@@ -956,10 +994,9 @@ mod tests {
     }
 
     #[test]
-    fn bf16_layers_agree_with_f32_within_bf16_rounding() {
-        if !onednn_here("bf16_layers_agree_with_f32_within_bf16_rounding") {
-            return;
-        }
+    fn onednn_layers_agree_with_f32_within_their_rounding() {
+        let here =
+            Precision::onednn_ones_here("onednn_layers_agree_with_f32_within_their_rounding");
         let g = ConvGeometry::HALVING;
         // (N, IC, OC, H, W): a small odd one and one whose products oneDNN blocks.
         for (i, (n, ic, oc, h, w)) in [(2, 3, 5, 7, 9), (4, 16, 32, 16, 16)]
@@ -989,19 +1026,27 @@ mod tests {
             };
             let cases: [(&str, LayerIn, &Var); 2] =
                 [("conv", &conv, &conv_w), ("deconv", &deconv, &deconv_w)];
-            for (name, forward, weight) in cases {
-                let exact = output_and_gradients(forward, &x, weight, &b, Precision::F32);
-                let rounded = output_and_gradients(forward, &x, weight, &b, Precision::Bf16);
-                for (what, (r, e)) in ["output", "grad x", "grad weight", "grad bias"]
-                    .iter()
-                    .zip(rounded.iter().zip(&exact))
-                {
-                    let rel = max_rel(r, e);
-                    // bf16 keeps 8 significant bits: each operand is off by up to 2^-9 relative.
-                    assert!(rel < 1e-2, "{name} {what} {:?}: {rel}", (n, ic, oc, h, w));
-                    // The bias gradient is a sum of f32 gradients; everything else went through bf16.
-                    if *what != "grad bias" || name == "deconv" {
-                        assert!(rel > 0.0, "{name} {what}: bf16 gave f32's result exactly");
+            // bf16 keeps 8 significant bits: each operand is off by up to 2^-9 relative. oneDNN's
+            // f32 differs from the gemm path only in the order of the sums.
+            for (precision, tolerance) in [(Precision::Bf16, 1e-2), (Precision::F32Onednn, 1e-5)] {
+                if !here.contains(&precision) {
+                    continue;
+                }
+                for (name, forward, weight) in cases {
+                    let exact = output_and_gradients(forward, &x, weight, &b, Precision::F32);
+                    let other = output_and_gradients(forward, &x, weight, &b, precision);
+                    for (what, (r, e)) in ["output", "grad x", "grad weight", "grad bias"]
+                        .iter()
+                        .zip(other.iter().zip(&exact))
+                    {
+                        let rel = max_rel(r, e);
+                        let case = (precision, name, what, (n, ic, oc, h, w));
+                        assert!(rel < tolerance, "{case:?}: {rel}");
+                        // The bias gradient is a sum of f32 gradients; the rest went through bf16.
+                        let rounded = *what != "grad bias" || name == "deconv";
+                        if precision == Precision::Bf16 && rounded {
+                            assert!(rel > 0.0, "{case:?}: bf16 gave f32's result exactly");
+                        }
                     }
                 }
             }

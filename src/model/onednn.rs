@@ -1,13 +1,14 @@
-//! The `bf16` precision of the convolution layers: oneDNN's convolution primitives (forward,
-//! backward data, backward weights), which run on AMX-BF16 tiles (or AVX512-BF16) where the CPU has
-//! them.
+//! The `bf16` and `f32-onednn` precisions of the convolution layers: oneDNN's convolution
+//! primitives (forward, backward data, backward weights). In bf16 they run on AMX-BF16 tiles (or
+//! AVX512-BF16) where the CPU has them; in f32 on oneDNN's JIT kernels, which beat cknet's own
+//! im2col + gemm.
 //!
 //! oneDNN 2.x (`libdnnl.so.2`, Debian's `libdnnl2`) is loaded at run time, on first use, so the
-//! binary neither links nor needs it: without it the f32 path is all there is, and asking for bf16
-//! says which library is missing. The layers' f32 operands (channel-major images, `[oc, ic, k, k]`
-//! weights) are reordered into bf16 in the layouts the primitive picks, the sums are f32 and the
-//! result is reordered back to a channel-major f32 — what PyTorch's CPU autocast does for a
-//! convolution. Primitives are built once per shape (and reorders once per pair of layouts) and kept:
+//! binary neither links nor needs it: without it the built-in f32 path is all there is, and asking
+//! for oneDNN says which library is missing. The layers' f32 operands (channel-major images,
+//! `[oc, ic, k, k]` weights) are reordered into the [`Compute`] type in the layouts the primitive
+//! picks, the sums are f32 and the result is reordered back to a channel-major f32 — in bf16, what
+//! PyTorch's CPU autocast does for a convolution. Primitives are built once per shape (and reorders once per pair of layouts) and kept:
 //! oneDNN's primitives may run on several threads at once; each thread keeps its own stream.
 
 use candle_core::{Error, Result};
@@ -142,18 +143,28 @@ unsafe impl Sync for OneDnn {}
 /// past it (a primitive still running elsewhere lives until that call drops it).
 const MAX_PRIMITIVES: usize = 256;
 
+/// oneDNN's `dnnl_unimplemented`: no implementation of the primitive on this CPU.
+const UNIMPLEMENTED: Status = 3;
+
 fn check(status: Status, what: &str) -> Result<()> {
-    match status {
-        0 => Ok(()),
-        s => Err(Error::msg(format!("oneDNN {what} failed (status {s})"))),
-    }
+    let reason = match status {
+        0 => return Ok(()),
+        1 => "out of memory",
+        2 => "invalid arguments",
+        UNIMPLEMENTED => "unimplemented on this CPU",
+        5 => "runtime error",
+        _ => "error",
+    };
+    Err(Error::msg(format!(
+        "oneDNN {what} failed: {reason} (status {status})"
+    )))
 }
 
 impl OneDnn {
     fn load() -> Result<Self> {
         let missing = |e: libloading::Error| {
             Error::msg(format!(
-                "bf16 precision needs oneDNN 2.x ({LIBRARY}; Debian: apt install libdnnl2): {e}"
+                "the bf16 and f32-onednn precisions need oneDNN 2.x ({LIBRARY}; Debian: apt install libdnnl2): {e}"
             ))
         };
         // oneDNN runs on OpenMP, whose idle threads spin by default and then take the cores from
@@ -237,9 +248,38 @@ fn library() -> Result<&'static OneDnn> {
         .map_err(|e| Error::msg(e.clone()))
 }
 
-/// Whether bf16 products can run here; the reason when not (the library is missing or unusable).
+/// Whether oneDNN can be loaded here; the reason when not (the library is missing or unusable).
 pub fn available() -> Result<()> {
     library().map(|_| ())
+}
+
+/// Whether oneDNN's convolutions in `compute` run on this CPU (oneDNN 2.x has bf16 ones only from
+/// AVX-512 on); the reason when not, the missing library included. Builds one small convolution.
+pub fn supports(compute: Compute) -> Result<()> {
+    let probe = ConvShape {
+        n: 1,
+        ic: 2,
+        oc: 4,
+        h: 8,
+        w: 8,
+        oh: 4,
+        ow: 4,
+        kernel: 4,
+        stride: 2,
+        padding: 1,
+        compute,
+    };
+    match library()?.convolution(probe) {
+        Ok(_) => Ok(()),
+        Err(e) => Err(Error::msg(format!(
+            "oneDNN has no {} convolutions on this CPU{}: {e}",
+            compute.name(),
+            match compute {
+                Compute::Bf16 => " (they need AVX-512, and AVX512-BF16 or AMX to be fast; f32-onednn needs only AVX2)",
+                Compute::F32 => "",
+            }
+        ))),
+    }
 }
 
 /// A convolution's sizes: channel-major images `[ic, n, h, w]` to `[oc, n, oh, ow]`, a square kernel,
@@ -257,6 +297,33 @@ pub struct ConvShape {
     pub kernel: usize,
     pub stride: usize,
     pub padding: usize,
+    pub compute: Compute,
+}
+
+/// The type of the operands inside a convolution primitive (the sums are f32 in both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Compute {
+    /// Rounded to bf16: AMX-BF16 or AVX512-BF16 where the CPU has them, emulated (slower than f32)
+    /// where it has neither.
+    Bf16,
+    /// f32 throughout: oneDNN's JIT kernels (AVX-512, AVX2), faster than cknet's own im2col + gemm.
+    F32,
+}
+
+impl Compute {
+    fn name(self) -> &'static str {
+        match self {
+            Compute::Bf16 => "bf16",
+            Compute::F32 => "f32",
+        }
+    }
+
+    fn data_type(self) -> i32 {
+        match self {
+            Compute::Bf16 => DATA_BF16,
+            Compute::F32 => DATA_F32,
+        }
+    }
 }
 
 /// A memory object, destroyed on drop.
@@ -415,6 +482,7 @@ impl OneDnn {
             kernel: k,
             stride: s,
             padding: p,
+            compute: _,
         } = shape;
         let right = |out: usize, size: usize| ((out - 1) * s + k).checked_sub(size + p);
         let (Some(pr_h), Some(pr_w)) = (right(oh, h), right(ow, w)) else {
@@ -429,9 +497,10 @@ impl OneDnn {
             DATA_F32,
         )?;
         let weight = self.desc4([oc, ic, k, k], Some([ic * k * k, k * k, k, 1]), DATA_F32)?;
-        let any_image = self.desc4([n, ic, h, w], None, DATA_BF16)?;
-        let any_output = self.desc4([n, oc, oh, ow], None, DATA_BF16)?;
-        let any_weight = self.desc4([oc, ic, k, k], None, DATA_BF16)?;
+        let operand = shape.compute.data_type();
+        let any_image = self.desc4([n, ic, h, w], None, operand)?;
+        let any_output = self.desc4([n, oc, oh, ow], None, operand)?;
+        let any_weight = self.desc4([oc, ic, k, k], None, operand)?;
         let mut strides: Dims = [0; MAX_NDIMS];
         let (mut left, mut right_pad) = ([0i64; MAX_NDIMS], [0i64; MAX_NDIMS]);
         (strides[0], strides[1]) = (s as i64, s as i64);
@@ -714,7 +783,7 @@ fn convolve(shape: ConvShape, which: Which, inputs: [&[f32]; 2]) -> Result<Vec<f
 }
 
 /// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])` (no bias), in
-/// bf16 with f32 sums; all three f32, channel-major.
+/// `shape.compute` with f32 sums; all three f32, channel-major.
 pub fn conv_forward(shape: ConvShape, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
     convolve(shape, Which::Forward, [x, weight])
 }

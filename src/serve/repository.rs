@@ -25,10 +25,11 @@ pub const EXTENSION: &str = "safetensors";
 pub enum Error {
     #[error(transparent)]
     Io(#[from] crate::fsio::PathError),
-    #[error("model `{name}`: {source}")]
+    /// The reason is in the message, not a `source`: a chain printer would repeat it.
+    #[error("model `{name}`: {reason}")]
     Load {
         name: String,
-        source: Box<checkpoint::Error>,
+        reason: Box<checkpoint::Error>,
     },
     #[error("{0}: no *.{EXTENSION} checkpoint in the folder")]
     Empty(PathBuf),
@@ -355,9 +356,9 @@ fn load(name: &str, path: &Path, precision: Precision) -> Result<Served, Error> 
             model.net.set_precision(precision)?;
             Ok(model)
         })
-        .map_err(|source| Error::Load {
+        .map_err(|reason| Error::Load {
             name: name.to_string(),
-            source: Box::new(source),
+            reason: Box::new(reason),
         })?;
     Ok(Served::new(
         name.to_string(),
