@@ -1053,6 +1053,61 @@ mod tests {
         }
     }
 
+    #[test]
+    fn onednn_convolutions_run_on_several_threads_at_once() {
+        let here =
+            Precision::onednn_ones_here("onednn_convolutions_run_on_several_threads_at_once");
+        for precision in here {
+            // The decoder's layers as their adjoint convolutions, (in, out, image size), on a
+            // batch of 121 frames (a 120-step Predict): Debian's oneDNN shares one scratch memory
+            // among all primitives unless told otherwise, and the daemon crashed on this.
+            for (ic, oc, h) in [(1, 32, 64), (32, 64, 32), (64, 64, 16), (64, 128, 8)] {
+                let shape = onednn::ConvShape {
+                    n: 121,
+                    ic,
+                    oc,
+                    h,
+                    w: h,
+                    oh: h / 2,
+                    ow: h / 2,
+                    kernel: 4,
+                    stride: 2,
+                    padding: 1,
+                    compute: precision.onednn().unwrap(),
+                };
+                let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let gy = values(rand(&[oc, shape.n, h / 2, h / 2], 5));
+                let weight = values(rand(&[oc, ic, 4, 4], 6));
+                let alone = onednn::conv_backward_data(shape, &gy, &weight).unwrap();
+                let together: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
+                    let runs: Vec<_> = (0..2)
+                        .map(|_| {
+                            scope.spawn(|| {
+                                (0..10)
+                                    .map(|_| {
+                                        onednn::conv_backward_data(shape, &gy, &weight).unwrap()
+                                    })
+                                    .collect()
+                            })
+                        })
+                        .collect();
+                    runs.into_iter().map(|r| r.join().unwrap()).collect()
+                });
+                for out in together.iter().flatten() {
+                    let worst = out
+                        .iter()
+                        .zip(&alone)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max);
+                    assert!(
+                        worst < 1e-5,
+                        "{precision} {shape:?}: {worst} off when run at once"
+                    );
+                }
+            }
+        }
+    }
+
     const ACTIVATIONS: [Activation; 3] =
         [Activation::Identity, Activation::Relu, Activation::Sigmoid];
 

@@ -9,7 +9,8 @@
 //! `[oc, ic, k, k]` weights) are reordered into the [`Compute`] type in the layouts the primitive
 //! picks, the sums are f32 and the result is reordered back to a channel-major f32 — in bf16, what
 //! PyTorch's CPU autocast does for a convolution. Primitives are built once per shape (and reorders once per pair of layouts) and kept:
-//! oneDNN's primitives may run on several threads at once; each thread keeps its own stream.
+//! oneDNN's primitives may run on several threads at once; each thread keeps its own stream and
+//! scratch memory (user-managed scratchpads: the library's own is shared by all primitives).
 
 use candle_core::{Error, Result};
 use std::collections::HashMap;
@@ -45,6 +46,10 @@ const QUERY_WEIGHTS_MD: i32 = 131;
 const QUERY_DIFF_WEIGHTS_MD: i32 = 132;
 const QUERY_DST_MD: i32 = 133;
 const QUERY_DIFF_DST_MD: i32 = 134;
+const QUERY_SCRATCHPAD_MD: i32 = 136;
+const ARG_SCRATCHPAD: i32 = 80;
+/// `dnnl_scratchpad_mode_user`: each execution is handed its scratch memory (see [`Primitive`]).
+const SCRATCHPAD_MODE_USER: i32 = 1;
 /// `DNNL_MEMORY_ALLOCATE`: the library allocates the buffer.
 const ALLOCATE: *mut c_void = usize::MAX as *mut c_void;
 
@@ -80,6 +85,9 @@ struct Api {
     memory_desc_init_by_tag:
         unsafe extern "C" fn(*mut MemoryDesc, i32, *const i64, i32, i32) -> Status,
     primitive_desc_query_md: unsafe extern "C" fn(Handle, i32, i32) -> *const MemoryDesc,
+    memory_desc_get_size: unsafe extern "C" fn(*const MemoryDesc) -> usize,
+    primitive_attr_create: unsafe extern "C" fn(*mut Handle) -> Status,
+    primitive_attr_set_scratchpad_mode: unsafe extern "C" fn(Handle, i32) -> Status,
     reorder_primitive_desc_create: unsafe extern "C" fn(
         *mut Handle,
         *const MemoryDesc,
@@ -129,6 +137,11 @@ struct Api {
 struct OneDnn {
     api: Api,
     engine: Handle,
+    /// Every primitive's attributes: user-managed scratchpads. With the library's (the default),
+    /// Debian's build shares one scratchpad among all primitives, which then may not run on two
+    /// threads at once (measured: a segfault in the daemon on an AVX2 CPU, two compute threads
+    /// decoding); the daemon's compute threads do run them at once.
+    attr: Handle,
     convolutions: Mutex<HashMap<ConvShape, Arc<Convolution>>>,
     /// Reorder primitives by their two descriptors' bytes.
     reorders: Mutex<HashMap<Vec<u8>, Arc<Primitive>>>,
@@ -196,6 +209,9 @@ impl OneDnn {
             memory_destroy: entry!("dnnl_memory_destroy"),
             memory_desc_init_by_tag: entry!("dnnl_memory_desc_init_by_tag"),
             primitive_desc_query_md: entry!("dnnl_primitive_desc_query_md"),
+            memory_desc_get_size: entry!("dnnl_memory_desc_get_size"),
+            primitive_attr_create: entry!("dnnl_primitive_attr_create"),
+            primitive_attr_set_scratchpad_mode: entry!("dnnl_primitive_attr_set_scratchpad_mode"),
             reorder_primitive_desc_create: entry!("dnnl_reorder_primitive_desc_create"),
             convolution_forward_desc_init: entry!("dnnl_convolution_forward_desc_init"),
             convolution_backward_data_desc_init: entry!("dnnl_convolution_backward_data_desc_init"),
@@ -210,9 +226,19 @@ impl OneDnn {
             unsafe { (api.engine_create)(&mut engine, ENGINE_CPU, 0) },
             "engine creation",
         )?;
+        let mut attr = std::ptr::null_mut();
+        // SAFETY: a valid out-pointer, then the attribute just created (kept for the process).
+        unsafe {
+            check((api.primitive_attr_create)(&mut attr), "attribute creation")?;
+            check(
+                (api.primitive_attr_set_scratchpad_mode)(attr, SCRATCHPAD_MODE_USER),
+                "scratchpad mode",
+            )?;
+        }
         Ok(Self {
             api,
             engine,
+            attr,
             convolutions: Mutex::default(),
             reorders: Mutex::default(),
         })
@@ -342,6 +368,8 @@ impl Drop for Memory {
 /// A primitive, destroyed when its last user drops it.
 struct Primitive {
     handle: Handle,
+    /// The scratch memory each execution needs, if any ([`OneDnn::run`] hands it a thread's own).
+    scratchpad: Option<MemoryDesc>,
     api: &'static Api,
 }
 
@@ -378,13 +406,20 @@ impl OneDnn {
     /// A primitive from `pd`, which is destroyed here either way.
     fn primitive(&'static self, pd: Handle, what: &str) -> Result<Primitive> {
         let mut handle = std::ptr::null_mut();
-        // SAFETY: a valid primitive descriptor; the primitive keeps what it needs of it.
-        let built = unsafe { (self.api.primitive_create)(&mut handle, pd) };
+        // SAFETY: a valid primitive descriptor; the primitive keeps what it needs of it, and the
+        // scratchpad's descriptor is copied out while the primitive descriptor lives.
+        let (built, scratchpad) = unsafe {
+            let built = (self.api.primitive_create)(&mut handle, pd);
+            let md = (self.api.primitive_desc_query_md)(pd, QUERY_SCRATCHPAD_MD, 0);
+            let needed = !md.is_null() && (self.api.memory_desc_get_size)(md) > 0;
+            (built, needed.then(|| MemoryDesc((*md).0)))
+        };
         // SAFETY: created by the caller, used no more.
         unsafe { (self.api.primitive_desc_destroy)(pd) };
         check(built, what)?;
         Ok(Primitive {
             handle,
+            scratchpad,
             api: &self.api,
         })
     }
@@ -442,7 +477,7 @@ impl OneDnn {
                 (self.api.primitive_desc_create)(
                     &mut pd,
                     (op as *const ConvDesc).cast(),
-                    std::ptr::null_mut(),
+                    self.attr,
                     self.engine,
                     hint,
                 ),
@@ -658,7 +693,7 @@ impl OneDnn {
                                 self.engine,
                                 to_desc,
                                 self.engine,
-                                std::ptr::null_mut(),
+                                self.attr,
                             )
                         },
                         "reorder descriptor",
@@ -675,14 +710,43 @@ impl OneDnn {
         self.run(&primitive, &[(ARG_FROM, from), (ARG_TO, to)])
     }
 
-    fn run(&self, primitive: &Primitive, args: &[(i32, &Memory)]) -> Result<()> {
-        let args: Vec<ExecArg> = args
+    fn run(&'static self, primitive: &Primitive, args: &[(i32, &Memory)]) -> Result<()> {
+        let mut args: Vec<ExecArg> = args
             .iter()
             .map(|&(arg, m)| ExecArg {
                 arg,
                 memory: m.handle,
             })
             .collect();
+        // This thread's scratch buffer, grown to the largest scratchpad it has needed: a primitive
+        // runs on one thread at a time, and the memory object is dropped after the wait below.
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let _scratch = match &primitive.scratchpad {
+            None => None,
+            Some(desc) => {
+                // SAFETY: a descriptor the library filled in.
+                let bytes = unsafe { (self.api.memory_desc_get_size)(desc) };
+                let data = SCRATCH.with(|b| {
+                    let mut b = b.borrow_mut();
+                    // 64-byte alignment, as oneDNN wants its buffers, from 8-byte words.
+                    let words = bytes.div_ceil(8) + 8;
+                    if b.len() < words {
+                        *b = vec![0; words];
+                    }
+                    let offset = b.as_ptr().align_offset(64);
+                    // SAFETY: offset < 8 words, so the aligned start and `bytes` after it are in the buffer.
+                    unsafe { b.as_mut_ptr().add(offset).cast::<c_void>() }
+                });
+                let memory = self.memory(desc, Some(data))?;
+                args.push(ExecArg {
+                    arg: ARG_SCRATCHPAD,
+                    memory: memory.handle,
+                });
+                Some(memory)
+            }
+        };
         let stream = self.stream()?;
         // SAFETY: the primitive and the memory objects are alive; the stream is this thread's.
         unsafe {
