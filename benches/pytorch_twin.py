@@ -236,6 +236,13 @@ def main():
         default=["f32", "f32-onednn", "bf16"],
         help="cknet precisions to time (f32-onednn and bf16 need libdnnl.so.2, Debian's libdnnl2)",
     )
+    parser.add_argument(
+        "--torch",
+        nargs="+",
+        default=["fp32", "bf16"],
+        choices=["fp32", "bf16"],
+        help="PyTorch runs to time (bf16 autocast is slow on a CPU without AVX512-BF16 or AMX)",
+    )
     parser.add_argument("--check", action="store_true", help="only compare the twin's loss with cknet's on cknet's weights and batch")
     parser.add_argument("--check-dir", default="target/twin-check", help="where cknet writes them for --check")
     a = parser.parse_args()
@@ -249,17 +256,18 @@ def main():
     for size in a.sizes:
         for what, count in [("train", a.steps), ("predict", a.repeats)]:
             ours = [f"cknet {p}" for p in a.precisions]
-            runs = {k: [] for k in [*ours, "torch fp32", "torch bf16"]}
+            theirs = [f"torch {t}" for t in a.torch]
+            runs = {k: [] for k in [*ours, *theirs]}
             for r in range(a.rounds):
                 for p, k in zip(a.precisions, ours):
                     runs[k].append(cknet_median(a.cknet, what, size, count, p))
                 measure = train_median if what == "train" else predict_median
-                runs["torch fp32"].append(measure(size, False, count))
-                runs["torch bf16"].append(measure(size, True, count))
+                for t, k in zip(a.torch, theirs):
+                    runs[k].append(measure(size, t == "bf16", count))
                 print(f"{size}x{size} {what} round {r + 1}: " + ", ".join(f"{k} {v[-1] * 1e3:.1f} ms" for k, v in runs.items()))
             for k in ours:
                 ck = statistics.median(runs[k])
-                ratios = ", ".join(f"{statistics.median(runs[t]) / ck:.2f}x {t}" for t in ["torch fp32", "torch bf16"])
+                ratios = ", ".join(f"{statistics.median(runs[t]) / ck:.2f}x {t}" for t in theirs)
                 print(f"== {size}x{size} {what}: {k} median {ck * 1e3:.1f} ms; its speed relative to {ratios}")
 
 if __name__ == "__main__":
