@@ -134,6 +134,12 @@ pub fn serve(args: ServeArgs) -> Result<()> {
                 .with_context(|| format!("loading the model to serve ({})", path.display()))?
         }
     });
+    if args.precision == Precision::F32 && Precision::F32Onednn.check_available().is_ok() {
+        tracing::info!(
+            "oneDNN is here: --precision f32-onednn runs Encode, Decode and Predict's frames \
+             1.4-1.8x faster, the same arithmetic up to the order of the sums"
+        );
+    }
     let reload_interval = seconds(args.reload_interval, "--reload-interval")?;
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     let auth_token = args
