@@ -382,6 +382,16 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
     // Four steps at the tiny preset's rate move every other weight.
     assert_eq!(moved.len(), a.tensors.len() - 2, "moved: {moved:?}");
 
+    // Without --init-from, A and B would stay at their random start: refused.
+    let fresh = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), fresh.path(), 4);
+    opts.config.train.freeze_system = true;
+    let err = train(opts).unwrap_err().to_string();
+    assert!(
+        err.contains("freeze_system") && err.contains("--init-from"),
+        "{err}"
+    );
+
     // A penalty on A's growth has nothing to act on then: refused, both settings named.
     let mut config = Preset::Tiny.config();
     config.train.freeze_system = true;

@@ -123,8 +123,8 @@ pub struct TrainArgs {
     /// only the controller's data, and the branches only the pair loss.
     #[arg(long, conflicts_with = "resume")]
     pub no_pair_windows: bool,
-    /// Keep A and B as they start (with --init-from: the model being fine-tuned); only the encoder
-    /// and decoder learn. A fine-tune then keeps the modes of the latent dynamics (an upright
+    /// Keep A and B as --init-from gives them (needs --init-from); only the encoder and decoder
+    /// learn. A fine-tune then keeps the modes of the latent dynamics (an upright
     /// pole's fall, a car's roll) and changes only how frames map onto them.
     #[arg(long, conflicts_with = "resume")]
     pub freeze_system: bool,

@@ -71,6 +71,13 @@ impl Run {
             None
         };
         let config = effective_config(opts, resumed.as_ref(), &train_data)?;
+        if config.train.freeze_system && resumed.is_none() && opts.init_from.is_none() {
+            return Err(Error::Config(
+                "train.freeze_system keeps A and B as --init-from gives them; without --init-from \
+                 they would stay at their random initialisation"
+                    .into(),
+            ));
+        }
         let ms = config.train.window_steps();
         let train = Sampler::with_pairs(
             train_data,
