@@ -137,7 +137,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     if args.precision == Precision::F32 && Precision::F32Onednn.check_available().is_ok() {
         tracing::info!(
             "oneDNN is here: --precision f32-onednn runs Encode, Decode and Predict's frames \
-             1.4-1.8x faster, the same arithmetic up to the order of the sums"
+             1.4-2x faster, the same arithmetic up to the order of the sums"
         );
     }
     let reload_interval = seconds(args.reload_interval, "--reload-interval")?;
