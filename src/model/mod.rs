@@ -259,8 +259,8 @@ impl Cknet {
         self.a.device()
     }
 
-    /// The arithmetic of every convolution on the CPU; refuses the oneDNN precisions where oneDNN
-    /// cannot be loaded, saying why.
+    /// The arithmetic of every convolution on the CPU; refuses a oneDNN precision where oneDNN
+    /// cannot be loaded or has no such convolutions for this CPU, saying why.
     pub fn set_precision(&mut self, precision: conv::Precision) -> Result<()> {
         precision.check_available()?;
         for conv in &mut self.encoder.convs {

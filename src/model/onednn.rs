@@ -8,9 +8,10 @@
 //! for oneDNN says which library is missing. The layers' f32 operands (channel-major images,
 //! `[oc, ic, k, k]` weights) are reordered into the [`Compute`] type in the layouts the primitive
 //! picks, the sums are f32 and the result is reordered back to a channel-major f32 — in bf16, what
-//! PyTorch's CPU autocast does for a convolution. Primitives are built once per shape (and reorders once per pair of layouts) and kept:
-//! oneDNN's primitives may run on several threads at once; each thread keeps its own stream and
-//! scratch memory (user-managed scratchpads: the library's own is shared by all primitives).
+//! PyTorch's CPU autocast does for a convolution. Primitives are built once per shape (and reorders
+//! once per pair of layouts) and kept: they may run on several threads at once; each thread keeps
+//! its own stream and scratch memory (user-managed scratchpads: the library's own is shared by all
+//! primitives).
 
 use candle_core::{Error, Result};
 use std::collections::HashMap;
@@ -368,8 +369,9 @@ impl Drop for Memory {
 /// A primitive, destroyed when its last user drops it.
 struct Primitive {
     handle: Handle,
-    /// The scratch memory each execution needs, if any ([`OneDnn::run`] hands it a thread's own).
-    scratchpad: Option<MemoryDesc>,
+    /// The scratch memory each execution needs and its bytes, if any ([`OneDnn::run`] hands it a
+    /// thread's own).
+    scratchpad: Option<(MemoryDesc, usize)>,
     api: &'static Api,
 }
 
@@ -411,8 +413,12 @@ impl OneDnn {
         let (built, scratchpad) = unsafe {
             let built = (self.api.primitive_create)(&mut handle, pd);
             let md = (self.api.primitive_desc_query_md)(pd, QUERY_SCRATCHPAD_MD, 0);
-            let needed = !md.is_null() && (self.api.memory_desc_get_size)(md) > 0;
-            (built, needed.then(|| MemoryDesc((*md).0)))
+            let bytes = if md.is_null() {
+                0
+            } else {
+                (self.api.memory_desc_get_size)(md)
+            };
+            (built, (bytes > 0).then(|| (MemoryDesc((*md).0), bytes)))
         };
         // SAFETY: created by the caller, used no more.
         unsafe { (self.api.primitive_desc_destroy)(pd) };
@@ -710,6 +716,26 @@ impl OneDnn {
         self.run(&primitive, &[(ARG_FROM, from), (ARG_TO, to)])
     }
 
+    /// A memory object of `desc` (`bytes` long) over this thread's scratch buffer, which grows to
+    /// the largest scratchpad the thread has needed: a thread runs one primitive at a time.
+    fn scratch_memory(&'static self, desc: &MemoryDesc, bytes: usize) -> Result<Memory> {
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let data = SCRATCH.with(|b| {
+            let mut b = b.borrow_mut();
+            // 64-byte alignment, as oneDNN wants its buffers, from 8-byte words.
+            let words = bytes.div_ceil(8) + 8;
+            if b.len() < words {
+                *b = vec![0; words];
+            }
+            let offset = b.as_ptr().align_offset(64);
+            // SAFETY: offset < 8 words, so the aligned start and `bytes` after it are in the buffer.
+            unsafe { b.as_mut_ptr().add(offset).cast::<c_void>() }
+        });
+        self.memory(desc, Some(data))
+    }
+
     fn run(&'static self, primitive: &Primitive, args: &[(i32, &Memory)]) -> Result<()> {
         let mut args: Vec<ExecArg> = args
             .iter()
@@ -718,28 +744,11 @@ impl OneDnn {
                 memory: m.handle,
             })
             .collect();
-        // This thread's scratch buffer, grown to the largest scratchpad it has needed: a primitive
-        // runs on one thread at a time, and the memory object is dropped after the wait below.
-        thread_local! {
-            static SCRATCH: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
-        }
+        // Dropped after the wait below, when the primitive is done with it.
         let _scratch = match &primitive.scratchpad {
             None => None,
-            Some(desc) => {
-                // SAFETY: a descriptor the library filled in.
-                let bytes = unsafe { (self.api.memory_desc_get_size)(desc) };
-                let data = SCRATCH.with(|b| {
-                    let mut b = b.borrow_mut();
-                    // 64-byte alignment, as oneDNN wants its buffers, from 8-byte words.
-                    let words = bytes.div_ceil(8) + 8;
-                    if b.len() < words {
-                        *b = vec![0; words];
-                    }
-                    let offset = b.as_ptr().align_offset(64);
-                    // SAFETY: offset < 8 words, so the aligned start and `bytes` after it are in the buffer.
-                    unsafe { b.as_mut_ptr().add(offset).cast::<c_void>() }
-                });
-                let memory = self.memory(desc, Some(data))?;
+            Some((desc, bytes)) => {
+                let memory = self.scratch_memory(desc, *bytes)?;
                 args.push(ExecArg {
                     arg: ARG_SCRATCHPAD,
                     memory: memory.handle,
