@@ -29,6 +29,21 @@ pub struct RemoteController {
     pub model: RemoteModel,
 }
 
+/// Largest HTTP/2 DATA frame this client accepts (the protocol's default is 16 KiB): a 1 MB Predict
+/// reply of 64 candidates' latents then comes in one frame instead of 64. In `cknet bench serve`
+/// (K = 64, h = 120, three interleaved rounds on a 2-core VM) p50 was 2.16 / 2.30 / 1.72 ms against
+/// 2.20 / 2.57 / 2.75 ms with the default.
+pub const MAX_FRAME_BYTES: u32 = 1 << 20;
+
+/// A loopback-friendly endpoint for `url`: no Nagle delay, large frames.
+pub fn endpoint(
+    url: String,
+) -> std::result::Result<tonic::transport::Endpoint, tonic::transport::Error> {
+    Ok(tonic::transport::Endpoint::from_shared(url)?
+        .tcp_nodelay(true)
+        .max_frame_size(MAX_FRAME_BYTES))
+}
+
 fn transport(e: impl std::fmt::Display) -> Error {
     Error::Planner(format!("daemon: {e}"))
 }
@@ -53,9 +68,8 @@ impl RemoteController {
             format!("http://{addr}")
         };
         let (client, info) = runtime.block_on(async {
-            let channel = tonic::transport::Endpoint::from_shared(url)
+            let channel = endpoint(url)
                 .map_err(transport)?
-                .tcp_nodelay(true)
                 .connect()
                 .await
                 .map_err(transport)?;

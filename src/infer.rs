@@ -142,6 +142,12 @@ impl Inference {
 
     /// Rolls K starts `[K, L]` forward under controls `[K, h, n]`: `[K, h + 1, L]`, each start first.
     pub fn rollout(&self, starts: &[f32], controls: &[f32], horizon: usize) -> Result<Vec<f32>> {
+        self.check_controls(starts, controls, horizon)?;
+        Ok(self.system.rollout(starts, controls, horizon))
+    }
+
+    /// The controls `[K, h, n]` of K starts `[K, L]`, or a shape error naming them.
+    fn check_controls(&self, starts: &[f32], controls: &[f32], horizon: usize) -> Result<()> {
         let k = rows(starts.len(), self.latent(), "starts")?;
         let want = k * horizon * self.controls();
         if controls.len() != want {
@@ -151,7 +157,7 @@ impl Inference {
                 self.controls()
             )));
         }
-        Ok(self.system.rollout(starts, controls, horizon))
+        Ok(())
     }
 
     /// K candidate control sequences `[K, h, n]` from one start `[L]`: `[K, h + 1, L]`.
@@ -162,6 +168,25 @@ impl Inference {
         candidates: usize,
         horizon: usize,
     ) -> Result<Vec<f32>> {
+        self.rollout(&self.starts(z0, candidates)?, controls, horizon)
+    }
+
+    /// What [`Self::predict`]'s trajectories end with, `[K, L]`, without writing them out where a
+    /// register-blocked kernel fits the latent.
+    pub fn predict_last(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        candidates: usize,
+        horizon: usize,
+    ) -> Result<Vec<f32>> {
+        let starts = self.starts(z0, candidates)?;
+        self.check_controls(&starts, controls, horizon)?;
+        Ok(self.system.rollout_last(&starts, controls, horizon))
+    }
+
+    /// One start `[L]` repeated for K candidates: `[K, L]`.
+    fn starts(&self, z0: &[f32], candidates: usize) -> Result<Vec<f32>> {
         if z0.len() != self.latent() {
             return Err(Error::Shape(format!(
                 "start: {} values, the latent has {}",
@@ -169,13 +194,12 @@ impl Inference {
                 self.latent()
             )));
         }
-        let starts: Vec<f32> = z0
+        Ok(z0
             .iter()
             .copied()
             .cycle()
             .take(candidates * z0.len())
-            .collect();
-        self.rollout(&starts, controls, horizon)
+            .collect())
     }
 }
 

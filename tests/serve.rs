@@ -356,6 +356,93 @@ async fn f16_latents_halve_the_reply_and_round_the_f32_ones() {
 }
 
 #[tokio::test]
+async fn latent_selection_returns_all_the_last_or_no_latents() {
+    // A model with a read-out, so that the reply's read-outs can be compared.
+    let server = common::start_model(common::plannable_model(), ServeOptions::default()).await;
+    let client = server.client().await;
+    let model = server.model.clone();
+    let (l, n, h, k) = (model.latent(), model.controls(), 30, 5);
+    let request = |selection: pb::LatentSelection| pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(
+            &[l],
+            &ramp(l, 0.5),
+        ))),
+        horizon: h as u32,
+        controls: Some(tensor(&[k, h, n], &ramp(k * h * n, 1.0))),
+        latent_selection: selection as i32,
+        readouts: true,
+        ..Default::default()
+    };
+    let predict = |req: pb::PredictRequest| {
+        let mut client = client.clone();
+        async move { client.predict(req).await.map(|r| r.into_inner()) }
+    };
+    let all = predict(request(pb::LatentSelection::Unspecified))
+        .await
+        .unwrap();
+    let all_latents = all.latents.as_ref().unwrap();
+    assert_eq!(all_latents.shape, [k as u32, h as u32 + 1, l as u32]);
+    assert_eq!(
+        predict(request(pb::LatentSelection::All))
+            .await
+            .unwrap()
+            .latents,
+        all.latents,
+        "ALL is the default"
+    );
+    let last = predict(request(pb::LatentSelection::Last)).await.unwrap();
+    let last_latents = last.latents.as_ref().unwrap();
+    assert_eq!(last_latents.shape, [k as u32, 1, l as u32]);
+    let every = values(all_latents);
+    let want: Vec<f32> = every
+        .chunks_exact((h + 1) * l)
+        .flat_map(|t| t[h * l..].to_vec())
+        .collect();
+    assert_eq!(
+        values(last_latents),
+        want,
+        "LAST is step h of each candidate"
+    );
+    // Without read-outs the trajectories are never written out (`predict_last`): the same states.
+    let mut fast = request(pb::LatentSelection::Last);
+    fast.readouts = false;
+    let fast = predict(fast).await.unwrap();
+    assert_eq!(fast.readouts, None);
+    assert_eq!(fast.latents, last.latents);
+    let mut nothing = request(pb::LatentSelection::None);
+    nothing.readouts = false;
+    let nothing = predict(nothing).await.unwrap();
+    assert_eq!((nothing.latents, nothing.readouts), (None, None));
+    let none = predict(request(pb::LatentSelection::None)).await.unwrap();
+    assert_eq!(none.latents, None);
+    // The read-outs still follow every step.
+    let readouts = all.readouts.as_ref().expect("the model has a read-out");
+    assert_eq!(readouts.shape, [k as u32, h as u32 + 1, 2]);
+    assert_eq!(none.readouts, all.readouts);
+    assert_eq!(last.readouts, all.readouts);
+    let err = client
+        .clone()
+        .predict_stream(request(pb::LatentSelection::Last))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("latent_selection"),
+        "{}",
+        err.message()
+    );
+    let mut bad = request(pb::LatentSelection::All);
+    bad.latent_selection = 9;
+    let err = predict(bad).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("latent_selection"),
+        "{}",
+        err.message()
+    );
+    server.shutdown().await;
+}
+#[tokio::test]
 async fn bad_input_gets_invalid_argument_naming_the_field() {
     let server = start(ServeOptions::default()).await;
     let mut client = server.client().await;

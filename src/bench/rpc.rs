@@ -64,12 +64,9 @@ async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -
 }
 
 async fn connect(addr: std::net::SocketAddr) -> Result<Channel> {
-    Ok(
-        tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
-            .tcp_nodelay(true)
-            .connect()
-            .await?,
-    )
+    Ok(crate::client::endpoint(format!("http://{addr}"))?
+        .connect()
+        .await?)
 }
 
 /// A Predict from a fixed latent with `candidates` control sequences of `horizon` steps.
@@ -204,6 +201,14 @@ async fn measure(
             "latent-only h=120, K=64, f16 latents",
             pb::PredictRequest {
                 latent_dtype: pb::Dtype::F16 as i32,
+                ..predict_request(model, 64, 120, false)
+            },
+            calls,
+        ),
+        (
+            "latent-only h=120, K=64, last latents only",
+            pb::PredictRequest {
+                latent_selection: pb::LatentSelection::Last as i32,
                 ..predict_request(model, 64, 120, false)
             },
             calls,

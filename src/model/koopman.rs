@@ -1,6 +1,7 @@
 //! The latent linear system: recursive rollouts (eq. 11) in candle for training, and in plain f32 for the
 //! daemon's latent-only predictions, where candle's per-op overhead would dominate.
 
+use super::rollout_simd::Keep;
 use candle_core::{Result, Tensor};
 
 /// `z_{i+1} = A z_i + B u_i` for a batch of row vectors: `z0` `[N, L]`, `controls` `[N, h, n]`
@@ -32,6 +33,16 @@ pub fn rollout(
         states.push(z.clone());
     }
     Tensor::stack(&states, 1)
+}
+
+/// Each trajectory's last state: `[K, h + 1, L]` → `[K, L]`.
+pub fn last_states(trajectories: &[f32], l: usize, horizon: usize) -> Vec<f32> {
+    let row = (horizon + 1) * l;
+    trajectories
+        .chunks_exact(row)
+        .flat_map(|t| &t[row - l..])
+        .copied()
+        .collect()
 }
 
 /// Candidates from which a rollout step is worth a gemm call (below, a call's fixed cost dominates).
@@ -83,6 +94,25 @@ impl LatentSystem {
     /// # Panics
     /// If `z0` is not whole rows of L or `controls` is not `[K, h, n]`.
     pub fn rollout(&self, z0: &[f32], controls: &[f32], horizon: usize) -> Vec<f32> {
+        self.rollout_keeping(z0, controls, horizon, Keep::All)
+    }
+
+    /// The last state of each rollout, `[K, L]`: what [`Self::rollout`] ends with, without writing the
+    /// trajectories where a kernel fits.
+    ///
+    /// # Panics
+    /// As [`Self::rollout`].
+    pub fn rollout_last(&self, z0: &[f32], controls: &[f32], horizon: usize) -> Vec<f32> {
+        self.rollout_keeping(z0, controls, horizon, Keep::Last)
+    }
+
+    fn rollout_keeping(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        horizon: usize,
+        keep: Keep,
+    ) -> Vec<f32> {
         let (a, b, l, n) = (&self.a, &self.b, self.l, self.n);
         assert_eq!(z0.len() % l, 0, "z0 must be [K, L]");
         let k = z0.len() / l;
@@ -92,13 +122,18 @@ impl LatentSystem {
             "controls must be [K, h, n]"
         );
         let cols = &self.columns;
-        if let Some(out) = super::rollout_simd::rollout(cols, l, n, z0, controls, horizon) {
+        if let Some(out) = super::rollout_simd::rollout(cols, l, n, z0, controls, horizon, keep) {
             return out;
         }
-        if k < GEMM_MIN_CANDIDATES {
-            return rollout_axpy(cols, l, n, z0, controls, horizon);
+        let all = if k < GEMM_MIN_CANDIDATES {
+            rollout_axpy(cols, l, n, z0, controls, horizon)
+        } else {
+            rollout_gemm(a, b, l, n, z0, controls, horizon)
+        };
+        match keep {
+            Keep::All => all,
+            Keep::Last => last_states(&all, l, horizon),
         }
-        rollout_gemm(a, b, l, n, z0, controls, horizon)
     }
 }
 

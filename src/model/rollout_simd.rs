@@ -1,16 +1,32 @@
 //! Register-blocked latent rollouts for the daemon's latent-only Predict, for latent sizes known at
 //! compile time (16, 32, 64 on AVX-512; 8, 16, 32 on AVX2). The latent of a step lives in registers: `z_{i+1} = Σ_j z_i[j] Aᵀ_j +
-//! Σ_j u_i[j] Bᵀ_j`, a broadcast and one fused multiply-add per register and j, with four
-//! independent accumulators in flight (four candidates, or one candidate's four partial sums) to hide
-//! the FMA latency. At L = 32, n = 1, h = 120 on AVX-512 one candidate took 7.7 µs against the generic
-//! axpy loop's 22.5 µs, and 64 candidates 162 µs against the gemm's 268 µs (best of 2000, same
-//! minutes). Other sizes and CPUs without AVX2 + FMA take the generic code.
+//! Σ_j u_i[j] Bᵀ_j`, a broadcast and one fused multiply-add per register and j, with a group of
+//! candidates advanced together (or one candidate's four partial sums) to hide the FMA latency. At
+//! L = 32, n = 1, h = 120 on AVX-512 one candidate took 7.7 µs against the generic axpy loop's 22.5 µs,
+//! and 64 candidates 162 µs against the gemm's 268 µs (best of 2000, same minutes). The group is as
+//! large as the registers allow: AVX2 has 16, so at L = 32 (four registers a latent) two candidates
+//! (8 accumulators, 4 columns, 2 broadcasts); four spilled, and 64 candidates took 652 µs (best of
+//! 100, `cknet bench predict`, an AVX2-only EPYC) against two's 452 µs (one: 545 µs; three: 641 µs).
+//! Other sizes and CPUs without AVX2 + FMA take the generic code.
 
-/// Accumulators in flight: candidates advanced together, or one candidate's partial sums over j.
-const GROUP: usize = 4;
+/// The largest latent a kernel is compiled for (AVX-512, four registers).
+const MAX_L: usize = 64;
 
-/// `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`, or `None` where no kernel fits (the caller
-/// takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is A's column j).
+/// One candidate's partial sums over j in flight (where fewer than a group of candidates is left).
+const PARTS: usize = 4;
+
+/// Which states a rollout returns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Keep {
+    /// Every step's, the start first: `[K, h + 1, L]`.
+    All,
+    /// Step h's: `[K, L]`.
+    Last,
+}
+
+/// `z0` `[K, L]`, `controls` `[K, h, n]` → the states `keep` names, or `None` where no kernel fits
+/// (the caller takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is
+/// A's column j).
 pub fn rollout(
     cols: &[f32],
     l: usize,
@@ -18,6 +34,7 @@ pub fn rollout(
     z0: &[f32],
     controls: &[f32],
     horizon: usize,
+    keep: Keep,
 ) -> Option<Vec<f32>> {
     let args = Args {
         cols,
@@ -31,26 +48,38 @@ pub fn rollout(
     {
         let avx2 = std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma");
-        // SAFETY (each arm): the CPU has the features the variant is compiled for, and `args`' slices
-        // have the sizes the kernels index (asserted by the caller, `LatentSystem::rollout`).
+        // The kernel of (registers a latent, candidates a group) for each `keep`.
+        macro_rules! run {
+            ($kernel:ident, $v:literal, $group:literal) => {
+                // SAFETY: the CPU has the features the kernel is compiled for (checked above), and
+                // `args`' slices have the sizes the kernels index (asserted by the caller,
+                // `LatentSystem::rollout`).
+                return Some(unsafe {
+                    match keep {
+                        Keep::All => x86::$kernel::<$v, $group, true>(&args),
+                        Keep::Last => x86::$kernel::<$v, $group, false>(&args),
+                    }
+                })
+            };
+        }
         if std::arch::is_x86_feature_detected!("avx512f") {
             match l {
-                16 => return Some(unsafe { x86::avx512::<1>(&args) }),
-                32 => return Some(unsafe { x86::avx512::<2>(&args) }),
-                64 => return Some(unsafe { x86::avx512::<4>(&args) }),
+                16 => run!(avx512, 1, 4),
+                32 => run!(avx512, 2, 4),
+                64 => run!(avx512, 4, 4),
                 _ => {}
             }
         }
         if avx2 {
             match l {
-                8 => return Some(unsafe { x86::avx2::<1>(&args) }),
-                16 => return Some(unsafe { x86::avx2::<2>(&args) }),
-                32 => return Some(unsafe { x86::avx2::<4>(&args) }),
+                8 => run!(avx2, 1, 4),
+                16 => run!(avx2, 2, 4),
+                32 => run!(avx2, 4, 2),
                 _ => {}
             }
         }
     }
-    let _ = args;
+    let _ = (args, keep);
     None
 }
 
@@ -67,7 +96,7 @@ struct Args<'a> {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Args, GROUP};
+    use super::{Args, MAX_L, PARTS};
     use std::arch::x86_64::*;
 
     /// One kernel per instruction set: `V` registers of `$width` lanes hold a latent (L = V · width).
@@ -75,7 +104,10 @@ mod x86 {
         ($name:ident, $features:literal, $vec:ty, $width:literal, $zero:ident, $set1:ident,
          $loadu:ident, $storeu:ident, $fmadd:ident, $add:ident) => {
             #[target_feature(enable = $features)]
-            pub unsafe fn $name<const V: usize>(args: &Args) -> Vec<f32> {
+            /// `GROUP` candidates advance together: `GROUP · V` accumulators in registers.
+            pub unsafe fn $name<const V: usize, const GROUP: usize, const ALL: bool>(
+                args: &Args,
+            ) -> Vec<f32> {
                 // Dereferencing the trajectory pointer and the loads and stores need `unsafe`.
                 unsafe {
                     let &Args {
@@ -89,19 +121,29 @@ mod x86 {
                     debug_assert_eq!(l, V * $width);
                     debug_assert_eq!(cols.len(), (l + n) * l);
                     let k = z0.len() / l;
-                    let traj = (horizon + 1) * l;
-                    // Every element is written below (each start, then each step), so the buffer is
-                    // not zeroed first: at 64 × 120 steps that is a megabyte of memset.
+                    // `ALL`: every step, `[K, h + 1, L]`; else the last, `[K, L]`.
+                    let traj = if ALL { (horizon + 1) * l } else { l };
+                    // Every element is written below, so the buffer is not zeroed first: at 64 × 120
+                    // steps that is a megabyte of memset.
                     let mut out = Vec::<f32>::with_capacity(k * traj);
                     let o = out.as_mut_ptr();
-                    for c in 0..k {
-                        std::ptr::copy_nonoverlapping(z0.as_ptr().add(c * l), o.add(c * traj), l);
-                    }
-                    // Rows j < L of [Aᵀ; Bᵀ] are scaled by z_i[j] (read back from the trajectory),
-                    // the others by u_i[j − L] (a branch per row of columns, not per element).
+                    // Each candidate's latest state stays in `cur`, in L1, for the next step's
+                    // broadcasts: read back from the trajectory (a megabyte at K = 64, h = 120) they
+                    // waited on its cold stores, and the rollout took 1.8× as long in the daemon as
+                    // in a benchmark loop that kept the buffer cached.
+                    let mut cur = [[0f32; MAX_L]; GROUP];
+                    // Rows j < L of [Aᵀ; Bᵀ] are scaled by z_i[j], the others by u_i[j − L] (a
+                    // branch per row of columns, not per element).
                     let mut c = 0;
                     // GROUP candidates at once: GROUP · V independent accumulators.
                     while c + GROUP <= k {
+                        for g in 0..GROUP {
+                            let z = z0.as_ptr().add((c + g) * l);
+                            std::ptr::copy_nonoverlapping(z, cur[g].as_mut_ptr(), l);
+                            if ALL {
+                                std::ptr::copy_nonoverlapping(z, o.add((c + g) * traj), l);
+                            }
+                        }
                         for i in 0..horizon {
                             let mut acc = [[$zero(); V]; GROUP];
                             for j in 0..l + n {
@@ -113,7 +155,7 @@ mod x86 {
                                 let mut s = [$zero(); GROUP];
                                 if j < l {
                                     for g in 0..GROUP {
-                                        s[g] = $set1(*o.add((c + g) * traj + i * l + j));
+                                        s[g] = $set1(*cur[g].as_ptr().add(j));
                                     }
                                 } else {
                                     for g in 0..GROUP {
@@ -127,36 +169,59 @@ mod x86 {
                                 }
                             }
                             for (g, a) in acc.iter().enumerate() {
-                                let dst = o.add((c + g) * traj + (i + 1) * l);
                                 for v in 0..V {
-                                    $storeu(dst.add(v * $width), a[v]);
+                                    $storeu(cur[g].as_mut_ptr().add(v * $width), a[v]);
                                 }
+                                if ALL {
+                                    let dst = o.add((c + g) * traj + (i + 1) * l);
+                                    for v in 0..V {
+                                        $storeu(dst.add(v * $width), a[v]);
+                                    }
+                                }
+                            }
+                        }
+                        if !ALL {
+                            for g in 0..GROUP {
+                                std::ptr::copy_nonoverlapping(
+                                    cur[g].as_ptr(),
+                                    o.add((c + g) * l),
+                                    l,
+                                );
                             }
                         }
                         c += GROUP;
                     }
-                    // The rest one at a time, its sum over j split GROUP ways.
+                    // The rest one at a time, its sum over j split PARTS ways.
                     for c in c..k {
+                        let z = &mut cur[0];
+                        z[..l].copy_from_slice(&z0[c * l..][..l]);
+                        if ALL {
+                            std::ptr::copy_nonoverlapping(z.as_ptr(), o.add(c * traj), l);
+                        }
                         for i in 0..horizon {
-                            let mut part = [[$zero(); V]; GROUP];
-                            let z = o.add(c * traj + i * l) as *const f32;
+                            let mut part = [[$zero(); V]; PARTS];
                             let u = &controls[(c * horizon + i) * n..][..n];
                             for j in 0..l + n {
                                 let row = cols.as_ptr().add(j * l);
-                                let s = $set1(if j < l { *z.add(j) } else { u[j - l] });
-                                let a = &mut part[j % GROUP];
+                                let s = $set1(if j < l { *z.as_ptr().add(j) } else { u[j - l] });
+                                let a = &mut part[j % PARTS];
                                 for v in 0..V {
                                     a[v] = $fmadd(s, $loadu(row.add(v * $width)), a[v]);
                                 }
                             }
-                            let dst = o.add(c * traj + (i + 1) * l);
                             for v in 0..V {
                                 let sum = $add(
                                     $add(part[0][v], part[1][v]),
                                     $add(part[2][v], part[3][v]),
                                 );
-                                $storeu(dst.add(v * $width), sum);
+                                $storeu(z.as_mut_ptr().add(v * $width), sum);
+                                if ALL {
+                                    $storeu(o.add(c * traj + (i + 1) * l + v * $width), sum);
+                                }
                             }
+                        }
+                        if !ALL {
+                            std::ptr::copy_nonoverlapping(z.as_ptr(), o.add(c * l), l);
                         }
                     }
                     out.set_len(k * traj);
@@ -194,6 +259,7 @@ mod x86 {
 
 #[cfg(test)]
 mod tests {
+    use super::Keep;
     /// The rollout in f64, term by term.
     fn reference(
         a: &[f32],
@@ -226,19 +292,26 @@ mod tests {
     }
 
     /// The AVX2 kernel of `args.l`, where the CPU has AVX2 (the dispatch prefers AVX-512's).
-    fn avx2(args: &super::Args) -> Option<Vec<f32>> {
+    fn avx2(args: &super::Args, keep: super::Keep) -> Option<Vec<f32>> {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
+            use super::x86::avx2;
+            let all = keep == super::Keep::All;
             // SAFETY: the features are there; the slices have the sizes of `l`, `n`, K and h.
-            return match args.l {
-                8 => Some(unsafe { super::x86::avx2::<1>(args) }),
-                16 => Some(unsafe { super::x86::avx2::<2>(args) }),
-                32 => Some(unsafe { super::x86::avx2::<4>(args) }),
-                _ => None,
+            return unsafe {
+                match (args.l, all) {
+                    (8, true) => Some(avx2::<1, 4, true>(args)),
+                    (8, false) => Some(avx2::<1, 4, false>(args)),
+                    (16, true) => Some(avx2::<2, 4, true>(args)),
+                    (16, false) => Some(avx2::<2, 4, false>(args)),
+                    (32, true) => Some(avx2::<4, 2, true>(args)),
+                    (32, false) => Some(avx2::<4, 2, false>(args)),
+                    _ => None,
+                }
             };
         }
-        let _ = args;
+        let _ = (args, keep);
         None
     }
 
@@ -311,18 +384,22 @@ mod tests {
                     controls: &u,
                     horizon: h,
                 };
-                for got in [super::rollout(&cols, l, n, &z0, &u, h), avx2(&args)]
-                    .into_iter()
-                    .flatten()
-                {
-                    assert_eq!(got.len(), want.len());
-                    for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-                        assert!(
-                            (g as f64 - w).abs() <= 1e-5 * scale,
-                            "L {l} n {n} K {k} [{i}]: {g} vs {w}"
-                        );
+                let want_last: Vec<f64> = want
+                    .chunks_exact((h + 1) * l)
+                    .flat_map(|t| t[h * l..].to_vec())
+                    .collect();
+                for (keep, want) in [(Keep::All, &want), (Keep::Last, &want_last)] {
+                    let dispatched = super::rollout(&cols, l, n, &z0, &u, h, keep);
+                    for got in [dispatched, avx2(&args, keep)].into_iter().flatten() {
+                        assert_eq!(got.len(), want.len());
+                        for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+                            assert!(
+                                (g as f64 - w).abs() <= 1e-5 * scale,
+                                "L {l} n {n} K {k} {keep:?} [{i}]: {g} vs {w}"
+                            );
+                        }
+                        checked += 1;
                     }
-                    checked += 1;
                 }
             }
         }
@@ -330,7 +407,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            assert!(checked >= 24, "only {checked} kernels ran");
+            assert!(checked >= 48, "only {checked} kernels ran");
         }
         let _ = checked;
     }

@@ -592,12 +592,24 @@ pub struct Rollout {
     pub readouts: bool,
     /// The reply's latents: F32 or F16.
     pub latent_dtype: pb::Dtype,
+    /// Unary Predict: which latents the reply carries (`All`, `Last` or `None`; never `Unspecified`).
+    pub latents: pb::LatentSelection,
 }
 
 impl Rollout {
     /// Frames the reply carries.
     pub fn frames_out(&self) -> usize {
         self.candidates * self.frame_steps.len()
+    }
+
+    /// Latent rows (of L values) the unary reply carries.
+    pub fn latents_out(&self) -> usize {
+        self.candidates
+            * match self.latents {
+                pb::LatentSelection::None => 0,
+                pb::LatentSelection::Last => 1,
+                pb::LatentSelection::All | pb::LatentSelection::Unspecified => self.horizon + 1,
+            }
     }
 }
 
@@ -684,6 +696,10 @@ pub fn predict_command(
             ))
         }
     };
+    let latents = match enum_field(req.latent_selection, "latent_selection")? {
+        pb::LatentSelection::Unspecified => pb::LatentSelection::All,
+        selection => selection,
+    };
     let frame_steps: Vec<usize> = match selection {
         pb::FrameSelection::Unspecified | pb::FrameSelection::None => vec![],
         pb::FrameSelection::Last => vec![horizon],
@@ -708,6 +724,7 @@ pub fn predict_command(
         },
         readouts: req.readouts,
         latent_dtype,
+        latents,
     };
     let frames_out = rollout.frames_out();
     if frames_out > limits.max_batch * 16 {
@@ -891,12 +908,7 @@ pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
 /// Bytes a unary Predict reply takes: the latents in their dtype and the frames as u8 (or PNG, counted
 /// as raw u8: an upper bound for 8-bit gray) or f32.
 pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
-    wire_bytes(
-        rollout,
-        model,
-        rollout.candidates * (rollout.horizon + 1),
-        rollout.frames_out(),
-    )
+    wire_bytes(rollout, model, rollout.latents_out(), rollout.frames_out())
 }
 
 /// Bytes of `latents` latent rows and `frames` frames in `rollout`'s dtype and frame format.

@@ -300,6 +300,12 @@ fn predict_reply(
     z0: &[f32],
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
+    let wants_readouts = rollout.readouts && model.readout.is_some();
+    if rollout.frame_steps.is_empty() && !wants_readouts {
+        if let Some(reply) = last_latents_reply(model, rollout, z0)? {
+            return Ok(reply);
+        }
+    }
     let latents = trajectories(model, rollout, z0)?;
     convert::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
     let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
@@ -309,14 +315,54 @@ fn predict_reply(
             .readouts
             .then(|| readouts(model, &latents, &lead))
             .flatten(),
-        latents: Some(convert::tensor_as(
-            rollout.latent_dtype,
-            &[lead[0], lead[1], model.latent()],
-            latents,
-        )),
+        latents: selected_latents(model, rollout, latents),
         frame_steps: rollout.frame_steps.iter().map(|&s| s as u32).collect(),
         frames,
     })
+}
+
+/// The reply of a rollout that returns no frames or read-outs and at most each candidate's last
+/// latent (`LAST`, `NONE`): its trajectories are never written out. `None` for `ALL`.
+fn last_latents_reply(
+    model: &Inference,
+    rollout: &Rollout,
+    z0: &[f32],
+) -> Result<Option<pb::PredictResponse>> {
+    if rollout.latents == pb::LatentSelection::All {
+        return Ok(None);
+    }
+    let (k, l) = (rollout.candidates, model.latent());
+    let last = model.predict_last(z0, &rollout.controls, k, rollout.horizon)?;
+    convert::finite_trajectories(&last, k, l, "latent")?;
+    Ok(Some(pb::PredictResponse {
+        latents: (rollout.latents == pb::LatentSelection::Last)
+            .then(|| convert::tensor_as(rollout.latent_dtype, &[k, 1, l], last)),
+        ..Default::default()
+    }))
+}
+
+/// The reply's latents of trajectories `[K, h + 1, L]`, as `rollout.latents` selects.
+fn selected_latents(
+    model: &Inference,
+    rollout: &Rollout,
+    trajectories: Vec<f32>,
+) -> Option<pb::Tensor> {
+    let (k, l) = (rollout.candidates, model.latent());
+    let (steps, values) = match rollout.latents {
+        pb::LatentSelection::None => return None,
+        pb::LatentSelection::Last => (
+            1,
+            crate::model::koopman::last_states(&trajectories, l, rollout.horizon),
+        ),
+        pb::LatentSelection::All | pb::LatentSelection::Unspecified => {
+            (rollout.horizon + 1, trajectories)
+        }
+    };
+    Some(convert::tensor_as(
+        rollout.latent_dtype,
+        &[k, steps, l],
+        values,
+    ))
 }
 
 /// A plan's controls `[h, n]` and predicted read-outs `[h + 1, m]` as wire tensors.
@@ -457,6 +503,12 @@ impl pb::cknet_server::Cknet for CknetService {
         let deadline = deadline(&req);
         let cmd = self.models.get(&req.get_ref().model).and_then(|served| {
             let cmd = convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
+            if cmd.rollout.latents != pb::LatentSelection::All {
+                return Err(ServeError::invalid(
+                    "latent_selection",
+                    "PredictStream sends every step's latents; LAST and NONE are for the unary Predict",
+                ));
+            }
             self.hold_stream_bytes(&cmd.rollout, &served.shape, CallBytes::of(&req))?;
             Ok((served, cmd))
         });
