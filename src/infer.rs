@@ -142,13 +142,13 @@ impl Inference {
 
     /// Rolls K starts `[K, L]` forward under controls `[K, h, n]`: `[K, h + 1, L]`, each start first.
     pub fn rollout(&self, starts: &[f32], controls: &[f32], horizon: usize) -> Result<Vec<f32>> {
-        self.check_controls(starts, controls, horizon)?;
+        let k = rows(starts.len(), self.latent(), "starts")?;
+        self.check_controls(k, controls, horizon)?;
         Ok(self.system.rollout(starts, controls, horizon))
     }
 
-    /// The controls `[K, h, n]` of K starts `[K, L]`, or a shape error naming them.
-    fn check_controls(&self, starts: &[f32], controls: &[f32], horizon: usize) -> Result<()> {
-        let k = rows(starts.len(), self.latent(), "starts")?;
+    /// The controls `[K, h, n]` of K starts, or a shape error naming them.
+    fn check_controls(&self, k: usize, controls: &[f32], horizon: usize) -> Result<()> {
         let want = k * horizon * self.controls();
         if controls.len() != want {
             return Err(Error::Shape(format!(
@@ -168,11 +168,18 @@ impl Inference {
         candidates: usize,
         horizon: usize,
     ) -> Result<Vec<f32>> {
-        self.rollout(&self.starts(z0, candidates)?, controls, horizon)
+        self.check_start(z0)?;
+        let starts: Vec<f32> = z0
+            .iter()
+            .copied()
+            .cycle()
+            .take(candidates * z0.len())
+            .collect();
+        self.rollout(&starts, controls, horizon)
     }
 
-    /// What [`Self::predict`]'s trajectories end with, `[K, L]`, without writing them out where a
-    /// register-blocked kernel fits the latent.
+    /// What [`Self::predict`]'s trajectories end with, `[K, L]`, up to rounding, in MPC's condensed
+    /// form (no trajectory is rolled out; [`LatentSystem::predict_last`]).
     pub fn predict_last(
         &self,
         z0: &[f32],
@@ -180,13 +187,13 @@ impl Inference {
         candidates: usize,
         horizon: usize,
     ) -> Result<Vec<f32>> {
-        let starts = self.starts(z0, candidates)?;
-        self.check_controls(&starts, controls, horizon)?;
-        Ok(self.system.rollout_last(&starts, controls, horizon))
+        self.check_start(z0)?;
+        self.check_controls(candidates, controls, horizon)?;
+        Ok(self.system.predict_last(z0, controls, candidates, horizon))
     }
 
-    /// One start `[L]` repeated for K candidates: `[K, L]`.
-    fn starts(&self, z0: &[f32], candidates: usize) -> Result<Vec<f32>> {
+    /// A start `[L]`, or a shape error.
+    fn check_start(&self, z0: &[f32]) -> Result<()> {
         if z0.len() != self.latent() {
             return Err(Error::Shape(format!(
                 "start: {} values, the latent has {}",
@@ -194,12 +201,7 @@ impl Inference {
                 self.latent()
             )));
         }
-        Ok(z0
-            .iter()
-            .copied()
-            .cycle()
-            .take(candidates * z0.len())
-            .collect())
+        Ok(())
     }
 }
 

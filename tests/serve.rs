@@ -403,12 +403,18 @@ async fn latent_selection_returns_all_the_last_or_no_latents() {
         want,
         "LAST is step h of each candidate"
     );
-    // Without read-outs the trajectories are never written out (`predict_last`): the same states.
+    // Without read-outs no trajectory is rolled out (`predict_last`, the condensed form): the same
+    // states up to rounding.
     let mut fast = request(pb::LatentSelection::Last);
     fast.readouts = false;
     let fast = predict(fast).await.unwrap();
     assert_eq!(fast.readouts, None);
-    assert_eq!(fast.latents, last.latents);
+    let fast_latents = fast.latents.as_ref().unwrap();
+    assert_eq!(fast_latents.shape, last_latents.shape);
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for (a, b) in values(fast_latents).iter().zip(&want) {
+        assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
+    }
     let mut nothing = request(pb::LatentSelection::None);
     nothing.readouts = false;
     let nothing = predict(nothing).await.unwrap();

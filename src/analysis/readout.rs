@@ -118,7 +118,7 @@ impl Readout {
                 self.c
                     .chunks_exact(self.latent)
                     .zip(&self.d)
-                    .map(|(c, d)| d + c.iter().zip(row).map(|(c, &v)| c * v as f64).sum::<f64>()),
+                    .map(|(c, d)| d + dot(c, row)),
             );
         }
         out
@@ -154,6 +154,25 @@ impl Readout {
         }
         Ok(())
     }
+}
+
+/// `Σ c_j v_j` in f64 over four partial sums, which vectorise (one chain of dependent adds took
+/// most of a 64-candidate Predict's read-outs: 7 744 rows × 2 outputs × 32 terms).
+fn dot(c: &[f64], v: &[f32]) -> f64 {
+    let mut parts = [0f64; 4];
+    let (c4, v4) = (c.chunks_exact(4), v.chunks_exact(4));
+    let tail: f64 = c4
+        .remainder()
+        .iter()
+        .zip(v4.remainder())
+        .map(|(c, &v)| c * v as f64)
+        .sum();
+    for (c, v) in c4.zip(v4) {
+        for i in 0..4 {
+            parts[i] += c[i] * v[i] as f64;
+        }
+    }
+    (parts[0] + parts[1]) + (parts[2] + parts[3]) + tail
 }
 
 #[cfg(test)]

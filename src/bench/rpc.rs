@@ -214,6 +214,15 @@ async fn measure(
             calls,
         ),
         (
+            "latent-only h=120, K=64, read-outs only",
+            pb::PredictRequest {
+                latent_selection: pb::LatentSelection::None as i32,
+                readouts: true,
+                ..predict_request(model, 64, 120, false)
+            },
+            calls,
+        ),
+        (
             "h=120 with 120 decoded frames, K=1",
             predict_request(model, 1, 120, true),
             (calls / 20).max(10),

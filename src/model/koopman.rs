@@ -1,7 +1,6 @@
 //! The latent linear system: recursive rollouts (eq. 11) in candle for training, and in plain f32 for the
 //! daemon's latent-only predictions, where candle's per-op overhead would dominate.
 
-use super::rollout_simd::Keep;
 use candle_core::{Result, Tensor};
 
 /// `z_{i+1} = A z_i + B u_i` for a batch of row vectors: `z0` `[N, L]`, `controls` `[N, h, n]`
@@ -94,25 +93,6 @@ impl LatentSystem {
     /// # Panics
     /// If `z0` is not whole rows of L or `controls` is not `[K, h, n]`.
     pub fn rollout(&self, z0: &[f32], controls: &[f32], horizon: usize) -> Vec<f32> {
-        self.rollout_keeping(z0, controls, horizon, Keep::All)
-    }
-
-    /// The last state of each rollout, `[K, L]`: what [`Self::rollout`] ends with, without writing the
-    /// trajectories where a kernel fits.
-    ///
-    /// # Panics
-    /// As [`Self::rollout`].
-    pub fn rollout_last(&self, z0: &[f32], controls: &[f32], horizon: usize) -> Vec<f32> {
-        self.rollout_keeping(z0, controls, horizon, Keep::Last)
-    }
-
-    fn rollout_keeping(
-        &self,
-        z0: &[f32],
-        controls: &[f32],
-        horizon: usize,
-        keep: Keep,
-    ) -> Vec<f32> {
         let (a, b, l, n) = (&self.a, &self.b, self.l, self.n);
         assert_eq!(z0.len() % l, 0, "z0 must be [K, L]");
         let k = z0.len() / l;
@@ -122,18 +102,86 @@ impl LatentSystem {
             "controls must be [K, h, n]"
         );
         let cols = &self.columns;
-        if let Some(out) = super::rollout_simd::rollout(cols, l, n, z0, controls, horizon, keep) {
+        if let Some(out) = super::rollout_simd::rollout(cols, l, n, z0, controls, horizon) {
             return out;
         }
-        let all = if k < GEMM_MIN_CANDIDATES {
-            rollout_axpy(cols, l, n, z0, controls, horizon)
-        } else {
-            rollout_gemm(a, b, l, n, z0, controls, horizon)
-        };
-        match keep {
-            Keep::All => all,
-            Keep::Last => last_states(&all, l, horizon),
+        if k < GEMM_MIN_CANDIDATES {
+            return rollout_axpy(cols, l, n, z0, controls, horizon);
         }
+        rollout_gemm(a, b, l, n, z0, controls, horizon)
+    }
+
+    /// Each candidate's state after `horizon` steps from one start `z0` `[L]` under its controls
+    /// (`[K, h, n]`): `[K, L]`, in MPC's condensed form `z_h = A^h z0 + Σ_i A^(h-1-i) B u_i`. The
+    /// powers are built once for all candidates (2h products of A with a vector or with B), then one
+    /// gemm `[K, h·n] × [h·n, L]`: at K = 64, h = 120, L = 32, n = 1 about 0.5 M multiply-adds where the
+    /// step-by-step rollout takes 8 M, most of them in a chain of dependent steps. The result differs
+    /// from the last state of [`Self::rollout`] by rounding only (the sums run in another order).
+    ///
+    /// # Panics
+    /// If `z0` is not `[L]` or `controls` is not `[K, h, n]`.
+    pub fn predict_last(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        candidates: usize,
+        horizon: usize,
+    ) -> Vec<f32> {
+        let (l, n, k) = (self.l, self.n, candidates);
+        assert_eq!(z0.len(), l, "z0 must be [L]");
+        assert_eq!(
+            controls.len(),
+            k * horizon * n,
+            "controls must be [K, h, n]"
+        );
+        let at = &self.columns[..l * l];
+        // y = A x as a sum of A's columns (rows of Aᵀ), which vectorises.
+        let times_a = |x: &[f32]| {
+            let mut y = vec![0f32; l];
+            for (j, &xj) in x.iter().enumerate() {
+                axpy(&mut y, xj, &at[j * l..(j + 1) * l]);
+            }
+            y
+        };
+        let mut free = z0.to_vec();
+        for _ in 0..horizon {
+            free = times_a(&free);
+        }
+        // Rows (i, j) of `gains`, `[h·n, L]`: (A^(h-1-i) B)ᵀ row j, i.e. A^(h-1-i) times B's column j.
+        let mut gains = vec![0f32; horizon * n * l];
+        let mut columns: Vec<Vec<f32>> = (0..n)
+            .map(|j| (0..l).map(|r| self.b[r * n + j]).collect())
+            .collect();
+        for i in (0..horizon).rev() {
+            for (j, column) in columns.iter_mut().enumerate() {
+                gains[(i * n + j) * l..][..l].copy_from_slice(column);
+                *column = times_a(column);
+            }
+        }
+        let mut out: Vec<f32> = free.iter().copied().cycle().take(k * l).collect();
+        if n > 0 && horizon > 0 {
+            // SAFETY: `controls` is `[K, h·n]` and `gains` `[h·n, L]` row-major (asserted and built
+            // above), `out` is `[K, L]`.
+            unsafe {
+                matrixmultiply::sgemm(
+                    k,
+                    horizon * n,
+                    l,
+                    1.0,
+                    controls.as_ptr(),
+                    (horizon * n) as isize,
+                    1,
+                    gains.as_ptr(),
+                    l as isize,
+                    1,
+                    1.0,
+                    out.as_mut_ptr(),
+                    l as isize,
+                    1,
+                );
+            }
+        }
+        out
     }
 }
 
@@ -271,6 +319,45 @@ mod tests {
             z = (z + term).unwrap();
         }
         z
+    }
+
+    #[test]
+    fn condensed_last_states_equal_the_rollouts_last_states() {
+        let value = |i: usize, scale: f32| ((i * 7919 % 101) as f32 / 101.0 - 0.5) * scale;
+        // L = 32 has a rollout kernel, 5 does not; n = 0 has no gains; one A grows (|λ| near 1.01).
+        for (l, n, k, diagonal) in [
+            (32, 1, 64, 0.97),
+            (32, 2, 3, 1.01),
+            (5, 2, 9, 0.9),
+            (5, 0, 2, 1.0),
+        ] {
+            let h = 120;
+            let a: Vec<f32> = (0..l * l)
+                .map(|i| {
+                    if i / l == i % l {
+                        diagonal
+                    } else {
+                        value(i, 0.3 / l as f32)
+                    }
+                })
+                .collect();
+            let b: Vec<f32> = (0..l * n).map(|i| value(i + 3, 1.0)).collect();
+            let z0: Vec<f32> = (0..l).map(|i| value(i + 11, 2.0)).collect();
+            let u: Vec<f32> = (0..k * h * n).map(|i| value(i + 5, 2.0)).collect();
+            let system = LatentSystem::new(a, b, l, n);
+            let starts: Vec<f32> = z0.iter().copied().cycle().take(k * l).collect();
+            let want = last_states(&system.rollout(&starts, &u, h), l, h);
+            let got = system.predict_last(&z0, &u, k, h);
+            assert_eq!(got.len(), k * l);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.1, "L {l}: the states vanished ({scale})");
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - w).abs() <= 1e-5 * scale,
+                    "L {l} n {n} K {k} [{i}]: {g} vs {w}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -15,17 +15,8 @@ const MAX_L: usize = 64;
 /// One candidate's partial sums over j in flight (where fewer than a group of candidates is left).
 const PARTS: usize = 4;
 
-/// Which states a rollout returns.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Keep {
-    /// Every step's, the start first: `[K, h + 1, L]`.
-    All,
-    /// Step h's: `[K, L]`.
-    Last,
-}
-
-/// `z0` `[K, L]`, `controls` `[K, h, n]` → the states `keep` names, or `None` where no kernel fits
-/// (the caller takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is
+/// `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`, or `None` where no kernel fits (the
+/// caller takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is
 /// A's column j).
 pub fn rollout(
     cols: &[f32],
@@ -34,7 +25,6 @@ pub fn rollout(
     z0: &[f32],
     controls: &[f32],
     horizon: usize,
-    keep: Keep,
 ) -> Option<Vec<f32>> {
     let args = Args {
         cols,
@@ -48,18 +38,13 @@ pub fn rollout(
     {
         let avx2 = std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma");
-        // The kernel of (registers a latent, candidates a group) for each `keep`.
+        // The kernel of (registers a latent, candidates a group).
         macro_rules! run {
             ($kernel:ident, $v:literal, $group:literal) => {
                 // SAFETY: the CPU has the features the kernel is compiled for (checked above), and
                 // `args`' slices have the sizes the kernels index (asserted by the caller,
                 // `LatentSystem::rollout`).
-                return Some(unsafe {
-                    match keep {
-                        Keep::All => x86::$kernel::<$v, $group, true>(&args),
-                        Keep::Last => x86::$kernel::<$v, $group, false>(&args),
-                    }
-                })
+                return Some(unsafe { x86::$kernel::<$v, $group>(&args) })
             };
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -79,7 +64,7 @@ pub fn rollout(
             }
         }
     }
-    let _ = (args, keep);
+    let _ = args;
     None
 }
 
@@ -105,9 +90,7 @@ mod x86 {
          $loadu:ident, $storeu:ident, $fmadd:ident, $add:ident) => {
             #[target_feature(enable = $features)]
             /// `GROUP` candidates advance together: `GROUP · V` accumulators in registers.
-            pub unsafe fn $name<const V: usize, const GROUP: usize, const ALL: bool>(
-                args: &Args,
-            ) -> Vec<f32> {
+            pub unsafe fn $name<const V: usize, const GROUP: usize>(args: &Args) -> Vec<f32> {
                 // Dereferencing the trajectory pointer and the loads and stores need `unsafe`.
                 unsafe {
                     let &Args {
@@ -121,8 +104,7 @@ mod x86 {
                     debug_assert_eq!(l, V * $width);
                     debug_assert_eq!(cols.len(), (l + n) * l);
                     let k = z0.len() / l;
-                    // `ALL`: every step, `[K, h + 1, L]`; else the last, `[K, L]`.
-                    let traj = if ALL { (horizon + 1) * l } else { l };
+                    let traj = (horizon + 1) * l;
                     // Every element is written below, so the buffer is not zeroed first: at 64 × 120
                     // steps that is a megabyte of memset.
                     let mut out = Vec::<f32>::with_capacity(k * traj);
@@ -140,9 +122,7 @@ mod x86 {
                         for g in 0..GROUP {
                             let z = z0.as_ptr().add((c + g) * l);
                             std::ptr::copy_nonoverlapping(z, cur[g].as_mut_ptr(), l);
-                            if ALL {
-                                std::ptr::copy_nonoverlapping(z, o.add((c + g) * traj), l);
-                            }
+                            std::ptr::copy_nonoverlapping(z, o.add((c + g) * traj), l);
                         }
                         for i in 0..horizon {
                             let mut acc = [[$zero(); V]; GROUP];
@@ -172,21 +152,10 @@ mod x86 {
                                 for v in 0..V {
                                     $storeu(cur[g].as_mut_ptr().add(v * $width), a[v]);
                                 }
-                                if ALL {
-                                    let dst = o.add((c + g) * traj + (i + 1) * l);
-                                    for v in 0..V {
-                                        $storeu(dst.add(v * $width), a[v]);
-                                    }
+                                let dst = o.add((c + g) * traj + (i + 1) * l);
+                                for v in 0..V {
+                                    $storeu(dst.add(v * $width), a[v]);
                                 }
-                            }
-                        }
-                        if !ALL {
-                            for g in 0..GROUP {
-                                std::ptr::copy_nonoverlapping(
-                                    cur[g].as_ptr(),
-                                    o.add((c + g) * l),
-                                    l,
-                                );
                             }
                         }
                         c += GROUP;
@@ -195,9 +164,7 @@ mod x86 {
                     for c in c..k {
                         let z = &mut cur[0];
                         z[..l].copy_from_slice(&z0[c * l..][..l]);
-                        if ALL {
-                            std::ptr::copy_nonoverlapping(z.as_ptr(), o.add(c * traj), l);
-                        }
+                        std::ptr::copy_nonoverlapping(z.as_ptr(), o.add(c * traj), l);
                         for i in 0..horizon {
                             let mut part = [[$zero(); V]; PARTS];
                             let u = &controls[(c * horizon + i) * n..][..n];
@@ -215,13 +182,8 @@ mod x86 {
                                     $add(part[2][v], part[3][v]),
                                 );
                                 $storeu(z.as_mut_ptr().add(v * $width), sum);
-                                if ALL {
-                                    $storeu(o.add(c * traj + (i + 1) * l + v * $width), sum);
-                                }
+                                $storeu(o.add(c * traj + (i + 1) * l + v * $width), sum);
                             }
-                        }
-                        if !ALL {
-                            std::ptr::copy_nonoverlapping(z.as_ptr(), o.add(c * l), l);
                         }
                     }
                     out.set_len(k * traj);
@@ -259,7 +221,6 @@ mod x86 {
 
 #[cfg(test)]
 mod tests {
-    use super::Keep;
     /// The rollout in f64, term by term.
     fn reference(
         a: &[f32],
@@ -292,26 +253,22 @@ mod tests {
     }
 
     /// The AVX2 kernel of `args.l`, where the CPU has AVX2 (the dispatch prefers AVX-512's).
-    fn avx2(args: &super::Args, keep: super::Keep) -> Option<Vec<f32>> {
+    fn avx2(args: &super::Args) -> Option<Vec<f32>> {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             use super::x86::avx2;
-            let all = keep == super::Keep::All;
             // SAFETY: the features are there; the slices have the sizes of `l`, `n`, K and h.
             return unsafe {
-                match (args.l, all) {
-                    (8, true) => Some(avx2::<1, 4, true>(args)),
-                    (8, false) => Some(avx2::<1, 4, false>(args)),
-                    (16, true) => Some(avx2::<2, 4, true>(args)),
-                    (16, false) => Some(avx2::<2, 4, false>(args)),
-                    (32, true) => Some(avx2::<4, 2, true>(args)),
-                    (32, false) => Some(avx2::<4, 2, false>(args)),
+                match args.l {
+                    8 => Some(avx2::<1, 4>(args)),
+                    16 => Some(avx2::<2, 4>(args)),
+                    32 => Some(avx2::<4, 2>(args)),
                     _ => None,
                 }
             };
         }
-        let _ = (args, keep);
+        let _ = args;
         None
     }
 
@@ -384,22 +341,18 @@ mod tests {
                     controls: &u,
                     horizon: h,
                 };
-                let want_last: Vec<f64> = want
-                    .chunks_exact((h + 1) * l)
-                    .flat_map(|t| t[h * l..].to_vec())
-                    .collect();
-                for (keep, want) in [(Keep::All, &want), (Keep::Last, &want_last)] {
-                    let dispatched = super::rollout(&cols, l, n, &z0, &u, h, keep);
-                    for got in [dispatched, avx2(&args, keep)].into_iter().flatten() {
-                        assert_eq!(got.len(), want.len());
-                        for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-                            assert!(
-                                (g as f64 - w).abs() <= 1e-5 * scale,
-                                "L {l} n {n} K {k} {keep:?} [{i}]: {g} vs {w}"
-                            );
-                        }
-                        checked += 1;
+                for got in [super::rollout(&cols, l, n, &z0, &u, h), avx2(&args)]
+                    .into_iter()
+                    .flatten()
+                {
+                    assert_eq!(got.len(), want.len());
+                    for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g as f64 - w).abs() <= 1e-5 * scale,
+                            "L {l} n {n} K {k} [{i}]: {g} vs {w}"
+                        );
                     }
+                    checked += 1;
                 }
             }
         }
@@ -407,7 +360,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            assert!(checked >= 48, "only {checked} kernels ran");
+            assert!(checked >= 24, "only {checked} kernels ran");
         }
         let _ = checked;
     }

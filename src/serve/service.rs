@@ -322,7 +322,8 @@ fn predict_reply(
 }
 
 /// The reply of a rollout that returns no frames or read-outs and at most each candidate's last
-/// latent (`LAST`, `NONE`): its trajectories are never written out. `None` for `ALL`.
+/// latent (`LAST`, `NONE`): no trajectory is rolled out, the last states come from MPC's condensed
+/// form ([`Inference::predict_last`]). `None` for `ALL`.
 fn last_latents_reply(
     model: &Inference,
     rollout: &Rollout,
