@@ -192,6 +192,31 @@ impl Inference {
         Ok(self.system.predict_last(z0, controls, candidates, horizon))
     }
 
+    /// The task read-out along each candidate's rollout, `[K, h + 1, m]`, in the condensed form
+    /// ([`LatentSystem::predict_outputs`]; no trajectory is rolled out); `None` without a read-out.
+    pub fn predict_readouts(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        candidates: usize,
+        horizon: usize,
+    ) -> Result<Option<Vec<f32>>> {
+        let Some(readout) = &self.readout else {
+            return Ok(None);
+        };
+        self.check_start(z0)?;
+        self.check_controls(candidates, controls, horizon)?;
+        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let (c, d) = (narrow(&readout.c), narrow(&readout.d));
+        Ok(Some(self.system.predict_outputs(
+            (&c, &d),
+            z0,
+            controls,
+            candidates,
+            horizon,
+        )))
+    }
+
     /// A start `[L]`, or a shape error.
     fn check_start(&self, z0: &[f32]) -> Result<()> {
         if z0.len() != self.latent() {

@@ -398,23 +398,14 @@ async fn latent_selection_returns_all_the_last_or_no_latents() {
         .chunks_exact((h + 1) * l)
         .flat_map(|t| t[h * l..].to_vec())
         .collect();
-    assert_eq!(
-        values(last_latents),
-        want,
-        "LAST is step h of each candidate"
-    );
-    // Without read-outs no trajectory is rolled out (`predict_last`, the condensed form): the same
-    // states up to rounding.
-    let mut fast = request(pb::LatentSelection::Last);
-    fast.readouts = false;
-    let fast = predict(fast).await.unwrap();
-    assert_eq!(fast.readouts, None);
-    let fast_latents = fast.latents.as_ref().unwrap();
-    assert_eq!(fast_latents.shape, last_latents.shape);
-    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-    for (a, b) in values(fast_latents).iter().zip(&want) {
-        assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
-    }
+    // LAST and NONE come from the condensed form (`predict_last`, `predict_readouts`; no trajectory
+    // is rolled out): the same values as ALL's up to rounding.
+    assert_close(&values(last_latents), &want, 1e-5);
+    let mut without_readouts = request(pb::LatentSelection::Last);
+    without_readouts.readouts = false;
+    let without_readouts = predict(without_readouts).await.unwrap();
+    assert_eq!(without_readouts.readouts, None);
+    assert_eq!(without_readouts.latents, last.latents);
     let mut nothing = request(pb::LatentSelection::None);
     nothing.readouts = false;
     let nothing = predict(nothing).await.unwrap();
@@ -424,8 +415,11 @@ async fn latent_selection_returns_all_the_last_or_no_latents() {
     // The read-outs still follow every step.
     let readouts = all.readouts.as_ref().expect("the model has a read-out");
     assert_eq!(readouts.shape, [k as u32, h as u32 + 1, 2]);
-    assert_eq!(none.readouts, all.readouts);
-    assert_eq!(last.readouts, all.readouts);
+    for reply in [&none, &last] {
+        let got = reply.readouts.as_ref().unwrap();
+        assert_eq!(got.shape, readouts.shape);
+        assert_close(&values(got), &values(readouts), 1e-5);
+    }
     let err = client
         .clone()
         .predict_stream(request(pb::LatentSelection::Last))

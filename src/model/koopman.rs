@@ -34,6 +34,40 @@ pub fn rollout(
     Tensor::stack(&states, 1)
 }
 
+/// `out [K, w] += controls [K, inner] × gains [inner, w]`, all row-major.
+fn add_control_terms(
+    controls: &[f32],
+    gains: &[f32],
+    out: &mut [f32],
+    k: usize,
+    inner: usize,
+    w: usize,
+) {
+    if inner == 0 {
+        return;
+    }
+    assert!(controls.len() >= k * inner && gains.len() >= inner * w && out.len() >= k * w);
+    // SAFETY: the sizes are asserted above, and the strides are those of the row-major shapes.
+    unsafe {
+        matrixmultiply::sgemm(
+            k,
+            inner,
+            w,
+            1.0,
+            controls.as_ptr(),
+            inner as isize,
+            1,
+            gains.as_ptr(),
+            w as isize,
+            1,
+            1.0,
+            out.as_mut_ptr(),
+            w as isize,
+            1,
+        );
+    }
+}
+
 /// Each trajectory's last state: `[K, h + 1, L]` → `[K, L]`.
 pub fn last_states(trajectories: &[f32], l: usize, horizon: usize) -> Vec<f32> {
     let row = (horizon + 1) * l;
@@ -134,54 +168,112 @@ impl LatentSystem {
             k * horizon * n,
             "controls must be [K, h, n]"
         );
-        let at = &self.columns[..l * l];
-        // y = A x as a sum of A's columns (rows of Aᵀ), which vectorises.
-        let times_a = |x: &[f32]| {
-            let mut y = vec![0f32; l];
-            for (j, &xj) in x.iter().enumerate() {
-                axpy(&mut y, xj, &at[j * l..(j + 1) * l]);
-            }
-            y
-        };
         let mut free = z0.to_vec();
         for _ in 0..horizon {
-            free = times_a(&free);
+            free = self.times_a(&free);
         }
-        // Rows (i, j) of `gains`, `[h·n, L]`: (A^(h-1-i) B)ᵀ row j, i.e. A^(h-1-i) times B's column j.
+        // Rows (i, j) of `gains`, `[h·n, L]`: A^(h-1-i) times B's column j.
         let mut gains = vec![0f32; horizon * n * l];
-        let mut columns: Vec<Vec<f32>> = (0..n)
-            .map(|j| (0..l).map(|r| self.b[r * n + j]).collect())
-            .collect();
+        let mut columns = self.b_columns();
         for i in (0..horizon).rev() {
             for (j, column) in columns.iter_mut().enumerate() {
                 gains[(i * n + j) * l..][..l].copy_from_slice(column);
-                *column = times_a(column);
+                *column = self.times_a(column);
             }
         }
         let mut out: Vec<f32> = free.iter().copied().cycle().take(k * l).collect();
-        if n > 0 && horizon > 0 {
-            // SAFETY: `controls` is `[K, h·n]` and `gains` `[h·n, L]` row-major (asserted and built
-            // above), `out` is `[K, L]`.
-            unsafe {
-                matrixmultiply::sgemm(
-                    k,
-                    horizon * n,
-                    l,
-                    1.0,
-                    controls.as_ptr(),
-                    (horizon * n) as isize,
-                    1,
-                    gains.as_ptr(),
-                    l as isize,
-                    1,
-                    1.0,
-                    out.as_mut_ptr(),
-                    l as isize,
-                    1,
-                );
+        add_control_terms(controls, &gains, &mut out, k, horizon * n, l);
+        out
+    }
+
+    /// The outputs `y_i = C z_i + d` along each candidate's rollout from one start `z0` `[L]` (`c`
+    /// `[m, L]`, `d` `[m]`): `[K, h + 1, m]`, in the condensed form `y_i = C A^i z0 + d + Σ_(j<i) C
+    /// A^(i-1-j) B u_j`. The Markov parameters `C A^t B` are built once; then one gemm `[K, h·n] ×
+    /// [h·n, (h + 1)·m]`, which at K = 64, h = 120, m = 2 is 1.9 M multiply-adds without a chain of
+    /// dependent steps, where rolling out and reading out takes 8.6 M. Equal to applying C and d to
+    /// [`Self::rollout`]'s trajectories up to rounding.
+    ///
+    /// # Panics
+    /// If `z0` is not `[L]`, `controls` not `[K, h, n]`, `c` not `[m, L]`.
+    pub fn predict_outputs(
+        &self,
+        (c, d): (&[f32], &[f32]),
+        z0: &[f32],
+        controls: &[f32],
+        candidates: usize,
+        horizon: usize,
+    ) -> Vec<f32> {
+        let (l, n, k, m) = (self.l, self.n, candidates, d.len());
+        assert_eq!(z0.len(), l, "z0 must be [L]");
+        assert_eq!(c.len(), m * l, "C must be [m, L]");
+        assert_eq!(
+            controls.len(),
+            k * horizon * n,
+            "controls must be [K, h, n]"
+        );
+        let output = |z: &[f32], with_d: bool| -> Vec<f32> {
+            c.chunks_exact(l)
+                .zip(d)
+                .map(|(row, &di)| {
+                    let y: f32 = row.iter().zip(z).map(|(a, b)| a * b).sum();
+                    if with_d {
+                        y + di
+                    } else {
+                        y
+                    }
+                })
+                .collect()
+        };
+        let steps = horizon + 1;
+        // The unforced outputs C A^i z0 + d, i = 0..=h: every candidate's starting row.
+        let mut free = Vec::with_capacity(steps * m);
+        let mut z = z0.to_vec();
+        for i in 0..steps {
+            free.extend(output(&z, true));
+            if i < horizon {
+                z = self.times_a(&z);
             }
         }
+        // `markov[t][j]`: C A^t times B's column j, `[m]`, t < h.
+        let mut columns = self.b_columns();
+        let mut markov = Vec::with_capacity(horizon);
+        for _ in 0..horizon {
+            markov.push(columns.iter().map(|w| output(w, false)).collect::<Vec<_>>());
+            for w in &mut columns {
+                *w = self.times_a(w);
+            }
+        }
+        // Row (j_step, j) of the Toeplitz `gains` `[h·n, (h + 1)·m]`: u_(j_step)[j] reaches output
+        // step i > j_step through C A^(i-1-j_step) B.
+        let mut gains = vec![0f32; horizon * n * steps * m];
+        for js in 0..horizon {
+            for j in 0..n {
+                let row = &mut gains[(js * n + j) * steps * m..][..steps * m];
+                for i in js + 1..steps {
+                    row[i * m..][..m].copy_from_slice(&markov[i - 1 - js][j]);
+                }
+            }
+        }
+        let mut out: Vec<f32> = free.iter().copied().cycle().take(k * steps * m).collect();
+        add_control_terms(controls, &gains, &mut out, k, horizon * n, steps * m);
         out
+    }
+
+    /// y = A x, as a sum of A's columns (rows of Aᵀ), which vectorises.
+    fn times_a(&self, x: &[f32]) -> Vec<f32> {
+        let l = self.l;
+        let mut y = vec![0f32; l];
+        for (j, &xj) in x.iter().enumerate() {
+            axpy(&mut y, xj, &self.columns[j * l..(j + 1) * l]);
+        }
+        y
+    }
+
+    /// B's columns, `n` vectors of L.
+    fn b_columns(&self) -> Vec<Vec<f32>> {
+        (0..self.n)
+            .map(|j| (0..self.l).map(|r| self.b[r * self.n + j]).collect())
+            .collect()
     }
 }
 
@@ -322,7 +414,7 @@ mod tests {
     }
 
     #[test]
-    fn condensed_last_states_equal_the_rollouts_last_states() {
+    fn condensed_forms_equal_the_rollouts_states_and_outputs() {
         let value = |i: usize, scale: f32| ((i * 7919 % 101) as f32 / 101.0 - 0.5) * scale;
         // L = 32 has a rollout kernel, 5 does not; n = 0 has no gains; one A grows (|λ| near 1.01).
         for (l, n, k, diagonal) in [
@@ -355,6 +447,29 @@ mod tests {
                 assert!(
                     (g - w).abs() <= 1e-5 * scale,
                     "L {l} n {n} K {k} [{i}]: {g} vs {w}"
+                );
+            }
+            // Three outputs y = C z + d along every step, against C and d applied to the rollout.
+            let m = 3;
+            let c: Vec<f32> = (0..m * l).map(|i| value(i + 17, 1.0)).collect();
+            let d = [0.5f32, -0.25, 2.0];
+            let want: Vec<f32> = system
+                .rollout(&starts, &u, h)
+                .chunks_exact(l)
+                .flat_map(|z| {
+                    c.chunks_exact(l)
+                        .zip(&d)
+                        .map(|(row, di)| di + row.iter().zip(z).map(|(a, b)| a * b).sum::<f32>())
+                        .collect::<Vec<f32>>()
+                })
+                .collect();
+            let got = system.predict_outputs((&c, &d), &z0, &u, k, h);
+            assert_eq!(got.len(), k * (h + 1) * m);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - w).abs() <= 2e-5 * scale,
+                    "outputs L {l} n {n} K {k} [{i}]: {g} vs {w}"
                 );
             }
         }

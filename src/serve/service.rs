@@ -300,11 +300,8 @@ fn predict_reply(
     z0: &[f32],
     token: &CancelToken,
 ) -> Result<pb::PredictResponse> {
-    let wants_readouts = rollout.readouts && model.readout.is_some();
-    if rollout.frame_steps.is_empty() && !wants_readouts {
-        if let Some(reply) = last_latents_reply(model, rollout, z0)? {
-            return Ok(reply);
-        }
+    if rollout.frame_steps.is_empty() && rollout.latents != pb::LatentSelection::All {
+        return condensed_reply(model, rollout, z0);
     }
     let latents = trajectories(model, rollout, z0)?;
     convert::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
@@ -321,25 +318,40 @@ fn predict_reply(
     })
 }
 
-/// The reply of a rollout that returns no frames or read-outs and at most each candidate's last
-/// latent (`LAST`, `NONE`): no trajectory is rolled out, the last states come from MPC's condensed
-/// form ([`Inference::predict_last`]). `None` for `ALL`.
-fn last_latents_reply(
+/// The reply of a Predict without frames that returns at most each candidate's last latent (`LAST`,
+/// `NONE`), and the read-outs if asked: no trajectory is rolled out, the last states and read-outs
+/// come from MPC's condensed form ([`Inference::predict_last`], [`Inference::predict_readouts`]).
+fn condensed_reply(
     model: &Inference,
     rollout: &Rollout,
     z0: &[f32],
-) -> Result<Option<pb::PredictResponse>> {
-    if rollout.latents == pb::LatentSelection::All {
-        return Ok(None);
-    }
-    let (k, l) = (rollout.candidates, model.latent());
-    let last = model.predict_last(z0, &rollout.controls, k, rollout.horizon)?;
-    convert::finite_trajectories(&last, k, l, "latent")?;
-    Ok(Some(pb::PredictResponse {
-        latents: (rollout.latents == pb::LatentSelection::Last)
-            .then(|| convert::tensor_as(rollout.latent_dtype, &[k, 1, l], last)),
+) -> Result<pb::PredictResponse> {
+    let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
+    let latents = match rollout.latents {
+        pb::LatentSelection::Last => {
+            let last = model.predict_last(z0, &rollout.controls, k, h)?;
+            convert::finite_trajectories(&last, k, l, "latent")?;
+            Some(convert::tensor_as(rollout.latent_dtype, &[k, 1, l], last))
+        }
+        _ => None,
+    };
+    let readouts = match rollout.readouts {
+        true => model.predict_readouts(z0, &rollout.controls, k, h)?,
+        false => None,
+    };
+    let readouts = match readouts {
+        Some(y) => {
+            convert::finite_result(&y, "readouts")?;
+            let m = y.len() / (k * (h + 1));
+            Some(convert::tensor_owned(&[k, h + 1, m], y))
+        }
+        None => None,
+    };
+    Ok(pb::PredictResponse {
+        latents,
+        readouts,
         ..Default::default()
-    }))
+    })
 }
 
 /// The reply's latents of trajectories `[K, h + 1, L]`, as `rollout.latents` selects.
