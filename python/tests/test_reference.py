@@ -78,3 +78,24 @@ def test_f16_latents_are_the_f32_ones_rounded(ckpt, stub):
     wide, narrow = ask(cknet_pb2.DTYPE_F32), ask(cknet_pb2.DTYPE_F16)
     assert narrow.dtype == cknet_pb2.DTYPE_F16 and len(narrow.data) * 2 == len(wide.data)
     assert np.array_equal(from_tensor(narrow), from_tensor(wide).astype(np.float16).astype(np.float32))
+
+
+def test_last_latents_and_read_outs_only_match_the_reference(ckpt, stub):
+    """LATENT_SELECTION_LAST / _NONE come from the condensed form on the server: numpy rolls out step by step."""
+    z0 = ckpt.encode(state(ckpt))[0].astype(np.float32)
+    k, h = 4, 40
+    u = np.zeros((k, h, 1), np.float32)
+    u[:, :, 0] = np.linspace(-1.0, 1.0, k)[:, None] * np.cos(np.arange(h) / 7.0)[None, :]
+    ask = lambda selection, readouts: stub.Predict(
+        cknet_pb2.PredictRequest(
+            latent=to_tensor(z0), horizon=h, controls=to_tensor(u), latent_selection=selection, readouts=readouts
+        ),
+        timeout=30,
+    )
+    want = np.stack([ckpt.rollout(z0, u[c]) for c in range(k)])
+    last = ask(cknet_pb2.LATENT_SELECTION_LAST, False)
+    assert list(last.latents.shape) == [k, 1, len(z0)] and not last.HasField("readouts")
+    close(from_tensor(last.latents)[:, 0], want[:, -1], "last latents")
+    none = ask(cknet_pb2.LATENT_SELECTION_NONE, True)
+    assert not none.HasField("latents")
+    close(from_tensor(none.readouts), ckpt.read_out(want.reshape(-1, len(z0))).reshape(k, h + 1, -1), "read-outs")
