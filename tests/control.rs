@@ -171,8 +171,19 @@ fn cem_finds_the_quadratic_optimum() {
         init_std: 0.5,
         seed: 7,
     };
-    let mut cem = Planner::new(model, task(3), Method::Cem(settings)).unwrap();
+    let mut cem = Planner::new(model.clone(), task(3), Method::Cem(settings)).unwrap();
     let found = cem.plan(&z0).unwrap();
+    // CEM scores its candidates in the condensed form: its plan's read-outs are those of the plan's
+    // controls rolled out step by step.
+    let rolled = model.predict(&z0, &found.controls, 1, 3).unwrap();
+    let want = model.readout.as_ref().unwrap().apply_rows(&rolled);
+    assert_eq!(found.readouts.len(), want.len());
+    for (got, want) in found.readouts.iter().zip(&want) {
+        assert!(
+            (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+            "{got} vs {want}"
+        );
+    }
     for (u, want) in found.controls.iter().zip(&best.controls) {
         assert!(
             (u - want).abs() < 0.05,

@@ -12,6 +12,7 @@ pub mod response;
 
 use crate::analysis::Readout;
 use crate::infer::Inference;
+use crate::model::koopman::Condensed;
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -450,7 +451,14 @@ impl Planner {
         let (lo, hi) = (self.task.u_min, self.task.u_max);
         let mut mean = self.warm.clone();
         let mut std = vec![s.init_std * (hi - lo) / 2.0; h * n];
-        let mut best: Option<(f64, Vec<f32>, Vec<f32>)> = None;
+        let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
+        // The candidates' read-outs and last latents come from the condensed form, built once for
+        // all iterations: two gemms an iteration instead of K rollouts and read-outs.
+        let readout = self.readout();
+        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let (c, d) = (narrow(&readout.c), narrow(&readout.d));
+        let condensed = Condensed::new(&self.model.system, z0, h, Some((&c, &d)));
+        let m = readout.outputs();
         for _ in 0..s.iterations {
             let mut controls = Vec::with_capacity(s.candidates * h * n);
             for k in 0..s.candidates {
@@ -464,13 +472,20 @@ impl Planner {
                     controls.push((mean[i] + std[i] * noise).clamp(lo, hi) as f32);
                 }
             }
-            let latents = self.model.predict(z0, &controls, s.candidates, h)?;
+            let outputs = condensed
+                .outputs(&controls, s.candidates)
+                .expect("built with the read-out");
+            let last = condensed.last(&controls, s.candidates);
+            let readouts_of = |k: usize| -> Vec<f64> {
+                outputs[k * (h + 1) * m..][..(h + 1) * m]
+                    .iter()
+                    .map(|&y| y as f64)
+                    .collect()
+            };
             let mut scored: Vec<(f64, usize)> = (0..s.candidates)
                 .map(|k| {
-                    let traj = &latents[k * (h + 1) * l..(k + 1) * (h + 1) * l];
                     let u = &controls[k * h * n..(k + 1) * h * n];
-                    let readouts = self.readout().apply_rows(traj);
-                    (self.cost(&readouts, u, &traj[h * l..]), k)
+                    (self.cost(&readouts_of(k), u, &last[k * l..(k + 1) * l]), k)
                 })
                 .collect();
             scored.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -479,7 +494,7 @@ impl Planner {
                 best = Some((
                     top_cost,
                     controls[top * h * n..(top + 1) * h * n].to_vec(),
-                    latents[top * (h + 1) * l..(top + 1) * (h + 1) * l].to_vec(),
+                    readouts_of(top),
                 ));
             }
             let elites = &scored[..s.elites];
@@ -494,7 +509,7 @@ impl Planner {
                 std[i] = var.sqrt().max(0.02 * (hi - lo));
             }
         }
-        let (cost, controls, trajectory) = best.expect("at least one iteration");
+        let (cost, controls, readouts) = best.expect("at least one iteration");
         // Warm start: the best plan shifted by one step, its last control repeated.
         self.warm = controls[n..]
             .iter()
@@ -502,7 +517,7 @@ impl Planner {
             .map(|&v| v as f64)
             .collect();
         Ok(Plan {
-            readouts: self.readout().apply_rows(&trajectory),
+            readouts,
             controls,
             cost,
         })

@@ -68,6 +68,123 @@ fn add_control_terms(
     }
 }
 
+/// MPC's condensed form of h steps from one start `z0`: `z_h = A^h z0 + Σ_i A^(h-1-i) B u_i` and,
+/// given an output `y = C z + d`, `y_i = C A^i z0 + d + Σ_(j<i) C A^(i-1-j) B u_j` (the Markov
+/// parameters `C A^t B`). Built once (2h products of A with a vector, or with B's columns), it maps
+/// any number of candidates' controls `[K, h, n]` to their last states or outputs with one gemm and
+/// no chain of dependent steps: at K = 64, h = 120, L = 32, n = 1, m = 2 about 0.25 M multiply-adds
+/// for the last states and 1.9 M for the outputs, where rolling out takes 8 M. CEM plans reuse one
+/// across their iterations.
+pub struct Condensed {
+    /// h · n: the controls of a candidate.
+    inner: usize,
+    /// `A^h z0`, `[L]`.
+    free_last: Vec<f32>,
+    /// Row (i, j), `[h·n, L]`: A^(h-1-i) times B's column j.
+    gains_last: Vec<f32>,
+    /// `(C A^i z0 + d, Toeplitz [h·n, (h + 1)·m])` of the output, when there is one.
+    outputs: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl Condensed {
+    /// # Panics
+    /// If `z0` is not `[L]` or the output's `c` is not `[m, L]`.
+    pub fn new(
+        system: &LatentSystem,
+        z0: &[f32],
+        horizon: usize,
+        output: Option<(&[f32], &[f32])>,
+    ) -> Self {
+        let (l, n) = (system.l, system.n);
+        assert_eq!(z0.len(), l, "z0 must be [L]");
+        let apply = |c: &[f32], d: Option<&[f32]>, z: &[f32]| -> Vec<f32> {
+            c.chunks_exact(l)
+                .enumerate()
+                .map(|(i, row)| {
+                    let y: f32 = row.iter().zip(z).map(|(a, b)| a * b).sum();
+                    y + d.map_or(0.0, |d| d[i])
+                })
+                .collect()
+        };
+        let steps = horizon + 1;
+        // The unforced response z_i = A^i z0 (and its outputs), i = 0..=h.
+        let mut free_out = Vec::new();
+        let mut z = z0.to_vec();
+        for i in 0..steps {
+            if let Some((c, d)) = output {
+                free_out.extend(apply(c, Some(d), &z));
+            }
+            if i < horizon {
+                z = system.times_a(&z);
+            }
+        }
+        // A^t times B's columns, t = 0..h-1: the gains of the last state and the Markov parameters.
+        let mut columns = system.b_columns();
+        let mut powers = Vec::with_capacity(horizon);
+        for _ in 0..horizon {
+            powers.push(columns.clone());
+            for w in &mut columns {
+                *w = system.times_a(w);
+            }
+        }
+        let mut gains_last = vec![0f32; horizon * n * l];
+        for i in 0..horizon {
+            for (j, w) in powers[horizon - 1 - i].iter().enumerate() {
+                gains_last[(i * n + j) * l..][..l].copy_from_slice(w);
+            }
+        }
+        let outputs = output.map(|(c, d)| {
+            let m = d.len();
+            assert_eq!(c.len(), m * l, "C must be [m, L]");
+            let markov: Vec<Vec<Vec<f32>>> = powers
+                .iter()
+                .map(|ws| ws.iter().map(|w| apply(c, None, w)).collect())
+                .collect();
+            // Row (js, j): u_js[j] reaches output step i > js through C A^(i-1-js) B.
+            let mut gains = vec![0f32; horizon * n * steps * m];
+            for js in 0..horizon {
+                for j in 0..n {
+                    let row = &mut gains[(js * n + j) * steps * m..][..steps * m];
+                    for i in js + 1..steps {
+                        row[i * m..][..m].copy_from_slice(&markov[i - 1 - js][j]);
+                    }
+                }
+            }
+            (free_out, gains)
+        });
+        Self {
+            inner: horizon * n,
+            free_last: z,
+            gains_last,
+            outputs,
+        }
+    }
+
+    /// The last states `[K, L]` of `candidates` control sequences `[K, h, n]`.
+    ///
+    /// # Panics
+    /// If `controls` is not `[K, h, n]`.
+    pub fn last(&self, controls: &[f32], candidates: usize) -> Vec<f32> {
+        self.apply(&self.free_last, &self.gains_last, controls, candidates)
+    }
+
+    /// The outputs `[K, h + 1, m]`, or `None` if built without an output.
+    ///
+    /// # Panics
+    /// If `controls` is not `[K, h, n]`.
+    pub fn outputs(&self, controls: &[f32], candidates: usize) -> Option<Vec<f32>> {
+        let (free, gains) = self.outputs.as_ref()?;
+        Some(self.apply(free, gains, controls, candidates))
+    }
+
+    fn apply(&self, free: &[f32], gains: &[f32], controls: &[f32], k: usize) -> Vec<f32> {
+        assert_eq!(controls.len(), k * self.inner, "controls must be [K, h, n]");
+        let mut out: Vec<f32> = free.iter().copied().cycle().take(k * free.len()).collect();
+        add_control_terms(controls, gains, &mut out, k, self.inner, free.len());
+        out
+    }
+}
+
 /// Each trajectory's last state: `[K, h + 1, L]` → `[K, L]`.
 pub fn last_states(trajectories: &[f32], l: usize, horizon: usize) -> Vec<f32> {
     let row = (horizon + 1) * l;
@@ -146,11 +263,8 @@ impl LatentSystem {
     }
 
     /// Each candidate's state after `horizon` steps from one start `z0` `[L]` under its controls
-    /// (`[K, h, n]`): `[K, L]`, in MPC's condensed form `z_h = A^h z0 + Σ_i A^(h-1-i) B u_i`. The
-    /// powers are built once for all candidates (2h products of A with a vector or with B), then one
-    /// gemm `[K, h·n] × [h·n, L]`: at K = 64, h = 120, L = 32, n = 1 about 0.5 M multiply-adds where the
-    /// step-by-step rollout takes 8 M, most of them in a chain of dependent steps. The result differs
-    /// from the last state of [`Self::rollout`] by rounding only (the sums run in another order).
+    /// (`[K, h, n]`): `[K, L]`, in MPC's condensed form ([`Condensed`]). It differs from the last
+    /// state of [`Self::rollout`] by rounding only (the sums run in another order).
     ///
     /// # Panics
     /// If `z0` is not `[L]` or `controls` is not `[K, h, n]`.
@@ -161,102 +275,26 @@ impl LatentSystem {
         candidates: usize,
         horizon: usize,
     ) -> Vec<f32> {
-        let (l, n, k) = (self.l, self.n, candidates);
-        assert_eq!(z0.len(), l, "z0 must be [L]");
-        assert_eq!(
-            controls.len(),
-            k * horizon * n,
-            "controls must be [K, h, n]"
-        );
-        let mut free = z0.to_vec();
-        for _ in 0..horizon {
-            free = self.times_a(&free);
-        }
-        // Rows (i, j) of `gains`, `[h·n, L]`: A^(h-1-i) times B's column j.
-        let mut gains = vec![0f32; horizon * n * l];
-        let mut columns = self.b_columns();
-        for i in (0..horizon).rev() {
-            for (j, column) in columns.iter_mut().enumerate() {
-                gains[(i * n + j) * l..][..l].copy_from_slice(column);
-                *column = self.times_a(column);
-            }
-        }
-        let mut out: Vec<f32> = free.iter().copied().cycle().take(k * l).collect();
-        add_control_terms(controls, &gains, &mut out, k, horizon * n, l);
-        out
+        Condensed::new(self, z0, horizon, None).last(controls, candidates)
     }
 
     /// The outputs `y_i = C z_i + d` along each candidate's rollout from one start `z0` `[L]` (`c`
-    /// `[m, L]`, `d` `[m]`): `[K, h + 1, m]`, in the condensed form `y_i = C A^i z0 + d + Σ_(j<i) C
-    /// A^(i-1-j) B u_j`. The Markov parameters `C A^t B` are built once; then one gemm `[K, h·n] ×
-    /// [h·n, (h + 1)·m]`, which at K = 64, h = 120, m = 2 is 1.9 M multiply-adds without a chain of
-    /// dependent steps, where rolling out and reading out takes 8.6 M. Equal to applying C and d to
-    /// [`Self::rollout`]'s trajectories up to rounding.
+    /// `[m, L]`, `d` `[m]`): `[K, h + 1, m]`, in the condensed form ([`Condensed`]). Equal to applying
+    /// C and d to [`Self::rollout`]'s trajectories up to rounding.
     ///
     /// # Panics
     /// If `z0` is not `[L]`, `controls` not `[K, h, n]`, `c` not `[m, L]`.
     pub fn predict_outputs(
         &self,
-        (c, d): (&[f32], &[f32]),
+        output: (&[f32], &[f32]),
         z0: &[f32],
         controls: &[f32],
         candidates: usize,
         horizon: usize,
     ) -> Vec<f32> {
-        let (l, n, k, m) = (self.l, self.n, candidates, d.len());
-        assert_eq!(z0.len(), l, "z0 must be [L]");
-        assert_eq!(c.len(), m * l, "C must be [m, L]");
-        assert_eq!(
-            controls.len(),
-            k * horizon * n,
-            "controls must be [K, h, n]"
-        );
-        let output = |z: &[f32], with_d: bool| -> Vec<f32> {
-            c.chunks_exact(l)
-                .zip(d)
-                .map(|(row, &di)| {
-                    let y: f32 = row.iter().zip(z).map(|(a, b)| a * b).sum();
-                    if with_d {
-                        y + di
-                    } else {
-                        y
-                    }
-                })
-                .collect()
-        };
-        let steps = horizon + 1;
-        // The unforced outputs C A^i z0 + d, i = 0..=h: every candidate's starting row.
-        let mut free = Vec::with_capacity(steps * m);
-        let mut z = z0.to_vec();
-        for i in 0..steps {
-            free.extend(output(&z, true));
-            if i < horizon {
-                z = self.times_a(&z);
-            }
-        }
-        // `markov[t][j]`: C A^t times B's column j, `[m]`, t < h.
-        let mut columns = self.b_columns();
-        let mut markov = Vec::with_capacity(horizon);
-        for _ in 0..horizon {
-            markov.push(columns.iter().map(|w| output(w, false)).collect::<Vec<_>>());
-            for w in &mut columns {
-                *w = self.times_a(w);
-            }
-        }
-        // Row (j_step, j) of the Toeplitz `gains` `[h·n, (h + 1)·m]`: u_(j_step)[j] reaches output
-        // step i > j_step through C A^(i-1-j_step) B.
-        let mut gains = vec![0f32; horizon * n * steps * m];
-        for js in 0..horizon {
-            for j in 0..n {
-                let row = &mut gains[(js * n + j) * steps * m..][..steps * m];
-                for i in js + 1..steps {
-                    row[i * m..][..m].copy_from_slice(&markov[i - 1 - js][j]);
-                }
-            }
-        }
-        let mut out: Vec<f32> = free.iter().copied().cycle().take(k * steps * m).collect();
-        add_control_terms(controls, &gains, &mut out, k, horizon * n, steps * m);
-        out
+        Condensed::new(self, z0, horizon, Some(output))
+            .outputs(controls, candidates)
+            .expect("built with an output")
     }
 
     /// y = A x, as a sum of A's columns (rows of Aᵀ), which vectorises.
