@@ -9,7 +9,8 @@
 use crate::analysis::{self, Readout, SystemFacts};
 use crate::checkpoint::{self, Checkpoint, Provenance};
 use crate::config::Config;
-use crate::model::{koopman::LatentSystem, Cknet};
+use crate::model::koopman::{Condensed, LatentSystem};
+use crate::model::Cknet;
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
@@ -148,7 +149,7 @@ impl Inference {
     }
 
     /// The controls `[K, h, n]` of K starts, or a shape error naming them.
-    fn check_controls(&self, k: usize, controls: &[f32], horizon: usize) -> Result<()> {
+    pub fn check_controls(&self, k: usize, controls: &[f32], horizon: usize) -> Result<()> {
         let want = k * horizon * self.controls();
         if controls.len() != want {
             return Err(Error::Shape(format!(
@@ -178,43 +179,20 @@ impl Inference {
         self.rollout(&starts, controls, horizon)
     }
 
-    /// What [`Self::predict`]'s trajectories end with, `[K, L]`, up to rounding, in MPC's condensed
-    /// form (no trajectory is rolled out; [`LatentSystem::predict_last`]).
-    pub fn predict_last(
-        &self,
-        z0: &[f32],
-        controls: &[f32],
-        candidates: usize,
-        horizon: usize,
-    ) -> Result<Vec<f32>> {
+    /// MPC's condensed form of `horizon` steps from one start `z0` `[L]` ([`Condensed`]): any number
+    /// of candidates' last states, and with `readouts` (where the model has a read-out) their
+    /// read-outs along every step, each by one gemm and no rollout. Equal to [`Self::predict`]'s up to
+    /// rounding. Its candidates' controls must be `[K, h, n]` ([`Self::check_controls`]).
+    pub fn condensed(&self, z0: &[f32], horizon: usize, readouts: bool) -> Result<Condensed> {
         self.check_start(z0)?;
-        self.check_controls(candidates, controls, horizon)?;
-        Ok(self.system.predict_last(z0, controls, candidates, horizon))
-    }
-
-    /// The task read-out along each candidate's rollout, `[K, h + 1, m]`, in the condensed form
-    /// ([`LatentSystem::predict_outputs`]; no trajectory is rolled out); `None` without a read-out.
-    pub fn predict_readouts(
-        &self,
-        z0: &[f32],
-        controls: &[f32],
-        candidates: usize,
-        horizon: usize,
-    ) -> Result<Option<Vec<f32>>> {
-        let Some(readout) = &self.readout else {
-            return Ok(None);
-        };
-        self.check_start(z0)?;
-        self.check_controls(candidates, controls, horizon)?;
         let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let (c, d) = (narrow(&readout.c), narrow(&readout.d));
-        Ok(Some(self.system.predict_outputs(
-            (&c, &d),
-            z0,
-            controls,
-            candidates,
-            horizon,
-        )))
+        let output = self
+            .readout
+            .as_ref()
+            .filter(|_| readouts)
+            .map(|r| (narrow(&r.c), narrow(&r.d)));
+        let output = output.as_ref().map(|(c, d)| (c.as_slice(), d.as_slice()));
+        Ok(Condensed::new(&self.system, z0, horizon, output))
     }
 
     /// A start `[L]`, or a shape error.

@@ -398,7 +398,7 @@ async fn latent_selection_returns_all_the_last_or_no_latents() {
         .chunks_exact((h + 1) * l)
         .flat_map(|t| t[h * l..].to_vec())
         .collect();
-    // LAST and NONE come from the condensed form (`predict_last`, `predict_readouts`; no trajectory
+    // LAST and NONE come from the condensed form (`Inference::condensed`; no trajectory
     // is rolled out): the same values as ALL's up to rounding.
     assert_close(&values(last_latents), &want, 1e-5);
     let mut without_readouts = request(pb::LatentSelection::Last);

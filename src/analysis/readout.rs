@@ -156,8 +156,8 @@ impl Readout {
     }
 }
 
-/// `Σ c_j v_j` in f64 over four partial sums, which vectorise (one chain of dependent adds took
-/// most of a 64-candidate Predict's read-outs: 7 744 rows × 2 outputs × 32 terms).
+/// `Σ c_j v_j` in f64 over four partial sums, which vectorise (a single sum is one chain of
+/// dependent adds; a 64-candidate, 120-step Predict with read-outs takes 7 744 rows × m of them).
 fn dot(c: &[f64], v: &[f32]) -> f64 {
     let mut parts = [0f64; 4];
     let (c4, v4) = (c.chunks_exact(4), v.chunks_exact(4));

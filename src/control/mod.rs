@@ -12,7 +12,6 @@ pub mod response;
 
 use crate::analysis::Readout;
 use crate::infer::Inference;
-use crate::model::koopman::Condensed;
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -454,11 +453,8 @@ impl Planner {
         let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
         // The candidates' read-outs and last latents come from the condensed form, built once for
         // all iterations: two gemms an iteration instead of K rollouts and read-outs.
-        let readout = self.readout();
-        let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-        let (c, d) = (narrow(&readout.c), narrow(&readout.d));
-        let condensed = Condensed::new(&self.model.system, z0, h, Some((&c, &d)));
-        let m = readout.outputs();
+        let condensed = self.model.condensed(z0, h, true)?;
+        let m = self.readout().outputs();
         for _ in 0..s.iterations {
             let mut controls = Vec::with_capacity(s.candidates * h * n);
             for k in 0..s.candidates {

@@ -262,41 +262,6 @@ impl LatentSystem {
         rollout_gemm(a, b, l, n, z0, controls, horizon)
     }
 
-    /// Each candidate's state after `horizon` steps from one start `z0` `[L]` under its controls
-    /// (`[K, h, n]`): `[K, L]`, in MPC's condensed form ([`Condensed`]). It differs from the last
-    /// state of [`Self::rollout`] by rounding only (the sums run in another order).
-    ///
-    /// # Panics
-    /// If `z0` is not `[L]` or `controls` is not `[K, h, n]`.
-    pub fn predict_last(
-        &self,
-        z0: &[f32],
-        controls: &[f32],
-        candidates: usize,
-        horizon: usize,
-    ) -> Vec<f32> {
-        Condensed::new(self, z0, horizon, None).last(controls, candidates)
-    }
-
-    /// The outputs `y_i = C z_i + d` along each candidate's rollout from one start `z0` `[L]` (`c`
-    /// `[m, L]`, `d` `[m]`): `[K, h + 1, m]`, in the condensed form ([`Condensed`]). Equal to applying
-    /// C and d to [`Self::rollout`]'s trajectories up to rounding.
-    ///
-    /// # Panics
-    /// If `z0` is not `[L]`, `controls` not `[K, h, n]`, `c` not `[m, L]`.
-    pub fn predict_outputs(
-        &self,
-        output: (&[f32], &[f32]),
-        z0: &[f32],
-        controls: &[f32],
-        candidates: usize,
-        horizon: usize,
-    ) -> Vec<f32> {
-        Condensed::new(self, z0, horizon, Some(output))
-            .outputs(controls, candidates)
-            .expect("built with an output")
-    }
-
     /// y = A x, as a sum of A's columns (rows of Aᵀ), which vectorises.
     fn times_a(&self, x: &[f32]) -> Vec<f32> {
         let l = self.l;
@@ -477,7 +442,8 @@ mod tests {
             let system = LatentSystem::new(a, b, l, n);
             let starts: Vec<f32> = z0.iter().copied().cycle().take(k * l).collect();
             let want = last_states(&system.rollout(&starts, &u, h), l, h);
-            let got = system.predict_last(&z0, &u, k, h);
+            let got = Condensed::new(&system, &z0, h, None).last(&u, k);
+            let got_last = got.clone();
             assert_eq!(got.len(), k * l);
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(scale > 0.1, "L {l}: the states vanished ({scale})");
@@ -501,7 +467,13 @@ mod tests {
                         .collect::<Vec<f32>>()
                 })
                 .collect();
-            let got = system.predict_outputs((&c, &d), &z0, &u, k, h);
+            let condensed = Condensed::new(&system, &z0, h, Some((&c, &d)));
+            assert_eq!(
+                condensed.last(&u, k),
+                got_last,
+                "an output changes no state"
+            );
+            let got = condensed.outputs(&u, k).unwrap();
             assert_eq!(got.len(), k * (h + 1) * m);
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {

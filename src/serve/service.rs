@@ -320,26 +320,24 @@ fn predict_reply(
 
 /// The reply of a Predict without frames that returns at most each candidate's last latent (`LAST`,
 /// `NONE`), and the read-outs if asked: no trajectory is rolled out, the last states and read-outs
-/// come from MPC's condensed form ([`Inference::predict_last`], [`Inference::predict_readouts`]).
+/// come from MPC's condensed form ([`Inference::condensed`], built once for both).
 fn condensed_reply(
     model: &Inference,
     rollout: &Rollout,
     z0: &[f32],
 ) -> Result<pb::PredictResponse> {
     let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
+    model.check_controls(k, &rollout.controls, h)?;
+    let condensed = model.condensed(z0, h, rollout.readouts)?;
     let latents = match rollout.latents {
         pb::LatentSelection::Last => {
-            let last = model.predict_last(z0, &rollout.controls, k, h)?;
+            let last = condensed.last(&rollout.controls, k);
             convert::finite_trajectories(&last, k, l, "latent")?;
             Some(convert::tensor_as(rollout.latent_dtype, &[k, 1, l], last))
         }
         _ => None,
     };
-    let readouts = match rollout.readouts {
-        true => model.predict_readouts(z0, &rollout.controls, k, h)?,
-        false => None,
-    };
-    let readouts = match readouts {
+    let readouts = match condensed.outputs(&rollout.controls, k) {
         Some(y) => {
             convert::finite_result(&y, "readouts")?;
             let m = y.len() / (k * (h + 1));
