@@ -66,6 +66,34 @@ pub struct TrainConfig {
     /// how the frames map onto them (off by default).
     #[serde(default)]
     pub freeze_system: bool,
+    /// Keep A's large modes as the run started (from `--init-from`) while the rest of A learns (off
+    /// by default; not in the paper).
+    #[serde(default)]
+    pub anchor: ModeAnchor,
+}
+
+/// `weight · ‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`, with A₀ the A the run starts from (`--init-from`) and V an
+/// orthonormal basis of the invariant subspace of A₀'s modes with |λ| ≥ `min_modulus`
+/// ([`crate::analysis::invariant_basis`]). At 0 those modes (their eigenvalues and directions) are
+/// A₀'s; A may change freely on the rest. A long-horizon loss rewards a model that damps every mode
+/// that makes rollout errors grow, the upright pole's fall among them, and a regulator given a calm
+/// model stops fighting the fall; this keeps the fall while the other modes fit the long horizons.
+/// V is computed once, when the run starts, and kept in the run folder (`anchor.safetensors`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeAnchor {
+    /// 0 turns the penalty off.
+    pub weight: f64,
+    pub min_modulus: f64,
+}
+
+impl Default for ModeAnchor {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            min_modulus: 1.0,
+        }
+    }
 }
 
 /// `weight · mean ‖(ẑ⁺_i − ẑ⁻_i) − (φ(x⁺_i) − φ(x⁻_i))‖² / mean ‖φ(x⁺_i) − φ(x⁻_i)‖²` over `batch`
@@ -294,6 +322,7 @@ fn base_train() -> TrainConfig {
         long_validation: LongValidation::default(),
         precision: Default::default(),
         freeze_system: false,
+        anchor: ModeAnchor::default(),
     }
 }
 
@@ -454,6 +483,26 @@ impl Config {
             return Err(format!(
                 "train.growth.weight {} penalises A, which train.freeze_system keeps fixed: set one of them",
                 g.weight
+            ));
+        }
+        let an = &t.anchor;
+        if !(an.weight.is_finite() && an.weight >= 0.0) {
+            return Err(format!(
+                "train.anchor.weight must be non-negative, got {}",
+                an.weight
+            ));
+        }
+        if !(an.min_modulus.is_finite() && an.min_modulus > 0.0) {
+            return Err(format!(
+                "train.anchor.min_modulus must be positive, got {}",
+                an.min_modulus
+            ));
+        }
+        if t.freeze_system && an.weight > 0.0 {
+            return Err(format!(
+                "train.anchor.weight {} anchors modes of A, which train.freeze_system keeps fixed \
+                 whole: set one of them",
+                an.weight
             ));
         }
         let pl = &t.pairs;

@@ -404,6 +404,85 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
 }
 
 #[test]
+fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns() {
+    use cknet::train::anchor::{ModeAnchor, ANCHOR_FILE};
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let first = common::tiny_run(data.path(), 4);
+    let first_ckpt = first.path().join(CHECKPOINT_FILE);
+    let a0 =
+        Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap().tensors[cknet::model::A_NAME].clone();
+    // The tiny model's A need not have a growing mode: anchor its largest, whatever it is.
+    let rows = a0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let (a64, _) = cknet::analysis::matrices_from_rows(&rows, &[], a0.dim(0).unwrap(), 0);
+    let largest = cknet::analysis::eigenvalues(&a64, 1.0).unwrap()[0].magnitude;
+    let min_modulus = largest - 1e-6;
+    let reference = ModeAnchor::of(&a0, min_modulus).unwrap();
+
+    // The same fine-tune with and without the anchor; how far each moved the anchored modes.
+    let fine_tune = |weight: f64| {
+        let out = tempfile::tempdir().unwrap();
+        let mut opts = options(data.path(), out.path(), 12);
+        opts.config.train.anchor.weight = weight;
+        opts.config.train.anchor.min_modulus = min_modulus;
+        opts.init_from = Some(first_ckpt.clone());
+        train(opts).unwrap();
+        let ckpt = Checkpoint::load(&out.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+        let a = ckpt.tensors[cknet::model::A_NAME].clone();
+        let moved = reference.penalty(&a).unwrap().to_scalar::<f32>().unwrap();
+        let changed = (&a - &a0).unwrap().abs().unwrap().max_all().unwrap();
+        (out, ckpt, moved, changed.to_scalar::<f32>().unwrap())
+    };
+    let (_, _, free, _) = fine_tune(0.0);
+    let (anchored_run, ckpt, anchored, changed) = fine_tune(1e4);
+    assert!(free > 0.0, "the free fine-tune moves the mode");
+    assert!(
+        anchored < 0.1 * free,
+        "anchored {anchored:.3e} against free {free:.3e}"
+    );
+    assert!(changed > 0.0, "the rest of A still learns");
+    assert_eq!(
+        ckpt.config.train.anchor.weight, 1e4,
+        "the setting is recorded"
+    );
+    let logged = metrics(anchored_run.path());
+    assert!(
+        logged.iter().all(|m| m["anchor"].is_number()),
+        "logged every step"
+    );
+
+    // A resume keeps the subspace the run started with (not the moved A's).
+    let kept = std::fs::read(anchored_run.path().join(ANCHOR_FILE)).unwrap();
+    let mut opts = options(anchored_run.path(), anchored_run.path(), 14);
+    opts.data = data.path().to_path_buf();
+    opts.resume = true;
+    train(opts).unwrap();
+    assert_eq!(
+        std::fs::read(anchored_run.path().join(ANCHOR_FILE)).unwrap(),
+        kept
+    );
+    assert_eq!(metrics(anchored_run.path()).len(), 14);
+
+    // Without --init-from there is no trained A to keep; with A frozen nothing to anchor.
+    let fresh = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), fresh.path(), 4);
+    opts.config.train.anchor.weight = 1.0;
+    let err = train(opts).unwrap_err().to_string();
+    assert!(
+        err.contains("anchor") && err.contains("--init-from"),
+        "{err}"
+    );
+    let mut config = Preset::Tiny.config();
+    config.train.freeze_system = true;
+    config.train.anchor.weight = 1.0;
+    let err = config.validate().unwrap_err();
+    assert!(
+        err.contains("anchor.weight") && err.contains("freeze_system"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_validation_plateau_cuts_the_rate_then_stops_the_run_as_converged_and_resume_continues_it() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);

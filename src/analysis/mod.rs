@@ -166,6 +166,47 @@ pub fn eigenvectors(a: &DMatrix<f64>, values: &[Eigenvalue]) -> Result<Vec<DVect
         .collect()
 }
 
+/// An orthonormal real basis `[L, r]` of the invariant subspace of `a`'s modes with |λ| ≥
+/// `min_modulus`: a real mode gives its eigenvector, a complex pair the real and imaginary parts of
+/// one of its eigenvectors (they span the pair's plane). Then `a V = V M` for an `r × r` M with those
+/// eigenvalues, so any `a'` with `a' V = a V` keeps them. r = 0 when no mode is that large.
+pub fn invariant_basis(a: &DMatrix<f64>, min_modulus: f64) -> Result<DMatrix<f64>> {
+    check_finite("A", a)?;
+    let values = eigenvalues(a, 1.0)?;
+    let picked: Vec<Eigenvalue> = values
+        .into_iter()
+        .filter(|e| e.magnitude >= min_modulus && e.im >= 0.0)
+        .collect();
+    let vectors = eigenvectors(a, &picked)?;
+    let mut columns: Vec<DVector<f64>> = Vec::new();
+    for (e, v) in picked.iter().zip(&vectors) {
+        let (re, im) = (v.map(|c| c.re), v.map(|c| c.im));
+        if e.im > 1e-12 {
+            columns.extend([re, im]);
+        } else {
+            // A real mode's eigenvector comes with an arbitrary complex phase: its larger part.
+            columns.push(if re.norm() >= im.norm() { re } else { im });
+        }
+    }
+    if columns.is_empty() {
+        return Ok(DMatrix::zeros(a.nrows(), 0));
+    }
+    // Gram-Schmidt (twice, for orthogonality to working precision).
+    let mut basis: Vec<DVector<f64>> = Vec::with_capacity(columns.len());
+    for mut c in columns {
+        for _ in 0..2 {
+            for q in &basis {
+                c -= q * q.dot(&c);
+            }
+        }
+        let norm = c.norm();
+        if norm > 1e-9 {
+            basis.push(c / norm);
+        }
+    }
+    Ok(DMatrix::from_columns(&basis))
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct PbhMode {
     pub eigenvalue: (f64, f64),
@@ -308,6 +349,50 @@ mod tests {
             let residual = &ac * v - v * Complex::new(e.re, e.im);
             assert!(residual.norm() < 1e-9);
         }
+    }
+
+    #[test]
+    fn the_invariant_basis_spans_exactly_the_large_modes() {
+        // A = S D S⁻¹ with a growing rotation (|λ| 1.02), a growing real mode (1.01) and three
+        // decaying ones, mixed by a non-orthogonal S.
+        let (r, th) = (1.02f64, 0.2f64);
+        let mut d = DMatrix::<f64>::zeros(5, 5);
+        d[(0, 0)] = r * th.cos();
+        d[(0, 1)] = -r * th.sin();
+        d[(1, 0)] = r * th.sin();
+        d[(1, 1)] = r * th.cos();
+        d[(2, 2)] = 1.01;
+        d[(3, 3)] = 0.95;
+        d[(4, 4)] = -0.5;
+        let s = DMatrix::from_fn(5, 5, |i, j| {
+            if i == j {
+                2.0
+            } else {
+                0.3 * ((i * 5 + j) as f64).sin()
+            }
+        });
+        let a = &s * d * s.clone().try_inverse().unwrap();
+        let v = invariant_basis(&a, 1.0).unwrap();
+        assert_eq!(v.ncols(), 3, "the pair and the real mode");
+        assert!(
+            (v.transpose() * &v - DMatrix::<f64>::identity(3, 3)).norm() < 1e-9,
+            "orthonormal"
+        );
+        // Invariant: A V stays in span(V).
+        let av = &a * &v;
+        let outside = &av - &v * (v.transpose() * &av);
+        assert!(outside.norm() < 1e-8, "{}", outside.norm());
+        // It is the span of S's first three columns (the modes picked), none of the others.
+        let s3 = s.columns(0, 3).into_owned();
+        assert!((&s3 - &v * (v.transpose() * &s3)).norm() < 1e-8);
+        let s4 = s.column(3).into_owned();
+        assert!((&s4 - &v * (v.transpose() * &s4)).norm() > 0.1);
+        assert_eq!(
+            invariant_basis(&a, 1.015).unwrap().ncols(),
+            2,
+            "the pair only"
+        );
+        assert_eq!(invariant_basis(&a, 1.1).unwrap().ncols(), 0);
     }
 
     #[test]

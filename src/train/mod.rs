@@ -1,6 +1,7 @@
 //! Algorithm 1: mini-batch training of CKNet on dataset windows, with validation, controllability
 //! tracking, a metrics file, atomic checkpoints, exact resume, and a clean stop on Ctrl-C or a NaN.
 
+pub mod anchor;
 pub mod curriculum;
 pub mod curves;
 pub mod long_val;
@@ -106,6 +107,9 @@ pub struct StepMetrics {
     /// `train.long_prediction` is on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub long_prediction: Option<f32>,
+    /// The mode anchor's penalty (unweighted), when `train.anchor` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,

@@ -1,6 +1,7 @@
 //! One training run in its folder: opened fresh, resumed from its own checkpoint or started from
 //! another's weights; it steps, validates, logs and saves. [`super::train`] is the loop around it.
 
+use super::anchor::ModeAnchor;
 use super::long_val::LongValidator;
 use super::loss::{long_prediction, losses, pair_difference, stratified_steps, Batch};
 use super::optim::Adam;
@@ -36,6 +37,8 @@ pub(super) struct Run {
     long_windows: Option<Sampler>,
     val_batches: Vec<Batch>,
     long_validator: Option<LongValidator>,
+    /// The anchored modes of the starting A, when `train.anchor` is on.
+    anchor: Option<ModeAnchor>,
     /// Every step's metrics so far, for the curves.
     history: Vec<StepMetrics>,
     metrics: std::fs::File,
@@ -75,6 +78,13 @@ impl Run {
             return Err(Error::Config(
                 "train.freeze_system keeps A and B as --init-from gives them; without --init-from \
                  they would stay at their random initialisation"
+                    .into(),
+            ));
+        }
+        if config.train.anchor.weight > 0.0 && resumed.is_none() && opts.init_from.is_none() {
+            return Err(Error::Config(
+                "train.anchor keeps modes of the A that --init-from gives; without --init-from \
+                 there is no trained A to keep"
                     .into(),
             ));
         }
@@ -132,6 +142,7 @@ impl Run {
             long_windows,
             val_batches,
             long_validator,
+            anchor: None,
             history: Vec::new(),
             metrics: open_append(&metrics_path)?,
             wall_before: 0.0,
@@ -151,6 +162,21 @@ impl Run {
                 run.metrics =
                     std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
             }
+        }
+        if run.config.train.anchor.weight > 0.0 {
+            run.anchor = Some(match &resumed {
+                Some(_) => ModeAnchor::load(&run.out, &run.device)?,
+                None => {
+                    let anchor =
+                        ModeAnchor::of(&run.trainee.model.a, run.config.train.anchor.min_modulus)?;
+                    anchor.save(&run.out)?;
+                    tracing::info!(
+                        rank = anchor.rank(),
+                        "anchored the starting A's large modes"
+                    );
+                    anchor
+                }
+            });
         }
         run.wall_before = run.provenance.wall_seconds;
         run.latest_val = run.provenance.val_loss;
@@ -280,7 +306,15 @@ impl Run {
                 )
             })
             .transpose()?;
+        let anchor = self
+            .anchor
+            .as_ref()
+            .map(|anchor| anchor.penalty(&self.trainee.model.a))
+            .transpose()?;
         let mut objective = l.total.clone();
+        if let Some(p) = &anchor {
+            objective = (&objective + p.affine(t.anchor.weight, 0.0)?)?;
+        }
         if let Some(d) = &pair {
             objective = (&objective + d.affine(t.pairs.weight, 0.0)?)?;
         }
@@ -332,6 +366,7 @@ impl Run {
             growth: l.growth.as_ref().map(scalar).transpose()?,
             pair,
             long_prediction,
+            anchor: anchor.as_ref().map(scalar).transpose()?,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,
