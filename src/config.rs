@@ -72,25 +72,30 @@ pub struct TrainConfig {
     pub anchor: ModeAnchor,
 }
 
-/// `weight · ‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`, with A₀ the A the run starts from (`--init-from`) and V an
-/// orthonormal basis of the invariant subspace of A₀'s modes with |λ| ≥ `min_modulus`
-/// ([`crate::analysis::invariant_basis`]). At 0 those modes (their eigenvalues and directions) are
-/// A₀'s; A may change freely on the rest. A long-horizon loss rewards a model that damps every mode
-/// that makes rollout errors grow, the upright pole's fall among them, and a regulator given a calm
-/// model stops fighting the fall; this keeps the fall while the other modes fit the long horizons.
-/// V is computed once, when the run starts, and kept in the run folder (`anchor.safetensors`).
+/// Keeps A's modes with |λ| ≥ `min_modulus` as the run started (from `--init-from`): after every
+/// optimiser step A is projected back onto `{A : A V = A₀ V}` by `A ← A − (A V − A₀ V) Vᵀ`, with
+/// A₀ the starting A and V an orthonormal basis of the invariant subspace of A₀'s modes that large
+/// ([`crate::analysis::invariant_basis`]). Those eigenvalues and their directions then stay A₀'s
+/// exactly while A changes freely on the rest. A long-horizon loss rewards a model that damps every
+/// mode that makes rollout errors grow, the upright pole's fall among them, and a regulator given a
+/// calm model stops fighting the fall; this keeps the fall while the other modes fit the long
+/// horizons. (A penalty `weight · ‖(A − A₀) V‖² / ‖A₀ V‖²` was tried first: at weight 1000 it stayed
+/// near 5e-7 on CartPole and still let the pole's mode fall from |λ| 1.0068 to 1.0032 in 125 steps,
+/// since an eigenvalue moves with the penalty's square root, amplified by A's non-normality.) V is
+/// computed once, when the run starts, and kept in the
+/// run folder (`anchor.safetensors`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModeAnchor {
-    /// 0 turns the penalty off.
-    pub weight: f64,
+    /// Off by default.
+    pub enabled: bool,
     pub min_modulus: f64,
 }
 
 impl Default for ModeAnchor {
     fn default() -> Self {
         Self {
-            weight: 0.0,
+            enabled: false,
             min_modulus: 1.0,
         }
     }
@@ -486,24 +491,18 @@ impl Config {
             ));
         }
         let an = &t.anchor;
-        if !(an.weight.is_finite() && an.weight >= 0.0) {
-            return Err(format!(
-                "train.anchor.weight must be non-negative, got {}",
-                an.weight
-            ));
-        }
         if !(an.min_modulus.is_finite() && an.min_modulus > 0.0) {
             return Err(format!(
                 "train.anchor.min_modulus must be positive, got {}",
                 an.min_modulus
             ));
         }
-        if t.freeze_system && an.weight > 0.0 {
-            return Err(format!(
-                "train.anchor.weight {} anchors modes of A, which train.freeze_system keeps fixed \
-                 whole: set one of them",
-                an.weight
-            ));
+        if t.freeze_system && an.enabled {
+            return Err(
+                "train.anchor.enabled keeps some modes of A, which train.freeze_system keeps \
+                 fixed whole: set one of them"
+                    .into(),
+            );
         }
         let pl = &t.pairs;
         if !(pl.weight.is_finite() && pl.weight >= 0.0) {

@@ -412,49 +412,49 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
     let first_ckpt = first.path().join(CHECKPOINT_FILE);
     let a0 =
         Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap().tensors[cknet::model::A_NAME].clone();
+    let spectrum = |a: &Tensor| {
+        let rows = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (a64, _) = cknet::analysis::matrices_from_rows(&rows, &[], a.dim(0).unwrap(), 0);
+        cknet::analysis::eigenvalues(&a64, 1.0).unwrap()
+    };
     // The tiny model's A need not have a growing mode: anchor its largest, whatever it is.
-    let rows = a0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let (a64, _) = cknet::analysis::matrices_from_rows(&rows, &[], a0.dim(0).unwrap(), 0);
-    let largest = cknet::analysis::eigenvalues(&a64, 1.0).unwrap()[0].magnitude;
-    let min_modulus = largest - 1e-6;
+    let largest = spectrum(&a0)[0].clone();
+    let min_modulus = largest.magnitude - 1e-6;
     let reference = ModeAnchor::of(&a0, min_modulus).unwrap();
 
     // The same fine-tune with and without the anchor; how far each moved the anchored modes.
-    let fine_tune = |weight: f64| {
+    let fine_tune = |anchored: bool| {
         let out = tempfile::tempdir().unwrap();
         let mut opts = options(data.path(), out.path(), 12);
-        opts.config.train.anchor.weight = weight;
+        opts.config.train.anchor.enabled = anchored;
         opts.config.train.anchor.min_modulus = min_modulus;
         opts.init_from = Some(first_ckpt.clone());
         train(opts).unwrap();
         let ckpt = Checkpoint::load(&out.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
         let a = ckpt.tensors[cknet::model::A_NAME].clone();
-        let moved = reference.penalty(&a).unwrap().to_scalar::<f32>().unwrap();
-        let changed = (&a - &a0).unwrap().abs().unwrap().max_all().unwrap();
-        (out, ckpt, moved, changed.to_scalar::<f32>().unwrap())
+        let moved = reference.deviation(&a).unwrap();
+        (out, ckpt, a, moved)
     };
-    let (_, _, free, _) = fine_tune(0.0);
-    let (anchored_run, ckpt, anchored, changed) = fine_tune(1e4);
-    assert!(free > 0.0, "the free fine-tune moves the mode");
+    let (_, _, _, free) = fine_tune(false);
+    let (anchored_run, ckpt, a, anchored) = fine_tune(true);
+    assert!(free > 1e-6, "the free fine-tune moves the mode: {free:.3e}");
+    assert!(anchored < 1e-9, "anchored: {anchored:.3e}");
+    // Its eigenvalue is still one of A's, while A as a whole has learned.
+    let kept = spectrum(&a)
+        .iter()
+        .map(|e| (e.re - largest.re).hypot(e.im - largest.im))
+        .fold(f64::INFINITY, f64::min);
+    assert!(kept < 1e-4, "nearest eigenvalue {kept:.3e} away");
+    let changed = (&a - &a0).unwrap().abs().unwrap().max_all().unwrap();
     assert!(
-        anchored < 0.1 * free,
-        "anchored {anchored:.3e} against free {free:.3e}"
+        changed.to_scalar::<f32>().unwrap() > 1e-4,
+        "the rest of A still learns"
     );
-    assert!(changed > 0.0, "the rest of A still learns");
-    assert_eq!(
-        ckpt.config.train.anchor.weight, 1e4,
-        "the setting is recorded"
-    );
-    let logged = metrics(anchored_run.path());
-    assert!(
-        logged.iter().all(|m| m["anchor"].is_number()),
-        "logged every step"
-    );
+    assert!(ckpt.config.train.anchor.enabled, "the setting is recorded");
 
     // A resume keeps the subspace the run started with (not the moved A's).
     let kept = std::fs::read(anchored_run.path().join(ANCHOR_FILE)).unwrap();
-    let mut opts = options(anchored_run.path(), anchored_run.path(), 14);
-    opts.data = data.path().to_path_buf();
+    let mut opts = options(data.path(), anchored_run.path(), 14);
     opts.resume = true;
     train(opts).unwrap();
     assert_eq!(
@@ -462,11 +462,16 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
         kept
     );
     assert_eq!(metrics(anchored_run.path()).len(), 14);
+    let resumed = Checkpoint::load(&anchored_run.path().join(CHECKPOINT_FILE), &Device::Cpu)
+        .unwrap()
+        .tensors[cknet::model::A_NAME]
+        .clone();
+    assert!(reference.deviation(&resumed).unwrap() < 1e-9);
 
     // Without --init-from there is no trained A to keep; with A frozen nothing to anchor.
     let fresh = tempfile::tempdir().unwrap();
     let mut opts = options(data.path(), fresh.path(), 4);
-    opts.config.train.anchor.weight = 1.0;
+    opts.config.train.anchor.enabled = true;
     let err = train(opts).unwrap_err().to_string();
     assert!(
         err.contains("anchor") && err.contains("--init-from"),
@@ -474,10 +479,10 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
     );
     let mut config = Preset::Tiny.config();
     config.train.freeze_system = true;
-    config.train.anchor.weight = 1.0;
+    config.train.anchor.enabled = true;
     let err = config.validate().unwrap_err();
     assert!(
-        err.contains("anchor.weight") && err.contains("freeze_system"),
+        err.contains("anchor.enabled") && err.contains("freeze_system"),
         "{err}"
     );
 }

@@ -128,12 +128,12 @@ pub struct TrainArgs {
     /// pole's fall, a car's roll) and changes only how frames map onto them.
     #[arg(long, conflicts_with = "resume")]
     pub freeze_system: bool,
-    /// Weight of the mode anchor (needs --init-from): penalises ‖(A − A₀) V‖² / ‖A₀ V‖², V the
-    /// invariant subspace of the starting A's modes with |λ| ≥ --anchor-min-modulus. It keeps those
-    /// modes (an upright pole's fall) while the rest of A learns, e.g. under --long-pred-weight,
-    /// which otherwise damps them (0 = off; the penalty is relative, so try 10).
+    /// Keep the starting A's modes with |λ| ≥ --anchor-min-modulus exactly (needs --init-from):
+    /// after every step A is projected back onto A V = A₀ V, V their invariant subspace. Those
+    /// modes (an upright pole's fall) stay while the rest of A learns, e.g. under
+    /// --long-pred-weight, which otherwise damps them.
     #[arg(long, conflicts_with_all = ["resume", "freeze_system"])]
-    pub anchor_weight: Option<f64>,
+    pub anchor_modes: bool,
     /// The smallest |λ| of an anchored mode [default: 1, the growing ones].
     #[arg(long, conflicts_with = "resume")]
     pub anchor_min_modulus: Option<f64>,
@@ -234,7 +234,9 @@ impl TrainArgs {
         set!(t.long_prediction.frames, self.long_pred_frames);
         set!(t.long_prediction.windows, self.long_pred_windows);
         set!(t.long_prediction.image, self.long_pred_image);
-        set!(t.anchor.weight, self.anchor_weight);
+        if self.anchor_modes {
+            t.anchor.enabled = true;
+        }
         set!(t.anchor.min_modulus, self.anchor_min_modulus);
         if self.no_pair_windows {
             t.pairs.in_windows = false;

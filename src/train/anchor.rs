@@ -1,5 +1,5 @@
-//! `train.anchor` ([`crate::config::ModeAnchor`]): the penalty that keeps the large modes of the A a
-//! run started from, and the run folder's file that keeps its basis across resumes.
+//! `train.anchor` ([`crate::config::ModeAnchor`]): the projection that keeps the large modes of the
+//! A a run started from, and the run folder's file that keeps their basis across resumes.
 
 use super::{io_err, Error, Result};
 use crate::checkpoint;
@@ -12,11 +12,11 @@ use std::path::Path;
 pub const ANCHOR_FILE: &str = "anchor.safetensors";
 const FORMAT: &str = "cknet-anchor";
 
-/// V `[L, r]` (orthonormal) and A₀ V, the targets of `‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`.
+/// V `[L, r]` (orthonormal) and A₀ V: the anchored modes are kept while `A V = A₀ V`.
 pub struct ModeAnchor {
     basis: Tensor,
     image: Tensor,
-    /// ‖A₀ V‖²_F, so that the penalty is relative (1: A V = 0).
+    /// ‖A₀ V‖²_F, so that the deviation is relative (1: A V = 0).
     power: f64,
 }
 
@@ -59,10 +59,17 @@ impl ModeAnchor {
         self.basis.dim(1).unwrap_or(0)
     }
 
-    /// `‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`, unweighted.
-    pub fn penalty(&self, a: &Tensor) -> Result<Tensor> {
+    /// `‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`: how far `a` has moved the anchored modes (0: not at all).
+    pub fn deviation(&self, a: &Tensor) -> Result<f32> {
         let moved = (a.matmul(&self.basis)? - &self.image)?;
-        Ok((moved.sqr()?.sum_all()? / self.power.max(1e-30))?)
+        Ok((moved.sqr()?.sum_all()?.to_scalar::<f32>()? as f64 / self.power.max(1e-30)) as f32)
+    }
+
+    /// The nearest A (in Frobenius norm) with `A V = A₀ V`: `a − (a V − A₀ V) Vᵀ`. It changes `a`
+    /// only along V, so `a w` stays for every w orthogonal to V.
+    pub fn project(&self, a: &Tensor) -> Result<Tensor> {
+        let moved = (a.matmul(&self.basis)? - &self.image)?;
+        Ok((a - moved.matmul(&self.basis.t()?)?)?)
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -125,35 +132,48 @@ mod tests {
         Tensor::from_vec(a, (4, 4), &Device::Cpu).unwrap()
     }
 
-    fn value(t: &Tensor) -> f32 {
-        t.to_scalar::<f32>().unwrap()
-    }
-
     #[test]
-    fn the_penalty_sees_changes_to_the_anchored_modes_only() {
+    fn the_projection_keeps_the_anchored_modes_and_nothing_else() {
         let a = system();
         let anchor = ModeAnchor::of(&a, 1.0).unwrap();
         assert_eq!(anchor.rank(), 2);
-        assert!(value(&anchor.penalty(&a).unwrap()) < 1e-12);
+        assert!(anchor.deviation(&a).unwrap() < 1e-12);
         // Changing the decaying block (columns 2 and 3) leaves the rotation's plane as it was.
         let mut other = a.to_vec2::<f32>().unwrap();
         other[2][2] = 0.99;
         other[3][2] = 0.2;
         other[0][3] = 0.4;
         let other = Tensor::new(other, &Device::Cpu).unwrap();
-        assert!(value(&anchor.penalty(&other).unwrap()) < 1e-12);
-        // Damping the rotation is penalised: scaling its block by s costs (1 − s)².
+        assert!(anchor.deviation(&other).unwrap() < 1e-12);
+        let same = (anchor.project(&other).unwrap() - &other).unwrap();
+        assert!(
+            max_abs(&same) < 1e-7,
+            "the projection leaves such an A alone"
+        );
+        // Damping the rotation by s deviates by (1 − s)²; the projection undoes the damping and
+        // keeps the changes to the other columns.
         let scale = Tensor::new(&[0.99f32, 0.99, 1.0, 1.0], &Device::Cpu).unwrap();
-        let damped = a.broadcast_mul(&scale).unwrap();
-        let p = value(&anchor.penalty(&damped).unwrap());
-        assert!((p - 1e-4).abs() < 1e-6, "{p}");
+        let damped = other.broadcast_mul(&scale).unwrap();
+        let d = anchor.deviation(&damped).unwrap();
+        assert!((d - 1e-4).abs() < 1e-6, "{d}");
+        let restored = anchor.project(&damped).unwrap();
+        assert!(max_abs(&(restored - &other).unwrap()) < 1e-6);
 
-        // Saved and loaded, it is the same penalty.
+        // Saved and loaded, it is the same anchor.
         let dir = tempfile::tempdir().unwrap();
         anchor.save(dir.path()).unwrap();
         let loaded = ModeAnchor::load(dir.path(), &Device::Cpu).unwrap();
         assert_eq!(loaded.rank(), 2);
-        assert!((value(&loaded.penalty(&damped).unwrap()) - p).abs() < 1e-9);
+        assert!((loaded.deviation(&damped).unwrap() - d).abs() < 1e-9);
+    }
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     }
 
     #[test]

@@ -22,18 +22,17 @@ pub fn read_metrics(run: &Path) -> Result<Vec<StepMetrics>> {
 /// from the last step of the stage before.
 pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<()> {
     let mut offset = 0.0;
-    let mut series: [Vec<(f64, f64)>; 9] = Default::default();
+    let mut series: [Vec<(f64, f64)>; 8] = Default::default();
     for &(_, rows) in stages {
         let x = |m: &StepMetrics| offset + m.step as f64;
-        // The optional terms (pair, long prediction, anchor) are drawn where a run has them.
-        let terms: [fn(&StepMetrics) -> Option<f32>; 7] = [
+        // The optional terms (pair and long prediction losses) are drawn where a run has them.
+        let terms: [fn(&StepMetrics) -> Option<f32>; 6] = [
             |m| Some(m.linear),
             |m| Some(m.recon),
             |m| Some(m.mean_frame_mse),
             |m| Some(m.pred),
             |m| m.pair,
             |m| m.long_prediction,
-            |m| m.anchor,
         ];
         for (line, term) in series.iter_mut().zip(terms) {
             line.extend(rows.iter().enumerate().filter_map(|(i, m)| {
@@ -42,8 +41,8 @@ pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<(
                 term(m).map(|_| (x(m), values.iter().sum::<f64>() / values.len() as f64))
             }));
         }
-        series[7].extend(rows.iter().filter_map(|m| m.val_loss.map(|v| (x(m), v))));
-        series[8].extend(
+        series[6].extend(rows.iter().filter_map(|m| m.val_loss.map(|v| (x(m), v))));
+        series[7].extend(
             rows.iter()
                 .filter_map(|m| m.long.as_ref().map(|l| (x(m), l.mean_latent_mae()))),
         );
@@ -56,7 +55,6 @@ pub fn draw(path: &Path, stages: &[(&str, &[StepMetrics])]) -> std::io::Result<(
         "prediction".into(),
         "pair difference (relative, unweighted)".into(),
         "long prediction (unweighted)".into(),
-        "mode anchor (relative, unweighted)".into(),
         "validation (data terms)".into(),
         "long-horizon latent MAE (val)".into(),
     ];

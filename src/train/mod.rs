@@ -107,9 +107,6 @@ pub struct StepMetrics {
     /// `train.long_prediction` is on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub long_prediction: Option<f32>,
-    /// The mode anchor's penalty (unweighted), when `train.anchor` is on.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub anchor: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,
@@ -216,6 +213,13 @@ impl Trainee {
             .filter(|(name, _)| !(freeze_system && system.contains(&name.as_str())))
             .map(|(name, var)| (name.clone(), var.clone()))
             .collect()
+    }
+
+    /// Puts A back onto the anchored modes (`train.anchor`).
+    fn project_system(&self, anchor: &anchor::ModeAnchor) -> Result<()> {
+        let a = &self.vars[crate::model::A_NAME];
+        a.set(&anchor.project(a.as_tensor())?)?;
+        Ok(())
     }
 
     fn tensors(&self) -> BTreeMap<String, Tensor> {

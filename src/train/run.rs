@@ -81,7 +81,7 @@ impl Run {
                     .into(),
             ));
         }
-        if config.train.anchor.weight > 0.0 && resumed.is_none() && opts.init_from.is_none() {
+        if config.train.anchor.enabled && resumed.is_none() && opts.init_from.is_none() {
             return Err(Error::Config(
                 "train.anchor keeps modes of the A that --init-from gives; without --init-from \
                  there is no trained A to keep"
@@ -163,7 +163,7 @@ impl Run {
                     std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
             }
         }
-        if run.config.train.anchor.weight > 0.0 {
+        if run.config.train.anchor.enabled {
             run.anchor = Some(match &resumed {
                 Some(_) => ModeAnchor::load(&run.out, &run.device)?,
                 None => {
@@ -306,15 +306,7 @@ impl Run {
                 )
             })
             .transpose()?;
-        let anchor = self
-            .anchor
-            .as_ref()
-            .map(|anchor| anchor.penalty(&self.trainee.model.a))
-            .transpose()?;
         let mut objective = l.total.clone();
-        if let Some(p) = &anchor {
-            objective = (&objective + p.affine(t.anchor.weight, 0.0)?)?;
-        }
         if let Some(d) = &pair {
             objective = (&objective + d.affine(t.pairs.weight, 0.0)?)?;
         }
@@ -356,6 +348,9 @@ impl Run {
         let grads = objective.backward()?;
         let lr = learning_rate(t.learning_rate, t.warmup_steps, step, self.plateau.scale);
         self.adam.step(&grads, lr)?;
+        if let Some(anchor) = &self.anchor {
+            self.trainee.project_system(anchor)?;
+        }
         Ok(StepMetrics {
             step: step + 1,
             linear,
@@ -366,7 +361,6 @@ impl Run {
             growth: l.growth.as_ref().map(scalar).transpose()?,
             pair,
             long_prediction,
-            anchor: anchor.as_ref().map(scalar).transpose()?,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,
