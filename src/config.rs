@@ -72,18 +72,19 @@ pub struct TrainConfig {
     pub anchor: ModeAnchor,
 }
 
-/// Keeps A's modes with |λ| ≥ `min_modulus` as the run started (from `--init-from`): after every
-/// optimiser step A is projected back onto `{A : A V = A₀ V}` by `A ← A − (A V − A₀ V) Vᵀ`, with
-/// A₀ the starting A and V an orthonormal basis of the invariant subspace of A₀'s modes that large
-/// ([`crate::analysis::invariant_basis`]). Those eigenvalues and their directions then stay A₀'s
-/// exactly while A changes freely on the rest. A long-horizon loss rewards a model that damps every
-/// mode that makes rollout errors grow, the upright pole's fall among them, and a regulator given a
-/// calm model stops fighting the fall; this keeps the fall while the other modes fit the long
-/// horizons. (A penalty `weight · ‖(A − A₀) V‖² / ‖A₀ V‖²` was tried first: at weight 1000 it stayed
-/// near 5e-7 on CartPole and still let the pole's mode fall from |λ| 1.0068 to 1.0032 in 125 steps,
-/// since an eigenvalue moves with the penalty's square root, amplified by A's non-normality.) V is
-/// computed once, when the run starts, and kept in the
-/// run folder (`anchor.safetensors`).
+/// Keeps the dynamics of the system's modes with |λ| ≥ `min_modulus` as the run started (from
+/// `--init-from`): their growth and how the control drives them. W (`[L, r]`, orthonormal) spans the
+/// starting A₀'s left eigenvectors of those modes ([`crate::analysis::invariant_basis`] of A₀ᵀ), so
+/// their coordinates `ξ = Wᵀ z` follow `ξ' = Wᵀ A z + Wᵀ B u`; after every optimiser step
+/// `[A B] ← [A B] − W (Wᵀ [A B] − Wᵀ [A₀ B₀])`, the nearest system with `Wᵀ [A B] = Wᵀ [A₀ B₀]`.
+/// Those eigenvalues, and the control's grip on them, then stay A₀'s and B₀'s exactly, while the
+/// other rows change freely. Why: a long-horizon loss rewards a model that damps every mode that
+/// makes rollout errors grow, the upright pole's fall among them, and CartPole's regulator fails on
+/// such models. (Measured, models/README.md: a penalty on `‖(A − A₀) V‖²`, V the right invariant
+/// subspace, let the pole's mode fall from |λ| 1.0068 to 1.0032 in 125 steps at weight 1000; the
+/// projection onto `A V = A₀ V` kept the mode exactly but its PBH margin fell 9× as the left
+/// eigenvector moved, and LQR failed.) W is computed once, when the run starts, and kept in the run
+/// folder (`anchor.safetensors`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModeAnchor {

@@ -404,14 +404,15 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
 }
 
 #[test]
-fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns() {
+fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns() {
     use cknet::train::anchor::{ModeAnchor, ANCHOR_FILE};
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);
     let first = common::tiny_run(data.path(), 4);
     let first_ckpt = first.path().join(CHECKPOINT_FILE);
-    let a0 =
-        Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap().tensors[cknet::model::A_NAME].clone();
+    let start = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
+    let a0 = start.tensors[cknet::model::A_NAME].clone();
+    let b0 = start.tensors.get(cknet::model::B_NAME).cloned();
     let spectrum = |a: &Tensor| {
         let rows = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let (a64, _) = cknet::analysis::matrices_from_rows(&rows, &[], a.dim(0).unwrap(), 0);
@@ -420,7 +421,7 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
     // The tiny model's A need not have a growing mode: anchor its largest, whatever it is.
     let largest = spectrum(&a0)[0].clone();
     let min_modulus = largest.magnitude - 1e-6;
-    let reference = ModeAnchor::of(&a0, min_modulus).unwrap();
+    let reference = ModeAnchor::of(&a0, b0.as_ref(), min_modulus).unwrap();
 
     // The same fine-tune with and without the anchor; how far each moved the anchored modes.
     let fine_tune = |anchored: bool| {
@@ -432,7 +433,8 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
         train(opts).unwrap();
         let ckpt = Checkpoint::load(&out.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
         let a = ckpt.tensors[cknet::model::A_NAME].clone();
-        let moved = reference.deviation(&a).unwrap();
+        let b = ckpt.tensors.get(cknet::model::B_NAME);
+        let moved = reference.deviation(&a, b).unwrap();
         (out, ckpt, a, moved)
     };
     let (_, _, _, free) = fine_tune(false);
@@ -462,11 +464,13 @@ fn the_mode_anchor_keeps_the_starting_as_largest_mode_while_the_rest_of_a_learns
         kept
     );
     assert_eq!(metrics(anchored_run.path()).len(), 14);
-    let resumed = Checkpoint::load(&anchored_run.path().join(CHECKPOINT_FILE), &Device::Cpu)
-        .unwrap()
-        .tensors[cknet::model::A_NAME]
-        .clone();
-    assert!(reference.deviation(&resumed).unwrap() < 1e-9);
+    let resumed =
+        Checkpoint::load(&anchored_run.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    let (a, b) = (
+        &resumed.tensors[cknet::model::A_NAME],
+        resumed.tensors.get(cknet::model::B_NAME),
+    );
+    assert!(reference.deviation(a, b).unwrap() < 1e-9);
 
     // Without --init-from there is no trained A to keep; with A frozen nothing to anchor.
     let fresh = tempfile::tempdir().unwrap();

@@ -128,10 +128,11 @@ pub struct TrainArgs {
     /// pole's fall, a car's roll) and changes only how frames map onto them.
     #[arg(long, conflicts_with = "resume")]
     pub freeze_system: bool,
-    /// Keep the starting A's modes with |λ| ≥ --anchor-min-modulus exactly (needs --init-from):
-    /// after every step A is projected back onto A V = A₀ V, V their invariant subspace. Those
-    /// modes (an upright pole's fall) stay while the rest of A learns, e.g. under
-    /// --long-pred-weight, which otherwise damps them.
+    /// Keep the starting system's modes with |λ| ≥ --anchor-min-modulus exactly (needs
+    /// --init-from): after every step (A, B) is projected back so that those modes' coordinates
+    /// evolve, and respond to u, as they did. The modes (an upright pole's fall) and the control's
+    /// grip on them stay while the rest of the system learns, e.g. under --long-pred-weight, which
+    /// otherwise damps them.
     #[arg(long, conflicts_with_all = ["resume", "freeze_system"])]
     pub anchor_modes: bool,
     /// The smallest |λ| of an anchored mode [default: 1, the growing ones].

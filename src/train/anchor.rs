@@ -1,5 +1,6 @@
 //! `train.anchor` ([`crate::config::ModeAnchor`]): the projection that keeps the large modes of the
-//! A a run started from, and the run folder's file that keeps their basis across resumes.
+//! system a run started from (their growth and how the control drives them), and the run folder's
+//! file that keeps them across resumes.
 
 use super::{io_err, Error, Result};
 use crate::checkpoint;
@@ -7,28 +8,30 @@ use candle_core::{Device, Tensor};
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The run folder's copy of the anchored subspace: written when the run starts, read on resume (the
-/// A of a resumed run has moved, so its modes are not the ones to keep).
+/// The run folder's copy of the anchored modes: written when the run starts, read on resume (the
+/// system of a resumed run has moved, so its modes are not the ones to keep).
 pub const ANCHOR_FILE: &str = "anchor.safetensors";
 const FORMAT: &str = "cknet-anchor";
 
-/// V `[L, r]` (orthonormal) and A₀ V: the anchored modes are kept while `A V = A₀ V`.
+/// W `[L, r]` (orthonormal, spanning the anchored modes' left eigenvectors) and `Wᵀ [A₀ B₀]`: the
+/// modes' coordinates `ξ = Wᵀ z` follow `ξ' = Wᵀ A₀ z + Wᵀ B₀ u` while `Wᵀ [A B] = Wᵀ [A₀ B₀]`.
 pub struct ModeAnchor {
     basis: Tensor,
-    image: Tensor,
-    /// ‖A₀ V‖²_F, so that the deviation is relative (1: A V = 0).
+    target: Tensor,
+    /// ‖Wᵀ [A₀ B₀]‖²_F, so that the deviation is relative.
     power: f64,
 }
 
 impl ModeAnchor {
-    /// The modes of `a` (`[L, L]`, as the model holds it) with |λ| ≥ `min_modulus`; refuses an A with
-    /// none, naming its largest |λ|.
-    pub fn of(a: &Tensor, min_modulus: f64) -> Result<Self> {
+    /// The modes of `a` (`[L, L]`, as the model holds it; `b` `[L, n]`) with |λ| ≥ `min_modulus`;
+    /// refuses an A with none, naming its largest |λ|.
+    pub fn of(a: &Tensor, b: Option<&Tensor>, min_modulus: f64) -> Result<Self> {
         let l = a.dim(0)?;
         let rows: Vec<f32> = a.flatten_all()?.to_vec1()?;
         let (a64, _) = crate::analysis::matrices_from_rows(&rows, &[], l, 0);
-        let v = crate::analysis::invariant_basis(&a64, min_modulus)?;
-        if v.ncols() == 0 {
+        // Left eigenvectors of A are the right ones of Aᵀ.
+        let w = crate::analysis::invariant_basis(&a64.transpose(), min_modulus)?;
+        if w.ncols() == 0 {
             let radius = crate::analysis::eigenvalues(&a64, 1.0)?
                 .first()
                 .map_or(0.0, |e| e.magnitude);
@@ -38,18 +41,17 @@ impl ModeAnchor {
             )));
         }
         // nalgebra is column-major; the tensors are row-major.
-        let r = v.ncols();
-        let basis: Vec<f32> = v.transpose().iter().map(|&x| x as f32).collect();
-        let basis = Tensor::from_vec(basis, (l, r), a.device())?;
-        Self::from_basis(basis, a)
+        let basis: Vec<f32> = w.transpose().iter().map(|&x| x as f32).collect();
+        let basis = Tensor::from_vec(basis, (l, w.ncols()), a.device())?;
+        let target = basis.t()?.matmul(&system(a, b)?.detach())?;
+        Self::new(basis, target)
     }
 
-    fn from_basis(basis: Tensor, a: &Tensor) -> Result<Self> {
-        let image = a.detach().matmul(&basis)?;
-        let power = image.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+    fn new(basis: Tensor, target: Tensor) -> Result<Self> {
+        let power = target.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         Ok(Self {
             basis,
-            image,
+            target,
             power,
         })
     }
@@ -59,30 +61,35 @@ impl ModeAnchor {
         self.basis.dim(1).unwrap_or(0)
     }
 
-    /// `‖(A − A₀) V‖²_F / ‖A₀ V‖²_F`: how far `a` has moved the anchored modes (0: not at all).
-    pub fn deviation(&self, a: &Tensor) -> Result<f32> {
-        let moved = (a.matmul(&self.basis)? - &self.image)?;
+    /// `‖Wᵀ [A B] − Wᵀ [A₀ B₀]‖²_F / ‖Wᵀ [A₀ B₀]‖²_F`: how far `(a, b)` has moved the anchored
+    /// modes' dynamics (0: not at all).
+    pub fn deviation(&self, a: &Tensor, b: Option<&Tensor>) -> Result<f32> {
+        let moved = self.moved(a, b)?;
         Ok((moved.sqr()?.sum_all()?.to_scalar::<f32>()? as f64 / self.power.max(1e-30)) as f32)
     }
 
-    /// The nearest A (in Frobenius norm) with `A V = A₀ V`: `a − (a V − A₀ V) Vᵀ`. It changes `a`
-    /// only along V, so `a w` stays for every w orthogonal to V.
-    pub fn project(&self, a: &Tensor) -> Result<Tensor> {
-        let moved = (a.matmul(&self.basis)? - &self.image)?;
-        Ok((a - moved.matmul(&self.basis.t()?)?)?)
+    fn moved(&self, a: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+        Ok((self.basis.t()?.matmul(&system(a, b)?)? - &self.target)?)
+    }
+
+    /// The nearest `(A, B)` (in Frobenius norm) with `Wᵀ [A B] = Wᵀ [A₀ B₀]`:
+    /// `[A B] − W (Wᵀ [A B] − Wᵀ [A₀ B₀])`. It changes `[A B]` only along W, so every
+    /// coordinate orthogonal to the anchored modes' keeps its dynamics.
+    pub fn project(&self, a: &Tensor, b: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+        let projected = (system(a, b)? - self.basis.matmul(&self.moved(a, b)?)?)?;
+        let l = a.dim(1)?;
+        let new_b = b.map(|b| projected.narrow(1, l, b.dim(1)?)).transpose()?;
+        Ok((projected.narrow(1, 0, l)?, new_b))
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
         let path = dir.join(ANCHOR_FILE);
         let tensors = BTreeMap::from([
             ("basis".to_string(), self.basis.clone()),
-            ("image".to_string(), self.image.clone()),
+            ("target".to_string(), self.target.clone()),
         ]);
-        let bytes = checkpoint::encode_tensors(
-            &tensors,
-            FORMAT,
-            &serde_json::json!({ "rank": self.rank() }),
-        )?;
+        let payload = serde_json::json!({ "rank": self.rank() });
+        let bytes = checkpoint::encode_tensors(&tensors, FORMAT, &payload)?;
         crate::fsio::atomic_write(&path, &bytes).map_err(io_err(&path))
     }
 
@@ -97,30 +104,33 @@ impl ModeAnchor {
                 .cloned()
                 .ok_or_else(|| Error::Config(format!("{}: no tensor {name}", path.display())))
         };
-        let (basis, image) = (get("basis")?, get("image")?);
-        if basis.dims() != image.dims() || basis.dims().len() != 2 {
+        let (basis, target) = (get("basis")?, get("target")?);
+        let (b, t) = (basis.dims(), target.dims());
+        if b.len() != 2 || t.len() != 2 || b[1] != t[0] || t[1] < b[0] {
             return Err(Error::Config(format!(
-                "{}: basis {:?} and image {:?} differ in shape",
-                path.display(),
-                basis.dims(),
-                image.dims()
+                "{}: basis {b:?} and target {t:?} do not fit together",
+                path.display()
             )));
         }
-        let power = image.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        Ok(Self {
-            basis,
-            image,
-            power,
-        })
+        Self::new(basis, target)
     }
+}
+
+/// `[A B]`, `[L, L + n]`.
+fn system(a: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    Ok(match b {
+        Some(b) => Tensor::cat(&[a, b], 1)?,
+        None => a.clone(),
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// A block-diagonal A: a growing rotation (|λ| 1.01) in the first two coordinates, decay after.
-    fn system() -> Tensor {
+    /// A block-diagonal A: a growing rotation (|λ| 1.01) in the first two coordinates, decay after;
+    /// and a B that drives all four.
+    fn plant() -> (Tensor, Tensor) {
         let (r, th) = (1.01f32, 0.1f32);
         let mut a = vec![0f32; 16];
         a[0] = r * th.cos();
@@ -129,42 +139,8 @@ mod tests {
         a[5] = r * th.cos();
         a[10] = 0.9;
         a[15] = 0.5;
-        Tensor::from_vec(a, (4, 4), &Device::Cpu).unwrap()
-    }
-
-    #[test]
-    fn the_projection_keeps_the_anchored_modes_and_nothing_else() {
-        let a = system();
-        let anchor = ModeAnchor::of(&a, 1.0).unwrap();
-        assert_eq!(anchor.rank(), 2);
-        assert!(anchor.deviation(&a).unwrap() < 1e-12);
-        // Changing the decaying block (columns 2 and 3) leaves the rotation's plane as it was.
-        let mut other = a.to_vec2::<f32>().unwrap();
-        other[2][2] = 0.99;
-        other[3][2] = 0.2;
-        other[0][3] = 0.4;
-        let other = Tensor::new(other, &Device::Cpu).unwrap();
-        assert!(anchor.deviation(&other).unwrap() < 1e-12);
-        let same = (anchor.project(&other).unwrap() - &other).unwrap();
-        assert!(
-            max_abs(&same) < 1e-7,
-            "the projection leaves such an A alone"
-        );
-        // Damping the rotation by s deviates by (1 − s)²; the projection undoes the damping and
-        // keeps the changes to the other columns.
-        let scale = Tensor::new(&[0.99f32, 0.99, 1.0, 1.0], &Device::Cpu).unwrap();
-        let damped = other.broadcast_mul(&scale).unwrap();
-        let d = anchor.deviation(&damped).unwrap();
-        assert!((d - 1e-4).abs() < 1e-6, "{d}");
-        let restored = anchor.project(&damped).unwrap();
-        assert!(max_abs(&(restored - &other).unwrap()) < 1e-6);
-
-        // Saved and loaded, it is the same anchor.
-        let dir = tempfile::tempdir().unwrap();
-        anchor.save(dir.path()).unwrap();
-        let loaded = ModeAnchor::load(dir.path(), &Device::Cpu).unwrap();
-        assert_eq!(loaded.rank(), 2);
-        assert!((loaded.deviation(&damped).unwrap() - d).abs() < 1e-9);
+        let b = Tensor::new(&[[1.0f32], [0.5], [0.3], [0.2]], &Device::Cpu).unwrap();
+        (Tensor::from_vec(a, (4, 4), &Device::Cpu).unwrap(), b)
     }
 
     fn max_abs(t: &Tensor) -> f32 {
@@ -177,8 +153,52 @@ mod tests {
     }
 
     #[test]
+    fn the_projection_keeps_the_anchored_modes_dynamics_and_nothing_else() {
+        let (a, b) = plant();
+        let anchor = ModeAnchor::of(&a, Some(&b), 1.0).unwrap();
+        assert_eq!(anchor.rank(), 2);
+        assert!(anchor.deviation(&a, Some(&b)).unwrap() < 1e-12);
+        // The decaying coordinates' rows (how they evolve, and how the rotation and u drive them)
+        // are free: the rotation's coordinates still evolve as they did.
+        let mut other = a.to_vec2::<f32>().unwrap();
+        other[2][2] = 0.99;
+        other[2][0] = 0.3;
+        other[3][1] = 0.2;
+        let other = Tensor::new(other, &Device::Cpu).unwrap();
+        let other_b = Tensor::new(&[[1.0f32], [0.5], [-0.7], [0.0]], &Device::Cpu).unwrap();
+        assert!(anchor.deviation(&other, Some(&other_b)).unwrap() < 1e-12);
+        let (pa, pb) = anchor.project(&other, Some(&other_b)).unwrap();
+        assert!(max_abs(&(pa - &other).unwrap()) < 1e-7, "left alone");
+        assert!(max_abs(&(pb.unwrap() - &other_b).unwrap()) < 1e-7);
+        // Damping the rotation and weakening the control's grip on it by s deviates by (1 − s)²;
+        // the projection undoes both and keeps the changes to the other rows.
+        let scale = Tensor::new(&[[0.99f32], [0.99], [1.0], [1.0]], &Device::Cpu).unwrap();
+        let (damped, weak) = (
+            other.broadcast_mul(&scale).unwrap(),
+            other_b.broadcast_mul(&scale).unwrap(),
+        );
+        let d = anchor.deviation(&damped, Some(&weak)).unwrap();
+        assert!((d - 1e-4).abs() < 1e-6, "{d}");
+        let (ra, rb) = anchor.project(&damped, Some(&weak)).unwrap();
+        assert!(max_abs(&(ra - &other).unwrap()) < 1e-6);
+        assert!(max_abs(&(rb.unwrap() - &other_b).unwrap()) < 1e-6);
+
+        // Saved and loaded, it is the same anchor.
+        let dir = tempfile::tempdir().unwrap();
+        anchor.save(dir.path()).unwrap();
+        let loaded = ModeAnchor::load(dir.path(), &Device::Cpu).unwrap();
+        assert_eq!(loaded.rank(), 2);
+        let again = loaded.deviation(&damped, Some(&weak)).unwrap();
+        assert!((again - d).abs() < 1e-9);
+    }
+
+    #[test]
     fn an_a_without_modes_that_large_is_refused_with_its_largest() {
-        let err = ModeAnchor::of(&system(), 1.05).err().unwrap().to_string();
+        let (a, b) = plant();
+        let err = ModeAnchor::of(&a, Some(&b), 1.05)
+            .err()
+            .unwrap()
+            .to_string();
         assert!(
             err.contains("min_modulus") && err.contains("1.01000"),
             "{err}"

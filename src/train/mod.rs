@@ -218,7 +218,12 @@ impl Trainee {
     /// Puts A back onto the anchored modes (`train.anchor`).
     fn project_system(&self, anchor: &anchor::ModeAnchor) -> Result<()> {
         let a = &self.vars[crate::model::A_NAME];
-        a.set(&anchor.project(a.as_tensor())?)?;
+        let b = self.vars.get(crate::model::B_NAME);
+        let (new_a, new_b) = anchor.project(a.as_tensor(), b.map(|b| b.as_tensor()))?;
+        a.set(&new_a)?;
+        if let (Some(b), Some(new_b)) = (b, new_b) {
+            b.set(&new_b)?;
+        }
         Ok(())
     }
 

@@ -167,8 +167,9 @@ impl Run {
             run.anchor = Some(match &resumed {
                 Some(_) => ModeAnchor::load(&run.out, &run.device)?,
                 None => {
-                    let anchor =
-                        ModeAnchor::of(&run.trainee.model.a, run.config.train.anchor.min_modulus)?;
+                    let model = &run.trainee.model;
+                    let min_modulus = run.config.train.anchor.min_modulus;
+                    let anchor = ModeAnchor::of(&model.a, model.b.as_ref(), min_modulus)?;
                     anchor.save(&run.out)?;
                     tracing::info!(
                         rank = anchor.rank(),
