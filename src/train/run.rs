@@ -173,7 +173,7 @@ impl Run {
                     anchor.save(&run.out)?;
                     tracing::info!(
                         rank = anchor.rank(),
-                        "anchored the starting A's large modes"
+                        "anchored the starting system's large modes"
                     );
                     anchor
                 }
