@@ -206,7 +206,9 @@ pub enum PlateauMetric {
 /// `weight · max(ln σ(A^k) / k − ln(1 + margin), 0)`, σ the largest singular value: σ(A^k)^(1/k) tends
 /// to A's spectral radius as k grows (Gelfand), and at k near the prediction horizon it is the growth
 /// a k-step rollout can show. A model whose modes have |λ| > 1 drifts off over long rollouts while
-/// scoring well on short windows; this pushes those modes back inside the margin.
+/// scoring well on short windows; this pushes those modes back inside the margin. With
+/// [`ModeAnchor`] on, it acts on A's other modes only (the block `Uᵀ A U` that holds them, U the
+/// anchored modes' complement), so that the anchored ones keep growing and the rest cannot start to.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GrowthPenalty {

@@ -424,10 +424,11 @@ fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns
     let reference = ModeAnchor::of(&a0, b0.as_ref(), min_modulus).unwrap();
 
     // The same fine-tune with and without the anchor; how far each moved the anchored modes.
-    let fine_tune = |anchored: bool| {
+    let fine_tune = |anchored: bool, growth: f64| {
         let out = tempfile::tempdir().unwrap();
         let mut opts = options(data.path(), out.path(), 12);
         opts.config.train.anchor.enabled = anchored;
+        opts.config.train.growth.weight = growth;
         opts.config.train.anchor.min_modulus = min_modulus;
         opts.init_from = Some(first_ckpt.clone());
         train(opts).unwrap();
@@ -437,8 +438,8 @@ fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns
         let moved = reference.deviation(&a, b).unwrap();
         (out, ckpt, a, moved)
     };
-    let (_, _, _, free) = fine_tune(false);
-    let (anchored_run, ckpt, a, anchored) = fine_tune(true);
+    let (_, _, _, free) = fine_tune(false, 0.0);
+    let (anchored_run, ckpt, a, anchored) = fine_tune(true, 0.0);
     assert!(free > 1e-6, "the free fine-tune moves the mode: {free:.3e}");
     assert!(anchored < 1e-9, "anchored: {anchored:.3e}");
     // Its eigenvalue is still one of A's, while A as a whole has learned.
@@ -453,6 +454,23 @@ fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns
         "the rest of A still learns"
     );
     assert!(ckpt.config.train.anchor.enabled, "the setting is recorded");
+
+    // The growth penalty then sees only the other modes: it cannot move the anchored one, which
+    // it would push inside the unit circle were it growing.
+    let (penalised, _, a, moved) = fine_tune(true, 10.0);
+    assert!(
+        moved < 1e-9,
+        "anchored under the growth penalty: {moved:.3e}"
+    );
+    assert!(
+        spectrum(&a)
+            .iter()
+            .any(|e| (e.re - largest.re).hypot(e.im - largest.im) < 1e-4),
+        "the anchored eigenvalue stays"
+    );
+    assert!(metrics(penalised.path())
+        .iter()
+        .all(|m| m["growth"].is_number()));
 
     // A resume keeps the subspace the run started with (not the moved A's).
     let kept = std::fs::read(anchored_run.path().join(ANCHOR_FILE)).unwrap();

@@ -95,7 +95,9 @@ pub struct TrainArgs {
     #[arg(long, conflicts_with = "resume")]
     pub kl_weight: Option<f64>,
     /// Weight of the long-horizon growth penalty max(ln σ(A^k)/k − ln(1 + margin), 0), which pushes
-    /// modes with |λ| > 1 + margin back inside (0 = off, the paper's loss; try 0.1).
+    /// modes with |λ| > 1 + margin back inside (0 = off, the paper's loss; try 0.1). With
+    /// --anchor-modes it sees only the modes that are not anchored (try 1: CartPole's regulator
+    /// needs the fall kept and no other mode growing).
     #[arg(long, conflicts_with = "resume")]
     pub growth_weight: Option<f64>,
     /// k of the growth penalty, about the longest horizon you predict [default: 128].

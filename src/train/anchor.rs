@@ -17,6 +17,9 @@ const FORMAT: &str = "cknet-anchor";
 /// modes' coordinates `ξ = Wᵀ z` follow `ξ' = Wᵀ A₀ z + Wᵀ B₀ u` while `Wᵀ [A B] = Wᵀ [A₀ B₀]`.
 pub struct ModeAnchor {
     basis: Tensor,
+    /// U `[L, L − r]`: an orthonormal basis of W's complement. In the basis [W U], A is block
+    /// triangular (Wᵀ A U = 0 while Wᵀ A = M Wᵀ), so the other modes are the eigenvalues of Uᵀ A U.
+    complement: Tensor,
     target: Tensor,
     /// ‖Wᵀ [A₀ B₀]‖²_F, so that the deviation is relative.
     power: f64,
@@ -49,11 +52,19 @@ impl ModeAnchor {
 
     fn new(basis: Tensor, target: Tensor) -> Result<Self> {
         let power = target.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        let complement = complement(&basis)?;
         Ok(Self {
             basis,
+            complement,
             target,
             power,
         })
+    }
+
+    /// `Uᵀ A U`: the block of A that holds its modes other than the anchored ones (exactly, while
+    /// the anchor holds), for the growth penalty.
+    pub fn free_block(&self, a: &Tensor) -> Result<Tensor> {
+        Ok(self.complement.t()?.matmul(&a.matmul(&self.complement)?)?)
     }
 
     /// The number of anchored directions (a complex pair counts two).
@@ -114,6 +125,48 @@ impl ModeAnchor {
         }
         Self::new(basis, target)
     }
+}
+
+/// An orthonormal basis `[L, L − r]` of the complement of the orthonormal columns of `basis`
+/// (`[L, r]`): the unit vectors with their parts along the basis and along each other removed.
+fn complement(basis: &Tensor) -> Result<Tensor> {
+    let (l, r) = basis.dims2()?;
+    let w: Vec<Vec<f64>> = basis
+        .t()?
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|c| c.into_iter().map(f64::from).collect())
+        .collect();
+    let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
+    let mut kept: Vec<Vec<f64>> = Vec::with_capacity(l - r);
+    for i in 0..l {
+        if kept.len() == l - r {
+            break;
+        }
+        let mut v = vec![0.0; l];
+        v[i] = 1.0;
+        // Twice, for orthogonality to working precision.
+        for _ in 0..2 {
+            for q in w.iter().chain(&kept) {
+                let c = dot(q, &v);
+                v.iter_mut().zip(q).for_each(|(x, q)| *x -= c * q);
+            }
+        }
+        let norm = dot(&v, &v).sqrt();
+        // Of L unit vectors, at most r lie mostly in span(W); a well-kept one has norm > 1/√L.
+        if norm > 0.5 / (l as f64).sqrt() {
+            kept.push(v.into_iter().map(|x| x / norm).collect());
+        }
+    }
+    if kept.len() != l - r {
+        return Err(Error::Config(format!(
+            "the anchor's basis ({r} of {l} columns) is not orthonormal"
+        )));
+    }
+    let flat: Vec<f32> = (0..l)
+        .flat_map(|row| kept.iter().map(move |c| c[row] as f32))
+        .collect();
+    Ok(Tensor::from_vec(flat, (l, l - r), basis.device())?)
 }
 
 /// `[A B]`, `[L, L + n]`.
@@ -190,6 +243,48 @@ mod tests {
         assert_eq!(loaded.rank(), 2);
         let again = loaded.deviation(&damped, Some(&weak)).unwrap();
         assert!((again - d).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_free_block_holds_the_other_modes() {
+        // A non-normal A: the block-diagonal plant mixed by a non-orthogonal S.
+        let (a, b) = plant();
+        let s = Tensor::new(
+            &[
+                [1.0f32, 0.3, -0.2, 0.1],
+                [0.2, 1.0, 0.4, -0.3],
+                [-0.1, 0.2, 1.0, 0.5],
+                [0.3, -0.4, 0.1, 1.0],
+            ],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let rows = s.to_vec2::<f32>().unwrap().concat();
+        let (s64, _) = crate::analysis::matrices_from_rows(&rows, &[], 4, 0);
+        let inverse: Vec<f32> = s64
+            .try_inverse()
+            .unwrap()
+            .transpose()
+            .iter()
+            .map(|&x| x as f32)
+            .collect();
+        let inverse = Tensor::from_vec(inverse, (4, 4), &Device::Cpu).unwrap();
+        let mixed = s.matmul(&a).unwrap().matmul(&inverse).unwrap();
+        let anchor = ModeAnchor::of(&mixed, Some(&s.matmul(&b).unwrap()), 1.0).unwrap();
+        let free = anchor.free_block(&mixed).unwrap();
+        assert_eq!(free.dims(), &[2, 2]);
+        let rows = free.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (f64m, _) = crate::analysis::matrices_from_rows(&rows, &[], 2, 0);
+        let mut moduli: Vec<f64> = crate::analysis::eigenvalues(&f64m, 1.0)
+            .unwrap()
+            .iter()
+            .map(|e| e.magnitude)
+            .collect();
+        moduli.sort_by(f64::total_cmp);
+        assert!(
+            (moduli[0] - 0.5).abs() < 1e-4 && (moduli[1] - 0.9).abs() < 1e-4,
+            "{moduli:?}"
+        );
     }
 
     #[test]

@@ -25,8 +25,8 @@ pub struct Losses {
     pub pred: Tensor,
     pub l2: Tensor,
     pub kl: Option<Tensor>,
-    /// The long-horizon growth penalty's value (before its weight), when it is on.
-    pub growth: Option<Tensor>,
+    /// The weighted sum of the terms above (the growth penalty and the other regularisers of A are
+    /// added by the trainer, which knows the anchor).
     pub total: Tensor,
     /// MSE of predicting the batch's mean frame everywhere: the plateau a stuck run sits on.
     pub mean_frame_mse: f32,
@@ -153,12 +153,6 @@ pub fn losses(
     if let Some(kl) = &kl {
         total = (&total + kl.affine(cfg.kl_weight, 0.0)?)?;
     }
-    let growth = (cfg.growth.weight > 0.0)
-        .then(|| growth_penalty(&model.a, cfg.growth.steps, cfg.growth.margin))
-        .transpose()?;
-    if let Some(g) = &growth {
-        total = (&total + g.affine(cfg.growth.weight, 0.0)?)?;
-    }
     let target = recon_target.detach();
     let mean_frame = target.mean_keepdim(2)?.mean_keepdim(1)?;
     let mean_frame_mse = target
@@ -172,7 +166,6 @@ pub fn losses(
         pred,
         l2,
         kl,
-        growth,
         total,
         mean_frame_mse,
     })

@@ -3,7 +3,9 @@
 
 use super::anchor::ModeAnchor;
 use super::long_val::LongValidator;
-use super::loss::{long_prediction, losses, pair_difference, stratified_steps, Batch};
+use super::loss::{
+    growth_penalty, long_prediction, losses, pair_difference, stratified_steps, Batch,
+};
 use super::optim::Adam;
 use super::schedule::{learning_rate, PlateauState, Verdict};
 use super::{
@@ -307,7 +309,21 @@ impl Run {
                 )
             })
             .transpose()?;
+        // With the anchor on, the anchored modes are meant to grow: the penalty sees the others.
+        let growth = (t.growth.weight > 0.0)
+            .then(|| {
+                let a = &self.trainee.model.a;
+                let free = match &self.anchor {
+                    Some(anchor) => anchor.free_block(a)?,
+                    None => a.clone(),
+                };
+                Ok::<_, Error>(growth_penalty(&free, t.growth.steps, t.growth.margin)?)
+            })
+            .transpose()?;
         let mut objective = l.total.clone();
+        if let Some(g) = &growth {
+            objective = (&objective + g.affine(t.growth.weight, 0.0)?)?;
+        }
         if let Some(d) = &pair {
             objective = (&objective + d.affine(t.pairs.weight, 0.0)?)?;
         }
@@ -359,7 +375,7 @@ impl Run {
             pred,
             l2,
             kl: l.kl.as_ref().map(scalar).transpose()?,
-            growth: l.growth.as_ref().map(scalar).transpose()?,
+            growth: growth.as_ref().map(scalar).transpose()?,
             pair,
             long_prediction,
             total,
