@@ -125,6 +125,10 @@ impl ModelFacts {
                 .as_deref()
                 .map_or(String::new(), |f| format!("; started from {f}")),
         );
+        let extra = terms_beyond_the_paper(t);
+        if !extra.is_empty() {
+            let _ = writeln!(md, "| beyond the paper | {} |", extra.join("; "));
+        }
         let _ = writeln!(
             md,
             "| converged | {} |",
@@ -172,6 +176,48 @@ impl ModelFacts {
 }
 
 /// A markdown table of `rows` (name, per-step values) at [`SUMMARY_STEPS`] up to `horizon`.
+/// The training terms and constraints a run used that the paper's loss (eq. 16) does not have, as
+/// the card names them; empty for the paper's objective.
+pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
+    let mut terms = Vec::new();
+    if t.pairs.weight > 0.0 {
+        terms.push(format!(
+            "pair loss {} over {} steps",
+            t.pairs.weight, t.pairs.steps
+        ));
+    }
+    let lp = &t.long_prediction;
+    if lp.weight > 0.0 {
+        terms.push(format!(
+            "long prediction loss {} over {} steps ({} scored, {} windows, image ×{})",
+            lp.weight, lp.steps, lp.frames, lp.windows, lp.image
+        ));
+    }
+    if t.growth.weight > 0.0 {
+        terms.push(format!(
+            "growth penalty {} (k = {}, margin {}){}",
+            t.growth.weight,
+            t.growth.steps,
+            t.growth.margin,
+            if t.anchor.enabled {
+                " on the modes not anchored"
+            } else {
+                ""
+            }
+        ));
+    }
+    if t.anchor.enabled {
+        terms.push(format!(
+            "the starting system's modes with |λ| ≥ {} anchored",
+            t.anchor.min_modulus
+        ));
+    }
+    if t.freeze_system {
+        terms.push("A and B frozen".into());
+    }
+    terms
+}
+
 pub fn summary_table(rows: &[(String, Vec<f64>)], horizon: usize) -> String {
     let steps: Vec<usize> = SUMMARY_STEPS
         .iter()
@@ -338,4 +384,30 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
         &eig,
     )
     .context("writing eigenvalues.png")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_card_names_every_term_beyond_the_paper_and_none_for_the_papers_loss() {
+        let mut t = crate::config::Preset::Cartpole.config().train;
+        assert!(terms_beyond_the_paper(&t).is_empty());
+        t.pairs.weight = 1e-2;
+        t.pairs.steps = 8;
+        t.long_prediction.weight = 1.0;
+        t.growth.weight = 1.0;
+        t.anchor.enabled = true;
+        t.anchor.min_modulus = 0.99;
+        let terms = terms_beyond_the_paper(&t);
+        assert_eq!(terms.len(), 4, "{terms:?}");
+        assert_eq!(terms[0], "pair loss 0.01 over 8 steps");
+        assert!(
+            terms[2].ends_with("on the modes not anchored"),
+            "{}",
+            terms[2]
+        );
+        assert!(terms[3].contains("≥ 0.99"), "{}", terms[3]);
+    }
 }
