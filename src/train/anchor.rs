@@ -128,40 +128,40 @@ impl ModeAnchor {
 }
 
 /// An orthonormal basis `[L, L − r]` of the complement of the orthonormal columns of `basis`
-/// (`[L, r]`): the unit vectors with their parts along the basis and along each other removed.
+/// (`[L, r]`): Gram-Schmidt over the unit vectors, each time taking the one with the largest part
+/// outside the span so far (the parts' squares sum to what is left to span, so that one is never
+/// small).
 fn complement(basis: &Tensor) -> Result<Tensor> {
     let (l, r) = basis.dims2()?;
-    let w: Vec<Vec<f64>> = basis
+    let mut spanned: Vec<Vec<f64>> = basis
         .t()?
         .to_vec2::<f32>()?
         .into_iter()
         .map(|c| c.into_iter().map(f64::from).collect())
         .collect();
     let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
-    let mut kept: Vec<Vec<f64>> = Vec::with_capacity(l - r);
-    for i in 0..l {
-        if kept.len() == l - r {
-            break;
-        }
+    let outside = |spanned: &[Vec<f64>], i: usize| {
         let mut v = vec![0.0; l];
         v[i] = 1.0;
         // Twice, for orthogonality to working precision.
         for _ in 0..2 {
-            for q in w.iter().chain(&kept) {
+            for q in spanned {
                 let c = dot(q, &v);
                 v.iter_mut().zip(q).for_each(|(x, q)| *x -= c * q);
             }
         }
+        v
+    };
+    let mut kept: Vec<Vec<f64>> = Vec::with_capacity(l - r);
+    for _ in r..l {
+        let v = (0..l)
+            .map(|i| outside(&spanned, i))
+            .max_by(|a, b| dot(a, a).total_cmp(&dot(b, b)))
+            .expect("l > 0");
         let norm = dot(&v, &v).sqrt();
-        // Of L unit vectors, at most r lie mostly in span(W); a well-kept one has norm > 1/√L.
-        if norm > 0.5 / (l as f64).sqrt() {
-            kept.push(v.into_iter().map(|x| x / norm).collect());
-        }
-    }
-    if kept.len() != l - r {
-        return Err(Error::Config(format!(
-            "the anchor's basis ({r} of {l} columns) is not orthonormal"
-        )));
+        let unit: Vec<f64> = v.into_iter().map(|x| x / norm).collect();
+        spanned.push(unit.clone());
+        kept.push(unit);
     }
     let flat: Vec<f32> = (0..l)
         .flat_map(|row| kept.iter().map(move |c| c[row] as f32))
@@ -273,6 +273,12 @@ mod tests {
         let anchor = ModeAnchor::of(&mixed, Some(&s.matmul(&b).unwrap()), 1.0).unwrap();
         let free = anchor.free_block(&mixed).unwrap();
         assert_eq!(free.dims(), &[2, 2]);
+        let u = &anchor.complement;
+        let gram = u.t().unwrap().matmul(u).unwrap();
+        let eye = Tensor::eye(2, candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(max_abs(&(gram - eye).unwrap()) < 1e-6, "U orthonormal");
+        let across = anchor.basis.t().unwrap().matmul(u).unwrap();
+        assert!(max_abs(&across) < 1e-6, "U orthogonal to W");
         let rows = free.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let (f64m, _) = crate::analysis::matrices_from_rows(&rows, &[], 2, 0);
         let mut moduli: Vec<f64> = crate::analysis::eigenvalues(&f64m, 1.0)
