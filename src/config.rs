@@ -66,8 +66,8 @@ pub struct TrainConfig {
     /// how the frames map onto them (off by default).
     #[serde(default)]
     pub freeze_system: bool,
-    /// Keep A's large modes as the run started (from `--init-from`) while the rest of A learns (off
-    /// by default; not in the paper).
+    /// Keep the large modes' rows of (A, B) as the run started (from `--init-from`) while the rest
+    /// learns (off by default; not in the paper).
     #[serde(default)]
     pub anchor: ModeAnchor,
 }

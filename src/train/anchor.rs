@@ -104,8 +104,8 @@ impl ModeAnchor {
         crate::fsio::atomic_write(&path, &bytes).map_err(io_err(&path))
     }
 
-    /// The anchor a run in `dir` started with.
-    pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+    /// The anchor a run in `dir` started with, for a model of `latent` states and `controls` inputs.
+    pub fn load(dir: &Path, latent: usize, controls: usize, device: &Device) -> Result<Self> {
         let path = dir.join(ANCHOR_FILE);
         let bytes = std::fs::read(&path).map_err(io_err(&path))?;
         let (tensors, _) = checkpoint::decode_tensors(&path, &bytes, FORMAT, device)?;
@@ -117,10 +117,17 @@ impl ModeAnchor {
         };
         let (basis, target) = (get("basis")?, get("target")?);
         let (b, t) = (basis.dims(), target.dims());
-        if b.len() != 2 || t.len() != 2 || b[1] != t[0] || t[1] < b[0] {
+        if b.len() != 2
+            || t.len() != 2
+            || b[0] != latent
+            || b[1] != t[0]
+            || t[1] != latent + controls
+        {
             return Err(Error::Config(format!(
-                "{}: basis {b:?} and target {t:?} do not fit together",
-                path.display()
+                "{}: basis {b:?} and target {t:?} do not fit a model of L = {latent}, n = {controls} \
+                 (expected [{latent}, r] and [r, {}])",
+                path.display(),
+                latent + controls
             )));
         }
         Self::new(basis, target)
@@ -239,10 +246,16 @@ mod tests {
         // Saved and loaded, it is the same anchor.
         let dir = tempfile::tempdir().unwrap();
         anchor.save(dir.path()).unwrap();
-        let loaded = ModeAnchor::load(dir.path(), &Device::Cpu).unwrap();
+        let loaded = ModeAnchor::load(dir.path(), 4, 1, &Device::Cpu).unwrap();
         assert_eq!(loaded.rank(), 2);
         let again = loaded.deviation(&damped, Some(&weak)).unwrap();
         assert!((again - d).abs() < 1e-9);
+        // A file from another model is refused, its shapes named.
+        let err = ModeAnchor::load(dir.path(), 5, 1, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("L = 5") && err.contains("[2, 5]"), "{err}");
     }
 
     #[test]

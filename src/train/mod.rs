@@ -215,7 +215,7 @@ impl Trainee {
             .collect()
     }
 
-    /// Puts A back onto the anchored modes (`train.anchor`).
+    /// Puts (A, B) back onto the anchored modes' rows (`train.anchor`).
     fn project_system(&self, anchor: &anchor::ModeAnchor) -> Result<()> {
         let a = &self.vars[crate::model::A_NAME];
         let b = self.vars.get(crate::model::B_NAME);

@@ -39,7 +39,7 @@ pub(super) struct Run {
     long_windows: Option<Sampler>,
     val_batches: Vec<Batch>,
     long_validator: Option<LongValidator>,
-    /// The anchored modes of the starting A, when `train.anchor` is on.
+    /// The anchored modes of the starting system, when `train.anchor` is on.
     anchor: Option<ModeAnchor>,
     /// Every step's metrics so far, for the curves.
     history: Vec<StepMetrics>,
@@ -167,7 +167,10 @@ impl Run {
         }
         if run.config.train.anchor.enabled {
             run.anchor = Some(match &resumed {
-                Some(_) => ModeAnchor::load(&run.out, &run.device)?,
+                Some(_) => {
+                    let m = &run.config.model;
+                    ModeAnchor::load(&run.out, m.latent, m.controls, &run.device)?
+                }
                 None => {
                     let model = &run.trainee.model;
                     let min_modulus = run.config.train.anchor.min_modulus;
