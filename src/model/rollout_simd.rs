@@ -7,7 +7,12 @@
 //! large as the registers allow: AVX2 has 16, so at L = 32 (four registers a latent) two candidates
 //! (8 accumulators, 4 columns, 2 broadcasts); four spilled, and 64 candidates took 652 µs (best of
 //! 100, `cknet bench predict`, an AVX2-only EPYC) against two's 452 µs (one: 545 µs; three: 641 µs).
-//! Other sizes and CPUs without AVX2 + FMA take the generic code.
+//! Other sizes and CPUs without AVX2 + FMA take the generic code. A rollout of more than ~10⁶
+//! multiply-adds is split by candidates over rayon's threads: on that EPYC (2 cores) 64 candidates ×
+//! 120 steps took 245–247 µs against 388–444 µs on one thread (`cknet bench predict --candidates
+//! 64`, interleaved), and the served Predict of them p50 0.79–0.95 ms against 1.00–1.12 ms.
+
+use std::mem::MaybeUninit;
 
 /// The largest latent a kernel is compiled for (AVX-512, four registers).
 const MAX_L: usize = 64;
@@ -15,9 +20,17 @@ const MAX_L: usize = 64;
 /// One candidate's partial sums over j in flight (where fewer than a group of candidates is left).
 const PARTS: usize = 4;
 
+/// Multiply-adds below which a rollout runs on the calling thread: waking rayon's threads costs a few
+/// tens of µs, about the time of 10⁶ multiply-adds here.
+const PARALLEL_MIN_MACS: usize = 1 << 20;
+
+/// A kernel: the candidates of `args` into `out`, `[K, h + 1, L]`, every element written.
+type Kernel = unsafe fn(&Args, &mut [MaybeUninit<f32>]);
+
 /// `z0` `[K, L]`, `controls` `[K, h, n]` → `[K, h + 1, L]`, or `None` where no kernel fits (the
 /// caller takes the generic code). `cols` is `[Aᵀ; Bᵀ]` row-major, `[L + n, L]` (row j < L is
-/// A's column j).
+/// A's column j). Many candidates are split over rayon's threads: the candidates are independent,
+/// and a controller waiting on one Predict of 64 candidates leaves the other core idle otherwise.
 pub fn rollout(
     cols: &[f32],
     l: usize,
@@ -26,45 +39,83 @@ pub fn rollout(
     controls: &[f32],
     horizon: usize,
 ) -> Option<Vec<f32>> {
-    let args = Args {
-        cols,
-        l,
-        n,
-        z0,
-        controls,
-        horizon,
+    let (kernel, group) = kernel_for(l)?;
+    let k = z0.len() / l;
+    let traj = (horizon + 1) * l;
+    let mut out = Vec::<f32>::with_capacity(k * traj);
+    // Every element is written by the kernels, so the buffer is not zeroed first: at 64 × 120 steps
+    // that is a megabyte of memset.
+    let spare = &mut out.spare_capacity_mut()[..k * traj];
+    let chunk = candidates_per_task(k, group, horizon * (l + n) * l);
+    let run = |first: usize, part: &mut [MaybeUninit<f32>]| {
+        let count = part.len() / traj;
+        let args = Args {
+            cols,
+            l,
+            n,
+            z0: &z0[first * l..][..count * l],
+            controls: &controls[first * horizon * n..][..count * horizon * n],
+            horizon,
+        };
+        // SAFETY: `kernel_for` checked that the CPU has the kernel's features; the slices hold
+        // `count` candidates of `l`, `horizon` and `n` (asserted by the caller,
+        // `LatentSystem::rollout`), and `part` is `count` trajectories long.
+        unsafe { kernel(&args, part) }
     };
+    if chunk >= k {
+        run(0, spare);
+    } else {
+        use rayon::prelude::*;
+        spare
+            .par_chunks_mut(chunk * traj)
+            .enumerate()
+            .for_each(|(i, part)| run(i * chunk, part));
+    }
+    // SAFETY: the kernels wrote all `k * traj` elements.
+    unsafe { out.set_len(k * traj) };
+    Some(out)
+}
+
+/// Candidates per parallel task: all of them when the rollout is small (or rayon has one thread),
+/// otherwise an equal share per thread rounded up to whole groups.
+fn candidates_per_task(k: usize, group: usize, macs_per_candidate: usize) -> usize {
+    let threads = rayon::current_num_threads();
+    if threads < 2 || k.saturating_mul(macs_per_candidate) < PARALLEL_MIN_MACS {
+        return k.max(1);
+    }
+    k.div_ceil(threads).div_ceil(group).max(1) * group
+}
+
+/// The kernel for latent size `l` on this CPU and its group of candidates, if there is one.
+fn kernel_for(l: usize) -> Option<(Kernel, usize)> {
     #[cfg(target_arch = "x86_64")]
     {
         let avx2 = std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma");
-        // The kernel of (registers a latent, candidates a group).
-        macro_rules! run {
+        // (registers a latent, candidates a group).
+        macro_rules! pick {
             ($kernel:ident, $v:literal, $group:literal) => {
-                // SAFETY: the CPU has the features the kernel is compiled for (checked above), and
-                // `args`' slices have the sizes the kernels index (asserted by the caller,
-                // `LatentSystem::rollout`).
-                return Some(unsafe { x86::$kernel::<$v, $group>(&args) })
+                return Some((x86::$kernel::<$v, $group> as Kernel, $group))
             };
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
             match l {
-                16 => run!(avx512, 1, 4),
-                32 => run!(avx512, 2, 4),
-                64 => run!(avx512, 4, 4),
+                16 => pick!(avx512, 1, 4),
+                32 => pick!(avx512, 2, 4),
+                64 => pick!(avx512, 4, 4),
                 _ => {}
             }
         }
         if avx2 {
             match l {
-                8 => run!(avx2, 1, 4),
-                16 => run!(avx2, 2, 4),
-                32 => run!(avx2, 4, 2),
+                8 => pick!(avx2, 1, 4),
+                16 => pick!(avx2, 2, 4),
+                32 => pick!(avx2, 4, 2),
                 _ => {}
             }
         }
     }
-    let _ = args;
+    let _ = l;
     None
 }
 
@@ -83,14 +134,19 @@ struct Args<'a> {
 mod x86 {
     use super::{Args, MAX_L, PARTS};
     use std::arch::x86_64::*;
+    use std::mem::MaybeUninit;
 
     /// One kernel per instruction set: `V` registers of `$width` lanes hold a latent (L = V · width).
     macro_rules! kernel {
         ($name:ident, $features:literal, $vec:ty, $width:literal, $zero:ident, $set1:ident,
          $loadu:ident, $storeu:ident, $fmadd:ident, $add:ident) => {
             #[target_feature(enable = $features)]
-            /// `GROUP` candidates advance together: `GROUP · V` accumulators in registers.
-            pub unsafe fn $name<const V: usize, const GROUP: usize>(args: &Args) -> Vec<f32> {
+            /// `GROUP` candidates advance together: `GROUP · V` accumulators in registers. `out`
+            /// is `[K, h + 1, L]`; every element is written.
+            pub unsafe fn $name<const V: usize, const GROUP: usize>(
+                args: &Args,
+                out: &mut [MaybeUninit<f32>],
+            ) {
                 // Dereferencing the trajectory pointer and the loads and stores need `unsafe`.
                 unsafe {
                     let &Args {
@@ -105,10 +161,8 @@ mod x86 {
                     debug_assert_eq!(cols.len(), (l + n) * l);
                     let k = z0.len() / l;
                     let traj = (horizon + 1) * l;
-                    // Every element is written below, so the buffer is not zeroed first: at 64 × 120
-                    // steps that is a megabyte of memset.
-                    let mut out = Vec::<f32>::with_capacity(k * traj);
-                    let o = out.as_mut_ptr();
+                    assert_eq!(out.len(), k * traj, "out must be [K, h + 1, L]");
+                    let o = out.as_mut_ptr().cast::<f32>();
                     // Each candidate's latest state stays in `cur`, in L1, for the next step's
                     // broadcasts: read back from the trajectory (a megabyte at K = 64, h = 120) they
                     // waited on its cold stores, and the rollout took 1.8× as long in the daemon as
@@ -186,8 +240,6 @@ mod x86 {
                             }
                         }
                     }
-                    out.set_len(k * traj);
-                    out
                 }
             }
         };
@@ -258,15 +310,21 @@ mod tests {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             use super::x86::avx2;
-            // SAFETY: the features are there; the slices have the sizes of `l`, `n`, K and h.
-            return unsafe {
-                match args.l {
-                    8 => Some(avx2::<1, 4>(args)),
-                    16 => Some(avx2::<2, 4>(args)),
-                    32 => Some(avx2::<4, 2>(args)),
-                    _ => None,
-                }
+            let kernel: super::Kernel = match args.l {
+                8 => avx2::<1, 4>,
+                16 => avx2::<2, 4>,
+                32 => avx2::<4, 2>,
+                _ => return None,
             };
+            let len = args.z0.len() / args.l * (args.horizon + 1) * args.l;
+            let mut out = Vec::with_capacity(len);
+            // SAFETY: the features are there; the slices have the sizes of `l`, `n`, K and h, and
+            // the kernel writes all `len` elements.
+            unsafe {
+                kernel(args, &mut out.spare_capacity_mut()[..len]);
+                out.set_len(len);
+            }
+            return Some(out);
         }
         let _ = args;
         None
@@ -305,6 +363,83 @@ mod tests {
                     .any(|v| !v.is_finite());
                 assert_eq!(bad, last(c).iter().any(|v| !v.is_finite()), "L {l} c {c}");
             }
+        }
+    }
+
+    #[test]
+    fn many_candidates_split_over_threads_roll_out_as_on_one() {
+        // Split work must match the kernel on one thread bit for bit: each candidate is computed by
+        // the same code either way (the tasks are whole groups, so the remainder is the same too).
+        let value = |i: usize, scale: f32| ((i * 7919 % 101) as f32 / 101.0 - 0.5) * scale;
+        let (l, n, h) = (32, 1, 120);
+        let a: Vec<f32> = (0..l * l)
+            .map(|i| if i / l == i % l { 0.97 } else { value(i, 0.01) })
+            .collect();
+        let cols = [
+            super::super::koopman::transpose(&a, l, l),
+            (0..l).map(|i| value(i, 1.0)).collect(),
+        ]
+        .concat();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        for k in [64, 67, 5] {
+            let z0: Vec<f32> = (0..k * l).map(|i| value(i + 11, 2.0)).collect();
+            let u: Vec<f32> = (0..k * h * n).map(|i| value(i + 5, 2.0)).collect();
+            let args = super::Args {
+                cols: &cols,
+                l,
+                n,
+                z0: &z0,
+                controls: &u,
+                horizon: h,
+            };
+            let Some(one) = avx2(&args) else { return };
+            let split = pool.install(|| {
+                let per_task = super::candidates_per_task(k, 2, h * (l + n) * l);
+                assert_eq!(
+                    per_task < k,
+                    k * h * (l + n) * l >= super::PARALLEL_MIN_MACS
+                );
+                assert!(per_task >= k || per_task.is_multiple_of(2), "tasks are whole groups");
+                super::rollout(&cols, l, n, &z0, &u, h)
+            });
+            let split = split.expect("an AVX2 kernel for L = 32");
+            // Where AVX-512 is there the dispatch takes its kernel: same sums up to their order.
+            let exact = !std::arch::is_x86_feature_detected!("avx512f");
+            assert_eq!(split.len(), one.len());
+            for (i, (s, o)) in split.iter().zip(&one).enumerate() {
+                if exact {
+                    assert_eq!(s.to_bits(), o.to_bits(), "K {k} [{i}]");
+                } else {
+                    assert!((s - o).abs() <= 1e-4 * o.abs().max(1.0), "K {k} [{i}]");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_task_is_whole_groups_and_the_tasks_cover_every_candidate() {
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                for (k, group) in [(64, 2), (65, 4), (1, 4), (7, 2)] {
+                    let per = super::candidates_per_task(k, group, super::PARALLEL_MIN_MACS);
+                    let tasks = k.div_ceil(per);
+                    assert!(
+                        tasks <= threads,
+                        "{k} in {tasks} tasks on {threads} threads"
+                    );
+                    assert!(per >= k || per.is_multiple_of(group), "K {k}: {per}");
+                    assert!(per * tasks >= k);
+                    // Small rollouts stay on the calling thread.
+                    assert_eq!(super::candidates_per_task(k, group, 1), k);
+                }
+            });
         }
     }
 
