@@ -402,7 +402,10 @@ mod tests {
                     per_task < k,
                     k * h * (l + n) * l >= super::PARALLEL_MIN_MACS
                 );
-                assert!(per_task >= k || per_task.is_multiple_of(2), "tasks are whole groups");
+                assert!(
+                    per_task >= k || per_task.is_multiple_of(2),
+                    "tasks are whole groups"
+                );
                 super::rollout(&cols, l, n, &z0, &u, h)
             });
             let split = split.expect("an AVX2 kernel for L = 32");
