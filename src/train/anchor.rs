@@ -50,7 +50,23 @@ impl ModeAnchor {
         Self::new(basis, target)
     }
 
+    /// Refuses a basis that is not orthonormal: the projection and the complement assume it (a
+    /// loaded file could hold anything of the right shape).
     fn new(basis: Tensor, target: Tensor) -> Result<Self> {
+        let r = basis.dim(1)?;
+        let gram = basis.t()?.matmul(&basis)?;
+        let eye = Tensor::eye(r, gram.dtype(), gram.device())?;
+        let off = (gram - eye)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        if off.is_nan() || off > 1e-4 {
+            return Err(Error::Config(format!(
+                "the anchor's basis [{}, {r}] is not orthonormal (max |WᵀW − I| = {off:.3e})",
+                basis.dim(0)?
+            )));
+        }
         let power = target.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         let complement = complement(&basis)?;
         Ok(Self {
@@ -130,7 +146,10 @@ impl ModeAnchor {
                 latent + controls
             )));
         }
-        Self::new(basis, target)
+        Self::new(basis, target).map_err(|e| match e {
+            Error::Config(why) => Error::Config(format!("{}: {why}", path.display())),
+            other => other,
+        })
     }
 }
 
@@ -256,6 +275,22 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(err.contains("L = 5") && err.contains("[2, 5]"), "{err}");
+        // A basis of the right shape that is not orthonormal is refused too, the file named.
+        let stretched = ModeAnchor {
+            basis: (&loaded.basis * 2.0).unwrap(),
+            complement: loaded.complement.clone(),
+            target: loaded.target.clone(),
+            power: loaded.power,
+        };
+        stretched.save(dir.path()).unwrap();
+        let err = ModeAnchor::load(dir.path(), 4, 1, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("not orthonormal") && err.contains(ANCHOR_FILE),
+            "{err}"
+        );
     }
 
     #[test]
