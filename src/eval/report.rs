@@ -175,7 +175,6 @@ impl ModelFacts {
     }
 }
 
-/// A markdown table of `rows` (name, per-step values) at [`SUMMARY_STEPS`] up to `horizon`.
 /// The training terms and constraints a run used that the paper's loss (eq. 16) does not have, as
 /// the card names them; empty for the paper's objective.
 pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
@@ -218,6 +217,7 @@ pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
     terms
 }
 
+/// A markdown table of `rows` (name, per-step values) at [`SUMMARY_STEPS`] up to `horizon`.
 pub fn summary_table(rows: &[(String, Vec<f64>)], horizon: usize) -> String {
     let steps: Vec<usize> = SUMMARY_STEPS
         .iter()
