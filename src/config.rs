@@ -70,6 +70,14 @@ pub struct TrainConfig {
     /// learns (off by default; not in the paper).
     #[serde(default)]
     pub anchor: ModeAnchor,
+    /// Decay d of an exponential moving average of the learned weights, `w̄ ← d w̄ + (1 − d) w`
+    /// after every step (0 = off, the paper's training). With it on, validation, the plateau rule
+    /// and the checkpoint see the average; the raw weights the optimiser steps on are kept in the
+    /// optimizer file, so a resumed run continues both. Why: a long-horizon fine-tune's 120-step
+    /// figures moved by ±0.1 between checkpoints 250 steps apart, and the average of two of them
+    /// was better than either on θ (models/README.md).
+    #[serde(default)]
+    pub ema_decay: f64,
 }
 
 /// Keeps the dynamics of the system's modes with |λ| ≥ `min_modulus` as the run started (from
@@ -331,6 +339,7 @@ fn base_train() -> TrainConfig {
         precision: Default::default(),
         freeze_system: false,
         anchor: ModeAnchor::default(),
+        ema_decay: 0.0,
     }
 }
 
@@ -506,6 +515,12 @@ impl Config {
                  fixed whole: set one of them"
                     .into(),
             );
+        }
+        if !(0.0..1.0).contains(&t.ema_decay) {
+            return Err(format!(
+                "train.ema_decay must be in [0, 1) (0 = off; try 0.99), got {}",
+                t.ema_decay
+            ));
         }
         let pl = &t.pairs;
         if !(pl.weight.is_finite() && pl.weight >= 0.0) {

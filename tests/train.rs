@@ -404,6 +404,94 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
 }
 
 #[test]
+fn a_weight_average_is_what_the_run_validates_and_checkpoints_and_training_steps_as_without_it() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let (steps, decay) = (12, 0.8);
+    let dev = Device::Cpu;
+    let weights = |dir: &Path| {
+        Checkpoint::load(&dir.join(CHECKPOINT_FILE), &dev)
+            .unwrap()
+            .tensors
+    };
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let run_options = |out: &Path, ema: f64| {
+        let mut o = options(data.path(), out, steps);
+        o.config.train.plateau.patience = 0;
+        o.config.train.ema_decay = ema;
+        o
+    };
+    // Without the average, one step per invocation: the raw weights after every step.
+    let plain = tempfile::tempdir().unwrap();
+    let mut after = Vec::new();
+    for k in 0..=steps {
+        let mut o = run_options(plain.path(), 0.0);
+        o.resume = k > 0;
+        o.max_steps_this_run = Some(usize::from(k > 0));
+        train(o).unwrap();
+        after.push(weights(plain.path()));
+    }
+    // The average by hand, from the starting weights.
+    let mut expected: std::collections::BTreeMap<String, Vec<f32>> =
+        after[0].iter().map(|(n, t)| (n.clone(), flat(t))).collect();
+    for w in &after[1..] {
+        for (name, avg) in expected.iter_mut() {
+            for (a, x) in avg.iter_mut().zip(flat(&w[name])) {
+                *a = *a * decay as f32 + x * (1.0 - decay) as f32;
+            }
+        }
+    }
+
+    // With it, interrupted and resumed on the way.
+    let averaged = tempfile::tempdir().unwrap();
+    let mut first = run_options(averaged.path(), decay);
+    first.max_steps_this_run = Some(5);
+    train(first).unwrap();
+    let mut second = run_options(averaged.path(), decay);
+    second.resume = true;
+    assert_eq!(train(second).unwrap().steps, steps);
+
+    let ckpt = Checkpoint::load(&averaged.path().join(CHECKPOINT_FILE), &dev).unwrap();
+    assert_eq!(
+        ckpt.config.train.ema_decay, decay,
+        "the setting is recorded"
+    );
+    for (name, t) in &ckpt.tensors {
+        let worst = flat(t)
+            .iter()
+            .zip(&expected[name])
+            .map(|(x, y)| (x - y).abs() / y.abs().max(1.0))
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-6,
+            "{name}: checkpoint off the average by {worst:e}"
+        );
+    }
+    // The raw weights in the optimizer file are the plain run's, bit for bit: the average
+    // changes what is validated and kept, not how the run steps.
+    let optim = averaged.path().join(cknet::train::optimizer_file(steps));
+    let bytes = std::fs::read(&optim).unwrap();
+    let (state, _) =
+        cknet::checkpoint::decode_tensors(&optim, &bytes, "cknet-optimizer", &dev).unwrap();
+    let last = &after[steps];
+    for (name, t) in last {
+        assert_eq!(flat(&state[&format!("w.{name}")]), flat(t), "raw {name}");
+        assert_ne!(
+            flat(&ckpt.tensors[name]),
+            flat(t),
+            "{name} is the raw weight"
+        );
+    }
+    let (m_plain, m_avg) = (metrics(plain.path()), metrics(averaged.path()));
+    assert_eq!(m_plain.len(), steps);
+    for (x, y) in m_plain.iter().zip(&m_avg) {
+        assert_eq!(x["total"], y["total"], "step {}", x["step"]);
+    }
+    let val = |m: &[serde_json::Value]| m[steps - 1]["val_loss"].as_f64().unwrap();
+    assert_ne!(val(&m_plain), val(&m_avg), "validation sees the average");
+}
+
+#[test]
 fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns() {
     use cknet::train::anchor::{ModeAnchor, ANCHOR_FILE};
     let data = tempfile::tempdir().unwrap();

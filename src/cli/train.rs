@@ -33,7 +33,8 @@ pub struct TrainArgs {
     #[arg(long, conflicts_with = "resume")]
     pub config: Option<PathBuf>,
     /// Continue the run in --out from its checkpoint with the run's own config; only --name, --steps,
-    /// --lr, --val-every, --checkpoint-every and the --plateau-* flags may change it.
+    /// --lr, --val-every, --checkpoint-every, --long-val-*, --precision, --ema-decay and the --plateau-* flags
+    /// may change it.
     #[arg(long)]
     pub resume: bool,
     /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
@@ -190,6 +191,12 @@ pub struct TrainArgs {
     /// optimiser stay f32. A resumed run may switch [default: f32, or the resumed run's].
     #[arg(long)]
     pub precision: Option<Precision>,
+    /// Decay of an exponential moving average of the weights (e.g. 0.99, about the last 100 steps):
+    /// validation, the plateau rule and checkpoint.safetensors then hold the average, which is
+    /// steadier than the last step's weights; the raw weights stay in the optimizer file. A resumed
+    /// run may switch it on (the average starts at the checkpoint) [default: 0, off].
+    #[arg(long)]
+    pub ema_decay: Option<f64>,
     /// A name for the model (the daemon's model info) [default: the preset's, or the resumed run's].
     #[arg(long)]
     pub name: Option<String>,
@@ -274,6 +281,7 @@ impl TrainArgs {
             long_val_steps: self.long_val_steps,
             long_val_windows: self.long_val_windows,
             precision: self.precision,
+            ema_decay: self.ema_decay,
         }
     }
 }

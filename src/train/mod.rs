@@ -4,6 +4,7 @@
 pub mod anchor;
 pub mod curriculum;
 pub mod curves;
+mod ema;
 pub mod long_val;
 pub mod loss;
 pub mod optim;
@@ -147,6 +148,7 @@ pub struct ScheduleChanges {
     pub long_val_steps: Option<usize>,
     pub long_val_windows: Option<usize>,
     pub precision: Option<crate::model::conv::Precision>,
+    pub ema_decay: Option<f64>,
 }
 
 impl ScheduleChanges {
@@ -168,6 +170,7 @@ impl ScheduleChanges {
         set(&mut t.long_validation.steps, &self.long_val_steps);
         set(&mut t.long_validation.windows, &self.long_val_windows);
         set(&mut t.precision, &self.precision);
+        set(&mut t.ema_decay, &self.ema_decay);
     }
 }
 

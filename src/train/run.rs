@@ -2,6 +2,7 @@
 //! another's weights; it steps, validates, logs and saves. [`super::train`] is the loop around it.
 
 use super::anchor::ModeAnchor;
+use super::ema::WeightAverage;
 use super::long_val::LongValidator;
 use super::loss::{
     growth_penalty, long_prediction, losses, pair_difference, stratified_steps, Batch,
@@ -19,11 +20,14 @@ use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 const OPTIMIZER_FORMAT: &str = "cknet-optimizer";
+/// The optimizer file's names of the raw weights of a run with a weight average (`w.<name>`).
+const RAW_WEIGHT_PREFIX: &str = "w.";
 
 pub(super) struct Run {
     out: PathBuf,
@@ -41,6 +45,9 @@ pub(super) struct Run {
     long_validator: Option<LongValidator>,
     /// The anchored modes of the starting system, when `train.anchor` is on.
     anchor: Option<ModeAnchor>,
+    /// The moving average of the weights, when `train.ema_decay` is on: what validation and the
+    /// checkpoint see.
+    average: Option<WeightAverage>,
     /// Every step's metrics so far, for the curves.
     history: Vec<StepMetrics>,
     metrics: std::fs::File,
@@ -145,6 +152,7 @@ impl Run {
             val_batches,
             long_validator,
             anchor: None,
+            average: None,
             history: Vec::new(),
             metrics: open_append(&metrics_path)?,
             wall_before: 0.0,
@@ -184,6 +192,19 @@ impl Run {
                 }
             });
         }
+        if run.config.train.ema_decay > 0.0 {
+            // A resumed run's checkpoint holds the average (or, if it is new, the weights).
+            let start = match &resumed {
+                Some(ckpt) => ckpt.tensors.clone(),
+                None => run.trainee.tensors(),
+            };
+            let learned = run.trainee.learned(run.config.train.freeze_system);
+            run.average = Some(WeightAverage::new(
+                run.config.train.ema_decay,
+                &learned,
+                &start,
+            )?);
+        }
         run.wall_before = run.provenance.wall_seconds;
         run.latest_val = run.provenance.val_loss;
         // The effective config, schedule changes of a resume included (the checkpoint holds it too).
@@ -216,6 +237,14 @@ impl Run {
             )));
         }
         self.adam.load_state(&state, saved_step)?;
+        // With a weight average the checkpoint holds the average; the raw weights are here.
+        let raw: BTreeMap<String, Tensor> = state
+            .iter()
+            .filter_map(|(k, t)| Some((k.strip_prefix(RAW_WEIGHT_PREFIX)?.to_string(), t.clone())))
+            .collect();
+        if !raw.is_empty() {
+            self.trainee.load(&raw)?;
+        }
         // Optimizer files from before the schedule existed have no state: it starts afresh.
         if let Some(saved) = meta.get("plateau") {
             self.plateau = serde_json::from_value(saved.clone()).map_err(|e| {
@@ -371,6 +400,9 @@ impl Run {
         if let Some(anchor) = &self.anchor {
             self.trainee.project_system(anchor)?;
         }
+        if let Some(average) = &mut self.average {
+            average.update(&self.trainee.vars)?;
+        }
         Ok(StepMetrics {
             step: step + 1,
             linear,
@@ -393,8 +425,24 @@ impl Run {
         })
     }
 
-    /// Validation loss and controllability into `record`; the plateau rule sees the loss.
+    /// Validation loss and controllability into `record`, of the weight average when there is one;
+    /// the plateau rule sees the loss.
     pub fn validate(&mut self, record: &mut StepMetrics) -> Result<()> {
+        self.swap_average()?;
+        let result = self.validate_current(record);
+        self.swap_average()?;
+        result
+    }
+
+    /// Exchanges the trainee's weights with the average (twice: back to the raw weights).
+    fn swap_average(&mut self) -> Result<()> {
+        if let Some(average) = &mut self.average {
+            average.swap(&self.trainee.vars)?;
+        }
+        Ok(())
+    }
+
+    fn validate_current(&mut self, record: &mut StepMetrics) -> Result<()> {
         let t = &self.config.train;
         let val = validation_loss(&self.trainee, &self.val_batches, t)?;
         let (a, b) = self.trainee.model.flat_matrices()?;
@@ -482,8 +530,16 @@ impl Run {
         p.created_unix = unix_now();
         p.wall_seconds = wall_seconds;
         let optim_path = self.out.join(optimizer_file(step));
+        let mut state = self.adam.state();
+        let mut tensors = self.trainee.tensors();
+        if let Some(average) = &self.average {
+            for (name, t) in &tensors {
+                state.insert(format!("{RAW_WEIGHT_PREFIX}{name}"), t.clone());
+            }
+            average.overlay(&mut tensors);
+        }
         let bytes = checkpoint::encode_tensors(
-            &self.adam.state(),
+            &state,
             OPTIMIZER_FORMAT,
             &serde_json::json!({ "step": step, "plateau": self.plateau }),
         )?;
@@ -491,7 +547,7 @@ impl Run {
         Checkpoint {
             config: self.config.clone(),
             provenance: self.provenance.clone(),
-            tensors: self.trainee.tensors(),
+            tensors,
             readout: None,
         }
         .save(&self.checkpoint_path())?;
