@@ -55,6 +55,8 @@ pub(super) struct Run {
     wall_before: f64,
     started: Instant,
     pub latest_val: Option<f64>,
+    /// The last long validation's figures, for the progress line.
+    latest_long: Option<super::long_val::LongScores>,
     /// The plateau rule has ended the run.
     pub converged: bool,
     device: Device,
@@ -158,6 +160,7 @@ impl Run {
             wall_before: 0.0,
             started: Instant::now(),
             latest_val: None,
+            latest_long: None,
             converged: false,
             device,
             config,
@@ -456,6 +459,7 @@ impl Run {
             record.long = Some(lv.score(&self.config, self.trainee.tensors())?);
         }
         self.latest_val = Some(val);
+        self.latest_long = record.long.clone();
         let done = record.step;
         tracing::debug!(step = done, val, rank = c.kalman_rank, long = ?record.long, "validation");
         let watched = match (t.plateau.metric, &record.long) {
@@ -503,10 +507,17 @@ impl Run {
         Ok(())
     }
 
-    /// The progress bar's line after `record`.
+    /// The progress bar's line after `record`: the step's losses, the last validation's, and the
+    /// last long validation's object share at its longest horizon.
     pub fn progress_message(&self, record: &StepMetrics) -> String {
+        let long = self.latest_long.as_ref().map_or(String::new(), |l| {
+            match (l.steps.last(), l.within_3px.last()) {
+                (Some(k), Some(share)) => format!(" within 3 px @{k} {share:.2}"),
+                _ => String::new(),
+            }
+        });
         format!(
-            "lin {:.2e} rec {:.2e} (mean frame {:.2e}) pred {:.2e} val {} rank {}",
+            "lin {:.2e} rec {:.2e} (mean frame {:.2e}) pred {:.2e} val {} rank {}{long}",
             record.linear,
             record.recon,
             record.mean_frame_mse,
