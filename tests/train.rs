@@ -431,16 +431,34 @@ fn a_weight_average_is_what_the_run_validates_and_checkpoints_and_training_steps
         train(o).unwrap();
         after.push(weights(plain.path()));
     }
-    // The average by hand, from the starting weights.
-    let mut expected: std::collections::BTreeMap<String, Vec<f32>> =
-        after[0].iter().map(|(n, t)| (n.clone(), flat(t))).collect();
-    for w in &after[1..] {
-        for (name, avg) in expected.iter_mut() {
-            for (a, x) in avg.iter_mut().zip(flat(&w[name])) {
-                *a = *a * decay as f32 + x * (1.0 - decay) as f32;
+    // The average by hand, from the weights after step `from`.
+    let hand_average = |from: usize| {
+        let mut avg: std::collections::BTreeMap<String, Vec<f32>> = after[from]
+            .iter()
+            .map(|(n, t)| (n.clone(), flat(t)))
+            .collect();
+        for w in &after[from + 1..] {
+            for (name, v) in avg.iter_mut() {
+                for (a, x) in v.iter_mut().zip(flat(&w[name])) {
+                    *a = *a * decay as f32 + x * (1.0 - decay) as f32;
+                }
             }
         }
-    }
+        avg
+    };
+    // The largest relative difference between a checkpoint's weights and `expected`.
+    let off_by = |ckpt: &Checkpoint, expected: &std::collections::BTreeMap<String, Vec<f32>>| {
+        ckpt.tensors
+            .iter()
+            .map(|(name, t)| {
+                flat(t)
+                    .iter()
+                    .zip(&expected[name])
+                    .map(|(x, y)| (x - y).abs() / y.abs().max(1.0))
+                    .fold(0.0f32, f32::max)
+            })
+            .fold(0.0f32, f32::max)
+    };
 
     // With it, interrupted and resumed on the way.
     let averaged = tempfile::tempdir().unwrap();
@@ -456,17 +474,8 @@ fn a_weight_average_is_what_the_run_validates_and_checkpoints_and_training_steps
         ckpt.config.train.ema_decay, decay,
         "the setting is recorded"
     );
-    for (name, t) in &ckpt.tensors {
-        let worst = flat(t)
-            .iter()
-            .zip(&expected[name])
-            .map(|(x, y)| (x - y).abs() / y.abs().max(1.0))
-            .fold(0.0f32, f32::max);
-        assert!(
-            worst < 1e-6,
-            "{name}: checkpoint off the average by {worst:e}"
-        );
-    }
+    let worst = off_by(&ckpt, &hand_average(0));
+    assert!(worst < 1e-6, "checkpoint off the average by {worst:e}");
     // The raw weights in the optimizer file are the plain run's, bit for bit: the average
     // changes what is validated and kept, not how the run steps.
     let optim = averaged.path().join(cknet::train::optimizer_file(steps));
@@ -489,6 +498,21 @@ fn a_weight_average_is_what_the_run_validates_and_checkpoints_and_training_steps
     }
     let val = |m: &[serde_json::Value]| m[steps - 1]["val_loss"].as_f64().unwrap();
     assert_ne!(val(&m_plain), val(&m_avg), "validation sees the average");
+
+    // A plain run resumed with the average switched on: the average starts at its checkpoint
+    // (step 5 here), and its raw weights still step as the plain run's.
+    let switched = tempfile::tempdir().unwrap();
+    let mut first = run_options(switched.path(), 0.0);
+    first.max_steps_this_run = Some(5);
+    train(first).unwrap();
+    let mut second = run_options(switched.path(), 0.0);
+    second.resume = true;
+    second.schedule.ema_decay = Some(decay);
+    train(second).unwrap();
+    let ckpt = Checkpoint::load(&switched.path().join(CHECKPOINT_FILE), &dev).unwrap();
+    assert_eq!(ckpt.config.train.ema_decay, decay);
+    let worst = off_by(&ckpt, &hand_average(5));
+    assert!(worst < 1e-6, "switched-on average off by {worst:e}");
 }
 
 #[test]
