@@ -363,6 +363,10 @@ def main():
     p.add_argument("--dictionary", choices=["rbf", "poly"], default="rbf", help="edmd only")
     p.add_argument("--steps", type=int, default=6000, help="deep and encoder: training steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--windows", type=int, default=128, help="deep only: windows per training step")
+    p.add_argument(
+        "--scored", type=int, default=24, help="deep only: steps scored per window (the first 11 and random others)"
+    )
     p.add_argument(
         "--control-scale",
         type=float,
@@ -425,8 +429,10 @@ def main():
             shares, size, rho = edmd(train, windows, centroid, a.dictionary, size, a.bilinear)
             name = f"edmd {a.dictionary}" + (" bilinear" if a.bilinear else "")
         else:
-            shares, size, rho = deep(train, windows, centroid, size, a.steps, a.seed, a.threads)
-            name = f"deep (steps {a.steps}, seed {a.seed})"
+            shares, size, rho = deep(
+                train, windows, centroid, size, a.steps, a.seed, a.threads, batch=a.windows, scored=a.scored
+            )
+            name = f"deep ({a.steps} steps of {a.windows}×{a.scored}, seed {a.seed})"
         print(
             f"{name:28s} L={size:4d}  within 3 px @{'/'.join(map(str, HORIZONS))}: "
             + " / ".join(f"{s:.2f}" for s in shares)
