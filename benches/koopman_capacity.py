@@ -15,21 +15,21 @@ position-to-centroid map measured on the dataset's own frames.
         `--bilinear` adds N z u, dynamics that depend on the control (not the paper's model), to
         tell the control's additive entry apart from the lifting.
   deep  the CKNet latent model on the state: an MLP encoder s -> z (L), z' = A z + B u, an MLP
-        decoder z -> s, trained on the open-loop prediction error over the whole horizon (24 of its
-        steps scored per window) plus a latent consistency term, as `--long-pred-weight` does for
-        pixels. Needs torch (`--threads`, the training steps in `--steps`).
-
+        decoder z -> s, trained on the open-loop prediction error over the whole horizon
+        (`--scored` of its steps per window, `--windows` windows per step) plus a latent
+        consistency term, as `--long-pred-weight` does for pixels. Needs torch (`--threads`,
+        the training steps in `--steps`).
   dmdc  the plant's own linear model on the raw state (s' = A s + B u + c, least squares), started
         from the true state plus noise (`--start-noise`), or from the state a cknet model reads from
         the two frames (`--start-from CHECKPOINT`): how precisely the start must be known for a model
         that keeps the plant's growth (CartPole's falling pole).
-
   encoder  a convolutional encoder of cknet's shape trained on the states themselves (supervised),
         to see how precisely such a network reads the state from two frames when it is told it.
 
-Neither edmd nor deep is an upper bound of what some linear model could do, but each is a strong attempt with
-information the pixel model does not have: if they stop short of a target, the target asks more of
-z' = A z + B u than the frames.
+Neither edmd nor deep is an upper bound of what some linear model could do, but each is an attempt
+with information the pixel model does not have. `--start-from` and `encoder` need the python
+client's environment (python/) and torch respectively; the findings are in models/README ("Long
+horizons: what has been tried").
 
     python benches/koopman_capacity.py DATA_DIR edmd --latent 67,147,403
     python benches/koopman_capacity.py DATA_DIR deep --latent 32,64 --steps 6000
