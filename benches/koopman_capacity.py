@@ -27,8 +27,8 @@ position-to-centroid map measured on the dataset's own frames.
         to see how precisely such a network reads the state from two frames when it is told it.
 
 Neither edmd nor deep is an upper bound of what some linear model could do, but each is an attempt
-with information the pixel model does not have. `--start-from` and `encoder` need the python
-client's environment (python/) and torch respectively; the findings are in models/README ("Long
+with information the pixel model does not have. It reads files with the python client's package (python/: numpy and protobuf);
+`deep` and `encoder` need torch; the findings are in models/README ("Long
 horizons: what has been tried").
 
     python benches/koopman_capacity.py DATA_DIR edmd --latent 67,147,403
@@ -50,22 +50,11 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
+from cknet.model import Checkpoint, read_safetensors  # noqa: E402  (the python client's package)
+
 HORIZONS = [10, 30, 60, 120]
 DARK = 0.5  # src/analysis/object.rs: a pixel darker than this belongs to the object
-_DTYPES = {"F64": np.float64, "F32": np.float32, "I64": np.int64, "U8": np.uint8}
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        raw = f.read()
-    (n,) = struct.unpack("<Q", raw[:8])
-    header = json.loads(raw[8 : 8 + n])
-    header.pop("__metadata__", None)
-    body = raw[8 + n :]
-    return {
-        k: np.frombuffer(body[t["data_offsets"][0] : t["data_offsets"][1]], dtype=_DTYPES[t["dtype"]]).reshape(t["shape"])
-        for k, t in header.items()
-    }
 
 
 def episodes(tensors):
@@ -96,16 +85,18 @@ def centroid_map(tensors, samples=20000, seed=0):
     return centroid
 
 
-def test_windows(eps, start_every=40, horizon=120):
-    """(state at the second input frame, the controls after it, the true positions after it): the
-    windows `cknet eval` and frame_information score (a window every 40 steps that fits)."""
-    out = []
-    for S, u in eps:
-        for t in range(0, len(S), start_every):
-            if t + 2 + horizon > len(S):
-                break
-            out.append((S[t + 1], u[t + 1 : t + 1 + horizon], S[t + 1 : t + 2 + horizon, 0]))
-    return out
+def window_starts(eps, start_every=40, horizon=120):
+    """(episode, first input frame) of the windows `cknet eval` and frame_information score: one
+    every 40 steps that fits two input frames and the horizon."""
+    return [(e, t) for e, (S, _) in enumerate(eps) for t in range(0, len(S) - 1 - horizon, start_every)]
+
+
+def test_windows(eps, horizon=120):
+    """(state at the second input frame, the controls after it, the true positions after it)."""
+    return [
+        (eps[e][0][t + 1], eps[e][1][t + 1 : t + 1 + horizon], eps[e][0][t + 1 : t + 2 + horizon, 0])
+        for e, t in window_starts(eps, horizon=horizon)
+    ]
 
 
 def score(predict_positions, windows, centroid):
@@ -173,7 +164,7 @@ def dictionary(S, scale, kind, size):
                 if sum(powers) == degree and len(cols) < size:
                     cols.append(np.prod(X ** np.array(powers), 1))
             degree += 1
-    return np.stack(cols[:size] if len(cols) > size else cols, -1)
+    return np.stack(cols, -1)  # an RBF grid has the nearest square/cube size; the caller prints it
 
 
 def edmd(train, windows, centroid, kind, size, bilinear=False):
@@ -209,9 +200,8 @@ def dmdc(train):
     return np.linalg.lstsq(Z, Y, rcond=None)[0].T
 
 
-def dmdc_from(train, windows, centroid, start):
-    """Roll the plant's linear model from `start(window index, true start state)`."""
-    M = dmdc(train)
+def dmdc_from(M, windows, centroid, start):
+    """Roll the plant's linear model M (`dmdc`) from `start(window index, true start state)`."""
 
     def roll(s, u):
         xs = [s[0]]
@@ -224,22 +214,13 @@ def dmdc_from(train, windows, centroid, start):
     return shares, M.shape[0], max(abs(np.linalg.eigvals(M[:, : M.shape[0]])))
 
 
-def readout_starts(checkpoint, test_t, every=40, horizon=120):
+def readout_starts(checkpoint, test_t):
     """The start states a cknet model reads from each test window's two frames (encoder, then its
-    linear read-out), in `test_windows` order, and their median absolute errors."""
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python"))
-    from cknet.model import Checkpoint
-
+    linear read-out), in `test_windows` order."""
     ck = Checkpoint(checkpoint)
     off, frames = test_t["episode_offsets"], test_t["frames"]
-    starts = []
-    for e, (S, _) in enumerate(episodes(test_t)):
-        for t in range(0, len(S), every):
-            if t + 2 + horizon > len(S):
-                break
-            pair = np.stack([frames[off[e] + t], frames[off[e] + t + 1]])[None] / 255.0
-            starts.append(ck.read_out(ck.encode(pair))[0])
-    return starts
+    pairs = [np.stack([frames[off[e] + t], frames[off[e] + t + 1]]) for e, t in window_starts(episodes(test_t))]
+    return ck.read_out(ck.encode(np.stack(pairs) / 255.0))
 
 
 def supervised_encoder(train_t, test_t, steps, seed, threads, batch=64):
@@ -384,12 +365,14 @@ def main():
         "--start-from",
         metavar="CHECKPOINT",
         help="dmdc only: start from the state a cknet checkpoint reads from the two frames (encoder, then its "
-        "read-out: run `cknet readout` first); needs the python client's environment",
+        "read-out: run `cknet readout` first)",
     )
     p.add_argument("--threads", type=int, default=2, help="deep and encoder: torch threads")
     a = p.parse_args()
-    train_t = read_safetensors(os.path.join(a.data, "train.safetensors"))
-    test_t = read_safetensors(os.path.join(a.data, "test.safetensors"))
+    if a.scored < 11:
+        p.error("--scored must be at least 11 (the first 11 steps are always scored)")
+    train_t = read_safetensors(os.path.join(a.data, "train.safetensors"))[0]
+    test_t = read_safetensors(os.path.join(a.data, "test.safetensors"))[0]
     train, test = episodes(train_t), episodes(test_t)
     if a.control_scale is not None:
         if train_t["states"].shape[1] != 2:
@@ -403,10 +386,11 @@ def main():
               + " ".join(f"{v:.1e}" for v in errors))
         return
     if a.model == "dmdc":
+        M = dmdc(train)
         if a.start_from:
             starts = readout_starts(a.start_from, test_t)
             errors = np.median(np.abs(np.array(starts) - np.array([w[0] for w in windows])), 0)
-            shares, n, rho = dmdc_from(train, windows, centroid, lambda i, s0: starts[i])
+            shares, n, rho = dmdc_from(M, windows, centroid, lambda i, s0: starts[i])
             print(f"read-out of {os.path.basename(a.start_from)}: median |start error| "
                   + " ".join(f"{v:.1e}" for v in errors))
             print(f"dmdc from the read-out            within 3 px: " + " / ".join(f"{s:.2f}" for s in shares)
@@ -416,7 +400,7 @@ def main():
         shape = np.array([float(v) for v in a.noise_shape.split(",")]) / 0.6745  # median |N(0, σ)| = 0.6745 σ
         for factor in map(float, a.start_noise.split(",")):
             shares = np.mean(
-                [dmdc_from(train, windows, centroid, lambda i, s0: s0 + factor * shape * rng.standard_normal(len(s0)))[0]
+                [dmdc_from(M, windows, centroid, lambda i, s0: s0 + factor * shape * rng.standard_normal(len(s0)))[0]
                  for _ in range(5)], 0)
             print(f"dmdc, start noise x{factor:<6} median |error| "
                   + " ".join(f"{v:.1e}" for v in factor * shape * 0.6745)
