@@ -66,6 +66,12 @@ pub struct TrainConfig {
     /// how the frames map onto them (off by default).
     #[serde(default)]
     pub freeze_system: bool,
+    /// The opposite of `freeze_system`: only A and B learn, from `--init-from`'s, while the encoder
+    /// and decoder stay as they are (off by default; not in the paper). A retune of the latent
+    /// dynamics, e.g. under the long prediction's object term, for the price of no weight change
+    /// in the networks.
+    #[serde(default)]
+    pub system_only: bool,
     /// Keep the large modes' rows of (A, B) as the run started (from `--init-from`) while the rest
     /// learns (off by default; not in the paper).
     #[serde(default)]
@@ -160,6 +166,11 @@ pub struct LongPrediction {
     /// only). Pixel MSE at long horizons rewards a model that fades an object it cannot place.
     #[serde(default = "one")]
     pub image: f64,
+    /// Weight of the object term (not in the paper; 0: off): where the decoded object lies against
+    /// the true frame's, as a smooth share of misses at `cknet eval`'s 3 px, plus its dark mass (see
+    /// `train::loss::object_error`). Unlike pixel MSE it does not reward fading the object.
+    #[serde(default)]
+    pub object: f64,
 }
 
 fn one() -> f64 {
@@ -174,6 +185,7 @@ impl Default for LongPrediction {
             steps: 120,
             frames: 8,
             image: 1.0,
+            object: 0.0,
         }
     }
 }
@@ -338,6 +350,7 @@ fn base_train() -> TrainConfig {
         long_validation: LongValidation::default(),
         precision: Default::default(),
         freeze_system: false,
+        system_only: false,
         anchor: ModeAnchor::default(),
         ema_decay: 0.0,
     }
@@ -496,6 +509,13 @@ impl Config {
                 g.margin
             ));
         }
+        if t.freeze_system && t.system_only {
+            return Err(
+                "train.freeze_system keeps A and B fixed and train.system_only learns only them: \
+                 set one of them"
+                    .into(),
+            );
+        }
         if t.freeze_system && g.weight > 0.0 {
             return Err(format!(
                 "train.growth.weight {} penalises A, which train.freeze_system keeps fixed: set one of them",
@@ -542,11 +562,12 @@ impl Config {
                 lp.weight
             ));
         }
-        if !(lp.image.is_finite() && lp.image >= 0.0) {
-            return Err(format!(
-                "train.long_prediction.image must be non-negative, got {}",
-                lp.image
-            ));
+        for (name, v) in [("image", lp.image), ("object", lp.object)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!(
+                    "train.long_prediction.{name} must be non-negative, got {v}"
+                ));
+            }
         }
         if lp.windows == 0 || lp.frames == 0 || lp.frames > lp.steps {
             return Err(format!(
@@ -569,6 +590,8 @@ mod tests {
         c.validate().unwrap();
         for bad in [
             |l: &mut LongPrediction| l.image = -1.0,
+            |l: &mut LongPrediction| l.object = -0.01,
+            |l: &mut LongPrediction| l.object = f64::INFINITY,
             |l: &mut LongPrediction| l.frames = 0,
             |l: &mut LongPrediction| l.frames = l.steps + 1,
             |l: &mut LongPrediction| l.windows = 0,
@@ -583,6 +606,7 @@ mod tests {
         let old: LongPrediction =
             toml::from_str("weight = 1.0\nwindows = 16\nsteps = 120\nframes = 8").unwrap();
         assert_eq!(old.image, 1.0);
+        assert_eq!(old.object, 0.0);
     }
 
     #[test]

@@ -348,21 +348,22 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
     assert!(!third.path().join(CHECKPOINT_FILE).exists());
 }
 
-#[test]
-fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
+/// Fine-tunes a 4-step tiny run for 4 more steps under `set`; (the fine-tune's directory and
+/// checkpoint, the names of the tensors that moved, how many tensors there are).
+fn fine_tune(
+    set: impl Fn(&mut cknet::config::TrainConfig),
+) -> (tempfile::TempDir, Checkpoint, Vec<String>, usize) {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);
     let first = common::tiny_run(data.path(), 4);
     let first_ckpt = first.path().join(CHECKPOINT_FILE);
     let a = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
-
     let second = tempfile::tempdir().unwrap();
     let mut opts = options(data.path(), second.path(), 4);
-    opts.config.train.freeze_system = true;
+    set(&mut opts.config.train);
     opts.init_from = Some(first_ckpt);
     train(opts).unwrap();
     let b = Checkpoint::load(&second.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
-    assert!(b.config.train.freeze_system, "the setting is recorded");
     let values = |c: &Checkpoint, name: &str| {
         c.tensors[name]
             .flatten_all()
@@ -370,18 +371,70 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
             .to_vec1::<f32>()
             .unwrap()
     };
-    let mut moved = Vec::new();
-    for name in a.tensors.keys() {
-        let same = values(&a, name) == values(&b, name);
-        if [cknet::model::A_NAME, cknet::model::B_NAME].contains(&name.as_str()) {
-            assert!(same, "{name} changed under --freeze-system");
-        } else if !same {
-            moved.push(name.clone());
+    let moved = a
+        .tensors
+        .keys()
+        .filter(|name| values(&a, name) != values(&b, name))
+        .cloned()
+        .collect();
+    (second, b, moved, a.tensors.len())
+}
+
+const SYSTEM: [&str; 2] = [cknet::model::A_NAME, cknet::model::B_NAME];
+
+#[test]
+fn system_only_moves_a_and_b_and_nothing_else_under_the_long_object_term() {
+    let long = |object: f64| {
+        move |t: &mut cknet::config::TrainConfig| {
+            t.system_only = true;
+            let lp = &mut t.long_prediction;
+            (lp.weight, lp.steps, lp.frames, lp.windows, lp.object) = (1.0, 4, 2, 2, object);
         }
+    };
+    let (dir, b, moved, _) = fine_tune(long(1.0));
+    assert!(b.config.train.system_only, "the setting is recorded");
+    assert_eq!(b.config.train.long_prediction.object, 1.0);
+    assert_eq!(moved, SYSTEM.map(String::from).to_vec());
+    // The first step scores the same windows before any update: the object term adds to the loss.
+    let first_long = |dir: &Path| metrics(dir)[0]["long_prediction"].as_f64().unwrap();
+    let (plain, ..) = fine_tune(long(0.0));
+    let (with, without) = (first_long(dir.path()), first_long(plain.path()));
+    assert!(with > without && without > 0.0, "{with} vs {without}");
+
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let fresh = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), fresh.path(), 4);
+    opts.config.train.system_only = true;
+    let err = train(opts).unwrap_err().to_string();
+    assert!(
+        err.contains("system_only") && err.contains("--init-from"),
+        "{err}"
+    );
+    let mut config = Preset::Tiny.config();
+    (config.train.system_only, config.train.freeze_system) = (true, true);
+    let err = config.validate().unwrap_err();
+    assert!(
+        err.contains("system_only") && err.contains("freeze_system"),
+        "{err}"
+    );
+}
+
+#[test]
+fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
+    let (_, b, moved, all) = fine_tune(|t| t.freeze_system = true);
+    assert!(b.config.train.freeze_system, "the setting is recorded");
+    for name in SYSTEM {
+        assert!(
+            !moved.iter().any(|m| m == name),
+            "{name} changed under --freeze-system"
+        );
     }
     // Four steps at the tiny preset's rate move every other weight.
-    assert_eq!(moved.len(), a.tensors.len() - 2, "moved: {moved:?}");
+    assert_eq!(moved.len(), all - 2, "moved: {moved:?}");
 
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
     // Without --init-from, A and B would stay at their random start: refused.
     let fresh = tempfile::tempdir().unwrap();
     let mut opts = options(data.path(), fresh.path(), 4);

@@ -131,6 +131,11 @@ pub struct TrainArgs {
     /// pole's fall, a car's roll) and changes only how frames map onto them.
     #[arg(long, conflicts_with = "resume")]
     pub freeze_system: bool,
+    /// The opposite of --freeze-system: only A and B learn (needs --init-from), the encoder and
+    /// decoder keep their weights. Retunes the latent dynamics for long horizons, e.g. with
+    /// --long-pred-object, without moving what the networks read and draw.
+    #[arg(long, conflicts_with_all = ["resume", "freeze_system"])]
+    pub system_only: bool,
     /// Keep the starting system's modes with |λ| ≥ --anchor-min-modulus exactly (needs
     /// --init-from): after every step (A, B) is projected back so that those modes' coordinates
     /// evolve, and respond to u, as they did. The modes (an upright pole's fall) and the control's
@@ -160,6 +165,12 @@ pub struct TrainArgs {
     /// error at long horizons rewards fading an object the model cannot place) [default: 1].
     #[arg(long, conflicts_with = "resume")]
     pub long_pred_image: Option<f64>,
+    /// Weight of the long prediction's object term: the decoded object's place against the true
+    /// frame's, as a smooth share of misses at eval's 3 px, plus its darkness so that fading does not
+    /// pay (0 = off; not in the paper). Against window losses of about 1e-4, try 0.01
+    /// [default: 0].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_object: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -244,6 +255,7 @@ impl TrainArgs {
         set!(t.long_prediction.frames, self.long_pred_frames);
         set!(t.long_prediction.windows, self.long_pred_windows);
         set!(t.long_prediction.image, self.long_pred_image);
+        set!(t.long_prediction.object, self.long_pred_object);
         if self.anchor_modes {
             t.anchor.enabled = true;
         }
@@ -253,6 +265,9 @@ impl TrainArgs {
         }
         if self.freeze_system {
             t.freeze_system = true;
+        }
+        if self.system_only {
+            t.system_only = true;
         }
         if let Some(a) = &self.alpha {
             t.alpha = a

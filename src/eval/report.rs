@@ -187,8 +187,13 @@ pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
     }
     let lp = &t.long_prediction;
     if lp.weight > 0.0 {
+        let object = if lp.object > 0.0 {
+            format!(", object ×{}", lp.object)
+        } else {
+            String::new()
+        };
         terms.push(format!(
-            "long prediction loss {} over {} steps ({} scored, {} windows, image ×{})",
+            "long prediction loss {} over {} steps ({} scored, {} windows, image ×{}{object})",
             lp.weight, lp.steps, lp.frames, lp.windows, lp.image
         ));
     }
@@ -213,6 +218,9 @@ pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
     }
     if t.freeze_system {
         terms.push("A and B frozen".into());
+    }
+    if t.system_only {
+        terms.push("only A and B learned".into());
     }
     terms
 }
@@ -409,5 +417,11 @@ mod tests {
             terms[2]
         );
         assert!(terms[3].contains("≥ 0.99"), "{}", terms[3]);
+        assert!(!terms[1].contains("object"), "{}", terms[1]);
+        t.long_prediction.object = 0.01;
+        t.system_only = true;
+        let terms = terms_beyond_the_paper(&t);
+        assert!(terms[1].ends_with("image ×1, object ×0.01)"), "{}", terms[1]);
+        assert_eq!(terms.last().unwrap(), "only A and B learned");
     }
 }

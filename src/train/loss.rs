@@ -201,12 +201,14 @@ pub fn pair_difference(model: &Cknet, plus: &Batch, minus: &Batch) -> Result<Ten
     (difference(&traj)? - truth)?.sqr()?.mean_all()? / (power + 1e-12)?
 }
 
-/// The two parts of [`crate::config::LongPrediction`], unweighted.
+/// The three parts of [`crate::config::LongPrediction`], unweighted.
 pub struct LongTerms {
     /// Mean ‖ẑ_k − φ(x_k)‖² over the picked steps (eq. 10's error, at long horizons).
     pub latent: Tensor,
     /// Mean ‖ψ(ẑ_k) − x_k‖² per pixel over the picked steps (eq. 13's error).
     pub image: Tensor,
+    /// [`object_error`] of the decoded against the true frames over the picked steps.
+    pub object: Tensor,
 }
 
 /// `picks` steps (each in 1..=steps of the windows in `batch`, `[B, steps + c, H, W]`): one open-loop
@@ -229,8 +231,54 @@ pub fn long_prediction(model: &Cknet, batch: &Batch, picks: &[usize]) -> Result<
     let latent = (&predicted - phi.narrow(0, b, b * k)?)?.sqr()?.mean_all()?;
     let decoded = model.decode_cm(&predicted)?;
     let target = picked.narrow(0, m.stack - m.out_channels, m.out_channels)?;
-    let image = (decoded - target)?.sqr()?.mean_all()?;
-    Ok(LongTerms { latent, image })
+    let image = (&decoded - &target)?.sqr()?.mean_all()?;
+    let newest = |x: &Tensor| x.narrow(0, m.out_channels - 1, 1)?.squeeze(0);
+    let object = object_error(&newest(&decoded)?, &newest(&target)?)?;
+    Ok(LongTerms {
+        latent,
+        image,
+        object,
+    })
+}
+
+/// The radius `cknet eval` scores the object within (its "within 3 px" share).
+pub const OBJECT_RADIUS_PX: f64 = 3.0;
+
+/// Soft stand-in for [`crate::analysis::object::centroid`]: every pixel weighs by how dark it is,
+/// `max(1 − x, 0)`, so that the centroid moves smoothly with the frame. Frames `[N, H, W]` →
+/// (rows `[N]`, columns `[N]`, dark mass `[N]`).
+fn soft_object(frames: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let (_, h, w) = frames.dims3()?;
+    let dark = frames.affine(-1.0, 1.0)?.relu()?;
+    let mass = dark.sum((1, 2))?;
+    let rows = Tensor::arange(0u32, h as u32, frames.device())?
+        .to_dtype(frames.dtype())?
+        .reshape((1, h, 1))?;
+    let cols = Tensor::arange(0u32, w as u32, frames.device())?
+        .to_dtype(frames.dtype())?
+        .reshape((1, 1, w))?;
+    let safe = mass.affine(1.0, 1e-6)?;
+    let r = (dark.broadcast_mul(&rows)?.sum((1, 2))? / &safe)?;
+    let c = (dark.broadcast_mul(&cols)?.sum((1, 2))? / &safe)?;
+    Ok((r, c, mass))
+}
+
+/// Mean over frames `[N, H, W]` of `d² / (d² + r²)`, d the distance between the predicted and the
+/// true frame's soft object centroids and r = [`OBJECT_RADIUS_PX`], plus `ln((m̂ + 1) / (m + 1))²` of
+/// their dark masses. The first is a smooth count of the frames `cknet eval` calls misses (0 on
+/// target, ½ at r, towards 1 far off), so it pulls hardest on the windows near the radius and does
+/// not chase the hopeless ones the way a squared distance does; the second keeps a fading object from
+/// being a cheap way to a near centroid. Pixel MSE, by contrast, rewards fading an object that cannot
+/// be placed.
+pub fn object_error(predicted: &Tensor, truth: &Tensor) -> Result<Tensor> {
+    let (pr, pc, pm) = soft_object(predicted)?;
+    let (tr, tc, tm) = soft_object(truth)?;
+    let d2 = ((pr - tr)?.sqr()? + (pc - tc)?.sqr()?)?;
+    let miss = (&d2 / d2.affine(1.0, OBJECT_RADIUS_PX * OBJECT_RADIUS_PX)?)?;
+    let fade = (pm.affine(1.0, 1.0)? / tm.affine(1.0, 1.0)?)?
+        .log()?
+        .sqr()?;
+    (miss + fade)?.mean_all()
 }
 
 /// Stacked states `x_i` for i in `picks` of every window, channel-major: `[c, B·picks, H, W]`.
@@ -328,6 +376,40 @@ mod tests {
         let grads = g.backward().unwrap();
         let da = grads.get(v.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
         assert!(da[0][0] > 0.0, "{da:?}");
+    }
+
+    /// A dark square of `side` px at (`row`, `col`) on a white `[1, h, w]` frame, scaled to `shade`.
+    fn square(h: usize, w: usize, row: usize, col: usize, side: usize, shade: f32) -> Tensor {
+        let mut v = vec![1f32; h * w];
+        for r in row..row + side {
+            for c in col..col + side {
+                v[r * w + c] = 1.0 - shade;
+            }
+        }
+        Tensor::from_vec(v, (1, h, w), &candle_core::Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn the_object_term_counts_misses_at_the_radius_and_charges_for_fading() {
+        let err = |a: &Tensor, b: &Tensor| object_error(a, b).unwrap().to_scalar::<f32>().unwrap();
+        let truth = square(32, 32, 10, 10, 4, 1.0);
+        assert!(err(&truth, &truth).abs() < 1e-6);
+        // Moved by d px along a row: d² / (d² + 9), so ½ exactly at the 3 px radius.
+        for (d, want) in [(3usize, 0.5f32), (1, 0.1), (12, 144.0 / 153.0)] {
+            let moved = square(32, 32, 10, 10 + d, 4, 1.0);
+            let e = err(&moved, &truth);
+            assert!((e - want).abs() < 1e-4, "moved {d} px: {e} vs {want}");
+        }
+        // A faded object in the right place costs its log mass ratio, a lighter one more.
+        let faded = square(32, 32, 10, 10, 4, 0.5);
+        let want = ((8.0f32 + 1.0) / (16.0 + 1.0)).ln().powi(2);
+        assert!((err(&faded, &truth) - want).abs() < 1e-4);
+        assert!(err(&square(32, 32, 10, 10, 4, 0.25), &truth) > err(&faded, &truth));
+        // Means over the frames of a batch.
+        let batch = |xs: &[&Tensor]| Tensor::cat(xs, 0).unwrap();
+        let one = square(32, 32, 10, 13, 4, 1.0);
+        let e = err(&batch(&[&one, &truth]), &batch(&[&truth, &truth]));
+        assert!((e - 0.25).abs() < 1e-4, "{e}");
     }
 
     #[test]

@@ -208,12 +208,16 @@ impl Trainee {
         })
     }
 
-    /// The variables the optimiser updates: all of them, or all but A and B (`freeze_system`).
-    fn learned(&self, freeze_system: bool) -> BTreeMap<String, Var> {
+    /// The variables the optimiser updates: all of them, all but A and B (`freeze_system`), or
+    /// only A and B (`system_only`).
+    fn learned(&self, t: &crate::config::TrainConfig) -> BTreeMap<String, Var> {
         let system = [crate::model::A_NAME, crate::model::B_NAME];
         self.vars
             .iter()
-            .filter(|(name, _)| !(freeze_system && system.contains(&name.as_str())))
+            .filter(|(name, _)| {
+                let in_system = system.contains(&name.as_str());
+                !(t.freeze_system && in_system || t.system_only && !in_system)
+            })
             .map(|(name, var)| (name.clone(), var.clone()))
             .collect()
     }

@@ -92,6 +92,13 @@ impl Run {
                     .into(),
             ));
         }
+        if config.train.system_only && resumed.is_none() && opts.init_from.is_none() {
+            return Err(Error::Config(
+                "train.system_only learns A and B around the encoder and decoder --init-from \
+                 gives; without --init-from those would stay at their random initialisation"
+                    .into(),
+            ));
+        }
         if config.train.anchor.enabled && resumed.is_none() && opts.init_from.is_none() {
             return Err(Error::Config(
                 "train.anchor keeps modes of the A that --init-from gives; without --init-from \
@@ -140,7 +147,7 @@ impl Run {
         let trainee = Trainee::new(&config, &device)?;
         let mut run = Self {
             out: opts.out.clone(),
-            adam: Adam::new(&trainee.learned(t.freeze_system))?,
+            adam: Adam::new(&trainee.learned(t))?,
             trainee,
             plateau: PlateauState::default(),
             provenance: Provenance {
@@ -201,7 +208,7 @@ impl Run {
                 Some(ckpt) => ckpt.tensors.clone(),
                 None => run.trainee.tensors(),
             };
-            let learned = run.trainee.learned(run.config.train.freeze_system);
+            let learned = run.trainee.learned(&run.config.train);
             run.average = Some(WeightAverage::new(
                 run.config.train.ema_decay,
                 &learned,
@@ -339,9 +346,13 @@ impl Run {
                 let picks = stratified_steps(&mut rng, lp.steps, lp.frames);
                 let terms = long_prediction(&self.trainee.model, &batch, &picks)?;
                 let [a1, _, a3, _] = t.alpha;
-                Ok::<_, Error>(
-                    (terms.latent.affine(a1, 0.0)? + terms.image.affine(a3 * lp.image, 0.0)?)?,
-                )
+                let mut sum =
+                    (terms.latent.affine(a1, 0.0)? + terms.image.affine(a3 * lp.image, 0.0)?)?;
+                // Added only when on, so that runs without it keep their figures to the bit.
+                if lp.object > 0.0 {
+                    sum = (sum + terms.object.affine(lp.object, 0.0)?)?;
+                }
+                Ok::<_, Error>(sum)
             })
             .transpose()?;
         // With the anchor on, the anchored modes are meant to grow: the penalty sees the others.
