@@ -50,14 +50,13 @@ class Networks:
 
     def __init__(self, path):
         self.ck = Checkpoint(path)
-        tensors, _ = read_safetensors(path)
-        self.w = {k: torch.tensor(np.array(v)) for k, v in tensors.items()}
+        # the file's f32 values (the reader widens them to f64 exactly)
+        f32 = lambda *xs: [torch.tensor(x, dtype=torch.float32) for x in xs]  # noqa: E731
+        self.layers = {p: [f32(w, b) for w, b in self.ck._layers(p)] for p in ("encoder.conv", "encoder.fc", "decoder.fc", "decoder.deconv")}
+        self.A, self.B = f32(self.ck.A, self.ck.B)
 
     def _layers(self, prefix):
-        i = 0
-        while f"{prefix}{i}.weight" in self.w:
-            yield self.w[f"{prefix}{i}.weight"], self.w[f"{prefix}{i}.bias"]
-            i += 1
+        return self.layers[prefix]
 
     def encode(self, x):
         for w, b in self._layers("encoder.conv"):
@@ -106,7 +105,7 @@ def long_episodes(nets, path, min_frames):
         pairs = torch.stack([f[:-1], f[1:]], 1)
         with torch.no_grad():
             z = torch.cat([nets.encode(pairs[i : i + 256]) for i in range(0, len(pairs), 256)])
-        out.append((z, torch.tensor(controls[a - e : b - e - 1].astype(np.float32)), a))
+        out.append((z, torch.tensor(controls[a - e : b - e - 1].astype(np.float32)), int(a)))
     return out, frames
 
 
@@ -156,8 +155,8 @@ def main():
     tr, va = windows(train, a.every, H), windows(val, 40, H)
     print(f"{len(tr[3])} train / {len(va[3])} val windows, encoded in {time.time() - t0:.0f} s", flush=True)
 
-    A = torch.nn.Parameter(nets.w["koopman.A"].clone())
-    B = torch.nn.Parameter(nets.w["koopman.B"].clone())
+    A = torch.nn.Parameter(nets.A.clone())
+    B = torch.nn.Parameter(nets.B.clone())
 
     def roll(z, u):
         zs = []

@@ -380,6 +380,28 @@ fn fine_tune(
     (second, b, moved, a.tensors.len())
 }
 
+/// A fresh run (no --init-from) under `set` is refused, and the error names `setting`.
+fn refused_without_init_from(set: impl Fn(&mut cknet::config::TrainConfig), setting: &str) {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let fresh = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), fresh.path(), 4);
+    set(&mut opts.config.train);
+    let err = train(opts).unwrap_err().to_string();
+    assert!(
+        err.contains(setting) && err.contains("--init-from"),
+        "{err}"
+    );
+}
+
+/// The tiny preset under `set` fails validation with an error that names every one of `settings`.
+fn config_refused(set: impl Fn(&mut cknet::config::TrainConfig), settings: &[&str]) {
+    let mut config = Preset::Tiny.config();
+    set(&mut config.train);
+    let err = config.validate().unwrap_err();
+    assert!(settings.iter().all(|s| err.contains(s)), "{err}");
+}
+
 const SYSTEM: [&str; 2] = [cknet::model::A_NAME, cknet::model::B_NAME];
 
 #[test]
@@ -401,22 +423,10 @@ fn system_only_moves_a_and_b_and_nothing_else_under_the_long_object_term() {
     let (with, without) = (first_long(dir.path()), first_long(plain.path()));
     assert!(with > without && without > 0.0, "{with} vs {without}");
 
-    let data = tempfile::tempdir().unwrap();
-    common::synthetic_dataset(data.path(), false);
-    let fresh = tempfile::tempdir().unwrap();
-    let mut opts = options(data.path(), fresh.path(), 4);
-    opts.config.train.system_only = true;
-    let err = train(opts).unwrap_err().to_string();
-    assert!(
-        err.contains("system_only") && err.contains("--init-from"),
-        "{err}"
-    );
-    let mut config = Preset::Tiny.config();
-    (config.train.system_only, config.train.freeze_system) = (true, true);
-    let err = config.validate().unwrap_err();
-    assert!(
-        err.contains("system_only") && err.contains("freeze_system"),
-        "{err}"
+    refused_without_init_from(|t| t.system_only = true, "system_only");
+    config_refused(
+        |t| (t.system_only, t.freeze_system) = (true, true),
+        &["system_only", "freeze_system"],
     );
 }
 
@@ -433,26 +443,13 @@ fn freeze_system_keeps_a_and_b_while_the_encoder_and_decoder_learn() {
     // Four steps at the tiny preset's rate move every other weight.
     assert_eq!(moved.len(), all - 2, "moved: {moved:?}");
 
-    let data = tempfile::tempdir().unwrap();
-    common::synthetic_dataset(data.path(), false);
     // Without --init-from, A and B would stay at their random start: refused.
-    let fresh = tempfile::tempdir().unwrap();
-    let mut opts = options(data.path(), fresh.path(), 4);
-    opts.config.train.freeze_system = true;
-    let err = train(opts).unwrap_err().to_string();
-    assert!(
-        err.contains("freeze_system") && err.contains("--init-from"),
-        "{err}"
-    );
+    refused_without_init_from(|t| t.freeze_system = true, "freeze_system");
 
     // A penalty on A's growth has nothing to act on then: refused, both settings named.
-    let mut config = Preset::Tiny.config();
-    config.train.freeze_system = true;
-    config.train.growth.weight = 1.0;
-    let err = config.validate().unwrap_err();
-    assert!(
-        err.contains("growth.weight") && err.contains("freeze_system"),
-        "{err}"
+    config_refused(
+        |t| (t.freeze_system, t.growth.weight) = (true, 1.0),
+        &["growth.weight", "freeze_system"],
     );
 }
 
@@ -656,21 +653,10 @@ fn the_mode_anchor_keeps_the_starting_systems_largest_mode_while_the_rest_learns
     assert!(reference.deviation(a, b).unwrap() < 1e-9);
 
     // Without --init-from there is no trained A to keep; with A frozen nothing to anchor.
-    let fresh = tempfile::tempdir().unwrap();
-    let mut opts = options(data.path(), fresh.path(), 4);
-    opts.config.train.anchor.enabled = true;
-    let err = train(opts).unwrap_err().to_string();
-    assert!(
-        err.contains("anchor") && err.contains("--init-from"),
-        "{err}"
-    );
-    let mut config = Preset::Tiny.config();
-    config.train.freeze_system = true;
-    config.train.anchor.enabled = true;
-    let err = config.validate().unwrap_err();
-    assert!(
-        err.contains("anchor.enabled") && err.contains("freeze_system"),
-        "{err}"
+    refused_without_init_from(|t| t.anchor.enabled = true, "anchor");
+    config_refused(
+        |t| (t.freeze_system, t.anchor.enabled) = (true, true),
+        &["anchor.enabled", "freeze_system"],
     );
 }
 
