@@ -421,7 +421,11 @@ mod tests {
         t.long_prediction.object = 0.01;
         t.system_only = true;
         let terms = terms_beyond_the_paper(&t);
-        assert!(terms[1].ends_with("image ×1, object ×0.01)"), "{}", terms[1]);
+        assert!(
+            terms[1].ends_with("image ×1, object ×0.01)"),
+            "{}",
+            terms[1]
+        );
         assert_eq!(terms.last().unwrap(), "only A and B learned");
     }
 }
