@@ -207,14 +207,21 @@ pub struct LongTerms {
     pub latent: Tensor,
     /// Mean ‖ψ(ẑ_k) − x_k‖² per pixel over the picked steps (eq. 13's error).
     pub image: Tensor,
-    /// [`object_error`] of the decoded against the true frames over the picked steps.
-    pub object: Tensor,
+    /// [`object_error`] of the decoded against the true frames over the picked steps, when asked
+    /// for (`with_object`).
+    pub object: Option<Tensor>,
 }
 
 /// `picks` steps (each in 1..=steps of the windows in `batch`, `[B, steps + c, H, W]`): one open-loop
 /// rollout from every window's first state, scored at those steps only against the encoded and the
-/// true states. One encoder pass covers the starts and the targets.
-pub fn long_prediction(model: &Cknet, batch: &Batch, picks: &[usize]) -> Result<LongTerms> {
+/// true states. One encoder pass covers the starts and the targets; the object term is computed
+/// only `with_object`.
+pub fn long_prediction(
+    model: &Cknet,
+    batch: &Batch,
+    picks: &[usize],
+    with_object: bool,
+) -> Result<LongTerms> {
     let m = &model.config;
     let (b, frames, _, _) = batch.frames.dims4()?;
     let steps = frames - m.stack;
@@ -233,7 +240,9 @@ pub fn long_prediction(model: &Cknet, batch: &Batch, picks: &[usize]) -> Result<
     let target = picked.narrow(0, m.stack - m.out_channels, m.out_channels)?;
     let image = (&decoded - &target)?.sqr()?.mean_all()?;
     let newest = |x: &Tensor| x.narrow(0, m.out_channels - 1, 1)?.squeeze(0);
-    let object = object_error(&newest(&decoded)?, &newest(&target)?)?;
+    let object = with_object
+        .then(|| object_error(&newest(&decoded)?, &newest(&target)?))
+        .transpose()?;
     Ok(LongTerms {
         latent,
         image,
@@ -432,7 +441,7 @@ mod tests {
         let batch = Batch { frames, controls };
         let window = losses(&model, &batch, None, &c.train, &[]).unwrap();
         let every: Vec<usize> = (1..=steps).collect();
-        let long = long_prediction(&model, &batch, &every).unwrap();
+        let long = long_prediction(&model, &batch, &every, false).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
             let (a, b) = (a.to_scalar::<f32>().unwrap(), b.to_scalar::<f32>().unwrap());
             assert!(a > 0.0 && (a - b).abs() <= 1e-5 * b.abs(), "{a} vs {b}");
@@ -441,7 +450,7 @@ mod tests {
         close(&long.latent, &window.linear);
         close(&long.image, &window.pred);
         // A subset of the steps scores those steps alone: step 1 is the one-step error.
-        let one = long_prediction(&model, &batch, &[1]).unwrap();
+        let one = long_prediction(&model, &batch, &[1], false).unwrap();
         let mut first = c.train.clone();
         (first.linear_steps, first.pred_steps) = (1, 1);
         let window1 = losses(&model, &batch, None, &first, &[]).unwrap();

@@ -85,26 +85,29 @@ impl Run {
             None
         };
         let config = effective_config(opts, resumed.as_ref(), &train_data)?;
-        if config.train.freeze_system && resumed.is_none() && opts.init_from.is_none() {
-            return Err(Error::Config(
+        // Settings that only make sense on trained weights, each with why.
+        let t = &config.train;
+        let need_weights = [
+            (
+                t.freeze_system,
                 "train.freeze_system keeps A and B as --init-from gives them; without --init-from \
-                 they would stay at their random initialisation"
-                    .into(),
-            ));
-        }
-        if config.train.system_only && resumed.is_none() && opts.init_from.is_none() {
-            return Err(Error::Config(
+                 they would stay at their random initialisation",
+            ),
+            (
+                t.system_only,
                 "train.system_only learns A and B around the encoder and decoder --init-from \
-                 gives; without --init-from those would stay at their random initialisation"
-                    .into(),
-            ));
-        }
-        if config.train.anchor.enabled && resumed.is_none() && opts.init_from.is_none() {
-            return Err(Error::Config(
+                 gives; without --init-from those would stay at their random initialisation",
+            ),
+            (
+                t.anchor.enabled,
                 "train.anchor keeps modes of the A that --init-from gives; without --init-from \
-                 there is no trained A to keep"
-                    .into(),
-            ));
+                 there is no trained A to keep",
+            ),
+        ];
+        if resumed.is_none() && opts.init_from.is_none() {
+            if let Some((_, why)) = need_weights.iter().find(|(on, _)| *on) {
+                return Err(Error::Config((*why).into()));
+            }
         }
         let ms = config.train.window_steps();
         let train = Sampler::with_pairs(
@@ -344,13 +347,14 @@ impl Run {
                 let lp = &t.long_prediction;
                 let batch = windows.batch(&windows.random_windows(&mut rng, lp.windows))?;
                 let picks = stratified_steps(&mut rng, lp.steps, lp.frames);
-                let terms = long_prediction(&self.trainee.model, &batch, &picks)?;
+                // The object term only when on, so that runs without it keep their figures to the
+                // bit and do not compute it.
+                let terms = long_prediction(&self.trainee.model, &batch, &picks, lp.object > 0.0)?;
                 let [a1, _, a3, _] = t.alpha;
                 let mut sum =
                     (terms.latent.affine(a1, 0.0)? + terms.image.affine(a3 * lp.image, 0.0)?)?;
-                // Added only when on, so that runs without it keep their figures to the bit.
-                if lp.object > 0.0 {
-                    sum = (sum + terms.object.affine(lp.object, 0.0)?)?;
+                if let Some(object) = &terms.object {
+                    sum = (sum + object.affine(lp.object, 0.0)?)?;
                 }
                 Ok::<_, Error>(sum)
             })
