@@ -9,7 +9,7 @@ step rolls train windows open loop under their recorded controls and scores them
             window start in so many), full batch: the long prediction's latent term at all steps.
   --image N N windows per step, `--scored` steps each (one from each equal stretch of the horizon,
             plus the steps in `--always`), decoded by the fixed decoder and compared with the true
-            frame: pixel MSE, plus
+            frame: pixel MSE (times `--pixel`, default 1), plus
               --centroid W  W times the squared distance of the soft object centroids (px² / 4096),
                             or with --robust W times d² / (d² + 9), a smooth share of misses at 3 px;
               --mass W      W times ln((m̂ + 1) / (m + 1))² of the dark masses.
@@ -135,6 +135,7 @@ def main():
     p.add_argument("--image", type=int, default=0, help="windows per step of the decoded loss (0: latent loss)")
     p.add_argument("--scored", type=int, default=4, help="steps per window of the decoded loss")
     p.add_argument("--always", default="", help="steps scored in every window besides, e.g. 5,10")
+    p.add_argument("--pixel", type=float, default=1.0, help="weight of the decoded loss's pixel MSE")
     p.add_argument("--centroid", type=float, default=0.0)
     p.add_argument("--robust", action="store_true", help="the centroid term as a smooth share of misses")
     p.add_argument("--mass", type=float, default=0.0)
@@ -189,7 +190,7 @@ def main():
             truth = np.stack([frames[tr[3][i][0] + tr[3][i][1] + k + 1] for i, row in zip(j, ks) for k in row])
             truth = torch.tensor(truth.astype(np.float32) / 255.0)[:, None]
             img = nets.decode(predicted)
-            loss = ((img - truth) ** 2).mean()
+            loss = a.pixel * ((img - truth) ** 2).mean()
             if a.centroid:
                 d2 = ((soft_centroid(img) - soft_centroid(truth)) ** 2).sum(1)
                 r2 = MISS_RADIUS_PX**2
