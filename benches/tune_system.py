@@ -12,7 +12,9 @@ step rolls train windows open loop under their recorded controls and scores them
             frame: pixel MSE (times `--pixel`, default 1), plus
               --centroid W  W times the squared distance of the soft object centroids (px² / 4096),
                             or with --robust W times d² / (d² + 9), a smooth share of misses at 3 px;
-              --mass W      W times ln((m̂ + 1) / (m + 1))² of the dark masses.
+              --mass W      W times ln((m̂ + 1) / (m + 1))² of the dark masses;
+              --latent W    W times the mean ‖ẑ_k − φ(x_k)‖² per component over every step of
+                            those windows (what the decoder ignores but a read-out sees).
 
 The robust centroid term is `cknet train --long-pred-object`'s (without the mass term; the trainer
 adds its mass term to the same weight), and `cknet train --system-only` is this script's setting of
@@ -136,9 +138,11 @@ def main():
     p.add_argument("--scored", type=int, default=4, help="steps per window of the decoded loss")
     p.add_argument("--always", default="", help="steps scored in every window besides, e.g. 5,10")
     p.add_argument("--pixel", type=float, default=1.0, help="weight of the decoded loss's pixel MSE")
+    p.add_argument("--latent", type=float, default=0.0, help="weight of the decoded loss's latent term (every step of its windows)")
     p.add_argument("--centroid", type=float, default=0.0)
     p.add_argument("--robust", action="store_true", help="the centroid term as a smooth share of misses")
     p.add_argument("--mass", type=float, default=0.0)
+    p.add_argument("--fix-b", action="store_true", help="keep B as it is (only A learns)")
     p.add_argument("--cache", help="a file to keep the encoded latents in between runs")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
@@ -175,7 +179,7 @@ def main():
         return " ".join(f"{e[k - 1].item():.3g}" for k in (1, 10, 30, 60, 120))
 
     print(f"latent error at 1/10/30/60/120 steps: train {report(tr)}, val {report(va)}", flush=True)
-    opt = torch.optim.Adam([A, B], lr=a.lr)
+    opt = torch.optim.Adam([A] if a.fix_b else [A, B], lr=a.lr)
     rng = np.random.default_rng(0)
     always = np.array([int(x) for x in a.always.split(",") if x])
     for step in range(a.steps):
@@ -191,6 +195,9 @@ def main():
             truth = torch.tensor(truth.astype(np.float32) / 255.0)[:, None]
             img = nets.decode(predicted)
             loss = a.pixel * ((img - truth) ** 2).mean()
+            if a.latent:
+                # the predicted latents themselves, so that what the decoder ignores does not drift
+                loss = loss + a.latent * ((z - tr[2][j][:, : z.shape[1]]) ** 2).mean()
             if a.centroid:
                 d2 = ((soft_centroid(img) - soft_centroid(truth)) ** 2).sum(1)
                 r2 = MISS_RADIUS_PX**2
