@@ -76,7 +76,8 @@ pub enum Precision {
     #[default]
     #[serde(rename = "f32")]
     F32,
-    /// f32 operands and sums on oneDNN's convolutions (its AVX-512 / AVX2 JIT kernels): the same
+    /// f32 operands and sums on oneDNN's convolutions (its AVX-512 / AVX2 JIT kernels), but for
+    /// the passes with a one- or two-channel image, which the built-in gemm does faster: the same
     /// arithmetic as `F32` up to the order of the sums, faster. Needs `libdnnl.so.2`.
     #[serde(rename = "f32-onednn")]
     F32Onednn,
@@ -702,6 +703,15 @@ fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
 }
 
+/// Whether a oneDNN f32 convolution has an image of at most two channels: its weight gradient,
+/// and the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s on an AVX2 EPYC
+/// against 50–70 for the other layers' (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
+/// --precision f32-onednn`), so those passes take the built-in gemm, which does them faster. bf16
+/// keeps oneDNN's (not measured on a CPU with bf16 instructions).
+fn few_image_channels(shape: &onednn::ConvShape) -> bool {
+    shape.ic <= 2 && shape.compute == onednn::Compute::F32
+}
+
 /// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
 struct ConvKernel {
     unfold: Unfold,
@@ -750,34 +760,43 @@ impl LayerKernel for ConvKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
-        if let Some(shape) = self.onednn_shape() {
-            let (x, gy) = (as_f32(x)?, as_f32(gy)?);
-            let gw = onednn::conv_backward_weights(shape, x, gy)?;
-            let gx = need_x
-                .then(|| onednn::conv_backward_data(shape, gy, as_f32(weight)?))
-                .transpose()?;
-            return Ok((gx.map(from_f32), from_f32(gw)));
-        }
+        let shape = self.onednn_shape();
         let (rows, pixels) = self.unfold.cols_shape();
-        let cached = self.cols.lock().expect("not poisoned").take();
-        let cols = match cached {
-            Some(storage) => T::cpu_storage_data(storage)?,
-            None => self.unfold.im2col(x),
+        let gw = match shape.filter(|s| !few_image_channels(s)) {
+            Some(shape) => from_f32(onednn::conv_backward_weights(
+                shape,
+                as_f32(x)?,
+                as_f32(gy)?,
+            )?),
+            None => {
+                let cached = self.cols.lock().expect("not poisoned").take();
+                let cols = match cached {
+                    Some(storage) => T::cpu_storage_data(storage)?,
+                    None => self.unfold.im2col(x),
+                };
+                gemm(
+                    Operand::row_major(gy, pixels),
+                    Operand::transposed(&cols, pixels),
+                    (self.out_channels, rows, pixels),
+                )
+            }
         };
-        let gw = gemm(
-            Operand::row_major(gy, pixels),
-            Operand::transposed(&cols, pixels),
-            (self.out_channels, rows, pixels),
-        );
-        drop(cols);
-        let gx = need_x.then(|| {
-            let gcols = gemm(
-                Operand::transposed(weight, rows),
-                Operand::row_major(gy, pixels),
-                (rows, pixels, self.out_channels),
-            );
-            self.unfold.col2im(&gcols)
-        });
+        let gx = match (need_x, shape) {
+            (false, _) => None,
+            (true, Some(shape)) => Some(from_f32(onednn::conv_backward_data(
+                shape,
+                as_f32(gy)?,
+                as_f32(weight)?,
+            )?)),
+            (true, None) => {
+                let gcols = gemm(
+                    Operand::transposed(weight, rows),
+                    Operand::row_major(gy, pixels),
+                    (rows, pixels, self.out_channels),
+                );
+                Some(self.unfold.col2im(&gcols))
+            }
+        };
         Ok((gx, gw))
     }
 }
@@ -808,7 +827,7 @@ impl LayerKernel for ConvTransposeKernel {
     }
 
     fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
-        if let Some(shape) = self.onednn_shape() {
+        if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
             let y = onednn::conv_backward_data(shape, as_f32(x)?, as_f32(weight)?)?;
             return Ok(from_f32(y));
         }
@@ -828,29 +847,35 @@ impl LayerKernel for ConvTransposeKernel {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
-        if let Some(shape) = self.onednn_shape() {
-            let (x, gy) = (as_f32(x)?, as_f32(gy)?);
-            // The image of the adjoint convolution is this layer's output, its output this input.
-            let gw = onednn::conv_backward_weights(shape, gy, x)?;
-            let gx = need_x
-                .then(|| onednn::conv_forward(shape, gy, as_f32(weight)?))
-                .transpose()?;
-            return Ok((gx.map(from_f32), from_f32(gw)));
-        }
+        let shape = self.onednn_shape();
         let (rows, pixels) = self.unfold.cols_shape();
-        let gcols = self.unfold.im2col(gy);
-        let gw = gemm(
-            Operand::row_major(x, pixels),
-            Operand::transposed(&gcols, pixels),
-            (self.in_channels, rows, pixels),
-        );
-        let gx = need_x.then(|| {
-            gemm(
+        // The image of the adjoint convolution is this layer's output, its output this input.
+        let gcols = || self.unfold.im2col(gy);
+        let gw = match shape.filter(|s| !few_image_channels(s)) {
+            Some(shape) => from_f32(onednn::conv_backward_weights(
+                shape,
+                as_f32(gy)?,
+                as_f32(x)?,
+            )?),
+            None => gemm(
+                Operand::row_major(x, pixels),
+                Operand::transposed(&gcols(), pixels),
+                (self.in_channels, rows, pixels),
+            ),
+        };
+        let gx = match (need_x, shape) {
+            (false, _) => None,
+            (true, Some(shape)) => Some(from_f32(onednn::conv_forward(
+                shape,
+                as_f32(gy)?,
+                as_f32(weight)?,
+            )?)),
+            (true, None) => Some(gemm(
                 Operand::row_major(weight, rows),
-                Operand::row_major(&gcols, pixels),
+                Operand::row_major(&gcols(), pixels),
                 (self.in_channels, pixels, rows),
-            )
-        });
+            )),
+        };
         Ok((gx, gw))
     }
 }
@@ -998,11 +1023,16 @@ mod tests {
         let here =
             Precision::onednn_ones_here("onednn_layers_agree_with_f32_within_their_rounding");
         let g = ConvGeometry::HALVING;
-        // (N, IC, OC, H, W): a small odd one and one whose products oneDNN blocks.
-        for (i, (n, ic, oc, h, w)) in [(2, 3, 5, 7, 9), (4, 16, 32, 16, 16)]
-            .into_iter()
-            .enumerate()
-        {
+        // (N, IC, OC, H, W): a small odd one, one whose products oneDNN blocks, and two with a
+        // one-channel image (the convolution's input, as the encoder's first layer; the transposed
+        // one's output, as the decoder's last), whose slow passes f32-onednn leaves to the gemm.
+        let shapes = [
+            (2, 3, 5, 7, 9),
+            (4, 16, 32, 16, 16),
+            (3, 1, 32, 16, 12),
+            (3, 32, 1, 8, 6),
+        ];
+        for (i, (n, ic, oc, h, w)) in shapes.into_iter().enumerate() {
             let seed = 10 * i as u64;
             let x = Var::from_tensor(&rand(&[ic, n, h, w], seed)).unwrap();
             let conv_w = Var::from_tensor(&rand(&[oc, ic, 4, 4], seed + 1)).unwrap();
@@ -1046,6 +1076,14 @@ mod tests {
                         let rounded = *what != "grad bias" || name == "deconv";
                         if precision == Precision::Bf16 && rounded {
                             assert!(rel > 0.0, "{case:?}: bf16 gave f32's result exactly");
+                        }
+                        // Those passes are the built-in gemm's own arithmetic, to the bit.
+                        let built_in = match name {
+                            "conv" => ic <= 2 && *what == "grad weight",
+                            _ => oc <= 2 && (*what == "grad weight" || *what == "output"),
+                        };
+                        if precision == Precision::F32Onednn && built_in {
+                            assert_eq!(rel, 0.0, "{case:?}: not the built-in gemm's result");
                         }
                     }
                 }
