@@ -850,7 +850,9 @@ impl LayerKernel for ConvTransposeKernel {
         let shape = self.onednn_shape();
         let (rows, pixels) = self.unfold.cols_shape();
         // The image of the adjoint convolution is this layer's output, its output this input.
-        let gcols = || self.unfold.im2col(gy);
+        // im2col(gy) at most once, for whichever built-in passes run.
+        let unfolded = std::cell::OnceCell::new();
+        let gcols = || unfolded.get_or_init(|| self.unfold.im2col(gy)).as_slice();
         let gw = match shape.filter(|s| !few_image_channels(s)) {
             Some(shape) => from_f32(onednn::conv_backward_weights(
                 shape,
@@ -859,7 +861,7 @@ impl LayerKernel for ConvTransposeKernel {
             )?),
             None => gemm(
                 Operand::row_major(x, pixels),
-                Operand::transposed(&gcols(), pixels),
+                Operand::transposed(gcols(), pixels),
                 (self.in_channels, rows, pixels),
             ),
         };
@@ -872,7 +874,7 @@ impl LayerKernel for ConvTransposeKernel {
             )?)),
             (true, None) => Some(gemm(
                 Operand::row_major(weight, rows),
-                Operand::row_major(&gcols(), pixels),
+                Operand::row_major(gcols(), pixels),
                 (self.in_channels, pixels, rows),
             )),
         };
