@@ -705,7 +705,7 @@ fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
 
 /// Whether a oneDNN f32 convolution has an image of at most two channels: its weight gradient,
 /// and the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s on an AVX2 EPYC
-/// against 50–70 for the other layers' (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
+/// against 32–69 for the other passes (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
 /// --precision f32-onednn`), so those passes take the built-in gemm, which does them faster. bf16
 /// keeps oneDNN's (not measured on a CPU with bf16 instructions).
 fn few_image_channels(shape: &onednn::ConvShape) -> bool {
