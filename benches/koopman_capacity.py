@@ -33,6 +33,8 @@ horizons: what has been tried").
 
     python benches/koopman_capacity.py DATA_DIR edmd --latent 67,147,403
     python benches/koopman_capacity.py DATA_DIR deep --latent 32,64 --steps 6000
+    python benches/koopman_capacity.py DATA_DIR deep --latent 32 --steps 36000 --score-every 4000 \
+        --save RUN.pt      # scored on the way; stopped, the same command resumes it
     python benches/koopman_capacity.py MOUNTAINCAR_DATA edmd --latent 147 --control-scale 0
     python benches/koopman_capacity.py CARTPOLE_DATA dmdc --start-noise 0,0.01,0.1,1 \
         --noise-shape 0.0032,0.047,0.0065,0.085
@@ -275,7 +277,11 @@ def supervised_encoder(train_t, test_t, steps, seed, threads, batch=64):
     return np.median(np.abs(est - test_t["states"][test_pairs + 1]), 0)
 
 
-def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, batch=128, scored=24):
+def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, batch=128, scored=24,
+         score_every=0, save=None):
+    """Trains the state model; with `score_every`, scores the test windows every so many steps (a
+    line each on stdout); with `save`, keeps a checkpoint there at each score and resumes from it
+    (same latent size and `--steps`: the rate drops at two thirds of them)."""
     import torch
     import torch.nn as nn
 
@@ -305,9 +311,35 @@ def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, ba
             zs.append(z)
         return torch.stack(zs, 1)
 
+    def predict(_, s0, u):
+        with torch.no_grad():
+            z = enc(torch.tensor(scale(s0[None]), dtype=torch.float32))
+            Z = roll(z, torch.tensor(u[None], dtype=torch.float32))
+            return dec(Z)[0, :, 0].numpy() * scale.half[0] + scale.mid[0]
+
+    def rho():
+        return max(abs(np.linalg.eigvals(A.detach().numpy())))
+
+    first = 0
+    if save and os.path.exists(save):
+        ck = torch.load(save, weights_only=False)
+        if ck["latent"] != latent or ck["steps"] != steps:
+            sys.exit(f"{save} is of L={ck['latent']}, --steps {ck['steps']}: not this run")
+        enc.load_state_dict(ck["enc"])
+        dec.load_state_dict(ck["dec"])
+        with torch.no_grad():
+            A.copy_(ck["A"])
+            B.copy_(ck["B"])
+        opt.load_state_dict(ck["opt"])
+        first = ck["step"]
+        # a resumed run draws other windows than an unbroken one would; its figures are its own
+        rng = np.random.default_rng([seed, first])
+        torch.manual_seed(seed + first)
+        print(f"  resumed {save} at step {first}", file=sys.stderr, flush=True)
+
     t0 = time.time()
-    for step in range(steps):
-        if step == 2 * steps // 3:
+    for step in range(first, steps):
+        if step >= 2 * steps // 3:
             for g in opt.param_groups:
                 g["lr"] = 3e-4
         j = torch.tensor(rng.choice(starts, batch))
@@ -321,14 +353,18 @@ def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, ba
         opt.step()
         if step % 1000 == 0:
             print(f"  step {step} loss {loss.item():.2e} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+        done = step + 1
+        if score_every and done % score_every == 0 and done < steps:
+            shares = score(predict, windows, centroid)
+            print(f"deep L={latent} step {done}: within 3 px @{'/'.join(map(str, HORIZONS))}: "
+                  + " / ".join(f"{s:.2f}" for s in shares) + f"  (max |λ| {rho():.4f})", flush=True)
+        if save and (done == steps or (score_every and done % score_every == 0)):
+            state = {"latent": latent, "steps": steps, "step": done, "enc": enc.state_dict(),
+                     "dec": dec.state_dict(), "A": A.detach(), "B": B.detach(), "opt": opt.state_dict()}
+            torch.save(state, save + ".tmp")
+            os.replace(save + ".tmp", save)  # a run stopped mid-write keeps its last checkpoint
 
-    def predict(_, s0, u):
-        with torch.no_grad():
-            z = enc(torch.tensor(scale(s0[None]), dtype=torch.float32))
-            Z = roll(z, torch.tensor(u[None], dtype=torch.float32))
-            return dec(Z)[0, :, 0].numpy() * scale.half[0] + scale.mid[0]
-
-    return score(predict, windows, centroid), latent, max(abs(np.linalg.eigvals(A.detach().numpy())))
+    return score(predict, windows, centroid), latent, rho()
 
 
 def main():
@@ -368,7 +404,15 @@ def main():
         "read-out: run `cknet readout` first)",
     )
     p.add_argument("--threads", type=int, default=2, help="deep and encoder: torch threads")
+    p.add_argument("--score-every", type=int, default=0, help="deep only: score the test windows every so many steps")
+    p.add_argument(
+        "--save",
+        metavar="FILE",
+        help="deep only (one --latent): keep a checkpoint in FILE at every score and at the end, and resume from it",
+    )
     a = p.parse_args()
+    if a.save and "," in a.latent:
+        p.error("--save keeps one run: give one --latent")
     if a.scored < 11:
         p.error("--scored must be at least 11 (the first 11 steps are always scored)")
     train_t = read_safetensors(os.path.join(a.data, "train.safetensors"))[0]
@@ -414,7 +458,8 @@ def main():
             name = f"edmd {a.dictionary}" + (" bilinear" if a.bilinear else "")
         else:
             shares, size, rho = deep(
-                train, windows, centroid, size, a.steps, a.seed, a.threads, batch=a.windows, scored=a.scored
+                train, windows, centroid, size, a.steps, a.seed, a.threads, batch=a.windows, scored=a.scored,
+                score_every=a.score_every, save=a.save,
             )
             name = f"deep ({a.steps} steps of {a.windows}×{a.scored}, seed {a.seed})"
         print(

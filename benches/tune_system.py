@@ -7,6 +7,12 @@ step rolls train windows open loop under their recorded controls and scores them
 
   latent    (default) the mean ‖ẑ_k − φ(x_k)‖² over every step k of every window (`--every`: one
             window start in so many), full batch: the long prediction's latent term at all steps.
+  --head W  W times the miss share d² / (d² + 9) of the object's position read from the rolled
+            latent by a small MLP (fitted once, `--head-fit` steps, on the encoded latents against
+            the true frames' centroids as `cknet eval` finds them, then fixed) at every step of
+            `--head-windows` windows per step: a position error at all 120 steps without decoding
+            a frame, as `koopman_capacity.py deep` scores the decoded state (`--latent W` adds the
+            latent term at every step besides).
   --image N N windows per step, `--scored` steps each (one from each equal stretch of the horizon,
             plus the steps in `--always`), decoded by the fixed decoder and compared with the true
             frame: pixel MSE (times `--pixel`, default 1), plus
@@ -111,6 +117,46 @@ def long_episodes(nets, path, min_frames):
     return out, frames
 
 
+def hard_centroids(frames):
+    """(row, col) of every frame's pixels darker than 0.5 (src/analysis/object.rs), NaN where none."""
+    out = np.full((len(frames), 2), np.nan, dtype=np.float32)
+    h, w = frames.shape[1:]
+    rows, cols = np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64)
+    for i in range(0, len(frames), 4096):
+        dark = frames[i : i + 4096] < 128  # u8 gray: x = v / 255 < 0.5
+        n = dark.sum((1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[i : i + 4096, 0] = (dark.sum(2) @ rows) / n
+            out[i : i + 4096, 1] = (dark.sum(1) @ cols) / n
+    return out
+
+
+def fit_head(z, c, steps, seed=0):
+    """A small MLP z -> (row, col) / 64 fitted to the rows where c is known (Adam, minibatches of
+    512), fixed afterwards; a linear or quadratic least-squares head of stage 7's latents misses the
+    car by a median 2.6 / 0.64 px, this one by about 0.3 px."""
+    ok = ~torch.isnan(c).any(1)
+    z, c = z[ok], c[ok]
+    mu, sd = z.mean(0), z.std(0)
+    g = torch.Generator().manual_seed(seed)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(z.shape[1], 128), torch.nn.ELU(), torch.nn.Linear(128, 128), torch.nn.ELU(), torch.nn.Linear(128, 2)
+    )
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    for step in range(steps):
+        if step == 2 * steps // 3:
+            for group in opt.param_groups:
+                group["lr"] = 3e-4
+        j = torch.randint(len(z), (512,), generator=g)
+        loss = ((net((z[j] - mu) / sd) - c[j] / 64) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    for q in net.parameters():
+        q.requires_grad_(False)
+    return lambda x: net((x - mu) / sd) * 64
+
+
 def windows(eps, every, horizon):
     """Start latents [W, L], controls [W, h], target latents [W, h, L] and (row of the start
     episode's first frame, start) per window. Control u[t + 1] moves pair t to pair t + 1."""
@@ -139,6 +185,9 @@ def main():
     p.add_argument("--always", default="", help="steps scored in every window besides, e.g. 5,10")
     p.add_argument("--pixel", type=float, default=1.0, help="weight of the decoded loss's pixel MSE")
     p.add_argument("--latent", type=float, default=0.0, help="weight of the decoded loss's latent term (every step of its windows)")
+    p.add_argument("--head", type=float, default=0.0, help="weight of the position-head term (every step of its windows)")
+    p.add_argument("--head-fit", type=int, default=6000, help="Adam steps fitting the position head")
+    p.add_argument("--head-windows", type=int, default=512, help="windows per step of the position-head term")
     p.add_argument("--centroid", type=float, default=0.0)
     p.add_argument("--robust", action="store_true", help="the centroid term as a smooth share of misses")
     p.add_argument("--mass", type=float, default=0.0)
@@ -156,9 +205,24 @@ def main():
         train, val = (long_episodes(nets, os.path.join(a.data, f"{s}.safetensors"), H + 2)[0] for s in ("train", "val"))
         if a.cache:
             torch.save((train, val), a.cache)
-    frames = read_safetensors(os.path.join(a.data, "train.safetensors"))[0]["frames"] if a.image else None
+    frames = read_safetensors(os.path.join(a.data, "train.safetensors"))[0]["frames"] if a.image or a.head else None
     tr, va = windows(train, a.every, H), windows(val, 40, H)
     print(f"{len(tr[3])} train / {len(va[3])} val windows, encoded in {time.time() - t0:.0f} s", flush=True)
+    if a.head:
+        cent = torch.tensor(hard_centroids(frames))
+        # pair t of an episode starting at row `first` ends on frame first + t + 1
+        z_all = torch.cat([z for z, _, _ in train])
+        c_all = torch.cat([cent[first + 1 : first + 1 + len(z)] for z, _, first in train])
+        val_z = torch.cat([z for z, _, _ in val])
+        val_frames = read_safetensors(os.path.join(a.data, "val.safetensors"))[0]["frames"]
+        val_c = torch.cat([torch.tensor(hard_centroids(val_frames[first + 1 : first + 1 + len(z)])) for z, _, first in val])
+        head = fit_head(z_all, c_all, a.head_fit)
+        with torch.no_grad():
+            miss = (head(val_z) - val_c).norm(dim=1)
+        print(f"position head on the val split's encoded latents: median |error| {miss.nanmedian().item():.3f} px, "
+              f"p90 {miss.nanquantile(0.9).item():.3f} px ({time.time() - t0:.0f} s)", flush=True)
+        # the true centroid after step k of each window: frame first + t + k + 1
+        head_truth = torch.stack([cent[first + t + 2 : first + t + 2 + H] for first, t in tr[3]])
 
     A = torch.nn.Parameter(nets.A.clone())
     B = torch.nn.Parameter(nets.B.clone())
@@ -205,6 +269,14 @@ def main():
             if a.mass:
                 mp, mt = (1 - img[:, 0]).clamp(min=0).sum((1, 2)), (1 - truth[:, 0]).sum((1, 2))
                 loss = loss + a.mass * (torch.log((mp + 1) / (mt + 1)) ** 2).mean()
+        elif a.head:
+            j = torch.tensor(rng.choice(len(tr[3]), a.head_windows))
+            z = roll(tr[0][j], tr[1][j])
+            d2 = ((head(z) - head_truth[j]) ** 2).sum(2)
+            ok = ~torch.isnan(d2)
+            loss = a.head * (d2[ok] / (d2[ok] + MISS_RADIUS_PX**2)).mean()
+            if a.latent:
+                loss = loss + a.latent * ((z - tr[2][j]) ** 2).mean()
         else:
             loss = latent_errors(tr).mean()
         opt.zero_grad()
