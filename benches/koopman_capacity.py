@@ -101,14 +101,39 @@ def test_windows(eps, horizon=120):
     ]
 
 
-def score(predict_positions, windows, centroid):
-    """Share of windows whose predicted object is within 3 px of the true one, at each horizon."""
-    hits = np.zeros(len(HORIZONS))
+def hits(predict_positions, windows, centroid):
+    """[windows, horizons]: whether each window's predicted object is within 3 px of the true one."""
+    out = np.zeros((len(windows), len(HORIZONS)), dtype=bool)
     for i, (s0, u, xs) in enumerate(windows):
         xp = predict_positions(i, s0, u)  # [horizon + 1], index 0 the start
         for j, k in enumerate(HORIZONS):
-            hits[j] += np.linalg.norm(centroid(xp[k]) - centroid(xs[k])) <= 3.0
-    return hits / len(windows)
+            out[i, j] = np.linalg.norm(centroid(xp[k]) - centroid(xs[k])) <= 3.0
+    return out
+
+
+def score(predict_positions, windows, centroid):
+    """Share of windows whose predicted object is within 3 px of the true one, at each horizon."""
+    return hits(predict_positions, windows, centroid).mean(0)
+
+
+def wall_reached(windows):
+    """MountainCar: [windows, horizons], whether the car has reached the left wall (x = -1.2, where
+    the simulator stops it dead: not a linear event) by each horizon, re-simulated from the window's
+    start under its controls."""
+    out = np.zeros((len(windows), len(HORIZONS)), dtype=bool)
+    for i, (s0, u, _) in enumerate(windows):
+        s, first = s0, None
+        for k in range(max(HORIZONS)):
+            s = mountaincar_step(s, u[k])
+            if first is None and s[0] <= -1.2:
+                first = k + 1
+        out[i] = [first is not None and first <= h for h in HORIZONS]
+    return out
+
+
+def off_wall(hit, walls):
+    """The share within 3 px at each horizon among the windows whose car has not reached the wall."""
+    return " / ".join(f"{hit[~walls[:, j], j].mean():.2f}" for j in range(len(HORIZONS)))
 
 
 def mountaincar_step(s, u):
@@ -278,7 +303,7 @@ def supervised_encoder(train_t, test_t, steps, seed, threads, batch=64):
 
 
 def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, batch=128, scored=24,
-         score_every=0, save=None):
+         score_every=0, save=None, walls=None, score_only=False):
     """Trains the state model; with `score_every`, scores the test windows every so many steps (a
     line each on stdout); with `save`, keeps a checkpoint there at each score and resumes from it
     (same latent size and `--steps`: the rate drops at two thirds of them)."""
@@ -337,6 +362,11 @@ def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, ba
         torch.manual_seed(seed + first)
         print(f"  resumed {save} at step {first}", file=sys.stderr, flush=True)
 
+    at = first  # the step the model is at
+    if score_only:
+        if not (save and os.path.exists(save)):
+            sys.exit("--score-only scores the checkpoint in --save: there is none")
+        first = steps
     t0 = time.time()
     for step in range(first, steps):
         if step >= 2 * steps // 3:
@@ -353,18 +383,22 @@ def deep(train, windows, centroid, latent, steps, seed, threads, horizon=120, ba
         opt.step()
         if step % 1000 == 0:
             print(f"  step {step} loss {loss.item():.2e} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-        done = step + 1
+        done = at = step + 1
         if score_every and done % score_every == 0 and done < steps:
-            shares = score(predict, windows, centroid)
+            hit = hits(predict, windows, centroid)
             print(f"deep L={latent} step {done}: within 3 px @{'/'.join(map(str, HORIZONS))}: "
-                  + " / ".join(f"{s:.2f}" for s in shares) + f"  (max |λ| {rho():.4f})", flush=True)
+                  + " / ".join(f"{s:.2f}" for s in hit.mean(0)) + f"  (max |λ| {rho():.4f})"
+                  + (f"; off the wall {off_wall(hit, walls)}" if walls is not None else ""), flush=True)
         if save and (done == steps or (score_every and done % score_every == 0)):
             state = {"latent": latent, "steps": steps, "step": done, "enc": enc.state_dict(),
                      "dec": dec.state_dict(), "A": A.detach(), "B": B.detach(), "opt": opt.state_dict()}
             torch.save(state, save + ".tmp")
             os.replace(save + ".tmp", save)  # a run stopped mid-write keeps its last checkpoint
 
-    return score(predict, windows, centroid), latent, rho()
+    hit = hits(predict, windows, centroid)
+    if walls is not None:
+        print(f"deep L={latent} step {at}: off the wall {off_wall(hit, walls)}", flush=True)
+    return hit.mean(0), latent, rho()
 
 
 def main():
@@ -405,6 +439,7 @@ def main():
     )
     p.add_argument("--threads", type=int, default=2, help="deep and encoder: torch threads")
     p.add_argument("--score-every", type=int, default=0, help="deep only: score the test windows every so many steps")
+    p.add_argument("--score-only", action="store_true", help="deep only: score the checkpoint in --save, do not train")
     p.add_argument(
         "--save",
         metavar="FILE",
@@ -424,6 +459,11 @@ def main():
         train, test = rescaled(train, a.control_scale), rescaled(test, a.control_scale, length=122)
     windows = test_windows(test)
     centroid = centroid_map(train_t)
+    walls = None
+    if train_t["states"].shape[1] == 2 and a.control_scale is None:
+        walls = wall_reached(windows)
+        print("MountainCar test windows whose car reaches the left wall by @" + "/".join(map(str, HORIZONS)) + ": "
+              + " / ".join(f"{w:.3f}" for w in walls.mean(0)), flush=True)
     if a.model == "encoder":
         errors = supervised_encoder(train_t, test_t, a.steps, a.seed, a.threads)
         print(f"supervised encoder ({a.steps} steps): median |state error| on the test pairs "
@@ -459,9 +499,11 @@ def main():
         else:
             shares, size, rho = deep(
                 train, windows, centroid, size, a.steps, a.seed, a.threads, batch=a.windows, scored=a.scored,
-                score_every=a.score_every, save=a.save,
+                score_every=a.score_every, save=a.save, walls=walls, score_only=a.score_only,
             )
             name = f"deep ({a.steps} steps of {a.windows}×{a.scored}, seed {a.seed})"
+            if a.score_only:
+                name = "deep (the checkpoint)"
         print(
             f"{name:28s} L={size:4d}  within 3 px @{'/'.join(map(str, HORIZONS))}: "
             + " / ".join(f"{s:.2f}" for s in shares)
