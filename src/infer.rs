@@ -9,10 +9,11 @@
 use crate::analysis::{self, Readout, SystemFacts};
 use crate::checkpoint::{self, Checkpoint, Provenance};
 use crate::config::Config;
-use crate::model::koopman::{Condensed, LatentSystem};
+use crate::model::koopman::{Condensed, CondensedGains, LatentSystem};
 use crate::model::Cknet;
 use candle_core::{Device, Tensor};
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 /// Latents decoded per candle call; the stop closure is asked between chunks.
 const DECODE_CHUNK: usize = 64;
@@ -55,6 +56,82 @@ pub struct Inference {
     pub facts: SystemFacts,
     /// The task read-out `y = C z + d`, if the checkpoint has one.
     pub readout: Option<Readout>,
+    /// The condensed forms' gains of the horizons asked for lately ([`Self::condensed`]).
+    gains: GainsCache,
+}
+
+/// Condensed gains per horizon and output, the most recently used first: a controller asks for
+/// the same horizon call after call, and building them was most of such a call's compute (about
+/// 0.1 ms of a 64-candidate h = 120 `LATENT_SELECTION_LAST` Predict). Bounded in entries and bytes,
+/// so that a client cycling through horizons costs at most what rebuilding did before.
+#[derive(Default)]
+struct GainsCache {
+    entries: Mutex<Vec<CachedGains>>,
+}
+
+struct CachedGains {
+    horizon: usize,
+    /// `C` then `d` as the gains were built with (a changed read-out is a miss), or `None`.
+    output: Option<Vec<f32>>,
+    gains: Arc<CondensedGains>,
+}
+
+/// Horizons kept at once.
+const GAINS_CACHE_ENTRIES: usize = 8;
+/// Bytes the kept gains may hold together (h = 1000 with a two-output read-out takes about 8 MiB).
+const GAINS_CACHE_BYTES: usize = 32 << 20;
+
+impl GainsCache {
+    fn get_or_build(
+        &self,
+        horizon: usize,
+        output: Option<(&[f32], &[f32])>,
+        build: impl FnOnce() -> CondensedGains,
+    ) -> Arc<CondensedGains> {
+        let key = output.map(|(c, d)| [c, d].concat());
+        let lock = || self.entries.lock().unwrap_or_else(|e| e.into_inner());
+        {
+            let mut entries = lock();
+            if let Some(i) = entries
+                .iter()
+                .position(|e| e.horizon == horizon && e.output == key)
+            {
+                let hit = entries.remove(i);
+                let gains = hit.gains.clone();
+                entries.insert(0, hit);
+                return gains;
+            }
+        }
+        // Built outside the lock: two calls missing at once both build, neither waits.
+        let gains = Arc::new(build());
+        if gains.bytes() <= GAINS_CACHE_BYTES {
+            let mut entries = lock();
+            entries.insert(
+                0,
+                CachedGains {
+                    horizon,
+                    output: key,
+                    gains: gains.clone(),
+                },
+            );
+            let mut total = 0;
+            let keep = entries
+                .iter()
+                .take(GAINS_CACHE_ENTRIES)
+                .take_while(|e| {
+                    total += e.gains.bytes();
+                    total <= GAINS_CACHE_BYTES
+                })
+                .count();
+            entries.truncate(keep);
+        }
+        gains
+    }
+
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.entries.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
 }
 
 impl Inference {
@@ -78,6 +155,7 @@ impl Inference {
             system,
             facts,
             readout: ckpt.readout,
+            gains: GainsCache::default(),
         })
     }
 
@@ -192,7 +270,10 @@ impl Inference {
             .filter(|_| readouts)
             .map(|r| (narrow(&r.c), narrow(&r.d)));
         let output = output.as_ref().map(|(c, d)| (c.as_slice(), d.as_slice()));
-        Ok(Condensed::new(&self.system, z0, horizon, output))
+        let gains = self.gains.get_or_build(horizon, output, || {
+            CondensedGains::new(&self.system, horizon, output)
+        });
+        Ok(gains.start(z0))
     }
 
     /// A start `[L]`, or a shape error.
@@ -225,6 +306,58 @@ mod tests {
 
     fn tiny() -> Inference {
         Inference::from_checkpoint(Checkpoint::fresh(Preset::Tiny.config(), 3).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn condensed_gains_are_kept_per_horizon_and_read_out() {
+        let mut inf = tiny();
+        let (l, n, k, h) = (inf.latent(), inf.controls(), 3, 7);
+        let start = |s: f32| {
+            (0..l)
+                .map(|i| s * (i as f32 * 0.7).cos())
+                .collect::<Vec<f32>>()
+        };
+        let u: Vec<f32> = (0..k * h * n).map(|i| (i as f32 * 0.37).sin()).collect();
+        for (i, z0) in [start(0.1), start(-0.2)].iter().enumerate() {
+            let fresh = Condensed::new(&inf.system, z0, h, None).last(&u, k);
+            assert_eq!(
+                inf.condensed(z0, h, false).unwrap().last(&u, k),
+                fresh,
+                "start {i}"
+            );
+            assert_eq!(inf.gains.len(), 1, "one horizon, one entry");
+        }
+        for horizon in 1..=GAINS_CACHE_ENTRIES + 3 {
+            inf.condensed(&start(0.1), horizon, false).unwrap();
+        }
+        assert_eq!(inf.gains.len(), GAINS_CACHE_ENTRIES);
+        // With a read-out the outputs are those of a form built for it; another read-out is another
+        // entry, not the first one's outputs.
+        let m = 2;
+        let readout = |scale: f64| Readout {
+            names: vec!["a".into(), "b".into()],
+            latent: l,
+            c: (0..m * l).map(|i| scale * (i as f64 * 0.3).sin()).collect(),
+            d: vec![0.5, -1.0],
+            r2: vec![1.0; m],
+            samples: 1,
+            fitted_on: "test".into(),
+        };
+        let z0 = start(0.1);
+        for scale in [1.0, -2.0] {
+            inf.readout = Some(readout(scale));
+            let r = inf.readout.as_ref().unwrap();
+            let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let (c, d) = (narrow(&r.c), narrow(&r.d));
+            let fresh = Condensed::new(&inf.system, &z0, h, Some((&c, &d)));
+            let got = inf.condensed(&z0, h, true).unwrap();
+            assert_eq!(
+                got.outputs(&u, k),
+                fresh.outputs(&u, k),
+                "read-out x{scale}"
+            );
+            assert_eq!(got.last(&u, k), fresh.last(&u, k));
+        }
     }
 
     #[test]

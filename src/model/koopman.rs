@@ -2,6 +2,7 @@
 //! daemon's latent-only predictions, where candle's per-op overhead would dominate.
 
 use candle_core::{Result, Tensor};
+use std::sync::Arc;
 
 /// `z_{i+1} = A z_i + B u_i` for a batch of row vectors: `z0` `[N, L]`, `controls` `[N, h, n]`
 /// → `[N, h + 1, L]`. The control term `u B^T` is one matmul for all steps.
@@ -70,54 +71,48 @@ fn add_control_terms(
 
 /// MPC's condensed form of h steps from one start `z0`: `z_h = A^h z0 + Σ_i A^(h-1-i) B u_i` and,
 /// given an output `y = C z + d`, `y_i = C A^i z0 + d + Σ_(j<i) C A^(i-1-j) B u_j` (the Markov
-/// parameters `C A^t B`). Built once (2h products of A with a vector, or with B's columns), it maps
-/// any number of candidates' controls `[K, h, n]` to their last states or outputs with one gemm and
-/// no chain of dependent steps: at K = 64, h = 120, L = 32, n = 1, m = 2 about 0.25 M multiply-adds
-/// for the last states and 1.9 M for the outputs, where rolling out takes 8 M. CEM plans reuse one
-/// across their iterations.
+/// parameters `C A^t B`). It maps any number of candidates' controls `[K, h, n]` to their last states
+/// or outputs with one gemm and no chain of dependent steps: at K = 64, h = 120, L = 32, n = 1, m = 2
+/// about 0.25 M multiply-adds for the last states and 1.9 M for the outputs, where rolling out takes
+/// 8 M. Its gains do not depend on the start ([`CondensedGains`]): a daemon keeps them per horizon.
 pub struct Condensed {
-    /// h · n: the controls of a candidate.
-    inner: usize,
+    gains: Arc<CondensedGains>,
     /// `A^h z0`, `[L]`.
     free_last: Vec<f32>,
-    /// Row (i, j), `[h·n, L]`: A^(h-1-i) times B's column j.
-    gains_last: Vec<f32>,
-    /// `(C A^i z0 + d, Toeplitz [h·n, (h + 1)·m])` of the output, when there is one.
-    outputs: Option<(Vec<f32>, Vec<f32>)>,
+    /// `C A^i z0 + d`, `[(h + 1)·m]`, when there is an output.
+    free_out: Option<Vec<f32>>,
 }
 
-impl Condensed {
+/// The start-independent part of [`Condensed`] for one horizon (and output): building it takes 2h
+/// products of A with vectors (about 0.1 ms at h = 120, L = 32 on a 2 GHz core, which was most of a
+/// served 64-candidate `LATENT_SELECTION_LAST` Predict beyond the transport), applying it to a start
+/// one product with `A^h` and, with an output, with the stacked `C A^i`.
+pub struct CondensedGains {
+    l: usize,
+    /// h · n: the controls of a candidate.
+    inner: usize,
+    /// `A^h`, `[L, L]` row-major.
+    power: Vec<f32>,
+    /// Row (i, j), `[h·n, L]`: A^(h-1-i) times B's column j.
+    gains_last: Vec<f32>,
+    outputs: Option<OutputGains>,
+}
+
+struct OutputGains {
+    /// `C A^i` for i = 0..=h stacked, `[(h + 1)·m, L]`.
+    free_rows: Vec<f32>,
+    /// `d` repeated for each step, `[(h + 1)·m]`.
+    offsets: Vec<f32>,
+    /// Toeplitz `[h·n, (h + 1)·m]`: row (js, j) holds `C A^(i-1-js) B_j` at output step i > js.
+    toeplitz: Vec<f32>,
+}
+
+impl CondensedGains {
     /// # Panics
-    /// If `z0` is not `[L]` or the output's `c` is not `[m, L]`.
-    pub fn new(
-        system: &LatentSystem,
-        z0: &[f32],
-        horizon: usize,
-        output: Option<(&[f32], &[f32])>,
-    ) -> Self {
+    /// If the output's `c` is not `[m, L]` or `d` not `[m]`.
+    pub fn new(system: &LatentSystem, horizon: usize, output: Option<(&[f32], &[f32])>) -> Self {
         let (l, n) = (system.l, system.n);
-        assert_eq!(z0.len(), l, "z0 must be [L]");
-        let apply = |c: &[f32], d: Option<&[f32]>, z: &[f32]| -> Vec<f32> {
-            c.chunks_exact(l)
-                .enumerate()
-                .map(|(i, row)| {
-                    let y: f32 = row.iter().zip(z).map(|(a, b)| a * b).sum();
-                    y + d.map_or(0.0, |d| d[i])
-                })
-                .collect()
-        };
         let steps = horizon + 1;
-        // The unforced response z_i = A^i z0 (and its outputs), i = 0..=h.
-        let mut free_out = Vec::new();
-        let mut z = z0.to_vec();
-        for i in 0..steps {
-            if let Some((c, d)) = output {
-                free_out.extend(apply(c, Some(d), &z));
-            }
-            if i < horizon {
-                z = system.times_a(&z);
-            }
-        }
         // A^t times B's columns, t = 0..h-1: the gains of the last state and the Markov parameters.
         let mut columns = system.b_columns();
         let mut powers = Vec::with_capacity(horizon);
@@ -136,28 +131,143 @@ impl Condensed {
         let outputs = output.map(|(c, d)| {
             let m = d.len();
             assert_eq!(c.len(), m * l, "C must be [m, L]");
+            let apply = |w: &[f32]| -> Vec<f32> {
+                c.chunks_exact(l)
+                    .map(|row| row.iter().zip(w).map(|(a, b)| a * b).sum::<f32>())
+                    .collect()
+            };
             let markov: Vec<Vec<Vec<f32>>> = powers
                 .iter()
-                .map(|ws| ws.iter().map(|w| apply(c, None, w)).collect())
+                .map(|ws| ws.iter().map(|w| apply(w)).collect())
                 .collect();
-            // Row (js, j): u_js[j] reaches output step i > js through C A^(i-1-js) B.
-            let mut gains = vec![0f32; horizon * n * steps * m];
+            let mut toeplitz = vec![0f32; horizon * n * steps * m];
             for js in 0..horizon {
                 for j in 0..n {
-                    let row = &mut gains[(js * n + j) * steps * m..][..steps * m];
+                    let row = &mut toeplitz[(js * n + j) * steps * m..][..steps * m];
                     for i in js + 1..steps {
                         row[i * m..][..m].copy_from_slice(&markov[i - 1 - js][j]);
                     }
                 }
             }
-            (free_out, gains)
+            // C A^i by rows, r_(i+1) = r_i A, in f64 as the power below.
+            let a = system.a.iter().map(|&v| v as f64).collect::<Vec<f64>>();
+            let mut rows: Vec<f64> = c.iter().map(|&v| v as f64).collect();
+            let mut free_rows = Vec::with_capacity(steps * m * l);
+            for i in 0..steps {
+                free_rows.extend(rows.iter().map(|&v| v as f32));
+                if i < horizon {
+                    rows = rows
+                        .chunks_exact(l)
+                        .flat_map(|r| row_times(r, &a, l))
+                        .collect();
+                }
+            }
+            OutputGains {
+                free_rows,
+                offsets: d.iter().copied().cycle().take(steps * m).collect(),
+                toeplitz,
+            }
         });
         Self {
+            l,
             inner: horizon * n,
-            free_last: z,
+            power: matrix_power(&system.a, l, horizon),
             gains_last,
             outputs,
         }
+    }
+
+    /// The condensed form from the start `z0`.
+    ///
+    /// # Panics
+    /// If `z0` is not `[L]`.
+    pub fn start(self: &Arc<Self>, z0: &[f32]) -> Condensed {
+        assert_eq!(z0.len(), self.l, "z0 must be [L]");
+        let times = |m: &[f32]| -> Vec<f32> {
+            m.chunks_exact(self.l)
+                .map(|row| row.iter().zip(z0).map(|(a, b)| a * b).sum::<f32>())
+                .collect()
+        };
+        Condensed {
+            free_last: times(&self.power),
+            free_out: self.outputs.as_ref().map(|o| {
+                let mut y = times(&o.free_rows);
+                for (y, d) in y.iter_mut().zip(&o.offsets) {
+                    *y += d;
+                }
+                y
+            }),
+            gains: self.clone(),
+        }
+    }
+
+    /// Whether it was built with an output.
+    pub fn has_outputs(&self) -> bool {
+        self.outputs.is_some()
+    }
+
+    /// The bytes it holds (what a cache of them counts).
+    pub fn bytes(&self) -> usize {
+        let outputs = self.outputs.as_ref().map_or(0, |o| {
+            o.free_rows.len() + o.offsets.len() + o.toeplitz.len()
+        });
+        4 * (self.power.len() + self.gains_last.len() + outputs)
+    }
+}
+
+/// `r A` for a row vector `r` `[L]` and A `[L, L]` row-major: a sum of A's rows.
+fn row_times(r: &[f64], a: &[f64], l: usize) -> Vec<f64> {
+    let mut y = vec![0f64; l];
+    for (j, &rj) in r.iter().enumerate() {
+        for (yi, aj) in y.iter_mut().zip(&a[j * l..(j + 1) * l]) {
+            *yi += rj * aj;
+        }
+    }
+    y
+}
+
+/// `A^h` (`[L, L]` row-major) by repeated squaring in f64, rounded to f32 once.
+fn matrix_power(a: &[f32], l: usize, h: usize) -> Vec<f32> {
+    let product = |x: &[f64], y: &[f64]| -> Vec<f64> {
+        let mut out = vec![0f64; l * l];
+        for (row, x_row) in out.chunks_exact_mut(l).zip(x.chunks_exact(l)) {
+            for (&xk, y_row) in x_row.iter().zip(y.chunks_exact(l)) {
+                for (o, yj) in row.iter_mut().zip(y_row) {
+                    *o += xk * yj;
+                }
+            }
+        }
+        out
+    };
+    let mut result: Vec<f64> = (0..l * l)
+        .map(|i| if i / l == i % l { 1.0 } else { 0.0 })
+        .collect();
+    let mut base: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+    let mut e = h;
+    while e > 0 {
+        if e & 1 == 1 {
+            result = product(&result, &base);
+        }
+        e >>= 1;
+        if e > 0 {
+            base = product(&base, &base);
+        }
+    }
+    result.into_iter().map(|v| v as f32).collect()
+}
+
+impl Condensed {
+    /// Built from scratch for one start (a caller with many starts keeps the [`CondensedGains`]).
+    ///
+    /// # Panics
+    /// If `z0` is not `[L]` or the output's `c` is not `[m, L]`.
+    pub fn new(
+        system: &LatentSystem,
+        z0: &[f32],
+        horizon: usize,
+        output: Option<(&[f32], &[f32])>,
+    ) -> Self {
+        Arc::new(CondensedGains::new(system, horizon, output)).start(z0)
     }
 
     /// The last states `[K, L]` of `candidates` control sequences `[K, h, n]`.
@@ -165,7 +275,12 @@ impl Condensed {
     /// # Panics
     /// If `controls` is not `[K, h, n]`.
     pub fn last(&self, controls: &[f32], candidates: usize) -> Vec<f32> {
-        self.apply(&self.free_last, &self.gains_last, controls, candidates)
+        self.apply(
+            &self.free_last,
+            &self.gains.gains_last,
+            controls,
+            candidates,
+        )
     }
 
     /// The outputs `[K, h + 1, m]`, or `None` if built without an output.
@@ -173,14 +288,16 @@ impl Condensed {
     /// # Panics
     /// If `controls` is not `[K, h, n]`.
     pub fn outputs(&self, controls: &[f32], candidates: usize) -> Option<Vec<f32>> {
-        let (free, gains) = self.outputs.as_ref()?;
+        let free = self.free_out.as_ref()?;
+        let gains = &self.gains.outputs.as_ref()?.toeplitz;
         Some(self.apply(free, gains, controls, candidates))
     }
 
     fn apply(&self, free: &[f32], gains: &[f32], controls: &[f32], k: usize) -> Vec<f32> {
-        assert_eq!(controls.len(), k * self.inner, "controls must be [K, h, n]");
+        let inner = self.gains.inner;
+        assert_eq!(controls.len(), k * inner, "controls must be [K, h, n]");
         let mut out: Vec<f32> = free.iter().copied().cycle().take(k * free.len()).collect();
-        add_control_terms(controls, gains, &mut out, k, self.inner, free.len());
+        add_control_terms(controls, gains, &mut out, k, inner, free.len());
         out
     }
 }
