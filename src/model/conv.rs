@@ -953,17 +953,13 @@ mod tests {
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
 
+    fn max_abs(t: &Tensor) -> f32 {
+        let max = t.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        max.to_scalar::<f32>().unwrap()
+    }
+
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap();
-        let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-        diff.to_scalar::<f32>().unwrap() / scale.to_scalar::<f32>().unwrap().max(1e-12)
+        max_abs(&(a - b).unwrap()) / max_abs(b).max(1e-12)
     }
 
     #[test]
@@ -1008,7 +1004,7 @@ mod tests {
         precision: Precision,
     ) -> Vec<Tensor> {
         let y = forward(x.as_tensor(), precision);
-        let probe = rand(y.dims(), 77);
+        let probe = gradient_probe(&y);
         let grads = (&y * &probe)
             .unwrap()
             .sum_all()
@@ -1020,11 +1016,34 @@ mod tests {
         out
     }
 
+    /// The random functional's weights on a layer's output.
+    fn gradient_probe(y: &Tensor) -> Tensor {
+        rand(y.dims(), 77)
+    }
+
+    /// The bias gradient of a channel-major output `[oc, n, h, w]` is a sum over n·h·w terms of
+    /// either sign; its rounding error scales with the terms' magnitudes, not with the sum, which
+    /// cancels (a one-channel output's bias gradient is one such sum). Their largest per-channel
+    /// sum, `|probe ⊙ act'|` with `act'` taken from the exact output `y`.
+    fn bias_gradient_terms(y: &Tensor, activation: Activation) -> f32 {
+        let slope = match activation {
+            Activation::Identity => y.ones_like().unwrap(),
+            Activation::Sigmoid => (y * (1.0 - y).unwrap()).unwrap(),
+            other => panic!("no slope for {other:?} here"),
+        };
+        let terms = (gradient_probe(y) * slope).unwrap().abs().unwrap();
+        let per_channel = terms.flatten_from(1).unwrap().sum(1).unwrap();
+        max_abs(&per_channel)
+    }
+
     #[test]
     fn onednn_layers_agree_with_f32_within_their_rounding() {
         let here =
             Precision::onednn_ones_here("onednn_layers_agree_with_f32_within_their_rounding");
         let g = ConvGeometry::HALVING;
+        // Smooth activations: a ReLU's gradient flips where rounding moves an output across 0.
+        const CONV_ACTIVATION: Activation = Activation::Identity;
+        const DECONV_ACTIVATION: Activation = Activation::Sigmoid;
         // (N, IC, OC, H, W): a small odd one, one whose products oneDNN blocks, and two with a
         // one-channel image (the convolution's input, as the encoder's first layer; the transposed
         // one's output, as the decoder's last), whose slow passes f32-onednn leaves to the gemm.
@@ -1044,8 +1063,7 @@ mod tests {
                 let mut layer =
                     Conv2d::from_tensors(conv_w.as_tensor().clone(), b.as_tensor().clone(), g);
                 layer.set_precision(p);
-                // Smooth activations: a ReLU's gradient flips where rounding moves an output across 0.
-                layer.forward_cm(x, Activation::Identity).unwrap()
+                layer.forward_cm(x, CONV_ACTIVATION).unwrap()
             };
             let deconv = |x: &Tensor, p: Precision| {
                 let mut layer = ConvTranspose2d::from_tensors(
@@ -1054,24 +1072,30 @@ mod tests {
                     g,
                 );
                 layer.set_precision(p);
-                layer.forward_cm(x, (1, 0), Activation::Sigmoid).unwrap()
+                layer.forward_cm(x, (1, 0), DECONV_ACTIVATION).unwrap()
             };
-            let cases: [(&str, LayerIn, &Var); 2] =
-                [("conv", &conv, &conv_w), ("deconv", &deconv, &deconv_w)];
+            let cases: [(&str, LayerIn, &Var, Activation); 2] = [
+                ("conv", &conv, &conv_w, CONV_ACTIVATION),
+                ("deconv", &deconv, &deconv_w, DECONV_ACTIVATION),
+            ];
             // bf16 keeps 8 significant bits: each operand is off by up to 2^-9 relative. oneDNN's
             // f32 differs from the gemm path only in the order of the sums.
             for (precision, tolerance) in [(Precision::Bf16, 1e-2), (Precision::F32Onednn, 1e-5)] {
                 if !here.contains(&precision) {
                     continue;
                 }
-                for (name, forward, weight) in cases {
+                for (name, forward, weight, activation) in cases {
                     let exact = output_and_gradients(forward, &x, weight, &b, Precision::F32);
                     let other = output_and_gradients(forward, &x, weight, &b, precision);
                     for (what, (r, e)) in ["output", "grad x", "grad weight", "grad bias"]
                         .iter()
                         .zip(other.iter().zip(&exact))
                     {
-                        let rel = max_rel(r, e);
+                        let rel = if *what == "grad bias" {
+                            max_abs(&(r - e).unwrap()) / bias_gradient_terms(&exact[0], activation)
+                        } else {
+                            max_rel(r, e)
+                        };
                         let case = (precision, name, what, (n, ic, oc, h, w));
                         assert!(rel < tolerance, "{case:?}: {rel}");
                         // The bias gradient is a sum of f32 gradients; the rest went through bf16.
