@@ -107,9 +107,9 @@ pub struct ServeArgs {
     pub metrics_addr: Option<SocketAddr>,
     /// The convolutions (Encode, Decode, frames of Predict): f32 (built in), f32-onednn (oneDNN's
     /// f32 convolutions: the same arithmetic, faster; frames differ from f32's by ~1e-6) or bf16
-    /// (oneDNN, AMX-BF16 where the CPU has it; frames differ by bf16 rounding, ~0.5 % of the largest
-    /// value). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2); latents of Predict's rollouts
-    /// are f32 in all three.
+    /// (oneDNN, on AVX512-BF16 or AMX-BF16 where the CPU has them; frames differ by bf16 rounding,
+    /// ~0.5 % of the largest value). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2);
+    /// latents of Predict's rollouts are f32 in all three.
     #[arg(long, env = "CKNET_PRECISION", default_value_t = Precision::F32)]
     pub precision: Precision,
 }

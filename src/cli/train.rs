@@ -196,10 +196,11 @@ pub struct TrainArgs {
     /// Windows of the long-horizon validation [default: 32].
     #[arg(long)]
     pub long_val_windows: Option<usize>,
-    /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same arithmetic,
-    /// faster) or bf16 (oneDNN, AMX-BF16 where the CPU has it; slower than f32 on a CPU without bf16
-    /// instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the
-    /// optimiser stay f32. A resumed run may switch [default: f32, or the resumed run's].
+    /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
+    /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
+    /// gradients f32 where the CPU has no AMX; slower than f32 on a CPU without bf16 instructions).
+    /// The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the optimiser stay f32.
+    /// A resumed run may switch [default: f32, or the resumed run's].
     #[arg(long)]
     pub precision: Option<Precision>,
     /// Decay of an exponential moving average of the weights (e.g. 0.99, about the last 100 steps):

@@ -81,8 +81,11 @@ pub enum Precision {
     /// arithmetic as `F32` up to the order of the sums, faster. Needs `libdnnl.so.2`.
     #[serde(rename = "f32-onednn")]
     F32Onednn,
-    /// oneDNN's convolutions on operands rounded to bf16, sums in f32 (AMX-BF16 where the CPU has
-    /// it); weights, activations and gradients stay f32 between the layers. Needs `libdnnl.so.2`.
+    /// oneDNN's convolutions on operands rounded to bf16, sums in f32 (AVX512-BF16 or AMX-BF16
+    /// where the CPU has them), but for the weight gradients on a CPU without AMX, which are f32
+    /// ([`onednn::Compute::weight_gradient`]), and the passes with a one- or two-channel image,
+    /// which take the built-in f32 gemm; weights, activations and gradients stay f32 between the
+    /// layers. Needs `libdnnl.so.2`.
     #[serde(rename = "bf16")]
     Bf16,
 }
@@ -703,13 +706,14 @@ fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
 }
 
-/// Whether a oneDNN f32 convolution has an image of at most two channels: its weight gradient,
-/// and the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s on an AVX2 EPYC
+/// Whether a oneDNN convolution has an image of at most two channels: its weight gradient, and
+/// the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s in f32 on an AVX2 EPYC
 /// against 32–69 for the other passes (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
-/// --precision f32-onednn`), so those passes take the built-in gemm, which does them faster. bf16
-/// keeps oneDNN's (not measured on a CPU with bf16 instructions).
+/// --precision f32-onednn`), and the latter at 17 GFLOP/s in bf16 on an AVX512-BF16 Zen 4, so
+/// those passes take the built-in f32 gemm, which does them faster in both precisions (Zen 4,
+/// `cknet bench predict --preset reference64 --precision bf16`: 36.5–41.7 ms against 40.3–45.7).
 fn few_image_channels(shape: &onednn::ConvShape) -> bool {
-    shape.ic <= 2 && shape.compute == onednn::Compute::F32
+    shape.ic <= 2
 }
 
 /// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
@@ -1078,37 +1082,51 @@ mod tests {
                 ("conv", &conv, &conv_w, CONV_ACTIVATION),
                 ("deconv", &deconv, &deconv_w, DECONV_ACTIVATION),
             ];
-            // bf16 keeps 8 significant bits: each operand is off by up to 2^-9 relative. oneDNN's
-            // f32 differs from the gemm path only in the order of the sums.
-            for (precision, tolerance) in [(Precision::Bf16, 1e-2), (Precision::F32Onednn, 1e-5)] {
-                if !here.contains(&precision) {
-                    continue;
-                }
+            // The passes that are the built-in gemm's own arithmetic ([`few_image_channels`]).
+            let built_in = |name: &str, what: &str| match name {
+                "conv" => ic <= 2 && what == "grad weight",
+                _ => oc <= 2 && (what == "grad weight" || what == "output"),
+            };
+            for precision in here.iter().copied() {
+                let bf16 = precision == Precision::Bf16;
+                let f32_weight_gradient =
+                    precision.onednn().map(|c| c.weight_gradient()) == Some(onednn::Compute::F32);
                 for (name, forward, weight, activation) in cases {
                     let exact = output_and_gradients(forward, &x, weight, &b, Precision::F32);
                     let other = output_and_gradients(forward, &x, weight, &b, precision);
+                    // What went through bf16: the convolution's gradients take `probe` itself (an
+                    // identity activation) and its bias gradient sums it in f32; the transposed
+                    // one's gradients take the sigmoid's slope at its output, so they are rounded
+                    // where that is.
+                    let rounded_output = bf16 && !built_in(name, "output");
+                    let rounded = |what: &str| {
+                        bf16 && !built_in(name, what)
+                            && match (name, what) {
+                                ("conv", "grad weight") => !f32_weight_gradient,
+                                ("conv", "grad bias") => false,
+                                ("deconv", "grad weight") => rounded_output || !f32_weight_gradient,
+                                ("deconv", "grad bias") => rounded_output,
+                                _ => true,
+                            }
+                    };
                     for (what, (r, e)) in ["output", "grad x", "grad weight", "grad bias"]
-                        .iter()
+                        .into_iter()
                         .zip(other.iter().zip(&exact))
                     {
-                        let rel = if *what == "grad bias" {
+                        let rel = if what == "grad bias" {
                             max_abs(&(r - e).unwrap()) / bias_gradient_terms(&exact[0], activation)
                         } else {
                             max_rel(r, e)
                         };
                         let case = (precision, name, what, (n, ic, oc, h, w));
+                        // bf16 keeps 8 significant bits: each operand is off by up to 2^-9
+                        // relative. oneDNN's f32 differs from the gemm only in the order of the sums.
+                        let tolerance = if rounded(what) { 1e-2 } else { 1e-5 };
                         assert!(rel < tolerance, "{case:?}: {rel}");
-                        // The bias gradient is a sum of f32 gradients; the rest went through bf16.
-                        let rounded = *what != "grad bias" || name == "deconv";
-                        if precision == Precision::Bf16 && rounded {
+                        if rounded(what) {
                             assert!(rel > 0.0, "{case:?}: bf16 gave f32's result exactly");
                         }
-                        // Those passes are the built-in gemm's own arithmetic, to the bit.
-                        let built_in = match name {
-                            "conv" => ic <= 2 && *what == "grad weight",
-                            _ => oc <= 2 && (*what == "grad weight" || *what == "output"),
-                        };
-                        if precision == Precision::F32Onednn && built_in {
+                        if built_in(name, what) {
                             assert_eq!(rel, 0.0, "{case:?}: not the built-in gemm's result");
                         }
                     }

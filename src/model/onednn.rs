@@ -1,6 +1,7 @@
 //! The `bf16` and `f32-onednn` precisions of the convolution layers: oneDNN's convolution
 //! primitives (forward, backward data, backward weights). In bf16 they run on AMX-BF16 tiles (or
-//! AVX512-BF16) where the CPU has them; in f32 on oneDNN's JIT kernels, which beat cknet's own
+//! AVX512-BF16) where the CPU has them, the weight gradient in f32 where it has no AMX
+//! ([`Compute::weight_gradient`]); in f32 on oneDNN's JIT kernels, which beat cknet's own
 //! im2col + gemm.
 //!
 //! oneDNN 2.x (`libdnnl.so.2`, Debian's `libdnnl2`) is loaded at run time, on first use, so the
@@ -345,12 +346,36 @@ impl Compute {
         }
     }
 
+    /// The operand type of the weight gradient's pass. oneDNN 2.6's bf16 weight-gradient kernels
+    /// for AVX512-BF16 were no faster than its f32 ones at these shapes (AMD Zen 4, `cknet bench
+    /// train --precision bf16`: the step 0.19-0.25 s against 0.23-0.25 s at 32x32, 0.65-0.81 s
+    /// against 0.70-0.86 s at 64x64; up to 2.4x slower per pass), so bf16 takes it in f32 unless
+    /// the CPU has AMX-BF16 (not measured here). An f32 weight gradient is also the exact one.
+    pub fn weight_gradient(self) -> Compute {
+        match self {
+            Compute::Bf16 if cpu_has_amx_bf16() => Compute::Bf16,
+            _ => Compute::F32,
+        }
+    }
+
     fn data_type(self) -> i32 {
         match self {
             Compute::Bf16 => DATA_BF16,
             Compute::F32 => DATA_F32,
         }
     }
+}
+
+/// AMX-BF16 (CPUID leaf 7, EDX bit 22).
+fn cpu_has_amx_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        // Leaf 7 is read only where the CPU reports it.
+        __cpuid(0).eax >= 7 && __cpuid_count(7, 0).edx & (1 << 22) != 0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 /// A memory object, destroyed on drop.
@@ -867,7 +892,13 @@ pub fn conv_backward_data(shape: ConvShape, gy: &[f32], weight: &[f32]) -> Resul
     convolve(shape, Which::BackwardData, [gy, weight])
 }
 
-/// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient.
+/// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
+/// [`Compute::weight_gradient`] of `shape.compute`.
 pub fn conv_backward_weights(shape: ConvShape, x: &[f32], gy: &[f32]) -> Result<Vec<f32>> {
-    convolve(shape, Which::BackwardWeights, [x, gy])
+    let compute = shape.compute.weight_gradient();
+    convolve(
+        ConvShape { compute, ..shape },
+        Which::BackwardWeights,
+        [x, gy],
+    )
 }
