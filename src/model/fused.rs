@@ -77,18 +77,41 @@ pub fn act_backward<T: Real>(
         .par_chunks_mut(plane)
         .zip(grad.par_chunks(plane).zip(y.par_chunks(plane)))
         .zip(bias.par_iter_mut())
-        .for_each(|((dst, (g, y)), sum)| {
-            let mut acc = T::zero();
-            for ((d, &g), &y) in dst.iter_mut().zip(g).zip(y) {
-                let v = act.gradient(g, y);
-                d.write(v);
-                acc += v;
-            }
-            *sum = acc;
-        });
+        .for_each(|((dst, (g, y)), sum)| *sum = gradient_row(dst, g, y, act));
     // SAFETY: every chunk of `plane` elements was written (grad, y and pre have the same length).
     unsafe { pre.set_len(y.len()) };
     (pre, bias)
+}
+
+/// Partial sums kept apart in [`gradient_row`]: one running sum is a chain of dependent adds that
+/// keeps the loop scalar (f32 adds are not reassociated), 16 of them let it run in vector registers.
+const LANES: usize = 16;
+
+/// Writes `grad ⊙ act'(y)` of one channel into `dst` and returns its sum.
+#[inline]
+fn gradient_row<T: Real>(
+    dst: &mut [std::mem::MaybeUninit<T>],
+    grad: &[T],
+    y: &[T],
+    act: Activation,
+) -> T {
+    let mut acc = [T::zero(); LANES];
+    let mut dst_chunks = dst.chunks_exact_mut(LANES);
+    let (mut grad_chunks, mut y_chunks) = (grad.chunks_exact(LANES), y.chunks_exact(LANES));
+    for ((d, g), y) in (&mut dst_chunks).zip(&mut grad_chunks).zip(&mut y_chunks) {
+        for i in 0..LANES {
+            let v = act.gradient(g[i], y[i]);
+            d[i].write(v);
+            acc[i] += v;
+        }
+    }
+    let rest = dst_chunks.into_remainder().iter_mut();
+    for ((d, &g), &y) in rest.zip(grad_chunks.remainder()).zip(y_chunks.remainder()) {
+        let v = act.gradient(g, y);
+        d.write(v);
+        acc[0] += v;
+    }
+    acc.into_iter().fold(T::zero(), |s, a| s + a)
 }
 
 /// `act(x + bias)` with `bias` broadcast along dim 0 of `x` (`[C, ...]`), in candle ops; the layers use
@@ -101,5 +124,41 @@ pub fn bias_act(x: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
         Activation::Identity => Ok(z),
         Activation::Relu => z.relu(),
         Activation::Sigmoid => candle_nn::ops::sigmoid(&z),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn act_backward_matches_the_plain_loop_on_rows_of_any_length() {
+        // Rows shorter than, equal to and past a multiple of the 16 lanes, and with a remainder.
+        for plane in [1, 15, 16, 17, 50, 256] {
+            let channels = 3;
+            let n = plane * channels;
+            let wave = |k: f32| (0..n).map(move |i| ((i as f32 + k) * 0.731).sin());
+            let grad: Vec<f32> = wave(0.0).collect();
+            let y: Vec<f32> = wave(0.3).map(|v| 0.5 + 0.45 * v).collect();
+            for act in [Activation::Identity, Activation::Relu, Activation::Sigmoid] {
+                let (pre, bias) = act_backward(&grad, &y, channels, act);
+                let expected: Vec<f32> = grad
+                    .iter()
+                    .zip(&y)
+                    .map(|(&g, &y)| act.gradient(g, y))
+                    .collect();
+                assert_eq!(pre, expected, "{act:?}, plane {plane}");
+                for (c, &sum) in bias.iter().enumerate() {
+                    let row = &expected[c * plane..][..plane];
+                    let exact: f64 = row.iter().map(|&v| v as f64).sum();
+                    let magnitude: f64 = row.iter().map(|&v| (v as f64).abs()).sum();
+                    let err = (sum as f64 - exact).abs();
+                    assert!(
+                        err <= 1e-6 * magnitude.max(1e-30),
+                        "{act:?}, plane {plane}, channel {c}: {sum} against {exact}"
+                    );
+                }
+            }
+        }
     }
 }
