@@ -201,11 +201,6 @@ impl CondensedGains {
         }
     }
 
-    /// Whether it was built with an output.
-    pub fn has_outputs(&self) -> bool {
-        self.outputs.is_some()
-    }
-
     /// The bytes it holds (what a cache of them counts).
     pub fn bytes(&self) -> usize {
         let outputs = self.outputs.as_ref().map_or(0, |o| {

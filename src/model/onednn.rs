@@ -366,16 +366,20 @@ impl Compute {
     }
 }
 
-/// AMX-BF16 (CPUID leaf 7, EDX bit 22).
+/// AMX-BF16 (CPUID leaf 7, EDX bit 22), read once: CPUID exits to the hypervisor on a VM, and the
+/// weight-gradient pass asks on every call.
 fn cpu_has_amx_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{__cpuid, __cpuid_count};
-        // Leaf 7 is read only where the CPU reports it.
-        __cpuid(0).eax >= 7 && __cpuid_count(7, 0).edx & (1 << 22) != 0
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{__cpuid, __cpuid_count};
+            // Leaf 7 is read only where the CPU reports it.
+            __cpuid(0).eax >= 7 && __cpuid_count(7, 0).edx & (1 << 22) != 0
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    })
 }
 
 /// A memory object, destroyed on drop.
