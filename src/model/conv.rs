@@ -1050,7 +1050,7 @@ mod tests {
         const DECONV_ACTIVATION: Activation = Activation::Sigmoid;
         // (N, IC, OC, H, W): a small odd one, one whose products oneDNN blocks, and two with a
         // one-channel image (the convolution's input, as the encoder's first layer; the transposed
-        // one's output, as the decoder's last), whose slow passes f32-onednn leaves to the gemm.
+        // one's output, as the decoder's last), whose slow passes both oneDNN precisions leave to the gemm.
         let shapes = [
             (2, 3, 5, 7, 9),
             (4, 16, 32, 16, 16),
