@@ -547,8 +547,14 @@ unsafe fn gemm_into<T: Real>(
 trait LayerKernel: Send + Sync + 'static {
     const NAME: &'static str;
     fn out_shape(&self) -> Shape;
-    /// The layer before bias and activation.
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>>;
+    /// The layer's output, `act(layer(x) + bias)`.
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>>;
     /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
     /// the weight.
     fn backward<T: Real>(
@@ -558,6 +564,43 @@ trait LayerKernel: Send + Sync + 'static {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)>;
+    /// The gradients of `x` (only when `need_x`), the weight and the bias from `gradient`: the
+    /// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`, where oneDNN's passes take the gradient before the activation staged in
+    /// their layouts ([`onednn::stage_gradient`]); `None` elsewhere.
+    fn backward_staged<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gradient: (&[T], &[T], Activation),
+        need_x: bool,
+    ) -> Result<Option<Gradients<T>>>;
+}
+
+/// A layer's gradients: of its input (when asked for), its weight and its bias.
+type Gradients<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
+
+/// `backward_staged` of a layer whose oneDNN convolution is `shape` and whose output gradient
+/// enters it in `role`: `pass_weights` and `pass_x` run the weight-gradient and input-gradient
+/// passes on the staged gradient.
+fn staged_backward<T: Real>(
+    shape: onednn::ConvShape,
+    role: onednn::Role,
+    (grad, y, act): (&[T], &[T], Activation),
+    need_x: bool,
+    pass_weights: impl FnOnce(onednn::Input) -> Result<Vec<f32>>,
+    pass_x: impl FnOnce(onednn::Input) -> Result<Vec<f32>>,
+) -> Result<Option<Gradients<T>>> {
+    let Some(staged) = onednn::stage_gradient(shape, role, as_f32(grad)?, as_f32(y)?, act)? else {
+        return Ok(None);
+    };
+    let gy = onednn::Input::Staged(&staged);
+    let gw = from_f32(pass_weights(gy)?);
+    let gx = if need_x {
+        Some(from_f32(pass_x(gy)?))
+    } else {
+        None
+    };
+    Ok(Some((gx, gw, from_f32(staged.bias))))
 }
 
 /// A whole layer — gemm, im2col or col2im, bias and activation — as one graph node with a hand-written
@@ -609,8 +652,7 @@ impl<K: LayerKernel> FusedLayer<K> {
         (lx, lw, lb): (&Layout, &Layout, &Layout),
     ) -> Result<CpuStorage> {
         let (x, w, b) = (cpu_slice::<T>(x, lx)?, cpu_slice(w, lw)?, cpu_slice(b, lb)?);
-        let mut y = self.kernel.forward(x, w)?;
-        bias_act_in_place(&mut y, b, self.act);
+        let y = self.kernel.forward(x, w, b, self.act)?;
         Ok(T::to_cpu_storage_owned(y))
     }
 
@@ -625,20 +667,22 @@ impl<K: LayerKernel> FusedLayer<K> {
         let grad = grad.contiguous()?;
         let (gs, gl) = grad.storage_and_layout();
         let (ys, yl) = y.storage_and_layout();
-        let (gy, gb) = act_backward(
-            tensor_slice::<T>(&gs, gl)?,
-            tensor_slice(&ys, yl)?,
-            self.out_channels,
-            self.act,
-        );
+        let (grad, y) = (tensor_slice::<T>(&gs, gl)?, tensor_slice(&ys, yl)?);
         let (xs, xl) = x.storage_and_layout();
         let (ws, wl) = w.storage_and_layout();
-        let (gx, gw) = self.kernel.backward(
-            tensor_slice::<T>(&xs, xl)?,
-            tensor_slice(&ws, wl)?,
-            &gy,
-            x.track_op(),
-        )?;
+        let (xv, wv) = (tensor_slice::<T>(&xs, xl)?, tensor_slice(&ws, wl)?);
+        let need_x = x.track_op();
+        let staged = self
+            .kernel
+            .backward_staged(xv, wv, (grad, y, self.act), need_x)?;
+        let (gx, gw, gb) = match staged {
+            Some(gradients) => gradients,
+            None => {
+                let (gy, gb) = act_backward(grad, y, self.out_channels, self.act);
+                let (gx, gw) = self.kernel.backward(xv, wv, &gy, need_x)?;
+                (gx, gw, gb)
+            }
+        };
         let dev = &Device::Cpu;
         let gx = gx
             .map(|v| Tensor::from_vec(v, x.shape(), dev))
@@ -741,20 +785,53 @@ impl LayerKernel for ConvKernel {
         (self.out_channels, u.n, u.oh, u.ow).into()
     }
 
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape() {
-            let y = onednn::conv_forward(shape, as_f32(x)?, as_f32(weight)?)?;
+            let x = onednn::Input::Plain(as_f32(x)?);
+            let epilogue = onednn::Epilogue {
+                bias: as_f32(bias)?,
+                act,
+            };
+            let y = onednn::conv_forward(shape, x, as_f32(weight)?, Some(epilogue))?;
             return Ok(from_f32(y));
         }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
-        let y = gemm(
+        let mut y = gemm(
             Operand::row_major(weight, rows),
             Operand::row_major(&cols, pixels),
             (self.out_channels, pixels, rows),
         );
         *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
+        bias_act_in_place(&mut y, bias, act);
         Ok(y)
+    }
+
+    fn backward_staged<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gradient: (&[T], &[T], Activation),
+        need_x: bool,
+    ) -> Result<Option<Gradients<T>>> {
+        let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) else {
+            return Ok(None);
+        };
+        let (x, weight) = (as_f32(x)?, as_f32(weight)?);
+        staged_backward(
+            shape,
+            onednn::Role::Output,
+            gradient,
+            need_x,
+            |gy| onednn::conv_backward_weights(shape, onednn::Input::Plain(x), gy),
+            |gy| onednn::conv_backward_data(shape, gy, weight, None),
+        )
     }
 
     fn backward<T: Real>(
@@ -769,8 +846,8 @@ impl LayerKernel for ConvKernel {
         let gw = match shape.filter(|s| !few_image_channels(s)) {
             Some(shape) => from_f32(onednn::conv_backward_weights(
                 shape,
-                as_f32(x)?,
-                as_f32(gy)?,
+                onednn::Input::Plain(as_f32(x)?),
+                onednn::Input::Plain(as_f32(gy)?),
             )?),
             None => {
                 let cached = self.cols.lock().expect("not poisoned").take();
@@ -789,8 +866,9 @@ impl LayerKernel for ConvKernel {
             (false, _) => None,
             (true, Some(shape)) => Some(from_f32(onednn::conv_backward_data(
                 shape,
-                as_f32(gy)?,
+                onednn::Input::Plain(as_f32(gy)?),
                 as_f32(weight)?,
+                None,
             )?)),
             (true, None) => {
                 let gcols = gemm(
@@ -830,9 +908,20 @@ impl LayerKernel for ConvTransposeKernel {
         (u.c, u.n, u.h, u.w).into()
     }
 
-    fn forward<T: Real>(&self, x: &[T], weight: &[T]) -> Result<Vec<T>> {
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
-            let y = onednn::conv_backward_data(shape, as_f32(x)?, as_f32(weight)?)?;
+            let x = onednn::Input::Plain(as_f32(x)?);
+            let epilogue = onednn::Epilogue {
+                bias: as_f32(bias)?,
+                act,
+            };
+            let y = onednn::conv_backward_data(shape, x, as_f32(weight)?, Some(epilogue))?;
             return Ok(from_f32(y));
         }
         let (rows, pixels) = self.unfold.cols_shape();
@@ -841,7 +930,31 @@ impl LayerKernel for ConvTransposeKernel {
             Operand::row_major(x, pixels),
             (rows, pixels, self.in_channels),
         );
-        Ok(self.unfold.col2im(&cols))
+        let mut y = self.unfold.col2im(&cols);
+        bias_act_in_place(&mut y, bias, act);
+        Ok(y)
+    }
+
+    fn backward_staged<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gradient: (&[T], &[T], Activation),
+        need_x: bool,
+    ) -> Result<Option<Gradients<T>>> {
+        let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) else {
+            return Ok(None);
+        };
+        let (x, weight) = (as_f32(x)?, as_f32(weight)?);
+        // The adjoint convolution's image is this layer's output, its output this input.
+        staged_backward(
+            shape,
+            onednn::Role::Image,
+            gradient,
+            need_x,
+            |gy| onednn::conv_backward_weights(shape, gy, onednn::Input::Plain(x)),
+            |gy| onednn::conv_forward(shape, gy, weight, None),
+        )
     }
 
     fn backward<T: Real>(
@@ -860,8 +973,8 @@ impl LayerKernel for ConvTransposeKernel {
         let gw = match shape.filter(|s| !few_image_channels(s)) {
             Some(shape) => from_f32(onednn::conv_backward_weights(
                 shape,
-                as_f32(gy)?,
-                as_f32(x)?,
+                onednn::Input::Plain(as_f32(gy)?),
+                onednn::Input::Plain(as_f32(x)?),
             )?),
             None => gemm(
                 Operand::row_major(x, pixels),
@@ -873,8 +986,9 @@ impl LayerKernel for ConvTransposeKernel {
             (false, _) => None,
             (true, Some(shape)) => Some(from_f32(onednn::conv_forward(
                 shape,
-                as_f32(gy)?,
+                onednn::Input::Plain(as_f32(gy)?),
                 as_f32(weight)?,
+                None,
             )?)),
             (true, None) => Some(gemm(
                 Operand::row_major(weight, rows),
@@ -1135,6 +1249,50 @@ mod tests {
         }
     }
 
+    /// The layers' blocked paths ([`onednn::stage_gradient`], and the forward epilogue, which makes
+    /// the same layout check) only run where oneDNN picks its channel-blocked layouts; a change that
+    /// made it pick another (or compare descriptors wrongly) would fall back silently and only be
+    /// slower.
+    #[test]
+    fn onednn_gradients_are_staged_in_channel_blocked_layouts() {
+        let here =
+            Precision::onednn_ones_here("onednn_gradients_are_staged_in_channel_blocked_layouts");
+        for precision in here {
+            let compute = precision.onednn().expect("a oneDNN precision");
+            let shape = onednn::ConvShape {
+                n: 3,
+                ic: 32,
+                oc: 64,
+                h: 16,
+                w: 16,
+                oh: 8,
+                ow: 8,
+                kernel: 4,
+                stride: 2,
+                padding: 1,
+                compute,
+            };
+            let len = |c: usize, plane: usize| c * shape.n * plane;
+            for (role, channels, plane) in [
+                (onednn::Role::Output, shape.oc, 64),
+                (onednn::Role::Image, shape.ic, 256),
+            ] {
+                let grad = vec![0.5f32; len(channels, plane)];
+                let staged =
+                    onednn::stage_gradient(shape, role, &grad, &grad, Activation::Identity)
+                        .unwrap();
+                let staged = staged.unwrap_or_else(|| {
+                    panic!("{precision}, {role:?}: not staged in a channel-blocked layout")
+                });
+                // Every element is 0.5 (exact in bf16): the bias gradient is the count.
+                assert!(staged
+                    .bias
+                    .iter()
+                    .all(|&b| b == 0.5 * (shape.n * plane) as f32));
+            }
+        }
+    }
+
     #[test]
     fn onednn_convolutions_run_on_several_threads_at_once() {
         let here =
@@ -1160,14 +1318,22 @@ mod tests {
                 let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 let gy = values(rand(&[oc, shape.n, h / 2, h / 2], 5));
                 let weight = values(rand(&[oc, ic, 4, 4], 6));
-                let alone = onednn::conv_backward_data(shape, &gy, &weight).unwrap();
+                let alone =
+                    onednn::conv_backward_data(shape, onednn::Input::Plain(&gy), &weight, None)
+                        .unwrap();
                 let together: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
                     let runs: Vec<_> = (0..2)
                         .map(|_| {
                             scope.spawn(|| {
                                 (0..10)
                                     .map(|_| {
-                                        onednn::conv_backward_data(shape, &gy, &weight).unwrap()
+                                        onednn::conv_backward_data(
+                                            shape,
+                                            onednn::Input::Plain(&gy),
+                                            &weight,
+                                            None,
+                                        )
+                                        .unwrap()
                                     })
                                     .collect()
                             })

@@ -5,6 +5,8 @@
 //! ops the same work was four full-size passes forward and more backward (ReLU's gradient builds a zero
 //! tensor, a comparison, a cast and a product), each followed by a zero-fill and an add where the
 //! gradient is accumulated. [`bias_act`] is the composed version for other devices.
+//! [`bias_act_unblocked`] and [`act_backward_blocked`] do the same work on the way out of and into
+//! oneDNN's channel-blocked layouts (see [`super::onednn`]).
 
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
@@ -26,7 +28,7 @@ impl Real for f64 {}
 
 impl Activation {
     #[inline]
-    fn apply<T: Real>(self, z: T) -> T {
+    pub(crate) fn apply<T: Real>(self, z: T) -> T {
         match self {
             Activation::Identity => z,
             Activation::Relu => num_traits::Float::max(z, T::zero()),
@@ -36,7 +38,7 @@ impl Activation {
 
     /// `grad · act'(x)`, written in terms of the output `y = act(x)`.
     #[inline]
-    fn gradient<T: Real>(self, grad: T, y: T) -> T {
+    pub(crate) fn gradient<T: Real>(self, grad: T, y: T) -> T {
         match self {
             Activation::Identity => grad,
             Activation::Relu => {
@@ -114,6 +116,428 @@ fn gradient_row<T: Real>(
     acc.into_iter().fold(T::zero(), |s, a| s + a)
 }
 
+/// An element of a oneDNN operand buffer: f32, or bf16 rounded to nearest even (as oneDNN's own
+/// reorders round).
+pub trait Lane: Copy + Send + Sync + 'static {
+    /// bf16 (else f32), for the vector kernels.
+    const BF16: bool;
+    fn from_f32(x: f32) -> Self;
+    fn to_f32(self) -> f32;
+}
+
+impl Lane for f32 {
+    const BF16: bool = false;
+    #[inline]
+    fn from_f32(x: f32) -> Self {
+        x
+    }
+    #[inline]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Lane for half::bf16 {
+    const BF16: bool = true;
+    #[inline]
+    fn from_f32(x: f32) -> Self {
+        half::bf16::from_f32(x)
+    }
+    #[inline]
+    fn to_f32(self) -> f32 {
+        half::bf16::to_f32(self)
+    }
+}
+
+/// A feature map's sizes, for oneDNN's channel-blocked layout `aBcd{block}b` (nChw16c, nChw8c):
+/// `[n, channels / block, plane, block]`, against the layers' channel-major `[channels, n, plane]`.
+/// Blocked, each image is one contiguous run, so the kernels below split the work by images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelBlocks {
+    pub n: usize,
+    pub channels: usize,
+    pub plane: usize,
+    pub block: usize,
+}
+
+impl ChannelBlocks {
+    fn len(&self) -> usize {
+        self.n * self.channels * self.plane
+    }
+
+    /// Images per task: about four tasks per thread, so that a busy core does not hold the others.
+    fn images_per_task(&self) -> usize {
+        self.n.div_ceil(4 * rayon::current_num_threads()).max(1)
+    }
+}
+
+/// The largest block the kernels below take (oneDNN's are 4, 8 and 16 channels).
+const MAX_BLOCK: usize = 16;
+/// Positions of a block that [`unblock_image`] moves together: a 16 × 16 tile is transposed in
+/// registers (AVX-512) or through a small array, then written channel by channel. Element by
+/// element with a stride the kernel ran slower than the reorder and the pass it replaces together.
+const TILE: usize = 16;
+
+/// Calls `$run!(block, f)` with `block` a constant where it is one of oneDNN's (8, 16; else 0,
+/// and the kernel reads `g.block`) and `f(z, bias) = act(z + bias)` for a constant `act`.
+macro_rules! per_block_and_activation {
+    ($g:expr, $act:expr, $run:ident) => {
+        match ($g.block, $act) {
+            (16, Activation::Identity) => $run!(16, |z, b| Activation::Identity.apply(z + b)),
+            (16, Activation::Relu) => $run!(16, |z, b| Activation::Relu.apply(z + b)),
+            (16, Activation::Sigmoid) => $run!(16, |z, b| Activation::Sigmoid.apply(z + b)),
+            (8, Activation::Identity) => $run!(8, |z, b| Activation::Identity.apply(z + b)),
+            (8, Activation::Relu) => $run!(8, |z, b| Activation::Relu.apply(z + b)),
+            (8, Activation::Sigmoid) => $run!(8, |z, b| Activation::Sigmoid.apply(z + b)),
+            (_, act) => $run!(0, |z, b| act.apply(z + b)),
+        }
+    };
+}
+
+/// `act(x + bias)` of a blocked map `x`, written channel-major: the layout change out of a
+/// convolution and the layer's element-wise end in one pass (reorder then [`bias_act_in_place`]
+/// read and wrote the output twice more).
+pub fn bias_act_unblocked<L: Lane>(
+    x: &[L],
+    g: ChannelBlocks,
+    bias: &[f32],
+    act: Activation,
+) -> Vec<f32> {
+    assert!(x.len() == g.len() && bias.len() == g.channels);
+    assert!(g.block <= MAX_BLOCK && g.channels.is_multiple_of(g.block));
+    let (per_task, plane) = (g.images_per_task(), g.plane);
+    let mut out = Vec::<f32>::with_capacity(g.len());
+    // Task t writes images [t·per_task, …) of every channel row: one piece of each row.
+    let mut rows: Vec<_> = out.spare_capacity_mut()[..g.len()]
+        .chunks_mut(g.n * plane)
+        .map(|row| row.chunks_mut(per_task * plane))
+        .collect();
+    let tasks: Vec<Vec<_>> = (0..g.n.div_ceil(per_task))
+        .map(|_| {
+            rows.iter_mut()
+                .map(|r| r.next().expect("a piece"))
+                .collect()
+        })
+        .collect();
+    let image = g.channels * plane;
+    macro_rules! run {
+        ($bl:literal, $f:expr) => {
+            tasks
+                .into_par_iter()
+                .zip(x.par_chunks(per_task * image))
+                .for_each(|(mut pieces, x)| {
+                    for (i, x) in x.chunks(image).enumerate() {
+                        unblock_image::<L, $bl>(x, &mut pieces, i * plane, g, bias, $f);
+                    }
+                })
+        };
+    }
+    per_block_and_activation!(g, act, run);
+    // SAFETY: the pieces cover every row, and every element of each piece was written.
+    unsafe { out.set_len(g.len()) };
+    out
+}
+
+/// One image `x` of [`bias_act_unblocked`] into the channel rows' `pieces` from `at` on, with
+/// `f(x, bias)` the element-wise end; `BL` is the block when known at compile time, else 0 and
+/// `g.block` is read.
+fn unblock_image<L: Lane, const BL: usize>(
+    x: &[L],
+    pieces: &mut [&mut [std::mem::MaybeUninit<f32>]],
+    at: usize,
+    g: ChannelBlocks,
+    bias: &[f32],
+    f: impl Fn(f32, f32) -> f32,
+) {
+    let (block, plane) = (if BL == 0 { g.block } else { BL }, g.plane);
+    for (cb, x) in x.chunks_exact(block * plane).enumerate() {
+        let mut p0 = 0;
+        while p0 < plane {
+            let w = TILE.min(plane - p0);
+            let lines = &x[p0 * block..][..w * block];
+            let mut tile = [[0f32; TILE]; MAX_BLOCK];
+            #[cfg(target_arch = "x86_64")]
+            let wide = block == 16 && w == TILE && std::arch::is_x86_feature_detected!("avx512f");
+            #[cfg(not(target_arch = "x86_64"))]
+            let wide = false;
+            if wide {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: AVX-512F is present.
+                unsafe {
+                    avx512::load_tile(lines, &mut tile)
+                };
+            } else {
+                for (i, line) in lines.chunks_exact(block).enumerate() {
+                    for (l, v) in line.iter().enumerate() {
+                        tile[l][i] = v.to_f32();
+                    }
+                }
+            }
+            for (l, tile) in tile[..block].iter().enumerate() {
+                let c = cb * block + l;
+                let dst = &mut pieces[c][at + p0..][..w];
+                for (d, &v) in dst.iter_mut().zip(tile) {
+                    d.write(f(v, bias[c]));
+                }
+            }
+            p0 += w;
+        }
+    }
+}
+
+/// The gradient before the activation, `grad ⊙ act'(y)`, of channel-major `grad` and `y`, written
+/// blocked into `a` and, when given, `b` (the two oneDNN passes that read it may want it in
+/// different types), and its per-channel sums (the bias gradient). Every element of both outputs
+/// is written.
+pub fn act_backward_blocked<A: Lane, B: Lane>(
+    grad: &[f32],
+    y: &[f32],
+    g: ChannelBlocks,
+    act: Activation,
+    a: &mut [std::mem::MaybeUninit<A>],
+    mut b: Option<&mut [std::mem::MaybeUninit<B>]>,
+) -> Vec<f32> {
+    let len = g.len();
+    assert!(grad.len() == len && y.len() == len && a.len() == len);
+    assert!(b.as_ref().is_none_or(|b| b.len() == len));
+    assert!(g.block <= MAX_BLOCK && g.channels.is_multiple_of(g.block));
+    let (per_task, plane) = (g.images_per_task(), g.plane);
+    let image = g.channels * plane;
+    let chunk = per_task * image;
+    let b_chunks: Vec<Option<_>> = match b.as_mut() {
+        Some(b) => b.chunks_mut(chunk).map(Some).collect(),
+        None => (0..len.div_ceil(chunk)).map(|_| None).collect(),
+    };
+    // Images whose rows are taken together: a span of about SPAN positions per channel.
+    let group = (SPAN / plane).clamp(1, per_task);
+    let kernel = match g.block {
+        8 => block_images::<A, B, 8>,
+        16 => block_images::<A, B, 16>,
+        _ => block_images::<A, B, 0>,
+    };
+    a.par_chunks_mut(chunk)
+        .zip(b_chunks)
+        .enumerate()
+        .map(|(t, (a, mut b))| {
+            let mut sums = vec![0f32; g.channels];
+            // Each row is written by gradient_row before it is read.
+            let mut rows = Vec::<f32>::with_capacity(g.block * (group * plane + PAD));
+            for (j, a) in a.chunks_mut(group * image).enumerate() {
+                let b = b.as_mut().map(|b| &mut b[j * group * image..][..a.len()]);
+                let at = (t * per_task + j * group) * plane;
+                kernel(
+                    (grad, y, at),
+                    g,
+                    act,
+                    (a, b),
+                    rows.spare_capacity_mut(),
+                    &mut sums,
+                );
+            }
+            sums
+        })
+        .reduce(
+            || vec![0f32; g.channels],
+            |mut x, y| {
+                x.iter_mut().zip(y).for_each(|(x, y)| *x += y);
+                x
+            },
+        )
+}
+
+/// Positions of a channel that [`act_backward_blocked`] makes in one go: long enough for the
+/// hardware prefetchers to follow a block's rows of `grad` and `y` (per 16 positions, their 32
+/// streams missed the cache: 3.5x slower than the channel-major kernel), and a block of them
+/// (16 × 8192 f32, 512 KiB) within the L2 cache.
+const SPAN: usize = 8192;
+/// Floats between the rows of [`block_images`]'s buffer past their span: one cache line.
+const PAD: usize = 16;
+
+/// Consecutive images of [`act_backward_blocked`] (the blocked `a`, `b` hold them), from position
+/// `at` of the channel rows of `grad` and `y`: each channel's stretch made contiguous into `rows`
+/// ([`gradient_row`], in vector registers, its sum added to `sums`), then a block's rows moved
+/// position by position to their blocked places. `BL` is the block when known at compile time,
+/// else 0 and `g.block` is read.
+fn block_images<A: Lane, B: Lane, const BL: usize>(
+    (grad, y, at): (&[f32], &[f32], usize),
+    g: ChannelBlocks,
+    act: Activation,
+    (a, mut b): (
+        &mut [std::mem::MaybeUninit<A>],
+        Option<&mut [std::mem::MaybeUninit<B>]>,
+    ),
+    rows: &mut [std::mem::MaybeUninit<f32>],
+    sums: &mut [f32],
+) {
+    let (block, plane, stride) = (if BL == 0 { g.block } else { BL }, g.plane, g.n * g.plane);
+    let image = g.channels * plane;
+    let span = a.len() / image * plane;
+    // Rows a cache line longer than the span: rows a power of two apart share the L1 cache's sets.
+    let pitch = span + PAD;
+    for cb in 0..g.channels / block {
+        for l in 0..block {
+            let c = cb * block + l;
+            let src = c * stride + at;
+            let row = &mut rows[l * pitch..][..span];
+            sums[c] += gradient_row(row, &grad[src..][..span], &y[src..][..span], act);
+        }
+        let first = cb * block * plane;
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if block == 16 && std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present; `rows` holds 16 written rows of `span`, `pitch` apart, and the lines the
+            // kernel writes are inside `a` and `b` (checked by the slices it takes).
+            done = unsafe {
+                avx512::move_tiles(rows, (span, pitch), (plane, image, first), a, &mut b)
+            };
+        }
+        let mut line = [0f32; MAX_BLOCK];
+        for k in done..span {
+            let (i, p) = (k / plane, k % plane);
+            let out = i * image + first + p * block;
+            for (l, v) in line[..block].iter_mut().enumerate() {
+                // SAFETY: written by gradient_row above.
+                *v = unsafe { rows[l * pitch + k].assume_init() };
+            }
+            for (d, &v) in a[out..][..block].iter_mut().zip(&line) {
+                d.write(A::from_f32(v));
+            }
+            if let Some(b) = b.as_mut() {
+                for (d, &v) in b[out..][..block].iter_mut().zip(&line) {
+                    d.write(B::from_f32(v));
+                }
+            }
+        }
+    }
+}
+
+/// The AVX-512 part of [`block_images`]: 16 × 16 tiles moved by a register transpose.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::Lane;
+    use std::arch::x86_64::*;
+    use std::mem::MaybeUninit;
+
+    /// Moves the whole 16-position tiles of the 16 rows of `rows` (each `span` long) to their
+    /// blocked lines of `a` and `b` (position k of the span: image k / plane, position k % plane,
+    /// at `i · image + first + p · 16`); returns the positions moved.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn move_tiles<A: Lane, B: Lane>(
+        rows: &[MaybeUninit<f32>],
+        (span, pitch): (usize, usize),
+        (plane, image, first): (usize, usize, usize),
+        a: &mut [MaybeUninit<A>],
+        b: &mut Option<&mut [MaybeUninit<B>]>,
+    ) -> usize {
+        assert!(rows.len() >= 15 * pitch + span);
+        let tiles = span / 16;
+        for t in 0..tiles {
+            let k0 = t * 16;
+            // SAFETY: row l's positions k0..k0 + 16 are inside `rows` (asserted above) and
+            // written (the caller's).
+            let r: [__m512; 16] = std::array::from_fn(|l| unsafe {
+                _mm512_loadu_ps(rows.as_ptr().add(l * pitch + k0).cast())
+            });
+            let lines = transpose(r);
+            for (j, line) in lines.into_iter().enumerate() {
+                let k = k0 + j;
+                let out = (k / plane) * image + first + (k % plane) * 16;
+                // SAFETY: store_line checks that the line is inside the slice.
+                unsafe {
+                    store_line(line, &mut a[out..out + 16]);
+                    if let Some(b) = b.as_mut() {
+                        store_line(line, &mut b[out..out + 16]);
+                    }
+                }
+            }
+        }
+        tiles * 16
+    }
+
+    /// The 16 lines of 16 `L`s in `lines` as 16 rows of f32: `tile[l][i] = lines[16 i + l]`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn load_tile<L: Lane>(lines: &[L], tile: &mut [[f32; 16]; 16]) {
+        assert_eq!(lines.len(), 256);
+        let r: [__m512; 16] = std::array::from_fn(|i| {
+            // SAFETY: line i's 16 values are inside `lines` (asserted above).
+            unsafe {
+                let at = lines.as_ptr().add(16 * i);
+                if L::BF16 {
+                    // bf16 is the top half of an f32.
+                    let half = _mm256_loadu_si256(at.cast());
+                    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)))
+                } else {
+                    _mm512_loadu_ps(at.cast())
+                }
+            }
+        });
+        for (row, v) in tile.iter_mut().zip(transpose(r)) {
+            // SAFETY: a row is 16 f32s.
+            unsafe { _mm512_storeu_ps(row.as_mut_ptr(), v) };
+        }
+    }
+
+    /// 16 `L`s from the lanes of `v` into `dst` (16 long): f32 as they are, bf16 rounded to
+    /// nearest even as [`half::bf16::from_f32`] rounds (NaN stays a quiet NaN).
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store_line<L: Lane>(v: __m512, dst: &mut [MaybeUninit<L>]) {
+        assert_eq!(dst.len(), 16);
+        if L::BF16 {
+            let bits = _mm512_castps_si512(v);
+            let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
+            let rounded = _mm512_add_epi32(bits, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+            let quiet = _mm512_or_si512(bits, _mm512_set1_epi32(0x40 << 16));
+            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+            let chosen = _mm512_mask_blend_epi32(nan, rounded, quiet);
+            let half = _mm512_cvtepi32_epi16(_mm512_srli_epi32::<16>(chosen));
+            // SAFETY: 16 bf16s, 32 bytes, fit in `dst`.
+            unsafe { _mm256_storeu_si256(dst.as_mut_ptr().cast(), half) };
+        } else {
+            // SAFETY: 16 f32s fit in `dst`.
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().cast(), v) };
+        }
+    }
+
+    /// The 16 × 16 transpose: lane j of row l becomes lane l of line j (unpack, shuffle within
+    /// 128-bit lanes, then two rounds across them).
+    #[target_feature(enable = "avx512f")]
+    fn transpose(r: [__m512; 16]) -> [__m512; 16] {
+        let mut t = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+        }
+        let mut u = [_mm512_setzero_ps(); 16];
+        for i in 0..4 {
+            let (a, b, c, d) = (t[4 * i], t[4 * i + 1], t[4 * i + 2], t[4 * i + 3]);
+            u[4 * i] = _mm512_shuffle_ps::<0x44>(a, c);
+            u[4 * i + 1] = _mm512_shuffle_ps::<0xee>(a, c);
+            u[4 * i + 2] = _mm512_shuffle_ps::<0x44>(b, d);
+            u[4 * i + 3] = _mm512_shuffle_ps::<0xee>(b, d);
+        }
+        let mut v = [_mm512_setzero_ps(); 16];
+        for h in 0..2 {
+            for i in 0..4 {
+                let (a, b) = (u[8 * h + i], u[8 * h + 4 + i]);
+                v[8 * h + i] = _mm512_shuffle_f32x4::<0x88>(a, b);
+                v[8 * h + 4 + i] = _mm512_shuffle_f32x4::<0xdd>(a, b);
+            }
+        }
+        let mut out = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            out[i] = _mm512_shuffle_f32x4::<0x88>(v[i], v[8 + i]);
+            out[8 + i] = _mm512_shuffle_f32x4::<0xdd>(v[i], v[8 + i]);
+        }
+        out
+    }
+}
+
 /// `act(x + bias)` with `bias` broadcast along dim 0 of `x` (`[C, ...]`), in candle ops; the layers use
 /// it on devices other than the CPU.
 pub fn bias_act(x: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
@@ -156,6 +580,100 @@ mod tests {
                     assert!(
                         err <= 1e-6 * magnitude.max(1e-30),
                         "{act:?}, plane {plane}, channel {c}: {sum} against {exact}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Channel-major index → blocked index, straight from the layout's definition.
+    fn blocked_index(g: ChannelBlocks, c: usize, i: usize, p: usize) -> usize {
+        ((i * (g.channels / g.block) + c / g.block) * g.plane + p) * g.block + c % g.block
+    }
+
+    fn shapes() -> Vec<ChannelBlocks> {
+        let mut all = Vec::new();
+        for (block, channels) in [(16, 32), (16, 16), (8, 24), (4, 8)] {
+            for (n, plane) in [(1, 1), (5, 7), (33, 16)] {
+                all.push(ChannelBlocks {
+                    n,
+                    channels,
+                    plane,
+                    block,
+                });
+            }
+        }
+        all
+    }
+
+    #[test]
+    fn bias_act_unblocked_reads_every_element_from_its_blocked_place() {
+        for g in shapes() {
+            let x: Vec<f32> = (0..g.len()).map(|i| ((i as f32) * 0.37).sin()).collect();
+            let x16: Vec<half::bf16> = x.iter().map(|&v| half::bf16::from_f32(v)).collect();
+            let bias: Vec<f32> = (0..g.channels).map(|c| c as f32 * 0.01 - 0.1).collect();
+            for act in [Activation::Identity, Activation::Relu, Activation::Sigmoid] {
+                let out = bias_act_unblocked(&x, g, &bias, act);
+                let out16 = bias_act_unblocked(&x16, g, &bias, act);
+                for (c, &b) in bias.iter().enumerate() {
+                    for i in 0..g.n {
+                        for p in 0..g.plane {
+                            let at = c * g.n * g.plane + i * g.plane + p;
+                            let src = blocked_index(g, c, i, p);
+                            assert_eq!(out[at], act.apply(x[src] + b), "{g:?} {act:?}");
+                            assert_eq!(out16[at], act.apply(x16[src].to_f32() + b));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn act_backward_blocked_writes_every_element_to_its_blocked_place_and_sums_channels() {
+        for g in shapes() {
+            let grad: Vec<f32> = (0..g.len()).map(|i| ((i as f32) * 0.731).sin()).collect();
+            let y: Vec<f32> = (0..g.len())
+                .map(|i| 0.5 + 0.45 * (i as f32 * 0.3).cos())
+                .collect();
+            for act in [Activation::Identity, Activation::Relu, Activation::Sigmoid] {
+                // NaN where the kernel wrote nothing, which no expected value equals.
+                let mut a = vec![std::mem::MaybeUninit::new(half::bf16::NAN); g.len()];
+                let mut b = vec![std::mem::MaybeUninit::new(f32::NAN); g.len()];
+                let sums = act_backward_blocked(&grad, &y, g, act, &mut a, Some(&mut b));
+                let mut alone = vec![std::mem::MaybeUninit::new(f32::NAN); g.len()];
+                let same = act_backward_blocked::<f32, f32>(&grad, &y, g, act, &mut alone, None);
+                assert_eq!(
+                    sums, same,
+                    "{g:?} {act:?}: the sums do not depend on the outputs"
+                );
+                let (pre, exact_sums) = act_backward(&grad, &y, g.channels, act);
+                for c in 0..g.channels {
+                    for i in 0..g.n {
+                        for p in 0..g.plane {
+                            let v = pre[c * g.n * g.plane + i * g.plane + p];
+                            let at = blocked_index(g, c, i, p);
+                            // SAFETY: initialised above (to NaN).
+                            let (a, b, alone) = unsafe {
+                                (
+                                    a[at].assume_init(),
+                                    b[at].assume_init(),
+                                    alone[at].assume_init(),
+                                )
+                            };
+                            assert_eq!(b, v, "{g:?} {act:?} c {c} i {i} p {p}");
+                            assert_eq!(alone, v);
+                            assert_eq!(a, half::bf16::from_f32(v));
+                        }
+                    }
+                    let magnitude: f32 = (0..g.n * g.plane)
+                        .map(|k| pre[c * g.n * g.plane + k].abs())
+                        .sum();
+                    assert!(
+                        (sums[c] - exact_sums[c]).abs() <= 1e-5 * magnitude.max(1e-30),
+                        "{g:?} {act:?} channel {c}: {} against {}",
+                        sums[c],
+                        exact_sums[c]
                     );
                 }
             }

@@ -9,12 +9,20 @@
 //! for oneDNN says which library is missing. The layers' f32 operands (channel-major images,
 //! `[oc, ic, k, k]` weights) are reordered into the [`Compute`] type in the layouts the primitive
 //! picks, the sums are f32 and the result is reordered back to a channel-major f32 — in bf16, what
-//! PyTorch's CPU autocast does for a convolution. Primitives are built once per shape (and reorders
+//! PyTorch's CPU autocast does for a convolution. Where the primitive picks oneDNN's
+//! channel-blocked layout (nChw16c, nChw8c), cknet's own kernels in [`super::fused`] do two of
+//! those layout changes together with the layer's element-wise end: a layer's output leaves the
+//! blocked layout with its bias and activation applied ([`Epilogue`]), and its output gradient
+//! enters both backward passes blocked, with the activation's gradient applied
+//! ([`stage_gradient`]). At 32×32 that took the oneDNN reorders of a bf16 training step from
+//! 32–33 ms to 17–20 ms. Primitives are built once per shape (and reorders
 //! once per pair of layouts) and kept: they may run on several threads at once; each thread keeps
 //! its own stream and scratch memory (user-managed scratchpads: the library's own is shared by all
 //! primitives).
 
+use super::fused::{self, Activation, ChannelBlocks, Lane};
 use candle_core::{Error, Result};
+use half::bf16;
 use std::collections::HashMap;
 use std::ffi::c_void;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -40,6 +48,9 @@ const ARG_DIFF_SRC: i32 = 129;
 const ARG_DIFF_DST: i32 = 145;
 const ARG_DIFF_WEIGHTS: i32 = 161;
 const FORMAT_ANY: i32 = 1;
+/// `dnnl_aBcd16b` (nChw16c) and `dnnl_aBcd8b` (nChw8c): the channel-blocked layouts oneDNN's
+/// AVX-512 and AVX2 convolutions pick for images of a multiple of 16 or 8 channels.
+const CHANNEL_BLOCKED: [(usize, i32); 2] = [(16, 69), (8, 93)];
 const PROP_FORWARD_TRAINING: i32 = 64;
 const CONVOLUTION_DIRECT: i32 = 1;
 const QUERY_SRC_MD: i32 = 129;
@@ -382,6 +393,15 @@ fn cpu_has_amx_bf16() -> bool {
     })
 }
 
+/// `dims` in the first four places of a oneDNN dimension array.
+fn dims_array(dims: [usize; 4]) -> Dims {
+    let mut d: Dims = [0; MAX_NDIMS];
+    for (x, v) in d.iter_mut().zip(dims) {
+        *x = v as i64;
+    }
+    d
+}
+
 /// A memory object, destroyed on drop.
 struct Memory {
     handle: Handle,
@@ -466,32 +486,26 @@ impl OneDnn {
         strides: Option<[usize; 4]>,
         dtype: i32,
     ) -> Result<MemoryDesc> {
-        let mut d: Dims = [0; MAX_NDIMS];
-        for (x, v) in d.iter_mut().zip(dims) {
-            *x = v as i64;
-        }
+        let Some(strides) = strides else {
+            return self.desc_by_tag(dims, dtype, FORMAT_ANY);
+        };
+        let (d, s) = (dims_array(dims), dims_array(strides));
         let mut desc = MemoryDesc([0; 696]);
         // SAFETY: a descriptor-sized out-parameter and MAX_NDIMS-long arrays.
         let status = unsafe {
-            match strides {
-                Some(st) => {
-                    let mut s: Dims = [0; MAX_NDIMS];
-                    for (x, v) in s.iter_mut().zip(st) {
-                        *x = v as i64;
-                    }
-                    (self.api.memory_desc_init_by_strides)(
-                        &mut desc,
-                        4,
-                        d.as_ptr(),
-                        dtype,
-                        s.as_ptr(),
-                    )
-                }
-                None => {
-                    (self.api.memory_desc_init_by_tag)(&mut desc, 4, d.as_ptr(), dtype, FORMAT_ANY)
-                }
-            }
+            (self.api.memory_desc_init_by_strides)(&mut desc, 4, d.as_ptr(), dtype, s.as_ptr())
         };
+        check(status, "memory descriptor")?;
+        Ok(desc)
+    }
+
+    /// `[a, b, c, d]` in `dtype` in the layout of the format tag `tag`.
+    fn desc_by_tag(&self, dims: [usize; 4], dtype: i32, tag: i32) -> Result<MemoryDesc> {
+        let d = dims_array(dims);
+        let mut desc = MemoryDesc([0; 696]);
+        // SAFETY: a descriptor-sized out-parameter and a MAX_NDIMS-long array.
+        let status =
+            unsafe { (self.api.memory_desc_init_by_tag)(&mut desc, 4, d.as_ptr(), dtype, tag) };
         check(status, "memory descriptor")?;
         Ok(desc)
     }
@@ -801,42 +815,337 @@ impl OneDnn {
         }
     }
 
-    /// Runs `pass` on two inputs (plain layouts `plain[0]`, `plain[1]`, as f32 slices) into a new f32
-    /// buffer of `out_len` values in the plain layout `plain[2]`.
+    /// The block of `desc`, a descriptor of `dims` in `compute`, if it is one of oneDNN's
+    /// channel-blocked layouts ([`CHANNEL_BLOCKED`]), which cknet's own kernels read and write.
+    fn channel_block(
+        &self,
+        dims: [usize; 4],
+        desc: &MemoryDesc,
+        compute: Compute,
+    ) -> Result<Option<usize>> {
+        for (block, tag) in CHANNEL_BLOCKED {
+            let dtype = compute.data_type();
+            if dims[1].is_multiple_of(block) && self.desc_by_tag(dims, dtype, tag)?.0 == desc.0 {
+                return Ok(Some(block));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Input `i` of `pass` in the layout the pass wants: a plain slice reordered, or the copy of a
+    /// staged gradient made for it (any other copy reordered).
+    fn input(
+        &'static self,
+        pass: &Pass,
+        i: usize,
+        input: Input,
+        plain: &MemoryDesc,
+    ) -> Result<Memory> {
+        let wanted = &pass.operands[i];
+        let (desc, data) = match input {
+            // The library only reads an input memory; the pointer is mutable in its API alone.
+            Input::Plain(x) => (plain, x.as_ptr() as *mut c_void),
+            Input::Staged(g) => {
+                let (desc, buffer) = g
+                    .copies
+                    .iter()
+                    .find(|(d, _)| d.0 == wanted.0)
+                    .unwrap_or(&g.copies[0]);
+                (desc, buffer.as_ptr())
+            }
+        };
+        let m = self.memory(desc, Some(data))?;
+        self.reorder(m, desc, wanted)
+    }
+
+    /// Runs `pass` (operands in `compute`) on two inputs into a new f32 buffer of `out_dims` in the
+    /// plain layout `plain[2]`, with `epilogue` applied to it; `plain[0]`, `plain[1]` are the plain
+    /// inputs' layouts.
     fn convolve(
         &'static self,
         pass: &Pass,
         args: [i32; 3],
-        inputs: [&[f32]; 2],
+        inputs: [Input; 2],
         plain: [&MemoryDesc; 3],
-        out_len: usize,
+        (out_dims, compute): ([usize; 4], Compute),
+        epilogue: Option<Epilogue>,
     ) -> Result<Vec<f32>> {
-        let mut ins = Vec::with_capacity(2);
-        for i in 0..2 {
-            // The library only reads an input memory; the pointer is mutable in its API alone.
-            let m = self.memory(plain[i], Some(inputs[i].as_ptr() as *mut c_void))?;
-            ins.push(self.reorder(m, plain[i], &pass.operands[i])?);
+        let ins = [
+            self.input(pass, 0, inputs[0], plain[0])?,
+            self.input(pass, 1, inputs[1], plain[1])?,
+        ];
+        let out_len = out_dims.iter().product();
+        let run = |result: &Memory| {
+            self.run(
+                &pass.primitive,
+                &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], result)],
+            )
+        };
+        let blocked = match epilogue {
+            Some(e) => self
+                .channel_block(out_dims, &pass.operands[2], compute)?
+                .map(|block| (e, block)),
+            None => None,
+        };
+        // Out of a channel-blocked layout, cknet's kernel changes the layout and applies the
+        // epilogue in one pass.
+        if let Some((e, block)) = blocked {
+            let [n, channels, h, w] = out_dims;
+            let g = ChannelBlocks {
+                n,
+                channels,
+                plane: h * w,
+                block,
+            };
+            return match compute {
+                Compute::F32 => {
+                    let raw = self.run_into::<f32>(&pass.operands[2], out_len, run)?;
+                    // SAFETY: `run_into` returns a buffer the primitive wrote in full.
+                    Ok(fused::bias_act_unblocked(
+                        unsafe { raw.assume_init() },
+                        g,
+                        e.bias,
+                        e.act,
+                    ))
+                }
+                Compute::Bf16 => {
+                    let raw = self.run_into::<bf16>(&pass.operands[2], out_len, run)?;
+                    // SAFETY: as above.
+                    Ok(fused::bias_act_unblocked(
+                        unsafe { raw.assume_init() },
+                        g,
+                        e.bias,
+                        e.act,
+                    ))
+                }
+            };
         }
         let mut out = Vec::<f32>::with_capacity(out_len);
         let target = self.memory(plain[2], Some(out.as_mut_ptr().cast()))?;
         if pass.operands[2].0 == plain[2].0 {
-            self.run(
-                &pass.primitive,
-                &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &target)],
-            )?;
+            run(&target)?;
         } else {
             let result = self.memory(&pass.operands[2], None)?;
-            self.run(
-                &pass.primitive,
-                &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], &result)],
-            )?;
+            run(&result)?;
             drop(ins);
             self.reorder_into(&result, &pass.operands[2], &target, plain[2])?;
         }
         // SAFETY: the primitive or the reorder wrote all out_len floats of the plain layout.
         unsafe { out.set_len(out_len) };
+        if let Some(e) = epilogue {
+            fused::bias_act_in_place(&mut out, e.bias, e.act);
+        }
         Ok(out)
     }
+
+    /// A new buffer of `len` `L`s in the layout `desc`, written in full by `run` (a primitive with
+    /// it as its result, of `len` elements of `L`: the caller's `desc`).
+    fn run_into<L: Lane>(
+        &'static self,
+        desc: &MemoryDesc,
+        len: usize,
+        run: impl FnOnce(&Memory) -> Result<()>,
+    ) -> Result<Aligned<L>> {
+        let raw = Aligned::<L>::uninit(len);
+        run(&self.memory(desc, Some(raw.as_mut_ptr()))?)?;
+        Ok(raw)
+    }
+}
+
+/// `act(· + bias)`, applied to a pass's output as it leaves oneDNN's layout.
+#[derive(Clone, Copy)]
+pub struct Epilogue<'a> {
+    pub bias: &'a [f32],
+    pub act: Activation,
+}
+
+/// An operand of a pass: a channel-major (or, for weights, `[oc, ic, k, k]`) f32 slice, or a layer
+/// gradient staged by [`stage_gradient`].
+#[derive(Clone, Copy)]
+pub enum Input<'a> {
+    Plain(&'a [f32]),
+    Staged(&'a StagedGradient),
+}
+
+/// `len` `L`s from a 64-byte boundary, where oneDNN puts the buffers it allocates itself: its
+/// kernels load and store whole cache lines, and on the 16-byte boundary of `Vec`'s allocations
+/// every one of them straddled two (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
+/// --precision bf16`: the convolutions of a step took 140 ms instead of 81).
+struct Aligned<L> {
+    ptr: std::ptr::NonNull<L>,
+    len: usize,
+}
+
+// SAFETY: an owned buffer of plain values, like a Vec.
+unsafe impl<L: Send> Send for Aligned<L> {}
+unsafe impl<L: Sync> Sync for Aligned<L> {}
+
+impl<L: Lane> Aligned<L> {
+    fn layout(len: usize) -> std::alloc::Layout {
+        std::alloc::Layout::from_size_align(len.max(1) * std::mem::size_of::<L>(), 64)
+            .expect("a buffer's size")
+    }
+
+    /// A buffer whose elements are not yet written.
+    fn uninit(len: usize) -> Self {
+        let layout = Self::layout(len);
+        // SAFETY: a layout of non-zero size.
+        let raw = unsafe { std::alloc::alloc(layout) };
+        let ptr = std::ptr::NonNull::new(raw.cast())
+            .unwrap_or_else(|| std::alloc::handle_alloc_error(layout));
+        Self { ptr, len }
+    }
+
+    fn uninit_mut(&mut self) -> &mut [std::mem::MaybeUninit<L>] {
+        // SAFETY: `len` elements allocated; MaybeUninit needs no initialisation.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr().cast(), self.len) }
+    }
+
+    /// The elements.
+    ///
+    /// # Safety
+    /// Every element has been written (through [`Aligned::uninit_mut`] or by oneDNN).
+    unsafe fn assume_init(&self) -> &[L] {
+        // SAFETY: allocated and, by the caller, written.
+        unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
+    }
+
+    fn as_mut_ptr(&self) -> *mut c_void {
+        self.ptr.as_ptr().cast()
+    }
+}
+
+impl<L> Drop for Aligned<L> {
+    fn drop(&mut self) {
+        let layout =
+            std::alloc::Layout::from_size_align(self.len.max(1) * std::mem::size_of::<L>(), 64)
+                .expect("the size it was allocated with");
+        // SAFETY: allocated in `uninit` with this layout, freed once.
+        unsafe { std::alloc::dealloc(self.ptr.as_ptr().cast(), layout) };
+    }
+}
+
+/// A buffer in one of oneDNN's layouts, in the operand type of its pass; every element written.
+enum Buffer {
+    F32(Aligned<f32>),
+    Bf16(Aligned<bf16>),
+}
+
+impl Buffer {
+    /// The start, mutable in oneDNN's API only (the passes only read their inputs).
+    fn as_ptr(&self) -> *mut c_void {
+        match self {
+            Buffer::F32(v) => v.as_mut_ptr(),
+            Buffer::Bf16(v) => v.as_mut_ptr(),
+        }
+    }
+}
+
+/// A layer's gradient before its activation, `grad ⊙ act'(y)`, written once, straight from the
+/// channel-major `grad` and `y`, in the layouts and types of the two passes that read it; and its
+/// per-channel sums, the bias gradient. Made channel-major and then reordered into each pass's
+/// layout, it was written three times and read three times.
+pub struct StagedGradient {
+    copies: Vec<(MemoryDesc, Buffer)>,
+    pub bias: Vec<f32>,
+}
+
+/// Where a layer's output gradient enters its oneDNN convolution: as the convolution's output (a
+/// convolution layer, whose backward passes are backward data and backward weights) or as its
+/// image (a transposed convolution, whose backward passes are the forward pass and backward
+/// weights).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    Output,
+    Image,
+}
+
+/// `grad ⊙ act'(y)` staged for `shape`'s two backward passes of a layer in `role`, or `None` where
+/// either pass wants a layout other than oneDNN's channel-blocked ones (the caller then takes the
+/// channel-major path).
+pub fn stage_gradient(
+    shape: ConvShape,
+    role: Role,
+    grad: &[f32],
+    y: &[f32],
+    act: Activation,
+) -> Result<Option<StagedGradient>> {
+    let dnn = library()?;
+    let weights = ConvShape {
+        compute: shape.compute.weight_gradient(),
+        ..shape
+    };
+    let (c, cw) = (dnn.convolution(shape)?, dnn.convolution(weights)?);
+    let ConvShape { n, ic, oc, .. } = shape;
+    let (dims, first, second) = match role {
+        Role::Output => (
+            [n, oc, shape.oh, shape.ow],
+            &c.backward_data.operands[0],
+            &cw.backward_weights.operands[1],
+        ),
+        Role::Image => (
+            [n, ic, shape.h, shape.w],
+            &c.forward.operands[0],
+            &cw.backward_weights.operands[0],
+        ),
+    };
+    let blocks = (
+        dnn.channel_block(dims, first, shape.compute)?,
+        dnn.channel_block(dims, second, weights.compute)?,
+    );
+    let (Some(block), Some(second_block)) = blocks else {
+        return Ok(None);
+    };
+    if block != second_block {
+        return Ok(None);
+    }
+    let g = ChannelBlocks {
+        n,
+        channels: dims[1],
+        plane: dims[2] * dims[3],
+        block,
+    };
+    let one = first.0 == second.0;
+    let (copies, bias) = match (shape.compute, weights.compute, one) {
+        (Compute::F32, _, true) => {
+            let (a, _, bias) = stage::<f32, f32>(grad, y, g, act, false);
+            (vec![(MemoryDesc(first.0), Buffer::F32(a))], bias)
+        }
+        (Compute::Bf16, _, true) => {
+            let (a, _, bias) = stage::<bf16, f32>(grad, y, g, act, false);
+            (vec![(MemoryDesc(first.0), Buffer::Bf16(a))], bias)
+        }
+        (Compute::Bf16, Compute::F32, false) => {
+            let (a, b, bias) = stage::<bf16, f32>(grad, y, g, act, true);
+            (
+                vec![
+                    (MemoryDesc(first.0), Buffer::Bf16(a)),
+                    (MemoryDesc(second.0), Buffer::F32(b)),
+                ],
+                bias,
+            )
+        }
+        // Two layouts of one type: not a combination oneDNN has chosen here.
+        _ => return Ok(None),
+    };
+    Ok(Some(StagedGradient { copies, bias }))
+}
+
+/// [`fused::act_backward_blocked`] into new buffers: one of `A`s, and one of `B`s if `both` (of
+/// no elements if not); the kernel writes every element of both.
+fn stage<A: Lane, B: Lane>(
+    grad: &[f32],
+    y: &[f32],
+    g: ChannelBlocks,
+    act: Activation,
+    both: bool,
+) -> (Aligned<A>, Aligned<B>, Vec<f32>) {
+    let len = grad.len();
+    let mut a = Aligned::<A>::uninit(len);
+    let mut b = Aligned::<B>::uninit(if both { len } else { 0 });
+    let b_out = both.then(|| b.uninit_mut());
+    let bias = fused::act_backward_blocked(grad, y, g, act, a.uninit_mut(), b_out);
+    (a, b, bias)
 }
 
 /// Which of a convolution's passes to run.
@@ -847,17 +1156,22 @@ enum Which {
     BackwardWeights,
 }
 
-/// Runs pass `which` of `shape`'s convolution on its two f32 inputs in their plain layouts.
-fn convolve(shape: ConvShape, which: Which, inputs: [&[f32]; 2]) -> Result<Vec<f32>> {
-    let (image, weight, output) = (
-        shape.ic * shape.n * shape.h * shape.w,
-        shape.oc * shape.ic * shape.kernel * shape.kernel,
-        shape.oc * shape.n * shape.oh * shape.ow,
-    );
+/// Runs pass `which` of `shape`'s convolution on its two inputs, with `epilogue` applied to its
+/// output.
+fn convolve(
+    shape: ConvShape,
+    which: Which,
+    inputs: [Input; 2],
+    epilogue: Option<Epilogue>,
+) -> Result<Vec<f32>> {
+    let ConvShape { n, ic, oc, .. } = shape;
+    let image = [n, ic, shape.h, shape.w];
+    let output = [n, oc, shape.oh, shape.ow];
+    let weight = [oc, ic, shape.kernel, shape.kernel];
     let dnn = library()?;
     let c = dnn.convolution(shape)?;
-    // Per pass: the primitive, its arguments, and the plain layouts and lengths of its operands.
-    let (pass, args, plain, lens) = match which {
+    // Per pass: the primitive, its arguments, and the plain layouts and sizes of its operands.
+    let (pass, args, plain, dims) = match which {
         Which::Forward => (
             &c.forward,
             [ARG_SRC, ARG_WEIGHTS, ARG_DST],
@@ -877,32 +1191,59 @@ fn convolve(shape: ConvShape, which: Which, inputs: [&[f32]; 2]) -> Result<Vec<f
             [image, output, weight],
         ),
     };
-    assert!(
-        inputs[0].len() == lens[0] && inputs[1].len() == lens[1],
-        "operands of other sizes than {shape:?}"
-    );
-    dnn.convolve(pass, args, inputs, plain, lens[2])
+    for (input, dims) in inputs.iter().zip(dims) {
+        if let Input::Plain(x) = input {
+            assert!(
+                x.len() == dims.iter().product::<usize>(),
+                "operands of other sizes than {shape:?}"
+            );
+        }
+    }
+    dnn.convolve(
+        pass,
+        args,
+        inputs,
+        plain,
+        (dims[2], shape.compute),
+        epilogue,
+    )
 }
 
-/// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])` (no bias), in
-/// `shape.compute` with f32 sums; all three f32, channel-major.
-pub fn conv_forward(shape: ConvShape, x: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-    convolve(shape, Which::Forward, [x, weight])
+/// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])`, then
+/// `epilogue`, in `shape.compute` with f32 sums; all three f32, channel-major.
+pub fn conv_forward(
+    shape: ConvShape,
+    x: Input,
+    weight: &[f32],
+    epilogue: Option<Epilogue>,
+) -> Result<Vec<f32>> {
+    convolve(shape, Which::Forward, [x, Input::Plain(weight)], epilogue)
 }
 
 /// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
-/// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`.
-pub fn conv_backward_data(shape: ConvShape, gy: &[f32], weight: &[f32]) -> Result<Vec<f32>> {
-    convolve(shape, Which::BackwardData, [gy, weight])
+/// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`, then `epilogue`.
+pub fn conv_backward_data(
+    shape: ConvShape,
+    gy: Input,
+    weight: &[f32],
+    epilogue: Option<Epilogue>,
+) -> Result<Vec<f32>> {
+    convolve(
+        shape,
+        Which::BackwardData,
+        [gy, Input::Plain(weight)],
+        epilogue,
+    )
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
 /// [`Compute::weight_gradient`] of `shape.compute`.
-pub fn conv_backward_weights(shape: ConvShape, x: &[f32], gy: &[f32]) -> Result<Vec<f32>> {
+pub fn conv_backward_weights(shape: ConvShape, x: Input, gy: Input) -> Result<Vec<f32>> {
     let compute = shape.compute.weight_gradient();
     convolve(
         ConvShape { compute, ..shape },
         Which::BackwardWeights,
         [x, gy],
+        None,
     )
 }
