@@ -564,43 +564,66 @@ trait LayerKernel: Send + Sync + 'static {
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)>;
-    /// The gradients of `x` (only when `need_x`), the weight and the bias from `gradient`: the
-    /// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`, where oneDNN's passes take the gradient before the activation staged in
-    /// their layouts ([`onednn::stage_gradient`]); `None` elsewhere.
-    fn backward_staged<T: Real>(
-        &self,
-        x: &[T],
-        weight: &[T],
-        gradient: (&[T], &[T], Activation),
-        need_x: bool,
-    ) -> Result<Option<Gradients<T>>>;
+    /// The layer's oneDNN convolution and the role its output gradient plays in it, where both
+    /// backward passes run on oneDNN (and so can take the gradient staged, [`staged_backward`]).
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)>;
 }
 
 /// A layer's gradients: of its input (when asked for), its weight and its bias.
 type Gradients<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
 
-/// `backward_staged` of a layer whose oneDNN convolution is `shape` and whose output gradient
-/// enters it in `role`: `pass_weights` and `pass_x` run the weight-gradient and input-gradient
-/// passes on the staged gradient.
+/// The gradients of `x` (only when `need_x`), the weight and the bias of a layer whose backward
+/// passes run on oneDNN convolution `shape`, its output gradient in `role`, from `gradient`: the
+/// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`. `None` where oneDNN's layouts are
+/// not channel-blocked ([`onednn::stage_gradient`]).
 fn staged_backward<T: Real>(
-    shape: onednn::ConvShape,
-    role: onednn::Role,
+    (shape, role): (onednn::ConvShape, onednn::Role),
+    (x, weight): (&[T], &[T]),
     (grad, y, act): (&[T], &[T], Activation),
     need_x: bool,
-    pass_weights: impl FnOnce(onednn::Input) -> Result<Vec<f32>>,
-    pass_x: impl FnOnce(onednn::Input) -> Result<Vec<f32>>,
 ) -> Result<Option<Gradients<T>>> {
     let Some(staged) = onednn::stage_gradient(shape, role, as_f32(grad)?, as_f32(y)?, act)? else {
         return Ok(None);
     };
-    let gy = onednn::Input::Staged(&staged);
-    let gw = from_f32(pass_weights(gy)?);
-    let gx = if need_x {
-        Some(from_f32(pass_x(gy)?))
-    } else {
-        None
+    let (gy, x, weight) = (
+        onednn::Input::Staged(&staged),
+        onednn::Input::Plain(as_f32(x)?),
+        as_f32(weight)?,
+    );
+    // A convolution's output gradient is diff_dst to backward data and backward weights; a
+    // transposed convolution's is the image of the convolution it is the adjoint of.
+    let (gw, gx) = match role {
+        onednn::Role::Output => (
+            onednn::conv_backward_weights(shape, x, gy)?,
+            need_x.then(|| onednn::conv_backward_data(shape, gy, weight, None)),
+        ),
+        onednn::Role::Image => (
+            onednn::conv_backward_weights(shape, gy, x)?,
+            need_x.then(|| onednn::conv_forward(shape, gy, weight, None)),
+        ),
     };
-    Ok(Some((gx, gw, from_f32(staged.bias))))
+    let gx = gx.transpose()?.map(from_f32);
+    Ok(Some((gx, from_f32(gw), from_f32(staged.bias))))
+}
+
+/// A oneDNN pass that gives an image: [`onednn::conv_forward`] or [`onednn::conv_backward_data`].
+type OnednnPass =
+    fn(onednn::ConvShape, onednn::Input, &[f32], Option<onednn::Epilogue>) -> Result<Vec<f32>>;
+
+/// A layer's output on oneDNN: `pass` (the convolution's forward pass, or for a transposed layer
+/// its backward-data pass) with the bias and activation as its epilogue.
+fn onednn_layer_forward<T: Real>(
+    pass: OnednnPass,
+    shape: onednn::ConvShape,
+    (x, weight, bias): (&[T], &[T], &[T]),
+    act: Activation,
+) -> Result<Vec<T>> {
+    let epilogue = onednn::Epilogue {
+        bias: as_f32(bias)?,
+        act,
+    };
+    let x = onednn::Input::Plain(as_f32(x)?);
+    Ok(from_f32(pass(shape, x, as_f32(weight)?, Some(epilogue))?))
 }
 
 /// A whole layer — gemm, im2col or col2im, bias and activation — as one graph node with a hand-written
@@ -672,9 +695,10 @@ impl<K: LayerKernel> FusedLayer<K> {
         let (ws, wl) = w.storage_and_layout();
         let (xv, wv) = (tensor_slice::<T>(&xs, xl)?, tensor_slice(&ws, wl)?);
         let need_x = x.track_op();
-        let staged = self
-            .kernel
-            .backward_staged(xv, wv, (grad, y, self.act), need_x)?;
+        let staged = match self.kernel.staged() {
+            Some(conv) => staged_backward(conv, (xv, wv), (grad, y, self.act), need_x)?,
+            None => None,
+        };
         let (gx, gw, gb) = match staged {
             Some(gradients) => gradients,
             None => {
@@ -793,13 +817,7 @@ impl LayerKernel for ConvKernel {
         act: Activation,
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape() {
-            let x = onednn::Input::Plain(as_f32(x)?);
-            let epilogue = onednn::Epilogue {
-                bias: as_f32(bias)?,
-                act,
-            };
-            let y = onednn::conv_forward(shape, x, as_f32(weight)?, Some(epilogue))?;
-            return Ok(from_f32(y));
+            return onednn_layer_forward(onednn::conv_forward, shape, (x, weight, bias), act);
         }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
@@ -813,25 +831,9 @@ impl LayerKernel for ConvKernel {
         Ok(y)
     }
 
-    fn backward_staged<T: Real>(
-        &self,
-        x: &[T],
-        weight: &[T],
-        gradient: (&[T], &[T], Activation),
-        need_x: bool,
-    ) -> Result<Option<Gradients<T>>> {
-        let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) else {
-            return Ok(None);
-        };
-        let (x, weight) = (as_f32(x)?, as_f32(weight)?);
-        staged_backward(
-            shape,
-            onednn::Role::Output,
-            gradient,
-            need_x,
-            |gy| onednn::conv_backward_weights(shape, onednn::Input::Plain(x), gy),
-            |gy| onednn::conv_backward_data(shape, gy, weight, None),
-        )
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
+        let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
+        Some((shape, onednn::Role::Output))
     }
 
     fn backward<T: Real>(
@@ -916,13 +918,7 @@ impl LayerKernel for ConvTransposeKernel {
         act: Activation,
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
-            let x = onednn::Input::Plain(as_f32(x)?);
-            let epilogue = onednn::Epilogue {
-                bias: as_f32(bias)?,
-                act,
-            };
-            let y = onednn::conv_backward_data(shape, x, as_f32(weight)?, Some(epilogue))?;
-            return Ok(from_f32(y));
+            return onednn_layer_forward(onednn::conv_backward_data, shape, (x, weight, bias), act);
         }
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
@@ -935,26 +931,9 @@ impl LayerKernel for ConvTransposeKernel {
         Ok(y)
     }
 
-    fn backward_staged<T: Real>(
-        &self,
-        x: &[T],
-        weight: &[T],
-        gradient: (&[T], &[T], Activation),
-        need_x: bool,
-    ) -> Result<Option<Gradients<T>>> {
-        let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) else {
-            return Ok(None);
-        };
-        let (x, weight) = (as_f32(x)?, as_f32(weight)?);
-        // The adjoint convolution's image is this layer's output, its output this input.
-        staged_backward(
-            shape,
-            onednn::Role::Image,
-            gradient,
-            need_x,
-            |gy| onednn::conv_backward_weights(shape, gy, onednn::Input::Plain(x)),
-            |gy| onednn::conv_forward(shape, gy, weight, None),
-        )
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
+        let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
+        Some((shape, onednn::Role::Image))
     }
 
     fn backward<T: Real>(

@@ -897,27 +897,10 @@ impl OneDnn {
                 plane: h * w,
                 block,
             };
+            let out = &pass.operands[2];
             return match compute {
-                Compute::F32 => {
-                    let raw = self.run_into::<f32>(&pass.operands[2], out_len, run)?;
-                    // SAFETY: `run_into` returns a buffer the primitive wrote in full.
-                    Ok(fused::bias_act_unblocked(
-                        unsafe { raw.assume_init() },
-                        g,
-                        e.bias,
-                        e.act,
-                    ))
-                }
-                Compute::Bf16 => {
-                    let raw = self.run_into::<bf16>(&pass.operands[2], out_len, run)?;
-                    // SAFETY: as above.
-                    Ok(fused::bias_act_unblocked(
-                        unsafe { raw.assume_init() },
-                        g,
-                        e.bias,
-                        e.act,
-                    ))
-                }
+                Compute::F32 => self.run_unblocked::<f32>(out, g, e, run),
+                Compute::Bf16 => self.run_unblocked::<bf16>(out, g, e, run),
             };
         }
         let mut out = Vec::<f32>::with_capacity(out_len);
@@ -938,17 +921,20 @@ impl OneDnn {
         Ok(out)
     }
 
-    /// A new buffer of `len` `L`s in the layout `desc`, written in full by `run` (a primitive with
-    /// it as its result, of `len` elements of `L`: the caller's `desc`).
-    fn run_into<L: Lane>(
+    /// `run` (a primitive whose result is `desc`, `g`'s map blocked in `L`s) into a new aligned
+    /// buffer, then the epilogue `e` out of it into a channel-major f32 map.
+    fn run_unblocked<L: Lane>(
         &'static self,
         desc: &MemoryDesc,
-        len: usize,
+        g: ChannelBlocks,
+        e: Epilogue,
         run: impl FnOnce(&Memory) -> Result<()>,
-    ) -> Result<Aligned<L>> {
-        let raw = Aligned::<L>::uninit(len);
+    ) -> Result<Vec<f32>> {
+        let raw = Aligned::<L>::uninit(g.n * g.channels * g.plane);
         run(&self.memory(desc, Some(raw.as_mut_ptr()))?)?;
-        Ok(raw)
+        // SAFETY: the primitive wrote its whole result, all of `raw` (the caller's `desc`).
+        let raw = unsafe { raw.assume_init() };
+        Ok(fused::bias_act_unblocked(raw, g, e.bias, e.act))
     }
 }
 
