@@ -89,9 +89,10 @@ const CANDLE_SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
 /// Also parks candle's own pool's idle workers at once (unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is
 /// set): by default each spins 25 000 rounds after every candle op, and on two cores that thread
 /// takes a core from oneDNN's OpenMP threads in the convolution that follows. Session 27 (Zen 4, 2
-/// cores, three interleaved rounds each): the 120-frame `bench predict --preset reference64
-/// --precision bf16` 22.9–30.7 ms against 29.9–37.7 ms, the 32×32 bf16 training step 0.174–0.211 s
-/// against 0.192–0.239 s (five rounds); the built-in f32 path and one-frame predicts unchanged.
+/// cores, interleaved rounds; README, "Against PyTorch"): the 120-frame `bench predict --preset
+/// reference64 --precision bf16` 27.6–34.7 ms against 32.4–54.0 ms, the 32×32 bf16 training step
+/// 0.170–0.227 s against 0.207–0.224 s (six rounds); the built-in f32 path and one-frame predicts
+/// unchanged.
 pub fn init_compute_threads() {
     if std::env::var_os(CANDLE_SPIN_LIMIT).is_none() {
         // Read once, when candle's pool is built on its first parallel op, which is later.

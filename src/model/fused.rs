@@ -28,7 +28,7 @@ impl Real for f64 {}
 
 impl Activation {
     #[inline]
-    pub(crate) fn apply<T: Real>(self, z: T) -> T {
+    fn apply<T: Real>(self, z: T) -> T {
         match self {
             Activation::Identity => z,
             Activation::Relu => num_traits::Float::max(z, T::zero()),
@@ -38,7 +38,7 @@ impl Activation {
 
     /// `grad · act'(x)`, written in terms of the output `y = act(x)`.
     #[inline]
-    pub(crate) fn gradient<T: Real>(self, grad: T, y: T) -> T {
+    fn gradient<T: Real>(self, grad: T, y: T) -> T {
         match self {
             Activation::Identity => grad,
             Activation::Relu => {
@@ -174,8 +174,8 @@ impl ChannelBlocks {
 /// The largest block the kernels below take (oneDNN's are 4, 8 and 16 channels).
 const MAX_BLOCK: usize = 16;
 /// Positions of a block that [`unblock_image`] moves together: a 16 × 16 tile is transposed in
-/// registers (AVX-512) or through a small array, then written channel by channel. Element by
-/// element with a stride the kernel ran slower than the reorder and the pass it replaces together.
+/// registers (AVX-512) or through a small array, then written channel by channel, so that both
+/// sides are read and written in contiguous runs rather than element by element with a stride.
 const TILE: usize = 16;
 
 /// Calls `$run!(block, f)` with `block` a constant where it is one of oneDNN's (8, 16; else 0,
@@ -256,11 +256,7 @@ fn unblock_image<L: Lane, const BL: usize>(
             let w = TILE.min(plane - p0);
             let lines = &x[p0 * block..][..w * block];
             let mut tile = [[0f32; TILE]; MAX_BLOCK];
-            #[cfg(target_arch = "x86_64")]
-            let wide = block == 16 && w == TILE && std::arch::is_x86_feature_detected!("avx512f");
-            #[cfg(not(target_arch = "x86_64"))]
-            let wide = false;
-            if wide {
+            if block == 16 && w == TILE && avx512_here() {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: AVX-512F is present.
                 unsafe {
@@ -345,10 +341,10 @@ pub fn act_backward_blocked<A: Lane, B: Lane>(
         )
 }
 
-/// Positions of a channel that [`act_backward_blocked`] makes in one go: long enough for the
-/// hardware prefetchers to follow a block's rows of `grad` and `y` (per 16 positions, their 32
-/// streams missed the cache: 3.5x slower than the channel-major kernel), and a block of them
-/// (16 × 8192 f32, 512 KiB) within the L2 cache.
+/// Positions of a channel that [`act_backward_blocked`] makes in one go: long runs of each of a
+/// block's 32 row streams of `grad` and `y` (taken 16 positions at a time, in a scratch benchmark
+/// the kernel ran about 3x slower than the channel-major one), and a block of them (16 × 8192 f32,
+/// 512 KiB) within the L2 cache.
 const SPAN: usize = 8192;
 /// Floats between the rows of [`block_images`]'s buffer past their span: one cache line.
 const PAD: usize = 16;
@@ -384,7 +380,7 @@ fn block_images<A: Lane, B: Lane, const BL: usize>(
         let first = cb * block * plane;
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
-        if block == 16 && std::arch::is_x86_feature_detected!("avx512f") {
+        if block == 16 && avx512_here() {
             // SAFETY: AVX-512F is present; `rows` holds 16 written rows of `span`, `pitch` apart, and the lines the
             // kernel writes are inside `a` and `b` (checked by the slices it takes).
             done = unsafe {
@@ -411,7 +407,16 @@ fn block_images<A: Lane, B: Lane, const BL: usize>(
     }
 }
 
-/// The AVX-512 part of [`block_images`]: 16 × 16 tiles moved by a register transpose.
+/// Whether the CPU has AVX-512F, which the 16-channel tile kernels of [`avx512`] need.
+fn avx512_here() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The AVX-512 parts of [`block_images`] and [`unblock_image`]: 16 × 16 tiles moved by a register
+/// transpose.
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::Lane;

@@ -966,12 +966,15 @@ struct Aligned<L> {
 unsafe impl<L: Send> Send for Aligned<L> {}
 unsafe impl<L: Sync> Sync for Aligned<L> {}
 
-impl<L: Lane> Aligned<L> {
+impl<L> Aligned<L> {
+    /// The allocation of `len` `L`s (at least one byte).
     fn layout(len: usize) -> std::alloc::Layout {
         std::alloc::Layout::from_size_align(len.max(1) * std::mem::size_of::<L>(), 64)
             .expect("a buffer's size")
     }
+}
 
+impl<L: Lane> Aligned<L> {
     /// A buffer whose elements are not yet written.
     fn uninit(len: usize) -> Self {
         let layout = Self::layout(len);
@@ -1003,11 +1006,8 @@ impl<L: Lane> Aligned<L> {
 
 impl<L> Drop for Aligned<L> {
     fn drop(&mut self) {
-        let layout =
-            std::alloc::Layout::from_size_align(self.len.max(1) * std::mem::size_of::<L>(), 64)
-                .expect("the size it was allocated with");
         // SAFETY: allocated in `uninit` with this layout, freed once.
-        unsafe { std::alloc::dealloc(self.ptr.as_ptr().cast(), layout) };
+        unsafe { std::alloc::dealloc(self.ptr.as_ptr().cast(), Self::layout(self.len)) };
     }
 }
 
