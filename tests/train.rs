@@ -338,14 +338,78 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
         assert_eq!(x, y, "{name}");
     }
 
-    // A different architecture is refused and the field is named.
-    let third = tempfile::tempdir().unwrap();
-    let mut opts = options(data.path(), third.path(), 1);
-    opts.config.model.latent += 1;
+    // A different architecture is refused and the field is named; so is a shorter latent.
+    for (change, field) in [
+        (
+            &(|m: &mut cknet::model::ModelConfig| m.mlp_hidden = vec![24]) as &dyn Fn(&mut _),
+            "mlp_hidden",
+        ),
+        (&|m: &mut cknet::model::ModelConfig| m.latent -= 1, "latent"),
+        (
+            &|m: &mut cknet::model::ModelConfig| {
+                m.latent += 2;
+                m.conv_channels = vec![4, 4];
+            },
+            "conv_channels",
+        ),
+    ] {
+        let third = tempfile::tempdir().unwrap();
+        let mut opts = options(data.path(), third.path(), 1);
+        change(&mut opts.config.model);
+        opts.init_from = Some(first_ckpt.clone());
+        let err = train(opts).unwrap_err().to_string();
+        assert!(err.contains(field), "{err}");
+        assert!(!third.path().join(CHECKPOINT_FILE).exists());
+    }
+}
+
+#[test]
+fn init_from_a_shorter_latent_widens_it_and_keeps_the_old_system() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let first = common::tiny_run(data.path(), 6);
+    let first_ckpt = first.path().join(CHECKPOINT_FILE);
+    let a = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
+    let l = a.config.model.latent;
+
+    let wide = tempfile::tempdir().unwrap();
+    let mut opts = options(data.path(), wide.path(), 1);
+    opts.config.model.latent = l + 2;
+    opts.config.train.learning_rate = 1e-30;
     opts.init_from = Some(first_ckpt);
-    let err = train(opts).unwrap_err().to_string();
-    assert!(err.contains("latent"), "{err}");
-    assert!(!third.path().join(CHECKPOINT_FILE).exists());
+    train(opts).unwrap();
+    let b = Checkpoint::load(&wide.path().join(CHECKPOINT_FILE), &Device::Cpu).unwrap();
+    assert_eq!(b.config.model.latent, l + 2);
+    let recorded = b.provenance.init_from.as_deref().unwrap();
+    assert!(
+        recorded.contains(&format!("latent widened from {l} to {}", l + 2)),
+        "{recorded}"
+    );
+    // The old block of A, and no coupling from the new states into the old ones (the one step at
+    // a rate of 1e-30 moves a zero to about 1e-30, and nothing else).
+    let (old_a, new_a) = (&a.tensors["koopman.A"], &b.tensors["koopman.A"]);
+    let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
+    let (old_a, new_a) = (rows(old_a), rows(new_a));
+    for i in 0..l {
+        assert_eq!(&new_a[i][..l], &old_a[i][..], "row {i} of A");
+        assert!(
+            new_a[i][l..].iter().all(|&v| v.abs() < 1e-20),
+            "row {i} of A couples new states in"
+        );
+    }
+    // The encoder's convolutions are the trained ones.
+    assert_eq!(
+        a.tensors["encoder.conv0.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        b.tensors["encoder.conv0.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    );
 }
 
 /// Fine-tunes a 4-step tiny run for 4 more steps under `set`; (the fine-tune's directory and

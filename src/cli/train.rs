@@ -38,7 +38,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: bool,
     /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
-    /// longer prediction windows after a short-window run.
+    /// longer prediction windows after a short-window run. With a larger --latent than the
+    /// checkpoint's, its weights are widened: the new model computes what the old one did (the decoder
+    /// starts blind to the new states, A does not mix them with the old) and training grows the rest.
     #[arg(long, conflicts_with = "resume")]
     pub init_from: Option<PathBuf>,
     /// Train in stages of these window lengths, e.g. 10,20,40,120: stage i sets p_l = p_p to the i-th

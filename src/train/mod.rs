@@ -66,7 +66,7 @@ pub enum Error {
     NothingToResume(PathBuf),
     #[error("{out}: a run is already there; pass --resume to continue it or choose another --out")]
     RunExists { out: PathBuf },
-    #[error("{checkpoint}: its model differs from this run's in {fields}; --init-from needs the same architecture")]
+    #[error("{checkpoint}: its model differs from this run's in {fields}; --init-from needs the same architecture (or only a longer latent)")]
     InitMismatch { checkpoint: PathBuf, fields: String },
 }
 

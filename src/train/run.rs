@@ -275,19 +275,33 @@ impl Run {
         Ok(())
     }
 
-    /// A new run from another checkpoint's weights (same architecture; fresh optimiser, step 0).
+    /// A new run from another checkpoint's weights (fresh optimiser, step 0): the same architecture,
+    /// or one whose only difference is a longer latent (the checkpoint's weights are then widened,
+    /// `model::init::widen_latent`).
     fn init_from(&mut self, init: &Path) -> Result<()> {
         let ckpt = Checkpoint::load(init, &self.device)?;
         let differing = differing_fields(&ckpt.config.model, &self.config.model);
-        if !differing.is_empty() {
+        let (from, to) = (ckpt.config.model.latent, self.config.model.latent);
+        let widening = differing == ["latent"] && from < to;
+        if !differing.is_empty() && !widening {
             return Err(Error::InitMismatch {
                 checkpoint: init.to_path_buf(),
                 fields: differing.join(", "),
             });
         }
-        self.trainee.load(&ckpt.tensors)?;
+        let widened = if widening {
+            let fresh = self.trainee.tensors();
+            let model = &self.config.model;
+            let tensors = crate::model::init::widen_latent(&ckpt.tensors, &fresh, model, from)?;
+            tracing::info!(from, to, "widening the checkpoint's latent");
+            self.trainee.load(&tensors)?;
+            format!(", latent widened from {from} to {to}")
+        } else {
+            self.trainee.load(&ckpt.tensors)?;
+            String::new()
+        };
         self.provenance.init_from = Some(format!(
-            "{} (model {}, step {}, {:.0} s of training)",
+            "{} (model {}, step {}, {:.0} s of training{widened})",
             recorded_path(init),
             ckpt.config.name,
             ckpt.provenance.steps,
