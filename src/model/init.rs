@@ -118,11 +118,11 @@ pub fn widen_latent(
             let widened = if o.dims() == f.dims() {
                 o.clone()
             } else if name.starts_with(&encoder_out) {
-                embed(f, o, encoder_row, same, Cross::Small)?
+                embed(f, o, encoder_row, same, NewEntries::Small)?
             } else if name == "decoder.fc0.weight" || name == A_NAME {
-                embed(f, o, same, same, Cross::Zero)?
+                embed(f, o, same, same, NewEntries::Uncoupled)?
             } else if name == super::B_NAME {
-                embed(f, o, same, same, Cross::Small)?
+                embed(f, o, same, same, NewEntries::Small)?
             } else {
                 candle_core::bail!(
                     "{name}: shape {:?} in the narrower model, {:?} in the wider one; only the \
@@ -144,24 +144,24 @@ fn rms(values: &[f32]) -> f64 {
     (sum / values.len().max(1) as f64).sqrt()
 }
 
-/// What an entry of a widened matrix holds where an old row meets a new column or the other way.
+/// What a widened matrix holds outside the old entries.
 #[derive(Clone, Copy)]
-enum Cross {
-    /// Zero: the old states neither feed nor are fed by the new ones.
-    Zero,
-    /// The fresh initialisation rescaled (new rows and new columns alike) to [`NEW_TO_OLD_RMS`] of
-    /// the old entries' RMS.
+enum NewEntries {
+    /// Zero where an old row meets a new column or the other way (the old states neither feed nor
+    /// are fed by the new ones); the fresh values where a new row meets a new column.
+    Uncoupled,
+    /// The fresh values, all rescaled to [`NEW_TO_OLD_RMS`] of the old entries' RMS.
     Small,
 }
 
-/// `fresh` (a matrix, or a vector as one column) with `old`'s entry (i, j) at (`row(i)`, `col(j)`);
-/// entries in both new rows and new columns keep `fresh`'s values, the others are per `cross`.
+/// `fresh` (a matrix, or a vector as one column) with `old`'s entry (i, j) at (`row(i)`, `col(j)`)
+/// and the other entries as `new` says.
 fn embed(
     fresh: &Tensor,
     old: &Tensor,
     row: impl Fn(usize) -> usize,
     col: impl Fn(usize) -> usize,
-    cross: Cross,
+    new: NewEntries,
 ) -> Result<Tensor> {
     let as_matrix = |t: &Tensor| match t.dims() {
         [r] => Ok((*r, 1)),
@@ -180,17 +180,17 @@ fn embed(
     (0..r).for_each(|i| old_row[row(i)] = true);
     (0..c).for_each(|j| old_col[col(j)] = true);
     let old_values: Vec<f32> = old.flatten_all()?.to_vec1()?;
-    // Which entries `cross` rescales (by `scale`): Zero the cross ones, Small every new one.
+    // The entries `new` rescales (by `scale`, zero for the coupling ones).
     let rescaled = |k: usize| {
         let (old_r, old_c) = (old_row[k / c2], old_col[k % c2]);
-        match cross {
-            Cross::Zero => old_r != old_c,
-            Cross::Small => !(old_r && old_c),
+        match new {
+            NewEntries::Uncoupled => old_r != old_c,
+            NewEntries::Small => !(old_r && old_c),
         }
     };
-    let scale = match cross {
-        Cross::Zero => 0.0,
-        Cross::Small => {
+    let scale = match new {
+        NewEntries::Uncoupled => 0.0,
+        NewEntries::Small => {
             let new: Vec<f32> = (0..values.len())
                 .filter(|&k| rescaled(k))
                 .map(|k| values[k])
