@@ -97,12 +97,77 @@ fn predict_request(
     }
 }
 
+/// A tonic server with the health service alone, none of the daemon's layers, services or
+/// connection handling (only `TCP_NODELAY`, as the daemon sets it): what tonic's transport costs on
+/// this machine, the floor under the daemon's own.
+struct Bare {
+    addr: std::net::SocketAddr,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+impl Bare {
+    async fn start() -> Result<Bare> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let incoming =
+            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+        let (_, health) = tonic_health::server::health_reporter();
+        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(health)
+                .serve_with_incoming_shutdown(incoming, async {
+                    let _ = rx.await;
+                }),
+        );
+        Ok(Bare { addr, stop, server })
+    }
+
+    async fn stop(self) -> Result<()> {
+        let _ = self.stop.send(());
+        self.server.await??;
+        Ok(())
+    }
+}
+
 impl Harness {
     async fn stop(self) -> Result<()> {
         let _ = self.stop.send(());
         self.server.await??;
         Ok(())
     }
+}
+
+/// Sequential latencies (µs, sorted) of `calls` calls of `a` and of `b`, alternating so that both
+/// see the same machine, after a warm-up.
+async fn paired_latencies<A, FA, B, FB>(
+    calls: usize,
+    mut a: A,
+    mut b: B,
+) -> Result<(Vec<f64>, Vec<f64>)>
+where
+    A: FnMut() -> FA,
+    FA: std::future::Future<Output = Result<()>>,
+    B: FnMut() -> FB,
+    FB: std::future::Future<Output = Result<()>>,
+{
+    for _ in 0..calls.min(20) {
+        a().await?;
+        b().await?;
+    }
+    let (mut ta, mut tb) = (Vec::with_capacity(calls), Vec::with_capacity(calls));
+    for _ in 0..calls {
+        let t = Instant::now();
+        a().await?;
+        ta.push(t.elapsed().as_secs_f64() * 1e6);
+        let t = Instant::now();
+        b().await?;
+        tb.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    ta.sort_by(f64::total_cmp);
+    tb.sort_by(f64::total_cmp);
+    Ok((ta, tb))
 }
 
 /// Sequential latencies (µs, sorted) of `calls` calls, after a warm-up.
@@ -147,38 +212,48 @@ pub fn serve_latency(
         .enable_all()
         .build()?;
     let h = rt.block_on(start(model_path, ServeOptions::default(), precision))?;
-    let (addr, model, only) = (h.addr, h.model.clone(), only.map(str::to_owned));
+    let bare = rt.block_on(Bare::start())?;
+    let (addr, bare_addr, model, only) =
+        (h.addr, bare.addr, h.model.clone(), only.map(str::to_owned));
     let client = std::thread::spawn(move || -> Result<()> {
         tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()?
-            .block_on(measure(addr, &model, calls, only.as_deref()))
+            .block_on(measure(addr, bare_addr, &model, calls, only.as_deref()))
     });
     let measured = client.join().expect("the bench client panicked");
+    rt.block_on(bare.stop())?;
     rt.block_on(h.stop())?;
     measured
 }
 
+/// A `grpc.health.v1` Check on `channel`.
+async fn health_check(
+    client: &tonic_health::pb::health_client::HealthClient<Channel>,
+) -> Result<()> {
+    client
+        .clone()
+        .check(tonic_health::pb::HealthCheckRequest::default())
+        .await?;
+    Ok(())
+}
+
 async fn measure(
     addr: std::net::SocketAddr,
+    bare_addr: std::net::SocketAddr,
     model: &Inference,
     calls: usize,
     only: Option<&str>,
 ) -> Result<()> {
     let channel = connect(addr).await?;
-    // The floor: a health check crosses the same transport, layers and runtime with no work.
+    // The floor: a health check crosses the same transport, layers and runtime with no work; the
+    // same check on a bare tonic server, call for call in turn, tells what the daemon adds to it.
     let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let t = latencies(calls, || {
-        let mut health = health.clone();
-        async move {
-            health
-                .check(tonic_health::pb::HealthCheckRequest::default())
-                .await?;
-            Ok(())
-        }
-    })
-    .await?;
+    let bare = tonic_health::pb::health_client::HealthClient::new(connect(bare_addr).await?);
+    let (t, t_bare) =
+        paired_latencies(calls, || health_check(&health), || health_check(&bare)).await?;
     print_latencies("transport floor (grpc.health.v1 Check)", &t);
+    print_latencies("bare tonic floor (health alone, no layers)", &t_bare);
     let client = CknetClient::new(channel);
     let cases = [
         // One step: the reply is a few hundred bytes, so this is the floor plus a Predict's own work.
@@ -232,15 +307,26 @@ async fn measure(
         if only.is_some_and(|o| !name.contains(o)) {
             continue;
         }
-        let t = latencies(n, || {
-            let (mut client, request) = (client.clone(), request.clone());
-            async move {
-                client.predict(request).await?;
-                Ok(())
-            }
-        })
+        // Each call is followed by a floor call, so that "over the floor" compares like with like
+        // on a machine whose floor moves by tens of microseconds from minute to minute.
+        let (t, floor) = paired_latencies(
+            n,
+            || {
+                let (mut client, request) = (client.clone(), request.clone());
+                async move {
+                    client.predict(request).await?;
+                    Ok(())
+                }
+            },
+            || health_check(&health),
+        )
         .await?;
         print_latencies(&format!("{} {name}", model.config.name), &t);
+        println!(
+            "bench serve   over the floor measured call for call beside it (p50 {:.0} us): {:+.0} us",
+            percentile(&floor, 0.5),
+            percentile(&t, 0.5) - percentile(&floor, 0.5)
+        );
         if request.frame_selection == pb::FrameSelection::Every as i32 {
             in_process(model, &request, &t).await?;
         }

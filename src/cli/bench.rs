@@ -43,8 +43,8 @@ pub enum BenchCommand {
         batch_size: Option<usize>,
         /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
         /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-        /// gradients f32 where the CPU has no AMX; slower than f32 on a CPU without bf16
-        /// instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
+        /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them,
+        /// refused without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
         /// Instead of timing, write the fresh weights, the synthetic batch and the loss terms on it
@@ -66,8 +66,8 @@ pub enum BenchCommand {
         candidates: usize,
         /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
         /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-        /// gradients f32 where the CPU has no AMX; slower than f32 on a CPU without bf16
-        /// instructions). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
+        /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them,
+        /// refused without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
     },

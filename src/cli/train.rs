@@ -200,8 +200,9 @@ pub struct TrainArgs {
     pub long_val_windows: Option<usize>,
     /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
     /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-    /// gradients f32 where the CPU has no AMX; slower than f32 on a CPU without bf16 instructions).
-    /// The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the optimiser stay f32.
+    /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them, refused
+    /// without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the
+    /// optimiser stay f32.
     /// A resumed run may switch [default: f32, or the resumed run's].
     #[arg(long)]
     pub precision: Option<Precision>,
