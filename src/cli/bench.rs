@@ -71,7 +71,9 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
     },
-    /// Predict latency over loopback against an in-process daemon (p50/p99).
+    /// Predict latency over loopback against an in-process daemon (p50/p99): the transport's floor
+    /// (a health check, beside the same check on a bare tonic server), then each Predict case and
+    /// its cost over the floor, timed call for call beside a floor call.
     Serve {
         /// Checkpoint [default: the shipped default model].
         #[arg(long)]
