@@ -2,7 +2,8 @@
 //! closes; beyond the cap new ones wait in the kernel's backlog), a connection that sends nothing
 //! within [`FIRST_BYTE_TIMEOUT`] of being accepted is closed (keepalive pings only start after the
 //! HTTP/2 handshake, so a silent socket would otherwise hold its place forever), and a failing
-//! `accept` (out of file descriptors, say) backs off instead of spinning.
+//! `accept` (out of file descriptors, say) backs off instead of spinning. Each connection gathers
+//! its small writes until a flush ([`Counted`]), so that a small reply leaves in one segment.
 
 use std::future::Future;
 use std::pin::Pin;
