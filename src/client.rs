@@ -44,6 +44,56 @@ pub fn endpoint(
         .max_frame_size(MAX_FRAME_BYTES))
 }
 
+/// A channel to `url` (`http://host:port`) whose socket sends each call's HEADERS and DATA in one
+/// write ([`crate::gather`]); tonic's own connector sends them in two, and the daemon wakes for each.
+pub async fn connect(url: String) -> std::result::Result<Channel, tonic::transport::Error> {
+    endpoint(url)?
+        .connect_with_connector(GatheringConnector)
+        .await
+}
+
+/// Opens TCP connections for tonic as [`crate::gather::Gathering`] sockets, without Nagle's delay.
+#[derive(Clone, Copy)]
+struct GatheringConnector;
+
+impl tower_service::Service<http::Uri> for GatheringConnector {
+    type Response = hyper_util::rt::TokioIo<crate::gather::Gathering<tokio::net::TcpStream>>;
+    type Error = std::io::Error;
+    type Future = std::pin::Pin<
+        Box<dyn std::future::Future<Output = std::io::Result<Self::Response>> + Send>,
+    >;
+
+    fn poll_ready(
+        &mut self,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, uri: http::Uri) -> Self::Future {
+        Box::pin(async move {
+            let invalid = |why: String| std::io::Error::new(std::io::ErrorKind::InvalidInput, why);
+            if uri.scheme_str() != Some("http") {
+                return Err(invalid(format!(
+                    "{uri}: this client speaks plaintext gRPC only (http://host:port)"
+                )));
+            }
+            let host = uri
+                .host()
+                .ok_or_else(|| invalid(format!("no host in {uri}")))?;
+            // An IPv6 literal comes bracketed in a URI; the socket address wants it bare.
+            let host = host.trim_start_matches('[').trim_end_matches(']');
+            let port = uri.port_u16().unwrap_or(80);
+            let stream = tokio::net::TcpStream::connect((host, port)).await?;
+            stream.set_nodelay(true)?;
+            // Every flush waits once: the request's HEADERS are flushed before its body is sent.
+            Ok(hyper_util::rt::TokioIo::new(crate::gather::Gathering::new(
+                stream, 0,
+            )))
+        })
+    }
+}
+
 fn transport(e: impl std::fmt::Display) -> Error {
     Error::Planner(format!("daemon: {e}"))
 }
@@ -68,11 +118,7 @@ impl RemoteController {
             format!("http://{addr}")
         };
         let (client, info) = runtime.block_on(async {
-            let channel = endpoint(url)
-                .map_err(transport)?
-                .connect()
-                .await
-                .map_err(transport)?;
+            let channel = connect(url).await.map_err(transport)?;
             let mut client = CknetClient::new(channel);
             let info = client
                 .get_model_info(pb::GetModelInfoRequest {

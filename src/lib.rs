@@ -23,6 +23,8 @@
 //!   simulator seen through pixels (`cknet control`).
 //! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`client`]: clients of the daemon (a controller that plans through it).
+//! - [`gather`]: the socket of the daemon's connections and the client's, which sends what h2 writes
+//!   between two flushes in one `write`.
 //! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary, one file per command family.
 //! - [`fsio`], [`tensorfile`], [`imageio`], [`plot`], [`progress`]: atomic writes, the one-entry
 //!   safetensors header, PNG helpers, plots, progress bars.
@@ -38,6 +40,7 @@ pub mod data;
 pub mod env;
 pub mod eval;
 pub mod fsio;
+pub mod gather;
 pub mod imageio;
 pub mod infer;
 pub mod model;

@@ -64,9 +64,7 @@ async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -
 }
 
 async fn connect(addr: std::net::SocketAddr) -> Result<Channel> {
-    Ok(crate::client::endpoint(format!("http://{addr}"))?
-        .connect()
-        .await?)
+    Ok(crate::client::connect(format!("http://{addr}")).await?)
 }
 
 /// A Predict from a fixed latent with `candidates` control sequences of `horizon` steps.
@@ -98,8 +96,9 @@ fn predict_request(
 }
 
 /// A tonic server with the health service alone, none of the daemon's layers, services or
-/// connection handling (only `TCP_NODELAY`, as the daemon sets it): what tonic's transport costs on
-/// this machine, the floor under the daemon's own.
+/// connection handling (only `TCP_NODELAY`, as the daemon sets it), called through tonic's own
+/// connector: what tonic's transport costs on this machine, to set the daemon's floor (cknet's
+/// server and client sockets, [`crate::gather`]) against.
 struct Bare {
     addr: std::net::SocketAddr,
     stop: tokio::sync::oneshot::Sender<()>,
@@ -249,11 +248,18 @@ async fn measure(
     // The floor: a health check crosses the same transport, layers and runtime with no work; the
     // same check on a bare tonic server, call for call in turn, tells what the daemon adds to it.
     let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let bare = tonic_health::pb::health_client::HealthClient::new(connect(bare_addr).await?);
+    let bare = tonic_health::pb::health_client::HealthClient::new(
+        crate::client::endpoint(format!("http://{bare_addr}"))?
+            .connect()
+            .await?,
+    );
     let (t, t_bare) =
         paired_latencies(calls, || health_check(&health), || health_check(&bare)).await?;
     print_latencies("transport floor (grpc.health.v1 Check)", &t);
-    print_latencies("bare tonic floor (health alone, no layers)", &t_bare);
+    print_latencies(
+        "bare tonic floor (tonic's own server and client, health alone)",
+        &t_bare,
+    );
     let client = CknetClient::new(channel);
     let cases = [
         // One step: the reply is a few hundred bytes, so this is the floor plus a Predict's own work.
