@@ -146,6 +146,19 @@ mod tests {
         matches!(peer.try_read(&mut buf), Err(e) if e.kind() == std::io::ErrorKind::WouldBlock)
     }
 
+    /// Polls `conn`'s flush once, which must write, and reads `expected` from the peer.
+    async fn flush_in_one_poll(
+        conn: &mut Gathering<TcpStream>,
+        peer: &mut TcpStream,
+        expected: &[u8],
+    ) {
+        let mut cx = Context::from_waker(std::task::Waker::noop());
+        assert!(Pin::new(&mut *conn).poll_flush(&mut cx).is_ready());
+        let mut got = vec![0u8; expected.len()];
+        peer.read_exact(&mut got).await.unwrap();
+        assert_eq!(got, expected);
+    }
+
     #[tokio::test]
     async fn small_writes_wait_for_the_flush_and_leave_together() {
         let (mut conn, mut peer) = pair(H2_COPY_LIMIT).await;
@@ -158,11 +171,7 @@ mod tests {
             "bytes reached the socket before the flush"
         );
         // Below `defer_above`, the first poll of the flush writes.
-        let mut cx = Context::from_waker(std::task::Waker::noop());
-        assert!(Pin::new(&mut conn).poll_flush(&mut cx).is_ready());
-        let mut got = vec![0u8; "HEADERSDATATRAILERS".len()];
-        peer.read_exact(&mut got).await.unwrap();
-        assert_eq!(got, b"HEADERSDATATRAILERS");
+        flush_in_one_poll(&mut conn, &mut peer, b"HEADERSDATATRAILERS").await;
     }
 
     #[tokio::test]
@@ -175,10 +184,7 @@ mod tests {
         assert!(nothing_arrived(&peer), "the first poll of the flush wrote");
         // What another task writes meanwhile goes out with the flush's next poll.
         conn.write_all(b"DATA").await.unwrap();
-        assert!(Pin::new(&mut conn).poll_flush(&mut cx).is_ready());
-        let mut got = vec![0u8; "HEADERSDATA".len()];
-        peer.read_exact(&mut got).await.unwrap();
-        assert_eq!(got, b"HEADERSDATA");
+        flush_in_one_poll(&mut conn, &mut peer, b"HEADERSDATA").await;
     }
 
     #[tokio::test]
