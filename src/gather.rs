@@ -19,7 +19,12 @@ use std::task::{Context, Poll};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 
 /// Bytes gathered at most; a larger write goes out at once, in one `writev` with what was gathered.
-pub const GATHER_BYTES: usize = 64 * 1024;
+/// A K = 1, h = 120 Predict reply (15.6 KB with its frames' headers) fits.
+pub const GATHER_BYTES: usize = 16 * 1024;
+
+/// A buffer grown past this is freed once written out, so that an idle connection holds at most this
+/// much (the daemon may hold 1024 connections).
+const KEPT_BYTES: usize = 4 * 1024;
 
 /// The largest DATA payload h2 copies into its frame buffer on a socket that does not write vectored
 /// (`CHAIN_THRESHOLD_WITHOUT_VECTORED_IO` in h2's `framed_write.rs`); a larger one is chained and
@@ -67,7 +72,11 @@ impl<S: AsyncRead + AsyncWrite + Unpin> Gathering<S> {
             }
             if n >= self.gathered.len() {
                 let of_buf = n - self.gathered.len();
-                self.gathered.clear();
+                if self.gathered.capacity() > KEPT_BYTES {
+                    self.gathered = Vec::new();
+                } else {
+                    self.gathered.clear();
+                }
                 return Poll::Ready(Ok(of_buf));
             }
             self.gathered.drain(..n);
@@ -185,6 +194,18 @@ mod tests {
         // What another task writes meanwhile goes out with the flush's next poll.
         conn.write_all(b"DATA").await.unwrap();
         flush_in_one_poll(&mut conn, &mut peer, b"HEADERSDATA").await;
+    }
+
+    #[tokio::test]
+    async fn a_grown_buffer_is_freed_once_written() {
+        let (mut conn, mut peer) = pair(H2_COPY_LIMIT).await;
+        conn.write_all(&[7u8; GATHER_BYTES]).await.unwrap();
+        assert!(conn.gathered.capacity() >= GATHER_BYTES);
+        conn.flush().await.unwrap();
+        assert!(conn.gathered.capacity() <= KEPT_BYTES);
+        let mut got = vec![0u8; GATHER_BYTES];
+        peer.read_exact(&mut got).await.unwrap();
+        assert!(got.iter().all(|&b| b == 7));
     }
 
     #[tokio::test]
