@@ -11,7 +11,7 @@
 //! flush with more than `defer_above` bytes gathered is put off once, letting the writer's other
 //! tasks run first (the request's body, the trailers after a chained payload), whose frames then
 //! leave in the same write. A client defers every flush (its HEADERS always wait for the body); the
-//! daemon only flushes that follow a chained payload, since a small reply is already whole and
+//! daemon defers only flushes that follow a chained payload, since a small reply is already whole and
 //! putting it off costs a trip through the scheduler.
 
 use std::pin::Pin;
