@@ -157,16 +157,19 @@ where
     }
     let (mut ta, mut tb) = (Vec::with_capacity(calls), Vec::with_capacity(calls));
     for _ in 0..calls {
-        let t = Instant::now();
-        a().await?;
-        ta.push(t.elapsed().as_secs_f64() * 1e6);
-        let t = Instant::now();
-        b().await?;
-        tb.push(t.elapsed().as_secs_f64() * 1e6);
+        ta.push(micros(a()).await?);
+        tb.push(micros(b()).await?);
     }
     ta.sort_by(f64::total_cmp);
     tb.sort_by(f64::total_cmp);
     Ok((ta, tb))
+}
+
+/// How long `call` takes, in µs.
+async fn micros(call: impl std::future::Future<Output = Result<()>>) -> Result<f64> {
+    let t = Instant::now();
+    call.await?;
+    Ok(t.elapsed().as_secs_f64() * 1e6)
 }
 
 /// Sequential latencies (µs, sorted) of `calls` calls, after a warm-up.
@@ -180,9 +183,7 @@ where
     }
     let mut out = Vec::with_capacity(calls);
     for _ in 0..calls {
-        let t = Instant::now();
-        call().await?;
-        out.push(t.elapsed().as_secs_f64() * 1e6);
+        out.push(micros(call()).await?);
     }
     out.sort_by(f64::total_cmp);
     Ok(out)
@@ -246,7 +247,8 @@ async fn measure(
 ) -> Result<()> {
     let channel = connect(addr).await?;
     // The floor: a health check crosses the same transport, layers and runtime with no work; the
-    // same check on a bare tonic server, call for call in turn, tells what the daemon adds to it.
+    // same check on a bare tonic server through tonic's own client, call for call in turn, tells
+    // what the daemon's layers and cknet's sockets (both ends) make of tonic's own floor.
     let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let bare = tonic_health::pb::health_client::HealthClient::new(
         crate::client::endpoint(format!("http://{bare_addr}"))?
