@@ -140,7 +140,10 @@ impl Inference {
     }
 
     pub fn from_checkpoint(ckpt: Checkpoint) -> checkpoint::Result<Self> {
-        let net = ckpt.model(&Device::Cpu)?;
+        let mut net = ckpt.model(&Device::Cpu)?;
+        // A model that serves or is evaluated keeps its weights: the checkpoint's must not change
+        // while it lives (a trainer scoring its current weights makes a new one each time).
+        net.keep_packed_weights();
         let (a, b) = net.flat_matrices()?;
         let m = &ckpt.config.model;
         let (a64, b64) = analysis::matrices_from_rows(&a, &b, m.latent, m.controls);

@@ -16,7 +16,7 @@ use super::onednn;
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 /// Geometry shared by both layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -169,6 +169,9 @@ pub struct ConvLayer<K> {
     bias: Tensor,
     geometry: ConvGeometry,
     precision: Precision,
+    /// The weight's oneDNN copies, kept once [`ConvLayer::keep_packed_weight`] says the weight no
+    /// longer changes.
+    packed: Option<Arc<onednn::PackedWeight>>,
     kind: std::marker::PhantomData<K>,
 }
 
@@ -189,6 +192,7 @@ impl<K> ConvLayer<K> {
             bias,
             geometry,
             precision: Precision::F32,
+            packed: None,
             kind: std::marker::PhantomData,
         }
     }
@@ -196,6 +200,18 @@ impl<K> ConvLayer<K> {
     /// The arithmetic of this layer on the CPU (f32 unless set).
     pub fn set_precision(&mut self, precision: Precision) {
         self.precision = precision;
+    }
+
+    /// Promises that the weight will not change (a model that serves or is evaluated), so that the
+    /// oneDNN precisions reorder it into each layout their passes want once, not on every call.
+    /// A layer that trains must not be told this: its passes would go on reading the old weight.
+    pub fn keep_packed_weight(&mut self) {
+        self.packed.get_or_insert_with(Default::default);
+    }
+
+    /// The weight's kept oneDNN copies, if [`ConvLayer::keep_packed_weight`] was called.
+    pub fn packed_weight(&self) -> Option<&onednn::PackedWeight> {
+        self.packed.as_deref()
     }
 }
 
@@ -238,6 +254,7 @@ impl Conv2d {
                 unfold,
                 out_channels: oc,
                 precision: self.precision,
+                packed: self.packed.clone(),
                 cols: Mutex::new(None),
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
@@ -588,7 +605,7 @@ fn staged_backward<T: Real>(
     let (gy, x, weight) = (
         onednn::Input::Staged(&staged),
         onednn::Input::Plain(as_f32(x)?),
-        as_f32(weight)?,
+        onednn::Input::Plain(as_f32(weight)?),
     );
     // A convolution's output gradient is diff_dst to backward data and backward weights; a
     // transposed convolution's is the image of the convolution it is the adjoint of.
@@ -607,15 +624,19 @@ fn staged_backward<T: Real>(
 }
 
 /// A oneDNN pass that gives an image: [`onednn::conv_forward`] or [`onednn::conv_backward_data`].
-type OnednnPass =
-    fn(onednn::ConvShape, onednn::Input, &[f32], Option<onednn::Epilogue>) -> Result<Vec<f32>>;
+type OnednnPass = fn(
+    onednn::ConvShape,
+    onednn::Input,
+    onednn::Input,
+    Option<onednn::Epilogue>,
+) -> Result<Vec<f32>>;
 
 /// A layer's output on oneDNN: `pass` (the convolution's forward pass, or for a transposed layer
 /// its backward-data pass) with the bias and activation as its epilogue.
 fn onednn_layer_forward<T: Real>(
     pass: OnednnPass,
     shape: onednn::ConvShape,
-    (x, weight, bias): (&[T], &[T], &[T]),
+    (x, weight, bias): (&[T], onednn::Input, &[T]),
     act: Activation,
 ) -> Result<Vec<T>> {
     let epilogue = onednn::Epilogue {
@@ -623,7 +644,19 @@ fn onednn_layer_forward<T: Real>(
         act,
     };
     let x = onednn::Input::Plain(as_f32(x)?);
-    Ok(from_f32(pass(shape, x, as_f32(weight)?, Some(epilogue))?))
+    Ok(from_f32(pass(shape, x, weight, Some(epilogue))?))
+}
+
+/// A layer's weight as a oneDNN operand: from its kept copies where the layer has them.
+fn onednn_weight<'a, T: Real>(
+    weight: &'a [T],
+    packed: &'a Option<Arc<onednn::PackedWeight>>,
+) -> Result<onednn::Input<'a>> {
+    let weight = as_f32(weight)?;
+    Ok(match packed.as_deref() {
+        Some(packed) => onednn::Input::Packed(weight, packed),
+        None => onednn::Input::Plain(weight),
+    })
 }
 
 /// A whole layer — gemm, im2col or col2im, bias and activation — as one graph node with a hand-written
@@ -789,6 +822,7 @@ struct ConvKernel {
     unfold: Unfold,
     out_channels: usize,
     precision: Precision,
+    packed: Option<Arc<onednn::PackedWeight>>,
     /// The column matrix of the f32 forward pass, kept for the weight gradient.
     cols: Mutex<Option<CpuStorage>>,
 }
@@ -817,6 +851,7 @@ impl LayerKernel for ConvKernel {
         act: Activation,
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape() {
+            let weight = onednn_weight(weight, &self.packed)?;
             return onednn_layer_forward(onednn::conv_forward, shape, (x, weight, bias), act);
         }
         let cols = self.unfold.im2col(x);
@@ -869,7 +904,7 @@ impl LayerKernel for ConvKernel {
             (true, Some(shape)) => Some(from_f32(onednn::conv_backward_data(
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
-                as_f32(weight)?,
+                onednn::Input::Plain(as_f32(weight)?),
                 None,
             )?)),
             (true, None) => {
@@ -891,6 +926,7 @@ struct ConvTransposeKernel {
     unfold: Unfold,
     in_channels: usize,
     precision: Precision,
+    packed: Option<Arc<onednn::PackedWeight>>,
 }
 
 impl ConvTransposeKernel {
@@ -918,6 +954,7 @@ impl LayerKernel for ConvTransposeKernel {
         act: Activation,
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
+            let weight = onednn_weight(weight, &self.packed)?;
             return onednn_layer_forward(onednn::conv_backward_data, shape, (x, weight, bias), act);
         }
         let (rows, pixels) = self.unfold.cols_shape();
@@ -966,7 +1003,7 @@ impl LayerKernel for ConvTransposeKernel {
             (true, Some(shape)) => Some(from_f32(onednn::conv_forward(
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
-                as_f32(weight)?,
+                onednn::Input::Plain(as_f32(weight)?),
                 None,
             )?)),
             (true, None) => Some(gemm(
@@ -1027,6 +1064,7 @@ impl ConvTranspose2d {
                 unfold,
                 in_channels: ic,
                 precision: self.precision,
+                packed: self.packed.clone(),
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }
@@ -1272,6 +1310,64 @@ mod tests {
         }
     }
 
+    /// A layer told its weight no longer changes gives the same output from the copies it keeps
+    /// (the same reorder made once), makes them once (one layout a layer for its forward pass),
+    /// and a layer not told so keeps none.
+    #[test]
+    fn packed_weights_are_made_once_and_give_the_same_layers() {
+        let here =
+            Precision::onednn_ones_here("packed_weights_are_made_once_and_give_the_same_layers");
+        let g = ConvGeometry {
+            kernel: 4,
+            stride: 2,
+            padding: 1,
+        };
+        let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for precision in here {
+            let (x, y) = (rand(&[32, 3, 16, 16], 1), rand(&[64, 3, 8, 8], 2));
+            let conv = |packed: bool| {
+                let mut l = Conv2d::from_tensors(rand(&[64, 32, 4, 4], 3), rand(&[64], 4), g);
+                l.set_precision(precision);
+                if packed {
+                    l.keep_packed_weight();
+                }
+                l
+            };
+            let deconv = |packed: bool| {
+                let mut l =
+                    ConvTranspose2d::from_tensors(rand(&[64, 32, 4, 4], 5), rand(&[32], 6), g);
+                l.set_precision(precision);
+                if packed {
+                    l.keep_packed_weight();
+                }
+                l
+            };
+            let (plain, packed) = (conv(false), conv(true));
+            let expected = values(plain.forward_cm(&x, Activation::Relu).unwrap());
+            for _ in 0..3 {
+                let got = values(packed.forward_cm(&x, Activation::Relu).unwrap());
+                assert_eq!(got, expected, "{precision}: conv from its packed weight");
+            }
+            assert_eq!(
+                packed.packed_weight().unwrap().copies(),
+                1,
+                "{precision}: conv"
+            );
+            assert!(plain.packed_weight().is_none());
+            let (plain, packed) = (deconv(false), deconv(true));
+            let expected = values(plain.forward_cm(&y, (0, 0), Activation::Sigmoid).unwrap());
+            for _ in 0..3 {
+                let got = values(packed.forward_cm(&y, (0, 0), Activation::Sigmoid).unwrap());
+                assert_eq!(got, expected, "{precision}: deconv from its packed weight");
+            }
+            assert_eq!(
+                packed.packed_weight().unwrap().copies(),
+                1,
+                "{precision}: deconv"
+            );
+        }
+    }
+
     #[test]
     fn onednn_convolutions_run_on_several_threads_at_once() {
         let here =
@@ -1297,22 +1393,16 @@ mod tests {
                 let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 let gy = values(rand(&[oc, shape.n, h / 2, h / 2], 5));
                 let weight = values(rand(&[oc, ic, 4, 4], 6));
-                let alone =
-                    onednn::conv_backward_data(shape, onednn::Input::Plain(&gy), &weight, None)
-                        .unwrap();
+                let (gy_in, weight_in) = (onednn::Input::Plain(&gy), onednn::Input::Plain(&weight));
+                let alone = onednn::conv_backward_data(shape, gy_in, weight_in, None).unwrap();
                 let together: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
                     let runs: Vec<_> = (0..2)
                         .map(|_| {
                             scope.spawn(|| {
                                 (0..10)
                                     .map(|_| {
-                                        onednn::conv_backward_data(
-                                            shape,
-                                            onednn::Input::Plain(&gy),
-                                            &weight,
-                                            None,
-                                        )
-                                        .unwrap()
+                                        onednn::conv_backward_data(shape, gy_in, weight_in, None)
+                                            .unwrap()
                                     })
                                     .collect()
                             })

@@ -272,6 +272,17 @@ impl Cknet {
         Ok(())
     }
 
+    /// Promises that the weights will not change ([`conv::ConvLayer::keep_packed_weight`]): the
+    /// oneDNN precisions then reorder each convolution's weight once, not on every call.
+    pub fn keep_packed_weights(&mut self) {
+        for conv in &mut self.encoder.convs {
+            conv.keep_packed_weight();
+        }
+        for deconv in &mut self.decoder.deconvs {
+            deconv.keep_packed_weight();
+        }
+    }
+
     /// Encodes stacked frames `[c, N, H, W]`.
     pub fn encode_cm(&self, x: &Tensor) -> Result<Encoded> {
         self.encoder.forward_cm(x)

@@ -842,6 +842,9 @@ impl OneDnn {
         plain: &MemoryDesc,
     ) -> Result<Memory> {
         let wanted = &pass.operands[i];
+        if let Input::Packed(x, packed) = input {
+            return self.packed(packed, x, plain, wanted);
+        }
         let (desc, data) = match input {
             // The library only reads an input memory; the pointer is mutable in its API alone.
             Input::Plain(x) => (plain, x.as_ptr() as *mut c_void),
@@ -853,9 +856,38 @@ impl OneDnn {
                     .unwrap_or(&g.copies[0]);
                 (desc, buffer.as_ptr())
             }
+            Input::Packed(..) => unreachable!("taken above"),
         };
         let m = self.memory(desc, Some(data))?;
         self.reorder(m, desc, wanted)
+    }
+
+    /// The copy of the weight `x` (in the plain layout `plain`) in `wanted`'s layout kept in
+    /// `packed`, made now if it is the first call that wants it.
+    fn packed(
+        &'static self,
+        packed: &PackedWeight,
+        x: &[f32],
+        plain: &MemoryDesc,
+        wanted: &MemoryDesc,
+    ) -> Result<Memory> {
+        let mut copies = packed.copies.lock().expect("not poisoned");
+        if let Some((desc, buffer)) = copies.iter().find(|(d, _)| d.0 == wanted.0) {
+            // The buffer lives as long as `packed`, which the caller holds through the pass.
+            return self.memory(desc, Some(buffer.as_mut_ptr()));
+        }
+        // The library only reads an input memory; the pointer is mutable in its API alone.
+        let from = self.memory(plain, Some(x.as_ptr() as *mut c_void))?;
+        if copies.len() >= PackedWeight::MAX_COPIES {
+            return self.reorder(from, plain, wanted);
+        }
+        // SAFETY: a valid descriptor.
+        let bytes = unsafe { (self.api.memory_desc_get_size)(wanted) };
+        let buffer = Aligned::<f32>::uninit(bytes.div_ceil(4));
+        let to = self.memory(wanted, Some(buffer.as_mut_ptr()))?;
+        self.reorder_into(&from, plain, &to, wanted)?;
+        copies.push((MemoryDesc(wanted.0), buffer));
+        Ok(to)
     }
 
     /// Runs `pass` (operands in `compute`) on two inputs into a new f32 buffer of `out_dims` in the
@@ -951,6 +983,35 @@ pub struct Epilogue<'a> {
 pub enum Input<'a> {
     Plain(&'a [f32]),
     Staged(&'a StagedGradient),
+    /// A weight `[oc, ic, k, k]` that does not change, with the copies of it made so far.
+    Packed(&'a [f32], &'a PackedWeight),
+}
+
+/// Copies of a weight that no longer changes (a model that serves or is evaluated, not one that
+/// trains) in each layout and type its passes have asked for, made on first use and kept, so that
+/// a call reorders none (`ONEDNN_VERBOSE=1 cknet bench predict --preset reference32 --precision
+/// f32-onednn`: 0.58 ms of weight reorders in a 120-frame predict of 11–15 ms, two a layer).
+#[derive(Default)]
+pub struct PackedWeight {
+    /// At most [`PackedWeight::MAX_COPIES`], never removed: a pass may be reading one. The
+    /// buffers hold any operand type's bytes (f32 words, bf16 ones too); oneDNN alone reads them.
+    copies: Mutex<Vec<(MemoryDesc, Aligned<f32>)>>,
+}
+
+impl PackedWeight {
+    /// Layouts kept per weight (a layer's passes ask for one or two); past it a call reorders.
+    const MAX_COPIES: usize = 8;
+
+    /// How many layouts are kept (for tests).
+    pub fn copies(&self) -> usize {
+        self.copies.lock().expect("not poisoned").len()
+    }
+}
+
+impl std::fmt::Debug for PackedWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedWeight({} copies)", self.copies())
+    }
 }
 
 /// `len` `L`s from a 64-byte boundary, where oneDNN puts the buffers it allocates itself: its
@@ -1178,7 +1239,7 @@ fn convolve(
         ),
     };
     for (input, dims) in inputs.iter().zip(dims) {
-        if let Input::Plain(x) = input {
+        if let Input::Plain(x) | Input::Packed(x, _) = input {
             assert!(
                 x.len() == dims.iter().product::<usize>(),
                 "operands of other sizes than {shape:?}"
@@ -1200,10 +1261,10 @@ fn convolve(
 pub fn conv_forward(
     shape: ConvShape,
     x: Input,
-    weight: &[f32],
+    weight: Input,
     epilogue: Option<Epilogue>,
 ) -> Result<Vec<f32>> {
-    convolve(shape, Which::Forward, [x, Input::Plain(weight)], epilogue)
+    convolve(shape, Which::Forward, [x, weight], epilogue)
 }
 
 /// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
@@ -1211,15 +1272,10 @@ pub fn conv_forward(
 pub fn conv_backward_data(
     shape: ConvShape,
     gy: Input,
-    weight: &[f32],
+    weight: Input,
     epilogue: Option<Epilogue>,
 ) -> Result<Vec<f32>> {
-    convolve(
-        shape,
-        Which::BackwardData,
-        [gy, Input::Plain(weight)],
-        epilogue,
-    )
+    convolve(shape, Which::BackwardData, [gy, weight], epilogue)
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
