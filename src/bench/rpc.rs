@@ -95,6 +95,20 @@ fn predict_request(
     }
 }
 
+/// An Encode of one state, a constant image (the call a controller makes every step).
+fn encode_request(model: &Inference) -> pb::EncodeRequest {
+    let m = &model.config.model;
+    pb::EncodeRequest {
+        frames: Some(pb::Frames {
+            source: Some(pb::frames::Source::Tensor(convert::tensor(
+                &[m.stack, m.height, m.width],
+                &vec![0.5f32; model.state_len()],
+            ))),
+        }),
+        ..Default::default()
+    }
+}
+
 /// A tonic server with the health service alone, none of the daemon's layers, services or
 /// connection handling (only `TCP_NODELAY`, as the daemon sets it), called through tonic's own
 /// connector: what tonic's transport costs on this machine, to set the daemon's floor (cknet's
@@ -330,16 +344,56 @@ async fn measure(
         )
         .await?;
         print_latencies(&format!("{} {name}", model.config.name), &t);
-        println!(
-            "bench serve   over the floor measured call for call beside it (p50 {:.0} us): {:+.0} us",
-            percentile(&floor, 0.5),
-            percentile(&t, 0.5) - percentile(&floor, 0.5)
-        );
+        print_over_floor(&t, &floor);
         if request.frame_selection == pb::FrameSelection::Every as i32 {
             in_process(model, &request, &t).await?;
         }
     }
+    const ENCODE: &str = "Encode of one state";
+    if only.is_none_or(|o| ENCODE.contains(o)) {
+        let request = encode_request(model);
+        let (t, floor) = paired_latencies(
+            calls,
+            || {
+                let (mut client, request) = (client.clone(), request.clone());
+                async move {
+                    client.encode(request).await?;
+                    Ok(())
+                }
+            },
+            || health_check(&health),
+        )
+        .await?;
+        print_latencies(&format!("{} {ENCODE}", model.config.name), &t);
+        print_over_floor(&t, &floor);
+        let state = vec![0.5f32; model.state_len()];
+        crate::flush_denormals();
+        let local = latencies(calls, || async {
+            std::hint::black_box(model.encode(&state)?);
+            Ok(())
+        })
+        .await?;
+        print_against_in_process(&model.config.name, &t, &local);
+    }
     Ok(())
+}
+
+/// What a case cost over the floor calls timed beside it.
+fn print_over_floor(t: &[f64], floor: &[f64]) {
+    println!(
+        "bench serve   over the floor measured call for call beside it (p50 {:.0} us): {:+.0} us",
+        percentile(floor, 0.5),
+        percentile(t, 0.5) - percentile(floor, 0.5)
+    );
+}
+
+/// The same work timed in process, `local`, against its served latencies `served`.
+fn print_against_in_process(name: &str, served: &[f64], local: &[f64]) {
+    print_latencies(&format!("{name} the same in process"), local);
+    println!(
+        "bench serve served / in-process p50: {:.2}",
+        percentile(served, 0.5) / percentile(local, 0.5)
+    );
 }
 
 /// The rollout and decoded frames of `request` (a latent start) computed here, as a compute thread of
@@ -363,11 +417,7 @@ async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f
         Ok(())
     })
     .await?;
-    print_latencies(&format!("{} the same in process", model.config.name), &t);
-    println!(
-        "bench serve served / in-process p50: {:.2}",
-        percentile(served, 0.5) / percentile(&t, 0.5)
-    );
+    print_against_in_process(&model.config.name, served, &t);
     Ok(())
 }
 
@@ -389,17 +439,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
         // The clients share one connection, as the tasks of one controller process would.
         let channel = connect(h.addr).await?;
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
-        let m = &h.model.config.model;
-        let frame = vec![1.0f32; m.stack * m.height * m.width];
-        let encode = pb::EncodeRequest {
-            frames: Some(pb::Frames {
-                source: Some(pb::frames::Source::Tensor(convert::tensor(
-                    &[m.stack, m.height, m.width],
-                    &frame,
-                ))),
-            }),
-            ..Default::default()
-        };
+        let encode = encode_request(&h.model);
         let tasks: Vec<_> = (0..clients)
             .map(|i| {
                 let (h, channel) = (h.clone(), channel.clone());
