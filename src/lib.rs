@@ -96,14 +96,27 @@ const CANDLE_SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
 /// reference64 --precision bf16` 27.6–34.7 ms against 32.4–54.0 ms, the 32×32 bf16 training step
 /// 0.170–0.227 s against 0.207–0.224 s (six rounds); the built-in f32 path and one-frame predicts
 /// unchanged.
+///
+/// And it pins candle's thread count in `RAYON_NUM_THREADS` (unless that is set), leaving rayon's
+/// own pool at its default size as before: without it candle counts the physical cores anew on
+/// every matrix product, and cknet's gemm on every layer (`candle_core::utils::get_num_threads`
+/// then parses `/proc/cpuinfo`: perf of a one-state encode put ~10 % of its samples there).
 pub fn init_compute_threads() {
     if std::env::var_os(CANDLE_SPIN_LIMIT).is_none() {
         // Read once, when candle's pool is built on its first parallel op, which is later.
         std::env::set_var(CANDLE_SPIN_LIMIT, "1");
     }
+    let mut pool = rayon::ThreadPoolBuilder::new().start_handler(|_| flush_denormals());
+    if std::env::var_os(RAYON_THREADS).is_none() {
+        let threads = candle_core::utils::get_num_threads();
+        std::env::set_var(RAYON_THREADS, threads.to_string());
+        // rayon's own default, which the variable would otherwise replace.
+        pool = pool.num_threads(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    }
     flush_denormals();
     // Fails only if the global pool exists already, in which case its threads keep their mode.
-    let _ = rayon::ThreadPoolBuilder::new()
-        .start_handler(|_| flush_denormals())
-        .build_global();
+    let _ = pool.build_global();
 }
+
+/// The thread count rayon and candle read from the environment.
+const RAYON_THREADS: &str = "RAYON_NUM_THREADS";

@@ -11,7 +11,7 @@
 //! (see [`onednn`]); bias, activation and their gradients stay here.
 //! On other devices (a `cuda` build) the layers call candle's own kernels.
 
-use super::fused::{act_backward, bias_act, bias_act_in_place, Activation, Real};
+use super::fused::{act_backward, bias_act, bias_act_in_place, for_each_chunk, Activation, Real};
 use super::onednn;
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
@@ -325,7 +325,6 @@ impl Unfold {
     }
 
     fn im2col<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
-        use rayon::prelude::*;
         use std::mem::MaybeUninit;
         let (k, s) = (self.g.kernel, self.g.stride);
         let (rows, cols) = self.cols_shape();
@@ -334,10 +333,10 @@ impl Unfold {
         let mut out = Vec::<T>::with_capacity(rows * cols);
         let zero =
             |dst: &mut [MaybeUninit<T>]| dst.iter_mut().for_each(|d| _ = d.write(T::default()));
-        out.spare_capacity_mut()[..rows * cols]
-            .par_chunks_mut(cols)
-            .enumerate()
-            .for_each(|(r, row)| {
+        for_each_chunk(
+            &mut out.spare_capacity_mut()[..rows * cols],
+            cols,
+            |r, row| {
                 let (c, kh, kw) = (r / (k * k), (r / k) % k, r % k);
                 let (range, first) = self.inside(kw, self.w, self.ow);
                 for n in 0..self.n {
@@ -358,41 +357,38 @@ impl Unfold {
                         }
                     }
                 }
-            });
+            },
+        );
         // SAFETY: the loop above wrote every one of the rows·cols elements.
         unsafe { out.set_len(rows * cols) };
         out
     }
 
     fn col2im<T: Copy + Default + Send + Sync + std::ops::AddAssign>(&self, cols: &[T]) -> Vec<T> {
-        use rayon::prelude::*;
         let (k, s) = (self.g.kernel, self.g.stride);
         let ncols = self.cols_shape().1;
         let mut out = vec![T::default(); self.c * self.n * self.h * self.w];
         // Each (c, n) image plane is written by one task.
-        out.par_chunks_mut(self.h * self.w)
-            .enumerate()
-            .for_each(|(cn, plane)| {
-                let (c, n) = (cn / self.n, cn % self.n);
-                for kh in 0..k {
-                    for kw in 0..k {
-                        let (range, first) = self.inside(kw, self.w, self.ow);
-                        let row = &cols
-                            [(c * k * k + kh * k + kw) * ncols + n * self.oh * self.ow..]
-                            [..self.oh * self.ow];
-                        for oh in 0..self.oh {
-                            let Some(ih) = self.source(oh, kh, self.h) else {
-                                continue;
-                            };
-                            let dst = plane[ih * self.w + first..][..self.w - first].chunks_mut(s);
-                            let src = row[oh * self.ow..][range.clone()].iter();
-                            for (d, v) in dst.zip(src) {
-                                d[0] += *v;
-                            }
+        for_each_chunk(&mut out, self.h * self.w, |cn, plane| {
+            let (c, n) = (cn / self.n, cn % self.n);
+            for kh in 0..k {
+                for kw in 0..k {
+                    let (range, first) = self.inside(kw, self.w, self.ow);
+                    let row = &cols[(c * k * k + kh * k + kw) * ncols + n * self.oh * self.ow..]
+                        [..self.oh * self.ow];
+                    for oh in 0..self.oh {
+                        let Some(ih) = self.source(oh, kh, self.h) else {
+                            continue;
+                        };
+                        let dst = plane[ih * self.w + first..][..self.w - first].chunks_mut(s);
+                        let src = row[oh * self.ow..][range.clone()].iter();
+                        for (d, v) in dst.zip(src) {
+                            d[0] += *v;
                         }
                     }
                 }
-            });
+            }
+        });
         out
     }
 }
@@ -503,6 +499,16 @@ fn gemm<T: Real>(a: Operand<T>, b: Operand<T>, (m, n, k): (usize, usize, usize))
         fn at(&self, col: usize) -> *mut T {
             self.0.wrapping_add(col)
         }
+    }
+    if let [(0, to)] = blocks[..] {
+        // One block runs here: handing it to rayon from a thread outside its pool (the daemon's
+        // compute threads, the trainer's) costs a round trip between threads per layer.
+        // SAFETY: `dst` has room for the m·n elements gemm_into writes.
+        unsafe {
+            gemm_into(dst.as_mut_ptr(), n, a, b, (m, to, k));
+            dst.set_len(m * n);
+        }
+        return dst;
     }
     let out = Dst(dst.as_mut_ptr());
     blocks.par_iter().for_each(|&(from, to)| {

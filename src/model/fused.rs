@@ -53,12 +53,36 @@ impl Activation {
     }
 }
 
+/// Elements below which a pass runs on the calling thread: handing it to rayon from a thread outside
+/// its pool (the daemon's compute threads, a controller's encode) costs a round trip between threads
+/// and wakes idle workers that then spin on the two cores, more than a second thread saves on so
+/// little. candle's element-wise ops draw the line at the same size.
+pub const PARALLEL_MIN: usize = 1 << 16;
+
+/// `f(i, piece)` for each `chunk`-long piece of `data`, on rayon's threads if `data` has at least
+/// [`PARALLEL_MIN`] elements, else in order on this one.
+pub fn for_each_chunk<T: Send>(
+    data: &mut [T],
+    chunk: usize,
+    f: impl Fn(usize, &mut [T]) + Send + Sync,
+) {
+    if data.len() >= PARALLEL_MIN {
+        data.par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, piece)| f(i, piece));
+    } else {
+        data.chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, piece)| f(i, piece));
+    }
+}
+
 /// `y[c, i] = act(y[c, i] + bias[c])` in place, for `y` stored as `[bias.len(), plane]`.
 pub fn bias_act_in_place<T: Real>(y: &mut [T], bias: &[T], act: Activation) {
     let plane = y.len() / bias.len();
-    y.par_chunks_mut(plane).zip(bias).for_each(|(row, &b)| {
+    for_each_chunk(y, plane, |c, row| {
         for v in row {
-            *v = act.apply(*v + b);
+            *v = act.apply(*v + bias[c]);
         }
     });
 }
