@@ -349,12 +349,8 @@ impl Unfold {
                         };
                         zero(&mut dst[..range.start]);
                         zero(&mut dst[range.end..]);
-                        // Every s-th pixel from `first`: the first element of each s-chunk (chunks,
-                        // not step_by, whose per-element arithmetic showed in perf).
-                        let src = plane[ih * self.w + first..][..self.w - first].chunks(s);
-                        for (d, v) in dst[range.clone()].iter_mut().zip(src) {
-                            d.write(v[0]);
-                        }
+                        let src = &plane[ih * self.w + first..][..self.w - first];
+                        gather_strided(&mut dst[range.clone()], src, s);
                     }
                 }
             },
@@ -380,16 +376,56 @@ impl Unfold {
                         let Some(ih) = self.source(oh, kh, self.h) else {
                             continue;
                         };
-                        let dst = plane[ih * self.w + first..][..self.w - first].chunks_mut(s);
-                        let src = row[oh * self.ow..][range.clone()].iter();
-                        for (d, v) in dst.zip(src) {
-                            d[0] += *v;
-                        }
+                        let dst = &mut plane[ih * self.w + first..][..self.w - first];
+                        scatter_add_strided(dst, &row[oh * self.ow..][range.clone()], s);
                     }
                 }
             }
         });
         out
+    }
+}
+
+/// `dst[j] = src[s·j]` for every `j` (`src` holds at least `s·(dst.len() - 1) + 1` elements): every
+/// s-th pixel of an image row into a column-matrix row. Stride 2, every CKNet layer's, reads pairs
+/// whose size the compiler knows, which it turns into vector shuffles; other strides take the
+/// first element of each s-chunk (chunks, not step_by, whose per-element arithmetic showed in
+/// perf).
+#[inline]
+fn gather_strided<T: Copy>(dst: &mut [std::mem::MaybeUninit<T>], src: &[T], s: usize) {
+    if s == 2 {
+        let (pairs, rest) = src.as_chunks::<2>();
+        let whole = pairs.len().min(dst.len());
+        for (d, pair) in dst[..whole].iter_mut().zip(pairs) {
+            d.write(pair[0]);
+        }
+        if let Some(last) = dst.get_mut(whole) {
+            last.write(rest[0]);
+        }
+        return;
+    }
+    for (d, v) in dst.iter_mut().zip(src.chunks(s)) {
+        d.write(v[0]);
+    }
+}
+
+/// `dst[s·j] += src[j]` for every `j` (`dst` holds at least `s·(src.len() - 1) + 1` elements): the
+/// adjoint of [`gather_strided`], one column-matrix row added into an image row.
+#[inline]
+fn scatter_add_strided<T: Copy + std::ops::AddAssign>(dst: &mut [T], src: &[T], s: usize) {
+    if s == 2 {
+        let (pairs, rest) = dst.as_chunks_mut::<2>();
+        let whole = pairs.len().min(src.len());
+        for (pair, &v) in pairs.iter_mut().zip(&src[..whole]) {
+            pair[0] += v;
+        }
+        if let Some(&v) = src.get(whole) {
+            rest[0] += v;
+        }
+        return;
+    }
+    for (d, &v) in dst.chunks_mut(s).zip(src) {
+        d[0] += v;
     }
 }
 
