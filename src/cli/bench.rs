@@ -71,9 +71,10 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
     },
-    /// Predict latency over loopback against an in-process daemon (p50/p99): the transport's floor
-    /// (a health check, beside the same check on a bare tonic server), then each Predict case and
-    /// its cost over the floor, timed call for call beside a floor call.
+    /// Predict and Encode latency over loopback against an in-process daemon (p50/p99): the
+    /// transport's floor (a health check, beside the same check on a bare tonic server), then each
+    /// Predict case and an Encode of one state with its cost over the floor, timed call for call
+    /// beside a floor call (the frames case and the Encode also in process).
     Serve {
         /// Checkpoint [default: the shipped default model].
         #[arg(long)]
@@ -84,7 +85,7 @@ pub enum BenchCommand {
         /// `cknet serve --precision`).
         #[arg(long, default_value_t = Precision::F32)]
         precision: Precision,
-        /// Time only the Predict cases whose name contains this, e.g. "K=1" or "frames" (the
+        /// Time only the cases whose name contains this, e.g. "K=1", "frames" or "Encode" (the
         /// transport floor always runs) [default: all].
         #[arg(long)]
         only: Option<String>,

@@ -1488,6 +1488,81 @@ mod tests {
         (1, 2, 2, 2, 7),
     ];
 
+    /// col2im against the textbook scatter (every tap added into the pixel it reads) over strides,
+    /// paddings, kernels and sizes with and without remainders; exact, the sums being of small
+    /// integers.
+    #[test]
+    fn col2im_is_the_adjoint_scatter() {
+        for (k, s, p) in [
+            (4, 2, 1),
+            (3, 1, 1),
+            (2, 2, 0),
+            (3, 3, 2),
+            (4, 2, 2),
+            (5, 2, 1),
+        ] {
+            for (h, w, n, c) in [(8, 8, 2, 3), (7, 9, 1, 2), (5, 6, 3, 1), (2, 3, 1, 1)] {
+                let g = ConvGeometry {
+                    kernel: k,
+                    stride: s,
+                    padding: p,
+                };
+                let Some((oh, ow)) = (h + 2 * p)
+                    .checked_sub(k)
+                    .zip((w + 2 * p).checked_sub(k))
+                    .map(|(a, b)| (a / s + 1, b / s + 1))
+                else {
+                    continue;
+                };
+                let u = Unfold {
+                    g,
+                    c,
+                    n,
+                    h,
+                    w,
+                    oh,
+                    ow,
+                };
+                let (rows, ncols) = u.cols_shape();
+                let cols: Vec<f64> = (0..rows * ncols).map(|i| (i % 13) as f64 - 6.0).collect();
+                let mut expected = vec![0.0; c * n * h * w];
+                for (ci, ni, kh, kw, y, x) in column_entries(c, n, k, oh, ow) {
+                    let (iy, ix) = (
+                        (y * s + kh) as isize - p as isize,
+                        (x * s + kw) as isize - p as isize,
+                    );
+                    if (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix) {
+                        let row = ci * k * k + kh * k + kw;
+                        expected[((ci * n + ni) * h + iy as usize) * w + ix as usize] +=
+                            cols[row * ncols + (ni * oh + y) * ow + x];
+                    }
+                }
+                assert_eq!(
+                    u.col2im(&cols),
+                    expected,
+                    "k {k} s {s} p {p}, {h}x{w}, n {n}, c {c}"
+                );
+            }
+        }
+    }
+
+    /// Every (channel, image, kh, kw, oh, ow) of a column matrix.
+    fn column_entries(
+        c: usize,
+        n: usize,
+        k: usize,
+        oh: usize,
+        ow: usize,
+    ) -> impl Iterator<Item = (usize, usize, usize, usize, usize, usize)> {
+        (0..c).flat_map(move |ci| {
+            (0..n).flat_map(move |ni| {
+                (0..k * k).flat_map(move |t| {
+                    (0..oh * ow).map(move |o| (ci, ni, t / k, t % k, o / ow, o % ow))
+                })
+            })
+        })
+    }
+
     #[test]
     fn conv2d_matches_candle_forward_and_gradients() {
         let g = ConvGeometry::HALVING;
