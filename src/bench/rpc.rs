@@ -281,110 +281,126 @@ async fn measure(
         // One step: the reply is a few hundred bytes, so this is the floor plus a Predict's own work.
         (
             "latent-only h=1, K=1",
-            predict_request(model, 1, 1, false),
+            Rpc::Predict(predict_request(model, 1, 1, false)),
             calls,
         ),
         (
             "latent-only h=120, K=1",
-            predict_request(model, 1, 120, false),
+            Rpc::Predict(predict_request(model, 1, 120, false)),
             calls,
         ),
         (
             "latent-only h=120, K=64",
-            predict_request(model, 64, 120, false),
+            Rpc::Predict(predict_request(model, 64, 120, false)),
             calls,
         ),
         (
             "latent-only h=120, K=64, f16 latents",
-            pb::PredictRequest {
+            Rpc::Predict(pb::PredictRequest {
                 latent_dtype: pb::Dtype::F16 as i32,
                 ..predict_request(model, 64, 120, false)
-            },
+            }),
             calls,
         ),
         (
             "latent-only h=120, K=64, last latents only",
-            pb::PredictRequest {
+            Rpc::Predict(pb::PredictRequest {
                 latent_selection: pb::LatentSelection::Last as i32,
                 ..predict_request(model, 64, 120, false)
-            },
+            }),
             calls,
         ),
         (
             "latent-only h=120, K=64, read-outs only",
-            pb::PredictRequest {
+            Rpc::Predict(pb::PredictRequest {
                 latent_selection: pb::LatentSelection::None as i32,
                 readouts: true,
                 ..predict_request(model, 64, 120, false)
-            },
+            }),
             calls,
         ),
         (
             "h=120 with 120 decoded frames, K=1",
-            predict_request(model, 1, 120, true),
+            Rpc::Predict(predict_request(model, 1, 120, true)),
             (calls / 20).max(10),
         ),
+        (
+            "Encode of one state",
+            Rpc::Encode(encode_request(model)),
+            calls,
+        ),
     ];
-    for (name, request, n) in cases {
+    for (name, rpc, n) in cases {
         if only.is_some_and(|o| !name.contains(o)) {
             continue;
         }
-        // Each call is followed by a floor call, so that "over the floor" compares like with like
-        // on a machine whose floor moves by tens of microseconds from minute to minute.
-        let (t, floor) = paired_latencies(
-            n,
-            || {
-                let (mut client, request) = (client.clone(), request.clone());
-                async move {
-                    client.predict(request).await?;
-                    Ok(())
-                }
-            },
-            || health_check(&health),
-        )
-        .await?;
-        print_latencies(&format!("{} {name}", model.config.name), &t);
-        print_over_floor(&t, &floor);
-        if request.frame_selection == pb::FrameSelection::Every as i32 {
-            in_process(model, &request, &t).await?;
+        let label = format!("{} {name}", model.config.name);
+        let t = beside_the_floor(&label, n, &health, || rpc.clone().send(client.clone())).await?;
+        match &rpc {
+            Rpc::Predict(request)
+                if request.frame_selection == pb::FrameSelection::Every as i32 =>
+            {
+                in_process(model, request, &t).await?
+            }
+            Rpc::Encode(_) => encode_in_process(model, &t).await?,
+            Rpc::Predict(_) => {}
         }
-    }
-    const ENCODE: &str = "Encode of one state";
-    if only.is_none_or(|o| ENCODE.contains(o)) {
-        let request = encode_request(model);
-        let (t, floor) = paired_latencies(
-            calls,
-            || {
-                let (mut client, request) = (client.clone(), request.clone());
-                async move {
-                    client.encode(request).await?;
-                    Ok(())
-                }
-            },
-            || health_check(&health),
-        )
-        .await?;
-        print_latencies(&format!("{} {ENCODE}", model.config.name), &t);
-        print_over_floor(&t, &floor);
-        let state = vec![0.5f32; model.state_len()];
-        crate::flush_denormals();
-        let local = latencies(calls, || async {
-            std::hint::black_box(model.encode(&state)?);
-            Ok(())
-        })
-        .await?;
-        print_against_in_process(&model.config.name, &t, &local);
     }
     Ok(())
 }
 
-/// What a case cost over the floor calls timed beside it.
-fn print_over_floor(t: &[f64], floor: &[f64]) {
+/// A call the bench times.
+#[derive(Clone)]
+enum Rpc {
+    Predict(pb::PredictRequest),
+    Encode(pb::EncodeRequest),
+}
+
+impl Rpc {
+    async fn send(self, mut client: CknetClient<Channel>) -> Result<()> {
+        match self {
+            Rpc::Predict(request) => _ = client.predict(request).await?,
+            Rpc::Encode(request) => _ = client.encode(request).await?,
+        }
+        Ok(())
+    }
+}
+
+/// The bench's Encode (one constant state) computed here, timed against its served latencies.
+async fn encode_in_process(model: &Inference, served: &[f64]) -> Result<()> {
+    let state = vec![0.5f32; model.state_len()];
+    // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
+    crate::flush_denormals();
+    let t = latencies(served.len(), || async {
+        std::hint::black_box(model.encode(&state)?);
+        Ok(())
+    })
+    .await?;
+    print_against_in_process(&model.config.name, served, &t);
+    Ok(())
+}
+
+/// The latencies (µs, sorted) of `calls` calls of `call`, each followed by a floor call (a health
+/// check on `health`) so that "over the floor" compares like with like on a machine whose floor
+/// moves by tens of microseconds from minute to minute; both printed as case `label`.
+async fn beside_the_floor<F, Fut>(
+    label: &str,
+    calls: usize,
+    health: &tonic_health::pb::health_client::HealthClient<Channel>,
+    call: F,
+) -> Result<Vec<f64>>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<()>>,
+{
+    let (t, floor) = paired_latencies(calls, call, || health_check(health)).await?;
+    print_latencies(label, &t);
     println!(
         "bench serve   over the floor measured call for call beside it (p50 {:.0} us): {:+.0} us",
-        percentile(floor, 0.5),
-        percentile(t, 0.5) - percentile(floor, 0.5)
+        percentile(&floor, 0.5),
+        percentile(&t, 0.5) - percentile(&floor, 0.5)
     );
+    Ok(t)
 }
 
 /// The same work timed in process, `local`, against its served latencies `served`.
