@@ -387,10 +387,11 @@ impl Unfold {
 }
 
 /// `dst[j] = src[s·j]` for every `j` (`src` holds at least `s·(dst.len() - 1) + 1` elements): every
-/// s-th pixel of an image row into a column-matrix row. Stride 2, every CKNet layer's, reads pairs
-/// whose size the compiler knows, which it turns into vector shuffles; other strides take the
-/// first element of each s-chunk (chunks, not step_by, whose per-element arithmetic showed in
-/// perf).
+/// s-th pixel of an image row into a column-matrix row. Stride 2, every CKNet layer's, reads
+/// fixed-size pairs, a loop the compiler unrolls with no chunk length to test per pixel (im2col
+/// fell from 13.8 % to 11.8 % of a built-in f32 32×32 training step's `perf` samples); other strides
+/// take the first element of each s-chunk (chunks, not step_by, whose per-element arithmetic
+/// showed in perf).
 #[inline]
 fn gather_strided<T: Copy>(dst: &mut [std::mem::MaybeUninit<T>], src: &[T], s: usize) {
     if s == 2 {

@@ -990,7 +990,8 @@ pub enum Input<'a> {
 /// Copies of a weight that no longer changes (a model that serves or is evaluated, not one that
 /// trains) in each layout and type its passes have asked for, made on first use and kept, so that
 /// a call reorders none (`ONEDNN_VERBOSE=1 cknet bench predict --preset reference32 --precision
-/// f32-onednn`: 0.58 ms of weight reorders in a 120-frame predict of 11–15 ms, two a layer).
+/// f32-onednn`: ten weight reorders a 120-frame predict, one per layer and decoded chunk, 0.58 ms
+/// of its 11–15 ms).
 #[derive(Default)]
 pub struct PackedWeight {
     /// At most [`PackedWeight::MAX_COPIES`], never removed: a pass may be reading one. The
@@ -1010,7 +1011,11 @@ impl PackedWeight {
 
 impl std::fmt::Debug for PackedWeight {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "PackedWeight({} copies)", self.copies())
+        // try_lock: a Debug print must not wait for (or deadlock with) a pass making a copy.
+        match self.copies.try_lock() {
+            Ok(copies) => write!(f, "PackedWeight({} copies)", copies.len()),
+            Err(_) => f.write_str("PackedWeight(busy)"),
+        }
     }
 }
 
