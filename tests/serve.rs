@@ -1317,3 +1317,62 @@ async fn model_info_ids(
     }
     ids
 }
+
+/// `cknet bench serve` on an Encode case: the served call, what of it the daemon's pool reported
+/// (parsed from the reply's metadata; the line is missing if that stops working), the same encode in
+/// process back to back and beside floor calls, and both at a controller's rate.
+#[test]
+fn bench_serve_times_an_encode_with_the_daemons_own_times_and_at_a_controllers_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    common::fresh_checkpoint(cknet::config::Preset::Tiny.config(), 5)
+        .save(&path)
+        .unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+        .args([
+            "bench",
+            "serve",
+            "--calls",
+            "12",
+            "--only",
+            "as u8 pixels",
+            "--model",
+        ])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    // The figure after `key` on the line that contains `line`.
+    let figure = |line: &str, key: &str| -> f64 {
+        let l = stdout
+            .lines()
+            .find(|l| l.contains(line))
+            .unwrap_or_else(|| panic!("no line with {line:?} in:\n{stdout}"));
+        let rest = &l[l.find(key).unwrap_or_else(|| panic!("no {key:?} in {l:?}")) + key.len()..];
+        rest.split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let served = figure("Encode of one state as u8 pixels: p50", "p50 ");
+    let compute = figure("on the daemon's compute pool", "compute p50 ");
+    assert!(
+        compute > 0.0 && compute < served,
+        "compute {compute} of {served} us"
+    );
+    assert!(figure("queue p50", "queue p50 ") >= 0.0);
+    for line in [
+        "the same in process, back to back: p50",
+        "the same in process, each beside a floor call: p50",
+        "Encode of one state, one call per 20 ms (a controller at 50 Hz): p50",
+        "the same in process, one call per 20 ms (a controller at 50 Hz): p50",
+    ] {
+        assert!(figure(line, "p50 ") > 0.0, "{line}");
+    }
+    assert!(
+        !stdout.contains("K=64"),
+        "--only ran other cases:\n{stdout}"
+    );
+}

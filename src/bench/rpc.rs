@@ -95,15 +95,25 @@ fn predict_request(
     }
 }
 
-/// An Encode of one state, a constant image (the call a controller makes every step).
-fn encode_request(model: &Inference) -> pb::EncodeRequest {
+/// An Encode of one state of grey frames, the call a controller makes every step: every pixel 0.5 as
+/// f32 values or, `u8_pixels`, 128 as the u8 pixels a camera gives (a quarter of the bytes on the
+/// wire).
+fn encode_request(model: &Inference, u8_pixels: bool) -> pb::EncodeRequest {
     let m = &model.config.model;
+    let shape = [m.stack, m.height, m.width];
+    let tensor = if u8_pixels {
+        pb::Tensor {
+            shape: shape.iter().map(|&d| d as u32).collect(),
+            dtype: pb::Dtype::U8 as i32,
+            data: vec![128u8; model.state_len()].into(),
+            values: vec![],
+        }
+    } else {
+        convert::tensor(&shape, &vec![0.5f32; model.state_len()])
+    };
     pb::EncodeRequest {
         frames: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(convert::tensor(
-                &[m.stack, m.height, m.width],
-                &vec![0.5f32; model.state_len()],
-            ))),
+            source: Some(pb::frames::Source::Tensor(tensor)),
         }),
         ..Default::default()
     }
@@ -154,8 +164,22 @@ impl Harness {
 
 /// Sequential latencies (µs, sorted) of `calls` calls of `a` and of `b`, alternating so that both
 /// see the same machine, after a warm-up.
-async fn paired_latencies<A, FA, B, FB>(
+async fn paired_latencies<A, FA, B, FB>(calls: usize, a: A, b: B) -> Result<(Vec<f64>, Vec<f64>)>
+where
+    A: FnMut() -> FA,
+    FA: std::future::Future<Output = Result<()>>,
+    B: FnMut() -> FB,
+    FB: std::future::Future<Output = Result<()>>,
+{
+    paced_pairs(calls, None, a, b).await
+}
+
+/// [`paired_latencies`], each call started `period` after the one before when there is one (the
+/// first of each pair on a tick, the second half a period later): as a controller calls, with the
+/// machine doing other work in between.
+async fn paced_pairs<A, FA, B, FB>(
     calls: usize,
+    period: Option<Duration>,
     mut a: A,
     mut b: B,
 ) -> Result<(Vec<f64>, Vec<f64>)>
@@ -169,9 +193,21 @@ where
         a().await?;
         b().await?;
     }
+    let mut ticks = period.map(|p| {
+        let mut t = tokio::time::interval(p / 2);
+        t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        t
+    });
+    let mut tick = async || {
+        if let Some(t) = ticks.as_mut() {
+            t.tick().await;
+        }
+    };
     let (mut ta, mut tb) = (Vec::with_capacity(calls), Vec::with_capacity(calls));
     for _ in 0..calls {
+        tick().await;
         ta.push(micros(a()).await?);
+        tick().await;
         tb.push(micros(b()).await?);
     }
     ta.sort_by(f64::total_cmp);
@@ -326,7 +362,12 @@ async fn measure(
         ),
         (
             "Encode of one state",
-            Rpc::Encode(encode_request(model)),
+            Rpc::Encode(encode_request(model, false)),
+            calls,
+        ),
+        (
+            "Encode of one state as u8 pixels",
+            Rpc::Encode(encode_request(model, true)),
             calls,
         ),
     ];
@@ -335,14 +376,25 @@ async fn measure(
             continue;
         }
         let label = format!("{} {name}", model.config.name);
-        let t = beside_the_floor(&label, n, &health, || rpc.clone().send(client.clone())).await?;
+        let pool_times = std::cell::RefCell::new(Vec::with_capacity(n));
+        let t = beside_the_floor(&label, n, &health, || async {
+            if let Some(times) = rpc.clone().send(client.clone()).await? {
+                pool_times.borrow_mut().push(times);
+            }
+            Ok(())
+        })
+        .await?;
+        print_pool_times(&pool_times.into_inner());
         match &rpc {
             Rpc::Predict(request)
                 if request.frame_selection == pb::FrameSelection::Every as i32 =>
             {
                 in_process(model, request, &t).await?
             }
-            Rpc::Encode(_) => encode_in_process(model, &t).await?,
+            Rpc::Encode(request) => {
+                encode_in_process(model, &health, request, &t).await?;
+                encode_at_control_rate(model, &client, request, n).await?;
+            }
             Rpc::Predict(_) => {}
         }
     }
@@ -357,26 +409,127 @@ enum Rpc {
 }
 
 impl Rpc {
-    async fn send(self, mut client: CknetClient<Channel>) -> Result<()> {
-        match self {
-            Rpc::Predict(request) => _ = client.predict(request).await?,
-            Rpc::Encode(request) => _ = client.encode(request).await?,
-        }
-        Ok(())
+    /// Makes the call; the daemon's queue and compute µs from the reply's metadata when the call ran
+    /// on its compute pool.
+    async fn send(self, mut client: CknetClient<Channel>) -> Result<Option<(f64, f64)>> {
+        let metadata = match self {
+            Rpc::Predict(request) => client.predict(request).await?.into_parts().0,
+            Rpc::Encode(request) => client.encode(request).await?.into_parts().0,
+        };
+        let micros = |key| {
+            metadata
+                .get(key)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.parse::<f64>().ok())
+        };
+        Ok(micros("cknet-queue-us").zip(micros("cknet-compute-us")))
     }
 }
 
-/// The bench's Encode (one constant state) computed here, timed against its served latencies.
-async fn encode_in_process(model: &Inference, served: &[f64]) -> Result<()> {
-    let state = vec![0.5f32; model.state_len()];
-    // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
-    crate::flush_denormals();
-    let t = latencies(served.len(), || async {
+/// The p50s of the daemon's own queue and compute times of a case's calls; nothing for a case the
+/// daemon answers on its runtime (small latent-only predictions), whose replies say 0 and 0.
+fn print_pool_times(times: &[(f64, f64)]) {
+    if times
+        .iter()
+        .all(|&(queue, compute)| queue == 0.0 && compute == 0.0)
+    {
+        return;
+    }
+    let p50 = |pick: fn(&(f64, f64)) -> f64| {
+        let mut v: Vec<f64> = times.iter().map(pick).collect();
+        v.sort_by(f64::total_cmp);
+        percentile(&v, 0.5)
+    };
+    println!(
+        "bench serve   of which on the daemon's compute pool (its reply's cknet-queue-us and \
+         cknet-compute-us): queue p50 {:.0} us, compute p50 {:.0} us",
+        p50(|t| t.0),
+        p50(|t| t.1)
+    );
+}
+
+/// The bench's Encode (one constant state) computed here, timed against its served latencies: back
+/// to back, and each beside a floor call as the served ones were. Back to back, the encoder's
+/// weights (4 MiB in the fully connected layer of the shipped models) stay in the caches; between
+/// calls over a socket the other work evicts some, and the in-process figure to set a served one
+/// against is the one with the same calls in between.
+async fn encode_in_process(
+    model: &Inference,
+    health: &tonic_health::pb::health_client::HealthClient<Channel>,
+    request: &pb::EncodeRequest,
+    served: &[f64],
+) -> Result<()> {
+    let state = encoded_state(request)?;
+    let encode = || async {
         std::hint::black_box(model.encode(&state)?);
         Ok(())
-    })
+    };
+    // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
+    crate::flush_denormals();
+    let back_to_back = latencies(served.len(), encode).await?;
+    print_latencies(
+        &format!("{} the same in process, back to back", model.config.name),
+        &back_to_back,
+    );
+    let (beside, _) = paired_latencies(served.len(), encode, || health_check(health)).await?;
+    print_against_in_process(
+        &format!(
+            "{} the same in process, each beside a floor call",
+            model.config.name
+        ),
+        served,
+        &beside,
+    );
+    Ok(())
+}
+
+/// The values the bench's Encode `request` sends (its f32 values, or its u8 pixels scaled to [0, 1]).
+fn encoded_state(request: &pb::EncodeRequest) -> Result<Vec<f32>> {
+    match request.frames.as_ref().and_then(|f| f.source.as_ref()) {
+        Some(pb::frames::Source::Tensor(t)) => Ok(convert::dense(t, "frames.tensor")?.values),
+        _ => anyhow::bail!("the bench's Encode sends a tensor"),
+    }
+}
+
+/// A controller's period: CartPole's step (τ = 0.02 s).
+const CONTROL_PERIOD: Duration = Duration::from_millis(20);
+
+/// The Encode of one state at a controller's rate, one call per [`CONTROL_PERIOD`], served and in
+/// process in turn: with milliseconds between calls the caches hold other work, and both take
+/// longer than back to back.
+async fn encode_at_control_rate(
+    model: &Inference,
+    client: &CknetClient<Channel>,
+    request: &pb::EncodeRequest,
+    calls: usize,
+) -> Result<()> {
+    let calls = (calls / 15).clamp(10, 100);
+    let state = encoded_state(request)?;
+    let (served, local) = paced_pairs(
+        calls,
+        Some(CONTROL_PERIOD),
+        || async {
+            Rpc::Encode(request.clone()).send(client.clone()).await?;
+            Ok(())
+        },
+        || async {
+            std::hint::black_box(model.encode(&state)?);
+            Ok(())
+        },
+    )
     .await?;
-    print_against_in_process(&model.config.name, served, &t);
+    let rate = format!(
+        "one call per {} ms (a controller at {:.0} Hz)",
+        CONTROL_PERIOD.as_millis(),
+        1.0 / CONTROL_PERIOD.as_secs_f64()
+    );
+    let name = &model.config.name;
+    print_latencies(&format!("{name} Encode of one state, {rate}"), &served);
+    print_against_in_process(
+        &format!("{name} the same in process, {rate}"),
+        &served,
+        &local,
+    );
     Ok(())
 }
 
@@ -403,9 +556,10 @@ where
     Ok(t)
 }
 
-/// The same work timed in process, `local`, against its served latencies `served`.
-fn print_against_in_process(name: &str, served: &[f64], local: &[f64]) {
-    print_latencies(&format!("{name} the same in process"), local);
+/// The same work timed in process, `local` (printed as `label`), against its served latencies
+/// `served`.
+fn print_against_in_process(label: &str, served: &[f64], local: &[f64]) {
+    print_latencies(label, local);
     println!(
         "bench serve served / in-process p50: {:.2}",
         percentile(served, 0.5) / percentile(local, 0.5)
@@ -433,7 +587,11 @@ async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f
         Ok(())
     })
     .await?;
-    print_against_in_process(&model.config.name, served, &t);
+    print_against_in_process(
+        &format!("{} the same in process", model.config.name),
+        served,
+        &t,
+    );
     Ok(())
 }
 
@@ -455,7 +613,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
         // The clients share one connection, as the tasks of one controller process would.
         let channel = connect(h.addr).await?;
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
-        let encode = encode_request(&h.model);
+        let encode = encode_request(&h.model, false);
         let tasks: Vec<_> = (0..clients)
             .map(|i| {
                 let (h, channel) = (h.clone(), channel.clone());

@@ -73,8 +73,11 @@ pub enum BenchCommand {
     },
     /// Predict and Encode latency over loopback against an in-process daemon (p50/p99): the
     /// transport's floor (a health check, beside the same check on a bare tonic server), then each
-    /// Predict case and an Encode of one state with its cost over the floor, timed call for call
-    /// beside a floor call (the frames case and the Encode also in process).
+    /// Predict case and an Encode of one state (f32 values, then u8 pixels) with its cost over the
+    /// floor, timed call for call beside a floor call, and the daemon's own queue and compute times
+    /// from its replies. The frames case and the Encodes are also computed in process (the Encodes
+    /// back to back and beside floor calls), and the Encodes timed at a controller's rate, one call
+    /// per 20 ms, served and in process in turn.
     Serve {
         /// Checkpoint [default: the shipped default model].
         #[arg(long)]
