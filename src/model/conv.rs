@@ -1489,25 +1489,26 @@ mod tests {
         (1, 2, 2, 2, 7),
     ];
 
-    /// col2im against the textbook scatter (every tap added into the pixel it reads) over strides,
-    /// paddings, kernels and sizes with and without remainders; exact, the sums being of small
-    /// integers.
-    #[test]
-    fn col2im_is_the_adjoint_scatter() {
+    /// Unfoldings over strides, paddings, kernels and sizes with and without remainders, odd and
+    /// even widths among them.
+    fn unfoldings() -> Vec<Unfold> {
+        let mut all = Vec::new();
         for (k, s, p) in [
-            (4, 2, 1),
+            (4usize, 2usize, 1usize),
             (3, 1, 1),
             (2, 2, 0),
             (3, 3, 2),
             (4, 2, 2),
             (5, 2, 1),
         ] {
-            for (h, w, n, c) in [(8, 8, 2, 3), (7, 9, 1, 2), (5, 6, 3, 1), (2, 3, 1, 1)] {
-                let g = ConvGeometry {
-                    kernel: k,
-                    stride: s,
-                    padding: p,
-                };
+            for (h, w, n, c) in [
+                (8usize, 8usize, 2, 3),
+                (7, 9, 1, 2),
+                (5, 6, 3, 1),
+                (2, 3, 1, 1),
+                (6, 17, 2, 2),
+                (3, 32, 1, 1),
+            ] {
                 let Some((oh, ow)) = (h + 2 * p)
                     .checked_sub(k)
                     .zip((w + 2 * p).checked_sub(k))
@@ -1515,7 +1516,12 @@ mod tests {
                 else {
                     continue;
                 };
-                let u = Unfold {
+                let g = ConvGeometry {
+                    kernel: k,
+                    stride: s,
+                    padding: p,
+                };
+                all.push(Unfold {
                     g,
                     c,
                     n,
@@ -1523,27 +1529,57 @@ mod tests {
                     w,
                     oh,
                     ow,
-                };
-                let (rows, ncols) = u.cols_shape();
-                let cols: Vec<f64> = (0..rows * ncols).map(|i| (i % 13) as f64 - 6.0).collect();
-                let mut expected = vec![0.0; c * n * h * w];
-                for (ci, ni, kh, kw, y, x) in column_entries(c, n, k, oh, ow) {
-                    let (iy, ix) = (
-                        (y * s + kh) as isize - p as isize,
-                        (x * s + kw) as isize - p as isize,
-                    );
-                    if (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix) {
-                        let row = ci * k * k + kh * k + kw;
-                        expected[((ci * n + ni) * h + iy as usize) * w + ix as usize] +=
-                            cols[row * ncols + (ni * oh + y) * ow + x];
-                    }
-                }
-                assert_eq!(
-                    u.col2im(&cols),
-                    expected,
-                    "k {k} s {s} p {p}, {h}x{w}, n {n}, c {c}"
-                );
+                });
             }
+        }
+        all
+    }
+
+    /// For each entry of `u`'s column matrix, its index there and the image index it reads, if the
+    /// tap lands inside the image.
+    fn taps(u: &Unfold) -> impl Iterator<Item = (usize, Option<usize>)> + '_ {
+        let (k, s, p) = (u.g.kernel, u.g.stride, u.g.padding);
+        let ncols = u.cols_shape().1;
+        column_entries(u.c, u.n, k, u.oh, u.ow).map(move |(ci, ni, kh, kw, y, x)| {
+            let (iy, ix) = (
+                (y * s + kh) as isize - p as isize,
+                (x * s + kw) as isize - p as isize,
+            );
+            let col = (ci * k * k + kh * k + kw) * ncols + (ni * u.oh + y) * u.ow + x;
+            let inside = (0..u.h as isize).contains(&iy) && (0..u.w as isize).contains(&ix);
+            let pixel = ((ci * u.n + ni) * u.h + iy as usize) * u.w + ix as usize;
+            (col, inside.then_some(pixel))
+        })
+    }
+
+    /// im2col against the textbook gather (every tap the pixel it reads, zero in the padding); exact.
+    #[test]
+    fn im2col_is_the_textbook_gather() {
+        for u in unfoldings() {
+            let x: Vec<f64> = (0..u.c * u.n * u.h * u.w).map(|i| i as f64 + 1.0).collect();
+            let (rows, ncols) = u.cols_shape();
+            let mut expected = vec![0.0; rows * ncols];
+            for (col, pixel) in taps(&u) {
+                expected[col] = pixel.map_or(0.0, |i| x[i]);
+            }
+            assert_eq!(u.im2col(&x), expected, "{u:?}");
+        }
+    }
+
+    /// col2im against the textbook scatter (every tap added into the pixel it reads); exact, the
+    /// sums being of small integers.
+    #[test]
+    fn col2im_is_the_adjoint_scatter() {
+        for u in unfoldings() {
+            let (rows, ncols) = u.cols_shape();
+            let cols: Vec<f64> = (0..rows * ncols).map(|i| (i % 13) as f64 - 6.0).collect();
+            let mut expected = vec![0.0; u.c * u.n * u.h * u.w];
+            for (col, pixel) in taps(&u) {
+                if let Some(i) = pixel {
+                    expected[i] += cols[col];
+                }
+            }
+            assert_eq!(u.col2im(&cols), expected, "{u:?}");
         }
     }
 
