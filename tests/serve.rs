@@ -1358,11 +1358,12 @@ fn bench_serve_times_an_encode_with_the_daemons_own_times_and_at_a_controllers_r
     };
     let served = figure("Encode of one state as u8 pixels: p50", "p50 ");
     let compute = figure("on the daemon's compute pool", "compute p50 ");
+    // The daemon's times are within the call's: p50s of parts of each call stay below its p50.
+    let queue = figure("on the daemon's compute pool", "queue p50 ");
     assert!(
-        compute > 0.0 && compute < served,
-        "compute {compute} of {served} us"
+        compute > 0.0 && queue + compute < served,
+        "queue {queue} and compute {compute} of {served} us"
     );
-    assert!(figure("queue p50", "queue p50 ") >= 0.0);
     for line in [
         "the same in process, back to back: p50",
         "the same in process, each beside a floor call: p50",

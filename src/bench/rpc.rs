@@ -174,9 +174,9 @@ where
     paced_pairs(calls, None, a, b).await
 }
 
-/// [`paired_latencies`], each call started `period` after the one before when there is one (the
-/// first of each pair on a tick, the second half a period later): as a controller calls, with the
-/// machine doing other work in between.
+/// [`paired_latencies`], paced when there is a `period`: `a`'s calls start one period apart and each
+/// of `b`'s half a period after `a`'s, as a controller calls, with the machine doing other work in
+/// between.
 async fn paced_pairs<A, FA, B, FB>(
     calls: usize,
     period: Option<Duration>,
@@ -450,9 +450,9 @@ fn print_pool_times(times: &[(f64, f64)]) {
 
 /// The bench's Encode (one constant state) computed here, timed against its served latencies: back
 /// to back, and each beside a floor call as the served ones were. Back to back, the encoder's
-/// weights (4 MiB in the fully connected layer of the shipped models) stay in the caches; between
-/// calls over a socket the other work evicts some, and the in-process figure to set a served one
-/// against is the one with the same calls in between.
+/// weights (4 MiB in the fully connected layer of the shipped MountainCar models) stay in the
+/// caches; between calls over a socket the other work evicts some, and the in-process figure to set
+/// a served one against is the one with the same calls in between.
 async fn encode_in_process(
     model: &Inference,
     health: &tonic_health::pb::health_client::HealthClient<Channel>,
