@@ -1547,8 +1547,8 @@ mod tests {
             );
             let col = (ci * k * k + kh * k + kw) * ncols + (ni * u.oh + y) * u.ow + x;
             let inside = (0..u.h as isize).contains(&iy) && (0..u.w as isize).contains(&ix);
-            let pixel = ((ci * u.n + ni) * u.h + iy as usize) * u.w + ix as usize;
-            (col, inside.then_some(pixel))
+            let pixel = || ((ci * u.n + ni) * u.h + iy as usize) * u.w + ix as usize;
+            (col, inside.then(pixel))
         })
     }
 
