@@ -392,8 +392,12 @@ async fn measure(
                 in_process(model, request, &t).await?
             }
             Rpc::Encode(request) => {
-                encode_in_process(model, &health, request, &t).await?;
-                encode_at_control_rate(model, &client, request, n).await?;
+                let state = encoded_state(request)?;
+                // The daemon's compute threads flush subnormals; so must this one (rayon's pool
+                // already does).
+                crate::flush_denormals();
+                encode_in_process(model, &health, &state, &t).await?;
+                encode_at_control_rate(model, &client, request, &state, n).await?;
             }
             Rpc::Predict(_) => {}
         }
@@ -456,16 +460,10 @@ fn print_pool_times(times: &[(f64, f64)]) {
 async fn encode_in_process(
     model: &Inference,
     health: &tonic_health::pb::health_client::HealthClient<Channel>,
-    request: &pb::EncodeRequest,
+    state: &[f32],
     served: &[f64],
 ) -> Result<()> {
-    let state = encoded_state(request)?;
-    let encode = || async {
-        std::hint::black_box(model.encode(&state)?);
-        Ok(())
-    };
-    // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
-    crate::flush_denormals();
+    let encode = || encode_here(model, state);
     let back_to_back = latencies(served.len(), encode).await?;
     print_latencies(
         &format!("{} the same in process, back to back", model.config.name),
@@ -480,6 +478,12 @@ async fn encode_in_process(
         served,
         &beside,
     );
+    Ok(())
+}
+
+/// `state` encoded here, as the daemon's compute thread would.
+async fn encode_here(model: &Inference, state: &[f32]) -> Result<()> {
+    std::hint::black_box(model.encode(state)?);
     Ok(())
 }
 
@@ -501,10 +505,10 @@ async fn encode_at_control_rate(
     model: &Inference,
     client: &CknetClient<Channel>,
     request: &pb::EncodeRequest,
+    state: &[f32],
     calls: usize,
 ) -> Result<()> {
     let calls = (calls / 15).clamp(10, 100);
-    let state = encoded_state(request)?;
     let (served, local) = paced_pairs(
         calls,
         Some(CONTROL_PERIOD),
@@ -512,10 +516,7 @@ async fn encode_at_control_rate(
             Rpc::Encode(request.clone()).send(client.clone()).await?;
             Ok(())
         },
-        || async {
-            std::hint::black_box(model.encode(&state)?);
-            Ok(())
-        },
+        || encode_here(model, state),
     )
     .await?;
     let rate = format!(

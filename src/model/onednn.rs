@@ -832,8 +832,8 @@ impl OneDnn {
         Ok(None)
     }
 
-    /// Input `i` of `pass` in the layout the pass wants: a plain slice reordered, or the copy of a
-    /// staged gradient made for it (any other copy reordered).
+    /// Input `i` of `pass` in the layout the pass wants: a plain slice reordered, the copy of a
+    /// staged gradient made for it (any other copy reordered), or a packed weight's kept copy.
     fn input(
         &'static self,
         pass: &Pass,
@@ -842,10 +842,8 @@ impl OneDnn {
         plain: &MemoryDesc,
     ) -> Result<Memory> {
         let wanted = &pass.operands[i];
-        if let Input::Packed(x, packed) = input {
-            return self.packed(packed, x, plain, wanted);
-        }
         let (desc, data) = match input {
+            Input::Packed(x, packed) => return self.packed(packed, x, plain, wanted),
             // The library only reads an input memory; the pointer is mutable in its API alone.
             Input::Plain(x) => (plain, x.as_ptr() as *mut c_void),
             Input::Staged(g) => {
@@ -856,7 +854,6 @@ impl OneDnn {
                     .unwrap_or(&g.copies[0]);
                 (desc, buffer.as_ptr())
             }
-            Input::Packed(..) => unreachable!("taken above"),
         };
         let m = self.memory(desc, Some(data))?;
         self.reorder(m, desc, wanted)
