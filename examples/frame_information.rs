@@ -51,7 +51,11 @@ fn main() {
     let dir = std::path::PathBuf::from(args.get(1).expect("usage: DATA_DIR [start_every]"));
     let start_every: usize = args.get(2).map_or(40, |s| s.parse().expect("start_every"));
     let data = Dataset::open_split(&dir, Split::Test).expect("test split");
-    let env = data.meta.env;
+    let env = data
+        .meta
+        .system
+        .builtin_kind()
+        .expect("a dataset of a built-in simulator (cknet collect)");
     let pre = data.meta.preprocess;
     let sim_at = |s: &[f64]| env.simulator(s).expect("finite state");
     let frame_of = |sim: &dyn Simulator| pre.apply(&sim.render());

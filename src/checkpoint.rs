@@ -3,6 +3,7 @@
 
 use crate::analysis::Readout;
 use crate::config::Config;
+use crate::goal::DefaultTask;
 use crate::model::Cknet;
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype, TensorView};
@@ -70,6 +71,9 @@ pub struct Checkpoint {
     /// The task read-out `y = C z + d`, once fitted (`cknet readout`); training drops it, because it
     /// belongs to the encoder it was fitted on.
     pub readout: Option<Readout>,
+    /// The model's own task on that read-out (`cknet task`, `cknet readout --task`): what the daemon
+    /// plans for when a request names no goal. Dropped with the read-out.
+    pub task: Option<DefaultTask>,
 }
 
 /// Serialises named f32 tensors with one metadata entry, `format` → `payload` as JSON (checkpoints and
@@ -149,6 +153,9 @@ impl Checkpoint {
         if let Some(readout) = &self.readout {
             payload["readout"] = serde_json::to_value(readout).expect("plain data");
         }
+        if let Some(task) = &self.task {
+            payload["task"] = serde_json::to_value(task).expect("plain data");
+        }
         encode_tensors(&self.tensors, FORMAT_NAME, &payload)
     }
 
@@ -195,11 +202,23 @@ impl Checkpoint {
                 Some(r)
             }
         };
+        let task: Option<DefaultTask> = match (payload.get("task"), &readout) {
+            (None, _) => None,
+            (Some(_), None) => return Err(bad("a task without a read-out".into())),
+            (Some(v), Some(r)) => {
+                let t: DefaultTask =
+                    serde_json::from_value(v.clone()).map_err(|e| bad(format!("task: {e}")))?;
+                t.validate(&r.names)
+                    .map_err(|e| bad(format!("task: {e}")))?;
+                Some(t)
+            }
+        };
         let ckpt = Self {
             config,
             provenance,
             tensors,
             readout,
+            task,
         };
         // Building the model checks every shape.
         ckpt.model(device).map_err(|e| match e {
@@ -238,6 +257,7 @@ impl Checkpoint {
             provenance: Provenance::default(),
             tensors,
             readout: None,
+            task: None,
         })
     }
 

@@ -15,6 +15,40 @@ pub struct RemoteModel {
     pub env: String,
     pub controls: usize,
     pub readout_names: Vec<String>,
+    /// What each output was fitted to (empty: the state columns of those names).
+    pub readout_formulas: Vec<String>,
+    /// The planner of the model's own task, if it has one.
+    pub planner: Option<crate::goal::PlannerKind>,
+}
+
+/// What a controller asks the daemon to plan for. The default (everything `None`) is the served
+/// model's own task, with its planner and horizon.
+#[derive(Debug, Clone, Default)]
+pub struct TaskRequest {
+    /// A goal of one's own instead of the model's task.
+    pub goal: Option<crate::goal::Goal>,
+    /// Weights on the model task's read-outs instead of its own (with no goal).
+    pub q: Option<Vec<f64>>,
+    pub r: Option<f64>,
+    pub horizon: Option<usize>,
+    /// How to plan [default: the task's planner].
+    pub method: Option<Method>,
+    /// Bounds of every control component [default: the model's].
+    pub bounds: Option<(f64, f64)>,
+}
+
+impl TaskRequest {
+    /// Exactly `task`, planned by `method`.
+    pub fn of(task: &Task, method: Method) -> Self {
+        let uniform = |v: &[f64]| v.iter().all(|x| *x == v[0]).then(|| v[0]);
+        Self {
+            goal: Some(task.goal.clone()),
+            horizon: Some(task.horizon),
+            method: Some(method),
+            bounds: uniform(&task.u_min).zip(uniform(&task.u_max)),
+            ..Default::default()
+        }
+    }
 }
 
 pub struct RemoteController {
@@ -107,7 +141,7 @@ fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::serve::conv
 impl RemoteController {
     /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task` on the served
     /// model `model` (`""`: the daemon's default).
-    pub fn connect(addr: &str, model: &str, task: &Task, method: Method) -> Result<Self> {
+    pub fn connect(addr: &str, model: &str, task: &TaskRequest) -> Result<Self> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -146,27 +180,41 @@ impl RemoteController {
         let [c, h, w] = info.input_shape[..] else {
             return Err(transport("input_shape is not [c, H, W]"));
         };
-        let (method, candidates, iterations, seed) = match method {
-            Method::Lqr => (pb::PlanMethod::Lqr, 0, 0, 0),
-            Method::Mpc => (pb::PlanMethod::Mpc, 0, 0, 0),
-            Method::Cem(s) => (
+        let (method, candidates, iterations, seed) = match task.method {
+            None => (pb::PlanMethod::Unspecified, 0, 0, 0),
+            Some(Method::Lqr) => (pb::PlanMethod::Lqr, 0, 0, 0),
+            Some(Method::Mpc) => (pb::PlanMethod::Mpc, 0, 0, 0),
+            Some(Method::Cem(s)) => (
                 pb::PlanMethod::Cem,
                 s.candidates as u32,
                 s.iterations as u32,
                 s.seed,
             ),
         };
+        let (goal, q, r) = match &task.goal {
+            Some(g) => (
+                Some(pb::Goal {
+                    target: g.target.clone(),
+                    cost: String::new(),
+                    linear: g.linear.clone(),
+                }),
+                g.q.clone(),
+                g.r,
+            ),
+            None => (
+                None,
+                task.q.clone().unwrap_or_default(),
+                task.r.unwrap_or(0.0),
+            ),
+        };
         let request = pb::PlanRequest {
             start: None,
-            goal: Some(pb::Goal {
-                target: task.target.clone(),
-                cost: task.named.map(|c| c.name().to_string()).unwrap_or_default(),
-            }),
-            q: task.q.clone(),
-            r: task.r,
-            u_min: Some(task.u_min),
-            u_max: Some(task.u_max),
-            horizon: task.horizon as u32,
+            goal,
+            q,
+            r,
+            u_min: task.bounds.map(|b| b.0),
+            u_max: task.bounds.map(|b| b.1),
+            horizon: task.horizon.unwrap_or(0) as u32,
             method: method as i32,
             candidates,
             iterations,
@@ -186,7 +234,20 @@ impl RemoteController {
                 name: info.name,
                 env: info.env,
                 controls: info.control_dim as usize,
-                readout_names: info.readout.map(|r| r.names).unwrap_or_default(),
+                readout_names: info
+                    .readout
+                    .as_ref()
+                    .map(|r| r.names.clone())
+                    .unwrap_or_default(),
+                readout_formulas: info.readout.map(|r| r.formulas).unwrap_or_default(),
+                planner: info
+                    .default_task
+                    .and_then(|t| match pb::PlanMethod::try_from(t.method) {
+                        Ok(pb::PlanMethod::Lqr) => Some(crate::goal::PlannerKind::Lqr),
+                        Ok(pb::PlanMethod::Cem) => Some(crate::goal::PlannerKind::Cem),
+                        Ok(pb::PlanMethod::Mpc) => Some(crate::goal::PlannerKind::Mpc),
+                        _ => None,
+                    }),
             },
         })
     }
@@ -215,14 +276,13 @@ impl Controller for RemoteController {
             })),
         }));
         let n = self.model.controls;
-        if self.request.method == pb::PlanMethod::Cem as i32 {
-            request.warm_start = self
-                .warm
-                .as_ref()
-                .map(|w| crate::serve::convert::tensor(&[w.len() / n, n], w));
-            // A new draw each step, as the in-process planner's RNG advances.
-            request.seed = self.request.seed.wrapping_add(self.step);
-        }
+        // The previous plan goes back as the warm start (LQR and MPC ignore it); each step a new
+        // CEM draw, as the in-process planner's RNG advances.
+        request.warm_start = self
+            .warm
+            .as_ref()
+            .map(|w| crate::serve::convert::tensor(&[w.len() / n, n], w));
+        request.seed = self.request.seed.wrapping_add(self.step);
         self.step += 1;
         let t1 = Instant::now();
         let reply = self
@@ -270,8 +330,8 @@ pub struct SessionController {
 }
 
 impl SessionController {
-    pub fn connect(addr: &str, model: &str, task: &Task, method: Method) -> Result<Self> {
-        let plan = RemoteController::connect(addr, model, task, method)?;
+    pub fn connect(addr: &str, model: &str, task: &TaskRequest) -> Result<Self> {
+        let plan = RemoteController::connect(addr, model, task)?;
         Ok(Self {
             preprocess: plan.stack.preprocess(),
             setup: plan.request,

@@ -9,6 +9,7 @@
 
 use crate::env::{EnvKind, Preprocess};
 use crate::model::{EncoderKind, LatentActivation, ModelConfig};
+use crate::system::SystemSpec;
 use serde::{Deserialize, Serialize};
 
 /// Algorithm 1's hyperparameters.
@@ -305,6 +306,17 @@ pub enum Preset {
 }
 
 impl Preset {
+    /// The preset whose network takes frames of `height × width`, if one does: the geometry decides,
+    /// whatever system the frames show.
+    pub fn for_frames(height: usize, width: usize) -> Option<Preset> {
+        [Preset::Cartpole, Preset::Mountaincar, Preset::Tiny]
+            .into_iter()
+            .find(|p| {
+                let m = p.config().model;
+                (m.height, m.width) == (height, width)
+            })
+    }
+
     pub fn config(self) -> Config {
         match self {
             Preset::Cartpole => cartpole(),
@@ -360,7 +372,7 @@ fn cartpole() -> Config {
     Config {
         name: "cartpole".into(),
         model: ModelConfig {
-            env: Some(EnvKind::CartPole),
+            system: Some(SystemSpec::builtin(EnvKind::CartPole)),
             height: 40,
             width: 120,
             stack: 2,
@@ -383,7 +395,7 @@ fn mountaincar() -> Config {
     Config {
         name: "mountaincar".into(),
         model: ModelConfig {
-            env: Some(EnvKind::MountainCar),
+            system: Some(SystemSpec::builtin(EnvKind::MountainCar)),
             height: 64,
             width: 64,
             stack: 2,
@@ -406,7 +418,7 @@ fn tiny() -> Config {
     Config {
         name: "tiny".into(),
         model: ModelConfig {
-            env: None,
+            system: None,
             height: 16,
             width: 16,
             stack: 2,
@@ -622,6 +634,14 @@ mod tests {
             Preset::Mountaincar.config().model.flat_features(),
             64 * 8 * 8
         );
+    }
+
+    #[test]
+    fn a_preset_is_found_from_the_frame_size() {
+        assert_eq!(Preset::for_frames(64, 64), Some(Preset::Mountaincar));
+        assert_eq!(Preset::for_frames(40, 120), Some(Preset::Cartpole));
+        assert_eq!(Preset::for_frames(16, 16), Some(Preset::Tiny));
+        assert_eq!(Preset::for_frames(48, 48), None);
     }
 
     #[test]

@@ -56,6 +56,8 @@ pub struct Inference {
     pub facts: SystemFacts,
     /// The task read-out `y = C z + d`, if the checkpoint has one.
     pub readout: Option<Readout>,
+    /// The model's own task on the read-out, if the checkpoint has one.
+    pub task: Option<crate::goal::DefaultTask>,
     /// The condensed forms' gains of the horizons asked for lately ([`Self::condensed`]).
     gains: GainsCache,
 }
@@ -158,6 +160,7 @@ impl Inference {
             system,
             facts,
             readout: ckpt.readout,
+            task: ckpt.task,
             gains: GainsCache::default(),
         })
     }
@@ -168,6 +171,20 @@ impl Inference {
 
     pub fn controls(&self) -> usize {
         self.config.model.controls
+    }
+
+    /// The model's own task, if its checkpoint has one.
+    pub fn default_task(&self) -> Option<&crate::goal::DefaultTask> {
+        self.task.as_ref()
+    }
+
+    /// Each control's bounds, from the system the model was trained on ([-1, 1] for a model whose
+    /// checkpoint describes none).
+    pub fn control_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        match &self.config.model.system {
+            Some(s) if s.control_dim() == self.controls() => s.bounds(),
+            _ => (vec![-1.0; self.controls()], vec![1.0; self.controls()]),
+        }
     }
 
     /// Values in one input state, `c·H·W`.
@@ -343,6 +360,7 @@ mod tests {
             c: (0..m * l).map(|i| scale * (i as f64 * 0.3).sin()).collect(),
             d: vec![0.5, -1.0],
             r2: vec![1.0; m],
+            formulas: vec![],
             samples: 1,
             fitted_on: "test".into(),
         };

@@ -41,12 +41,14 @@ pub mod env;
 pub mod eval;
 pub mod fsio;
 pub mod gather;
+pub mod goal;
 pub mod imageio;
 pub mod infer;
 pub mod model;
 pub mod plot;
 pub mod progress;
 pub mod serve;
+pub mod system;
 pub mod tensorfile;
 pub mod train;
 

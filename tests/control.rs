@@ -5,7 +5,8 @@ mod common;
 use cknet::analysis::{Readout, SystemFacts};
 use cknet::checkpoint::Checkpoint;
 use cknet::config::Preset;
-use cknet::control::{lqr, CemSettings, Error, Method, NamedCost, Planner, Task};
+use cknet::control::{lqr, CemSettings, Error, Method, Planner, Task};
+use cknet::goal::Goal;
 use cknet::infer::Inference;
 use cknet::model::koopman::LatentSystem;
 use nalgebra::DMatrix;
@@ -31,18 +32,21 @@ fn known_system() -> Inference {
         r2: vec![1.0],
         samples: 0,
         fitted_on: "synthetic".into(),
+        formulas: vec![],
     });
     model
 }
 
 fn task(horizon: usize) -> Task {
     Task {
-        target: vec![3.0],
-        q: vec![1.0],
-        r: 0.5,
-        named: None,
-        u_min: -10.0,
-        u_max: 10.0,
+        goal: Goal {
+            target: vec![3.0],
+            q: vec![1.0],
+            linear: vec![],
+            r: 0.5,
+        },
+        u_min: vec![-10.0],
+        u_max: vec![10.0],
         horizon,
     }
 }
@@ -74,8 +78,8 @@ fn lqr_gain_is_the_dare_solution_and_drives_the_read_out_to_the_target() {
 fn bounds_are_respected_by_every_planner() {
     let model = Arc::new(known_system());
     let mut tight = task(20);
-    tight.u_min = -0.05;
-    tight.u_max = 0.08;
+    tight.u_min = vec![-0.05];
+    tight.u_max = vec![0.08];
     for method in [
         Method::Lqr,
         Method::Cem(CemSettings::default()),
@@ -137,7 +141,7 @@ fn mpc_costs_no_more_than_the_lqr_law_or_cem_and_beats_clipped_lqr_under_a_bindi
     assert!(got.cost <= sampled.cost, "{} vs {}", got.cost, sampled.cost);
     // With a bound that binds, the QP's optimum costs less than clipping the LQR law.
     let mut tight = task(15);
-    (tight.u_min, tight.u_max) = (-0.3, 0.3);
+    (tight.u_min, tight.u_max) = (vec![-0.3], vec![0.3]);
     let clipped = Planner::new(model.clone(), tight.clone(), Method::Lqr)
         .unwrap()
         .plan(&z0)
@@ -209,27 +213,42 @@ fn bad_tasks_are_refused_naming_the_field() {
         Ok(_) => panic!("accepted"),
     };
     let mut t = task(5);
-    t.target = vec![f64::NAN];
+    t.goal.target = vec![f64::NAN];
     assert_eq!(field(t, Method::Lqr), "goal.target");
     let mut t = task(5);
-    t.target = vec![1.0, 2.0];
+    t.goal.target = vec![1.0, 2.0];
     assert_eq!(field(t, Method::Lqr), "goal.target");
+    // A negative weight is for CEM: LQR and MPC refuse it, CEM plans it.
     let mut t = task(5);
-    t.q = vec![-1.0];
-    assert_eq!(field(t, Method::Lqr), "weights.q");
+    t.goal.q = vec![-1.0];
+    assert_eq!(field(t.clone(), Method::Lqr), "weights.q");
+    assert_eq!(field(t.clone(), Method::Mpc), "weights.q");
+    assert!(Planner::new(model.clone(), t, Method::Cem(CemSettings::default())).is_ok());
+    // So is a linear term with no quadratic weight beside it.
     let mut t = task(5);
-    t.r = 0.0;
+    (t.goal.q, t.goal.linear) = (vec![0.0], vec![1.0]);
+    assert_eq!(field(t, Method::Lqr), "goal.linear");
+    let mut t = task(5);
+    t.goal.linear = vec![1.0, 2.0];
+    assert_eq!(field(t, Method::Cem(CemSettings::default())), "goal.linear");
+    let mut t = task(5);
+    t.goal.r = 0.0;
     assert_eq!(field(t, Method::Lqr), "weights.r");
     let mut t = task(5);
-    t.u_min = 1.0;
-    t.u_max = -1.0;
+    t.u_min = vec![1.0];
+    t.u_max = vec![-1.0];
     assert_eq!(field(t, Method::Lqr), "bounds");
+    let mut t = task(5);
+    t.u_min = vec![-1.0, -1.0];
+    assert_eq!(field(t, Method::Lqr), "u_min");
     assert_eq!(field(task(0), Method::Lqr), "horizon");
     assert_eq!(field(task(0), Method::Mpc), "horizon");
-    // The energy cost needs position and velocity read-outs.
-    let mut t = task(5);
-    t.named = Some(NamedCost::MountainCarEnergy);
-    assert_eq!(field(t, Method::Cem(CemSettings::default())), "cost");
+    // The energy alias needs `height` and `velocity` read-outs.
+    let names = model.readout.as_ref().unwrap().names.clone();
+    assert_eq!(
+        Goal::named("mountaincar-energy", &names).unwrap_err().field,
+        "goal.cost"
+    );
     // No read-out at all.
     let mut bare = known_system();
     bare.readout = None;
@@ -249,7 +268,13 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
     assert!(ckpt.readout.is_none());
     let model = Inference::from_checkpoint(ckpt.clone()).unwrap();
     let train = cknet::data::Dataset::open_split(data.path(), cknet::data::Split::Train).unwrap();
-    let fit = cknet::eval::fit_readout(&model, &train).unwrap();
+    let columns = &train.meta.system.states;
+    let fit = cknet::eval::fit_readout(
+        &model,
+        &train,
+        &cknet::analysis::readout::Output::columns(columns),
+    )
+    .unwrap();
     assert_eq!(fit.outputs(), 2);
     ckpt.readout = Some(fit.clone());
     ckpt.save(&path).unwrap();
@@ -291,7 +316,7 @@ fn the_mountaincar_model_pumps_the_car_to_the_flag_from_pixels() {
     };
     let planner = Planner::new(
         model.clone(),
-        Task::default_for(cknet::env::EnvKind::MountainCar, 30),
+        Task::default_of(&model, Some(30)).unwrap(),
         Method::Cem(settings),
     )
     .unwrap();
@@ -402,11 +427,14 @@ fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
         elites: 6,
         ..Default::default()
     };
-    let task = Task::default_for(cknet::env::EnvKind::MountainCar, 30);
-    let plan =
-        cknet::client::RemoteController::connect(&addr, "", &task, Method::Cem(settings)).unwrap();
-    let session =
-        cknet::client::SessionController::connect(&addr, "", &task, Method::Cem(settings)).unwrap();
+    // The model's own task (its checkpoint's), with a cheaper CEM.
+    let task = cknet::client::TaskRequest {
+        horizon: Some(30),
+        method: Some(Method::Cem(settings)),
+        ..Default::default()
+    };
+    let plan = cknet::client::RemoteController::connect(&addr, "", &task).unwrap();
+    let session = cknet::client::SessionController::connect(&addr, "", &task).unwrap();
     let controllers: Vec<Box<dyn cknet::control::episode::Controller>> =
         vec![Box::new(plan), Box::new(session)];
     for (i, mut controller) in controllers.into_iter().enumerate() {

@@ -185,7 +185,7 @@ fn collection_is_deterministic_and_round_trips() {
             assert!(x == y, "{env} {split:?} differs between identical runs");
         }
         let train = Dataset::open_split(a.path(), Split::Train).unwrap();
-        assert_eq!(train.meta.env, env);
+        assert_eq!(train.meta.system, cknet::system::SystemSpec::builtin(env));
         assert_eq!(train.frame_size(), (12, 24));
         let total: usize = (0..train.episodes()).map(|e| train.episode_len(e)).sum();
         assert_eq!(total, train.meta.frames);
@@ -284,7 +284,16 @@ fn windows_hold_the_right_frames_and_controls() {
     let meta = dataset::DatasetMeta {
         format_version: dataset::FORMAT_VERSION,
         dataset_id: "synthetic".into(),
-        env: EnvKind::CartPole,
+        system: cknet::system::SystemSpec {
+            controls: (0..n)
+                .map(|i| cknet::system::ControlSpec {
+                    name: format!("u{i}"),
+                    low: -1.0,
+                    high: 1.0,
+                })
+                .collect(),
+            ..cknet::system::SystemSpec::builtin(EnvKind::CartPole)
+        },
         split: Split::Train,
         seed: 0,
         preprocess: pre,

@@ -804,6 +804,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         goal: Some(pb::Goal {
             target: vec![1.0, 0.0],
             cost: String::new(),
+            linear: vec![],
         }),
         q: vec![1.0, 0.1],
         r: 0.1,
@@ -824,12 +825,14 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         assert!(reply.cost.is_finite());
         // The gain is the planner's own K, row-major.
         let task = cknet::control::Task {
-            target: vec![1.0, 0.0],
-            q: vec![1.0, 0.1],
-            r: 0.1,
-            named: None,
-            u_min: -0.5,
-            u_max: 0.5,
+            goal: cknet::goal::Goal {
+                target: vec![1.0, 0.0],
+                q: vec![1.0, 0.1],
+                linear: vec![],
+                r: 0.1,
+            },
+            u_min: vec![-0.5],
+            u_max: vec![0.5],
             horizon: 8,
         };
         let local =

@@ -5,6 +5,7 @@
 //! Every decomposition here is iterative; each runs under an iteration bound and refuses non-finite
 //! input, so a corrupt matrix is an error instead of a hang.
 
+pub mod expr;
 pub mod object;
 pub mod readout;
 

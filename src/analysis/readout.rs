@@ -31,6 +31,51 @@ pub struct Readout {
     /// How many samples, and from where (free text, e.g. the dataset id and split).
     pub samples: usize,
     pub fitted_on: String,
+    /// What each output was fitted to, as an expression over the recorded state columns
+    /// ([`Output`]); empty for a read-out of the state columns themselves, one per output.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub formulas: Vec<String>,
+}
+
+/// One output of a read-out to fit: a name and what it is, a state column or an expression over
+/// the columns (`height=sin(3*position)`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    pub name: String,
+    pub expr: super::expr::Expr,
+}
+
+impl Output {
+    /// Parses `name=expr` or a bare column `name`, against the state's `columns`.
+    pub fn parse(spec: &str, columns: &[String]) -> Result<Self, Error> {
+        let (name, source) = match spec.split_once('=') {
+            Some((n, e)) => (n.trim(), e.trim()),
+            None => (spec.trim(), spec.trim()),
+        };
+        if name.is_empty()
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        {
+            return Err(Error::Shape(format!(
+                "output '{spec}': the name must be letters, digits, '_', '-' or '.'"
+            )));
+        }
+        let expr = super::expr::Expr::parse(source, columns)
+            .map_err(|e| Error::Shape(format!("output '{name}': {e}")))?;
+        Ok(Self {
+            name: name.to_string(),
+            expr,
+        })
+    }
+
+    /// Every state column as itself.
+    pub fn columns(columns: &[String]) -> Vec<Self> {
+        columns
+            .iter()
+            .map(|c| Self::parse(c, columns).expect("a column parses as itself"))
+            .collect()
+    }
 }
 
 impl Readout {
@@ -96,6 +141,7 @@ impl Readout {
             r2,
             samples: n,
             fitted_on,
+            formulas: Vec::new(),
         })
     }
 
@@ -133,9 +179,28 @@ impl Readout {
         DVector::from_column_slice(&self.d)
     }
 
+    /// What output `i` was fitted to (its formula, or its name for a state column).
+    pub fn formula(&self, i: usize) -> &str {
+        self.formulas.get(i).unwrap_or(&self.names[i])
+    }
+
+    /// The true value of each output on a recorded state with these `columns`; `None` for an
+    /// output whose formula needs a column the state does not have.
+    pub fn truth(&self, columns: &[String]) -> Vec<Option<super::expr::Expr>> {
+        (0..self.outputs())
+            .map(|i| super::expr::Expr::parse(self.formula(i), columns).ok())
+            .collect()
+    }
+
     /// Checks the sizes and that every number is finite (a read-out from a file).
     pub fn validate(&self, latent: usize) -> Result<(), Error> {
         let m = self.outputs();
+        if !self.formulas.is_empty() && self.formulas.len() != m {
+            return Err(Error::Shape(format!(
+                "{} formulas for {m} outputs",
+                self.formulas.len()
+            )));
+        }
         if self.latent != latent
             || self.c.len() != m * latent
             || self.d.len() != m

@@ -1,15 +1,17 @@
 //! `cknet readout` (fit a checkpoint's task read-out) and `cknet control` (steer a built-in simulator
 //! from its pixels).
 
+use crate::analysis::readout::Output;
 use crate::checkpoint::Checkpoint;
-use crate::client::{RemoteController, SessionController};
+use crate::client::{RemoteController, SessionController, TaskRequest};
 use crate::control::episode::{self, Controller, Episode, LocalController};
-use crate::control::{CemSettings, Method, Planner, Task};
+use crate::control::{CemSettings, Method, Planner, PlannerKind, Task};
 use crate::data::{Dataset, Split};
 use crate::env::EnvKind;
+use crate::goal::{DefaultTask, Goal};
 use crate::infer::Inference;
 use anyhow::{bail, Context, Result};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -24,6 +26,11 @@ pub struct ReadoutArgs {
     pub data: PathBuf,
     #[arg(long, value_enum, default_value_t = Split::Train)]
     pub split: Split,
+    /// An output of the read-out: a recorded state column (`velocity`) or a name for an expression
+    /// over the columns (`height=sin(3*position)`; + - * / ^, sin cos tan exp ln sqrt abs atan2).
+    /// Repeat for several, in order [default: every state column].
+    #[arg(long = "output", value_name = "NAME[=EXPR]")]
+    pub outputs: Vec<String>,
     /// Where to write the checkpoint with its read-out [default: over --model, atomically].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -36,13 +43,137 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
     let mut ckpt = Checkpoint::load(&args.model, &device)?;
     let data = Dataset::open_split(&args.data, args.split)?;
     data.check_fits(&ckpt.config.model)?;
+    let columns = &data.meta.system.states;
+    if columns.is_empty() {
+        bail!(
+            "{} records no states: a read-out needs state columns (states.csv when importing)",
+            data.path.display()
+        );
+    }
+    let outputs = if args.outputs.is_empty() {
+        Output::columns(columns)
+    } else {
+        args.outputs
+            .iter()
+            .map(|o| Output::parse(o, columns))
+            .collect::<std::result::Result<_, _>>()?
+    };
     let model = Inference::from_checkpoint(ckpt.clone())?;
-    let fit = crate::eval::fit_readout(&model, &data)?;
+    let fit = crate::eval::fit_readout(&model, &data, &outputs)?;
     for (name, r2) in fit.names.iter().zip(&fit.r2) {
         println!("{name:>10}: R² {r2:.4}");
     }
     println!("fitted on {} samples of {}", fit.samples, fit.fitted_on);
+    if let Some(task) = &ckpt.task {
+        if task.validate(&fit.names).is_err() {
+            println!("the model's task was stated on other read-outs and is dropped (set one with `cknet task`)");
+            ckpt.task = None;
+        }
+    }
     ckpt.readout = Some(fit);
+    let out = args.out.unwrap_or(args.model);
+    ckpt.save(&out)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+cknet task --model m.safetensors --cost mountaincar-energy --horizon 60\n  \
+cknet task --model m.safetensors --target 1,0,0 --q 10,1,0.1 --r 0.01 --horizon 40 --planner cem\n  \
+cknet task --model m.safetensors            (prints the model's task)")]
+pub struct TaskArgs {
+    /// Checkpoint with a read-out (`cknet readout`).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Target read-out, one value per output, comma-separated in the read-out's order.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        conflicts_with = "cost"
+    )]
+    pub target: Option<Vec<f64>>,
+    /// Weights on (y - target)², one per output (negative ones reward distance; CEM only).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        conflicts_with = "cost"
+    )]
+    pub q: Option<Vec<f64>>,
+    /// Weights on y, one per output [default: none].
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        conflicts_with = "cost"
+    )]
+    pub linear: Option<Vec<f64>>,
+    /// The weight on |u|² [default: 1e-3 with --cost, else 0.1].
+    #[arg(long)]
+    pub r: Option<f64>,
+    /// A named cost instead of target/q/linear: mountaincar-energy (needs `height` and `velocity`
+    /// read-outs).
+    #[arg(long)]
+    pub cost: Option<String>,
+    /// Planning horizon in steps.
+    #[arg(long, default_value_t = 30)]
+    pub horizon: usize,
+    /// Planner [default: lqr for a quadratic goal, cem otherwise].
+    #[arg(long, value_enum)]
+    pub planner: Option<PlannerKind>,
+    /// Remove the model's task instead.
+    #[arg(long, conflicts_with_all = ["target", "q", "linear", "cost", "r"])]
+    pub clear: bool,
+    /// Where to write the checkpoint [default: over --model, atomically].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Sets, clears or prints a checkpoint's default task.
+pub fn task(args: TaskArgs) -> Result<()> {
+    let mut ckpt = Checkpoint::load(&args.model, &candle_core::Device::Cpu)?;
+    let set = args.target.is_some() || args.cost.is_some() || args.q.is_some();
+    if !set && !args.clear {
+        match &ckpt.task {
+            None => println!("{}: no default task", args.model.display()),
+            Some(t) => println!("{}", serde_json::to_string_pretty(t)?),
+        }
+        return Ok(());
+    }
+    if args.clear {
+        ckpt.task = None;
+    } else {
+        let Some(readout) = &ckpt.readout else {
+            bail!(
+                "{} has no read-out; fit one first with `cknet readout`",
+                args.model.display()
+            );
+        };
+        let m = readout.outputs();
+        let goal = match &args.cost {
+            Some(name) => {
+                let mut g = Goal::named(name, &readout.names)?;
+                g.r = args.r.unwrap_or(g.r);
+                g
+            }
+            None => Goal {
+                target: args.target.clone().unwrap_or_else(|| vec![0.0; m]),
+                q: args.q.clone().unwrap_or_else(|| vec![1.0; m]),
+                linear: args.linear.clone().unwrap_or_default(),
+                r: args.r.unwrap_or(0.1),
+            },
+        };
+        let task = DefaultTask {
+            goal,
+            horizon: args.horizon,
+            planner: args.planner,
+        };
+        task.validate(&readout.names)?;
+        println!("{}", serde_json::to_string_pretty(&task)?);
+        ckpt.task = Some(task);
+    }
     let out = args.out.unwrap_or(args.model);
     ckpt.save(&out)?;
     println!("wrote {}", out.display());
@@ -165,16 +296,6 @@ pub fn response(args: ResponseArgs) -> Result<()> {
     Ok(())
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum PlannerKind {
-    /// Infinite-horizon LQR on (A, B) with the cost on the read-out (quadratic goals only).
-    Lqr,
-    /// Cross-entropy sampling MPC over candidate control sequences.
-    Cem,
-    /// Box-constrained linear MPC solved as a QP (quadratic goals only).
-    Mpc,
-}
-
 #[derive(Debug, Args)]
 pub struct ControlArgs {
     /// The plant: a built-in simulator, reset from Gymnasium's distribution each episode.
@@ -234,15 +355,7 @@ pub struct ControlArgs {
 }
 
 pub fn control(args: ControlArgs) -> Result<()> {
-    let kind = args.planner.unwrap_or(match args.env {
-        EnvKind::MountainCar => PlannerKind::Cem,
-        EnvKind::CartPole => PlannerKind::Lqr,
-    });
-    let horizon = args.horizon.unwrap_or(match kind {
-        PlannerKind::Cem | PlannerKind::Mpc => 30,
-        PlannerKind::Lqr => 10,
-    });
-    let method = match kind {
+    let method = args.planner.map(|kind| match kind {
         PlannerKind::Lqr => Method::Lqr,
         PlannerKind::Mpc => Method::Mpc,
         PlannerKind::Cem => Method::Cem(CemSettings {
@@ -252,53 +365,86 @@ pub fn control(args: ControlArgs) -> Result<()> {
             seed: args.seed,
             ..Default::default()
         }),
+    });
+    // The model's own task, with the overrides given here.
+    let request = TaskRequest {
+        q: args.q.clone(),
+        r: args.r,
+        horizon: args.horizon,
+        method,
+        ..Default::default()
     };
-    let mut task = Task::default_for(args.env, horizon);
-    if let Some(q) = &args.q {
-        if let Some(named) = task.named {
-            bail!(
-                "--q weighs a quadratic task's read-outs; {}'s task is the named cost {named:?}",
-                args.env
-            );
-        }
-        task.q.clone_from(q);
-    }
-    if let Some(r) = args.r {
-        task.r = r;
-    }
-    let (mut controller, names, model_name, model_env): (Box<dyn Controller>, _, _, _) = match &args
-        .server
-    {
-        Some(addr) if args.session => {
-            let remote = SessionController::connect(addr, &args.server_model, &task, method)?;
-            let m = remote.model.clone();
-            (Box::new(remote), m.readout_names, m.name, m.env)
-        }
-        Some(addr) => {
-            let remote = RemoteController::connect(addr, &args.server_model, &task, method)?;
-            let m = remote.model.clone();
-            (Box::new(remote), m.readout_names, m.name, m.env)
-        }
-        None => {
-            let path = args
-                .model
-                .clone()
-                .unwrap_or_else(|| default_model(args.env));
-            let model = Arc::new(
-                Inference::load(&path).with_context(|| format!("loading {}", path.display()))?,
-            );
-            let planner = Planner::new(model.clone(), task, method)?;
-            let names = model
-                .readout
-                .as_ref()
-                .map(|r| r.names.clone())
-                .unwrap_or_default();
-            let env = model.config.model.env.map(|e| e.name().to_string());
-            let name = model.config.name.clone();
-            let local = LocalController::new(model, planner).map_err(anyhow::Error::msg)?;
-            (Box::new(local), names, name, env.unwrap_or_default())
-        }
-    };
+    let (mut controller, names, model_name, model_env, kind): (Box<dyn Controller>, _, _, _, _) =
+        match &args.server {
+            Some(addr) if args.session => {
+                let remote = SessionController::connect(addr, &args.server_model, &request)?;
+                let m = remote.model.clone();
+                let kind = args.planner.or(m.planner).unwrap_or(PlannerKind::Lqr);
+                (
+                    Box::new(remote),
+                    (m.readout_names, m.readout_formulas),
+                    m.name,
+                    m.env,
+                    kind,
+                )
+            }
+            Some(addr) => {
+                let remote = RemoteController::connect(addr, &args.server_model, &request)?;
+                let m = remote.model.clone();
+                let kind = args.planner.or(m.planner).unwrap_or(PlannerKind::Lqr);
+                (
+                    Box::new(remote),
+                    (m.readout_names, m.readout_formulas),
+                    m.name,
+                    m.env,
+                    kind,
+                )
+            }
+            None => {
+                let path = args
+                    .model
+                    .clone()
+                    .unwrap_or_else(|| default_model(args.env));
+                let model = Arc::new(
+                    Inference::load(&path)
+                        .with_context(|| format!("loading {}", path.display()))?,
+                );
+                let mut task = Task::default_of(&model, args.horizon)
+                    .with_context(|| format!("{}", path.display()))?;
+                if let Some(q) = &args.q {
+                    task.goal.q.clone_from(q);
+                }
+                if let Some(r) = args.r {
+                    task.goal.r = r;
+                }
+                let kind = args.planner.unwrap_or_else(|| {
+                    model
+                        .default_task()
+                        .map_or(PlannerKind::Lqr, |t| t.planner())
+                });
+                let method = method.unwrap_or(match kind {
+                    PlannerKind::Lqr => Method::Lqr,
+                    PlannerKind::Mpc => Method::Mpc,
+                    PlannerKind::Cem => Method::Cem(CemSettings {
+                        candidates: args.candidates,
+                        iterations: args.iterations,
+                        elites: (args.candidates / 10).max(2),
+                        seed: args.seed,
+                        ..Default::default()
+                    }),
+                });
+                let planner = Planner::new(model.clone(), task, method)?;
+                let names = model
+                    .readout
+                    .as_ref()
+                    .map(|r| (r.names.clone(), r.formulas.clone()))
+                    .unwrap_or_default();
+                let env = model.config.model.system.as_ref().map(|s| s.name.clone());
+                let name = model.config.name.clone();
+                let local = LocalController::new(model, planner).map_err(anyhow::Error::msg)?;
+                (Box::new(local), names, name, env.unwrap_or_default(), kind)
+            }
+        };
     if !model_env.is_empty() && model_env != args.env.name() {
         bail!(
             "the model {model_name} was trained on {model_env}, not {}",
@@ -314,7 +460,7 @@ pub fn control(args: ControlArgs) -> Result<()> {
         let ep = episode::run(sim.as_mut(), controller.as_mut(), max_steps, keep)?;
         println!("episode {i}: {}", describe(&ep));
         if i == 0 {
-            draw_first_episode(&args, &ep, &names, &model_name)?;
+            draw_first_episode(&args, &ep, &names.0, &names.1, &model_name)?;
         }
         episodes.push(ep);
     }
@@ -381,7 +527,7 @@ pub fn summary(env: EnvKind, planner: PlannerKind, episodes: &[Episode]) -> serd
     let n = episodes.len().max(1) as f64;
     serde_json::json!({
         "env": env.name(),
-        "planner": planner.to_possible_value().map(|v| v.get_name().to_string()),
+        "planner": planner.name(),
         "episodes": episodes.len(),
         "successes": successes,
         "success_rate": successes as f64 / n,
@@ -395,6 +541,7 @@ fn draw_first_episode(
     args: &ControlArgs,
     ep: &Episode,
     names: &[String],
+    formulas: &[String],
     model_name: &str,
 ) -> Result<()> {
     if let Some(path) = &args.strip {
@@ -411,8 +558,20 @@ fn draw_first_episode(
     if let Some(path) = &args.plot {
         // Outputs differ in scale by orders of magnitude: each is divided by its largest true |value|.
         let mut lines = Vec::new();
+        let columns: Vec<String> = args
+            .env
+            .state_names()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         for (j, name) in names.iter().enumerate() {
-            let scale = ep.states.iter().map(|s| s[j].abs()).fold(1e-12, f64::max);
+            // The true value of a derived output is its formula on the state (as fitted).
+            let formula = formulas.get(j).map_or(name.as_str(), String::as_str);
+            let Ok(expr) = crate::analysis::expr::Expr::parse(formula, &columns) else {
+                continue;
+            };
+            let truth: Vec<f64> = ep.states.iter().map(|s| expr.eval(s)).collect();
+            let scale = truth.iter().map(|v| v.abs()).fold(1e-12, f64::max);
             let line = |label: String, ys: Vec<f64>| crate::plot::Line {
                 name: label,
                 points: ys
@@ -421,10 +580,7 @@ fn draw_first_episode(
                     .map(|(k, y)| (k as f64, y / scale))
                     .collect(),
             };
-            lines.push(line(
-                format!("{name} (true, /{scale:.3})"),
-                ep.states.iter().map(|s| s[j]).collect(),
-            ));
+            lines.push(line(format!("{name} (true, /{scale:.3})"), truth));
             lines.push(line(
                 format!("{name} (read-out)"),
                 ep.readouts.iter().map(|y| y[j]).collect(),

@@ -50,6 +50,61 @@ pub struct CollectArgs {
     pub quiet: bool,
 }
 
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Layout of --from (docs/FORMAT.md, \"Import layout\"):\n  \
+DIR/meta.json                optional: {\"name\": ..., \"dt\": 0.05, \"controls\": [{\"name\": \"torque\", \"low\": -2, \"high\": 2}]}\n  \
+DIR/EPISODE/000000.png ...   frames (PNG or JPEG, RGB or gray, one size per episode)\n  \
+DIR/EPISODE/controls.csv     one row per transition (frames - 1 rows), a header naming the columns (or controls.npy)\n  \
+DIR/EPISODE/states.csv       optional: one row per frame, named columns (for read-outs and evaluation)\n\n\
+Nothing is written unless every episode is valid: an error names the file and the row or frame."
+)]
+pub struct ImportArgs {
+    /// Folder of recorded episodes, one subfolder each (`python -m cknet.record` writes one).
+    #[arg(long)]
+    pub from: PathBuf,
+    /// Dataset folder to write (train/val/test.safetensors); must be new or empty.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Crop band as fractions top,bottom,left,right of each frame [default: the whole frame].
+    #[arg(long, value_parser = parse_crop)]
+    pub crop: Option<CropBand>,
+    /// Model input size HxW in pixels, area-resized from the crop.
+    #[arg(long, value_parser = parse_size, default_value = "64x64")]
+    pub size: (usize, usize),
+    /// Plain grayscale (luma), no brightening; the default.
+    #[arg(long, conflicts_with = "threshold")]
+    pub gray: bool,
+    /// Brighten: grayscale values above X (in [0, 1]) become white, as the built-in simulators'
+    /// 0.8 removes light backgrounds and shading.
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Shares of the episodes held out for test and validation, e.g. 0.1,0.1 (at least one each).
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.1, 0.1])]
+    pub split: Vec<f64>,
+    /// Seeds the (deterministic) assignment of episodes to splits.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frame period in seconds [default: meta.json's dt].
+    #[arg(long)]
+    pub dt: Option<f64>,
+    /// The system's name, shown by the daemon [default: meta.json's name, else the folder's].
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The frame stack the model will use: shorter episodes are refused.
+    #[arg(long, default_value_t = 2)]
+    pub stack: usize,
+    /// Replace --out if it holds a dataset.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Also write a contact sheet of preprocessed frames from a few training episodes.
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
 /// Overrides of an environment's default preprocessing.
 #[derive(Debug, Args, Clone)]
 pub struct PreprocessArgs {
@@ -119,6 +174,15 @@ fn parse_range(s: &str) -> std::result::Result<(usize, usize), String> {
     Ok((a, b))
 }
 
+fn parse_size(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected HxW, e.g. 64x64, got '{s}'"))?;
+    let h = h.trim().parse().map_err(|e| format!("{h}: {e}"))?;
+    let w = w.trim().parse().map_err(|e| format!("{w}: {e}"))?;
+    Ok((h, w))
+}
+
 fn parse_crop(s: &str) -> std::result::Result<CropBand, String> {
     let v: Vec<f64> = s
         .split(',')
@@ -181,6 +245,63 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         s.bytes_on_disk as f64 / 1e6,
         s.notable_episodes,
         s.notable_label
+    );
+    if let Some(path) = args.preview {
+        let train = data::Dataset::open_split(&args.out, Split::Train)?;
+        data::collect::preview(&train, 6, 10, &path)?;
+        println!("preview: {}", path.display());
+    }
+    Ok(())
+}
+
+pub fn import(args: ImportArgs) -> Result<()> {
+    let (height, width) = args.size;
+    let preprocess = Preprocess {
+        threshold: args.threshold.unwrap_or(1.0),
+        crop: args.crop.unwrap_or(CropBand {
+            top: 0.0,
+            bottom: 1.0,
+            left: 0.0,
+            right: 1.0,
+        }),
+        height,
+        width,
+    };
+    let opts = data::ImportOptions {
+        from: args.from.clone(),
+        out: args.out.clone(),
+        preprocess,
+        test_share: args.split[0],
+        val_share: args.split[1],
+        seed: args.seed,
+        dt: args.dt,
+        name: args.name.clone(),
+        stack: args.stack,
+        overwrite: args.overwrite,
+        progress: !args.quiet,
+    };
+    let s = data::import(&opts)?;
+    let controls: Vec<String> = s
+        .system
+        .controls
+        .iter()
+        .map(|c| format!("{} in [{}, {}]", c.name, c.low, c.high))
+        .collect();
+    println!(
+        "{}: system {} ({}; states: {}), dt {} s; {} episodes (test {}, val {}, train {}), {} frames of {height}x{width} in {:.1} s ({:.0} frames/s), {:.1} MB on disk",
+        args.out.display(),
+        s.system.name,
+        controls.join(", "),
+        if s.system.states.is_empty() { "none".to_string() } else { s.system.states.join(", ") },
+        s.dt,
+        s.episodes.iter().sum::<usize>(),
+        s.episodes[0],
+        s.episodes[1],
+        s.episodes[2],
+        s.frames,
+        s.seconds,
+        s.frames as f64 / s.seconds,
+        s.bytes_on_disk as f64 / 1e6,
     );
     if let Some(path) = args.preview {
         let train = data::Dataset::open_split(&args.out, Split::Train)?;

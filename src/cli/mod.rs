@@ -18,8 +18,9 @@ use clap::{Parser, Subcommand, ValueEnum};
     about = "Learn linear latent dynamics (z' = A z + B u) of controlled systems from pixels, and serve them over gRPC",
     long_about = "cknet implements CKNet (a convolutional Koopman network): a convolutional encoder maps stacks \
 of frames to a latent z, a linear system z' = A z + B u predicts it forward, a decoder turns latents back into \
-frames.\n\nTypical flow: `cknet collect` episodes from a built-in simulator, `cknet train` a checkpoint, \
-`cknet inspect` it, `cknet serve` it over gRPC."
+frames.\n\nTypical flow: `cknet import` your recorded frames and controls (or `cknet collect` episodes from a \
+built-in simulator), `cknet train` a checkpoint, `cknet readout` and `cknet task` to say what to steer for, \
+`cknet serve` it over gRPC."
 )]
 pub struct Cli {
     /// Log format on stderr (filter with RUST_LOG, e.g. RUST_LOG=cknet=debug).
@@ -39,6 +40,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Collect pixel episodes from a built-in simulator into a dataset folder.
     Collect(data::CollectArgs),
+    /// Import recorded episodes of any system (frames, controls, optional states) into a dataset.
+    Import(data::ImportArgs),
     /// Step or render a built-in simulator directly.
     #[command(subcommand)]
     Env(data::EnvCommand),
@@ -56,8 +59,11 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Train and evaluate the Fig. 5 grid of auxiliary weights (τ_l, τ_p) for both encoders.
     Ablate(eval::AblateArgs),
-    /// Fit a checkpoint's task read-out y = C z + d (latent → simulator state) on a dataset split.
+    /// Fit a checkpoint's task read-out y = C z + d (latent → named functions of the recorded state).
     Readout(control::ReadoutArgs),
+    /// Set or print a checkpoint's default task: the goal on its read-out that Plan, Control and
+    /// `cknet control` use when none is given.
+    Task(control::TaskArgs),
     /// Steer a built-in simulator from its pixels with a model and a planner (LQR or sampling MPC).
     Control(control::ControlArgs),
     /// Compare a model's response to held u = +1 / -1, and its motion under u = 0, with the simulator's.
@@ -107,6 +113,7 @@ pub fn run(cli: Cli) -> Result<()> {
     die_quietly_on_broken_pipe(&cli.command);
     match cli.command {
         Command::Collect(args) => data::collect(args),
+        Command::Import(args) => data::import(args),
         Command::Env(cmd) => data::env(cmd),
         Command::Train(args) => train::train(*args),
         Command::Curves(args) => train::curves(args),
@@ -116,6 +123,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval::eval(args),
         Command::Ablate(args) => eval::ablate(args),
         Command::Readout(args) => control::readout(args),
+        Command::Task(args) => control::task(args),
         Command::Control(args) => control::control(args),
         Command::Response(args) => control::response(args),
         Command::Bench(cmd) => bench::run(cmd),

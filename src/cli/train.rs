@@ -26,9 +26,11 @@ pub struct TrainArgs {
     /// Run folder for checkpoints and metrics.
     #[arg(long, required_unless_present = "show_preset")]
     pub out: Option<PathBuf>,
-    /// Starting configuration.
-    #[arg(long, value_enum, default_value_t = Preset::Mountaincar, conflicts_with = "resume")]
-    pub preset: Preset,
+    /// Starting configuration [default: the preset whose network takes the dataset's frame size:
+    /// 64x64 mountaincar, 40x120 cartpole, 16x16 tiny]. Its name becomes the model's unless --name
+    /// is given; the dataset sets the system, dt, preprocessing and number of controls.
+    #[arg(long, value_enum, conflicts_with_all = ["resume", "config"])]
+    pub preset: Option<Preset>,
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
     #[arg(long, conflicts_with = "resume")]
     pub config: Option<PathBuf>,
@@ -228,7 +230,14 @@ impl TrainArgs {
                     .with_context(|| format!("reading {}", path.display()))?;
                 toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
             }
-            None => self.preset.config(),
+            None => {
+                let mut c = self.preset_or_from_data()?.config();
+                if let (None, false) = (&self.name, self.resume) {
+                    // A preset names the network, not the system: the model takes the data's name.
+                    c.name = self.train_split()?.meta.system.name.clone();
+                }
+                c
+            }
         };
         self.schedule().apply(&mut c);
         let t = &mut c.train;
@@ -285,6 +294,34 @@ impl TrainArgs {
         c.validate()
             .map_err(|e| anyhow::anyhow!("invalid config: {e}"))?;
         Ok(c)
+    }
+
+    /// `--preset`, or the one the dataset's frame size calls for.
+    fn preset_or_from_data(&self) -> Result<Preset> {
+        if let Some(p) = self.preset {
+            return Ok(p);
+        }
+        if self.resume {
+            // The run's own config is used; the preset only has to be valid.
+            return Ok(Preset::Mountaincar);
+        }
+        let data = self.data.as_ref().expect("clap requires --data");
+        let (h, w) = self.train_split()?.frame_size();
+        Preset::for_frames(h, w).ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: no preset takes {h}x{w} frames (mountaincar 64x64, cartpole 40x120, tiny 16x16); \
+                 import with --size 64x64, or give --config (see --show-preset)",
+                data.display()
+            )
+        })
+    }
+
+    fn train_split(&self) -> Result<crate::data::Dataset> {
+        let data = self.data.as_ref().expect("clap requires --data");
+        Ok(crate::data::Dataset::open_split(
+            data,
+            crate::data::Split::Train,
+        )?)
     }
 
     fn schedule(&self) -> ScheduleChanges {

@@ -4,6 +4,7 @@
 use crate::config::{PlateauMetric, Preset};
 use crate::data::Split;
 use crate::env::EnvKind;
+use crate::goal::PlannerKind;
 use crate::model::{EncoderKind, LatentActivation};
 use clap::builder::PossibleValue;
 use clap::ValueEnum;
@@ -53,6 +54,12 @@ value_enum!(PlateauMetric {
     LongObject => "long-object": "The long-horizon share of windows with the object off by more than 3 px",
 });
 
+value_enum!(PlannerKind {
+    Lqr => "lqr": "Infinite-horizon LQR on (A, B) with the cost on the read-out (quadratic goals only)",
+    Cem => "cem": "Cross-entropy sampling MPC over candidate control sequences (any goal)",
+    Mpc => "mpc": "Box-constrained linear MPC solved as a QP (quadratic goals only)",
+});
+
 value_enum!(LatentActivation {
     None => "none",
     Tanh => "tanh",
@@ -73,6 +80,7 @@ mod tests {
             }
         }
         check::<EnvKind>();
+        check::<PlannerKind>();
         check::<Split>();
         check::<EncoderKind>();
         check::<LatentActivation>();

@@ -11,6 +11,8 @@ pub mod mpc;
 pub mod response;
 
 use crate::analysis::Readout;
+use crate::goal::Goal;
+pub use crate::goal::PlannerKind;
 use crate::infer::Inference;
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
@@ -44,72 +46,53 @@ impl Error {
 
 pub type Result<T> = std::result::Result<T, Error>;
 
-/// A cost that an environment defines by itself.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NamedCost {
-    /// MountainCar: maximise the car's mechanical energy `v²/2 + (0.0025/3)·sin(3x)` read from the
-    /// latent, which pumps the car up the hill (a quadratic cost toward the flag cannot: the car must
-    /// first move away from it).
-    MountainCarEnergy,
-}
-
-impl NamedCost {
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "mountaincar-energy" => Some(Self::MountainCarEnergy),
-            _ => None,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::MountainCarEnergy => "mountaincar-energy",
-        }
-    }
-}
-
-/// What to achieve, in read-out space.
+/// What to achieve: a goal on the read-out (see [`crate::goal`]), the control bounds and the
+/// horizon.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Task {
-    /// Target read-out `y*`, one value per output.
-    pub target: Vec<f64>,
-    /// Diagonal weights on `y − y*` (non-negative).
-    pub q: Vec<f64>,
-    /// Weight on `u²` (positive).
-    pub r: f64,
-    /// Replaces the quadratic stage cost when set.
-    pub named: Option<NamedCost>,
-    /// Bounds on every control component.
-    pub u_min: f64,
-    pub u_max: f64,
+    pub goal: Goal,
+    /// Bounds of each control component (one value each, or one for all).
+    pub u_min: Vec<f64>,
+    pub u_max: Vec<f64>,
     /// Planning horizon in steps.
     pub horizon: usize,
 }
 
 impl Task {
-    /// The default task of each environment: MountainCar pumps energy; CartPole holds the pole upright at
-    /// the centre.
-    pub fn default_for(env: crate::env::EnvKind, horizon: usize) -> Self {
-        match env {
-            crate::env::EnvKind::MountainCar => Self {
-                target: vec![],
-                q: vec![],
-                r: 1e-3,
-                named: Some(NamedCost::MountainCarEnergy),
-                u_min: -1.0,
-                u_max: 1.0,
-                horizon,
-            },
-            crate::env::EnvKind::CartPole => Self {
-                target: vec![0.0; 4],
-                q: vec![1.0, 0.1, 10.0, 0.1],
-                r: 0.1,
-                named: None,
-                u_min: -1.0,
-                u_max: 1.0,
-                horizon,
-            },
+    /// The task of a model: its checkpoint's default task with `horizon` (when given), within the
+    /// system's control bounds ([-1, 1] for a model that names none).
+    pub fn default_of(model: &Inference, horizon: Option<usize>) -> Result<Self> {
+        let default = model
+            .default_task()
+            .ok_or_else(|| {
+                Error::invalid(
+                    "goal",
+                    "required: this model has no default task (set one with `cknet task`)",
+                )
+            })?
+            .clone();
+        Ok(Self::within(
+            model,
+            default.goal,
+            horizon.unwrap_or(default.horizon),
+        ))
+    }
+
+    /// `goal` over `horizon` steps within the model's control bounds.
+    pub fn within(model: &Inference, goal: Goal, horizon: usize) -> Self {
+        let (u_min, u_max) = model.control_bounds();
+        Self {
+            goal,
+            u_min,
+            u_max,
+            horizon,
         }
+    }
+
+    /// The bounds of control component `i`.
+    pub fn bounds_at(&self, i: usize) -> (f64, f64) {
+        let pick = |v: &[f64]| if v.len() == 1 { v[0] } else { v[i] };
+        (pick(&self.u_min), pick(&self.u_max))
     }
 }
 
@@ -175,8 +158,6 @@ pub struct Planner {
     task: Task,
     method: Method,
     regulator: Option<Arc<Regulator>>,
-    /// Indices of position and velocity in the read-out (energy cost).
-    energy_outputs: Option<(usize, usize)>,
     /// Mean of the sampling distribution from the previous plan, `[h, n]`.
     warm: Vec<f64>,
     rng: StdRng,
@@ -199,12 +180,14 @@ impl RegulatorCache {
     }
 
     fn key(task: &Task) -> Vec<u64> {
-        task.target
+        let g = &task.goal;
+        g.target
             .iter()
-            .chain(&task.q)
-            .chain(std::iter::once(&task.r))
+            .chain(&g.q)
+            .chain(&g.linear)
+            .chain(std::iter::once(&g.r))
             .map(|v| v.to_bits())
-            .chain(std::iter::once(task.target.len() as u64))
+            .chain([g.target.len() as u64, g.linear.len() as u64])
             .collect()
     }
 
@@ -274,32 +257,21 @@ impl Planner {
                 ));
             }
         }
-        let energy_outputs = match task.named {
-            Some(NamedCost::MountainCarEnergy) => {
-                let find = |name: &str| {
-                    readout.names.iter().position(|n| n == name).ok_or_else(|| {
-                        Error::invalid(
-                            "cost",
-                            format!("mountaincar-energy needs a `{name}` read-out"),
-                        )
-                    })
-                };
-                Some((find("position")?, find("velocity")?))
-            }
-            None => None,
-        };
-        let regulator = match (task.named, method) {
-            (None, _) => Some(match cache {
+        // LQR solves the goal's quadratic equivalent; so does CEM's terminal cost, when the goal
+        // has one (a goal CEM alone can plan has none).
+        let quadratic = task.goal.quadratic();
+        let regulator = match (quadratic, method) {
+            (Ok(_), _) => Some(match cache {
                 Some(cache) => cache.get_or_solve(&model, readout, &task)?,
                 None => Arc::new(regulator(&model, readout, &task)?),
             }),
-            (Some(_), Method::Lqr | Method::Mpc) => {
+            (Err(e), Method::Lqr | Method::Mpc) => {
                 return Err(Error::invalid(
-                    "planner",
-                    "LQR and MPC need a quadratic goal; plan a named cost with cem",
+                    &e.field,
+                    format!("{} (LQR and MPC need a quadratic goal)", e.reason),
                 ))
             }
-            (Some(_), Method::Cem(_)) => None,
+            (Err(_), Method::Cem(_)) => None,
         };
         let seed = match method {
             Method::Cem(s) => s.seed,
@@ -311,7 +283,6 @@ impl Planner {
             task,
             method,
             regulator,
-            energy_outputs,
             rng: StdRng::seed_from_u64(seed),
         })
     }
@@ -336,8 +307,9 @@ impl Planner {
                 ),
             ));
         }
-        let (lo, hi) = (self.task.u_min, self.task.u_max);
-        for (w, &u) in self.warm.iter_mut().zip(controls) {
+        let n = self.model.controls();
+        for (i, (w, &u)) in self.warm.iter_mut().zip(controls).enumerate() {
+            let (lo, hi) = self.task.bounds_at(i % n);
             *w = (u as f64).clamp(lo, hi);
         }
         Ok(())
@@ -386,7 +358,11 @@ impl Planner {
             let u = &reg.u_star - &reg.k * dz;
             let u: Vec<f32> = u
                 .iter()
-                .map(|v| v.clamp(self.task.u_min, self.task.u_max) as f32)
+                .enumerate()
+                .map(|(i, v)| {
+                    let (lo, hi) = self.task.bounds_at(i);
+                    v.clamp(lo, hi) as f32
+                })
                 .collect();
             let next = self.model.rollout(&z, &u, 1)?;
             z = next[z.len()..].to_vec();
@@ -410,10 +386,13 @@ impl Planner {
             .expect("MPC planners have a regulator");
         let readout = self.readout();
         let (c, d) = (readout.c_matrix(), readout.d_vector());
+        let (target, q) = self.task.goal.quadratic().expect("checked in new");
         let (target, q) = (
-            DVector::from_column_slice(&self.task.target),
-            DVector::from_column_slice(&self.task.q),
+            DVector::from_column_slice(&target),
+            DVector::from_column_slice(&q),
         );
+        let n = self.model.controls();
+        let (u_min, u_max): (Vec<f64>, Vec<f64>) = (0..n).map(|i| self.task.bounds_at(i)).unzip();
         let problem = mpc::Problem {
             a: &self.model.facts.a,
             b: &self.model.facts.b,
@@ -421,11 +400,11 @@ impl Planner {
             d: &d,
             target: &target,
             q: &q,
-            r: self.task.r,
+            r: self.task.goal.r,
             regulator,
             horizon: self.task.horizon,
-            u_min: self.task.u_min,
-            u_max: self.task.u_max,
+            u_min: &u_min,
+            u_max: &u_max,
         };
         let z = DVector::from_iterator(z0.len(), z0.iter().map(|&v| v as f64));
         let controls: Vec<f32> = problem.solve(&z)?.iter().map(|&u| u as f32).collect();
@@ -447,9 +426,12 @@ impl Planner {
             self.model.controls(),
             self.model.latent(),
         );
-        let (lo, hi) = (self.task.u_min, self.task.u_max);
+        let bounds: Vec<(f64, f64)> = (0..h * n).map(|i| self.task.bounds_at(i % n)).collect();
         let mut mean = self.warm.clone();
-        let mut std = vec![s.init_std * (hi - lo) / 2.0; h * n];
+        let mut std: Vec<f64> = bounds
+            .iter()
+            .map(|(lo, hi)| s.init_std * (hi - lo) / 2.0)
+            .collect();
         let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
         // The candidates' read-outs and last latents come from the condensed form, built once for
         // all iterations: two gemms an iteration instead of K rollouts and read-outs.
@@ -465,6 +447,7 @@ impl Planner {
                     } else {
                         StandardNormal.sample(&mut self.rng)
                     };
+                    let (lo, hi) = bounds[i];
                     controls.push((mean[i] + std[i] * noise).clamp(lo, hi) as f32);
                 }
             }
@@ -502,6 +485,7 @@ impl Planner {
                 let m = values.iter().sum::<f64>() / values.len() as f64;
                 let var = values.iter().map(|v| (v - m).powi(2)).sum::<f64>() / values.len() as f64;
                 mean[i] = m;
+                let (lo, hi) = bounds[i];
                 std[i] = var.sqrt().max(0.02 * (hi - lo));
             }
         }
@@ -525,24 +509,13 @@ impl Planner {
         let m = self.readout().outputs();
         let control_cost: f64 = controls
             .iter()
-            .map(|&u| self.task.r * (u as f64).powi(2))
+            .map(|&u| self.task.goal.r * (u as f64).powi(2))
             .sum();
-        let steps = readouts.chunks_exact(m).skip(1);
-        let state_cost: f64 = match self.energy_outputs {
-            // Energy is ~1e-3 in the simulator's units; scaled so that r ~ 1e-3 is a light touch.
-            Some((x, v)) => steps
-                .map(|y| -1e3 * crate::env::MountainCar::energy(y[x], y[v]))
-                .sum(),
-            None => steps
-                .map(|y| {
-                    y.iter()
-                        .zip(&self.task.target)
-                        .zip(&self.task.q)
-                        .map(|((y, t), q)| q * (y - t).powi(2))
-                        .sum::<f64>()
-                })
-                .sum(),
-        };
+        let state_cost: f64 = readouts
+            .chunks_exact(m)
+            .skip(1)
+            .map(|y| self.task.goal.state_cost(y))
+            .sum();
         let terminal = self.regulator.as_ref().map_or(0.0, |reg| {
             let dz =
                 DVector::from_iterator(z_end.len(), z_end.iter().map(|&v| v as f64)) - &reg.z_star;
@@ -553,54 +526,31 @@ impl Planner {
 }
 
 fn validate(task: &Task, readout: &Readout, controls: usize) -> Result<()> {
-    let m = readout.outputs();
     if controls == 0 {
         return Err(Error::invalid(
             "model",
             "an unforced model (n = 0) cannot be steered",
         ));
     }
-    if task.named.is_none() {
-        if task.target.len() != m {
+    task.goal
+        .validate(&readout.names)
+        .map_err(|e| Error::invalid(&e.field, e.reason))?;
+    for (field, v) in [("u_min", &task.u_min), ("u_max", &task.u_max)] {
+        if v.len() != 1 && v.len() != controls {
             return Err(Error::invalid(
-                "goal.target",
-                format!(
-                    "{} values, the read-out has {m} ({})",
-                    task.target.len(),
-                    readout.names.join(", ")
-                ),
-            ));
-        }
-        if task.q.len() != m {
-            return Err(Error::invalid(
-                "weights.q",
-                format!("{} values, the read-out has {m}", task.q.len()),
+                field,
+                format!("{} values, the model has {controls} controls", v.len()),
             ));
         }
     }
-    if let Some(i) = task.target.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid(
-            "goal.target",
-            format!("element {i} is not finite"),
-        ));
-    }
-    if let Some(i) = task.q.iter().position(|v| !v.is_finite() || *v < 0.0) {
-        return Err(Error::invalid(
-            "weights.q",
-            format!("element {i} is {}; weights are finite and ≥ 0", task.q[i]),
-        ));
-    }
-    if !(task.r.is_finite() && task.r > 0.0) {
-        return Err(Error::invalid(
-            "weights.r",
-            format!("{} must be finite and > 0", task.r),
-        ));
-    }
-    if !(task.u_min.is_finite() && task.u_max.is_finite() && task.u_min < task.u_max) {
-        return Err(Error::invalid(
-            "bounds",
-            format!("[{}, {}] is not a finite interval", task.u_min, task.u_max),
-        ));
+    for i in 0..controls {
+        let (lo, hi) = task.bounds_at(i);
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(Error::invalid(
+                "bounds",
+                format!("control {i}: [{lo}, {hi}] is not a finite interval"),
+            ));
+        }
     }
     if task.horizon == 0 {
         return Err(Error::invalid("horizon", "must be at least 1"));
@@ -612,19 +562,23 @@ fn validate(task: &Task, readout: &Readout, controls: usize) -> Result<()> {
 fn regulator(model: &Inference, readout: &Readout, task: &Task) -> Result<Regulator> {
     let (a, b) = (&model.facts.a, &model.facts.b);
     let c = readout.c_matrix();
-    let q = DVector::from_column_slice(&task.q);
+    let (target, q) = task
+        .goal
+        .quadratic()
+        .map_err(|e| Error::invalid(&e.field, e.reason))?;
+    let q = DVector::from_column_slice(&q);
     let (z_star, u_star) = lqr::steady_state(
         a,
         b,
         &c,
         &readout.d_vector(),
-        &DVector::from_column_slice(&task.target),
+        &DVector::from_column_slice(&target),
         &q,
     )?;
     let l = a.nrows();
     let state_cost = c.transpose() * DMatrix::from_diagonal(&q) * &c
         + DMatrix::identity(l, l) * LATENT_REGULARISATION;
-    let control_cost = DMatrix::identity(b.ncols(), b.ncols()) * task.r;
+    let control_cost = DMatrix::identity(b.ncols(), b.ncols()) * task.goal.r;
     let sol = lqr::dare(a, b, &state_cost, &control_cost)?;
     Ok(Regulator {
         z_star,

@@ -25,8 +25,9 @@ pub struct Problem<'a> {
     pub r: f64,
     pub regulator: &'a Regulator,
     pub horizon: usize,
-    pub u_min: f64,
-    pub u_max: f64,
+    /// Bounds of each control component, `n` values each.
+    pub u_min: &'a [f64],
+    pub u_max: &'a [f64],
 }
 
 /// Interior-point iterations allowed; a box QP of this size converges in 10–30.
@@ -45,8 +46,9 @@ impl Problem<'_> {
         for i in 0..vars {
             a[(i, i)] = 1.0;
             a[(vars + i, i)] = -1.0;
-            bounds[i] = self.u_max;
-            bounds[vars + i] = -self.u_min;
+            let n = self.u_max.len();
+            bounds[i] = self.u_max[i % n];
+            bounds[vars + i] = -self.u_min[i % n];
         }
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
@@ -68,7 +70,11 @@ impl Problem<'_> {
                 .solution
                 .x
                 .iter()
-                .map(|u| u.clamp(self.u_min, self.u_max))
+                .enumerate()
+                .map(|(i, u)| {
+                    let n = self.u_max.len();
+                    u.clamp(self.u_min[i % n], self.u_max[i % n])
+                })
                 .collect()),
             status => Err(Error::Planner(format!("mpc: the QP ended {status:?}"))),
         }

@@ -95,16 +95,28 @@ struct Outcome {
 
 pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Result<ResponseReport> {
     let readout = model.readout.as_ref().ok_or(Error::NoReadout)?;
-    if readout.outputs() != env.state_dim() {
-        return Err(Error::invalid(
-            "env",
-            format!(
-                "the read-out has {} outputs, {env} has {} state components",
-                readout.outputs(),
-                env.state_dim()
-            ),
-        ));
-    }
+    // Each output's true value is its formula on the simulator's state.
+    let columns: Vec<String> = env.state_names().iter().map(|s| s.to_string()).collect();
+    let formulas = readout
+        .truth(&columns)
+        .into_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            f.ok_or_else(|| {
+                Error::invalid(
+                    "env",
+                    format!(
+                        "read-out output '{}' ({}) is not a function of {env}'s state ({})",
+                        readout.names[i],
+                        readout.formula(i),
+                        columns.join(", ")
+                    ),
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let truth_of =
+        |state: Vec<f64>| -> Vec<f64> { formulas.iter().map(|f| f.eval(&state)).collect() };
     if opts.starts == 0 {
         return Err(Error::invalid("starts", "must be at least 1"));
     }
@@ -142,7 +154,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         };
         for (i, &u) in HELD.iter().enumerate() {
             let (branch, last) = hold(u)?;
-            truth[i] = branch.state();
+            truth[i] = truth_of(branch.state());
             let seen: Vec<f32> = preprocess
                 .apply(&branch.render())
                 .into_iter()
@@ -156,7 +168,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
         }
         let unforced = {
             let (branch, last) = hold(0.0)?;
-            [branch.state(), readout.apply(&last)]
+            [truth_of(branch.state()), readout.apply(&last)]
         };
         let plans: Vec<Vec<f32>> = (0..opts.plans)
             .map(|_| random_plan(opts.horizon, model.controls(), &mut plan_rng))
@@ -169,7 +181,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             for &u in plan.iter().step_by(model.controls()) {
                 branch.step(u as f64);
             }
-            plan_truth.push(branch.state());
+            plan_truth.push(truth_of(branch.state()));
         }
         let traj = model.predict(&z0, &plans.concat(), plans.len(), opts.horizon)?;
         let per_plan = (opts.horizon + 1) * model.latent();
@@ -182,7 +194,7 @@ pub fn measure(model: &Inference, env: EnvKind, opts: &ResponseOptions) -> Resul
             model: predicted,
             true_object,
             model_object,
-            start: [start.clone(), readout.apply(&z0)],
+            start: [truth_of(start.clone()), readout.apply(&z0)],
             unforced,
             plan_truth,
             plan_model,

@@ -189,7 +189,7 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
         let meta = DatasetMeta {
             format_version: FORMAT_VERSION,
             dataset_id: dataset_id(opts, total),
-            env: opts.env,
+            system: crate::system::SystemSpec::builtin(opts.env),
             split,
             seed: opts.seed,
             preprocess: opts.preprocess,

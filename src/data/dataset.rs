@@ -2,12 +2,16 @@
 
 use super::{Error, Result};
 use crate::env::{EnvKind, Preprocess};
+use crate::system::SystemSpec;
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 pub const FORMAT_NAME: &str = "cknet-dataset";
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+/// Version 1 named a built-in simulator (`env`) where version 2 describes the system (`system`);
+/// both read.
+pub const OLDEST_READABLE_VERSION: u32 = 1;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -37,9 +41,14 @@ impl Split {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
     pub format_version: u32,
-    /// Identifies the collection run: env, seed, episode count and frame size.
+    /// Identifies the collection run: system, seed, episode count and frame size.
     pub dataset_id: String,
-    pub env: EnvKind,
+    /// The recorded system (version 1 files name a built-in simulator here, as `env`).
+    #[serde(
+        alias = "env",
+        deserialize_with = "crate::system::deserialize_required"
+    )]
+    pub system: SystemSpec,
     pub split: Split,
     pub seed: u64,
     pub preprocess: Preprocess,
@@ -272,7 +281,9 @@ impl Dataset {
             payload: raw,
         } = crate::tensorfile::read_header(&mmap, FORMAT_NAME).map_err(bad)?;
         let found = raw.get("format_version").and_then(|v| v.as_u64());
-        if found != Some(FORMAT_VERSION as u64) {
+        if !found
+            .is_some_and(|v| (OLDEST_READABLE_VERSION as u64..=FORMAT_VERSION as u64).contains(&v))
+        {
             return Err(Error::Version {
                 path: path.to_path_buf(),
                 found: found.map_or("none".into(), |v| v.to_string()),

@@ -7,9 +7,11 @@
 
 pub mod collect;
 pub mod dataset;
+pub mod import;
 
 pub use collect::{collect, CollectOptions, CollectSummary};
 pub use dataset::{Dataset, DatasetMeta, EpisodeData, Split};
+pub use import::{import, ImportOptions, ImportSummary};
 
 use std::path::PathBuf;
 
@@ -20,7 +22,7 @@ pub enum Error {
     Io(#[from] crate::fsio::PathError),
     #[error("{path}: not a cknet dataset ({reason})")]
     Format { path: PathBuf, reason: String },
-    #[error("{path}: dataset format version {found}, this build reads version {expected}")]
+    #[error("{path}: dataset format version {found}, this build reads versions 1 to {expected}")]
     Version {
         path: PathBuf,
         found: String,
@@ -28,7 +30,10 @@ pub enum Error {
     },
     #[error("dataset {dataset} does not fit the model: {reason}")]
     DoesNotFit { dataset: PathBuf, reason: String },
-    #[error("invalid collection options: {0}")]
+    /// Bad input to `cknet import`: the file (or folder) and what is wrong, with the row or frame.
+    #[error("{}: {reason}", path.display())]
+    Input { path: PathBuf, reason: String },
+    #[error("invalid options: {0}")]
     Options(String),
     #[error(transparent)]
     Env(#[from] crate::env::Error),

@@ -88,7 +88,11 @@ const READOUT_SAMPLES: usize = 4000;
 
 /// Fits the task read-out `y = C z + d` of `model` on a dataset split: the encodings of every 7th
 /// state (at most 4 000) against the true simulator state at the state's newest frame.
-pub fn fit_readout(model: &Inference, data: &Dataset) -> Result<Readout> {
+pub fn fit_readout(
+    model: &Inference,
+    data: &Dataset,
+    outputs: &[crate::analysis::readout::Output],
+) -> Result<Readout> {
     let (c, l) = (model.config.model.stack, model.latent());
     let ev = Evaluator { model, data };
     let samples: Vec<(usize, usize)> = (0..data.episodes())
@@ -109,21 +113,32 @@ pub fn fit_readout(model: &Inference, data: &Dataset) -> Result<Readout> {
     }
     let targets: Vec<f64> = samples
         .iter()
-        .flat_map(|&(e, t)| data.state(e, t + c - 1).to_vec())
+        .flat_map(|&(e, t)| {
+            let state = data.state(e, t + c - 1);
+            outputs.iter().map(move |o| o.expr.eval(state))
+        })
         .collect();
-    Ok(Readout::fit(
+    if let Some(i) = targets.iter().position(|v| !v.is_finite()) {
+        let (e, t) = samples[i / outputs.len()];
+        bail!(
+            "output '{}' is not finite on episode {e}, frame {} of {}",
+            outputs[i % outputs.len()].name,
+            t + c - 1,
+            data.path.display()
+        );
+    }
+    let mut fit = Readout::fit(
         &z_rows,
         l,
         &targets,
-        data.meta
-            .env
-            .state_names()
-            .iter()
-            .map(|s| s.to_string())
-            .collect(),
+        outputs.iter().map(|o| o.name.clone()).collect(),
         crate::analysis::readout::DEFAULT_RIDGE,
         format!("{} {}", data.meta.dataset_id, data.meta.split.name()),
-    )?)
+    )?;
+    if outputs.iter().any(|o| o.expr.to_string() != o.name) {
+        fit.formulas = outputs.iter().map(|o| o.expr.to_string()).collect();
+    }
+    Ok(fit)
 }
 
 pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
@@ -141,7 +156,17 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
 
     let bar = crate::progress::bar(windows.len() as u64 + 2, "stages", opts.progress);
     bar.set_message("fitting the linear probe on train encodings");
-    let probe = fit_readout(&model, &train)?;
+    // A dataset without recorded states has no probe: the state errors are left out.
+    let columns = &train.meta.system.states;
+    let probe = if columns.is_empty() {
+        None
+    } else {
+        Some(fit_readout(
+            &model,
+            &train,
+            &crate::analysis::readout::Output::columns(columns),
+        )?)
+    };
     bar.inc(1);
     bar.set_message("mean frame, PCA + DMDc on train frames");
     let baselines = Fitted::fit(&train, cfg.stack, opts.pca_rank);
@@ -156,7 +181,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     bar.set_message("rolling out test windows");
     for &(e, t) in &windows {
         let window = ev.window(e, t, opts.horizon, &baselines)?;
-        window.score(&ev, &probe, &baselines, &mut scores);
+        window.score(&ev, probe.as_ref(), &baselines, &mut scores);
         strip_rows.get_or_insert_with(|| window.strip_rows(&ev));
         bar.inc(1);
     }
@@ -171,14 +196,8 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
         horizon: opts.horizon,
         windows: windows.len(),
         episodes: test.episodes().min(opts.episodes),
-        state_names: test
-            .meta
-            .env
-            .state_names()
-            .iter()
-            .map(|s| s.to_string())
-            .collect(),
-        probe_r2: probe.r2.clone(),
+        state_names: test.meta.system.states.clone(),
+        probe_r2: probe.as_ref().map_or_else(Vec::new, |p| p.r2.clone()),
         pca_rank: baselines.pca_rank(),
         facts: ModelFacts::of(&model, &opts.model),
         metrics: scores.curves(opts.horizon),
@@ -280,12 +299,18 @@ impl Evaluator<'_> {
 
 impl Window {
     /// Scores every step of the window for the model and each baseline.
-    fn score(&self, ev: &Evaluator, probe: &Readout, baselines: &Fitted, scores: &mut Scores) {
+    fn score(
+        &self,
+        ev: &Evaluator,
+        probe: Option<&Readout>,
+        baselines: &Fitted,
+        scores: &mut Scores,
+    ) {
         let data = ev.data;
         let l = ev.model.latent();
         let (_, w) = data.frame_size();
         let hw = self.decoded.len() / self.horizon;
-        let names = data.meta.env.state_names();
+        let names = &data.meta.system.states;
         let last_seen = data.frame_unit(self.e, ev.newest(self, 0));
         let z0 = &self.z_true[..l];
         for i in 1..=self.horizon {
@@ -310,6 +335,7 @@ impl Window {
             scores.record("latent_mae", "cknet", step, mae(zp, zt));
             scores.record("latent_mae", "hold-last", step, mae(z0, zt));
             for (name, z) in [("cknet", zp), ("hold-last", z0)] {
+                let Some(probe) = probe else { break };
                 for (j, v) in probe.apply(z).iter().enumerate() {
                     let metric = format!("state_error_{}", names[j]);
                     scores.record(&metric, name, step, (v - true_state[j]).abs());

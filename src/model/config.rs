@@ -1,7 +1,8 @@
 //! The network's configuration: sizes of every block, stored in TOML files and in checkpoint metadata
 //! (inside [`crate::config::Config`], beside the training hyperparameters).
 
-use crate::env::{EnvKind, Preprocess};
+use crate::env::Preprocess;
+use crate::system::SystemSpec;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -25,8 +26,16 @@ pub enum LatentActivation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Environment the model was made for, if any (for the daemon's preprocessing of PNG input).
-    pub env: Option<EnvKind>,
+    /// The system the model was trained on (its controls' names and bounds, its state columns);
+    /// `None` for synthetic data. Files written before descriptions existed name a built-in
+    /// simulator instead (`env = "mountaincar"`), read as that simulator's description.
+    #[serde(
+        default,
+        alias = "env",
+        deserialize_with = "crate::system::deserialize_or_builtin",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub system: Option<SystemSpec>,
     /// Input height and width in pixels.
     pub height: usize,
     pub width: usize,

@@ -755,6 +755,7 @@ const MAX_PLAN_STEPS: usize = 1024 * 1000;
 pub fn plan_command(
     req: &pb::PlanRequest,
     model: &ModelShape,
+    served: &crate::infer::Inference,
     limits: &Limits,
 ) -> Result<PlanCommand> {
     let start = match &req.start {
@@ -769,7 +770,7 @@ pub fn plan_command(
             Start::States(states)
         }
     };
-    let (task, method, warm_start) = plan_task(req, model, limits)?;
+    let (task, method, warm_start) = plan_task(req, served, limits)?;
     Ok(PlanCommand {
         start,
         task,
@@ -778,42 +779,73 @@ pub fn plan_command(
     })
 }
 
-/// The task, method and warm start of a Plan request (or of a Control session's setup).
+/// The task, method and warm start of a Plan request (or of a Control session's setup). A request
+/// that names no goal (no `goal` message, or one with neither target nor cost) gets the model's own
+/// task; its horizon then defaults to that task's, and its weights to the task's unless given.
 #[allow(clippy::type_complexity)]
 pub fn plan_task(
     req: &pb::PlanRequest,
-    model: &ModelShape,
+    model: &crate::infer::Inference,
     limits: &Limits,
 ) -> Result<(
     crate::control::Task,
     crate::control::Method,
     Option<Vec<f32>>,
 )> {
-    use crate::control::{CemSettings, Method, NamedCost, Task};
-    let horizon = req.horizon as usize;
+    use crate::control::{CemSettings, Method, PlannerKind, Task};
+    use crate::goal::Goal;
+    let outputs: &[String] = model.readout.as_ref().map_or(&[], |r| &r.names);
+    let goal_msg = req.goal.clone().unwrap_or_default();
+    let named_goal = !goal_msg.target.is_empty() || !goal_msg.cost.is_empty();
+    let (goal, default_horizon, default_planner) = if named_goal {
+        if !goal_msg.cost.is_empty() && (!goal_msg.target.is_empty() || !goal_msg.linear.is_empty())
+        {
+            return Err(ServeError::invalid(
+                "goal",
+                "set either `target` (with `linear`) or `cost`, not both",
+            ));
+        }
+        let goal = if goal_msg.cost.is_empty() {
+            Goal {
+                target: goal_msg.target.clone(),
+                q: req.q.clone(),
+                linear: goal_msg.linear.clone(),
+                r: req.r,
+            }
+        } else {
+            let mut goal = Goal::named(&goal_msg.cost, outputs)
+                .map_err(|e| ServeError::invalid(&e.field, e.reason))?;
+            if req.r != 0.0 {
+                goal.r = req.r;
+            }
+            goal
+        };
+        let planner = goal.default_planner();
+        (goal, None, planner)
+    } else {
+        let task = model.default_task().ok_or_else(|| {
+            ServeError::invalid(
+                "goal",
+                "required: `target` or `cost` (this model has no default task; `cknet task` sets one)",
+            )
+        })?;
+        let mut goal = task.goal.clone();
+        if !req.q.is_empty() {
+            goal.q.clone_from(&req.q);
+        }
+        if req.r != 0.0 {
+            goal.r = req.r;
+        }
+        (goal, Some(task.horizon), task.planner())
+    };
+    let horizon = match (req.horizon as usize, default_horizon) {
+        (0, Some(h)) => h,
+        (h, _) => h,
+    };
     if horizon == 0 || horizon > limits.max_horizon {
         return Err(ServeError::invalid(
             "horizon",
             format!("{horizon} must be within 1..={}", limits.max_horizon),
-        ));
-    }
-    let goal = req
-        .goal
-        .as_ref()
-        .ok_or_else(|| ServeError::invalid("goal", "required: `target` or `cost`"))?;
-    let named = match goal.cost.as_str() {
-        "" => None,
-        name => Some(NamedCost::parse(name).ok_or_else(|| {
-            ServeError::invalid(
-                "goal.cost",
-                format!("unknown cost '{name}'; known: mountaincar-energy"),
-            )
-        })?),
-    };
-    if named.is_some() && !goal.target.is_empty() {
-        return Err(ServeError::invalid(
-            "goal",
-            "set either `target` or `cost`, not both",
         ));
     }
     let method_field: pb::PlanMethod = enum_field(req.method, "method")?;
@@ -851,39 +883,33 @@ pub fn plan_task(
         pb::PlanMethod::Lqr => Method::Lqr,
         pb::PlanMethod::Cem => cem,
         pb::PlanMethod::Mpc => Method::Mpc,
-        pb::PlanMethod::Unspecified if named.is_some() => cem,
-        pb::PlanMethod::Unspecified => Method::Lqr,
+        pb::PlanMethod::Unspecified => match default_planner {
+            PlannerKind::Lqr => Method::Lqr,
+            PlannerKind::Cem => cem,
+            PlannerKind::Mpc => Method::Mpc,
+        },
     };
     let warm_start = match &req.warm_start {
         None => None,
         Some(t) => {
             let d = dense(t, "warm_start")?;
-            if d.shape != [horizon, model.controls] {
+            if d.shape != [horizon, model.controls()] {
                 return Err(ServeError::invalid(
                     "warm_start.shape",
-                    format!("{:?}, expected [{horizon}, {}]", d.shape, model.controls),
+                    format!("{:?}, expected [{horizon}, {}]", d.shape, model.controls()),
                 ));
             }
             Some(d.values)
         }
     };
-    Ok((
-        Task {
-            target: goal.target.clone(),
-            q: req.q.clone(),
-            r: if req.r == 0.0 && named.is_some() {
-                1e-3
-            } else {
-                req.r
-            },
-            named,
-            u_min: req.u_min.unwrap_or(-1.0),
-            u_max: req.u_max.unwrap_or(1.0),
-            horizon,
-        },
-        method,
-        warm_start,
-    ))
+    let mut task = Task::within(model, goal, horizon);
+    if let Some(lo) = req.u_min {
+        task.u_min = vec![lo];
+    }
+    if let Some(hi) = req.u_max {
+        task.u_max = vec![hi];
+    }
+    Ok((task, method, warm_start))
 }
 
 /// One frame of a Control session: `[H, W]` values of the model's input, resolved in the pool.

@@ -293,7 +293,7 @@ pub async fn serve(
     tracing::info!(
         models = models.list().len(),
         default = %default.name,
-        env = m.env.map(|e| e.name()).unwrap_or("-"),
+        system = m.system.as_ref().map_or("-", |s| s.name.as_str()),
         latent = m.latent,
         controls = m.controls,
         %addr,
@@ -348,7 +348,10 @@ fn model_labels(models: &Repository) -> Vec<[String; metrics::MODEL_LABELS.len()
             (s.name == models.default_name()).to_string(),
             s.model.config.name.clone(),
             s.sha256.clone(),
-            m.env.map_or("-", |e| e.name()).to_string(),
+            m.system
+                .as_ref()
+                .map_or("-", |s| s.name.as_str())
+                .to_string(),
             format!("{:?}", m.encoder).to_lowercase(),
             m.latent.to_string(),
             m.controls.to_string(),

@@ -64,7 +64,11 @@ impl CknetService {
         pb::ModelInfo {
             name: c.name.clone(),
             server_version: env!("CARGO_PKG_VERSION").into(),
-            env: m.env.map(|e| e.name().to_string()).unwrap_or_default(),
+            env: m
+                .system
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
             latent_dim: m.latent as u32,
             control_dim: m.controls as u32,
             input_shape: vec![m.stack as u32, m.height as u32, m.width as u32],
@@ -101,11 +105,40 @@ impl CknetService {
                 r2: r.r2.clone(),
                 c: Some(convert::tensor_f64(&[r.outputs(), r.latent], &r.c)),
                 d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
+                formulas: r.formulas.clone(),
             }),
             model: served.name.clone(),
             sha256: served.sha256.clone(),
             is_default: served.name == self.models.default_name(),
             loaded_unix: served.loaded_unix,
+            system: m.system.as_ref().map(|s| pb::SystemDescription {
+                name: s.name.clone(),
+                controls: s
+                    .controls
+                    .iter()
+                    .map(|c| pb::ControlChannel {
+                        name: c.name.clone(),
+                        low: c.low,
+                        high: c.high,
+                    })
+                    .collect(),
+                states: s.states.clone(),
+            }),
+            default_task: served.model.default_task().map(|t| pb::DefaultTask {
+                goal: Some(pb::Goal {
+                    target: t.goal.target.clone(),
+                    cost: String::new(),
+                    linear: t.goal.linear.clone(),
+                }),
+                q: t.goal.q.clone(),
+                r: t.goal.r,
+                horizon: t.horizon as u32,
+                method: match t.planner() {
+                    crate::goal::PlannerKind::Lqr => pb::PlanMethod::Lqr,
+                    crate::goal::PlannerKind::Cem => pb::PlanMethod::Cem,
+                    crate::goal::PlannerKind::Mpc => pb::PlanMethod::Mpc,
+                } as i32,
+            }),
         }
     }
 
@@ -562,7 +595,12 @@ impl pb::cknet_server::Cknet for CknetService {
                 if served.model.readout.is_none() {
                     return Err(crate::control::Error::NoReadout.into());
                 }
-                let cmd = convert::plan_command(req.get_ref(), &served.shape, &self.limits)?;
+                let cmd = convert::plan_command(
+                    req.get_ref(),
+                    &served.shape,
+                    &served.model,
+                    &self.limits,
+                )?;
                 let lane = cmd.start.lane();
                 let (model, regulators) = (served.model.clone(), served.regulators.clone());
                 let decode = self.decode.clone();
@@ -908,7 +946,7 @@ impl ControlSession {
         if served.model.readout.is_none() {
             return Err(crate::control::Error::NoReadout.into());
         }
-        let (task, method, warm) = convert::plan_task(setup, &served.shape, &self.limits)?;
+        let (task, method, warm) = convert::plan_task(setup, &served.model, &self.limits)?;
         let (model, regulators) = (served.model.clone(), served.regulators.clone());
         let depth = served.shape.input.stack;
         // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.

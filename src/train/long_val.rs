@@ -94,6 +94,7 @@ impl LongValidator {
             provenance: Provenance::default(),
             tensors,
             readout: None,
+            task: None,
         })?;
         let (c, l, n) = (config.model.stack, model.latent(), model.controls());
         let (h, w) = self.data.frame_size();

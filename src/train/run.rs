@@ -589,6 +589,7 @@ impl Run {
             provenance: self.provenance.clone(),
             tensors,
             readout: None,
+            task: None,
         }
         .save(&self.checkpoint_path())?;
         remove_stale_optimizer_files(&self.out, step);
@@ -626,9 +627,10 @@ fn effective_config(
         None => {
             let mut config = opts.config.clone();
             // The data decide what the model's frames mean.
-            config.model.env = Some(train_data.meta.env);
+            config.model.system = Some(train_data.meta.system.clone());
             config.model.dt = train_data.meta.dt;
             config.model.preprocess = Some(train_data.meta.preprocess);
+            config.model.controls = train_data.meta.control_dim;
             config
         }
     };

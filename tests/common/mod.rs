@@ -57,7 +57,7 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
         let meta = DatasetMeta {
             format_version: FORMAT_VERSION,
             dataset_id: "synthetic-square".into(),
-            env: EnvKind::MountainCar,
+            system: cknet::system::SystemSpec::builtin(EnvKind::MountainCar),
             split,
             seed,
             preprocess: pre,
@@ -213,6 +213,7 @@ pub fn plannable_model() -> Arc<Inference> {
         d: vec![0.0, 0.0],
         r2: vec![1.0, 1.0],
         samples: 0,
+        formulas: vec![],
         fitted_on: "synthetic".into(),
     });
     Arc::new(model)
@@ -265,6 +266,7 @@ pub fn control_setup(method: cknet::serve::pb::PlanMethod) -> cknet::serve::pb::
         goal: Some(pb::Goal {
             target: vec![0.5, 0.0],
             cost: String::new(),
+            linear: vec![],
         }),
         q: vec![1.0, 0.1],
         r: 0.1,
