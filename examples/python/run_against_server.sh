@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs the Python package (python/), checks its committed stubs against the proto, starts `cknet serve`
 # on a free loopback port with the shipped default model, and runs against it: the package's reference
-# tests (numpy encode/rollout/decode against the daemon), the example client, and a short control run
+# tests (numpy encode/rollout/decode against the daemon; cknet.record against Gymnasium's Pendulum and
+# its recording imported), the example client, and a short control run
 # with Gymnasium's MountainCarContinuous as the plant. Usage: run_against_server.sh PATH_TO_CKNET_BINARY
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -33,7 +34,7 @@ for f in cknet_pb2.py cknet_pb2_grpc.py; do
 done
 . examples/serve_on_free_port.sh
 serve_on_free_port "$bin" "$out/server.log" "$py"
-CKNET_ADDR="127.0.0.1:$port" CKNET_MODEL=models/mountaincar.safetensors CKNET_OIP_PYTHON="$oip_venv/bin/python" \
+CKNET_ADDR="127.0.0.1:$port" CKNET_BIN="$bin" CKNET_MODEL=models/mountaincar.safetensors CKNET_OIP_PYTHON="$oip_venv/bin/python" \
   "$py" -m pytest -q python/tests
 "$py" examples/python/client.py "127.0.0.1:$port"
 "$py" examples/python/control.py "127.0.0.1:$port" --episodes 2
