@@ -28,8 +28,8 @@ position-to-centroid map measured on the dataset's own frames.
 
 Neither edmd nor deep is an upper bound of what some linear model could do, but each is an attempt
 with information the pixel model does not have. It reads files with the python client's package (python/: numpy and protobuf);
-`deep` and `encoder` need torch; the findings are in models/README ("Long
-horizons: what has been tried").
+`deep` and `encoder` need torch; the findings are in docs/NOTES.md ("Long
+horizons").
 
     python benches/koopman_capacity.py DATA_DIR edmd --latent 67,147,403
     python benches/koopman_capacity.py DATA_DIR deep --latent 32,64 --steps 6000

@@ -25,7 +25,7 @@ step rolls train windows open loop under their recorded controls and scores them
 The robust centroid term is `cknet train --long-pred-object`'s (without the mass term; the trainer
 adds its mass term to the same weight), and `cknet train --system-only` is this script's setting of
 fixed networks; this script is the faster way to try losses (no window losses, no network gradient).
-Findings: models/README ("Long horizons: what has been tried").
+Findings: docs/NOTES.md ("Long horizons: what has been tried").
 
     python benches/tune_system.py CHECKPOINT DATA_DIR OUT.safetensors --steps 800 \\
         --image 64 --scored 4 --always 5,10 --centroid 0.01 --robust

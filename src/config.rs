@@ -82,7 +82,7 @@ pub struct TrainConfig {
     /// and the checkpoint see the average; the raw weights the optimiser steps on are kept in the
     /// optimizer file, so a resumed run continues both. Why: a long-horizon fine-tune's 120-step
     /// figures moved by ±0.1 between checkpoints 250 steps apart, and the average of two of them
-    /// was better than either on θ (models/README.md).
+    /// was better than either on θ (docs/NOTES.md).
     #[serde(default)]
     pub ema_decay: f64,
 }
@@ -95,7 +95,7 @@ pub struct TrainConfig {
 /// Those eigenvalues, and the control's grip on them, then stay A₀'s and B₀'s exactly, while the
 /// other rows change freely. Why: a long-horizon loss rewards a model that damps every mode that
 /// makes rollout errors grow, the upright pole's fall among them, and CartPole's regulator fails on
-/// such models. (Measured, models/README.md: a penalty on `‖(A − A₀) V‖²`, V the right invariant
+/// such models. (Measured, docs/NOTES.md: a penalty on `‖(A − A₀) V‖²`, V the right invariant
 /// subspace, let the pole's mode fall from |λ| 1.0068 to 1.0032 in 125 steps at weight 1000; the
 /// projection onto `A V = A₀ V` kept the mode exactly but its PBH margin fell 9× as the left
 /// eigenvector moved, and LQR failed.) W is computed once, when the run starts, and kept in the run

@@ -93,8 +93,8 @@ const CANDLE_SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
 ///
 /// Also parks candle's own pool's idle workers at once (unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is
 /// set): by default each spins 25 000 rounds after every candle op, and on two cores that thread
-/// takes a core from oneDNN's OpenMP threads in the convolution that follows. Session 27 (Zen 4, 2
-/// cores, interleaved rounds; README, "Against PyTorch"): the 120-frame `bench predict --preset
+/// takes a core from oneDNN's OpenMP threads in the convolution that follows. Measured on Zen 4 (2
+/// cores, interleaved rounds; docs/BENCHMARKS.md): the 120-frame `bench predict --preset
 /// reference64 --precision bf16` 27.6–34.7 ms against 32.4–54.0 ms, the 32×32 bf16 training step
 /// 0.170–0.227 s against 0.207–0.224 s (six rounds); the built-in f32 path and one-frame predicts
 /// unchanged.

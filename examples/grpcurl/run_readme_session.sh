@@ -39,7 +39,7 @@ serve_on_free_port "$bin" "$out/server.log" "$py"
 echo "${session//127.0.0.1:50051/127.0.0.1:$port}" > "$out/session.sh"
 PATH="$PWD/$dir:$PATH" bash -euo pipefail "$out/session.sh" > "$out/session.out"
 # What each command must have said.
-for expected in 'cknet.v1.Cknet' 'rpc Predict' '"latentDim": 32' '"latents"' '"status": "SERVING"' '"sha256"' '"defaultModel": "mountaincar"'; do
+for expected in 'cknet.v1.Cknet' 'rpc Predict' '"latentDim": 32' '"latents"' '"status": "SERVING"' '"sha256"' '"defaultModel": "mountaincar"' '"controls"' '"readouts"'; do
   if ! grep -qF "$expected" "$out/session.out"; then
     echo "the grpcurl session's output lacks $expected:" >&2
     cat "$out/session.out" >&2

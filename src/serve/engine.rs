@@ -5,8 +5,8 @@
 //! The compute threads are plain threads, not tasks of a rayon pool: a rayon thread that waits for a
 //! stolen piece of its job runs any task queued in its pool, so a job could run inside another (an
 //! image decode of seconds inside a controller's encode). Their parallel passes go to rayon's global
-//! pool. Giving each its own rayon pool instead was measured and did not help served encodes (README,
-//! "Serving", session 32).
+//! pool. Giving each its own rayon pool instead was measured and did not help served encodes (docs/BENCHMARKS.md,
+//! "Serving").
 //!
 //! Two lanes: jobs that decode PNG/JPEG images (up to seconds each) wait apart from everything else
 //! (tensor input, latents, plans, control steps: milliseconds). Threads take the fast lane first, but
