@@ -367,7 +367,8 @@ fn the_shipped_mountaincar_model_responds_to_a_push_as_the_simulator_does() {
     use cknet::control::response::{measure, ResponseOptions};
     let env = cknet::env::EnvKind::MountainCar;
     let (model, opts, report) = shipped_response("mountaincar.safetensors", env, 30);
-    assert_eq!(report.outputs.len(), 2);
+    let names: Vec<&str> = report.outputs.iter().map(|o| o.name.as_str()).collect();
+    assert_eq!(names, ["position", "height", "velocity"]);
     let position = &report.outputs[0];
     assert_eq!(position.name, "position");
     assert!(position.true_separation > 0.5, "{position:?}");
@@ -466,7 +467,10 @@ fn control_takes_the_tasks_weights_from_its_flags() {
     let (ok, _, err) = control(&["--env", "cartpole", "--q", "1,2"]);
     assert!(!ok && err.contains("weights.q"), "{err}");
     let (ok, _, err) = control(&["--env", "mountaincar", "--q", "1,1"]);
-    assert!(!ok && err.contains("--q"), "{err}");
+    assert!(
+        !ok && err.contains("weights.q") && err.contains("(position, height, velocity)"),
+        "{err}"
+    );
     // An LQR for which a push costs a trillion times more does not push: the pole falls, where the
     // default weights balance it for the whole episode.
     let steps = |args: &[&str]| {

@@ -472,7 +472,9 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 "r2": r.r2,
                 "samples": r.samples,
                 "fitted_on": r.fitted_on,
+                "formulas": r.formulas,
             })),
+            "task": model.task,
         });
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
@@ -492,6 +494,23 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         m.mlp_hidden,
         m.flat_features()
     );
+    if let Some(system) = &m.system {
+        let controls: Vec<String> = system
+            .controls
+            .iter()
+            .map(|c| format!("{} in [{}, {}]", c.name, c.low, c.high))
+            .collect();
+        println!(
+            "system     {} (controls: {}; states: {})",
+            system.name,
+            controls.join(", "),
+            if system.states.is_empty() {
+                "none".to_string()
+            } else {
+                system.states.join(", ")
+            }
+        );
+    }
     println!("parameters {}", model.parameters);
     let p = &model.provenance;
     println!(
@@ -523,11 +542,11 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
     );
     match &model.readout {
         Some(r) => {
-            let fits: Vec<String> = r
-                .names
-                .iter()
-                .zip(&r.r2)
-                .map(|(name, r2)| format!("{name} R² {r2:.3}"))
+            let fits: Vec<String> = (0..r.names.len())
+                .map(|i| match r.formula(i) {
+                    f if f == r.names[i] => format!("{f} R² {:.3}", r.r2[i]),
+                    f => format!("{} = {f} R² {:.3}", r.names[i], r.r2[i]),
+                })
                 .collect();
             println!(
                 "read-out   y = C z + d: {} ({} samples of {})",
@@ -537,6 +556,15 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
             );
         }
         None => println!("read-out   none (fit one with `cknet readout`)"),
+    }
+    match &model.task {
+        Some(task) => println!(
+            "task       {} over {} steps ({})",
+            serde_json::to_string(&task.goal)?,
+            task.horizon,
+            task.planner().name()
+        ),
+        None => println!("task       none (set one with `cknet task`)"),
     }
     println!("eigenvalues of A (|λ|, angle rad, ln(λ)/dt):");
     for e in eig {
