@@ -4,7 +4,7 @@
 
 use crate::control::episode::{Action, Controller, FrameStack, StepTiming};
 use crate::control::{Error, Method, Result, Task};
-use crate::serve::pb::{self, cknet_client::CknetClient};
+use crate::wire::pb::{self, cknet_client::CknetClient};
 use std::time::Instant;
 use tonic::transport::Channel;
 
@@ -133,9 +133,9 @@ fn transport(e: impl std::fmt::Display) -> Error {
 }
 
 /// A required tensor of the daemon's answer, validated.
-fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::serve::convert::Dense> {
+fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::wire::Dense> {
     let t = t.ok_or_else(|| transport(format!("the answer has no {name}")))?;
-    crate::serve::convert::dense(t, name).map_err(transport)
+    crate::wire::dense(t, name).map_err(transport)
 }
 
 impl RemoteController {
@@ -281,7 +281,7 @@ impl Controller for RemoteController {
         request.warm_start = self
             .warm
             .as_ref()
-            .map(|w| crate::serve::convert::tensor(&[w.len() / n, n], w));
+            .map(|w| crate::wire::tensor(&[w.len() / n, n], w));
         request.seed = self.request.seed.wrapping_add(self.step);
         self.step += 1;
         let t1 = Instant::now();

@@ -6,7 +6,7 @@
 //! h2's copy threshold is chained and flushed before the trailers. On a socket that writes at once
 //! each piece is its own segment, and the peer wakes for each (tens of microseconds apiece on a VM).
 //! So writes up to [`GATHER_BYTES`] are gathered and leave at the flush; the socket says it cannot
-//! write vectored, so that h2 copies payloads of up to [`H2_COPY_LIMIT`] into its frame buffer
+//! write vectored, so that h2 copies payloads shorter than [`H2_COPY_LIMIT`] into its frame buffer
 //! instead of chaining them (a small reply's HEADERS, DATA and trailers then reach one flush); and a
 //! flush with more than `defer_above` bytes gathered is put off once, letting the writer's other
 //! tasks run first (the request's body, the trailers after a chained payload), whose frames then
@@ -26,9 +26,10 @@ pub const GATHER_BYTES: usize = 16 * 1024;
 /// much (the daemon may hold 1024 connections).
 const KEPT_BYTES: usize = 4 * 1024;
 
-/// The largest DATA payload h2 copies into its frame buffer on a socket that does not write vectored
-/// (`CHAIN_THRESHOLD_WITHOUT_VECTORED_IO` in h2's `framed_write.rs`); a larger one is chained and
-/// flushed before the next frame.
+/// h2's copy threshold on a socket that does not write vectored (`CHAIN_THRESHOLD_WITHOUT_VECTORED_IO`
+/// in h2's `framed_write.rs`, a private constant): a DATA payload shorter than this is copied into its
+/// frame buffer, one of this size or more is chained and flushed before the next frame.
+/// `tests/h2_copy_limit.rs` fails if an h2 upgrade moves it.
 pub const H2_COPY_LIMIT: usize = 1024;
 
 pub struct Gathering<S> {

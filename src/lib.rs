@@ -51,6 +51,7 @@ pub mod serve;
 pub mod system;
 pub mod tensorfile;
 pub mod train;
+pub mod wire;
 
 /// Keeps freed tensor memory in the process instead of returning it to the kernel.
 ///

@@ -5,7 +5,8 @@ mod common;
 
 use cknet::checkpoint::Checkpoint;
 use cknet::serve::pb;
-use cknet::serve::{convert, ServeOptions};
+use cknet::serve::ServeOptions;
+use cknet::wire;
 use std::time::{Duration, Instant};
 use tonic::Code;
 
@@ -19,7 +20,7 @@ async fn a_grpc_timeout_too_large_to_represent_means_no_deadline() {
         "2562047788015216H",
     ] {
         let mut req = tonic::Request::new(pb::DecodeRequest {
-            latent: Some(convert::tensor(&[4], &[0.1; 4])),
+            latent: Some(wire::tensor(&[4], &[0.1; 4])),
             format: 0,
             ..Default::default()
         });
@@ -116,12 +117,12 @@ async fn a_reply_too_large_for_the_message_limit_is_refused_before_compute() {
     let started = Instant::now();
     let status = client
         .predict(pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+            start: Some(pb::predict_request::Start::Latent(wire::tensor(
                 &[4],
                 &[0.1; 4],
             ))),
             horizon: h,
-            controls: Some(convert::tensor(
+            controls: Some(wire::tensor(
                 &[k, h as usize, 1],
                 &vec![0.0; k * h as usize],
             )),
@@ -232,12 +233,12 @@ async fn truncated_jpegs_and_overflowing_latents_are_invalid_arguments() {
     let mut client = server.client().await;
     let status = client
         .predict(pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+            start: Some(pb::predict_request::Start::Latent(wire::tensor(
                 &[4],
                 &[3e37; 4],
             ))),
             horizon: 50,
-            controls: Some(convert::tensor(&[50, 1], &[1.0; 50])),
+            controls: Some(wire::tensor(&[50, 1], &[1.0; 50])),
             ..Default::default()
         })
         .await

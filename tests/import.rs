@@ -213,7 +213,7 @@ fn an_imported_system_trains_serves_and_plans() {
         let reply = client
             .plan(pb::PlanRequest {
                 start: Some(pb::plan_request::Start::Frames(pb::Frames {
-                    source: Some(pb::frames::Source::Tensor(cknet::serve::convert::tensor(
+                    source: Some(pb::frames::Source::Tensor(cknet::wire::tensor(
                         &[1, 2, 16, 16],
                         &frames,
                     ))),
@@ -262,10 +262,13 @@ fn rewrite(path: &Path, f: impl FnOnce(String) -> String) {
     std::fs::write(path, f(text)).unwrap();
 }
 
+/// A change that spoils a good recording, and the parts its error must name.
+type BadCase<'a> = (Box<dyn FnOnce(&Path) + 'a>, &'a [&'a str]);
+
 #[test]
 fn bad_recordings_are_refused_naming_the_file_and_row() {
     let ep = |d: &Path| d.join("ep02");
-    let cases: Vec<(Box<dyn FnOnce(&Path)>, &[&str])> = vec![
+    let cases: Vec<BadCase> = vec![
         (
             Box::new(|d| rewrite(&ep(d).join("controls.csv"), |t| t + "1,0\n")),
             &["ep02/controls.csv", "14 rows", "need 13"],

@@ -9,7 +9,8 @@ use cknet::infer::Inference;
 use cknet::model::conv::Precision;
 use cknet::serve::pb;
 use cknet::serve::repository::Repository;
-use cknet::serve::{convert, ServeOptions};
+use cknet::serve::ServeOptions;
+use cknet::wire;
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -39,7 +40,7 @@ fn encode_request(model: &Inference, name: &str) -> pb::EncodeRequest {
     let state = vec![0.25f32; model.state_len()];
     pb::EncodeRequest {
         frames: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(convert::tensor(
+            source: Some(pb::frames::Source::Tensor(wire::tensor(
                 &[m.stack, m.height, m.width],
                 &state,
             ))),
@@ -49,7 +50,7 @@ fn encode_request(model: &Inference, name: &str) -> pb::EncodeRequest {
 }
 
 fn latent_of(reply: &pb::EncodeResponse) -> Vec<f32> {
-    convert::dense(reply.latent.as_ref().unwrap(), "latent")
+    wire::dense(reply.latent.as_ref().unwrap(), "latent")
         .unwrap()
         .values
 }

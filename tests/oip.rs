@@ -6,7 +6,8 @@ mod common;
 
 use cknet::serve::pb::oip::grpc_inference_service_client::GrpcInferenceServiceClient;
 use cknet::serve::pb::oip::{self, model_infer_request::InferInputTensor};
-use cknet::serve::{convert, pb, ServeOptions};
+use cknet::serve::{pb, ServeOptions};
+use cknet::wire;
 use tonic::Code;
 
 fn f32_bytes(values: &[f32]) -> bytes::Bytes {
@@ -107,7 +108,7 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
     let encoded = native
         .encode(pb::EncodeRequest {
             frames: Some(pb::Frames {
-                source: Some(pb::frames::Source::Tensor(convert::tensor(
+                source: Some(pb::frames::Source::Tensor(wire::tensor(
                     &[2, m.stack, m.height, m.width],
                     &states,
                 ))),
@@ -120,7 +121,7 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
     let z = floats(&reply.raw_output_contents[0]);
     assert_eq!(
         z,
-        convert::dense(encoded.latent.as_ref().unwrap(), "latent")
+        wire::dense(encoded.latent.as_ref().unwrap(), "latent")
             .unwrap()
             .values
     );
@@ -150,12 +151,12 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
     assert_eq!(rolled.outputs[0].shape, vec![3, 6, l as i64]);
     let predicted = native
         .predict(pb::PredictRequest {
-            start: Some(pb::predict_request::Start::Latent(convert::tensor(
+            start: Some(pb::predict_request::Start::Latent(wire::tensor(
                 &[l],
                 &z[..l],
             ))),
             horizon: 5,
-            controls: Some(convert::tensor(&[3, 5, 1], &controls)),
+            controls: Some(wire::tensor(&[3, 5, 1], &controls)),
             ..Default::default()
         })
         .await
@@ -163,7 +164,7 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
         .into_inner();
     assert_eq!(
         floats(&rolled.raw_output_contents[0]),
-        convert::dense(predicted.latents.as_ref().unwrap(), "latents")
+        wire::dense(predicted.latents.as_ref().unwrap(), "latents")
             .unwrap()
             .values
     );

@@ -5,6 +5,7 @@ mod common;
 
 use cknet::serve::pb;
 use cknet::serve::{convert, ServeOptions};
+use cknet::wire;
 use rand::{Rng, SeedableRng};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -242,7 +243,7 @@ fn random_garbage_at_the_validation_layer_never_panics() {
             },
             pb::Frames { source: None },
         ];
-        let _ = convert::dense(&tensor, "t");
+        let _ = wire::dense(&tensor, "t");
         let decode = cknet::serve::images::DecodeLimits::new(64 << 20, 4_000_000);
         for f in &frames {
             let resolved = convert::states(f, "frames", geo, Some(&pre), 8)
@@ -280,7 +281,7 @@ async fn oversized_messages_are_refused() {
     .await;
     let mut client = server.client().await;
     let big = pb::DecodeRequest {
-        latent: Some(convert::tensor(&[20_000, 4], &vec![0.0; 80_000])),
+        latent: Some(wire::tensor(&[20_000, 4], &vec![0.0; 80_000])),
         format: 0,
         ..Default::default()
     };
@@ -354,7 +355,7 @@ async fn shutdown_under_load_completes_or_refuses_every_call_within_the_drain_ti
             let mut c = client.clone();
             tokio::spawn(async move {
                 let request = pb::DecodeRequest {
-                    latent: Some(convert::tensor(&[128, 4], &vec![0.01 * i as f32; 512])),
+                    latent: Some(wire::tensor(&[128, 4], &vec![0.01 * i as f32; 512])),
                     format: 0,
                     ..Default::default()
                 };

@@ -123,15 +123,23 @@ fn only_the_command_line_knows_clap() {
     assert!(outside.is_empty(), "clap outside cli/: {outside:?}");
 }
 
-/// ARCHITECTURE.md: only `serve/` and the daemon's clients know the wire format.
+/// ARCHITECTURE.md: only `wire/`, `serve/` and the daemon's clients know the wire format, and the
+/// client builds on `wire/`, not on the server.
 #[test]
 fn only_the_daemon_and_its_clients_know_the_wire_types() {
-    let allowed = |p: &str| p.starts_with("serve/") || p == "bench/rpc.rs" || p == "client.rs";
-    // Outside serve/ the generated types can only be reached as `serve::pb`.
-    let users = sources_mentioning("serve::pb");
+    let allowed = |p: &str| {
+        p.starts_with("wire/") || p.starts_with("serve/") || p == "bench/rpc.rs" || p == "client.rs"
+    };
+    let mut users = sources_mentioning("wire::pb");
+    users.extend(sources_mentioning("serve::pb"));
     assert!(users.iter().any(|p| p == "client.rs"), "{users:?}");
     let outside: Vec<&String> = users.iter().filter(|p| !allowed(p)).collect();
     assert!(outside.is_empty(), "wire types outside serve/: {outside:?}");
+    let client_on_server = sources_mentioning("crate::serve");
+    assert!(
+        !client_on_server.iter().any(|p| p == "client.rs"),
+        "client.rs depends on the server: {client_on_server:?}"
+    );
 }
 
 /// ARCHITECTURE.md: the model code does no I/O.

@@ -6,7 +6,8 @@
 mod common;
 
 use cknet::serve::pb;
-use cknet::serve::{convert, Limits, ServeOptions};
+use cknet::serve::{Limits, ServeOptions};
+use cknet::wire;
 use std::time::{Duration, Instant};
 use tonic::Code;
 
@@ -66,7 +67,7 @@ fn encode(n: usize) -> pb::EncodeRequest {
     let state = 2 * 16 * 16;
     pb::EncodeRequest {
         frames: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(convert::tensor(
+            source: Some(pb::frames::Source::Tensor(wire::tensor(
                 &[n, 2, 16, 16],
                 &vec![0.5f32; n * state],
             ))),
@@ -274,7 +275,7 @@ async fn the_daemon_stays_under_512_mib_with_every_large_call_at_once() {
             "batch",
             Call::Encode(pb::EncodeRequest {
                 frames: Some(pb::Frames {
-                    source: Some(pb::frames::Source::Tensor(convert::tensor(
+                    source: Some(pb::frames::Source::Tensor(wire::tensor(
                         &[128, 2, 64, 64],
                         &vec![0.5f32; 128 * state],
                     ))),
@@ -384,12 +385,12 @@ async fn never_read(
 /// K·(h + 1)·L·4 bytes.
 fn predict(latent: usize, candidates: usize, horizon: usize) -> pb::PredictRequest {
     pb::PredictRequest {
-        start: Some(pb::predict_request::Start::Latent(convert::tensor(
+        start: Some(pb::predict_request::Start::Latent(wire::tensor(
             &[latent],
             &vec![0.1; latent],
         ))),
         horizon: horizon as u32,
-        controls: Some(convert::tensor(
+        controls: Some(wire::tensor(
             &[candidates, horizon, 1],
             &vec![0.5; candidates * horizon],
         )),

@@ -3,24 +3,25 @@
 
 mod common;
 
+use cknet::wire;
 use common::start;
 
 use candle_core::{Device, Tensor};
 use cknet::infer::Inference;
 use cknet::model::Cknet;
 use cknet::serve::pb;
-use cknet::serve::{convert, Limits, ServeOptions};
+use cknet::serve::{Limits, ServeOptions};
 use std::time::Duration;
 use tonic::transport::Channel;
 use tonic::Code;
 use tonic_types::StatusExt;
 
 fn values(t: &pb::Tensor) -> Vec<f32> {
-    convert::dense(t, "reply").unwrap().values
+    wire::dense(t, "reply").unwrap().values
 }
 
 fn tensor(shape: &[usize], v: &[f32]) -> pb::Tensor {
-    convert::tensor(shape, v)
+    wire::tensor(shape, v)
 }
 
 fn ramp(count: usize, scale: f32) -> Vec<f32> {
@@ -887,12 +888,20 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         (bad(|r| r.horizon = 0), "horizon"),
         (bad(|r| r.goal = None), "goal"),
         (
-            bad(|r| r.goal.as_mut().unwrap().cost = "nope".into()),
+            bad(|r| r.goal.as_mut().unwrap().cost = "mountaincar-energy".into()),
+            "goal.cost",
+        ),
+        (
+            bad(|r| {
+                let goal = r.goal.as_mut().unwrap();
+                goal.target.clear();
+                goal.cost = "nope".into();
+            }),
             "goal.cost",
         ),
         (bad(|r| r.method = 9), "method"),
         (
-            bad(|r| r.warm_start = Some(convert::tensor(&[3, 1], &[0.0; 3]))),
+            bad(|r| r.warm_start = Some(wire::tensor(&[3, 1], &[0.0; 3]))),
             "warm_start.shape",
         ),
     ];
@@ -1066,7 +1075,7 @@ async fn metrics_count_calls_by_method_and_status() {
     })
     .await;
     let mut client = server.client().await;
-    let frames = convert::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
+    let frames = wire::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
     for _ in 0..2 {
         client
             .encode(pb::EncodeRequest {
@@ -1264,7 +1273,7 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
 async fn calls_carry_a_request_id_and_their_queue_and_compute_times() {
     let server = start(ServeOptions::default()).await;
     let mut client = server.client().await;
-    let frames = convert::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
+    let frames = wire::tensor(&[3, 2, 16, 16], &vec![0.5; 3 * 2 * 16 * 16]);
     let mut req = tonic::Request::new(pb::EncodeRequest {
         frames: Some(pb::Frames {
             source: Some(pb::frames::Source::Tensor(frames)),

@@ -4,7 +4,8 @@
 mod common;
 
 use cknet::serve::pb;
-use cknet::serve::{convert, ServeOptions};
+use cknet::serve::ServeOptions;
+use cknet::wire;
 use prost::Message;
 use std::time::{Duration, Instant};
 
@@ -38,12 +39,12 @@ async fn stalled_stream(addr: std::net::SocketAddr) -> Stalled {
     let (response, mut send) = client.send_request(request, false).unwrap();
     let horizon = 400;
     let msg = pb::PredictRequest {
-        start: Some(pb::predict_request::Start::Latent(convert::tensor(
+        start: Some(pb::predict_request::Start::Latent(wire::tensor(
             &[4],
             &[0.1; 4],
         ))),
         horizon,
-        controls: Some(convert::tensor(
+        controls: Some(wire::tensor(
             &[1, horizon as usize, 1],
             &vec![0.0; horizon as usize],
         )),
@@ -74,7 +75,7 @@ async fn zero_window_readers_do_not_stall_the_compute_threads() {
     let mut worst = Duration::ZERO;
     for _ in 0..20 {
         let started = Instant::now();
-        let frames = convert::tensor(&[1, 2, 16, 16], &vec![0.5; 2 * 16 * 16]);
+        let frames = wire::tensor(&[1, 2, 16, 16], &vec![0.5; 2 * 16 * 16]);
         tokio::time::timeout(
             Duration::from_secs(2),
             client.encode(pb::EncodeRequest {

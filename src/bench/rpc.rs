@@ -3,9 +3,10 @@
 use crate::checkpoint::Checkpoint;
 use crate::infer::Inference;
 use crate::model::conv::Precision;
-use crate::serve::pb::{self, cknet_client::CknetClient};
 use crate::serve::repository::Repository;
-use crate::serve::{convert, serve, Limits, ServeOptions};
+use crate::serve::{serve, Limits, ServeOptions};
+use crate::wire;
+use crate::wire::pb::{self, cknet_client::CknetClient};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -79,12 +80,12 @@ fn predict_request(
         .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
         .collect();
     pb::PredictRequest {
-        start: Some(pb::predict_request::Start::Latent(convert::tensor(
+        start: Some(pb::predict_request::Start::Latent(wire::tensor(
             &[l],
             &vec![0.05; l],
         ))),
         horizon: horizon as u32,
-        controls: (n > 0).then(|| convert::tensor(&[candidates, horizon, n], &controls)),
+        controls: (n > 0).then(|| wire::tensor(&[candidates, horizon, n], &controls)),
         frame_selection: if frames {
             pb::FrameSelection::Every as i32
         } else {
@@ -109,7 +110,7 @@ fn encode_request(model: &Inference, u8_pixels: bool) -> pb::EncodeRequest {
             values: vec![],
         }
     } else {
-        convert::tensor(&shape, &vec![0.5f32; model.state_len()])
+        wire::tensor(&shape, &vec![0.5f32; model.state_len()])
     };
     pb::EncodeRequest {
         frames: Some(pb::Frames {
@@ -490,7 +491,7 @@ async fn encode_here(model: &Inference, state: &[f32]) -> Result<()> {
 /// The values the bench's Encode `request` sends (its f32 values, or its u8 pixels scaled to [0, 1]).
 fn encoded_state(request: &pb::EncodeRequest) -> Result<Vec<f32>> {
     match request.frames.as_ref().and_then(|f| f.source.as_ref()) {
-        Some(pb::frames::Source::Tensor(t)) => Ok(convert::dense(t, "frames.tensor")?.values),
+        Some(pb::frames::Source::Tensor(t)) => Ok(wire::dense(t, "frames.tensor")?.values),
         _ => anyhow::bail!("the bench's Encode sends a tensor"),
     }
 }
@@ -574,9 +575,9 @@ async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f
     let Some(pb::predict_request::Start::Latent(z0)) = &request.start else {
         anyhow::bail!("the bench's frame case starts from a latent");
     };
-    let z0 = convert::dense(z0, "latent")?.values;
+    let z0 = wire::dense(z0, "latent")?.values;
     let controls = match &request.controls {
-        Some(u) => convert::dense(u, "controls")?.values,
+        Some(u) => wire::dense(u, "controls")?.values,
         None => Vec::new(),
     };
     let horizon = request.horizon as usize;

@@ -164,7 +164,7 @@ fn check_options(opts: &ImportOptions) -> Result<()> {
         }
     }
     if opts.out.exists() && !opts.overwrite {
-        let empty = std::fs::read_dir(&opts.out).map_or(false, |mut d| d.next().is_none());
+        let empty = std::fs::read_dir(&opts.out).is_ok_and(|mut d| d.next().is_none());
         if !empty {
             return Err(Error::Options(format!(
                 "{} exists and is not empty; pass --overwrite to replace it",
@@ -487,7 +487,7 @@ fn check_bounds(
         .ne(declared.iter().copied())
     {
         return Err(input(
-            &path,
+            path,
             format!(
                 "columns {} are not meta.json's controls {}",
                 names.join(","),
@@ -866,7 +866,7 @@ fn publish(staging: &Path, out: &Path, overwrite: bool) -> Result<()> {
     ));
     let had_old = out.exists();
     if had_old {
-        if !overwrite && std::fs::read_dir(out).map_or(false, |mut d| d.next().is_some()) {
+        if !overwrite && std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some()) {
             return Err(Error::Options(format!(
                 "{} appeared during the import; pass --overwrite to replace it",
                 out.display()

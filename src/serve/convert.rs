@@ -3,145 +3,10 @@
 use super::engine::Lane;
 use super::error::{Result, ServeError};
 use super::images::{self, DecodeLimits, MAX_IMAGE_SIDE};
-use super::pb;
 use super::Limits;
 use crate::env::Preprocess;
+use crate::wire::{dense, pb, tensor_owned};
 use bytes::Bytes;
-
-/// Largest tensor accepted, in elements (a 4 GiB message of u8 data).
-const MAX_TENSOR_ELEMENTS: usize = 1 << 32;
-
-/// A validated f32 tensor.
-#[derive(Debug, Clone)]
-pub struct Dense {
-    pub shape: Vec<usize>,
-    pub values: Vec<f32>,
-}
-
-/// Reads a wire tensor as f32 (u8 data scaled to [0, 1]); checks shape, length and finiteness.
-pub fn dense(t: &pb::Tensor, field: &str) -> Result<Dense> {
-    let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
-    if shape.contains(&0) {
-        return Err(ServeError::invalid(
-            format!("{field}.shape"),
-            format!("{shape:?} has a zero dimension"),
-        ));
-    }
-    let count = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
-    // No message can carry more elements than bytes; the cap also keeps `count * 4` from overflowing.
-    let Some(count) = count.filter(|&c| !shape.is_empty() && c <= MAX_TENSOR_ELEMENTS) else {
-        return Err(ServeError::invalid(
-            format!("{field}.shape"),
-            format!("{shape:?} is empty or too large"),
-        ));
-    };
-    let dtype = pb::Dtype::try_from(t.dtype).map_err(|_| {
-        ServeError::invalid(
-            format!("{field}.dtype"),
-            format!("unknown value {}", t.dtype),
-        )
-    })?;
-    let values: Vec<f32> = if !t.data.is_empty() {
-        let (width, name) = match dtype {
-            pb::Dtype::U8 => (1, "u8"),
-            pb::Dtype::F16 => (2, "f16"),
-            pb::Dtype::Unspecified | pb::Dtype::F32 => (4, "f32"),
-        };
-        if t.data.len() != count * width {
-            return Err(ServeError::invalid(
-                format!("{field}.data"),
-                format!(
-                    "{} bytes, shape {shape:?} of {name} needs {}",
-                    t.data.len(),
-                    count * width
-                ),
-            ));
-        }
-        match dtype {
-            pb::Dtype::U8 => t.data.iter().map(|&b| b as f32 / 255.0).collect(),
-            pb::Dtype::F16 => t
-                .data
-                .chunks_exact(2)
-                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            pb::Dtype::Unspecified | pb::Dtype::F32 => t
-                .data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
-                .collect(),
-        }
-    } else {
-        if matches!(dtype, pb::Dtype::U8 | pb::Dtype::F16) {
-            return Err(ServeError::invalid(
-                format!("{field}.values"),
-                "u8 and f16 tensors go in `data`",
-            ));
-        }
-        if t.values.len() != count {
-            return Err(ServeError::invalid(
-                format!("{field}.values"),
-                format!("{} values, shape {shape:?} needs {count}", t.values.len()),
-            ));
-        }
-        t.values.clone()
-    };
-    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(ServeError::invalid(
-            field,
-            format!("element {i} is {}", values[i]),
-        ));
-    }
-    Ok(Dense { shape, values })
-}
-
-/// An f32 wire tensor (packed `data`).
-pub fn tensor(shape: &[usize], values: &[f32]) -> pb::Tensor {
-    tensor_owned(shape, values.to_vec())
-}
-
-/// An f32 wire tensor whose bytes are the vector's own buffer: a large reply is not copied once
-/// more than it must be.
-pub fn tensor_owned(shape: &[usize], values: Vec<f32>) -> pb::Tensor {
-    pb::Tensor {
-        shape: shape.iter().map(|&d| d as u32).collect(),
-        dtype: pb::Dtype::F32 as i32,
-        data: le_bytes(values),
-        values: vec![],
-    }
-}
-
-/// A wire tensor of `dtype` (F32 or F16; validated by the caller).
-pub fn tensor_as(dtype: pb::Dtype, shape: &[usize], values: Vec<f32>) -> pb::Tensor {
-    if dtype != pb::Dtype::F16 {
-        return tensor_owned(shape, values);
-    }
-    use half::slice::HalfFloatSliceExt;
-    use half::vec::HalfFloatVecExt;
-    // The slice conversion uses the CPU's F16C instructions where it has them.
-    let mut halves = vec![half::f16::ZERO; values.len()];
-    halves.convert_from_f32_slice(&values);
-    pb::Tensor {
-        shape: shape.iter().map(|&d| d as u32).collect(),
-        dtype: pb::Dtype::F16 as i32,
-        data: le_bytes::<u16>(halves.reinterpret_into()),
-        values: vec![],
-    }
-}
-
-/// The little-endian bytes of plain numbers: the vector's own buffer, lent without a copy.
-fn le_bytes<T: bytemuck::Pod + Send + Sync>(values: Vec<T>) -> Bytes {
-    struct Le<T>(Vec<T>);
-    impl<T: bytemuck::Pod> AsRef<[u8]> for Le<T> {
-        fn as_ref(&self) -> &[u8] {
-            bytemuck::cast_slice(&self.0)
-        }
-    }
-    Bytes::from_owner(Le(values))
-}
-
-// Wire tensors are little-endian and `le_bytes` lends memory as it is.
-#[cfg(not(target_endian = "little"))]
-compile_error!("cknet's wire format is little-endian; big-endian targets are not supported");
 
 /// The model's input geometry.
 #[derive(Debug, Clone, Copy)]
@@ -801,7 +666,7 @@ pub fn plan_task(
         if !goal_msg.cost.is_empty() && (!goal_msg.target.is_empty() || !goal_msg.linear.is_empty())
         {
             return Err(ServeError::invalid(
-                "goal",
+                "goal.cost",
                 "set either `target` (with `linear`) or `cost`, not both",
             ));
         }
@@ -925,12 +790,6 @@ pub fn control_frame(obs: &pb::Observation, model: &ModelShape) -> Result<States
     states(frame, "frame", one, model.preprocess.as_ref(), 1)
 }
 
-/// An f32 wire tensor from f64 values.
-pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
-    let narrow: Vec<f32> = values.iter().map(|&v| v as f32).collect();
-    tensor(shape, &narrow)
-}
-
 /// Bytes a unary Predict reply takes: the latents in their dtype and the frames as u8 (or PNG, counted
 /// as raw u8: an upper bound for 8-bit gray) or f32.
 pub fn predict_reply_bytes(rollout: &Rollout, model: &ModelShape) -> usize {
@@ -1052,76 +911,4 @@ pub fn decoded_frames(
 pub fn enum_field<E: TryFrom<i32>>(value: i32, field: &str) -> Result<E> {
     E::try_from(value)
         .map_err(|_| ServeError::invalid(field, format!("unknown enum value {value}")))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn f16_tensors_round_trip_and_their_length_is_checked() {
-        let t = tensor_as(pb::Dtype::F16, &[3], vec![0.5, -1.25, 1e-3]);
-        assert_eq!(t.data.len(), 6);
-        let back = dense(&t, "x").unwrap().values;
-        assert_eq!(back[..2], [0.5, -1.25]);
-        assert!((back[2] - 1e-3).abs() < 1e-6);
-        let short = pb::Tensor {
-            data: t.data.slice(..5),
-            ..t
-        };
-        assert!(dense(&short, "x")
-            .unwrap_err()
-            .to_string()
-            .starts_with("x.data"));
-    }
-
-    #[test]
-    fn rejects_mismatched_lengths_nan_and_unknown_dtype() {
-        let t = pb::Tensor {
-            shape: vec![2, 2],
-            values: vec![1.0, 2.0, 3.0],
-            ..Default::default()
-        };
-        assert!(dense(&t, "x")
-            .unwrap_err()
-            .to_string()
-            .starts_with("x.values"));
-        let t = pb::Tensor {
-            shape: vec![2],
-            values: vec![1.0, f32::NAN],
-            ..Default::default()
-        };
-        assert!(dense(&t, "x")
-            .unwrap_err()
-            .to_string()
-            .contains("element 1"));
-        let t = pb::Tensor {
-            shape: vec![1],
-            dtype: 9,
-            values: vec![1.0],
-            ..Default::default()
-        };
-        assert!(dense(&t, "x")
-            .unwrap_err()
-            .to_string()
-            .starts_with("x.dtype"));
-        let t = pb::Tensor {
-            shape: vec![u32::MAX, u32::MAX, u32::MAX],
-            ..Default::default()
-        };
-        assert!(dense(&t, "x").is_err());
-    }
-
-    #[test]
-    fn packed_and_u8_tensors_decode() {
-        let t = tensor(&[3], &[0.5, -1.0, 2.0]);
-        assert_eq!(dense(&t, "x").unwrap().values, vec![0.5, -1.0, 2.0]);
-        let t = pb::Tensor {
-            shape: vec![2],
-            dtype: pb::Dtype::U8 as i32,
-            data: Bytes::from_static(&[0, 255]),
-            values: vec![],
-        };
-        assert_eq!(dense(&t, "x").unwrap().values, vec![0.0, 1.0]);
-    }
 }

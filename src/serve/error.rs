@@ -80,6 +80,12 @@ impl ServeError {
     }
 }
 
+impl From<crate::wire::FieldError> for ServeError {
+    fn from(e: crate::wire::FieldError) -> Self {
+        ServeError::invalid(e.field, e.reason)
+    }
+}
+
 impl From<crate::infer::Error> for ServeError {
     fn from(e: crate::infer::Error) -> Self {
         match e {

@@ -17,9 +17,11 @@ pub mod images;
 pub mod incoming;
 pub mod metrics;
 pub mod oip;
-pub mod pb;
 pub mod repository;
 pub mod service;
+
+/// The wire messages, shared with the client ([`crate::wire::pb`]).
+pub use crate::wire::pb;
 
 use repository::{Repository, Served};
 use std::future::Future;

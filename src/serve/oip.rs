@@ -6,9 +6,9 @@
 
 use super::call::Call;
 use super::error::{Result, ServeError};
-use super::pb::{self, oip};
 use super::repository::Served;
 use super::service::CknetService;
+use crate::wire::pb::{self, oip};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use tonic::{Request, Response, Status};

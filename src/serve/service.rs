@@ -11,19 +11,21 @@ use super::engine::{CancelToken, Pool};
 use super::error::{Result, ServeError};
 use super::images::DecodeLimits;
 use super::metrics::Metrics;
-use super::pb;
 use super::repository::{Repository, Served};
 use super::Limits;
 use crate::control::episode::PlaneStack;
 use crate::control::{Planner, RegulatorCache};
 use crate::infer::Inference;
+use crate::wire;
+use crate::wire::pb;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-/// Candidate-steps of a latent-only Predict answered on the async runtime (64 × 120 takes ~0.25 ms).
+/// Candidate-steps of a latent-only Predict answered on the async runtime (64 candidates × 128 steps;
+/// 64 × 120 takes about 0.25 ms).
 const INLINE_ROLLOUT_STEPS: usize = 64 * 128;
 /// How long a PredictStream chunk may wait for the client to read it before the stream is ended.
 const STREAM_SEND_TIMEOUT: Duration = Duration::from_secs(10);
@@ -103,8 +105,8 @@ impl CknetService {
             readout: served.model.readout.as_ref().map(|r| pb::Readout {
                 names: r.names.clone(),
                 r2: r.r2.clone(),
-                c: Some(convert::tensor_f64(&[r.outputs(), r.latent], &r.c)),
-                d: Some(convert::tensor_f64(&[r.outputs()], &r.d)),
+                c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &r.c)),
+                d: Some(wire::tensor_f64(&[r.outputs()], &r.d)),
                 formulas: r.formulas.clone(),
             }),
             model: served.name.clone(),
@@ -269,8 +271,8 @@ fn encode_job(
     convert::finite_result(&enc.mean, "frames")?;
     Ok(pb::EncodeResponse {
         readout: readouts(model, &enc.mean, &[n]),
-        latent: Some(convert::tensor_owned(&[n, l], enc.mean)),
-        log_variance: enc.log_variance.map(|v| convert::tensor_owned(&[n, l], v)),
+        latent: Some(wire::tensor_owned(&[n, l], enc.mean)),
+        log_variance: enc.log_variance.map(|v| wire::tensor_owned(&[n, l], v)),
     })
 }
 
@@ -366,7 +368,7 @@ fn condensed_reply(
         pb::LatentSelection::Last => {
             let last = condensed.last(&rollout.controls, k);
             convert::finite_trajectories(&last, k, l, "latent")?;
-            Some(convert::tensor_as(rollout.latent_dtype, &[k, 1, l], last))
+            Some(wire::tensor_as(rollout.latent_dtype, &[k, 1, l], last))
         }
         _ => None,
     };
@@ -374,7 +376,7 @@ fn condensed_reply(
         Some(y) => {
             convert::finite_result(&y, "readouts")?;
             let m = y.len() / (k * (h + 1));
-            Some(convert::tensor_owned(&[k, h + 1, m], y))
+            Some(wire::tensor_owned(&[k, h + 1, m], y))
         }
         None => None,
     };
@@ -402,7 +404,7 @@ fn selected_latents(
             (rollout.horizon + 1, trajectories)
         }
     };
-    Some(convert::tensor_as(
+    Some(wire::tensor_as(
         rollout.latent_dtype,
         &[k, steps, l],
         values,
@@ -418,8 +420,8 @@ fn plan_tensors(
     let (h, n) = (planner.task().horizon, model.controls());
     let m = model.readout.as_ref().map_or(0, |r| r.outputs());
     (
-        convert::tensor(&[h, n], &plan.controls),
-        convert::tensor_f64(&[h + 1, m], &plan.readouts),
+        wire::tensor(&[h, n], &plan.controls),
+        wire::tensor_f64(&[h + 1, m], &plan.readouts),
     )
 }
 
@@ -428,7 +430,7 @@ fn readouts(model: &Inference, latents: &[f32], lead: &[usize]) -> Option<pb::Te
     let r = model.readout.as_ref()?;
     let mut shape = lead.to_vec();
     shape.push(r.outputs());
-    Some(convert::tensor_f64(&shape, &r.apply_rows(latents)))
+    Some(wire::tensor_f64(&shape, &r.apply_rows(latents)))
 }
 
 /// The pool job of a Plan: start latent, then the planner.
@@ -452,11 +454,11 @@ fn plan_job(
         controls: Some(controls),
         readouts: Some(readouts),
         cost: plan.cost,
-        latent: Some(convert::tensor(&[l], &z0)),
+        latent: Some(wire::tensor(&[l], &z0)),
         // nalgebra is column-major: the transpose's storage is K row-major.
-        gain: reg.map(|r| convert::tensor_f64(&[n, l], r.k.transpose().as_slice())),
-        z_star: reg.map(|r| convert::tensor_f64(&[l], r.z_star.as_slice())),
-        u_star: reg.map(|r| convert::tensor_f64(&[n], r.u_star.as_slice())),
+        gain: reg.map(|r| wire::tensor_f64(&[n, l], r.k.transpose().as_slice())),
+        z_star: reg.map(|r| wire::tensor_f64(&[l], r.z_star.as_slice())),
+        u_star: reg.map(|r| wire::tensor_f64(&[n], r.u_star.as_slice())),
     })
 }
 
@@ -730,8 +732,8 @@ impl pb::cknet_server::Cknet for CknetService {
         let model = &served.model;
         let (l, n) = (model.latent(), model.controls());
         let reply = pb::GetSystemMatricesResponse {
-            a: Some(convert::tensor(&[l, l], model.system.a())),
-            b: Some(convert::tensor(&[l, n], model.system.b())),
+            a: Some(wire::tensor(&[l, l], model.system.a())),
+            b: Some(wire::tensor(&[l, n], model.system.b())),
             dt: model.config.model.dt,
         };
         call.finish(Ok(reply))
@@ -827,11 +829,7 @@ async fn stream_chunks(
         };
         let message = pb::PredictChunk {
             first_step: first as u32,
-            latents: Some(convert::tensor_as(
-                rollout.latent_dtype,
-                &[k, len, l],
-                chunk,
-            )),
+            latents: Some(wire::tensor_as(rollout.latent_dtype, &[k, len, l], chunk)),
             frame_steps: steps.iter().map(|&s| s as u32).collect(),
             frames,
         };
@@ -903,7 +901,7 @@ impl SessionState {
         *used += 1;
         let action = pb::Action {
             step: self.step,
-            control: Some(convert::tensor(&[n], &controls[i * n..(i + 1) * n])),
+            control: Some(wire::tensor(&[n], &controls[i * n..(i + 1) * n])),
             readouts: None,
             cost: f64::NAN,
             stale: true,
@@ -1040,7 +1038,7 @@ fn control_step(
     let (_, readouts) = plan_tensors(model, &session.planner, &plan);
     let action = pb::Action {
         step: session.step,
-        control: Some(convert::tensor(&[n], &plan.controls[..n])),
+        control: Some(wire::tensor(&[n], &plan.controls[..n])),
         readouts: Some(readouts),
         cost: plan.cost,
         stale: false,

@@ -630,7 +630,10 @@ fn effective_config(
             config.model.system = Some(train_data.meta.system.clone());
             config.model.dt = train_data.meta.dt;
             config.model.preprocess = Some(train_data.meta.preprocess);
-            config.model.controls = train_data.meta.control_dim;
+            // The data decide how many controls there are; 0 asks for an unforced model.
+            if config.model.controls != 0 {
+                config.model.controls = train_data.meta.control_dim;
+            }
             config
         }
     };

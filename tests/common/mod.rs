@@ -228,7 +228,7 @@ pub fn control_frame(k: usize) -> cknet::serve::pb::Observation {
     pb::Observation {
         setup: None,
         frame: Some(pb::Frames {
-            source: Some(pb::frames::Source::Tensor(cknet::serve::convert::tensor(
+            source: Some(pb::frames::Source::Tensor(cknet::wire::tensor(
                 &[1, 16, 16],
                 &plane,
             ))),
