@@ -246,8 +246,7 @@ def record_gym(env_id, episodes, out, seed=0, max_steps=None, hold_share=0.3, ho
     low, high = space.low.reshape(-1), space.high.reshape(-1)
     names = CONTROL_NAMES.get(env_id) or ([f"u{i}" for i in range(len(low))] if len(low) > 1 else ["u"])
     controls = [(n, float(lo), float(hi)) for n, lo, hi in zip(names, low, high)]
-    rng = np.random.default_rng(seed)
-    explorer = ExploringController(low, high, rng, hold_share, hold_steps)
+    explorer = ExploringController(low, high, np.random.default_rng(seed), hold_share, hold_steps)
     rec = Recorder(out, name or env_id.split("-")[0].lower(), dt, controls, state_names,
                    controller=f"exploring: Ornstein-Uhlenbeck noise, {hold_share:.0%} of steps held at a bound "
                               f"for {hold_steps[0]}-{hold_steps[1]} steps (cknet.record)")
@@ -255,6 +254,9 @@ def record_gym(env_id, episodes, out, seed=0, max_steps=None, hold_share=0.3, ho
     first = rec.episodes
     for k in range(first, episodes):
         obs, _ = env.reset(seed=seed + k)
+        # Each episode's noise has its own seed, so a resumed recording writes what an
+        # uninterrupted one would.
+        explorer.rng = np.random.default_rng([seed, k])
         explorer.reset()
         rec.begin()
         steps = max_steps or env.spec.max_episode_steps or 200

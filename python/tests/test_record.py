@@ -52,13 +52,18 @@ def test_pendulum_episodes_are_written_in_the_import_layout(tmp_path):
                               read_csv(out / episodes[1] / "states.csv")[1])
 
 
-def test_recording_resumes_after_the_episodes_already_written(tmp_path):
-    out = tmp_path / "rec"
-    record_gym("Pendulum-v1", 1, out, max_steps=3, progress=False)
-    first = (out / "episode-00000" / "controls.csv").read_text()
-    record_gym("Pendulum-v1", 2, out, max_steps=3, progress=False)
-    assert (out / "episode-00000" / "controls.csv").read_text() == first
-    assert sorted(p for p in os.listdir(out) if p.startswith("episode-")) == ["episode-00000", "episode-00001"]
+def test_a_resumed_recording_writes_what_an_uninterrupted_one_does(tmp_path):
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    record_gym("Pendulum-v1", 3, whole, max_steps=6, progress=False)
+    record_gym("Pendulum-v1", 1, resumed, max_steps=6, progress=False)
+    first = (resumed / "episode-00000" / "controls.csv").read_text()
+    record_gym("Pendulum-v1", 3, resumed, max_steps=6, progress=False)
+    assert (resumed / "episode-00000" / "controls.csv").read_text() == first
+    episodes = sorted(p for p in os.listdir(resumed) if p.startswith("episode-"))
+    assert episodes == ["episode-00000", "episode-00001", "episode-00002"]
+    for ep in episodes:
+        for name in ("controls.csv", "states.csv", "000003.png"):
+            assert (resumed / ep / name).read_bytes() == (whole / ep / name).read_bytes(), (ep, name)
 
 
 def test_bad_steps_are_refused_and_leave_no_episode(tmp_path):
