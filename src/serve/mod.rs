@@ -18,6 +18,7 @@ pub mod incoming;
 pub mod metrics;
 pub mod oip;
 pub mod repository;
+pub mod rpc;
 pub mod service;
 
 /// The wire messages, shared with the client ([`crate::wire::pb`]).

@@ -1,0 +1,217 @@
+//! Control: a stream of frames in, a control per frame out, the task set once by the first message.
+//! The session's frame stack, warm plan and step live here, in this daemon's memory.
+
+use super::plan::plan_tensors;
+use super::STREAM_SEND_TIMEOUT;
+use crate::control::episode::PlaneStack;
+use crate::control::Planner;
+use crate::infer::Inference;
+use crate::serve::convert;
+use crate::serve::engine::{CancelToken, Pool};
+use crate::serve::error::{Result, ServeError};
+use crate::serve::images::DecodeLimits;
+use crate::serve::metrics::Metrics;
+use crate::serve::repository::Repository;
+use crate::serve::Limits;
+use crate::wire::{self, pb};
+use std::sync::Arc;
+use tonic::Status;
+
+/// What a Control session needs from the service; its model is the one its setup names, for the
+/// whole session.
+pub struct ControlSession {
+    pub models: Arc<Repository>,
+    pub pool: Arc<Pool>,
+    pub decode: Arc<DecodeLimits>,
+    pub limits: Limits,
+    pub metrics: Arc<Metrics>,
+}
+
+/// The state a Control session carries from frame to frame, shared with the one pool job at a time
+/// that works on it, so that a job the pool sheds loses nothing.
+struct SessionState {
+    planner: Planner,
+    planes: PlaneStack,
+    /// Frames answered so far.
+    step: u64,
+    /// Frames received and not yet in the stack (a shed job leaves its frame here); only the newest
+    /// `c` can matter.
+    backlog: std::collections::VecDeque<convert::States>,
+    /// The last plan's controls `[h, n]` and how many of its steps were answered since: what a shed
+    /// frame is answered with.
+    last_plan: Option<(Vec<f32>, usize)>,
+}
+
+impl SessionState {
+    fn new(planner: Planner, depth: usize) -> Self {
+        Self {
+            planner,
+            planes: PlaneStack::new(depth),
+            step: 0,
+            backlog: Default::default(),
+            last_plan: None,
+        }
+    }
+
+    fn receive(&mut self, frame: convert::States) {
+        if self.backlog.len() == self.planes.depth() {
+            self.backlog.pop_front();
+        }
+        self.backlog.push_back(frame);
+    }
+
+    /// The answer to a frame the pool had no room for: the previous plan's next control, or `None`
+    /// before any plan.
+    fn stale_action(&mut self, n: usize) -> Option<pb::Action> {
+        let (controls, used) = self.last_plan.as_mut()?;
+        let steps = controls.len() / n;
+        let i = (*used).min(steps - 1);
+        *used += 1;
+        let action = pb::Action {
+            step: self.step,
+            control: Some(wire::tensor(&[n], &controls[i * n..(i + 1) * n])),
+            readouts: None,
+            cost: f64::NAN,
+            stale: true,
+        };
+        self.step += 1;
+        Some(action)
+    }
+}
+
+impl ControlSession {
+    /// The next message, `None` when the client closed its side; a quiet client is an error.
+    async fn next(
+        &self,
+        inbound: &mut tonic::Streaming<pb::Observation>,
+    ) -> Result<Option<pb::Observation>> {
+        match tokio::time::timeout(self.limits.control_idle, inbound.message()).await {
+            Err(_) => Err(ServeError::DeadlineExceeded(format!(
+                "{:.1} s without a message; the Control session is closed",
+                self.limits.control_idle.as_secs_f64()
+            ))),
+            Ok(Err(status)) => Err(ServeError::invalid("observation", status.message())),
+            Ok(Ok(message)) => Ok(message),
+        }
+    }
+
+    /// Runs the session until the client closes it; returns the frames answered.
+    pub async fn run(
+        &self,
+        mut inbound: tonic::Streaming<pb::Observation>,
+        tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::Action, Status>>,
+    ) -> Result<u64> {
+        let Some(first) = self.next(&mut inbound).await? else {
+            return Ok(0);
+        };
+        let setup = first
+            .setup
+            .as_ref()
+            .ok_or_else(|| ServeError::invalid("setup", "the first message sets the task"))?;
+        let served = self.models.get(&setup.model)?;
+        if served.model.readout.is_none() {
+            return Err(crate::control::Error::NoReadout.into());
+        }
+        let (task, method, warm) = convert::plan_task(setup, &served.model, &self.limits)?;
+        let (model, regulators) = (served.model.clone(), served.regulators.clone());
+        let depth = served.shape.input.stack;
+        // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.
+        let state = self
+            .pool
+            .run(None, move |_| {
+                let mut planner = Planner::with_cache(model, task, method, Some(&regulators))?;
+                if let Some(w) = warm {
+                    planner.warm_start(&w)?;
+                }
+                Ok(SessionState::new(planner, depth))
+            })
+            .await?;
+        let state = Arc::new(std::sync::Mutex::new(state));
+        let mut pending = first.frame.is_some().then_some(first);
+        loop {
+            let obs = match pending.take() {
+                Some(obs) => obs,
+                None => match self.next(&mut inbound).await? {
+                    Some(obs) => obs,
+                    None => return Ok(lock_session(&state)?.step),
+                },
+            };
+            let frame = convert::control_frame(&obs, &served.shape)?;
+            let lane = frame.lane();
+            lock_session(&state)?.receive(frame);
+            let (model, decode, shared) =
+                (served.model.clone(), self.decode.clone(), state.clone());
+            let action = match self
+                .pool
+                .run_in(lane, None, move |token| {
+                    control_step(&model, &decode, &mut *lock_session(&shared)?, token)
+                })
+                .await
+            {
+                Ok(action) => action,
+                Err(busy @ ServeError::ResourceExhausted { .. }) => {
+                    let action = lock_session(&state)?
+                        .stale_action(served.model.controls())
+                        .ok_or(busy)?;
+                    self.metrics.shed_frame("Control");
+                    action
+                }
+                Err(e) => return Err(e),
+            };
+            match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(action))).await {
+                Ok(Ok(())) => {}
+                Ok(Err(_)) => return Err(ServeError::Cancelled),
+                Err(_) => {
+                    return Err(ServeError::DeadlineExceeded(format!(
+                        "{} s waiting for the client to read its actions",
+                        STREAM_SEND_TIMEOUT.as_secs()
+                    )))
+                }
+            }
+        }
+    }
+}
+
+/// The session's state; no job holds the lock when the runtime takes it (at most one runs per
+/// session, and it is awaited).
+fn lock_session(
+    state: &std::sync::Mutex<SessionState>,
+) -> Result<std::sync::MutexGuard<'_, SessionState>> {
+    state
+        .lock()
+        .map_err(|_| ServeError::Internal("a Control step panicked".into()))
+}
+
+/// One frame of a Control session: preprocess the frames received since the last step into the
+/// stack, encode, plan.
+fn control_step(
+    model: &Inference,
+    decode: &DecodeLimits,
+    session: &mut SessionState,
+    token: &CancelToken,
+) -> Result<pb::Action> {
+    let mut state = None;
+    // A frame leaves the backlog once it is in the stack: one whose decode is refused for lack of
+    // budget (answered stale) is tried again with the next frame.
+    while let Some(frame) = session.backlog.front() {
+        let plane = frame.clone().resolve(decode, &|| token.stopped())?;
+        session.backlog.pop_front();
+        state = Some(session.planes.push(plane));
+    }
+    let state =
+        state.ok_or_else(|| ServeError::Internal("a Control step without a frame".into()))?;
+    let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
+    let plan = session.planner.plan(&z)?;
+    let n = model.controls();
+    let (_, readouts) = plan_tensors(model, &session.planner, &plan);
+    let action = pb::Action {
+        step: session.step,
+        control: Some(wire::tensor(&[n], &plan.controls[..n])),
+        readouts: Some(readouts),
+        cost: plan.cost,
+        stale: false,
+    };
+    session.last_plan = Some((plan.controls, 1));
+    session.step += 1;
+    Ok(action)
+}
