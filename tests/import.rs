@@ -125,23 +125,8 @@ fn an_imported_system_trains_serves_and_plans() {
     let frame = train.frame(0, 0);
     assert!(frame.iter().any(|&p| p < 60) && frame.iter().any(|&p| p > 200));
 
-    // A tiny model with two controls trains on it; its checkpoint describes the system.
-    let run = tempfile::tempdir().unwrap();
-    let mut config = cknet::config::Preset::Tiny.config();
-    config.model.controls = 2;
-    config.train.steps = 4;
-    cknet::train::train(cknet::train::TrainOptions {
-        config,
-        data: data.clone(),
-        out: run.path().to_path_buf(),
-        resume: false,
-        schedule: Default::default(),
-        progress: false,
-        stop: Default::default(),
-        max_steps_this_run: None,
-        init_from: None,
-    })
-    .unwrap();
+    // A tiny model trains on it (its two controls from the data); its checkpoint describes the system.
+    let run = common::tiny_run(&data, 4);
     let ckpt_path = run.path().join("checkpoint.safetensors");
     let bin = env!("CARGO_BIN_EXE_cknet");
     let run_cli = |args: &[&str]| {
