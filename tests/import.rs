@@ -423,3 +423,39 @@ fn numpy_controls_and_an_unreadable_frame_found_late_leave_nothing() {
         .to_string();
     assert!(err.contains("--overwrite"), "{err}");
 }
+
+#[test]
+fn the_command_line_takes_the_split_as_two_comma_separated_shares() {
+    let rec = tempfile::tempdir().unwrap();
+    write_recording(rec.path());
+    let out = tempfile::tempdir().unwrap();
+    let run = |split: &str, name: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+            .args([
+                "import", "--quiet", "--size", "16x16", "--split", split, "--from",
+            ])
+            .arg(rec.path())
+            .arg("--out")
+            .arg(out.path().join(name))
+            .output()
+            .unwrap()
+    };
+    let done = run("0.34,0.17", "ok");
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&done.stdout);
+    assert!(
+        stdout.contains("6 episodes (test 2, val 1, train 3)"),
+        "{stdout}"
+    );
+    let done = run("0.5", "one");
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(
+        !done.status.success() && stderr.contains("--split takes two shares"),
+        "{stderr}"
+    );
+    assert!(!out.path().join("one").exists());
+}

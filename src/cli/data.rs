@@ -80,7 +80,7 @@ pub struct ImportArgs {
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Shares of the episodes held out for test and validation, e.g. 0.1,0.1 (at least one each).
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.1, 0.1])]
+    #[arg(long, value_delimiter = ',', default_values_t = [0.1, 0.1])]
     pub split: Vec<f64>,
     /// Seeds the (deterministic) assignment of episodes to splits.
     #[arg(long, default_value_t = 0)]
@@ -255,6 +255,13 @@ pub fn collect(args: CollectArgs) -> Result<()> {
 }
 
 pub fn import(args: ImportArgs) -> Result<()> {
+    let [_, _] = args.split[..] else {
+        anyhow::bail!(
+            "--split takes two shares, test and validation, e.g. 0.1,0.1; got {:?}",
+            args.split
+        );
+    };
+    let split = &args.split;
     let (height, width) = args.size;
     let preprocess = Preprocess {
         threshold: args.threshold.unwrap_or(1.0),
@@ -271,8 +278,8 @@ pub fn import(args: ImportArgs) -> Result<()> {
         from: args.from.clone(),
         out: args.out.clone(),
         preprocess,
-        test_share: args.split[0],
-        val_share: args.split[1],
+        test_share: split[0],
+        val_share: split[1],
         seed: args.seed,
         dt: args.dt,
         name: args.name.clone(),
