@@ -2,7 +2,6 @@
 //! The session's frame stack, warm plan and step live here, in this daemon's memory.
 
 use super::plan::plan_tensors;
-use super::STREAM_SEND_TIMEOUT;
 use crate::control::episode::PlaneStack;
 use crate::control::Planner;
 use crate::infer::Inference;
@@ -158,16 +157,7 @@ impl ControlSession {
                 }
                 Err(e) => return Err(e),
             };
-            match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(action))).await {
-                Ok(Ok(())) => {}
-                Ok(Err(_)) => return Err(ServeError::Cancelled),
-                Err(_) => {
-                    return Err(ServeError::DeadlineExceeded(format!(
-                        "{} s waiting for the client to read its actions",
-                        STREAM_SEND_TIMEOUT.as_secs()
-                    )))
-                }
-            }
+            super::send_or_end(tx, action, "its actions").await?;
         }
     }
 }

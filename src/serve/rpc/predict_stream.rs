@@ -1,7 +1,6 @@
 //! PredictStream: a rollout sent in chunks of steps, each with its decoded frames.
 
 use super::predict::{decode_steps, start_latent, trajectories};
-use super::STREAM_SEND_TIMEOUT;
 use crate::infer::Inference;
 use crate::serve::budget::CallBytes;
 use crate::serve::convert::{self, PredictCommand, Rollout};
@@ -102,16 +101,7 @@ pub(crate) async fn stream_chunks(
             frame_steps: steps.iter().map(|&s| s as u32).collect(),
             frames,
         };
-        match tokio::time::timeout(STREAM_SEND_TIMEOUT, tx.send(Ok(message))).await {
-            Ok(Ok(())) => {}
-            Ok(Err(_)) => return Err(ServeError::Cancelled),
-            Err(_) => {
-                return Err(ServeError::DeadlineExceeded(format!(
-                    "{} s waiting for the client to read the stream",
-                    STREAM_SEND_TIMEOUT.as_secs()
-                )))
-            }
-        }
+        super::send_or_end(tx, message, "the stream").await?;
         first = last;
         sent += 1;
     }
