@@ -324,7 +324,7 @@ pub struct SessionController {
     )>,
     /// The last planned read-out, which a stale action (the daemon had no capacity) repeats.
     last_readout: Vec<f64>,
-    /// Actions the daemon answered stale this session.
+    /// Actions the daemon answered stale on this stream.
     pub stale_actions: u64,
     pub model: RemoteModel,
 }
