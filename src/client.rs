@@ -192,15 +192,7 @@ impl RemoteController {
             ),
         };
         let (goal, q, r) = match &task.goal {
-            Some(g) => (
-                Some(pb::Goal {
-                    target: g.target.clone(),
-                    cost: String::new(),
-                    linear: g.linear.clone(),
-                }),
-                g.q.clone(),
-                g.r,
-            ),
+            Some(g) => (Some(crate::wire::goal(g)), g.q.clone(), g.r),
             None => (
                 None,
                 task.q.clone().unwrap_or_default(),
@@ -242,12 +234,8 @@ impl RemoteController {
                 readout_formulas: info.readout.map(|r| r.formulas).unwrap_or_default(),
                 planner: info
                     .default_task
-                    .and_then(|t| match pb::PlanMethod::try_from(t.method) {
-                        Ok(pb::PlanMethod::Lqr) => Some(crate::goal::PlannerKind::Lqr),
-                        Ok(pb::PlanMethod::Cem) => Some(crate::goal::PlannerKind::Cem),
-                        Ok(pb::PlanMethod::Mpc) => Some(crate::goal::PlannerKind::Mpc),
-                        _ => None,
-                    }),
+                    .and_then(|t| pb::PlanMethod::try_from(t.method).ok())
+                    .and_then(crate::wire::planner_kind),
             },
         })
     }

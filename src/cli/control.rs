@@ -355,17 +355,14 @@ pub struct ControlArgs {
 }
 
 pub fn control(args: ControlArgs) -> Result<()> {
-    let method = args.planner.map(|kind| match kind {
-        PlannerKind::Lqr => Method::Lqr,
-        PlannerKind::Mpc => Method::Mpc,
-        PlannerKind::Cem => Method::Cem(CemSettings {
-            candidates: args.candidates,
-            iterations: args.iterations,
-            elites: (args.candidates / 10).max(2),
-            seed: args.seed,
-            ..Default::default()
-        }),
-    });
+    let cem = CemSettings {
+        candidates: args.candidates,
+        iterations: args.iterations,
+        elites: (args.candidates / 10).max(2),
+        seed: args.seed,
+        ..Default::default()
+    };
+    let method = args.planner.map(|kind| Method::of(kind, cem));
     // The model's own task, with the overrides given here.
     let request = TaskRequest {
         q: args.q.clone(),
@@ -422,17 +419,7 @@ pub fn control(args: ControlArgs) -> Result<()> {
                         .default_task()
                         .map_or(PlannerKind::Lqr, |t| t.planner())
                 });
-                let method = method.unwrap_or(match kind {
-                    PlannerKind::Lqr => Method::Lqr,
-                    PlannerKind::Mpc => Method::Mpc,
-                    PlannerKind::Cem => Method::Cem(CemSettings {
-                        candidates: args.candidates,
-                        iterations: args.iterations,
-                        elites: (args.candidates / 10).max(2),
-                        seed: args.seed,
-                        ..Default::default()
-                    }),
-                });
+                let method = method.unwrap_or(Method::of(kind, cem));
                 let planner = Planner::new(model.clone(), task, method)?;
                 let names = model
                     .readout

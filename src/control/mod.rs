@@ -44,6 +44,15 @@ impl Error {
     }
 }
 
+impl From<crate::goal::Error> for Error {
+    fn from(e: crate::goal::Error) -> Self {
+        Self::Invalid {
+            field: e.field,
+            reason: e.reason,
+        }
+    }
+}
+
 pub type Result<T> = std::result::Result<T, Error>;
 
 /// What to achieve: a goal on the read-out (see [`crate::goal`]), the control bounds and the
@@ -101,11 +110,23 @@ impl Task {
 pub enum Method {
     /// The infinite-horizon LQR law around the steady state (bounds by clipping).
     Lqr,
-    /// Cross-entropy sampling MPC with the LQR cost-to-go as terminal cost (quadratic tasks).
+    /// Cross-entropy sampling MPC on any goal, with the LQR cost-to-go as terminal cost where the
+    /// goal is quadratic.
     Cem(CemSettings),
     /// Box-constrained linear MPC: the quadratic task over the horizon, LQR cost-to-go as terminal
     /// cost, solved exactly as a QP (quadratic tasks only).
     Mpc,
+}
+
+impl Method {
+    /// The method of a planner kind, CEM with `cem`'s settings.
+    pub fn of(kind: PlannerKind, cem: CemSettings) -> Self {
+        match kind {
+            PlannerKind::Lqr => Self::Lqr,
+            PlannerKind::Cem => Self::Cem(cem),
+            PlannerKind::Mpc => Self::Mpc,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -532,9 +553,7 @@ fn validate(task: &Task, readout: &Readout, controls: usize) -> Result<()> {
             "an unforced model (n = 0) cannot be steered",
         ));
     }
-    task.goal
-        .validate(&readout.names)
-        .map_err(|e| Error::invalid(&e.field, e.reason))?;
+    task.goal.validate(&readout.names)?;
     for (field, v) in [("u_min", &task.u_min), ("u_max", &task.u_max)] {
         if v.len() != 1 && v.len() != controls {
             return Err(Error::invalid(
@@ -562,10 +581,7 @@ fn validate(task: &Task, readout: &Readout, controls: usize) -> Result<()> {
 fn regulator(model: &Inference, readout: &Readout, task: &Task) -> Result<Regulator> {
     let (a, b) = (&model.facts.a, &model.facts.b);
     let c = readout.c_matrix();
-    let (target, q) = task
-        .goal
-        .quadratic()
-        .map_err(|e| Error::invalid(&e.field, e.reason))?;
+    let (target, q) = task.goal.quadratic()?;
     let q = DVector::from_column_slice(&q);
     let (z_star, u_star) = lqr::steady_state(
         a,

@@ -657,10 +657,11 @@ pub fn plan_task(
     crate::control::Method,
     Option<Vec<f32>>,
 )> {
-    use crate::control::{CemSettings, Method, PlannerKind, Task};
+    use crate::control::{CemSettings, Method, Task};
     use crate::goal::Goal;
     let outputs: &[String] = model.readout.as_ref().map_or(&[], |r| &r.names);
-    let goal_msg = req.goal.clone().unwrap_or_default();
+    let no_goal = pb::Goal::default();
+    let goal_msg = req.goal.as_ref().unwrap_or(&no_goal);
     let named_goal = !goal_msg.target.is_empty() || !goal_msg.cost.is_empty();
     let (goal, default_horizon, default_planner) = if named_goal {
         if !goal_msg.cost.is_empty() && (!goal_msg.target.is_empty() || !goal_msg.linear.is_empty())
@@ -678,8 +679,7 @@ pub fn plan_task(
                 r: req.r,
             }
         } else {
-            let mut goal = Goal::named(&goal_msg.cost, outputs)
-                .map_err(|e| ServeError::invalid(&e.field, e.reason))?;
+            let mut goal = Goal::named(&goal_msg.cost, outputs)?;
             if req.r != 0.0 {
                 goal.r = req.r;
             }
@@ -737,23 +737,15 @@ pub fn plan_task(
             ))
         }
     };
-    let cem = Method::Cem(CemSettings {
+    let cem = CemSettings {
         candidates,
         iterations,
         elites: (candidates / 10).max(2),
         seed: req.seed,
         ..Default::default()
-    });
-    let method = match method_field {
-        pb::PlanMethod::Lqr => Method::Lqr,
-        pb::PlanMethod::Cem => cem,
-        pb::PlanMethod::Mpc => Method::Mpc,
-        pb::PlanMethod::Unspecified => match default_planner {
-            PlannerKind::Lqr => Method::Lqr,
-            PlannerKind::Cem => cem,
-            PlannerKind::Mpc => Method::Mpc,
-        },
     };
+    let kind = crate::wire::planner_kind(method_field).unwrap_or(default_planner);
+    let method = Method::of(kind, cem);
     let warm_start = match &req.warm_start {
         None => None,
         Some(t) => {

@@ -80,6 +80,12 @@ impl ServeError {
     }
 }
 
+impl From<crate::goal::Error> for ServeError {
+    fn from(e: crate::goal::Error) -> Self {
+        ServeError::invalid(e.field, e.reason)
+    }
+}
+
 impl From<crate::wire::FieldError> for ServeError {
     fn from(e: crate::wire::FieldError) -> Self {
         ServeError::invalid(e.field, e.reason)

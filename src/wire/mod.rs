@@ -164,6 +164,37 @@ pub fn tensor_f64(shape: &[usize], values: &[f64]) -> pb::Tensor {
     tensor(shape, &narrow)
 }
 
+/// A goal on the wire: its target and linear term (its weights travel beside it, in the request's
+/// `q` and `r`).
+pub fn goal(g: &crate::goal::Goal) -> pb::Goal {
+    pb::Goal {
+        target: g.target.clone(),
+        cost: String::new(),
+        linear: g.linear.clone(),
+    }
+}
+
+/// The wire's name of a planner.
+pub fn plan_method(kind: crate::goal::PlannerKind) -> pb::PlanMethod {
+    use crate::goal::PlannerKind;
+    match kind {
+        PlannerKind::Lqr => pb::PlanMethod::Lqr,
+        PlannerKind::Cem => pb::PlanMethod::Cem,
+        PlannerKind::Mpc => pb::PlanMethod::Mpc,
+    }
+}
+
+/// The planner a wire method names; `None` for `UNSPECIFIED` (the task's own).
+pub fn planner_kind(method: pb::PlanMethod) -> Option<crate::goal::PlannerKind> {
+    use crate::goal::PlannerKind;
+    match method {
+        pb::PlanMethod::Lqr => Some(PlannerKind::Lqr),
+        pb::PlanMethod::Cem => Some(PlannerKind::Cem),
+        pb::PlanMethod::Mpc => Some(PlannerKind::Mpc),
+        pb::PlanMethod::Unspecified => None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -233,5 +264,14 @@ mod tests {
             values: vec![],
         };
         assert_eq!(dense(&t, "x").unwrap().values, vec![0.0, 1.0]);
+    }
+
+    #[test]
+    fn planner_kinds_round_trip_through_the_wire() {
+        use crate::goal::PlannerKind;
+        for kind in [PlannerKind::Lqr, PlannerKind::Cem, PlannerKind::Mpc] {
+            assert_eq!(planner_kind(plan_method(kind)), Some(kind));
+        }
+        assert_eq!(planner_kind(pb::PlanMethod::Unspecified), None);
     }
 }

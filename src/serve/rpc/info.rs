@@ -76,19 +76,11 @@ impl CknetService {
                 states: s.states.clone(),
             }),
             default_task: served.model.default_task().map(|t| pb::DefaultTask {
-                goal: Some(pb::Goal {
-                    target: t.goal.target.clone(),
-                    cost: String::new(),
-                    linear: t.goal.linear.clone(),
-                }),
+                goal: Some(wire::goal(&t.goal)),
                 q: t.goal.q.clone(),
                 r: t.goal.r,
                 horizon: t.horizon as u32,
-                method: match t.planner() {
-                    crate::goal::PlannerKind::Lqr => pb::PlanMethod::Lqr,
-                    crate::goal::PlannerKind::Cem => pb::PlanMethod::Cem,
-                    crate::goal::PlannerKind::Mpc => pb::PlanMethod::Mpc,
-                } as i32,
+                method: wire::plan_method(t.planner()) as i32,
             }),
         }
     }
