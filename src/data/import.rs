@@ -73,7 +73,6 @@ struct RecordingMeta {
 
 /// One episode as the first pass found it.
 struct Episode {
-    dir: PathBuf,
     frames: Vec<PathBuf>,
     /// `(frames − 1) × n`.
     controls: Vec<f32>,
@@ -322,7 +321,6 @@ fn scan(opts: &ImportOptions, meta: &RecordingMeta) -> Result<(SystemSpec, f64, 
             Vec::new()
         };
         episodes.push(Episode {
-            dir,
             frames,
             controls,
             states,
@@ -799,11 +797,11 @@ fn write_split(
         );
         at += len;
     }
-    let payload = serde_json::to_value(meta).expect("meta serialises");
-    header.insert(
-        "__metadata__".into(),
-        serde_json::json!({ FORMAT_NAME: payload.to_string() }),
+    let metadata = crate::tensorfile::metadata(
+        FORMAT_NAME,
+        &serde_json::to_value(meta).expect("meta serialises"),
     );
+    header.insert("__metadata__".into(), serde_json::json!(metadata));
     let mut header = serde_json::to_vec(&header).expect("header serialises");
     header.resize(header.len().next_multiple_of(8), b' ');
 
@@ -829,14 +827,7 @@ fn write_split(
                 bar.inc(1);
                 plane
             })
-            .collect::<Result<_>>()
-            .map_err(|err| match err {
-                Error::Input { path, reason } => Error::Input {
-                    reason: format!("{reason} (episode {})", e.dir.display()),
-                    path,
-                },
-                other => other,
-            })?;
+            .collect::<Result<_>>()?;
         for plane in &planes {
             write(&mut out, plane)?;
         }
