@@ -187,9 +187,7 @@ impl Readout {
     /// The true value of each output on a recorded state with these `columns`; `None` for an
     /// output whose formula needs a column the state does not have.
     pub fn truth(&self, columns: &[String]) -> Vec<Option<super::expr::Expr>> {
-        (0..self.outputs())
-            .map(|i| super::expr::Expr::parse(self.formula(i), columns).ok())
-            .collect()
+        truth_of(&self.names, &self.formulas, columns)
     }
 
     /// Checks the sizes and that every number is finite (a read-out from a file).
@@ -238,6 +236,23 @@ fn dot(c: &[f64], v: &[f32]) -> f64 {
         }
     }
     (parts[0] + parts[1]) + (parts[2] + parts[3]) + tail
+}
+
+/// [`Readout::truth`] of outputs known only by their `names` and `formulas` (a served model's):
+/// each output's formula (its name where it has none) on a state with these `columns`.
+pub fn truth_of(
+    names: &[String],
+    formulas: &[String],
+    columns: &[String],
+) -> Vec<Option<super::expr::Expr>> {
+    names
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let formula = formulas.get(i).unwrap_or(name);
+            super::expr::Expr::parse(formula, columns).ok()
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -551,10 +551,10 @@ fn draw_first_episode(
             .iter()
             .map(|s| s.to_string())
             .collect();
-        for (j, name) in names.iter().enumerate() {
-            // The true value of a derived output is its formula on the state (as fitted).
-            let formula = formulas.get(j).map_or(name.as_str(), String::as_str);
-            let Ok(expr) = crate::analysis::expr::Expr::parse(formula, &columns) else {
+        // The true value of a derived output is its formula on the state (as fitted).
+        let truths = crate::analysis::readout::truth_of(names, formulas, &columns);
+        for (j, (name, expr)) in names.iter().zip(truths).enumerate() {
+            let Some(expr) = expr else {
                 continue;
             };
             let truth: Vec<f64> = ep.states.iter().map(|s| expr.eval(s)).collect();
