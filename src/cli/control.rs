@@ -21,7 +21,7 @@ pub struct ReadoutArgs {
     /// Checkpoint whose encoder the read-out is fitted for.
     #[arg(long)]
     pub model: PathBuf,
-    /// Dataset folder made by `cknet collect` for the same environment.
+    /// Dataset folder (`cknet import` or `cknet collect`) of the system the model was trained on.
     #[arg(long)]
     pub data: PathBuf,
     #[arg(long, value_enum, default_value_t = Split::Train)]

@@ -10,7 +10,7 @@ pub struct EvalArgs {
     /// Checkpoint to evaluate.
     #[arg(long)]
     pub model: PathBuf,
-    /// Dataset folder made by `cknet collect`.
+    /// Dataset folder made by `cknet import` or `cknet collect`.
     #[arg(long)]
     pub data: PathBuf,
     #[arg(long, value_enum, default_value_t = Split::Test)]

@@ -20,7 +20,7 @@ would take it below --plateau-min-scale × --lr stops the run (`converged` in th
 converged run does nothing unless a lower --plateau-min-scale or --plateau-patience 0 allows more."
 )]
 pub struct TrainArgs {
-    /// Dataset folder made by `cknet collect`.
+    /// Dataset folder made by `cknet import` or `cknet collect`.
     #[arg(long, required_unless_present = "show_preset")]
     pub data: Option<PathBuf>,
     /// Run folder for checkpoints and metrics.
