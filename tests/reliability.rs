@@ -4,7 +4,7 @@
 mod common;
 
 use cknet::serve::pb;
-use cknet::serve::{convert, ServeOptions};
+use cknet::serve::{shape, states, ServeOptions};
 use cknet::wire;
 use rand::{Rng, SeedableRng};
 use std::process::Command;
@@ -182,7 +182,7 @@ fn random_garbage_at_the_validation_layer_never_panics() {
     let png = cknet::imageio::png_bytes(&image::DynamicImage::ImageRgb8(image::RgbImage::new(
         30, 20,
     )));
-    let geo = convert::InputGeometry {
+    let geo = shape::InputGeometry {
         stack: 2,
         height: 16,
         width: 16,
@@ -246,7 +246,7 @@ fn random_garbage_at_the_validation_layer_never_panics() {
         let _ = wire::dense(&tensor, "t");
         let decode = cknet::serve::images::DecodeLimits::new(64 << 20, 4_000_000);
         for f in &frames {
-            let resolved = convert::states(f, "frames", geo, Some(&pre), 8)
+            let resolved = states::states(f, "frames", geo, Some(&pre), 8)
                 .and_then(|s| Ok((s.count, s.resolve(&decode, &|| false)?)));
             match resolved {
                 Ok((n, v)) => {

@@ -312,8 +312,8 @@ impl Planner {
         &self.task
     }
 
-    pub fn regulator(&self) -> Option<&Regulator> {
-        self.regulator.as_deref()
+    pub fn regulator(&self) -> Option<&Arc<Regulator>> {
+        self.regulator.as_ref()
     }
 
     /// Starts the next CEM plan's sampling from `controls` `[h, n]` (clipped to the bounds).

@@ -332,7 +332,7 @@ mod tests {
 
     #[test]
     fn a_trajectory_that_overflows_anywhere_ends_outside_f32s_range() {
-        // What `convert::finite_trajectories` relies on: inf times any entry of A (zero included)
+        // What `serve::reply::finite_trajectories` relies on: inf times any entry of A (zero included)
         // is ±inf or NaN, so one bad coordinate spoils every coordinate of every later state.
         // L = 5 takes the generic code (the axpy loop at K = 5, the gemm at K = 9), 16 and 32 the kernels.
         for (l, k) in [(5, 5), (5, 9), (16, 5), (32, 5)] {

@@ -1,7 +1,8 @@
 //! `cknet serve`: the gRPC daemon. The only module that knows the wire format (`proto/cknet/v1`).
 //!
-//! Layout: [`pb`] is the generated code; [`convert`] validates wire messages into typed commands (every
-//! bad field is `INVALID_ARGUMENT` naming it) and builds replies; [`engine`] is the compute pool
+//! Layout: [`pb`] is the generated code; [`command`] parses requests into typed commands (every bad
+//! field is `INVALID_ARGUMENT` naming it), [`states`] the frames and latents in them, [`shape`] what
+//! that validation knows of a model, [`limits`] what it enforces; [`reply`] sizes and encodes replies; [`engine`] is the compute pool
 //! (dedicated threads behind a bounded queue: a full queue answers `RESOURCE_EXHAUSTED`); [`service`]
 //! has one short adapter per RPC that runs a command through the inference core ([`crate::infer`]) on
 //! the pool; [`error`] maps errors to status codes in one place; [`repository`] holds the served
@@ -10,20 +11,25 @@
 
 pub mod budget;
 pub mod call;
-pub mod convert;
+pub mod command;
 pub mod engine;
 pub mod error;
 pub mod images;
 pub mod incoming;
+pub mod limits;
 pub mod metrics;
 pub mod oip;
+pub mod reply;
 pub mod repository;
 pub mod rpc;
 pub mod service;
+pub mod shape;
+pub mod states;
 
 /// The wire messages, shared with the client ([`crate::wire::pb`]).
 pub use crate::wire::pb;
 
+pub use limits::Limits;
 use repository::{Repository, Served};
 use std::future::Future;
 use std::sync::Arc;
@@ -34,63 +40,6 @@ use tonic::transport::{Identity, ServerTlsConfig};
 pub const MAX_CONNECTION_AGE: Duration = Duration::from_secs(30 * 60);
 /// Concurrent calls on one HTTP/2 connection.
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 256;
-
-/// Request limits; every one is enforced before compute.
-#[derive(Debug, Clone, Copy)]
-pub struct Limits {
-    pub max_horizon: usize,
-    pub max_candidates: usize,
-    /// Most states (Encode) or latents (Decode) in one call.
-    pub max_batch: usize,
-    /// Largest request or response message.
-    pub max_message_bytes: usize,
-    /// Compute jobs that may wait for a thread; beyond that, `RESOURCE_EXHAUSTED`.
-    pub queue: usize,
-    /// A job whose expected wait for a thread (jobs ahead × mean job time / threads) exceeds this,
-    /// or its own deadline, is shed at once with `RESOURCE_EXHAUSTED`.
-    pub max_queue_wait: Duration,
-    /// A Control session that sends nothing for this long is closed.
-    pub control_idle: Duration,
-    /// Most pixels the images of one request may declare (checked from their headers).
-    pub max_request_pixels: u64,
-    /// Decoded image bytes all calls together may hold; a decode beyond it is `RESOURCE_EXHAUSTED`.
-    pub decode_budget_bytes: u64,
-    /// Compute threads calls that decode PNG/JPEG images may hold at once [default: all but one].
-    pub image_threads: Option<usize>,
-    /// Request bytes all calls together may hold (from arrival to the end of the call); a request
-    /// beyond it is `RESOURCE_EXHAUSTED`. Predict replies count twice (the message and its encoding
-    /// exist at once). At least twice `max_message_bytes`.
-    pub request_budget_bytes: usize,
-}
-
-impl Limits {
-    /// The request-bytes budget in force: at least twice the message limit, so that a reply of the
-    /// largest size (counted twice) can be sent.
-    pub fn request_budget(&self) -> usize {
-        self.request_budget_bytes.max(2 * self.max_message_bytes)
-    }
-}
-
-impl Default for Limits {
-    fn default() -> Self {
-        Self {
-            max_horizon: 1000,
-            max_candidates: 1024,
-            max_batch: 256,
-            max_message_bytes: 64 << 20,
-            queue: 64,
-            max_queue_wait: Duration::from_secs(2),
-            control_idle: Duration::from_secs(30),
-            // 200 camera frames of 600×400 (100 states of c = 2).
-            max_request_pixels: 48_000_000,
-            // A 4K RGBA frame (33 MB) with its RGB copy fits; with the request budget and the
-            // compute threads' temporaries the daemon stays under 512 MiB (README, "Memory").
-            decode_budget_bytes: 64 << 20,
-            image_threads: None,
-            request_budget_bytes: 128 << 20,
-        }
-    }
-}
 
 #[derive(Clone)]
 pub struct ServeOptions {

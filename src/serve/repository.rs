@@ -4,8 +4,8 @@
 //! the whole catalogue at once; a call holds the [`Served`] it started with, so in-flight calls finish
 //! on the model they began on. A file that fails to load leaves its previous version serving.
 
-use super::convert::ModelShape;
 use super::error::ServeError;
+use super::shape::ModelShape;
 use crate::checkpoint::{self, Checkpoint};
 use crate::control::RegulatorCache;
 use crate::infer::Inference;

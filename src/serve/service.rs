@@ -1,18 +1,19 @@
-//! The `cknet.v1.Cknet` service. Each handler is an adapter: `convert` builds a typed command from the
-//! request (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
-//! the inference core and builds the reply (`rpc/`, a file per RPC), and [`Call::finish`] logs and maps
-//! the result once.
+//! The `cknet.v1.Cknet` service. Each handler is an adapter: `command` parses the request into a typed
+//! command (every bad field is `INVALID_ARGUMENT` naming it), a job on the compute pool runs it through
+//! the inference core into a domain result (`rpc/`, a file per RPC), the result goes on the wire once,
+//! and [`Call::finish`] logs the call and maps its error.
 
 use super::budget::CallBytes;
 use super::call::Call;
-use super::convert;
+use super::command;
 use super::engine::Pool;
 use super::error::ServeError;
 use super::images::DecodeLimits;
+use super::limits::Limits;
 use super::metrics::Metrics;
+use super::reply;
 use super::repository::Repository;
 use super::rpc::{self, control::ControlSession};
-use super::Limits;
 use crate::wire::pb;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -116,13 +117,19 @@ impl pb::cknet_server::Cknet for CknetService {
         let result = call
             .timed(async {
                 let served = self.models.get(&req.get_ref().model)?;
-                let cmd = convert::decode_command(req.get_ref(), &served.shape, &self.limits)?;
-                let model = served.model.clone();
-                self.pool
+                let cmd = Arc::new(command::decode_command(
+                    req.get_ref(),
+                    &served.shape,
+                    &self.limits,
+                )?);
+                let (model, job) = (served.model.clone(), cmd.clone());
+                let frames = self
+                    .pool
                     .run(deadline, move |token| {
-                        rpc::decode::decode_job(&model, cmd, token)
+                        rpc::decode::decode_job(&model, &job, token)
                     })
-                    .await
+                    .await?;
+                Ok(rpc::decode::into_wire(&served.model, &cmd, frames))
             })
             .await;
         call.finish(result)
@@ -154,7 +161,7 @@ impl pb::cknet_server::Cknet for CknetService {
         let call = Call::start(&self.metrics, "PredictStream", &req);
         let deadline = deadline(&req);
         let cmd = self.models.get(&req.get_ref().model).and_then(|served| {
-            let cmd = convert::predict_command(req.get_ref(), &served.shape, &self.limits)?;
+            let cmd = command::predict_command(req.get_ref(), &served.shape, &self.limits)?;
             if cmd.rollout.latents != pb::LatentSelection::All {
                 return Err(ServeError::invalid(
                     "latent_selection",
@@ -173,16 +180,18 @@ impl pb::cknet_server::Cknet for CknetService {
             }
         };
         let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::PredictChunk, Status>>(
-            convert::STREAM_BUFFER,
+            reply::STREAM_BUFFER,
         );
         let (model, pool, decode) = (served.model.clone(), self.pool.clone(), self.decode.clone());
+        let shape = served.shape.clone();
         let mut response =
             Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
                 as Self::PredictStreamStream);
         call.echo_id(response.metadata_mut());
         tokio::spawn(async move {
             let result =
-                rpc::predict_stream::stream_chunks(model, pool, decode, cmd, deadline, &tx).await;
+                rpc::predict_stream::stream_chunks(model, pool, decode, shape, cmd, deadline, &tx)
+                    .await;
             call.finish_stream(&result);
             if let Err(e) = result {
                 // Never wait on a client that does not read: the error is dropped if the buffer is full.
@@ -204,7 +213,7 @@ impl pb::cknet_server::Cknet for CknetService {
                 if served.model.readout.is_none() {
                     return Err(crate::control::Error::NoReadout.into());
                 }
-                let cmd = convert::plan_command(
+                let cmd = command::plan_command(
                     req.get_ref(),
                     &served.shape,
                     &served.model,
@@ -213,11 +222,13 @@ impl pb::cknet_server::Cknet for CknetService {
                 let lane = cmd.start.lane();
                 let (model, regulators) = (served.model.clone(), served.regulators.clone());
                 let decode = self.decode.clone();
-                self.pool
+                let planned = self
+                    .pool
                     .run_in(lane, deadline, move |token| {
                         rpc::plan::plan_job(&model, &regulators, &decode, cmd, token)
                     })
-                    .await
+                    .await?;
+                Ok(planned.into_wire())
             })
             .await;
         call.finish(result)

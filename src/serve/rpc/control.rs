@@ -1,17 +1,18 @@
 //! Control: a stream of frames in, a control per frame out, the task set once by the first message.
 //! The session's frame stack, warm plan and step live here, in this daemon's memory.
 
-use super::plan::plan_tensors;
+use super::plan::plan_into_wire;
 use crate::control::episode::PlaneStack;
 use crate::control::Planner;
 use crate::infer::Inference;
-use crate::serve::convert;
+use crate::serve::command;
 use crate::serve::engine::{CancelToken, Pool};
 use crate::serve::error::{Result, ServeError};
 use crate::serve::images::DecodeLimits;
+use crate::serve::limits::Limits;
 use crate::serve::metrics::Metrics;
 use crate::serve::repository::Repository;
-use crate::serve::Limits;
+use crate::serve::states::{self, States};
 use crate::wire::{self, pb};
 use std::sync::Arc;
 use tonic::Status;
@@ -35,7 +36,7 @@ struct SessionState {
     step: u64,
     /// Frames received and not yet in the stack (a shed job leaves its frame here); only the newest
     /// `c` can matter.
-    backlog: std::collections::VecDeque<convert::States>,
+    backlog: std::collections::VecDeque<States>,
     /// The last plan's controls `[h, n]` and how many of its steps were answered since: what a shed
     /// frame is answered with.
     last_plan: Option<(Vec<f32>, usize)>,
@@ -52,7 +53,7 @@ impl SessionState {
         }
     }
 
-    fn receive(&mut self, frame: convert::States) {
+    fn receive(&mut self, frame: States) {
         if self.backlog.len() == self.planes.depth() {
             self.backlog.pop_front();
         }
@@ -61,20 +62,49 @@ impl SessionState {
 
     /// The answer to a frame the pool had no room for: the previous plan's next control, or `None`
     /// before any plan.
-    fn stale_action(&mut self, n: usize) -> Option<pb::Action> {
+    fn stale_action(&mut self, n: usize) -> Option<Answer> {
         let (controls, used) = self.last_plan.as_mut()?;
         let steps = controls.len() / n;
         let i = (*used).min(steps - 1);
         *used += 1;
-        let action = pb::Action {
+        let answer = Answer {
             step: self.step,
-            control: Some(wire::tensor(&[n], &controls[i * n..(i + 1) * n])),
-            readouts: None,
-            cost: f64::NAN,
-            stale: true,
+            control: controls[i * n..(i + 1) * n].to_vec(),
+            plan: None,
         };
         self.step += 1;
-        Some(action)
+        Some(answer)
+    }
+}
+
+/// What a frame is answered with: the control to apply now and the plan it comes from (`None` for a
+/// stale answer, the last plan's next control).
+struct Answer {
+    step: u64,
+    control: Vec<f32>,
+    plan: Option<crate::control::Plan>,
+}
+
+impl Answer {
+    fn into_wire(self, horizon: usize) -> pb::Action {
+        let n = self.control.len();
+        let control = Some(wire::tensor_owned(&[n], self.control));
+        match self.plan {
+            Some(plan) => pb::Action {
+                step: self.step,
+                control,
+                readouts: Some(plan_into_wire(&plan, horizon, n).1),
+                cost: plan.cost,
+                stale: false,
+            },
+            None => pb::Action {
+                step: self.step,
+                control,
+                readouts: None,
+                cost: f64::NAN,
+                stale: true,
+            },
+        }
     }
 }
 
@@ -111,7 +141,8 @@ impl ControlSession {
         if served.model.readout.is_none() {
             return Err(crate::control::Error::NoReadout.into());
         }
-        let (task, method, warm) = convert::plan_task(setup, &served.model, &self.limits)?;
+        let (task, method, warm) = command::plan_task(setup, &served.model, &self.limits)?;
+        let horizon = task.horizon;
         let (model, regulators) = (served.model.clone(), served.regulators.clone());
         let depth = served.shape.input.stack;
         // Solving the LQR problem takes up to ~100 ms: on the pool, like every computation.
@@ -135,29 +166,29 @@ impl ControlSession {
                     None => return Ok(lock_session(&state)?.step),
                 },
             };
-            let frame = convert::control_frame(&obs, &served.shape)?;
+            let frame = states::control_frame(&obs, &served.shape)?;
             let lane = frame.lane();
             lock_session(&state)?.receive(frame);
             let (model, decode, shared) =
                 (served.model.clone(), self.decode.clone(), state.clone());
-            let action = match self
+            let answer = match self
                 .pool
                 .run_in(lane, None, move |token| {
                     control_step(&model, &decode, &mut *lock_session(&shared)?, token)
                 })
                 .await
             {
-                Ok(action) => action,
+                Ok(answer) => answer,
                 Err(busy @ ServeError::ResourceExhausted { .. }) => {
-                    let action = lock_session(&state)?
+                    let answer = lock_session(&state)?
                         .stale_action(served.model.controls())
                         .ok_or(busy)?;
                     self.metrics.shed_frame("Control");
-                    action
+                    answer
                 }
                 Err(e) => return Err(e),
             };
-            super::send_or_end(tx, action, "its actions").await?;
+            super::send_or_end(tx, answer.into_wire(horizon), "its actions").await?;
         }
     }
 }
@@ -179,7 +210,7 @@ fn control_step(
     decode: &DecodeLimits,
     session: &mut SessionState,
     token: &CancelToken,
-) -> Result<pb::Action> {
+) -> Result<Answer> {
     let mut state = None;
     // A frame leaves the backlog once it is in the stack: one whose decode is refused for lack of
     // budget (answered stale) is tried again with the next frame.
@@ -192,16 +223,13 @@ fn control_step(
         state.ok_or_else(|| ServeError::Internal("a Control step without a frame".into()))?;
     let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
     let plan = session.planner.plan(&z)?;
-    let n = model.controls();
-    let (_, readouts) = plan_tensors(model, &session.planner, &plan);
-    let action = pb::Action {
+    let control = plan.controls[..model.controls()].to_vec();
+    session.last_plan = Some((plan.controls.clone(), 1));
+    let answer = Answer {
         step: session.step,
-        control: Some(wire::tensor(&[n], &plan.controls[..n])),
-        readouts: Some(readouts),
-        cost: plan.cost,
-        stale: false,
+        control,
+        plan: Some(plan),
     };
-    session.last_plan = Some((plan.controls, 1));
     session.step += 1;
-    Ok(action)
+    Ok(answer)
 }

@@ -1,21 +1,65 @@
 //! Predict: a rollout of K candidates from a start (frames or a latent), with the selected latents,
 //! read-outs and decoded frames.
 
-use super::plan::readouts;
+use super::Readouts;
 use crate::infer::Inference;
 use crate::serve::budget::CallBytes;
-use crate::serve::convert::{self, PredictCommand, Rollout, Start};
+use crate::serve::command::{self, PredictCommand, Rollout, Start};
 use crate::serve::engine::CancelToken;
 use crate::serve::error::{Result, ServeError};
 use crate::serve::images::DecodeLimits;
+use crate::serve::reply;
 use crate::serve::repository::Served;
 use crate::serve::service::CknetService;
+use crate::serve::shape::ModelShape;
 use crate::wire::{self, pb};
+use std::sync::Arc;
 use std::time::Instant;
 
-/// Candidate-steps of a latent-only Predict answered on the async runtime (64 candidates × 128 steps;
-/// 64 × 120 takes about 0.25 ms).
+/// Candidate-steps of a latent-only Predict answered on the async runtime (64 candidates × 128
+/// steps: a fraction of a millisecond, less than the hop to the pool and back costs in latency).
 const INLINE_ROLLOUT_STEPS: usize = 64 * 128;
+
+/// What a Predict computed, before it goes on the wire.
+#[derive(Default)]
+pub(crate) struct Prediction {
+    /// The latents the rollout selects, `[K, steps, L]`: `(steps, values)`.
+    latents: Option<(usize, Vec<f32>)>,
+    /// `[K, h + 1, m]`, when asked for and the model has a read-out.
+    readouts: Option<Readouts>,
+    /// `[K, len(frame_steps), c', H, W]`, when any step's frames are asked for.
+    frames: Option<Vec<f32>>,
+}
+
+impl Prediction {
+    fn into_wire(self, rollout: &Rollout, shape: &ModelShape) -> pb::PredictResponse {
+        let (k, l) = (rollout.candidates, shape.latent);
+        pb::PredictResponse {
+            latents: self
+                .latents
+                .map(|(steps, z)| wire::tensor_as(rollout.latent_dtype, &[k, steps, l], z)),
+            readouts: self
+                .readouts
+                .map(|r| r.into_wire(&[k, rollout.horizon + 1])),
+            frame_steps: rollout.frame_steps.iter().map(|&s| s as u32).collect(),
+            frames: self
+                .frames
+                .map(|f| frames_into_wire(rollout, shape, rollout.frame_steps.len(), f)),
+        }
+    }
+}
+
+/// Decoded frames `[K, steps, c', H, W]` of a rollout on the wire, in its format.
+pub(crate) fn frames_into_wire(
+    rollout: &Rollout,
+    shape: &ModelShape,
+    steps: usize,
+    frames: Vec<f32>,
+) -> pb::DecodedFrames {
+    let (h, w) = (shape.input.height, shape.input.width);
+    let dims = [rollout.candidates, steps, shape.out_channels, h, w];
+    reply::decoded_frames(rollout.format, &dims, frames)
+}
 
 impl CknetService {
     /// A Predict of `served` (what the Predict handler and OIP's ModelInfer run); its reply is
@@ -28,8 +72,8 @@ impl CknetService {
         bytes: Option<&CallBytes>,
     ) -> Result<pb::PredictResponse> {
         let PredictCommand { start, rollout } =
-            convert::predict_command(req, &served.shape, &self.limits)?;
-        let reply_bytes = convert::predict_reply_bytes(&rollout, &served.shape);
+            command::predict_command(req, &served.shape, &self.limits)?;
+        let reply_bytes = reply::predict_reply_bytes(&rollout, &served.shape);
         if reply_bytes > self.limits.max_message_bytes {
             return Err(ServeError::invalid(
                 "horizon",
@@ -45,7 +89,8 @@ impl CknetService {
             bytes.reserve(reply_bytes)?;
         }
         let model = served.model.clone();
-        match start {
+        let rollout = Arc::new(rollout);
+        let prediction = match start {
             // Small latent-only predictions are microseconds of work: answer on this thread and skip
             // the hop to the pool. Large ones (up to 1024 × 1000 steps) go to the pool, so that no
             // request holds an async worker for milliseconds.
@@ -53,19 +98,20 @@ impl CknetService {
                 if rollout.frame_steps.is_empty()
                     && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS =>
             {
-                rollout_reply(&model, &rollout, &z0, &CancelToken::new(deadline))
+                roll_out(&model, &rollout, &z0, &CancelToken::new(deadline))?
             }
             start => {
-                let cmd = PredictCommand { start, rollout };
-                let lane = cmd.start.lane();
-                let decode = self.decode.clone();
+                let lane = start.lane();
+                let (decode, job) = (self.decode.clone(), rollout.clone());
                 self.pool
                     .run_in(lane, deadline, move |token| {
-                        predict_job(&model, &decode, cmd, token)
+                        let z0 = start_latent(&model, &decode, start, token)?;
+                        roll_out(&model, &job, &z0, token)
                     })
-                    .await
+                    .await?
             }
-        }
+        };
+        Ok(prediction.into_wire(&rollout, &served.shape))
     }
 }
 
@@ -87,116 +133,95 @@ pub(crate) fn start_latent(
 
 /// The latent trajectories `[K, h + 1, L]` of a rollout from `z0`.
 pub(crate) fn trajectories(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Vec<f32>> {
-    Ok(model.predict(z0, &rollout.controls, rollout.candidates, rollout.horizon)?)
+    let latents = model.predict(z0, &rollout.controls, rollout.candidates, rollout.horizon)?;
+    reply::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
+    Ok(latents)
 }
 
-/// The pool job of a Predict: start latent, rollout, decoded frames of the selected steps.
-pub(crate) fn predict_job(
-    model: &Inference,
-    decode: &DecodeLimits,
-    cmd: PredictCommand,
-    token: &CancelToken,
-) -> Result<pb::PredictResponse> {
-    let z0 = start_latent(model, decode, cmd.start, token)?;
-    rollout_reply(model, &cmd.rollout, &z0, token)
-}
-
-/// Rollout and selected frames from a known start latent.
-fn rollout_reply(
+/// The rollout, its selected latents, read-outs and frames from a known start latent.
+fn roll_out(
     model: &Inference,
     rollout: &Rollout,
     z0: &[f32],
     token: &CancelToken,
-) -> Result<pb::PredictResponse> {
+) -> Result<Prediction> {
     if rollout.frame_steps.is_empty() && rollout.latents != pb::LatentSelection::All {
-        return condensed_reply(model, rollout, z0);
+        return condensed(model, rollout, z0);
     }
     let latents = trajectories(model, rollout, z0)?;
-    convert::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
-    let frames = decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?;
-    let lead = [rollout.candidates, rollout.horizon + 1];
-    Ok(pb::PredictResponse {
+    Ok(Prediction {
         readouts: rollout
             .readouts
-            .then(|| readouts(model, &latents, &lead))
+            .then(|| Readouts::of(model, &latents))
             .flatten(),
+        frames: decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?,
         latents: selected_latents(model, rollout, latents),
-        frame_steps: rollout.frame_steps.iter().map(|&s| s as u32).collect(),
-        frames,
     })
 }
 
-/// The reply of a Predict without frames that returns at most each candidate's last latent (`LAST`,
-/// `NONE`), and the read-outs if asked: no trajectory is rolled out, the last states and read-outs
-/// come from MPC's condensed form ([`Inference::condensed`], built once for both).
-fn condensed_reply(
-    model: &Inference,
-    rollout: &Rollout,
-    z0: &[f32],
-) -> Result<pb::PredictResponse> {
+/// A Predict without frames that returns at most each candidate's last latent (`LAST`, `NONE`), and
+/// the read-outs if asked: no trajectory is rolled out, the last states and read-outs come from MPC's
+/// condensed form ([`Inference::condensed`], built once for both).
+fn condensed(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Prediction> {
     let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
     model.check_controls(k, &rollout.controls, h)?;
     let condensed = model.condensed(z0, h, rollout.readouts)?;
     let latents = match rollout.latents {
         pb::LatentSelection::Last => {
             let last = condensed.last(&rollout.controls, k);
-            convert::finite_trajectories(&last, k, l, "latent")?;
-            Some(wire::tensor_as(rollout.latent_dtype, &[k, 1, l], last))
+            reply::finite_trajectories(&last, k, l, "latent")?;
+            Some((1, last))
         }
         _ => None,
     };
     let readouts = match condensed.outputs(&rollout.controls, k) {
         Some(y) => {
-            convert::finite_result(&y, "readouts")?;
-            let m = y.len() / (k * (h + 1));
-            Some(wire::tensor_owned(&[k, h + 1, m], y))
+            reply::finite_result(&y, "readouts")?;
+            Some(Readouts {
+                m: y.len() / (k * (h + 1)),
+                values: y,
+            })
         }
         None => None,
     };
-    Ok(pb::PredictResponse {
+    Ok(Prediction {
         latents,
         readouts,
-        ..Default::default()
+        frames: None,
     })
 }
 
-/// The reply's latents of trajectories `[K, h + 1, L]`, as `rollout.latents` selects.
+/// The latents of trajectories `[K, h + 1, L]` that `rollout.latents` selects: `(steps, values)`.
 fn selected_latents(
     model: &Inference,
     rollout: &Rollout,
     trajectories: Vec<f32>,
-) -> Option<pb::Tensor> {
-    let (k, l) = (rollout.candidates, model.latent());
-    let (steps, values) = match rollout.latents {
-        pb::LatentSelection::None => return None,
-        pb::LatentSelection::Last => (
+) -> Option<(usize, Vec<f32>)> {
+    match rollout.latents {
+        pb::LatentSelection::None => None,
+        pb::LatentSelection::Last => Some((
             1,
-            crate::model::koopman::last_states(&trajectories, l, rollout.horizon),
-        ),
+            crate::model::koopman::last_states(&trajectories, model.latent(), rollout.horizon),
+        )),
         pb::LatentSelection::All | pb::LatentSelection::Unspecified => {
-            (rollout.horizon + 1, trajectories)
+            Some((rollout.horizon + 1, trajectories))
         }
-    };
-    Some(wire::tensor_as(
-        rollout.latent_dtype,
-        &[k, steps, l],
-        values,
-    ))
+    }
 }
 
 /// Decodes the latents of `steps` for every candidate of a rollout `[K, h + 1, L]`:
-/// `[K, len(steps), c', H, W]` in the rollout's format, or `None` when no step is asked for.
+/// `[K, len(steps), c', H, W]`, or `None` when no step is asked for.
 pub(crate) fn decode_steps(
     model: &Inference,
     rollout: &Rollout,
     latents: &[f32],
     steps: &[usize],
     token: &CancelToken,
-) -> Result<Option<pb::DecodedFrames>> {
+) -> Result<Option<Vec<f32>>> {
     if steps.is_empty() {
         return Ok(None);
     }
-    let (l, m) = (model.latent(), &model.config.model);
+    let l = model.latent();
     let mut selected = Vec::with_capacity(rollout.candidates * steps.len() * l);
     for k in 0..rollout.candidates {
         for &s in steps {
@@ -204,19 +229,8 @@ pub(crate) fn decode_steps(
             selected.extend_from_slice(&latents[at..at + l]);
         }
     }
-    let values = model
+    let frames = model
         .decode(&selected, &|| token.stopped())
         .map_err(|e| token.explain(e))?;
-    let shape = [
-        rollout.candidates,
-        steps.len(),
-        m.out_channels,
-        m.height,
-        m.width,
-    ];
-    Ok(Some(convert::decoded_frames(
-        rollout.format,
-        &shape,
-        values,
-    )))
+    Ok(Some(frames))
 }

@@ -1,13 +1,15 @@
 //! PredictStream: a rollout sent in chunks of steps, each with its decoded frames.
 
-use super::predict::{decode_steps, start_latent, trajectories};
+use super::predict::{decode_steps, frames_into_wire, start_latent, trajectories};
 use crate::infer::Inference;
 use crate::serve::budget::CallBytes;
-use crate::serve::convert::{self, PredictCommand, Rollout};
+use crate::serve::command::{PredictCommand, Rollout};
 use crate::serve::engine::Pool;
 use crate::serve::error::{Result, ServeError};
 use crate::serve::images::DecodeLimits;
+use crate::serve::reply;
 use crate::serve::service::CknetService;
+use crate::serve::shape::ModelShape;
 use crate::wire::{self, pb};
 use std::sync::Arc;
 use std::time::Instant;
@@ -19,10 +21,10 @@ impl CknetService {
     pub(crate) fn hold_stream_bytes(
         &self,
         rollout: &Rollout,
-        shape: &convert::ModelShape,
+        shape: &ModelShape,
         bytes: Option<&CallBytes>,
     ) -> Result<()> {
-        let held = convert::predict_stream_bytes(rollout, shape);
+        let held = reply::predict_stream_bytes(rollout, shape);
         let budget = self.limits.request_budget();
         if held > budget {
             let mib = |b: usize| b as f64 / (1 << 20) as f64;
@@ -33,7 +35,7 @@ impl CknetService {
                      flight), more than the request-bytes budget of {:.1} MiB; ask for fewer \
                      candidates, steps or chunk_steps",
                     mib(held),
-                    convert::STREAM_CHUNKS_HELD,
+                    reply::STREAM_CHUNKS_HELD,
                     mib(budget)
                 ),
             ));
@@ -45,6 +47,32 @@ impl CknetService {
     }
 }
 
+/// One chunk of a streamed prediction: the latents `[K, len, L]` of steps `first..first + len` and
+/// the decoded frames of the asked-for steps among them.
+struct Chunk {
+    first: usize,
+    len: usize,
+    latents: Vec<f32>,
+    frame_steps: Vec<usize>,
+    /// `[K, len(frame_steps), c', H, W]`.
+    frames: Option<Vec<f32>>,
+}
+
+impl Chunk {
+    fn into_wire(self, rollout: &Rollout, shape: &ModelShape) -> pb::PredictChunk {
+        let dims = [rollout.candidates, self.len, shape.latent];
+        let steps = self.frame_steps.len();
+        pb::PredictChunk {
+            first_step: self.first as u32,
+            latents: Some(wire::tensor_as(rollout.latent_dtype, &dims, self.latents)),
+            frame_steps: self.frame_steps.iter().map(|&s| s as u32).collect(),
+            frames: self
+                .frames
+                .map(|f| frames_into_wire(rollout, shape, steps, f)),
+        }
+    }
+}
+
 /// Sends a prediction in chunks of `chunk_steps` steps. The rollout is one pool job and each chunk's
 /// frames another, while the sending happens here, on the runtime: a compute thread never waits for
 /// the client to read. A client that reads nothing for [`STREAM_SEND_TIMEOUT`] loses the stream.
@@ -52,6 +80,7 @@ pub(crate) async fn stream_chunks(
     model: Arc<Inference>,
     pool: Arc<Pool>,
     decode: Arc<DecodeLimits>,
+    shape: ModelShape,
     cmd: PredictCommand,
     deadline: Option<Instant>,
     tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::PredictChunk, Status>>,
@@ -95,12 +124,14 @@ pub(crate) async fn stream_chunks(
             pool.run(deadline, move |token| decode_steps(&m, &r, &z, &s, token))
                 .await?
         };
-        let message = pb::PredictChunk {
-            first_step: first as u32,
-            latents: Some(wire::tensor_as(rollout.latent_dtype, &[k, len, l], chunk)),
-            frame_steps: steps.iter().map(|&s| s as u32).collect(),
+        let chunk = Chunk {
+            first,
+            len,
+            latents: chunk,
+            frame_steps: steps,
             frames,
         };
+        let message = chunk.into_wire(&rollout, &shape);
         super::send_or_end(tx, message, "the stream").await?;
         first = last;
         sent += 1;
