@@ -61,7 +61,7 @@ pub struct TrainConfig {
     /// The convolutions: f32 (built in), or f32-onednn / bf16 on oneDNN's convolutions (f32 by
     /// default).
     #[serde(default)]
-    pub precision: crate::model::conv::Precision,
+    pub precision: crate::model::Precision,
     /// Keep A and B as the run started (from `--init-from`): only the encoder and decoder learn.
     /// A fine-tune then cannot change the latent dynamics' modes (their growth and decay), only
     /// how the frames map onto them (off by default).

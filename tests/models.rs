@@ -6,7 +6,7 @@ mod common;
 use cknet::checkpoint::Checkpoint;
 use cknet::config::Preset;
 use cknet::infer::Inference;
-use cknet::model::conv::Precision;
+use cknet::model::Precision;
 use cknet::serve::pb;
 use cknet::serve::repository::Repository;
 use cknet::serve::ServeOptions;

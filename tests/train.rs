@@ -112,7 +112,7 @@ fn loss_decreases_on_a_short_run() {
 
 #[test]
 fn the_onednn_runs_train_as_the_f32_run_does() {
-    use cknet::model::conv::Precision;
+    use cknet::model::Precision;
     let here = Precision::onednn_ones_here("the_onednn_runs_train_as_the_f32_run_does");
     if here.is_empty() {
         return;

@@ -2,7 +2,7 @@
 
 use crate::checkpoint::Checkpoint;
 use crate::infer::Inference;
-use crate::model::conv::Precision;
+use crate::model::Precision;
 use crate::serve::repository::Repository;
 use crate::serve::{serve, Limits, ServeOptions};
 use crate::wire;

@@ -2,7 +2,7 @@
 
 use crate::bench;
 use crate::config::{Config, Preset};
-use crate::model::conv::Precision;
+use crate::model::Precision;
 use anyhow::Result;
 use clap::{Subcommand, ValueEnum};
 use std::path::PathBuf;

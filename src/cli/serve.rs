@@ -1,6 +1,6 @@
 //! `cknet serve` and `cknet health`.
 
-use crate::model::conv::Precision;
+use crate::model::Precision;
 use crate::serve::repository::Repository;
 use crate::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use anyhow::{Context, Result};

@@ -1,7 +1,7 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use crate::config::{Config, PlateauMetric, Preset};
-use crate::model::conv::Precision;
+use crate::model::Precision;
 use crate::model::{EncoderKind, LatentActivation};
 use crate::train::{train as run_training, ScheduleChanges, TrainOptions};
 use anyhow::{Context, Result};

@@ -9,9 +9,11 @@ pub mod fused;
 pub mod init;
 pub mod koopman;
 pub mod onednn;
+pub mod precision;
 mod rollout_simd;
 
 pub use config::{EncoderKind, LatentActivation, ModelConfig};
+pub use precision::Precision;
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
@@ -261,7 +263,7 @@ impl Cknet {
 
     /// The arithmetic of every convolution on the CPU; refuses a oneDNN precision where oneDNN
     /// cannot be loaded or has no such convolutions for this CPU, saying why.
-    pub fn set_precision(&mut self, precision: conv::Precision) -> Result<()> {
+    pub fn set_precision(&mut self, precision: Precision) -> Result<()> {
         precision.check_available()?;
         for conv in &mut self.encoder.convs {
             conv.set_precision(precision);

@@ -9,7 +9,7 @@ use super::shape::ModelShape;
 use crate::checkpoint::{self, Checkpoint};
 use crate::control::RegulatorCache;
 use crate::infer::Inference;
-use crate::model::conv::Precision;
+use crate::model::Precision;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};

@@ -147,7 +147,7 @@ pub struct ScheduleChanges {
     pub plateau_metric: Option<crate::config::PlateauMetric>,
     pub long_val_steps: Option<usize>,
     pub long_val_windows: Option<usize>,
-    pub precision: Option<crate::model::conv::Precision>,
+    pub precision: Option<crate::model::Precision>,
     pub ema_decay: Option<f64>,
 }
 

@@ -1,0 +1,468 @@
+//! Each layer as one candle custom op: its forward and hand-written backward passes on the built-in
+//! unfold + gemm or on oneDNN's convolutions.
+
+use super::matmul::{gemm, Operand};
+use super::unfold::Unfold;
+use crate::model::fused::{act_backward, bias_act_in_place, Activation, Real};
+use crate::model::onednn;
+use crate::model::Precision;
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
+use std::sync::{Arc, Mutex};
+
+/// The CPU arithmetic of one layer, written once for f32 and f64. `forward` and `backward` see the
+/// layer's three inputs (activation `x`, weight, bias) as contiguous slices.
+pub(super) trait LayerKernel: Send + Sync + 'static {
+    const NAME: &'static str;
+    fn out_shape(&self) -> Shape;
+    /// The layer's output, `act(layer(x) + bias)`.
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>>;
+    /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
+    /// the weight.
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)>;
+    /// The layer's oneDNN convolution and the role its output gradient plays in it, where both
+    /// backward passes run on oneDNN (and so can take the gradient staged, [`staged_backward`]).
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)>;
+}
+
+/// A layer's gradients: of its input (when asked for), its weight and its bias.
+pub(super) type Gradients<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
+
+/// The gradients of `x` (only when `need_x`), the weight and the bias of a layer whose backward
+/// passes run on oneDNN convolution `shape`, its output gradient in `role`, from `gradient`: the
+/// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`. `None` where oneDNN's layouts are
+/// not channel-blocked ([`onednn::stage_gradient`]).
+pub(super) fn staged_backward<T: Real>(
+    (shape, role): (onednn::ConvShape, onednn::Role),
+    (x, weight): (&[T], &[T]),
+    (grad, y, act): (&[T], &[T], Activation),
+    need_x: bool,
+) -> Result<Option<Gradients<T>>> {
+    let Some(staged) = onednn::stage_gradient(shape, role, as_f32(grad)?, as_f32(y)?, act)? else {
+        return Ok(None);
+    };
+    let (gy, x, weight) = (
+        onednn::Input::Staged(&staged),
+        onednn::Input::Plain(as_f32(x)?),
+        onednn::Input::Plain(as_f32(weight)?),
+    );
+    // A convolution's output gradient is diff_dst to backward data and backward weights; a
+    // transposed convolution's is the image of the convolution it is the adjoint of.
+    let (gw, gx) = match role {
+        onednn::Role::Output => (
+            onednn::conv_backward_weights(shape, x, gy)?,
+            need_x.then(|| onednn::conv_backward_data(shape, gy, weight, None)),
+        ),
+        onednn::Role::Image => (
+            onednn::conv_backward_weights(shape, gy, x)?,
+            need_x.then(|| onednn::conv_forward(shape, gy, weight, None)),
+        ),
+    };
+    let gx = gx.transpose()?.map(from_f32);
+    Ok(Some((gx, from_f32(gw), from_f32(staged.bias))))
+}
+
+/// A oneDNN pass that gives an image: [`onednn::conv_forward`] or [`onednn::conv_backward_data`].
+pub(super) type OnednnPass = fn(
+    onednn::ConvShape,
+    onednn::Input,
+    onednn::Input,
+    Option<onednn::Epilogue>,
+) -> Result<Vec<f32>>;
+
+/// A layer's output on oneDNN: `pass` (the convolution's forward pass, or for a transposed layer
+/// its backward-data pass) with the bias and activation as its epilogue.
+pub(super) fn onednn_layer_forward<T: Real>(
+    pass: OnednnPass,
+    shape: onednn::ConvShape,
+    (x, weight, bias): (&[T], onednn::Input, &[T]),
+    act: Activation,
+) -> Result<Vec<T>> {
+    let epilogue = onednn::Epilogue {
+        bias: as_f32(bias)?,
+        act,
+    };
+    let x = onednn::Input::Plain(as_f32(x)?);
+    Ok(from_f32(pass(shape, x, weight, Some(epilogue))?))
+}
+
+/// A layer's weight as a oneDNN operand: from its kept copies where the layer has them.
+pub(super) fn onednn_weight<'a, T: Real>(
+    weight: &'a [T],
+    packed: &'a Option<Arc<onednn::PackedWeight>>,
+) -> Result<onednn::Input<'a>> {
+    let weight = as_f32(weight)?;
+    Ok(match packed.as_deref() {
+        Some(packed) => onednn::Input::Packed(weight, packed),
+        None => onednn::Input::Plain(weight),
+    })
+}
+
+/// A whole layer — gemm, im2col or col2im, bias and activation — as one graph node with a hand-written
+/// backward. Compared with composing candle ops, this saves the graph's zero-fill + add for every
+/// intermediate gradient (the column matrix is 4x the activation) and the intermediate tensors.
+pub(super) struct FusedLayer<K> {
+    pub(super) kernel: K,
+    pub(super) act: Activation,
+    pub(super) out_channels: usize,
+}
+
+pub(super) fn cpu_slice<'a, T: Real>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&T::cpu_storage_as_slice(storage)?[start..end]),
+        None => candle_core::bail!("fused conv layers need contiguous operands"),
+    }
+}
+
+/// The CPU slice behind a contiguous tensor (held by the read guard `storage`).
+pub(super) fn tensor_slice<'a, T: Real>(storage: &'a Storage, layout: &Layout) -> Result<&'a [T]> {
+    match storage {
+        Storage::Cpu(cpu) => cpu_slice(cpu, layout),
+        _ => candle_core::bail!("fused conv layers run on the CPU only"),
+    }
+}
+
+impl<K: LayerKernel> FusedLayer<K> {
+    /// `act(layer(x) + bias)` as one graph node.
+    pub(super) fn apply(
+        kernel: K,
+        act: Activation,
+        out_channels: usize,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+    ) -> Result<Tensor> {
+        let layer = Self {
+            kernel,
+            act,
+            out_channels,
+        };
+        x.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, layer)
+    }
+
+    pub(super) fn fwd<T: Real>(
+        &self,
+        (x, w, b): (&CpuStorage, &CpuStorage, &CpuStorage),
+        (lx, lw, lb): (&Layout, &Layout, &Layout),
+    ) -> Result<CpuStorage> {
+        let (x, w, b) = (cpu_slice::<T>(x, lx)?, cpu_slice(w, lw)?, cpu_slice(b, lb)?);
+        let y = self.kernel.forward(x, w, b, self.act)?;
+        Ok(T::to_cpu_storage_owned(y))
+    }
+
+    pub(super) fn bwd_t<T: Real>(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (gs, gl) = grad.storage_and_layout();
+        let (ys, yl) = y.storage_and_layout();
+        let (grad, y) = (tensor_slice::<T>(&gs, gl)?, tensor_slice(&ys, yl)?);
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = w.storage_and_layout();
+        let (xv, wv) = (tensor_slice::<T>(&xs, xl)?, tensor_slice(&ws, wl)?);
+        let need_x = x.track_op();
+        let staged = match self.kernel.staged() {
+            Some(conv) => staged_backward(conv, (xv, wv), (grad, y, self.act), need_x)?,
+            None => None,
+        };
+        let (gx, gw, gb) = match staged {
+            Some(gradients) => gradients,
+            None => {
+                let (gy, gb) = act_backward(grad, y, self.out_channels, self.act);
+                let (gx, gw) = self.kernel.backward(xv, wv, &gy, need_x)?;
+                (gx, gw, gb)
+            }
+        };
+        let dev = &Device::Cpu;
+        let gx = gx
+            .map(|v| Tensor::from_vec(v, x.shape(), dev))
+            .transpose()?;
+        Ok((
+            gx,
+            Some(Tensor::from_vec(gw, w.shape(), dev)?),
+            Some(Tensor::from_vec(gb, b.shape(), dev)?),
+        ))
+    }
+}
+
+impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
+    fn name(&self) -> &'static str {
+        K::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let out = match s1 {
+            CpuStorage::F32(_) => self.fwd::<f32>((s1, s2, s3), (l1, l2, l3))?,
+            CpuStorage::F64(_) => self.fwd::<f64>((s1, s2, s3), (l1, l2, l3))?,
+            other => candle_core::bail!("{}: unsupported dtype {:?}", K::NAME, other.dtype()),
+        };
+        Ok((out, self.kernel.out_shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        match y.dtype() {
+            DType::F32 => self.bwd_t::<f32>(x, w, b, y, grad),
+            DType::F64 => self.bwd_t::<f64>(x, w, b, y, grad),
+            other => candle_core::bail!("{}: unsupported dtype {other:?}", K::NAME),
+        }
+    }
+}
+
+/// The f32 slice behind a `T` slice, for the oneDNN paths (they take f32 operands).
+pub(super) fn as_f32<T: Real>(x: &[T]) -> Result<&[f32]> {
+    if T::DTYPE != DType::F32 {
+        candle_core::bail!(
+            "the oneDNN precisions run on f32 tensors, not {:?}",
+            T::DTYPE
+        );
+    }
+    // SAFETY: T is f32 (its dtype says so), so the slice is one of f32s.
+    Ok(unsafe { std::slice::from_raw_parts(x.as_ptr().cast(), x.len()) })
+}
+
+/// `v` as `T`s; `T` is f32 wherever oneDNN ran ([`as_f32`] checked it).
+pub(super) fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
+    v.into_iter().map(|x| T::from_f64(x as f64)).collect()
+}
+
+/// Whether a oneDNN convolution has an image of at most two channels: its weight gradient, and
+/// the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s in f32 on an AVX2 EPYC
+/// against 32–69 for the other passes (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
+/// --precision f32-onednn`), and the latter at 17 GFLOP/s in bf16 on an AVX512-BF16 Zen 4, so
+/// those passes take the built-in f32 gemm, which does them faster in both precisions (Zen 4,
+/// `cknet bench predict --preset reference64 --precision bf16`: 36.5–41.7 ms against 40.3–45.7).
+pub(super) fn few_image_channels(shape: &onednn::ConvShape) -> bool {
+    shape.ic <= 2
+}
+
+/// Convolution: `y [OC, N·OH·OW] = W [OC, C·K·K] · im2col(x)`.
+pub(super) struct ConvKernel {
+    pub(super) unfold: Unfold,
+    pub(super) out_channels: usize,
+    pub(super) precision: Precision,
+    pub(super) packed: Option<Arc<onednn::PackedWeight>>,
+    /// The column matrix of the f32 forward pass, kept for the weight gradient.
+    pub(super) cols: Mutex<Option<CpuStorage>>,
+}
+
+impl ConvKernel {
+    /// This layer as oneDNN's convolution, in the oneDNN precisions.
+    pub(super) fn onednn_shape(&self) -> Option<onednn::ConvShape> {
+        let compute = self.precision.onednn()?;
+        Some(self.unfold.conv_shape(self.out_channels, compute))
+    }
+}
+
+impl LayerKernel for ConvKernel {
+    const NAME: &'static str = "cknet-conv2d";
+
+    fn out_shape(&self) -> Shape {
+        let u = &self.unfold;
+        (self.out_channels, u.n, u.oh, u.ow).into()
+    }
+
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>> {
+        if let Some(shape) = self.onednn_shape() {
+            let weight = onednn_weight(weight, &self.packed)?;
+            return onednn_layer_forward(onednn::conv_forward, shape, (x, weight, bias), act);
+        }
+        let cols = self.unfold.im2col(x);
+        let (rows, pixels) = self.unfold.cols_shape();
+        let mut y = gemm(
+            Operand::row_major(weight, rows),
+            Operand::row_major(&cols, pixels),
+            (self.out_channels, pixels, rows),
+        );
+        *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
+        bias_act_in_place(&mut y, bias, act);
+        Ok(y)
+    }
+
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
+        let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
+        Some((shape, onednn::Role::Output))
+    }
+
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        let shape = self.onednn_shape();
+        let (rows, pixels) = self.unfold.cols_shape();
+        let gw = match shape.filter(|s| !few_image_channels(s)) {
+            Some(shape) => from_f32(onednn::conv_backward_weights(
+                shape,
+                onednn::Input::Plain(as_f32(x)?),
+                onednn::Input::Plain(as_f32(gy)?),
+            )?),
+            None => {
+                let cached = self.cols.lock().expect("not poisoned").take();
+                let cols = match cached {
+                    Some(storage) => T::cpu_storage_data(storage)?,
+                    None => self.unfold.im2col(x),
+                };
+                gemm(
+                    Operand::row_major(gy, pixels),
+                    Operand::transposed(&cols, pixels),
+                    (self.out_channels, rows, pixels),
+                )
+            }
+        };
+        let gx = match (need_x, shape) {
+            (false, _) => None,
+            (true, Some(shape)) => Some(from_f32(onednn::conv_backward_data(
+                shape,
+                onednn::Input::Plain(as_f32(gy)?),
+                onednn::Input::Plain(as_f32(weight)?),
+                None,
+            )?)),
+            (true, None) => {
+                let gcols = gemm(
+                    Operand::transposed(weight, rows),
+                    Operand::row_major(gy, pixels),
+                    (rows, pixels, self.out_channels),
+                );
+                Some(self.unfold.col2im(&gcols))
+            }
+        };
+        Ok((gx, gw))
+    }
+}
+
+/// Transposed convolution: `y = col2im(Wᵀ [OC·K·K, IC] · x [IC, N·H·W])`; here `unfold` describes the
+/// output as the image and the input pixels as the column positions.
+pub(super) struct ConvTransposeKernel {
+    pub(super) unfold: Unfold,
+    pub(super) in_channels: usize,
+    pub(super) precision: Precision,
+    pub(super) packed: Option<Arc<onednn::PackedWeight>>,
+}
+
+impl ConvTransposeKernel {
+    /// The convolution whose adjoint this layer is, as oneDNN's (in the oneDNN precisions): from
+    /// the output (the unfold's image) to the input (its column positions).
+    pub(super) fn onednn_shape(&self) -> Option<onednn::ConvShape> {
+        let compute = self.precision.onednn()?;
+        Some(self.unfold.conv_shape(self.in_channels, compute))
+    }
+}
+
+impl LayerKernel for ConvTransposeKernel {
+    const NAME: &'static str = "cknet-conv-transpose2d";
+
+    fn out_shape(&self) -> Shape {
+        let u = &self.unfold;
+        (u.c, u.n, u.h, u.w).into()
+    }
+
+    fn forward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        bias: &[T],
+        act: Activation,
+    ) -> Result<Vec<T>> {
+        if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
+            let weight = onednn_weight(weight, &self.packed)?;
+            return onednn_layer_forward(onednn::conv_backward_data, shape, (x, weight, bias), act);
+        }
+        let (rows, pixels) = self.unfold.cols_shape();
+        let cols = gemm(
+            Operand::transposed(weight, rows),
+            Operand::row_major(x, pixels),
+            (rows, pixels, self.in_channels),
+        );
+        let mut y = self.unfold.col2im(&cols);
+        bias_act_in_place(&mut y, bias, act);
+        Ok(y)
+    }
+
+    fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
+        let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
+        Some((shape, onednn::Role::Image))
+    }
+
+    fn backward<T: Real>(
+        &self,
+        x: &[T],
+        weight: &[T],
+        gy: &[T],
+        need_x: bool,
+    ) -> Result<(Option<Vec<T>>, Vec<T>)> {
+        let shape = self.onednn_shape();
+        let (rows, pixels) = self.unfold.cols_shape();
+        // The image of the adjoint convolution is this layer's output, its output this input.
+        // im2col(gy) at most once, for whichever built-in passes run.
+        let unfolded = std::cell::OnceCell::new();
+        let gcols = || unfolded.get_or_init(|| self.unfold.im2col(gy)).as_slice();
+        let gw = match shape.filter(|s| !few_image_channels(s)) {
+            Some(shape) => from_f32(onednn::conv_backward_weights(
+                shape,
+                onednn::Input::Plain(as_f32(gy)?),
+                onednn::Input::Plain(as_f32(x)?),
+            )?),
+            None => gemm(
+                Operand::row_major(x, pixels),
+                Operand::transposed(gcols(), pixels),
+                (self.in_channels, rows, pixels),
+            ),
+        };
+        let gx = match (need_x, shape) {
+            (false, _) => None,
+            (true, Some(shape)) => Some(from_f32(onednn::conv_forward(
+                shape,
+                onednn::Input::Plain(as_f32(gy)?),
+                onednn::Input::Plain(as_f32(weight)?),
+                None,
+            )?)),
+            (true, None) => Some(gemm(
+                Operand::row_major(weight, rows),
+                Operand::row_major(gcols(), pixels),
+                (self.in_channels, pixels, rows),
+            )),
+        };
+        Ok((gx, gw))
+    }
+}
