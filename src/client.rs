@@ -400,3 +400,55 @@ impl Controller for SessionController {
         })
     }
 }
+
+/// Why a health check gave no status.
+#[derive(Debug, thiserror::Error)]
+pub enum HealthError {
+    #[error("connecting to {addr}: {source}")]
+    Connect {
+        addr: std::net::SocketAddr,
+        source: tonic::transport::Error,
+    },
+    #[error("health check of '{service}': {}", source.message())]
+    Check {
+        service: String,
+        source: tonic::Status,
+    },
+}
+
+/// The grpc.health.v1 status of `service` at `addr` (plain text, or TLS trusting `tls` = (PEM,
+/// domain)), what `cknet health` asks.
+pub async fn check_health(
+    addr: std::net::SocketAddr,
+    service: &str,
+    timeout: std::time::Duration,
+    tls: Option<(Vec<u8>, String)>,
+) -> std::result::Result<i32, HealthError> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    let connect = |source| HealthError::Connect { addr, source };
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let mut endpoint = Endpoint::from_shared(format!("{scheme}://{addr}"))
+        .map_err(connect)?
+        .connect_timeout(timeout)
+        .timeout(timeout);
+    if let Some((pem, domain)) = tls {
+        endpoint = endpoint
+            .tls_config(
+                ClientTlsConfig::new()
+                    .ca_certificate(Certificate::from_pem(pem))
+                    .domain_name(domain),
+            )
+            .map_err(connect)?;
+    }
+    let channel = endpoint.connect().await.map_err(connect)?;
+    let reply = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: service.to_string(),
+        })
+        .await
+        .map_err(|source| HealthError::Check {
+            service: service.to_string(),
+            source,
+        })?;
+    Ok(reply.into_inner().status)
+}

@@ -21,18 +21,17 @@
 //! - [`serve`]: the gRPC daemon; the only module that knows the wire format.
 //! - [`control`]: goals and costs in the task read-out, planners (LQR, CEM), the closed loop against a
 //!   simulator seen through pixels (`cknet control`).
-//! - [`bench`](mod@bench): `cknet bench`, timings of training and inference.
 //! - [`client`]: clients of the daemon (a controller that plans through it).
 //! - [`gather`]: the socket of the daemon's connections and the client's, which sends what h2 writes
 //!   between two flushes in one `write`.
-//! - [`cli`]: argument parsing and dispatch for the thin `cknet` binary, one file per command family.
 //! - [`fsio`], [`tensorfile`], [`imageio`], [`plot`], [`progress`]: atomic writes, the one-entry
 //!   safetensors header, PNG helpers, plots, progress bars.
+//!
+//! The `cknet` binary (`main.rs` with `cli/`, the command line, and `bench/`, the timing harness of
+//! `cknet bench`) is built on this library and is not part of it.
 
 pub mod analysis;
-pub mod bench;
 pub mod checkpoint;
-pub mod cli;
 pub mod client;
 pub mod config;
 pub mod control;

@@ -321,7 +321,7 @@ async fn tls_with_a_self_signed_certificate() {
         .into_inner();
     assert_eq!(info.name, "tiny");
     // `cknet health --tls-ca` speaks TLS (a container health check of a TLS daemon).
-    let status = cknet::cli::serve::check_health(
+    let status = cknet::client::check_health(
         server.addr,
         "cknet.v1.Cknet",
         Duration::from_secs(5),

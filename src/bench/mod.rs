@@ -4,14 +4,14 @@
 
 pub mod rpc;
 
-use crate::checkpoint::Checkpoint;
-use crate::config::{Config, Preset};
-use crate::infer::Inference;
-use crate::model::init::fresh_model;
-use crate::model::Precision;
-use crate::train::{loss, optim::Adam};
 use anyhow::Result;
 use candle_core::{Device, Tensor, Var};
+use cknet::checkpoint::Checkpoint;
+use cknet::config::{Config, Preset};
+use cknet::infer::Inference;
+use cknet::model::init::fresh_model;
+use cknet::model::Precision;
+use cknet::train::{loss, optim::Adam};
 use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -49,7 +49,7 @@ fn uniform(shape: &[usize], device: &Device) -> Result<Tensor> {
 
 /// A fresh model of `config` (seed 0) in `precision`, its variables by name, and a synthetic batch.
 struct Bench {
-    model: crate::model::Cknet,
+    model: cknet::model::Cknet,
     vars: BTreeMap<String, Var>,
     batch: loss::Batch,
 }
@@ -93,7 +93,7 @@ pub fn train_steps(
     }
     let Bench { model, vars, batch } = bench_setup(&config, precision)?;
     let (m, t) = (&config.model, &config.train);
-    let l2 = crate::train::l2_parameters(&vars);
+    let l2 = cknet::train::l2_parameters(&vars);
     let mut adam = Adam::new(&vars)?;
     let ms = t.window_steps();
     let mut times = Vec::new();
@@ -136,15 +136,15 @@ pub fn dump_loss(
         &batch,
         None,
         &config.train,
-        &crate::train::l2_parameters(&vars),
+        &cknet::train::l2_parameters(&vars),
     )?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     // Written whole or not at all, as every file cknet writes (the twin would read a torn file).
     let write = |name: &str, tensors: &std::collections::BTreeMap<String, Tensor>| -> Result<()> {
         let bytes =
-            crate::checkpoint::encode_tensors(tensors, DUMP_FORMAT, &serde_json::json!({}))?;
+            cknet::checkpoint::encode_tensors(tensors, DUMP_FORMAT, &serde_json::json!({}))?;
         let path = dir.join(name);
-        crate::fsio::atomic_write(&path, &bytes)
+        cknet::fsio::atomic_write(&path, &bytes)
             .with_context(|| format!("writing {}", path.display()))
     };
     let weights = vars
@@ -168,7 +168,7 @@ pub fn dump_loss(
         "total": scalar(&l.total)?,
     });
     let path = dir.join("loss.json");
-    crate::fsio::atomic_write(&path, serde_json::to_string_pretty(&terms)?.as_bytes())
+    cknet::fsio::atomic_write(&path, serde_json::to_string_pretty(&terms)?.as_bytes())
         .with_context(|| format!("writing {}", path.display()))?;
     println!("bench train --dump: {} ({terms})", dir.display());
     Ok(())

@@ -1,13 +1,13 @@
 //! `cknet bench serve` and `cknet bench load`: the daemon measured over loopback, in-process.
 
-use crate::checkpoint::Checkpoint;
-use crate::infer::Inference;
-use crate::model::Precision;
-use crate::serve::repository::Repository;
-use crate::serve::{serve, Limits, ServeOptions};
-use crate::wire;
-use crate::wire::pb::{self, cknet_client::CknetClient};
 use anyhow::{Context, Result};
+use cknet::checkpoint::Checkpoint;
+use cknet::infer::Inference;
+use cknet::model::Precision;
+use cknet::serve::repository::Repository;
+use cknet::serve::{serve, Limits, ServeOptions};
+use cknet::wire;
+use cknet::wire::pb::{self, cknet_client::CknetClient};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
@@ -40,7 +40,7 @@ struct Harness {
     model: Arc<Inference>,
     addr: std::net::SocketAddr,
     stop: tokio::sync::oneshot::Sender<()>,
-    server: tokio::task::JoinHandle<Result<(), crate::serve::Error>>,
+    server: tokio::task::JoinHandle<Result<(), cknet::serve::Error>>,
 }
 
 async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -> Result<Harness> {
@@ -65,7 +65,7 @@ async fn start(model_path: &Path, options: ServeOptions, precision: Precision) -
 }
 
 async fn connect(addr: std::net::SocketAddr) -> Result<Channel> {
-    Ok(crate::client::connect(format!("http://{addr}")).await?)
+    Ok(cknet::client::connect(format!("http://{addr}")).await?)
 }
 
 /// A Predict from a fixed latent with `candidates` control sequences of `horizon` steps.
@@ -123,7 +123,7 @@ fn encode_request(model: &Inference, u8_pixels: bool) -> pb::EncodeRequest {
 /// A tonic server with the health service alone, none of the daemon's layers, services or
 /// connection handling (only `TCP_NODELAY`, as the daemon sets it), called through tonic's own
 /// connector: what tonic's transport costs on this machine, to set the daemon's floor (cknet's
-/// server and client sockets, [`crate::gather`]) against.
+/// server and client sockets, [`cknet::gather`]) against.
 struct Bare {
     addr: std::net::SocketAddr,
     stop: tokio::sync::oneshot::Sender<()>,
@@ -302,7 +302,7 @@ async fn measure(
     // what the daemon's layers and cknet's sockets (both ends) make of tonic's own floor.
     let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let bare = tonic_health::pb::health_client::HealthClient::new(
-        crate::client::endpoint(format!("http://{bare_addr}"))?
+        cknet::client::endpoint(format!("http://{bare_addr}"))?
             .connect()
             .await?,
     );
@@ -396,7 +396,7 @@ async fn measure(
                 let state = encoded_state(request)?;
                 // The daemon's compute threads flush subnormals; so must this one (rayon's pool
                 // already does).
-                crate::flush_denormals();
+                cknet::flush_denormals();
                 encode_in_process(model, &health, &state, &t).await?;
                 encode_at_control_rate(model, &client, request, &state, n).await?;
             }
@@ -582,7 +582,7 @@ async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f
     };
     let horizon = request.horizon as usize;
     // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
-    crate::flush_denormals();
+    cknet::flush_denormals();
     let t = latencies(served.len(), || async {
         let traj = model.predict(&z0, &controls, 1, horizon)?;
         std::hint::black_box(model.decode(&traj, &|| false)?);

@@ -1,9 +1,9 @@
 //! `cknet bench`: timings of training steps, inference, loopback RPC latency and a mixed load.
 
 use crate::bench;
-use crate::config::{Config, Preset};
-use crate::model::Precision;
 use anyhow::Result;
+use cknet::config::{Config, Preset};
+use cknet::model::Precision;
 use clap::{Subcommand, ValueEnum};
 use std::path::PathBuf;
 

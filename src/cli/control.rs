@@ -1,16 +1,16 @@
 //! `cknet readout` (fit a checkpoint's task read-out) and `cknet control` (steer a built-in simulator
 //! from its pixels).
 
-use crate::analysis::readout::Output;
-use crate::checkpoint::Checkpoint;
-use crate::client::{RemoteController, SessionController, TaskRequest};
-use crate::control::episode::{self, Controller, Episode, LocalController};
-use crate::control::{CemSettings, Method, Planner, PlannerKind, Task};
-use crate::data::{Dataset, Split};
-use crate::env::EnvKind;
-use crate::goal::{DefaultTask, Goal};
-use crate::infer::Inference;
 use anyhow::{bail, Context, Result};
+use cknet::analysis::readout::Output;
+use cknet::checkpoint::Checkpoint;
+use cknet::client::{RemoteController, SessionController, TaskRequest};
+use cknet::control::episode::{self, Controller, Episode, LocalController};
+use cknet::control::{CemSettings, Method, Planner, PlannerKind, Task};
+use cknet::data::{Dataset, Split};
+use cknet::env::EnvKind;
+use cknet::goal::{DefaultTask, Goal};
+use cknet::infer::Inference;
 use clap::Args;
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
@@ -24,7 +24,7 @@ pub struct ReadoutArgs {
     /// Dataset folder (`cknet import` or `cknet collect`) of the system the model was trained on.
     #[arg(long)]
     pub data: PathBuf,
-    #[arg(long, value_enum, default_value_t = Split::Train)]
+    #[arg(long, value_parser = super::values::parser::<Split>(), default_value = "train")]
     pub split: Split,
     /// An output of the read-out: a recorded state column (`velocity`) or a name for an expression
     /// over the columns (`height=sin(3*position)`; + - * / ^, sin cos tan exp ln sqrt abs atan2).
@@ -59,7 +59,7 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
             .collect::<std::result::Result<_, _>>()?
     };
     let model = Inference::from_checkpoint(ckpt.clone())?;
-    let fit = crate::eval::fit_readout(&model, &data, &outputs)?;
+    let fit = cknet::eval::fit_readout(&model, &data, &outputs)?;
     for (name, r2) in fit.names.iter().zip(&fit.r2) {
         println!("{name:>10}: R² {r2:.4}");
     }
@@ -121,7 +121,7 @@ pub struct TaskArgs {
     #[arg(long, default_value_t = 30)]
     pub horizon: usize,
     /// Planner [default: lqr for a quadratic goal, cem otherwise].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<PlannerKind>())]
     pub planner: Option<PlannerKind>,
     /// Remove the model's task instead.
     #[arg(long, conflicts_with_all = ["target", "q", "linear", "cost", "r"])]
@@ -183,7 +183,7 @@ pub fn task(args: TaskArgs) -> Result<()> {
 #[derive(Debug, Args)]
 pub struct ResponseArgs {
     /// The simulator whose response is the reference.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<EnvKind>())]
     pub env: EnvKind,
     /// Checkpoint with a task read-out [default: the shipped model for --env].
     #[arg(long)]
@@ -211,10 +211,10 @@ pub struct ResponseArgs {
 pub fn response(args: ResponseArgs) -> Result<()> {
     let path = args.model.unwrap_or_else(|| default_model(args.env));
     let model = Inference::load(&path).with_context(|| format!("loading {}", path.display()))?;
-    let report = crate::control::response::measure(
+    let report = cknet::control::response::measure(
         &model,
         args.env,
-        &crate::control::response::ResponseOptions {
+        &cknet::control::response::ResponseOptions {
             starts: args.starts,
             horizon: args.horizon,
             seed: args.seed,
@@ -271,7 +271,7 @@ pub fn response(args: ResponseArgs) -> Result<()> {
     let sensitivity = match &args.data {
         Some(dir) => {
             let ckpt = Checkpoint::load(&path, &candle_core::Device::Cpu)?;
-            let s = crate::train::control_sensitivity(&ckpt, dir, Split::Val, 8)?;
+            let s = cknet::train::control_sensitivity(&ckpt, dir, Split::Val, 8)?;
             println!(
                 "loss terms on {} validation windows of {} (with B / with B = 0 / ratio):",
                 s.windows,
@@ -299,7 +299,7 @@ pub fn response(args: ResponseArgs) -> Result<()> {
 #[derive(Debug, Args)]
 pub struct ControlArgs {
     /// The plant: a built-in simulator, reset from Gymnasium's distribution each episode.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<EnvKind>())]
     pub env: EnvKind,
     /// Checkpoint with a task read-out, planned with in this process [default: the shipped model for
     /// --env].
@@ -318,7 +318,7 @@ pub struct ControlArgs {
     #[arg(long, requires = "server", default_value = "")]
     pub server_model: String,
     /// Planner [default: cem for mountaincar (its energy cost), lqr for cartpole].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<PlannerKind>())]
     pub planner: Option<PlannerKind>,
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
@@ -539,7 +539,7 @@ fn draw_first_episode(
             .take(24)
             .map(|f| pre.apply(f).into_iter().map(|v| v as f32 / 255.0).collect())
             .collect();
-        crate::plot::strip(path, &[row], pre.height, pre.width, 2)
+        cknet::plot::strip(path, &[row], pre.height, pre.width, 2)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.plot {
@@ -552,14 +552,14 @@ fn draw_first_episode(
             .map(|s| s.to_string())
             .collect();
         // The true value of a derived output is its formula on the state (as fitted).
-        let truths = crate::analysis::readout::truth_of(names, formulas, &columns);
+        let truths = cknet::analysis::readout::truth_of(names, formulas, &columns);
         for (j, (name, expr)) in names.iter().zip(truths).enumerate() {
             let Some(expr) = expr else {
                 continue;
             };
             let truth: Vec<f64> = ep.states.iter().map(|s| expr.eval(s)).collect();
             let scale = truth.iter().map(|v| v.abs()).fold(1e-12, f64::max);
-            let line = |label: String, ys: Vec<f64>| crate::plot::Line {
+            let line = |label: String, ys: Vec<f64>| cknet::plot::Line {
                 name: label,
                 points: ys
                     .into_iter()
@@ -573,7 +573,7 @@ fn draw_first_episode(
                 ep.readouts.iter().map(|y| y[j]).collect(),
             ));
         }
-        lines.push(crate::plot::Line {
+        lines.push(cknet::plot::Line {
             name: "control u".into(),
             points: ep
                 .controls
@@ -583,13 +583,13 @@ fn draw_first_episode(
                 .collect(),
         });
         let title = format!("{} under {model_name} control, episode 0", args.env);
-        let axes = crate::plot::Axes {
+        let axes = cknet::plot::Axes {
             title: &title,
             x_label: "control step",
             y_label: "value / largest true |value|",
             log_y: false,
         };
-        crate::plot::lines_plot(path, &axes, &lines)
+        cknet::plot::lines_plot(path, &axes, &lines)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

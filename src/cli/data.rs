@@ -1,15 +1,15 @@
 //! `cknet collect` and `cknet env`.
 
-use crate::data::{self, CollectOptions, Split};
-use crate::env::{CropBand, EnvKind, Preprocess};
 use anyhow::{Context, Result};
+use cknet::data::{self, CollectOptions, Split};
+use cknet::env::{CropBand, EnvKind, Preprocess};
 use clap::{Args, Subcommand};
 use std::io::BufRead;
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct CollectArgs {
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<EnvKind>())]
     pub env: EnvKind,
     /// Output folder (created); gets train/val/test.safetensors.
     #[arg(long)]
@@ -134,7 +134,7 @@ impl PreprocessArgs {
 pub enum EnvCommand {
     /// Integrate from a state under a control sequence; prints one JSON object per step.
     Rollout {
-        #[arg(long, value_enum)]
+        #[arg(long, value_parser = super::values::parser::<EnvKind>())]
         env: EnvKind,
         /// Start state, comma separated (cartpole: x,x_dot,theta,theta_dot; mountaincar: position,velocity).
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
@@ -148,7 +148,7 @@ pub enum EnvCommand {
     },
     /// Render a state to PNG: the raw 600x400 frame, or the model input with --preprocessed.
     Render {
-        #[arg(long, value_enum)]
+        #[arg(long, value_parser = super::values::parser::<EnvKind>())]
         env: EnvKind,
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         state: Vec<f64>,
@@ -347,7 +347,7 @@ pub fn env(cmd: EnvCommand) -> Result<()> {
                     format!("actions line {}: '{text}' is not a number", line_no + 1)
                 })?;
                 if !u.is_finite() {
-                    Err(crate::env::Error::NonFiniteControl { step, value: u })?;
+                    Err(cknet::env::Error::NonFiniteControl { step, value: u })?;
                 }
                 let outcome = sim.step(u);
                 step += 1;
@@ -383,7 +383,7 @@ pub fn env(cmd: EnvCommand) -> Result<()> {
             } else {
                 image::DynamicImage::ImageRgb8(frame)
             };
-            crate::imageio::save_png_atomic(&img, &out)
+            cknet::imageio::save_png_atomic(&img, &out)
                 .with_context(|| format!("writing {}", out.display()))?;
             Ok(())
         }

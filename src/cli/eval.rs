@@ -1,7 +1,7 @@
 //! `cknet eval` and `cknet ablate`.
 
-use crate::data::Split;
 use anyhow::Result;
+use cknet::data::Split;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -13,7 +13,7 @@ pub struct EvalArgs {
     /// Dataset folder made by `cknet import` or `cknet collect`.
     #[arg(long)]
     pub data: PathBuf,
-    #[arg(long, value_enum, default_value_t = Split::Test)]
+    #[arg(long, value_parser = super::values::parser::<Split>(), default_value = "test")]
     pub split: Split,
     #[arg(long, default_value_t = 120)]
     pub horizon: usize,
@@ -43,8 +43,8 @@ pub struct AblateArgs {
     /// Training steps per cell.
     #[arg(long)]
     pub steps: usize,
-    #[arg(long, value_enum, default_value_t = crate::config::Preset::Mountaincar)]
-    pub preset: crate::config::Preset,
+    #[arg(long, value_parser = super::values::parser::<cknet::config::Preset>(), default_value = "mountaincar")]
+    pub preset: cknet::config::Preset,
     /// The three τ values (0, small, larger), comma separated.
     #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.05, 0.2])]
     pub taus: Vec<f64>,
@@ -57,7 +57,7 @@ pub struct AblateArgs {
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    let report = crate::eval::evaluate(&crate::eval::EvalOptions {
+    let report = cknet::eval::evaluate(&cknet::eval::EvalOptions {
         model: args.model,
         data: args.data,
         split: args.split,
@@ -94,7 +94,7 @@ pub fn ablate(args: AblateArgs) -> Result<()> {
         .as_slice()
         .try_into()
         .map_err(|_| anyhow::anyhow!("--taus takes 3 values, got {}", args.taus.len()))?;
-    let results = crate::eval::ablate::ablate(&crate::eval::ablate::AblateOptions {
+    let results = cknet::eval::ablate::ablate(&cknet::eval::ablate::AblateOptions {
         base: args.preset.config(),
         data: args.data,
         out: args.out.clone(),

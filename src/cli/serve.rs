@@ -1,9 +1,9 @@
 //! `cknet serve` and `cknet health`.
 
-use crate::model::Precision;
-use crate::serve::repository::Repository;
-use crate::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use anyhow::{Context, Result};
+use cknet::model::Precision;
+use cknet::serve::repository::Repository;
+use cknet::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -234,39 +234,6 @@ pub struct HealthArgs {
     pub tls_domain: String,
 }
 
-/// The grpc.health.v1 status of `service` at `addr` (plain text, or TLS trusting `tls` = (PEM,
-/// domain)).
-pub async fn check_health(
-    addr: SocketAddr,
-    service: &str,
-    timeout: Duration,
-    tls: Option<(Vec<u8>, String)>,
-) -> Result<i32> {
-    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
-    let scheme = if tls.is_some() { "https" } else { "http" };
-    let mut endpoint = Endpoint::from_shared(format!("{scheme}://{addr}"))?
-        .connect_timeout(timeout)
-        .timeout(timeout);
-    if let Some((pem, domain)) = tls {
-        endpoint = endpoint.tls_config(
-            ClientTlsConfig::new()
-                .ca_certificate(Certificate::from_pem(pem))
-                .domain_name(domain),
-        )?;
-    }
-    let channel = endpoint
-        .connect()
-        .await
-        .with_context(|| format!("connecting to {addr}"))?;
-    let reply = tonic_health::pb::health_client::HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: service.to_string(),
-        })
-        .await
-        .with_context(|| format!("health check of '{service}'"))?;
-    Ok(reply.into_inner().status)
-}
-
 /// `cknet health`: a grpc.health.v1 check, exit status 0 when SERVING (for container health checks).
 pub fn health(args: HealthArgs) -> Result<()> {
     use tonic_health::pb::health_check_response::ServingStatus;
@@ -281,7 +248,12 @@ pub fn health(args: HealthArgs) -> Result<()> {
         .enable_all()
         .build()?;
     let timeout = seconds(args.timeout, "--timeout")?;
-    let status = runtime.block_on(check_health(args.addr, &args.service, timeout, tls))?;
+    let status = runtime.block_on(cknet::client::check_health(
+        args.addr,
+        &args.service,
+        timeout,
+        tls,
+    ))?;
     let name = ServingStatus::try_from(status)
         .map(|s| s.as_str_name())
         .unwrap_or("UNKNOWN");

@@ -1,10 +1,10 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
-use crate::config::{Config, PlateauMetric, Preset};
-use crate::model::Precision;
-use crate::model::{EncoderKind, LatentActivation};
-use crate::train::{train as run_training, ScheduleChanges, TrainOptions};
 use anyhow::{Context, Result};
+use cknet::config::{Config, PlateauMetric, Preset};
+use cknet::model::Precision;
+use cknet::model::{EncoderKind, LatentActivation};
+use cknet::train::{train as run_training, ScheduleChanges, TrainOptions};
 use clap::Args;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -29,7 +29,7 @@ pub struct TrainArgs {
     /// Starting configuration [default: the preset whose network takes the dataset's frame size:
     /// 64x64 mountaincar, 40x120 cartpole, 16x16 tiny]. Its name becomes the model's unless --name
     /// is given; the dataset sets the system, dt, preprocessing and number of controls.
-    #[arg(long, value_enum, conflicts_with_all = ["resume", "config"])]
+    #[arg(long, value_parser = super::values::parser::<Preset>(), conflicts_with_all = ["resume", "config"])]
     pub preset: Option<Preset>,
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
     #[arg(long, conflicts_with = "resume")]
@@ -52,7 +52,7 @@ pub struct TrainArgs {
     #[arg(long, value_delimiter = ',', conflicts_with_all = ["linear_steps", "pred_steps"])]
     pub curriculum: Option<Vec<usize>>,
     /// Print a preset's config as TOML and exit.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<Preset>())]
     pub show_preset: Option<Preset>,
     /// Total optimiser steps of the run (counting steps done before a --resume).
     #[arg(long)]
@@ -70,10 +70,10 @@ pub struct TrainArgs {
     #[arg(long, conflicts_with = "resume")]
     pub seed: Option<u64>,
     /// Encoder head (eq. 5 for the variational one).
-    #[arg(long, value_enum, conflicts_with = "resume")]
+    #[arg(long, value_parser = super::values::parser::<EncoderKind>(), conflicts_with = "resume")]
     pub encoder: Option<EncoderKind>,
     /// Activation on the latent (the encoder's last layer).
-    #[arg(long, value_enum, conflicts_with = "resume")]
+    #[arg(long, value_parser = super::values::parser::<LatentActivation>(), conflicts_with = "resume")]
     pub latent_activation: Option<LatentActivation>,
     /// L, the latent dimension.
     #[arg(long, conflicts_with = "resume")]
@@ -191,7 +191,7 @@ pub struct TrainArgs {
     pub plateau_min_scale: Option<f64>,
     /// Which validation figure the plateau rule watches: the window loss, or (with --long-val-steps)
     /// the long-horizon latent MAE or object miss rate [default: val].
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::values::parser::<PlateauMetric>())]
     pub plateau_metric: Option<PlateauMetric>,
     /// Also validate open-loop rollouts of this many steps (e.g. 120) on fixed val windows: latent
     /// MAE and the share within 3 px at steps 10/30/60/120, logged in metrics.jsonl [default: 0, off].
@@ -316,11 +316,11 @@ impl TrainArgs {
         })
     }
 
-    fn train_split(&self) -> Result<crate::data::Dataset> {
+    fn train_split(&self) -> Result<cknet::data::Dataset> {
         let data = self.data.as_ref().expect("clap requires --data");
-        Ok(crate::data::Dataset::open_split(
+        Ok(cknet::data::Dataset::open_split(
             data,
-            crate::data::Split::Train,
+            cknet::data::Split::Train,
         )?)
     }
 
@@ -345,7 +345,7 @@ impl TrainArgs {
 pub fn train(args: TrainArgs) -> Result<()> {
     if let Some(p) = args.show_preset {
         print!("{}", toml::to_string(&p.config())?);
-        println!("# {}", crate::config::preset_notes());
+        println!("# {}", cknet::config::preset_notes());
         return Ok(());
     }
     let config = args.config()?;
@@ -375,7 +375,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         init_from: args.init_from.clone(),
     };
     if let Some(windows) = &args.curriculum {
-        let summary = crate::train::curriculum::train_curriculum(opts, windows)?;
+        let summary = cknet::train::curriculum::train_curriculum(opts, windows)?;
         for stage in &summary.stages {
             print_summary(&stage.run);
         }
@@ -390,7 +390,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn print_summary(summary: &crate::train::TrainSummary) {
+fn print_summary(summary: &cknet::train::TrainSummary) {
     let last = summary.last.as_ref();
     println!(
         "{} at step {}{}: total {} val {} rank {}",
@@ -428,7 +428,7 @@ pub fn curves(args: CurvesArgs) -> Result<()> {
             || run.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let rows = crate::train::curves::read_metrics(run)?;
+        let rows = cknet::train::curves::read_metrics(run)?;
         anyhow::ensure!(!rows.is_empty(), "{}: no metrics yet", run.display());
         stages.push((name, rows));
     }
@@ -436,13 +436,13 @@ pub fn curves(args: CurvesArgs) -> Result<()> {
         args.runs
             .last()
             .expect("clap requires a run")
-            .join(crate::train::CURVES_FILE)
+            .join(cknet::train::CURVES_FILE)
     });
-    let borrowed: Vec<(&str, &[crate::train::StepMetrics])> = stages
+    let borrowed: Vec<(&str, &[cknet::train::StepMetrics])> = stages
         .iter()
         .map(|(name, rows)| (name.as_str(), rows.as_slice()))
         .collect();
-    crate::train::curves::draw(&out, &borrowed)
+    cknet::train::curves::draw(&out, &borrowed)
         .with_context(|| format!("writing {}", out.display()))?;
     println!("{}", out.display());
     Ok(())
@@ -458,7 +458,7 @@ pub struct InspectArgs {
 }
 
 pub fn inspect(args: InspectArgs) -> Result<()> {
-    let model = crate::infer::Inference::load(&args.checkpoint)?;
+    let model = cknet::infer::Inference::load(&args.checkpoint)?;
     let (eig, ctrl) = (&model.facts.eigenvalues, &model.facts.controllability);
     if args.json {
         let report = serde_json::json!({

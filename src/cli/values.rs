@@ -1,26 +1,45 @@
 //! How the library's enums are spelled on the command line. The types themselves know nothing of
-//! clap; the names are the same as in config files and checkpoints (serde's lowercase).
+//! clap (and, living in the library, cannot implement its `ValueEnum` here): each gets [`Named`], and
+//! an argument takes it with `value_parser = parser::<T>()`. The names are the same as in config
+//! files and checkpoints (serde's lowercase).
 
-use crate::config::{PlateauMetric, Preset};
-use crate::data::Split;
-use crate::env::EnvKind;
-use crate::goal::PlannerKind;
-use crate::model::{EncoderKind, LatentActivation};
-use clap::builder::PossibleValue;
-use clap::ValueEnum;
+use cknet::config::{PlateauMetric, Preset};
+use cknet::data::Split;
+use cknet::env::EnvKind;
+use cknet::goal::PlannerKind;
+use cknet::model::{EncoderKind, LatentActivation};
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 
-/// `impl ValueEnum for T` from its variants, each with its command-line name and optional help.
+/// A library enum as the command line names it.
+pub trait Named: Sized + Clone + Send + Sync + 'static {
+    fn variants() -> &'static [Self];
+    /// Its name on the command line, with help where the name does not say it all.
+    fn value(&self) -> PossibleValue;
+}
+
+/// The value parser of a [`Named`] enum: one of its names (clap lists them when a value is wrong).
+pub fn parser<T: Named>() -> impl TypedValueParser<Value = T> {
+    PossibleValuesParser::new(T::variants().iter().map(Named::value)).map(|name| {
+        T::variants()
+            .iter()
+            .find(|v| v.value().get_name() == name)
+            .expect("the parser accepts only the variants' names")
+            .clone()
+    })
+}
+
+/// `impl Named for T` from its variants, each with its command-line name and optional help.
 macro_rules! value_enum {
     ($ty:ident { $($variant:ident => $name:literal $(: $help:literal)?),+ $(,)? }) => {
-        impl ValueEnum for $ty {
-            fn value_variants<'a>() -> &'a [Self] {
+        impl Named for $ty {
+            fn variants() -> &'static [Self] {
                 &[$($ty::$variant),+]
             }
 
-            fn to_possible_value(&self) -> Option<PossibleValue> {
-                Some(match self {
+            fn value(&self) -> PossibleValue {
+                match self {
                     $($ty::$variant => PossibleValue::new($name)$(.help($help))?),+
-                })
+                }
             }
         }
     };
@@ -72,11 +91,14 @@ mod tests {
     /// The command line accepts exactly the names the config files and checkpoints use.
     #[test]
     fn command_line_names_are_the_serde_names() {
-        fn check<T: ValueEnum + serde::Serialize>() {
-            for v in T::value_variants() {
-                let cli = v.to_possible_value().unwrap().get_name().to_string();
+        fn check<T: Named + serde::Serialize>() {
+            for v in T::variants() {
+                let cli = v.value().get_name().to_string();
                 assert_eq!(serde_json::to_value(v).unwrap(), cli.as_str());
-                assert!(T::from_str(&cli, false).is_ok());
+                let parsed = parser::<T>()
+                    .parse_ref(&clap::Command::new("t"), None, std::ffi::OsStr::new(&cli))
+                    .unwrap();
+                assert_eq!(serde_json::to_value(parsed).unwrap(), cli.as_str());
             }
         }
         check::<EnvKind>();
@@ -85,8 +107,8 @@ mod tests {
         check::<EncoderKind>();
         check::<LatentActivation>();
         check::<PlateauMetric>();
-        for p in Preset::value_variants() {
-            let name = p.to_possible_value().unwrap().get_name().to_string();
+        for p in Preset::variants() {
+            let name = p.value().get_name().to_string();
             assert!(p.config().name.starts_with(&name), "{name}");
         }
     }
