@@ -1,0 +1,200 @@
+//! Plan and the Control stream.
+
+use super::*;
+
+#[tokio::test]
+async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
+    let server = common::start_model(common::plannable_model(), ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.readout.unwrap().names, vec!["position", "velocity"]);
+    let request = |method: pb::PlanMethod| pb::PlanRequest {
+        start: Some(pb::plan_request::Start::Latent(tensor(
+            &[4],
+            &[0.1, 0.0, 0.0, 0.0],
+        ))),
+        goal: Some(pb::Goal {
+            target: vec![1.0, 0.0],
+            cost: String::new(),
+            linear: vec![],
+        }),
+        q: vec![1.0, 0.1],
+        r: 0.1,
+        u_min: Some(-0.5),
+        u_max: Some(0.5),
+        horizon: 8,
+        method: method as i32,
+        ..Default::default()
+    };
+    for method in [pb::PlanMethod::Lqr, pb::PlanMethod::Cem] {
+        let reply = client.plan(request(method)).await.unwrap().into_inner();
+        let controls = reply.controls.unwrap();
+        assert_eq!(controls.shape, vec![8, 1]);
+        assert!(values(&controls).iter().all(|u| (-0.5..=0.5).contains(u)));
+        assert_eq!(reply.readouts.unwrap().shape, vec![9, 2]);
+        let gain = reply.gain.unwrap();
+        assert_eq!(gain.shape, vec![1, 4]);
+        assert!(reply.cost.is_finite());
+        // The gain is the planner's own K, row-major.
+        let task = cknet::control::Task {
+            goal: cknet::goal::Goal {
+                target: vec![1.0, 0.0],
+                q: vec![1.0, 0.1],
+                linear: vec![],
+                r: 0.1,
+            },
+            u_min: vec![-0.5],
+            u_max: vec![0.5],
+            horizon: 8,
+        };
+        let local =
+            cknet::control::Planner::new(server.model.clone(), task, cknet::control::Method::Lqr)
+                .unwrap();
+        let k = &local.regulator().unwrap().k;
+        let want: Vec<f32> = (0..4).map(|j| k[(0, j)] as f32).collect();
+        assert_eq!(values(&gain), want);
+    }
+    // Encode and Predict carry the read-out too.
+    let predict = pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(
+            &[4],
+            &[1.0, 2.0, 3.0, 0.0],
+        ))),
+        horizon: 2,
+        controls: Some(tensor(&[2, 1], &[0.0, 0.0])),
+        ..Default::default()
+    };
+    let p = client
+        .predict(pb::PredictRequest {
+            readouts: true,
+            ..predict.clone()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let y = p.readouts.unwrap();
+    assert_eq!(y.shape, vec![1, 3, 2]);
+    assert_eq!(&values(&y)[..2], &[3.0, 3.0]);
+    // Unasked, Predict spends nothing on them.
+    let plain = client.predict(predict).await.unwrap().into_inner();
+    assert!(plain.readouts.is_none());
+
+    let bad = |mutate: fn(&mut pb::PlanRequest)| {
+        let mut r = request(pb::PlanMethod::Lqr);
+        mutate(&mut r);
+        r
+    };
+    let cases: Vec<(pb::PlanRequest, &str)> = vec![
+        (
+            bad(|r| r.goal.as_mut().unwrap().target[0] = f64::NAN),
+            "goal.target",
+        ),
+        (
+            bad(|r| r.goal.as_mut().unwrap().target.push(1.0)),
+            "goal.target",
+        ),
+        (bad(|r| r.q[1] = -1.0), "weights.q"),
+        (bad(|r| r.r = f64::NAN), "weights.r"),
+        (bad(|r| r.u_max = Some(-1.0)), "bounds"),
+        (bad(|r| r.horizon = 0), "horizon"),
+        (bad(|r| r.goal = None), "goal"),
+        (
+            bad(|r| r.goal.as_mut().unwrap().cost = "mountaincar-energy".into()),
+            "goal.cost",
+        ),
+        (
+            bad(|r| {
+                let goal = r.goal.as_mut().unwrap();
+                goal.target.clear();
+                goal.cost = "nope".into();
+            }),
+            "goal.cost",
+        ),
+        (bad(|r| r.method = 9), "method"),
+        (
+            bad(|r| r.warm_start = Some(wire::tensor(&[3, 1], &[0.0; 3]))),
+            "warm_start.shape",
+        ),
+    ];
+    for (req, field) in cases {
+        let status = client.plan(req).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
+        assert!(
+            status.message().starts_with(field),
+            "{field}: {}",
+            status.message()
+        );
+    }
+    server.shutdown().await;
+
+    // A model without a read-out cannot plan.
+    let server = common::start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let status = client.plan(request(pb::PlanMethod::Lqr)).await.unwrap_err();
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
+    let server = common::start_model(
+        common::plannable_model(),
+        ServeOptions {
+            limits: Limits {
+                control_idle: Duration::from_millis(300),
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .await;
+    let mut client = server.client().await;
+    let setup = common::control_setup(pb::PlanMethod::Cem);
+    let first = pb::Observation {
+        setup: Some(setup.clone()),
+        frame: None,
+    };
+    let (tx, mut actions) = common::open_control(&mut client, first).await;
+    for k in 0..3 {
+        tx.send(common::control_frame(k)).await.unwrap();
+        let action = actions.message().await.unwrap().unwrap();
+        assert_eq!(action.step, k as u64);
+        let u = values(action.control.as_ref().unwrap());
+        assert_eq!(u.len(), 1);
+        assert!((-1.0..=1.0).contains(&u[0]));
+        assert_eq!(action.readouts.unwrap().shape, vec![6, 2]);
+    }
+    // Silence: the server closes the session.
+    let started = std::time::Instant::now();
+    let status = actions.message().await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(started.elapsed() < Duration::from_secs(5));
+    drop(tx);
+
+    // A bad setup is refused naming the field.
+    let mut bad = setup;
+    bad.goal.as_mut().unwrap().target[1] = f64::NAN;
+    let stream = tokio_stream::iter(vec![pb::Observation {
+        setup: Some(bad),
+        frame: None,
+    }]);
+    let status = client
+        .control(stream)
+        .await
+        .unwrap()
+        .into_inner()
+        .message()
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().starts_with("goal.target"),
+        "{}",
+        status.message()
+    );
+    server.shutdown().await;
+}
