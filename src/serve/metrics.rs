@@ -10,7 +10,6 @@ use prometheus::{
 };
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 /// Seconds: from a latent-only Predict (~100 µs) to a batch of decoded images (seconds).
 const LATENCY_BUCKETS: [f64; 14] = [
@@ -259,65 +258,58 @@ pub struct Load {
     pub request_bytes: Arc<Budget>,
 }
 
-/// Longest request head the endpoint reads; a scrape is one short GET.
+/// Longest request head the endpoint reads (hyper's smallest read buffer); a scrape is one short GET.
 const MAX_REQUEST_HEAD: usize = 8 * 1024;
-/// A scraper that has not sent its request head by then is dropped.
+/// A scraper that has not sent its request and read the reply by then is dropped.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 
-/// Answers `GET /metrics` on `listener` (HTTP/1.1, one request per connection) until the task is
-/// dropped; anything else is 404, a slow or oversized request is dropped.
+/// Answers `GET /metrics` on `listener` (HTTP/1.1 by hyper, one request per connection) until the
+/// task is dropped; any other path is 404, a slow or oversized request is dropped.
 pub async fn serve_metrics(
     listener: tokio::net::TcpListener,
     metrics: Arc<Metrics>,
     load: Arc<Load>,
 ) {
     loop {
-        let Ok((mut socket, _)) = listener.accept().await else {
+        let Ok((socket, _)) = listener.accept().await else {
             // Out of descriptors or similar: back off instead of spinning.
             tokio::time::sleep(Duration::from_millis(100)).await;
             continue;
         };
         let (metrics, load) = (metrics.clone(), load.clone());
         tokio::spawn(async move {
-            let Ok(Some(path)) =
-                tokio::time::timeout(REQUEST_TIMEOUT, read_path(&mut socket)).await
-            else {
-                return;
-            };
-            let (status, body) = if path == "/metrics" {
-                ("200 OK", metrics.render(&load))
-            } else {
-                (
-                    "404 Not Found",
-                    "only /metrics is served here\n".to_string(),
-                )
-            };
-            let head = format!(
-                "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4; charset=utf-8\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-                body.len()
-            );
-            let _ = socket.write_all(head.as_bytes()).await;
-            let _ = socket.write_all(body.as_bytes()).await;
-            let _ = socket.shutdown().await;
+            let service = hyper::service::service_fn(move |req: http::Request<_>| {
+                let reply = scrape(&metrics, &load, &req);
+                async move { Ok::<_, std::convert::Infallible>(reply) }
+            });
+            let connection = hyper::server::conn::http1::Builder::new()
+                .keep_alive(false)
+                .max_buf_size(MAX_REQUEST_HEAD)
+                .serve_connection(hyper_util::rt::TokioIo::new(socket), service);
+            let _ = tokio::time::timeout(REQUEST_TIMEOUT, connection).await;
         });
     }
 }
 
-/// The path of a `GET` request, once its head has arrived; `None` for anything else.
-async fn read_path(socket: &mut tokio::net::TcpStream) -> Option<String> {
-    let mut head = Vec::with_capacity(512);
-    let mut buf = [0u8; 1024];
-    while !head.windows(4).any(|w| w == b"\r\n\r\n") {
-        let n = socket.read(&mut buf).await.ok()?;
-        if n == 0 || head.len() + n > MAX_REQUEST_HEAD {
-            return None;
-        }
-        head.extend_from_slice(&buf[..n]);
-    }
-    let line = head.split(|&b| b == b'\r').next()?;
-    let mut parts = std::str::from_utf8(line).ok()?.split(' ');
-    match (parts.next(), parts.next()) {
-        (Some("GET"), Some(path)) => Some(path.split('?').next().unwrap_or(path).to_string()),
-        _ => None,
-    }
+/// The reply to one request: the metrics for `GET /metrics`, 404 for any other path, 405 for any
+/// other method.
+fn scrape<B>(metrics: &Metrics, load: &Load, req: &http::Request<B>) -> http::Response<String> {
+    let (status, body) = match (req.method(), req.uri().path()) {
+        (&http::Method::GET, "/metrics") => (http::StatusCode::OK, metrics.render(load)),
+        (_, "/metrics") => (
+            http::StatusCode::METHOD_NOT_ALLOWED,
+            "GET /metrics\n".to_string(),
+        ),
+        _ => (
+            http::StatusCode::NOT_FOUND,
+            "only /metrics is served here\n".to_string(),
+        ),
+    };
+    let mut reply = http::Response::new(body);
+    *reply.status_mut() = status;
+    reply.headers_mut().insert(
+        http::header::CONTENT_TYPE,
+        http::HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+    );
+    reply
 }

@@ -91,6 +91,28 @@ async fn metrics_count_calls_by_method_and_status() {
     );
     let (status, _) = common::http_get(metrics_addr, "/other").await;
     assert!(status.contains("404"), "{status}");
+    // A scraper that connects and sends nothing holds no one up, and a head larger than the
+    // endpoint reads is refused (hyper answers 431) or dropped, never buffered without bound.
+    let _silent = tokio::net::TcpStream::connect(metrics_addr).await.unwrap();
+    let (status, _) = common::http_get(metrics_addr, "/metrics").await;
+    assert!(status.contains("200"), "{status}");
+    let huge = format!("/metrics?{}", "x".repeat(64 * 1024));
+    let oversized = tokio::time::timeout(Duration::from_secs(10), async {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut socket = tokio::net::TcpStream::connect(metrics_addr).await.unwrap();
+        let _ = socket
+            .write_all(format!("GET {huge} HTTP/1.1\r\nhost: x\r\n\r\n").as_bytes())
+            .await;
+        let mut reply = Vec::new();
+        let _ = socket.read_to_end(&mut reply).await;
+        String::from_utf8_lossy(&reply).to_string()
+    })
+    .await
+    .expect("an oversized request is answered or dropped at once");
+    assert!(
+        oversized.is_empty() || oversized.starts_with("HTTP/1.1 431"),
+        "{oversized}"
+    );
     server.shutdown().await;
 }
 
