@@ -21,6 +21,13 @@ use tonic::body::Body;
 const RETRY_AFTER: Duration = Duration::from_millis(250);
 
 /// Bytes all calls together may hold.
+///
+/// A counter rather than a `tokio::sync::Semaphore`: nothing ever waits for bytes (a call that does
+/// not fit is refused at once), a call gives back part of what it holds while its client stream goes
+/// on (each message once the next begins), and its share grows from the body, the reply and the
+/// stream's buffers on different tasks. With permits that would be an `OwnedSemaphorePermit` behind a
+/// mutex per call, split on every release and merged on every take, and u32 conversions besides; the
+/// compare-and-swap below is the same check without them.
 #[derive(Debug)]
 pub struct Budget {
     limit: usize,
