@@ -64,9 +64,8 @@ pub struct RemoteController {
 }
 
 /// Largest HTTP/2 DATA frame this client accepts (the protocol's default is 16 KiB): a 1 MB Predict
-/// reply of 64 candidates' latents then comes in one frame instead of 64. In `cknet bench serve`
-/// (K = 64, h = 120, three interleaved rounds on a 2-core VM) p50 was 2.16 / 2.30 / 1.72 ms against
-/// 2.20 / 2.57 / 2.75 ms with the default.
+/// reply of 64 candidates' latents then comes in one frame instead of 64, which shortens such a
+/// call's p50 (docs/NOTES.md, "Kernel choices").
 pub const MAX_FRAME_BYTES: u32 = 1 << 20;
 
 /// A loopback-friendly endpoint for `url`: no Nagle delay, large frames.

@@ -63,8 +63,8 @@ pub struct Inference {
 }
 
 /// Condensed gains per horizon and output, the most recently used first: a controller asks for
-/// the same horizon call after call, and building them was most of such a call's compute (about
-/// 0.1 ms of a 64-candidate h = 120 `LATENT_SELECTION_LAST` Predict). Bounded in entries and bytes,
+/// the same horizon call after call, and building them was most of such a call's compute (a
+/// 64-candidate h = 120 `LATENT_SELECTION_LAST` Predict). Bounded in entries and bytes,
 /// so that a client cycling through horizons costs at most what rebuilding did before.
 #[derive(Default)]
 struct GainsCache {

@@ -72,8 +72,7 @@ pub fn tune_allocator() {
 /// no-op).
 ///
 /// The decoder's activations can sink into the subnormal range, where every multiply-add takes a
-/// microcode assist: decoding 121 latents took 255 ms instead of 64 ms on the same thread, depending
-/// only on the input values. Values below 1.2e-38 carry nothing a frame or a latent needs.
+/// microcode assist, and a decode took four times as long depending only on the input values. Values below 1.2e-38 carry nothing a frame or a latent needs.
 pub fn flush_denormals() {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: only sets the flush-to-zero (bit 15) and denormals-are-zero (bit 6) modes of this
@@ -93,11 +92,8 @@ const CANDLE_SPIN_LIMIT: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
 ///
 /// Also parks candle's own pool's idle workers at once (unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is
 /// set): by default each spins 25 000 rounds after every candle op, and on two cores that thread
-/// takes a core from oneDNN's OpenMP threads in the convolution that follows. Measured on Zen 4 (2
-/// cores, interleaved rounds; docs/BENCHMARKS.md): the 120-frame `bench predict --preset
-/// reference64 --precision bf16` 27.6–34.7 ms against 32.4–54.0 ms, the 32×32 bf16 training step
-/// 0.170–0.227 s against 0.207–0.224 s (six rounds); the built-in f32 path and one-frame predicts
-/// unchanged.
+/// takes a core from oneDNN's OpenMP threads in the convolution that follows (docs/NOTES.md,
+/// "Kernel choices"); the built-in f32 path and one-frame predicts are unchanged by it.
 ///
 /// And it pins candle's thread count in `RAYON_NUM_THREADS` (unless that is set), leaving rayon's
 /// own pool at its default size as before: without it candle counts the physical cores anew on

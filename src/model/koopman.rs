@@ -84,8 +84,8 @@ pub struct Condensed {
 }
 
 /// The start-independent part of [`Condensed`] for one horizon (and output): building it takes 2h
-/// products of A with vectors (about 0.1 ms at h = 120, L = 32 on a 2 GHz core, which was most of a
-/// served 64-candidate `LATENT_SELECTION_LAST` Predict beyond the transport), applying it to a start
+/// products of A with vectors (most of a served 64-candidate `LATENT_SELECTION_LAST` Predict beyond
+/// the transport), applying it to a start
 /// one product with `A^h` and, with an output, with the stacked `C A^i`.
 pub struct CondensedGains {
     l: usize,

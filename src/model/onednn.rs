@@ -14,8 +14,8 @@
 //! those layout changes together with the layer's element-wise end: a layer's output leaves the
 //! blocked layout with its bias and activation applied ([`Epilogue`]), and its output gradient
 //! enters both backward passes blocked, with the activation's gradient applied
-//! ([`stage_gradient`]). At 32×32 that took the oneDNN reorders of a bf16 training step from
-//! 32–33 ms to 17–20 ms. Primitives are built once per shape (and reorders
+//! ([`stage_gradient`]), which halves the reorders of a bf16 training step at 32×32
+//! (docs/NOTES.md, "Kernel choices"). Primitives are built once per shape (and reorders
 //! once per pair of layouts) and kept: they may run on several threads at once; each thread keeps
 //! its own stream and scratch memory (user-managed scratchpads: the library's own is shared by all
 //! primitives).
@@ -194,9 +194,9 @@ impl OneDnn {
             ))
         };
         // oneDNN runs on OpenMP, whose idle threads spin by default and then take the cores from
-        // the rayon pool that does everything between the convolutions (measured on the first bf16
-        // path, im2col + oneDNN matmul: predict with frames 110 ms spinning, 79 ms passive). libgomp
-        // reads this once, when it is loaded below.
+        // the rayon pool that does everything between the convolutions (a predict with frames
+        // took 40 % longer spinning; docs/NOTES.md, "Kernel choices"). libgomp reads this once,
+        // when it is loaded below.
         if std::env::var_os("OMP_WAIT_POLICY").is_none() {
             std::env::set_var("OMP_WAIT_POLICY", "passive");
         }
@@ -986,9 +986,8 @@ pub enum Input<'a> {
 
 /// Copies of a weight that no longer changes (a model that serves or is evaluated, not one that
 /// trains) in each layout and type its passes have asked for, made on first use and kept, so that
-/// a call reorders none (`ONEDNN_VERBOSE=1 cknet bench predict --preset reference32 --precision
-/// f32-onednn`: ten weight reorders a 120-frame predict, one per layer and decoded chunk, 0.58 ms
-/// of its 11–15 ms).
+/// a call reorders none (otherwise a 120-frame predict reorders each weight once per decoded chunk;
+/// `ONEDNN_VERBOSE=1` shows them).
 #[derive(Default)]
 pub struct PackedWeight {
     /// At most [`PackedWeight::MAX_COPIES`], never removed: a pass may be reading one. The
@@ -1018,8 +1017,8 @@ impl std::fmt::Debug for PackedWeight {
 
 /// `len` `L`s from a 64-byte boundary, where oneDNN puts the buffers it allocates itself: its
 /// kernels load and store whole cache lines, and on the 16-byte boundary of `Vec`'s allocations
-/// every one of them straddled two (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
-/// --precision bf16`: the convolutions of a step took 140 ms instead of 81).
+/// every one of them straddled two, and a bf16 step's convolutions took 1.7 times as long
+/// (docs/NOTES.md, "Kernel choices").
 struct Aligned<L> {
     ptr: std::ptr::NonNull<L>,
     len: usize,

@@ -1,16 +1,12 @@
 //! Register-blocked latent rollouts for the daemon's latent-only Predict, for latent sizes known at
 //! compile time (16, 32, 64 on AVX-512; 8, 16, 32 on AVX2). The latent of a step lives in registers: `z_{i+1} = Σ_j z_i[j] Aᵀ_j +
 //! Σ_j u_i[j] Bᵀ_j`, a broadcast and one fused multiply-add per register and j, with a group of
-//! candidates advanced together (or one candidate's four partial sums) to hide the FMA latency. At
-//! L = 32, n = 1, h = 120 on AVX-512 one candidate took 7.7 µs against the generic axpy loop's 22.5 µs,
-//! and 64 candidates 162 µs against the gemm's 268 µs (best of 2000, same minutes). The group is as
-//! large as the registers allow: AVX2 has 16, so at L = 32 (four registers a latent) two candidates
-//! (8 accumulators, 4 columns, 2 broadcasts); four spilled, and 64 candidates took 652 µs (best of
-//! 100, `cknet bench predict`, an AVX2-only EPYC) against two's 452 µs (one: 545 µs; three: 641 µs).
-//! Other sizes and CPUs without AVX2 + FMA take the generic code. A rollout of more than ~10⁶
-//! multiply-adds is split by candidates over rayon's threads: on that EPYC (2 cores) 64 candidates ×
-//! 120 steps took 245–247 µs against 388–444 µs on one thread (`cknet bench predict --candidates
-//! 64`, interleaved), and the served Predict of them p50 0.79–0.95 ms against 1.00–1.12 ms.
+//! candidates advanced together (or one candidate's four partial sums) to hide the FMA latency; this
+//! beats both the generic axpy loop and the gemm. The group is as large as the registers allow
+//! without spilling: AVX2 has 16, so at L = 32 (four registers a latent) two candidates (8
+//! accumulators, 4 columns, 2 broadcasts). Other sizes and CPUs without AVX2 + FMA take the generic
+//! code. A rollout of more than ~10⁶ multiply-adds is split by candidates over rayon's threads. The
+//! measurements behind each choice are in docs/NOTES.md ("Kernel choices").
 
 use std::mem::MaybeUninit;
 

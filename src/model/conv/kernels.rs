@@ -258,12 +258,10 @@ pub(super) fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
 }
 
-/// Whether a oneDNN convolution has an image of at most two channels: its weight gradient, and
-/// the backward-data pass of the decoder's last layer, ran at 6–12 GFLOP/s in f32 on an AVX2 EPYC
-/// against 32–69 for the other passes (`ONEDNN_VERBOSE=1 cknet bench train --preset reference32
-/// --precision f32-onednn`), and the latter at 17 GFLOP/s in bf16 on an AVX512-BF16 Zen 4, so
-/// those passes take the built-in f32 gemm, which does them faster in both precisions (Zen 4,
-/// `cknet bench predict --preset reference64 --precision bf16`: 36.5–41.7 ms against 40.3–45.7).
+/// Whether a oneDNN convolution has an image of at most two channels: oneDNN runs its weight
+/// gradient, and the backward-data pass of the decoder's last layer, at a fraction of the rate of
+/// the other passes in both precisions, so those passes take the built-in f32 gemm, which does them
+/// faster (docs/NOTES.md, "Kernel choices").
 pub(super) fn few_image_channels(shape: &onednn::ConvShape) -> bool {
     shape.ic <= 2
 }

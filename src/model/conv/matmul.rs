@@ -55,8 +55,8 @@ impl<'a, T> Operand<'a, T> {
 
 /// `a [m, k] · b [k, n]` as a new row-major `[m, n]` matrix, on all of candle's threads.
 ///
-/// gemm's own threading splits these shapes poorly (measured: 60-90 GFLOP/s on 2 cores where one
-/// thread alone reaches ~100), so the work is cut here, one slice per thread, each a single-threaded
+/// gemm's own threading splits these shapes poorly (on 2 cores it was slower than one thread alone;
+/// docs/NOTES.md, "Kernel choices"), so the work is cut here, one slice per thread, each a single-threaded
 /// gemm: a weight gradient (small output, inner dimension = every pixel of the batch) is cut along
 /// the inner dimension and the partial products summed; a layer's output (few channels, many pixels)
 /// is cut into column blocks.
