@@ -13,6 +13,9 @@ COPY assets assets
 RUN touch src/main.rs src/lib.rs && cargo build --release --locked
 
 FROM debian:bookworm-slim
+# oneDNN, loaded at run time: `--precision auto` (the default) then runs the f32-onednn convolutions.
+RUN apt-get update && apt-get install -y --no-install-recommends libdnnl2 \
+    && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 --home-dir /srv/cknet cknet
 COPY --from=build /src/target/release/cknet /usr/local/bin/cknet
 COPY --chown=cknet models /srv/cknet/models

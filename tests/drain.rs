@@ -134,3 +134,66 @@ async fn a_connection_that_never_speaks_is_closed_and_frees_its_place() {
     drop(client);
     server.shutdown().await;
 }
+
+/// A drain with nothing in flight ends at once, even with a peer that sent only the HTTP/2 preface
+/// (it once held the exit to the full drain timeout), and every health name a balancer may watch,
+/// the server as a whole ("") included, turns NOT_SERVING as the drain begins.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drain_with_no_call_in_flight_ends_at_once_and_says_not_serving_everywhere() {
+    use tokio::io::AsyncWriteExt;
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let drain = Duration::from_secs(10);
+    let server = common::start(ServeOptions {
+        drain_timeout: drain,
+        ..Default::default()
+    })
+    .await;
+    let mut watches = Vec::new();
+    for service in ["", "cknet.v1.Cknet", "inference.GRPCInferenceService"] {
+        let mut health = server.health().await;
+        let mut watch = health
+            .watch(tonic_health::pb::HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let first = watch.message().await.unwrap().unwrap();
+        assert_eq!(first.status, ServingStatus::Serving as i32, "{service:?}");
+        watches.push((service, watch, health));
+    }
+    let mut preface_only = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    preface_only
+        .write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
+        .await
+        .unwrap();
+    let mut idle = server.client().await;
+    idle.get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+
+    let started = Instant::now();
+    let stopping = tokio::spawn(server.shutdown());
+    for (service, watch, _) in &mut watches {
+        let next = tokio::time::timeout(Duration::from_secs(5), watch.message())
+            .await
+            .expect("the watch saw no change");
+        if let Ok(Some(update)) = next {
+            assert_eq!(
+                update.status,
+                ServingStatus::NotServing as i32,
+                "{service:?}"
+            );
+        } else {
+            panic!("{service:?}: the watch ended before saying NOT_SERVING: {next:?}");
+        }
+    }
+    stopping.await.unwrap();
+    let took = started.elapsed();
+    assert!(
+        took < Duration::from_secs(2),
+        "serve returned {took:?} after the signal with nothing in flight (drain timeout {drain:?})"
+    );
+    drop((preface_only, idle, watches));
+}

@@ -24,6 +24,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
         pca_rank: 4,
         out: out.path().to_path_buf(),
         progress: false,
+        precision: Default::default(),
     })
     .unwrap();
     assert_eq!(report.windows, 2);
@@ -101,6 +102,7 @@ fn eval_rejects_a_horizon_longer_than_the_episodes() {
         pca_rank: 4,
         out: tempfile::tempdir().unwrap().path().to_path_buf(),
         progress: false,
+        precision: Default::default(),
     })
     .unwrap_err()
     .to_string();

@@ -207,6 +207,28 @@ fn a_reload_swaps_changed_files_keeps_the_old_version_of_broken_ones_and_spares_
     assert!(repo.get("beta").is_err());
 }
 
+/// A directory's models come back from a reload in the precision the daemon started with (they
+/// once came back in the built-in f32).
+#[test]
+fn a_reload_keeps_the_daemons_precision() {
+    for precision in Precision::onednn_ones_here("a_reload_keeps_the_daemons_precision") {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        write_checkpoint(&path, 1);
+        let repo = Repository::open_dir(dir.path(), None, precision).unwrap();
+        assert_eq!(repo.get("m").unwrap().precision, precision);
+        assert_eq!(repo.get("m").unwrap().model.net.precision(), precision);
+        write_checkpoint(&path, 2);
+        assert_eq!(repo.reload().loaded, vec!["m".to_string()]);
+        let served = repo.get("m").unwrap();
+        assert_eq!(served.precision, precision);
+        assert_eq!(served.model.net.precision(), precision);
+        assert!(repo
+            .precision_reason(&served)
+            .starts_with(&precision.to_string()));
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn reloading_under_load_fails_no_call() {
     let dir = tempfile::tempdir().unwrap();

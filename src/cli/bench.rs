@@ -3,7 +3,7 @@
 use crate::bench;
 use anyhow::Result;
 use cknet::config::{Config, Preset};
-use cknet::model::Precision;
+use cknet::model::RequestedPrecision;
 use clap::{Subcommand, ValueEnum};
 use std::path::PathBuf;
 
@@ -41,12 +41,13 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long)]
         batch_size: Option<usize>,
-        /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
-        /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-        /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them,
-        /// refused without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
-        #[arg(long, default_value_t = Precision::F32)]
-        precision: Precision,
+        /// The convolutions: auto (f32-onednn where libdnnl.so.2 loads, else f32), f32 (built in),
+        /// f32-onednn (oneDNN's f32 convolutions: the same arithmetic, faster) or bf16 (oneDNN's
+        /// bf16 ones on AVX512-BF16 or AMX-BF16, the weight gradients f32 where the CPU has no AMX;
+        /// slower than f32 on AVX-512 without them, refused without AVX-512). The oneDNN ones need
+        /// libdnnl.so.2 (Debian's libdnnl2).
+        #[arg(long, default_value_t = RequestedPrecision::Auto)]
+        precision: RequestedPrecision,
         /// Instead of timing, write the fresh weights, the synthetic batch and the loss terms on it
         /// (weights.safetensors, batch.safetensors, loss.json) to this folder, for
         /// `benches/pytorch_twin.py --check DIR` to recompute in PyTorch.
@@ -64,12 +65,13 @@ pub enum BenchCommand {
         /// Candidate control sequences for the latent-only batch rollout.
         #[arg(long, default_value_t = 64)]
         candidates: usize,
-        /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
-        /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-        /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them,
-        /// refused without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2).
-        #[arg(long, default_value_t = Precision::F32)]
-        precision: Precision,
+        /// The convolutions: auto (f32-onednn where libdnnl.so.2 loads, else f32), f32 (built in),
+        /// f32-onednn (oneDNN's f32 convolutions: the same arithmetic, faster) or bf16 (oneDNN's
+        /// bf16 ones on AVX512-BF16 or AMX-BF16, the weight gradients f32 where the CPU has no AMX;
+        /// slower than f32 on AVX-512 without them, refused without AVX-512). The oneDNN ones need
+        /// libdnnl.so.2 (Debian's libdnnl2).
+        #[arg(long, default_value_t = RequestedPrecision::Auto)]
+        precision: RequestedPrecision,
     },
     /// Predict and Encode latency over loopback against an in-process daemon (p50/p99): the
     /// transport's floor (a health check, beside the same check on a bare tonic server), then each
@@ -84,10 +86,10 @@ pub enum BenchCommand {
         model: Option<PathBuf>,
         #[arg(long, default_value_t = 2000)]
         calls: usize,
-        /// The daemon's convolutions (Encode, frames of Predict): f32, f32-onednn or bf16 (as
+        /// The daemon's convolutions (Encode, frames of Predict): auto, f32, f32-onednn or bf16 (as
         /// `cknet serve --precision`).
-        #[arg(long, default_value_t = Precision::F32)]
-        precision: Precision,
+        #[arg(long, default_value_t = RequestedPrecision::Auto)]
+        precision: RequestedPrecision,
         /// Time only the cases whose name contains this, e.g. "K=1", "frames" or "Encode" (the
         /// transport floor always runs) [default: all].
         #[arg(long)]
@@ -114,21 +116,37 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             precision,
             dump: Some(dir),
             ..
-        } => bench::dump_loss(preset.config(), batch_size, precision, &dir),
+        } => bench::dump_loss(
+            preset.config(),
+            batch_size,
+            super::resolve_precision(precision)?,
+            &dir,
+        ),
         BenchCommand::Train {
             preset,
             steps,
             batch_size,
             precision,
             dump: None,
-        } => bench::train_steps(preset.config(), steps, batch_size, precision),
+        } => bench::train_steps(
+            preset.config(),
+            steps,
+            batch_size,
+            super::resolve_precision(precision)?,
+        ),
         BenchCommand::Predict {
             preset,
             repeats,
             horizon,
             candidates,
             precision,
-        } => bench::predict(preset.config(), repeats, horizon, candidates, precision),
+        } => bench::predict(
+            preset.config(),
+            repeats,
+            horizon,
+            candidates,
+            super::resolve_precision(precision)?,
+        ),
         BenchCommand::Serve {
             model,
             calls,
@@ -137,7 +155,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         } => bench::rpc::serve_latency(
             &model.unwrap_or_else(default_model),
             calls,
-            precision,
+            super::resolve_precision(precision)?,
             only.as_deref(),
         ),
         BenchCommand::Load {

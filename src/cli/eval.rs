@@ -17,6 +17,10 @@ pub struct EvalArgs {
     pub split: Split,
     #[arg(long, default_value_t = 120)]
     pub horizon: usize,
+    /// The convolutions of the model's encodes and decodes: auto (f32-onednn where libdnnl.so.2
+    /// loads, else f32), f32, f32-onednn or bf16 (as `cknet serve --precision`).
+    #[arg(long, default_value_t = cknet::model::RequestedPrecision::Auto)]
+    pub precision: cknet::model::RequestedPrecision,
     /// Episodes of the split to use (the paper: 30).
     #[arg(long, default_value_t = 30)]
     pub episodes: usize,
@@ -67,6 +71,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         pca_rank: args.pca_rank,
         out: args.out.clone(),
         progress: !args.quiet,
+        precision: super::resolve_precision(args.precision)?,
     })?;
     let pick = |metric: &str, model: &str| {
         report

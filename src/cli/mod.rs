@@ -129,3 +129,13 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(cmd) => bench::run(cmd),
     }
 }
+
+/// `--precision` resolved on this machine, the choice and its reason in the log.
+fn resolve_precision(
+    requested: cknet::model::RequestedPrecision,
+) -> anyhow::Result<cknet::model::Precision> {
+    use anyhow::Context;
+    let resolved = requested.resolve().context("--precision")?;
+    tracing::info!(precision = %resolved.precision, "{}", resolved.reason);
+    Ok(resolved.precision)
+}

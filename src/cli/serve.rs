@@ -1,7 +1,7 @@
 //! `cknet serve` and `cknet health`.
 
 use anyhow::{Context, Result};
-use cknet::model::Precision;
+use cknet::model::RequestedPrecision;
 use cknet::serve::repository::Repository;
 use cknet::serve::{serve as run_server, shutdown_signal, Limits, ServeOptions};
 use std::net::SocketAddr;
@@ -105,13 +105,14 @@ pub struct ServeArgs {
     /// 127.0.0.1:9090; off by default.
     #[arg(long, env = "CKNET_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,
-    /// The convolutions (Encode, Decode, frames of Predict): f32 (built in), f32-onednn (oneDNN's
-    /// f32 convolutions: the same arithmetic, faster; frames differ from f32's by ~1e-6) or bf16
-    /// (oneDNN, on AVX512-BF16 or AMX-BF16 where the CPU has them; frames differ by bf16 rounding,
-    /// ~0.5 % of the largest value). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2);
-    /// latents of Predict's rollouts are f32 in all three.
-    #[arg(long, env = "CKNET_PRECISION", default_value_t = Precision::F32)]
-    pub precision: Precision,
+    /// The convolutions (Encode, Decode, frames of Predict): auto (f32-onednn where libdnnl.so.2
+    /// loads, else f32; the choice and why in the log, GetModelInfo and /metrics), f32 (built in),
+    /// f32-onednn (oneDNN's f32 convolutions: the same arithmetic, faster; frames differ from f32's
+    /// by ~1e-6) or bf16 (oneDNN, on AVX512-BF16 or AMX-BF16 where the CPU has them; frames differ
+    /// by bf16 rounding, ~0.5 % of the largest value). The oneDNN ones need libdnnl.so.2 (Debian's
+    /// libdnnl2); latents of Predict's rollouts are f32 in all of them.
+    #[arg(long, env = "CKNET_PRECISION", default_value_t = RequestedPrecision::Auto)]
+    pub precision: RequestedPrecision,
 }
 
 /// A duration flag in seconds: finite and not negative (`Duration::from_secs_f64` would panic).
@@ -122,24 +123,20 @@ fn seconds(value: f64, flag: &str) -> Result<Duration> {
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
+    let precision = args.precision.resolve().context("--precision")?;
+    tracing::info!(precision = %precision.precision, "{}", precision.reason);
     let models = Arc::new(match &args.model_dir {
-        Some(dir) => Repository::open_dir(dir, args.default_model.as_deref(), args.precision)
+        Some(dir) => Repository::open_dir(dir, args.default_model.as_deref(), precision)
             .with_context(|| format!("loading the models to serve ({})", dir.display()))?,
         None => {
             let path = args
                 .model
                 .clone()
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
-            Repository::open_file(&path, args.precision)
+            Repository::open_file(&path, precision)
                 .with_context(|| format!("loading the model to serve ({})", path.display()))?
         }
     });
-    if args.precision == Precision::F32 && Precision::F32Onednn.check_available().is_ok() {
-        tracing::info!(
-            "oneDNN is here: --precision f32-onednn runs Encode, Decode and Predict's frames \
-             1.4-2x faster, the same arithmetic up to the order of the sums"
-        );
-    }
     let reload_interval = seconds(args.reload_interval, "--reload-interval")?;
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     let auth_token = args

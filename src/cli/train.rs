@@ -2,8 +2,8 @@
 
 use anyhow::{Context, Result};
 use cknet::config::{Config, PlateauMetric, Preset};
-use cknet::model::Precision;
 use cknet::model::{EncoderKind, LatentActivation};
+use cknet::model::{Precision, RequestedPrecision};
 use cknet::train::{train as run_training, ScheduleChanges, TrainOptions};
 use clap::Args;
 use std::path::PathBuf;
@@ -200,14 +200,14 @@ pub struct TrainArgs {
     /// Windows of the long-horizon validation [default: 32].
     #[arg(long)]
     pub long_val_windows: Option<usize>,
-    /// The convolutions: f32 (built in), f32-onednn (oneDNN's f32 convolutions: the same
-    /// arithmetic, faster) or bf16 (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight
-    /// gradients f32 where the CPU has no AMX; slower than f32 on AVX-512 without them, refused
-    /// without AVX-512). The oneDNN ones need libdnnl.so.2 (Debian's libdnnl2). Weights and the
-    /// optimiser stay f32.
-    /// A resumed run may switch [default: f32, or the resumed run's].
+    /// The convolutions: auto (f32-onednn where libdnnl.so.2 loads, else f32; never bf16), f32
+    /// (built in), f32-onednn (oneDNN's f32 convolutions: the same arithmetic, faster) or bf16
+    /// (oneDNN's bf16 ones on AVX512-BF16 or AMX-BF16, the weight gradients f32 where the CPU has
+    /// no AMX; slower than f32 on AVX-512 without them, refused without AVX-512). The oneDNN ones
+    /// need libdnnl.so.2 (Debian's libdnnl2). Weights and the optimiser stay f32. A resumed run may
+    /// switch [default: auto for a new run from a preset; the config file's or the resumed run's]
     #[arg(long)]
-    pub precision: Option<Precision>,
+    pub precision: Option<RequestedPrecision>,
     /// Decay of an exponential moving average of the weights (e.g. 0.99, about the last 100 steps):
     /// validation, the plateau rule and checkpoint.safetensors then hold the average, which is
     /// steadier than the last step's weights; the raw weights stay in the optimizer file. A resumed
@@ -223,7 +223,18 @@ pub struct TrainArgs {
 }
 
 impl TrainArgs {
-    fn config(&self) -> Result<Config> {
+    /// The precision this run changes to, if any: `--precision` resolved here, or `auto` for a new
+    /// run from a preset (a config file and a resumed run keep theirs).
+    fn precision(&self) -> Result<Option<Precision>> {
+        let requested = match (self.precision, self.resume || self.config.is_some()) {
+            (Some(requested), _) => requested,
+            (None, false) => RequestedPrecision::Auto,
+            (None, true) => return Ok(None),
+        };
+        super::resolve_precision(requested).map(Some)
+    }
+
+    fn config(&self, precision: Option<Precision>) -> Result<Config> {
         let mut c = match &self.config {
             Some(path) => {
                 let text = std::fs::read_to_string(path)
@@ -239,7 +250,7 @@ impl TrainArgs {
                 c
             }
         };
-        self.schedule().apply(&mut c);
+        self.schedule(precision).apply(&mut c);
         let t = &mut c.train;
         macro_rules! set {
             ($field:expr, $value:expr) => {
@@ -324,7 +335,7 @@ impl TrainArgs {
         )?)
     }
 
-    fn schedule(&self) -> ScheduleChanges {
+    fn schedule(&self, precision: Option<Precision>) -> ScheduleChanges {
         ScheduleChanges {
             name: self.name.clone(),
             steps: self.steps,
@@ -336,7 +347,7 @@ impl TrainArgs {
             plateau_metric: self.plateau_metric,
             long_val_steps: self.long_val_steps,
             long_val_windows: self.long_val_windows,
-            precision: self.precision,
+            precision,
             ema_decay: self.ema_decay,
         }
     }
@@ -348,7 +359,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("# {}", cknet::config::preset_notes());
         return Ok(());
     }
-    let config = args.config()?;
+    let precision = args.precision()?;
+    let config = args.config(precision)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -368,7 +380,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         data: args.data.clone().expect("clap requires --data"),
         out: out.clone(),
         resume: args.resume,
-        schedule: args.schedule(),
+        schedule: args.schedule(precision),
         progress: !args.quiet,
         stop,
         max_steps_this_run: None,

@@ -76,6 +76,7 @@ pub fn ablate(opts: &AblateOptions) -> Result<Vec<(String, Report)>> {
                     pca_rank: 16,
                     out: run.join("eval"),
                     progress: opts.progress,
+                    precision: Default::default(),
                 })?;
                 results.push((name, report));
             }

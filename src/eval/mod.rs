@@ -40,6 +40,8 @@ pub struct EvalOptions {
     pub pca_rank: usize,
     pub out: PathBuf,
     pub progress: bool,
+    /// The convolutions the model's encodes and decodes run on.
+    pub precision: crate::model::Precision,
 }
 
 /// Everything evaluation reads from the model side, with the frames of one split.
@@ -142,7 +144,8 @@ pub fn fit_readout(
 }
 
 pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
-    let model = Inference::load(&opts.model)?;
+    let mut model = Inference::load(&opts.model)?;
+    model.net.set_precision(opts.precision)?;
     let cfg = &model.config.model;
     let test = Dataset::open_split(&opts.data, opts.split)?;
     let train = Dataset::open_split(&opts.data, Split::Train)?;

@@ -13,7 +13,7 @@ pub mod precision;
 mod rollout_simd;
 
 pub use config::{EncoderKind, LatentActivation, ModelConfig};
-pub use precision::Precision;
+pub use precision::{Precision, Requested as RequestedPrecision};
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
@@ -272,6 +272,12 @@ impl Cknet {
             deconv.set_precision(precision);
         }
         Ok(())
+    }
+
+    /// The arithmetic of the convolutions ([`Cknet::set_precision`]).
+    pub fn precision(&self) -> Precision {
+        let mut layers = self.encoder.convs.iter().map(|c| c.precision());
+        layers.next().unwrap_or_default()
     }
 
     /// Promises that the weights will not change ([`conv::ConvLayer::keep_packed_weight`]): the

@@ -95,3 +95,114 @@ impl std::fmt::Display for Precision {
         f.write_str(self.name())
     }
 }
+
+/// A precision as asked for on the command line: one by name, or `auto`, the fastest exact one that
+/// runs here.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Requested {
+    /// oneDNN's f32 convolutions where `libdnnl.so.2` loads and runs them, else the built-in f32.
+    /// Never bf16: it rounds, so a user asks for it by name.
+    #[default]
+    Auto,
+    Fixed(Precision),
+}
+
+/// What a [`Requested`] precision is on this machine, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Resolved {
+    pub precision: Precision,
+    /// One line for the startup log, `GetModelInfo` and the metrics.
+    pub reason: String,
+}
+
+impl From<Precision> for Resolved {
+    /// A precision given by the caller, not checked here.
+    fn from(precision: Precision) -> Self {
+        Self {
+            precision,
+            reason: format!("{precision}, as asked"),
+        }
+    }
+}
+
+impl Requested {
+    /// The precision to run: `Auto` picks (and says why), a fixed one is checked to run here.
+    pub fn resolve(self) -> Result<Resolved> {
+        match self {
+            Requested::Fixed(precision) => {
+                precision.check_available()?;
+                Ok(precision.into())
+            }
+            Requested::Auto => Ok(match onednn::supports(onednn::Compute::F32) {
+                Ok(()) => Resolved {
+                    precision: Precision::F32Onednn,
+                    reason: "auto: oneDNN's f32 convolutions (libdnnl.so.2 loaded; the built-in \
+                             f32's arithmetic, faster)"
+                        .into(),
+                },
+                Err(why) => Resolved {
+                    precision: Precision::F32,
+                    reason: format!(
+                        "auto: the built-in f32 convolutions (oneDNN: {why}; Debian's libdnnl2 \
+                         gives the faster f32-onednn)"
+                    ),
+                },
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for Requested {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "auto" => Ok(Requested::Auto),
+            name => name
+                .parse()
+                .map(Requested::Fixed)
+                .map_err(|_| format!("unknown precision {s:?}: auto, f32, f32-onednn or bf16")),
+        }
+    }
+}
+
+impl std::fmt::Display for Requested {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Requested::Auto => f.write_str("auto"),
+            Requested::Fixed(p) => p.fmt(f),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_is_onednn_f32_exactly_where_it_runs_and_says_why() {
+        let resolved = Requested::Auto.resolve().unwrap();
+        let onednn = onednn::supports(onednn::Compute::F32).is_ok();
+        let expected = if onednn {
+            Precision::F32Onednn
+        } else {
+            Precision::F32
+        };
+        assert_eq!(resolved.precision, expected);
+        assert!(resolved.reason.starts_with("auto: "), "{}", resolved.reason);
+        let fixed = Requested::Fixed(Precision::F32).resolve().unwrap();
+        assert_eq!(fixed.precision, Precision::F32);
+        assert_eq!(fixed.reason, "f32, as asked");
+    }
+
+    #[test]
+    fn requested_precisions_parse_by_name() {
+        assert_eq!("auto".parse::<Requested>(), Ok(Requested::Auto));
+        for p in Precision::ALL {
+            let requested: Requested = p.to_string().parse().unwrap();
+            assert_eq!(requested, Requested::Fixed(p));
+            assert_eq!(requested.to_string(), p.to_string());
+        }
+        let err = "f64".parse::<Requested>().unwrap_err();
+        assert!(err.contains("auto, f32, f32-onednn or bf16"), "{err}");
+    }
+}

@@ -23,6 +23,8 @@ pub struct Metrics {
     queue: HistogramVec,
     compute: HistogramVec,
     in_flight: IntGaugeVec,
+    /// The sum of `in_flight` over methods (not exported: the series add up to it).
+    calls_in_flight: IntGauge,
     shed: IntCounterVec,
     pool_jobs: IntGaugeVec,
     pool_mean_job: GaugeVec,
@@ -32,7 +34,7 @@ pub struct Metrics {
 }
 
 /// The labels of `cknet_model_info`, one series per served model.
-pub const MODEL_LABELS: [&str; 10] = [
+pub const MODEL_LABELS: [&str; 12] = [
     "model",
     "default",
     "name",
@@ -43,14 +45,20 @@ pub const MODEL_LABELS: [&str; 10] = [
     "controls",
     "steps",
     "cknet_version",
+    "precision",
+    "precision_reason",
 ];
 
-/// A call in flight, counted until dropped.
-pub struct InFlight(IntGauge);
+/// A call in flight, counted (by method and in all) until dropped.
+pub struct InFlight {
+    method: IntGauge,
+    total: IntGauge,
+}
 
 impl Drop for InFlight {
     fn drop(&mut self) {
-        self.0.dec();
+        self.method.dec();
+        self.total.dec();
     }
 }
 
@@ -146,6 +154,7 @@ impl Metrics {
             queue,
             compute,
             in_flight,
+            calls_in_flight: IntGauge::new("calls_in_flight", "calls in flight").expect("valid"),
             shed,
             pool_jobs,
             pool_mean_job,
@@ -175,7 +184,16 @@ impl Metrics {
     pub fn started(&self, method: &str) -> InFlight {
         let gauge = self.in_flight.with_label_values(&[method]);
         gauge.inc();
-        InFlight(gauge)
+        self.calls_in_flight.inc();
+        InFlight {
+            method: gauge,
+            total: self.calls_in_flight.clone(),
+        }
+    }
+
+    /// Calls of `cknet.v1` and OIP in flight now, streams included (what a drain waits for).
+    pub fn calls_in_flight(&self) -> i64 {
+        self.calls_in_flight.get()
     }
 
     /// A finished call: its status, wall time and, for unary calls, pool queue and compute time.

@@ -168,7 +168,7 @@ pub async fn serve(
         models.clone(),
         pool.clone(),
         options.limits,
-        metrics,
+        metrics.clone(),
     ));
     let ready = Arc::new(std::sync::atomic::AtomicBool::new(true));
     let inference = oip::OipService::new(service.clone(), ready.clone());
@@ -201,6 +201,9 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
+        .await;
+    health
+        .set_service_status(OIP_SERVICE, tonic_health::ServingStatus::Serving)
         .await;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
@@ -263,14 +266,26 @@ pub async fn serve(
         drain_timeout_s = options.drain_timeout.as_secs_f64(),
         "shutting down: health NOT_SERVING, draining"
     );
+    // Every name a balancer may probe says NOT_SERVING, the server as a whole ("") included.
     health
         .set_not_serving::<pb::cknet_server::CknetServer<service::CknetService>>()
         .await;
+    for service in ["", OIP_SERVICE] {
+        health
+            .set_service_status(service, tonic_health::ServingStatus::NotServing)
+            .await;
+    }
     ready.store(false, std::sync::atomic::Ordering::Relaxed);
     let _ = stop_tx.send(());
-    match tokio::time::timeout(options.drain_timeout, &mut server).await {
-        Ok(joined) => joined.map_err(|e| std::io::Error::other(e.to_string()))??,
-        Err(_) => {
+    tokio::select! {
+        joined = &mut server => joined.map_err(|e| std::io::Error::other(e.to_string()))??,
+        () = no_call_in_flight(&metrics) => {
+            // Only connections without a call are left (idle clients, a peer that sent just the
+            // HTTP/2 preface): nothing to wait for.
+            tracing::info!("no call in flight; closing the idle connections");
+            server.abort();
+        }
+        () = tokio::time::sleep(options.drain_timeout) => {
             // Time is up: stop the computations still running and drop every connection, busy,
             // idle or still in its handshake.
             tracing::warn!("drain timeout reached; cancelling the calls still in flight");
@@ -309,6 +324,8 @@ fn model_labels(models: &Repository) -> Vec<[String; metrics::MODEL_LABELS.len()
             m.controls.to_string(),
             s.model.provenance.steps.to_string(),
             env!("CARGO_PKG_VERSION").to_string(),
+            s.precision.to_string(),
+            models.precision_reason(s),
         ]
     };
     models.list().iter().map(|s| labels(s)).collect()
@@ -390,6 +407,30 @@ async fn watch_models(
         }
     }
 }
+
+/// The Open Inference Protocol's service name in grpc.health.v1.
+const OIP_SERVICE: &str = "inference.GRPCInferenceService";
+
+/// Resolves once no `cknet.v1` or OIP call has been in flight for [`DRAIN_QUIET`] (a call that was
+/// arriving as the drain began has then reached its handler and is counted).
+async fn no_call_in_flight(metrics: &metrics::Metrics) {
+    let mut quiet_since = None;
+    loop {
+        if metrics.calls_in_flight() > 0 {
+            quiet_since = None;
+        } else if quiet_since
+            .get_or_insert_with(std::time::Instant::now)
+            .elapsed()
+            >= DRAIN_QUIET
+        {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// How long a drain sees no call in flight before it closes the idle connections.
+const DRAIN_QUIET: Duration = Duration::from_millis(100);
 
 /// How long the compute threads get, after the drain, to notice they were cancelled.
 const POOL_JOIN_GRACE: Duration = Duration::from_millis(500);

@@ -9,6 +9,7 @@ use super::shape::ModelShape;
 use crate::checkpoint::{self, Checkpoint};
 use crate::control::RegulatorCache;
 use crate::infer::Inference;
+use crate::model::precision::Resolved;
 use crate::model::Precision;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -51,6 +52,8 @@ pub struct Served {
     pub regulators: Arc<RegulatorCache>,
     /// When this version was loaded (Unix seconds).
     pub loaded_unix: u64,
+    /// The arithmetic its convolutions run in.
+    pub precision: Precision,
     /// The file's length and modification time when read; a change means reload.
     stamp: Option<Stamp>,
 }
@@ -65,8 +68,9 @@ impl Served {
                 .map_or(0, |d| d.as_secs()),
             name,
             sha256,
-            model,
             stamp,
+            precision: model.net.precision(),
+            model,
         }
     }
 }
@@ -120,8 +124,9 @@ type Catalogue = BTreeMap<String, Arc<Served>>;
 pub struct Repository {
     source: Source,
     default: String,
-    /// The arithmetic of the convolutions of every model loaded from disk (at start and on reload).
-    precision: Precision,
+    /// The arithmetic of the convolutions of every model loaded from disk (at start and on reload),
+    /// and why it is that one.
+    precision: Resolved,
     current: RwLock<Arc<Catalogue>>,
     /// One reload at a time.
     reloading: Mutex<()>,
@@ -148,9 +153,10 @@ impl Repository {
     }
 
     /// Loads one checkpoint file, its convolutions in `precision`.
-    pub fn open_file(path: &Path, precision: Precision) -> Result<Self, Error> {
+    pub fn open_file(path: &Path, precision: impl Into<Resolved>) -> Result<Self, Error> {
+        let precision = precision.into();
         let name = name_of(path)?;
-        let served = load(&name, path, precision)?;
+        let served = load(&name, path, precision.precision)?;
         Ok(Self {
             precision,
             ..Self::with(
@@ -167,12 +173,16 @@ impl Repository {
     pub fn open_dir(
         dir: &Path,
         default: Option<&str>,
-        precision: Precision,
+        precision: impl Into<Resolved>,
     ) -> Result<Self, Error> {
+        let precision = precision.into();
         let mut catalogue = Catalogue::new();
         for path in checkpoint_files(dir)? {
             let name = name_of(&path)?;
-            catalogue.insert(name.clone(), Arc::new(load(&name, &path, precision)?));
+            catalogue.insert(
+                name.clone(),
+                Arc::new(load(&name, &path, precision.precision)?),
+            );
         }
         let first = catalogue
             .keys()
@@ -189,20 +199,35 @@ impl Repository {
                 })
             }
         };
-        Ok(Self::with(
-            Source::Dir(dir.to_path_buf()),
-            default,
-            catalogue,
-        ))
+        // Reloads load in the same precision as the start did.
+        Ok(Self {
+            precision,
+            ..Self::with(Source::Dir(dir.to_path_buf()), default, catalogue)
+        })
     }
 
     fn with(source: Source, default: String, catalogue: Catalogue) -> Self {
         Self {
             source,
             default,
-            precision: Precision::F32,
+            precision: Precision::F32.into(),
             current: RwLock::new(Arc::new(catalogue)),
             reloading: Mutex::new(()),
+        }
+    }
+
+    /// The precision models are loaded in, and why.
+    pub fn precision(&self) -> &Resolved {
+        &self.precision
+    }
+
+    /// Why `served` runs in its precision: the daemon's choice, or (for a model handed over in
+    /// memory) what it came with.
+    pub fn precision_reason(&self, served: &Served) -> String {
+        if served.precision == self.precision.precision {
+            self.precision.reason.clone()
+        } else {
+            format!("{}, as handed to the daemon", served.precision)
         }
     }
 
@@ -275,7 +300,7 @@ impl Repository {
                     continue;
                 }
             }
-            match load(&name, &path, self.precision) {
+            match load(&name, &path, self.precision.precision) {
                 // A rewrite with the same bytes (touch, copy) keeps the loaded model and its caches.
                 Ok(fresh) => match old.get(&name) {
                     Some(served) if served.sha256 == fresh.sha256 => {
@@ -286,6 +311,7 @@ impl Repository {
                             shape: served.shape.clone(),
                             regulators: served.regulators.clone(),
                             loaded_unix: served.loaded_unix,
+                            precision: served.precision,
                             stamp: fresh.stamp,
                         };
                         next.insert(name, Arc::new(same));

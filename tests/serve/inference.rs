@@ -16,6 +16,9 @@ async fn model_info_health_and_reflection() {
     assert_eq!(info.input_shape, vec![2, 16, 16]);
     assert_eq!(info.limits.unwrap().max_horizon, 1000);
     assert!(info.parameters > 0);
+    // The in-process server was handed its model as it is: built-in f32.
+    assert_eq!(info.precision, "f32");
+    assert_eq!(info.precision_reason, "f32, as asked");
 
     let channel = Channel::from_shared(format!("http://{}", server.addr))
         .unwrap()

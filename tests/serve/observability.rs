@@ -84,7 +84,7 @@ async fn metrics_count_calls_by_method_and_status() {
         common::sample(
             &text,
             "cknet_model_info",
-            &["name=\"tiny\"", "latent=\"4\""]
+            &["name=\"tiny\"", "latent=\"4\"", "precision=\"f32\""]
         ),
         Some(1.0),
         "{text}"

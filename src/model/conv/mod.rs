@@ -118,6 +118,10 @@ impl<K> ConvLayer<K> {
         self.precision = precision;
     }
 
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
     /// Promises that the weight will not change (a model that serves or is evaluated), so that the
     /// oneDNN precisions reorder it into each layout their passes want once, not on every call.
     /// A layer that trains must not be told this: its passes would go on reading the old weight.

@@ -62,6 +62,8 @@ impl CknetService {
             sha256: served.sha256.clone(),
             is_default: served.name == self.models.default_name(),
             loaded_unix: served.loaded_unix,
+            precision: served.precision.to_string(),
+            precision_reason: self.models.precision_reason(served),
             system: m.system.as_ref().map(|s| pb::SystemDescription {
                 name: s.name.clone(),
                 controls: s
