@@ -212,6 +212,8 @@ impl RemoteController {
             seed,
             warm_start: None,
             model: model.to_string(),
+            terminal_cost: None,
+            init_std: None,
         };
         Ok(Self {
             runtime,

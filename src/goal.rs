@@ -72,6 +72,58 @@ pub struct DefaultTask {
     /// The planner to use [default: LQR for a quadratic goal, CEM otherwise].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub planner: Option<PlannerKind>,
+    /// CEM: whether to add the LQR cost-to-go at the horizon's end [default: yes].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminal_cost: Option<bool>,
+    /// CEM's sampling where the task sets it [default: `CemSettings`'s].
+    #[serde(default, skip_serializing_if = "CemTuning::is_empty")]
+    pub cem: CemTuning,
+}
+
+/// The parts of CEM's settings a task may fix; each unset one takes the planner's default.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct CemTuning {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidates: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<usize>,
+    /// The first round's standard deviation, in half-ranges of each control.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_std: Option<f64>,
+}
+
+impl CemTuning {
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// `base` with this tuning's values where it has them.
+    pub fn over(&self, base: crate::control::CemSettings) -> crate::control::CemSettings {
+        crate::control::CemSettings {
+            candidates: self.candidates.unwrap_or(base.candidates),
+            iterations: self.iterations.unwrap_or(base.iterations),
+            init_std: self.init_std.unwrap_or(base.init_std),
+            ..base
+        }
+    }
+
+    fn validate(&self) -> Result<(), Error> {
+        if self.candidates.is_some_and(|k| k < 2) {
+            return Err(invalid("task.cem.candidates", "must be at least 2"));
+        }
+        if self.iterations == Some(0) {
+            return Err(invalid("task.cem.iterations", "must be at least 1"));
+        }
+        if let Some(s) = self.init_std {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(invalid(
+                    "task.cem.init_std",
+                    format!("{s} must be finite and > 0"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl DefaultTask {
@@ -79,11 +131,16 @@ impl DefaultTask {
         self.planner.unwrap_or_else(|| self.goal.default_planner())
     }
 
+    pub fn terminal_cost(&self) -> bool {
+        self.terminal_cost.unwrap_or(true)
+    }
+
     pub fn validate(&self, outputs: &[String]) -> Result<(), Error> {
         self.goal.validate(outputs)?;
         if self.horizon == 0 {
             return Err(invalid("task.horizon", "must be at least 1"));
         }
+        self.cem.validate()?;
         if let Some(p @ (PlannerKind::Lqr | PlannerKind::Mpc)) = self.planner {
             self.goal
                 .quadratic()
@@ -280,6 +337,8 @@ mod tests {
             goal,
             horizon: 10,
             planner: Some(PlannerKind::Lqr),
+            terminal_cost: None,
+            cem: CemTuning::default(),
         };
         assert_eq!(
             task.validate(&names(&["y"])).unwrap_err().field,

@@ -278,16 +278,17 @@ impl Inference {
     }
 
     /// MPC's condensed form of `horizon` steps from one start `z0` `[L]` ([`Condensed`]): any number
-    /// of candidates' last states, and with `readouts` (where the model has a read-out) their
+    /// of candidates' last states, and with `readouts` (where the model has a linear read-out) their
     /// read-outs along every step, each by one gemm and no rollout. Equal to [`Self::predict`]'s up to
-    /// rounding. Its candidates' controls must be `[K, h, n]` ([`Self::check_controls`]).
+    /// rounding. A second-order read-out is not linear in the controls: it gets no outputs here.
+    /// Its candidates' controls must be `[K, h, n]` ([`Self::check_controls`]).
     pub fn condensed(&self, z0: &[f32], horizon: usize, readouts: bool) -> Result<Condensed> {
         self.check_start(z0)?;
         let narrow = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         let output = self
             .readout
             .as_ref()
-            .filter(|_| readouts)
+            .filter(|r| readouts && !r.is_quadratic())
             .map(|r| (narrow(&r.c), narrow(&r.d)));
         let output = output.as_ref().map(|(c, d)| (c.as_slice(), d.as_slice()));
         let gains = self.gains.get_or_build(horizon, output, || {
@@ -363,6 +364,7 @@ mod tests {
             formulas: vec![],
             samples: 1,
             fitted_on: "test".into(),
+            quadratic: None,
         };
         let z0 = start(0.1);
         for scale in [1.0, -2.0] {

@@ -33,6 +33,7 @@ fn known_system() -> Inference {
         samples: 0,
         fitted_on: "synthetic".into(),
         formulas: vec![],
+        quadratic: None,
     });
     model
 }
@@ -48,6 +49,7 @@ fn task(horizon: usize) -> Task {
         u_min: vec![-10.0],
         u_max: vec![10.0],
         horizon,
+        terminal_cost: true,
     }
 }
 
@@ -205,6 +207,68 @@ fn cem_finds_the_quadratic_optimum() {
 }
 
 #[test]
+fn cem_plans_on_a_second_order_read_out_and_can_leave_out_the_terminal_cost() {
+    // y = z₀ + 1 + 0.5 z₀²: the same linear part as `known_system`'s read-out and a product term.
+    let mut model = known_system();
+    let l = 4;
+    let mut q = vec![0.0; cknet::analysis::readout::triangle(l)];
+    q[0] = 0.5;
+    let linear = model.readout.clone().unwrap();
+    model.readout.as_mut().unwrap().quadratic = Some(cknet::analysis::readout::Quadratic {
+        c: linear.c.clone(),
+        d: linear.d.clone(),
+        q,
+        r2: vec![1.0],
+    });
+    let model = Arc::new(model);
+    let z0 = [0.5, -0.2, 0.1, 0.0];
+    let settings = CemSettings {
+        candidates: 64,
+        iterations: 2,
+        elites: 8,
+        init_std: 0.5,
+        seed: 3,
+    };
+    for terminal_cost in [true, false] {
+        let task = Task {
+            terminal_cost,
+            ..task(5)
+        };
+        let mut cem = Planner::new(model.clone(), task.clone(), Method::Cem(settings)).unwrap();
+        let plan = cem.plan(&z0).unwrap();
+        // Its read-outs are the second-order ones of its controls rolled out.
+        let rolled = model.predict(&z0, &plan.controls, 1, 5).unwrap();
+        let readout = model.readout.as_ref().unwrap();
+        let want = readout.apply_rows(&rolled);
+        for (i, (got, want)) in plan.readouts.iter().zip(&want).enumerate() {
+            let z = rolled[i * l] as f64;
+            assert!((want - (z + 1.0 + 0.5 * z * z)).abs() < 1e-5);
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
+        // Its cost is the stage costs, plus the LQR cost-to-go only where the task asks for it.
+        let stages: f64 = plan.readouts[1..]
+            .iter()
+            .map(|y| (y - 3.0).powi(2))
+            .sum::<f64>()
+            + plan
+                .controls
+                .iter()
+                .map(|&u| 0.5 * (u as f64).powi(2))
+                .sum::<f64>();
+        let reg = cem.regulator().expect("a quadratic goal has a regulator");
+        let dz = nalgebra::DVector::from_iterator(l, rolled[5 * l..].iter().map(|&v| v as f64))
+            - &reg.z_star;
+        let to_go = (dz.transpose() * &reg.p * &dz)[(0, 0)];
+        let want = stages + if terminal_cost { to_go } else { 0.0 };
+        assert!(
+            (plan.cost - want).abs() < 1e-6 * want.abs().max(1.0),
+            "terminal {terminal_cost}: {} vs {want}",
+            plan.cost
+        );
+    }
+}
+
+#[test]
 fn bad_tasks_are_refused_naming_the_field() {
     let model = Arc::new(known_system());
     let field = |t: Task, method: Method| match Planner::new(model.clone(), t, method) {
@@ -273,9 +337,34 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
         &model,
         &train,
         &cknet::analysis::readout::Output::columns(columns),
+        cknet::eval::ReadoutOptions::default(),
     )
     .unwrap();
     assert_eq!(fit.outputs(), 2);
+    // Fitted on rollouts too: each start gives its encoding and 3 predicted latents.
+    let along = cknet::eval::fit_readout(
+        &model,
+        &train,
+        &cknet::analysis::readout::Output::columns(columns),
+        cknet::eval::ReadoutOptions {
+            rollout_steps: 3,
+            terms: cknet::analysis::readout::Terms::Quadratic,
+        },
+    )
+    .unwrap();
+    assert_eq!(along.samples % 4, 0, "{} rows", along.samples);
+    assert!(along.samples >= 4 && along.fitted_on.ends_with("rollouts of 1..=3 steps"));
+    assert_ne!(along.c, fit.c);
+    let second = along
+        .quadratic
+        .as_ref()
+        .expect("fitted with second-order terms");
+    let l = model.latent();
+    assert_eq!(second.q.len(), 2 * l * (l + 1) / 2);
+    // More terms on the same rows never fit worse.
+    for (full, first) in second.r2.iter().zip(&along.r2) {
+        assert!(full >= &(first - 1e-9), "{full} < {first}");
+    }
     ckpt.readout = Some(fit.clone());
     ckpt.save(&path).unwrap();
     let back = Checkpoint::load(&path, &candle_core::Device::Cpu).unwrap();

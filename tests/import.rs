@@ -150,6 +150,9 @@ fn an_imported_system_trains_serves_and_plans() {
         "position",
         "--output",
         "far=abs(position - 24) / 20",
+        "--rollout-steps",
+        "2",
+        "--quadratic",
     ]);
     run_cli(&[
         "task",
@@ -163,6 +166,13 @@ fn an_imported_system_trains_serves_and_plans() {
         "0.1",
         "--horizon",
         "6",
+        "--planner",
+        "cem",
+        "--no-terminal-cost",
+        "--candidates",
+        "16",
+        "--init-std",
+        "1.0",
     ]);
     let model = std::sync::Arc::new(cknet::infer::Inference::load(&ckpt_path).unwrap());
     let system = model.config.model.system.clone().unwrap();
@@ -171,6 +181,8 @@ fn an_imported_system_trains_serves_and_plans() {
     let readout = model.readout.clone().unwrap();
     assert_eq!(readout.names, vec!["position", "far"]);
     assert_eq!(readout.formula(1), "abs(position - 24) / 20");
+    assert!(readout.fitted_on.ends_with("rollouts of 1..=2 steps"));
+    assert!(readout.is_quadratic());
 
     // Served: ModelInfo shows the system and the task; a Plan with no goal plans the model's task
     // within the system's bounds.
@@ -191,8 +203,20 @@ fn an_imported_system_trains_serves_and_plans() {
             (sys.controls[1].name.as_str(), sys.controls[1].high),
             ("spin", 1.0)
         );
+        let served = info.readout.unwrap();
+        let l = model.latent() as u32;
+        assert_eq!(
+            served.quadratic.unwrap().q.unwrap().shape,
+            vec![2, l * (l + 1) / 2]
+        );
         let task = info.default_task.unwrap();
         assert_eq!(task.horizon, 6);
+        assert_eq!(task.method, pb::PlanMethod::Cem as i32);
+        assert!(!task.terminal_cost);
+        assert_eq!(
+            (task.candidates, task.iterations, task.init_std),
+            (16, 3, 1.0)
+        );
         assert_eq!(task.goal.unwrap().target, vec![30.0, 0.0]);
         let frames: Vec<f32> = (0..2).flat_map(|t| train.frame_unit(0, t)).collect();
         let reply = client

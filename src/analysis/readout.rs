@@ -35,6 +35,61 @@ pub struct Readout {
     /// ([`Output`]); empty for a read-out of the state columns themselves, one per output.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub formulas: Vec<String>,
+    /// The second-order fit on the same samples, for a read-out fitted with second-order terms
+    /// (`cknet readout --quadratic`). Everything that evaluates the read-out (Encode, Predict, CEM,
+    /// evaluation) uses it; `c` and `d` stay the first-order fit, which LQR and MPC need.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quadratic: Option<Quadratic>,
+}
+
+/// `y_i = d_i + C_i z + Σ_{j ≤ k} Q_i,jk z_j z_k`: a read-out of what a linear latent holds only
+/// as a product of its coordinates (a pendulum's height and energy as it swings, say).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Quadratic {
+    /// `C`, row-major `[m, L]`.
+    pub c: Vec<f64>,
+    /// `d`, `[m]`.
+    pub d: Vec<f64>,
+    /// `Q`, `[m, L(L+1)/2]`: each output's upper triangle `(j, k ≥ j)` row by row.
+    pub q: Vec<f64>,
+    /// R² of each output on the samples it was fitted on.
+    pub r2: Vec<f64>,
+}
+
+impl Quadratic {
+    /// `[S_1 … S_m]` `[L, m·L]` row-major, `S_i` the symmetric matrix with `zᵀ S_i z = Σ_{j ≤ k}
+    /// Q_i,jk z_j z_k` (half of each off-diagonal coefficient on either side).
+    fn symmetric(&self) -> Vec<f32> {
+        let m = self.d.len();
+        let l = self.c.len() / m.max(1);
+        let p = triangle(l);
+        let mut s = vec![0f32; l * m * l];
+        for (i, q) in self.q.chunks_exact(p).enumerate() {
+            let mut at = 0;
+            for j in 0..l {
+                for k in j..l {
+                    let v = if j == k { q[at] } else { q[at] / 2.0 } as f32;
+                    s[j * m * l + i * l + k] = v;
+                    s[k * m * l + i * l + j] = v;
+                    at += 1;
+                }
+            }
+        }
+        s
+    }
+}
+
+/// Which terms a read-out is fitted with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Terms {
+    Linear,
+    /// The linear fit and, beside it, the fit with every product `z_j z_k` too.
+    Quadratic,
+}
+
+/// Products in the upper triangle of `[L, L]`.
+pub fn triangle(latent: usize) -> usize {
+    latent * (latent + 1) / 2
 }
 
 /// One output of a read-out to fit: a name and what it is, a state column or an expression over
@@ -79,7 +134,8 @@ impl Output {
 }
 
 impl Readout {
-    /// Least squares with a ridge of `ridge` on `[z, 1]`: latents `z` `[N, L]`, targets `y` `[N, m]`.
+    /// Least squares with a ridge of `ridge` on `[z, 1]` (and, with [`Terms::Quadratic`], on
+    /// `[z, z_j z_k, 1]` beside it): latents `z` `[N, L]`, targets `y` `[N, m]`.
     pub fn fit(
         z: &[f32],
         latent: usize,
@@ -87,6 +143,7 @@ impl Readout {
         names: Vec<String>,
         ridge: f64,
         fitted_on: String,
+        terms: Terms,
     ) -> Result<Self, Error> {
         let m = names.len();
         if latent == 0 || m == 0 || !z.len().is_multiple_of(latent) {
@@ -103,46 +160,45 @@ impl Readout {
                 n * m
             )));
         }
-        let design = DMatrix::from_fn(n, latent + 1, |i, j| {
-            if j < latent {
-                z[i * latent + j] as f64
-            } else {
-                1.0
+        let linear = least_squares(z, latent, y, m, ridge, Terms::Linear)?;
+        let quadratic = match terms {
+            Terms::Linear => None,
+            Terms::Quadratic => {
+                let full = least_squares(z, latent, y, m, ridge, Terms::Quadratic)?;
+                let p = triangle(latent);
+                let coef = &full.coef;
+                let row = |r: usize, from: usize, len: usize| {
+                    (0..len)
+                        .map(move |j| coef[(from + j, r)])
+                        .collect::<Vec<_>>()
+                };
+                Some(Quadratic {
+                    c: (0..m).flat_map(|r| row(r, 0, latent)).collect(),
+                    q: (0..m).flat_map(|r| row(r, latent, p)).collect(),
+                    d: (0..m).map(|r| coef[(latent + p, r)]).collect(),
+                    r2: full.r2.clone(),
+                })
             }
-        });
-        let targets = DMatrix::from_row_slice(n, m, y);
-        let gram = design.transpose() * &design + DMatrix::identity(latent + 1, latent + 1) * ridge;
-        let coef = gram
-            .cholesky()
-            .ok_or(Error::Singular)?
-            .solve(&(design.transpose() * &targets)); // [L + 1, m]
-        let fitted = &design * &coef;
-        let r2 = (0..m)
-            .map(|j| {
-                let col = targets.column(j);
-                let mean = col.mean();
-                let total: f64 = col.iter().map(|v| (v - mean).powi(2)).sum();
-                let residual: f64 = col
-                    .iter()
-                    .zip(fitted.column(j).iter())
-                    .map(|(a, b)| (a - b).powi(2))
-                    .sum();
-                1.0 - residual / total.max(1e-300)
-            })
-            .collect();
+        };
         Ok(Self {
             names,
             latent,
             c: (0..m)
                 .flat_map(|r| (0..latent).map(move |j| (r, j)))
-                .map(|(r, j)| coef[(j, r)])
+                .map(|(r, j)| linear.coef[(j, r)])
                 .collect(),
-            d: (0..m).map(|r| coef[(latent, r)]).collect(),
-            r2,
+            d: (0..m).map(|r| linear.coef[(latent, r)]).collect(),
+            r2: linear.r2,
             samples: n,
             fitted_on,
             formulas: Vec::new(),
+            quadratic,
         })
+    }
+
+    /// R² of each output as the read-out is evaluated: the second-order fit's where there is one.
+    pub fn applied_r2(&self) -> &[f64] {
+        self.quadratic.as_ref().map_or(&self.r2, |q| &q.r2)
     }
 
     /// Number of outputs m.
@@ -150,7 +206,7 @@ impl Readout {
         self.names.len()
     }
 
-    /// `y = C z + d` for one latent `[L]`.
+    /// `y` for one latent `[L]`: `C z + d`, or the second-order fit where there is one.
     pub fn apply(&self, z: &[f32]) -> Vec<f64> {
         self.apply_rows(z)
     }
@@ -158,16 +214,44 @@ impl Readout {
     /// `y` for each row of latents `[N, L]`: `[N, m]`, in one buffer (planners call this for every
     /// candidate step).
     pub fn apply_rows(&self, z: &[f32]) -> Vec<f64> {
-        let mut out = Vec::with_capacity(z.len() / self.latent * self.outputs());
-        for row in z.chunks_exact(self.latent) {
-            out.extend(
-                self.c
-                    .chunks_exact(self.latent)
-                    .zip(&self.d)
-                    .map(|(c, d)| d + dot(c, row)),
-            );
+        let l = self.latent;
+        let mut out = Vec::with_capacity(z.len() / l * self.outputs());
+        let Some(quad) = &self.quadratic else {
+            for row in z.chunks_exact(l) {
+                out.extend(
+                    self.c
+                        .chunks_exact(l)
+                        .zip(&self.d)
+                        .map(|(c, d)| d + dot(c, row)),
+                );
+            }
+            return out;
+        };
+        // y_i = d_i + z·(c_i + S_i z) with S_i the symmetric form of Q_i: one f32 gemm
+        // Z [N, L] × [S_1 … S_m] [L, m·L] for all rows, then a dot per output. A CEM round
+        // evaluates K·(h + 1) rows (128 × 21); a product buffer and a dot per row per output
+        // took most of a control step.
+        let m = self.outputs();
+        let sym = quad.symmetric();
+        let rows = z.len() / l;
+        let mut v = vec![0f32; rows * m * l];
+        crate::model::koopman::add_control_terms(z, &sym, &mut v, rows, l, m * l);
+        for (row, vs) in z.chunks_exact(l).zip(v.chunks_exact(m * l)) {
+            for (i, (c, vi)) in quad.c.chunks_exact(l).zip(vs.chunks_exact(l)).enumerate() {
+                let y: f64 = row
+                    .iter()
+                    .zip(c.iter().zip(vi))
+                    .map(|(&zj, (&cj, &sj))| zj as f64 * (cj + sj as f64))
+                    .sum();
+                out.push(quad.d[i] + y);
+            }
         }
         out
+    }
+
+    /// Whether the read-out has second-order terms (then LQR and MPC use only its linear fit).
+    pub fn is_quadratic(&self) -> bool {
+        self.quadratic.is_some()
     }
 
     /// `C` as a matrix `[m, L]`.
@@ -215,8 +299,108 @@ impl Readout {
         if self.c.iter().chain(&self.d).any(|v| !v.is_finite()) {
             return Err(Error::Shape("C or d has a non-finite entry".into()));
         }
+        if let Some(q) = &self.quadratic {
+            if q.c.len() != m * latent
+                || q.d.len() != m
+                || q.q.len() != m * triangle(latent)
+                || q.r2.len() != m
+            {
+                return Err(Error::Shape(format!(
+                    "quadratic: C {}, d {}, Q {}, R² {} values for {m} outputs of L = {latent} \
+                     (Q needs m·L(L+1)/2 = {})",
+                    q.c.len(),
+                    q.d.len(),
+                    q.q.len(),
+                    q.r2.len(),
+                    m * triangle(latent)
+                )));
+            }
+            if q.c.iter().chain(&q.d).chain(&q.q).any(|v| !v.is_finite()) {
+                return Err(Error::Shape("quadratic: a non-finite entry".into()));
+            }
+        }
         Ok(())
     }
+}
+
+/// The products `z_j z_k`, `j ≤ k`, row by row: `[L(L+1)/2]` into `out`.
+fn upper_products(z: &[f32], out: &mut [f32]) {
+    let mut at = 0;
+    for (j, &a) in z.iter().enumerate() {
+        for &b in &z[j..] {
+            out[at] = a * b;
+            at += 1;
+        }
+    }
+}
+
+/// A ridge fit's coefficients `[features, m]` (the bias last) and the R² of each output.
+struct Solved {
+    coef: DMatrix<f64>,
+    r2: Vec<f64>,
+}
+
+/// Rows of features at a time: the normal equations are summed block by block, so a second-order
+/// fit of 124 000 rows of L = 32 (561 features) never holds its whole design matrix.
+const BLOCK: usize = 2048;
+
+fn least_squares(
+    z: &[f32],
+    latent: usize,
+    y: &[f64],
+    m: usize,
+    ridge: f64,
+    terms: Terms,
+) -> Result<Solved, Error> {
+    let width = latent
+        + match terms {
+            Terms::Linear => 0,
+            Terms::Quadratic => triangle(latent),
+        }
+        + 1;
+    let mut gram = DMatrix::<f64>::zeros(width, width);
+    let mut moment = DMatrix::<f64>::zeros(width, m);
+    let (mut sum, mut sum_sq) = (vec![0f64; m], vec![0f64; m]);
+    let mut products = vec![0f32; triangle(latent)];
+    for (rows, targets) in z.chunks(BLOCK * latent).zip(y.chunks(BLOCK * m)) {
+        let count = rows.len() / latent;
+        let mut design = DMatrix::<f64>::zeros(count, width);
+        for (i, row) in rows.chunks_exact(latent).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                design[(i, j)] = v as f64;
+            }
+            if terms == Terms::Quadratic {
+                upper_products(row, &mut products);
+                for (j, &v) in products.iter().enumerate() {
+                    design[(i, latent + j)] = v as f64;
+                }
+            }
+            design[(i, width - 1)] = 1.0;
+        }
+        let targets = DMatrix::from_row_slice(count, m, targets);
+        gram += design.transpose() * &design;
+        moment += design.transpose() * &targets;
+        for (j, col) in targets.column_iter().enumerate() {
+            sum[j] += col.sum();
+            sum_sq[j] += col.iter().map(|v| v * v).sum::<f64>();
+        }
+    }
+    let coef = (gram.clone() + DMatrix::identity(width, width) * ridge)
+        .cholesky()
+        .ok_or(Error::Singular)?
+        .solve(&moment);
+    let n = (z.len() / latent) as f64;
+    // Residual sum of squares from the normal equations: y·y − 2 w·Xᵀy + wᵀ XᵀX w.
+    let r2 = (0..m)
+        .map(|j| {
+            let w = coef.column(j);
+            let residual =
+                sum_sq[j] - 2.0 * w.dot(&moment.column(j)) + (w.transpose() * &gram * w)[(0, 0)];
+            let total = sum_sq[j] - sum[j] * sum[j] / n;
+            1.0 - residual.max(0.0) / total.max(1e-300)
+        })
+        .collect();
+    Ok(Solved { coef, r2 })
 }
 
 /// `Σ c_j v_j` in f64 over four partial sums, which vectorise (a single sum is one chain of
@@ -276,7 +460,7 @@ mod tests {
             z.extend(row);
         }
         let names = vec!["a".to_string(), "b".to_string()];
-        let fit = Readout::fit(&z, l, &y, names, 1e-12, "synthetic".into()).unwrap();
+        let fit = Readout::fit(&z, l, &y, names, 1e-12, "synthetic".into(), Terms::Linear).unwrap();
         for (got, want) in fit.c.iter().zip(&c) {
             assert!((got - want).abs() < 1e-6, "{got} vs {want}");
         }
@@ -299,7 +483,54 @@ mod tests {
             vec!["a".into()],
             1e-3,
             String::new(),
+            Terms::Linear,
         );
         assert!(matches!(err, Err(Error::Shape(_))));
+    }
+
+    #[test]
+    fn a_synthetic_product_is_recovered_by_the_second_order_fit_only() {
+        let (l, n) = (3, 200);
+        let mut z = Vec::new();
+        let mut y = Vec::new();
+        for i in 0..n {
+            let row: Vec<f32> = (0..l)
+                .map(|j| ((i * 7 + j * 13 + i * i * j) % 29) as f32 / 29.0 - 0.5)
+                .collect();
+            // y = 0.3 + z0 − 2 z0 z2 + z1²
+            let (a, b, c) = (row[0] as f64, row[1] as f64, row[2] as f64);
+            y.push(0.3 + a - 2.0 * a * c + b * b);
+            z.extend(row);
+        }
+        let fit = Readout::fit(
+            &z,
+            l,
+            &y,
+            vec!["y".into()],
+            1e-12,
+            String::new(),
+            Terms::Quadratic,
+        )
+        .unwrap();
+        fit.validate(l).unwrap();
+        let q = fit.quadratic.as_ref().unwrap();
+        // Upper triangle of L = 3: (0,0) (0,1) (0,2) (1,1) (1,2) (2,2).
+        let want = [0.0, 0.0, -2.0, 1.0, 0.0, 0.0];
+        for (got, want) in q.q.iter().zip(want) {
+            assert!((got - want).abs() < 1e-6, "{:?}", q.q);
+        }
+        assert!(
+            q.r2[0] > 1.0 - 1e-9 && fit.r2[0] < 0.99,
+            "{:?} {:?}",
+            q.r2,
+            fit.r2
+        );
+        assert_eq!(fit.applied_r2(), &q.r2[..]);
+        for (row, want) in z.chunks_exact(l).zip(&y).take(20) {
+            assert!((fit.apply(row)[0] - want).abs() < 1e-5);
+        }
+        let mut broken = fit.clone();
+        broken.quadratic.as_mut().unwrap().q.pop();
+        assert!(broken.validate(l).is_err());
     }
 }

@@ -31,6 +31,17 @@ pub struct ReadoutArgs {
     /// Repeat for several, in order [default: every state column].
     #[arg(long = "output", value_name = "NAME[=EXPR]")]
     pub outputs: Vec<String>,
+    /// Also fit on the latents the model predicts 1..=K steps ahead along the recorded controls,
+    /// against the state at each step: the read-out then stays true on a planner's rollouts, whose
+    /// latents drift off the encodings in directions the decoder ignores (0: encodings only). Set
+    /// it to about the task's horizon when the goal is read off long rollouts.
+    #[arg(long, default_value_t = 0, value_name = "K")]
+    pub rollout_steps: usize,
+    /// Fit every product z_j z_k too, beside the linear fit: for quantities a linear latent holds
+    /// only as products of its coordinates (a pendulum's height or energy as it swings). Encode,
+    /// Predict and CEM then use the second-order read-out; LQR and MPC the linear one.
+    #[arg(long)]
+    pub quadratic: bool,
     /// Where to write the checkpoint with its read-out [default: over --model, atomically].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -59,9 +70,27 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
             .collect::<std::result::Result<_, _>>()?
     };
     let model = Inference::from_checkpoint(ckpt.clone())?;
-    let fit = cknet::eval::fit_readout(&model, &data, &outputs)?;
-    for (name, r2) in fit.names.iter().zip(&fit.r2) {
-        println!("{name:>10}: R² {r2:.4}");
+    let fit = cknet::eval::fit_readout(
+        &model,
+        &data,
+        &outputs,
+        cknet::eval::ReadoutOptions {
+            rollout_steps: args.rollout_steps,
+            terms: if args.quadratic {
+                cknet::analysis::readout::Terms::Quadratic
+            } else {
+                cknet::analysis::readout::Terms::Linear
+            },
+        },
+    )?;
+    for (i, name) in fit.names.iter().enumerate() {
+        match &fit.quadratic {
+            None => println!("{name:>10}: R² {:.4}", fit.r2[i]),
+            Some(q) => println!(
+                "{name:>10}: R² {:.4} (linear part, for LQR and MPC: {:.4})",
+                q.r2[i], fit.r2[i]
+            ),
+        }
     }
     println!("fitted on {} samples of {}", fit.samples, fit.fitted_on);
     if let Some(task) = &ckpt.task {
@@ -123,6 +152,20 @@ pub struct TaskArgs {
     /// Planner [default: lqr for a quadratic goal, cem otherwise].
     #[arg(long, value_parser = super::values::parser::<PlannerKind>())]
     pub planner: Option<PlannerKind>,
+    /// CEM: leave out the LQR cost-to-go at the horizon's end. It is the linear model's idea of the
+    /// cost after the horizon, misleading where the way to the goal is not linear (a swing-up).
+    #[arg(long)]
+    pub no_terminal_cost: bool,
+    /// CEM: candidate sequences per round [default: 128].
+    #[arg(long)]
+    pub candidates: Option<usize>,
+    /// CEM: rounds per plan [default: 3].
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// CEM: the first round's standard deviation, in half-ranges of each control [default: 0.5].
+    /// Wider (1.0) explores pushes to either bound, which a swing-up needs.
+    #[arg(long)]
+    pub init_std: Option<f64>,
     /// Remove the model's task instead.
     #[arg(long, conflicts_with_all = ["target", "q", "linear", "cost", "r"])]
     pub clear: bool,
@@ -169,6 +212,12 @@ pub fn task(args: TaskArgs) -> Result<()> {
             goal,
             horizon: args.horizon,
             planner: args.planner,
+            terminal_cost: args.no_terminal_cost.then_some(false),
+            cem: cknet::goal::CemTuning {
+                candidates: args.candidates,
+                iterations: args.iterations,
+                init_std: args.init_std,
+            },
         };
         task.validate(&readout.names)?;
         println!("{}", serde_json::to_string_pretty(&task)?);

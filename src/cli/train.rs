@@ -481,7 +481,9 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
             "controllability": ctrl,
             "readout": model.readout.as_ref().map(|r| serde_json::json!({
                 "names": r.names,
-                "r2": r.r2,
+                "r2": r.applied_r2(),
+                "linear_r2": r.r2,
+                "quadratic": r.is_quadratic(),
                 "samples": r.samples,
                 "fitted_on": r.fitted_on,
                 "formulas": r.formulas,
@@ -554,14 +556,20 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
     );
     match &model.readout {
         Some(r) => {
+            let r2 = r.applied_r2();
             let fits: Vec<String> = (0..r.names.len())
                 .map(|i| match r.formula(i) {
-                    f if f == r.names[i] => format!("{f} R² {:.3}", r.r2[i]),
-                    f => format!("{} = {f} R² {:.3}", r.names[i], r.r2[i]),
+                    f if f == r.names[i] => format!("{f} R² {:.3}", r2[i]),
+                    f => format!("{} = {f} R² {:.3}", r.names[i], r2[i]),
                 })
                 .collect();
             println!(
-                "read-out   y = C z + d: {} ({} samples of {})",
+                "read-out   {}: {} ({} samples of {})",
+                if r.is_quadratic() {
+                    "y = C z + zᵀQz + d (LQR and MPC use its linear fit)"
+                } else {
+                    "y = C z + d"
+                },
                 fits.join(", "),
                 r.samples,
                 r.fitted_on
@@ -570,12 +578,20 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         None => println!("read-out   none (fit one with `cknet readout`)"),
     }
     match &model.task {
-        Some(task) => println!(
-            "task       {} over {} steps ({})",
-            serde_json::to_string(&task.goal)?,
-            task.horizon,
-            task.planner().name()
-        ),
+        Some(task) => {
+            let mut planner = task.planner().name().to_string();
+            if !task.terminal_cost() {
+                planner.push_str(", no terminal cost");
+            }
+            if !task.cem.is_empty() {
+                planner = format!("{planner}, {}", serde_json::to_string(&task.cem)?);
+            }
+            println!(
+                "task       {} over {} steps ({planner})",
+                serde_json::to_string(&task.goal)?,
+                task.horizon,
+            )
+        }
         None => println!("task       none (set one with `cknet task`)"),
     }
     println!("eigenvalues of A (|λ|, angle rad, ln(λ)/dt):");

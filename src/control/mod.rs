@@ -65,6 +65,10 @@ pub struct Task {
     pub u_max: Vec<f64>,
     /// Planning horizon in steps.
     pub horizon: usize,
+    /// CEM: add the LQR cost-to-go of each candidate's last latent (quadratic goals). It is the
+    /// linear model's idea of the cost after the horizon: a good guide where the model is linear
+    /// over the way to the goal, a misleading one where the way is not (a swing-up).
+    pub terminal_cost: bool,
 }
 
 impl Task {
@@ -80,11 +84,10 @@ impl Task {
                 )
             })?
             .clone();
-        Ok(Self::within(
-            model,
-            default.goal,
-            horizon.unwrap_or(default.horizon),
-        ))
+        let terminal_cost = default.terminal_cost();
+        let mut task = Self::within(model, default.goal, horizon.unwrap_or(default.horizon));
+        task.terminal_cost = terminal_cost;
+        Ok(task)
     }
 
     /// `goal` over `horizon` steps within the model's control bounds.
@@ -95,6 +98,7 @@ impl Task {
             u_min,
             u_max,
             horizon,
+            terminal_cost: true,
         }
     }
 
@@ -316,6 +320,11 @@ impl Planner {
         self.regulator.as_ref()
     }
 
+    /// The regulator whose cost-to-go CEM adds at the horizon's end, unless the task turns it off.
+    fn terminal_regulator(&self) -> Option<&Arc<Regulator>> {
+        self.regulator.as_ref().filter(|_| self.task.terminal_cost)
+    }
+
     /// Starts the next CEM plan's sampling from `controls` `[h, n]` (clipped to the bounds).
     pub fn warm_start(&mut self, controls: &[f32]) -> Result<()> {
         if controls.len() != self.warm.len() {
@@ -455,8 +464,14 @@ impl Planner {
             .collect();
         let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
         // The candidates' read-outs and last latents come from the condensed form, built once for
-        // all iterations: two gemms an iteration instead of K rollouts and read-outs.
-        let condensed = self.model.condensed(z0, h, true)?;
+        // all iterations: two gemms an iteration instead of K rollouts and read-outs. A
+        // second-order read-out is not linear in the controls: its candidates are rolled out.
+        let quadratic = self.readout().is_quadratic();
+        let condensed = if quadratic {
+            None
+        } else {
+            Some(self.model.condensed(z0, h, true)?)
+        };
         let m = self.readout().outputs();
         for _ in 0..s.iterations {
             let mut controls = Vec::with_capacity(s.candidates * h * n);
@@ -472,10 +487,26 @@ impl Planner {
                     controls.push((mean[i] + std[i] * noise).clamp(lo, hi) as f32);
                 }
             }
-            let outputs = condensed
-                .outputs(&controls, s.candidates)
-                .expect("built with the read-out");
-            let last = condensed.last(&controls, s.candidates);
+            let (outputs, last) = if let Some(condensed) = &condensed {
+                let outputs = condensed
+                    .outputs(&controls, s.candidates)
+                    .expect("built with the read-out");
+                (outputs, condensed.last(&controls, s.candidates))
+            } else {
+                let latents = self.model.predict(z0, &controls, s.candidates, h)?;
+                let outputs: Vec<f32> = self
+                    .readout()
+                    .apply_rows(&latents)
+                    .into_iter()
+                    .map(|y| y as f32)
+                    .collect();
+                let last = latents
+                    .chunks_exact((h + 1) * l)
+                    .flat_map(|k| &k[h * l..])
+                    .copied()
+                    .collect();
+                (outputs, last)
+            };
             let readouts_of = |k: usize| -> Vec<f64> {
                 outputs[k * (h + 1) * m..][..(h + 1) * m]
                     .iter()
@@ -537,7 +568,7 @@ impl Planner {
             .skip(1)
             .map(|y| self.task.goal.state_cost(y))
             .sum();
-        let terminal = self.regulator.as_ref().map_or(0.0, |reg| {
+        let terminal = self.terminal_regulator().map_or(0.0, |reg| {
             let dz =
                 DVector::from_iterator(z_end.len(), z_end.iter().map(|&v| v as f64)) - &reg.z_star;
             (dz.transpose() * &reg.p * &dz)[(0, 0)]

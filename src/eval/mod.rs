@@ -85,57 +85,110 @@ impl Evaluator<'_> {
     }
 }
 
+/// How [`fit_readout`] fits: on which latents, with which terms.
+#[derive(Debug, Clone, Copy)]
+pub struct ReadoutOptions {
+    /// Also fit on the latents predicted 1..=K steps ahead (0: encodings only).
+    pub rollout_steps: usize,
+    pub terms: crate::analysis::readout::Terms,
+}
+
+impl Default for ReadoutOptions {
+    fn default() -> Self {
+        Self {
+            rollout_steps: 0,
+            terms: crate::analysis::readout::Terms::Linear,
+        }
+    }
+}
+
 /// Samples of the probe: every 7th state of the split, at most this many.
 const READOUT_SAMPLES: usize = 4000;
 
 /// Fits the task read-out `y = C z + d` of `model` on a dataset split: the encodings of every 7th
-/// state (at most 4 000) against the true simulator state at the state's newest frame.
+/// state (at most 4 000) against the true simulator state at the state's newest frame. With
+/// `rollout_steps` K > 0 it also fits on the latents the model predicts 1..=K steps ahead of each
+/// of those states along the recorded controls, against the state at that step (only starts with K
+/// recorded steps after them count). A planner reads its goal off predicted latents, and those leave
+/// the encoder's manifold in directions the decoder ignores: a read-out fitted on encodings alone can
+/// be far off there while the decoded frames are right.
 pub fn fit_readout(
     model: &Inference,
     data: &Dataset,
     outputs: &[crate::analysis::readout::Output],
+    options: ReadoutOptions,
 ) -> Result<Readout> {
-    let (c, l) = (model.config.model.stack, model.latent());
+    let (c, l, n) = (model.config.model.stack, model.latent(), model.controls());
+    let k = options.rollout_steps;
     let ev = Evaluator { model, data };
     let samples: Vec<(usize, usize)> = (0..data.episodes())
         .flat_map(|e| {
-            (0..data.episode_len(e).saturating_sub(c - 1))
+            (0..data.episode_len(e).saturating_sub(c - 1 + k))
                 .step_by(7)
                 .map(move |t| (e, t))
         })
         .take(READOUT_SAMPLES)
         .collect();
-    let mut z_rows = Vec::with_capacity(samples.len() * l);
+    if samples.is_empty() {
+        bail!(
+            "no episode of {} has c + {k} = {} frames to fit a read-out on",
+            data.path.display(),
+            c + k
+        );
+    }
+    // Rows are (start, step): the encoding at step 0, the rollout's latent after it.
+    let mut z_rows = Vec::with_capacity(samples.len() * (k + 1) * l);
     for chunk in samples.chunks(256) {
         let mut states = Vec::new();
         for &(e, t) in chunk {
             states.extend(ev.states(e, t, 1));
         }
-        z_rows.extend(ev.encode(&states)?);
+        let z0 = ev.encode(&states)?;
+        if k == 0 {
+            z_rows.extend(z0);
+            continue;
+        }
+        let controls: Vec<f32> = chunk
+            .iter()
+            .flat_map(|&(e, t)| (0..k).flat_map(move |i| data.control(e, t + c - 1 + i)))
+            .copied()
+            .collect();
+        debug_assert_eq!(controls.len(), chunk.len() * k * n);
+        z_rows.extend(model.rollout(&z0, &controls, k)?);
     }
-    let targets: Vec<f64> = samples
+    let rows: Vec<(usize, usize, usize)> = samples
         .iter()
-        .flat_map(|&(e, t)| {
-            let state = data.state(e, t + c - 1);
+        .flat_map(|&(e, t)| (0..=k).map(move |i| (e, t, i)))
+        .collect();
+    let targets: Vec<f64> = rows
+        .iter()
+        .flat_map(|&(e, t, i)| {
+            let state = data.state(e, t + c - 1 + i);
             outputs.iter().map(move |o| o.expr.eval(state))
         })
         .collect();
-    if let Some(i) = targets.iter().position(|v| !v.is_finite()) {
-        let (e, t) = samples[i / outputs.len()];
+    if let Some(j) = targets.iter().position(|v| !v.is_finite()) {
+        let (e, t, i) = rows[j / outputs.len()];
         bail!(
             "output '{}' is not finite on episode {e}, frame {} of {}",
-            outputs[i % outputs.len()].name,
-            t + c - 1,
+            outputs[j % outputs.len()].name,
+            t + c - 1 + i,
             data.path.display()
         );
     }
+    let source = format!("{} {}", data.meta.dataset_id, data.meta.split.name());
     let mut fit = Readout::fit(
         &z_rows,
         l,
         &targets,
         outputs.iter().map(|o| o.name.clone()).collect(),
         crate::analysis::readout::DEFAULT_RIDGE,
-        format!("{} {}", data.meta.dataset_id, data.meta.split.name()),
+        if k == 0 {
+            source
+        } else {
+            format!("{source}, encodings and rollouts of 1..={k} steps")
+        },
+        options.terms,
     )?;
     if outputs.iter().any(|o| o.expr.to_string() != o.name) {
         fit.formulas = outputs.iter().map(|o| o.expr.to_string()).collect();
@@ -168,6 +221,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
             &model,
             &train,
             &crate::analysis::readout::Output::columns(columns),
+            ReadoutOptions::default(),
         )?)
     };
     bar.inc(1);

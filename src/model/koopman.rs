@@ -35,8 +35,9 @@ pub fn rollout(
     Tensor::stack(&states, 1)
 }
 
-/// `out [K, w] += controls [K, inner] × gains [inner, w]`, all row-major.
-fn add_control_terms(
+/// `out [K, w] += controls [K, inner] × gains [inner, w]`, all row-major (any `[K, inner] ×
+/// [inner, w]` product: the second-order read-out uses it too).
+pub(crate) fn add_control_terms(
     controls: &[f32],
     gains: &[f32],
     out: &mut [f32],

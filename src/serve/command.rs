@@ -287,6 +287,10 @@ pub fn plan_command(
     })
 }
 
+/// CEM's widest first round, in half-ranges of each control: beyond a few the samples are
+/// nearly all clipped to the bounds.
+const MAX_INIT_STD: f64 = 10.0;
+
 /// The task, method and warm start of a Plan request (or of a Control session's setup). A request
 /// that names no goal (no `goal` message, or one with neither target nor cost) gets the model's own
 /// task; its horizon then defaults to that task's, and its weights to the task's unless given.
@@ -306,7 +310,9 @@ pub fn plan_task(
     let no_goal = pb::Goal::default();
     let goal_msg = req.goal.as_ref().unwrap_or(&no_goal);
     let named_goal = !goal_msg.target.is_empty() || !goal_msg.cost.is_empty();
-    let (goal, default_horizon, default_planner) = if named_goal {
+    // What the request leaves unset comes from here: the model's task, or for a goal of the
+    // request's own, the planner defaults.
+    let base = if named_goal {
         if !goal_msg.cost.is_empty() && (!goal_msg.target.is_empty() || !goal_msg.linear.is_empty())
         {
             return Err(ServeError::invalid(
@@ -328,8 +334,13 @@ pub fn plan_task(
             }
             goal
         };
-        let planner = goal.default_planner();
-        (goal, None, planner)
+        crate::goal::DefaultTask {
+            goal,
+            horizon: 0,
+            planner: None,
+            terminal_cost: None,
+            cem: Default::default(),
+        }
     } else {
         let task = model.default_task().ok_or_else(|| {
             ServeError::invalid(
@@ -344,11 +355,14 @@ pub fn plan_task(
         if req.r != 0.0 {
             goal.r = req.r;
         }
-        (goal, Some(task.horizon), task.planner())
+        crate::goal::DefaultTask {
+            goal,
+            ..task.clone()
+        }
     };
-    let horizon = match (req.horizon as usize, default_horizon) {
-        (0, Some(h)) => h,
-        (h, _) => h,
+    let horizon = match req.horizon {
+        0 => base.horizon,
+        h => h as usize,
     };
     if horizon == 0 || horizon > limits.max_horizon {
         return Err(ServeError::invalid(
@@ -357,8 +371,9 @@ pub fn plan_task(
         ));
     }
     let method_field: pb::PlanMethod = enum_field(req.method, "method")?;
+    let defaults = base.cem.over(CemSettings::default());
     let candidates = match req.candidates {
-        0 => CemSettings::default().candidates,
+        0 => defaults.candidates,
         k => k as usize,
     };
     if candidates > limits.max_candidates || candidates * horizon > MAX_PLAN_STEPS {
@@ -371,7 +386,7 @@ pub fn plan_task(
         ));
     }
     let iterations = match req.iterations {
-        0 => CemSettings::default().iterations,
+        0 => defaults.iterations,
         i if i <= 20 => i as usize,
         i => {
             return Err(ServeError::invalid(
@@ -380,14 +395,24 @@ pub fn plan_task(
             ))
         }
     };
+    let init_std = match req.init_std {
+        None => defaults.init_std,
+        Some(s) if s.is_finite() && s > 0.0 && s <= MAX_INIT_STD => s,
+        Some(s) => {
+            return Err(ServeError::invalid(
+                "init_std",
+                format!("{s} must be in (0, {MAX_INIT_STD}] half-ranges"),
+            ))
+        }
+    };
     let cem = CemSettings {
         candidates,
         iterations,
         elites: (candidates / 10).max(2),
+        init_std,
         seed: req.seed,
-        ..Default::default()
     };
-    let kind = crate::wire::planner_kind(method_field).unwrap_or(default_planner);
+    let kind = crate::wire::planner_kind(method_field).unwrap_or(base.planner());
     let method = Method::of(kind, cem);
     let warm_start = match &req.warm_start {
         None => None,
@@ -402,7 +427,9 @@ pub fn plan_task(
             Some(d.values)
         }
     };
-    let mut task = Task::within(model, goal, horizon);
+    let terminal_cost = req.terminal_cost.unwrap_or(base.terminal_cost());
+    let mut task = Task::within(model, base.goal, horizon);
+    task.terminal_cost = terminal_cost;
     if let Some(lo) = req.u_min {
         task.u_min = vec![lo];
     }

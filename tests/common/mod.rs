@@ -215,6 +215,7 @@ pub fn plannable_model() -> Arc<Inference> {
         samples: 0,
         formulas: vec![],
         fitted_on: "synthetic".into(),
+        quadratic: None,
     });
     Arc::new(model)
 }

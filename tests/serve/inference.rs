@@ -1,6 +1,7 @@
 //! Encode, Decode, Predict, PredictStream and the system queries answer what the model computes in process.
 
 use super::*;
+use std::sync::Arc;
 
 #[tokio::test]
 async fn model_info_health_and_reflection() {
@@ -276,8 +277,24 @@ async fn f16_latents_halve_the_reply_and_round_the_f32_ones() {
 
 #[tokio::test]
 async fn latent_selection_returns_all_the_last_or_no_latents() {
-    // A model with a read-out, so that the reply's read-outs can be compared.
-    let server = common::start_model(common::plannable_model(), ServeOptions::default()).await;
+    // A model with a read-out, so that the reply's read-outs can be compared: a linear one, whose
+    // LAST and NONE replies come from the condensed form, and a second-order one, whose cannot.
+    check_latent_selection(common::plannable_model()).await;
+    let mut model = Arc::try_unwrap(common::plannable_model()).ok().unwrap();
+    let readout = model.readout.as_mut().unwrap();
+    let (m, l) = (readout.outputs(), readout.latent);
+    let p = cknet::analysis::readout::triangle(l);
+    readout.quadratic = Some(cknet::analysis::readout::Quadratic {
+        c: readout.c.clone(),
+        d: readout.d.clone(),
+        q: (0..m * p).map(|i| 0.1 * (i as f64 * 0.7).sin()).collect(),
+        r2: vec![1.0; m],
+    });
+    check_latent_selection(Arc::new(model)).await;
+}
+
+async fn check_latent_selection(model: Arc<Inference>) {
+    let server = common::start_model(model, ServeOptions::default()).await;
     let client = server.client().await;
     let model = server.model.clone();
     let (l, n, h, k) = (model.latent(), model.controls(), 30, 5);
@@ -324,7 +341,12 @@ async fn latent_selection_returns_all_the_last_or_no_latents() {
     without_readouts.readouts = false;
     let without_readouts = predict(without_readouts).await.unwrap();
     assert_eq!(without_readouts.readouts, None);
-    assert_eq!(without_readouts.latents, last.latents);
+    // (A second-order read-out's LAST reply is rolled out, this one condensed: equal up to rounding.)
+    assert_close(
+        &values(without_readouts.latents.as_ref().unwrap()),
+        &values(last_latents),
+        1e-5,
+    );
     let mut nothing = request(pb::LatentSelection::None);
     nothing.readouts = false;
     let nothing = predict(nothing).await.unwrap();

@@ -50,6 +50,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
             u_min: vec![-0.5],
             u_max: vec![0.5],
             horizon: 8,
+            terminal_cost: true,
         };
         let local =
             cknet::control::Planner::new(server.model.clone(), task, cknet::control::Method::Lqr)
@@ -119,6 +120,8 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
             bad(|r| r.warm_start = Some(wire::tensor(&[3, 1], &[0.0; 3]))),
             "warm_start.shape",
         ),
+        (bad(|r| r.init_std = Some(0.0)), "init_std"),
+        (bad(|r| r.init_std = Some(f64::INFINITY)), "init_std"),
     ];
     for (req, field) in cases {
         let status = client.plan(req).await.unwrap_err();

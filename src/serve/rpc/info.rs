@@ -57,6 +57,15 @@ impl CknetService {
                 c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &r.c)),
                 d: Some(wire::tensor_f64(&[r.outputs()], &r.d)),
                 formulas: r.formulas.clone(),
+                quadratic: r.quadratic.as_ref().map(|q| pb::QuadraticReadout {
+                    c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &q.c)),
+                    d: Some(wire::tensor_f64(&[r.outputs()], &q.d)),
+                    q: Some(wire::tensor_f64(
+                        &[r.outputs(), crate::analysis::readout::triangle(r.latent)],
+                        &q.q,
+                    )),
+                    r2: q.r2.clone(),
+                }),
             }),
             model: served.name.clone(),
             sha256: served.sha256.clone(),
@@ -83,6 +92,10 @@ impl CknetService {
                 r: t.goal.r,
                 horizon: t.horizon as u32,
                 method: wire::plan_method(t.planner()) as i32,
+                terminal_cost: t.terminal_cost(),
+                candidates: t.cem.over(Default::default()).candidates as u32,
+                iterations: t.cem.over(Default::default()).iterations as u32,
+                init_std: t.cem.over(Default::default()).init_std,
             }),
         }
     }

@@ -96,7 +96,8 @@ impl CknetService {
             // request holds an async worker for milliseconds.
             Start::Latent(z0)
                 if rollout.frame_steps.is_empty()
-                    && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS =>
+                    && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS
+                    && linear_readouts(&model, &rollout) =>
             {
                 roll_out(&model, &rollout, &z0, &CancelToken::new(deadline))?
             }
@@ -131,6 +132,12 @@ pub(crate) fn start_latent(
     }
 }
 
+/// Whether the rollout's read-outs (if asked for) are linear in the latent: a second-order read-out
+/// of K·(h + 1) rows is milliseconds of gemm, pool work, and not linear in the controls.
+fn linear_readouts(model: &Inference, rollout: &Rollout) -> bool {
+    !rollout.readouts || model.readout.as_ref().is_none_or(|r| !r.is_quadratic())
+}
+
 /// The latent trajectories `[K, h + 1, L]` of a rollout from `z0`.
 pub(crate) fn trajectories(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Vec<f32>> {
     let latents = model.predict(z0, &rollout.controls, rollout.candidates, rollout.horizon)?;
@@ -145,7 +152,11 @@ fn roll_out(
     z0: &[f32],
     token: &CancelToken,
 ) -> Result<Prediction> {
-    if rollout.frame_steps.is_empty() && rollout.latents != pb::LatentSelection::All {
+    // The condensed form's read-outs are linear in the controls: a second-order read-out's are not.
+    if rollout.frame_steps.is_empty()
+        && rollout.latents != pb::LatentSelection::All
+        && linear_readouts(model, rollout)
+    {
         return condensed(model, rollout, z0);
     }
     let latents = trajectories(model, rollout, z0)?;
