@@ -80,6 +80,15 @@ pub struct DefaultTask {
     pub cem: CemTuning,
 }
 
+/// CEM's widest first round, in half-ranges of each control: beyond a few the samples are
+/// nearly all clipped to the bounds.
+pub const MAX_INIT_STD: f64 = 10.0;
+
+/// Whether `s` is a first-round spread CEM takes: finite, in (0, [`MAX_INIT_STD`]].
+pub fn valid_init_std(s: f64) -> bool {
+    s.is_finite() && s > 0.0 && s <= MAX_INIT_STD
+}
+
 /// The parts of CEM's settings a task may fix; each unset one takes the planner's default.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct CemTuning {
@@ -114,13 +123,11 @@ impl CemTuning {
         if self.iterations == Some(0) {
             return Err(invalid("task.cem.iterations", "must be at least 1"));
         }
-        if let Some(s) = self.init_std {
-            if !(s.is_finite() && s > 0.0) {
-                return Err(invalid(
-                    "task.cem.init_std",
-                    format!("{s} must be finite and > 0"),
-                ));
-            }
+        if let Some(s) = self.init_std.filter(|&s| !valid_init_std(s)) {
+            return Err(invalid(
+                "task.cem.init_std",
+                format!("{s} must be in (0, {MAX_INIT_STD}] half-ranges"),
+            ));
         }
         Ok(())
     }
@@ -344,6 +351,23 @@ mod tests {
             task.validate(&names(&["y"])).unwrap_err().field,
             "task.planner"
         );
+        // A task's CEM spread has the bound a request's has.
+        let mut task = DefaultTask {
+            planner: Some(PlannerKind::Cem),
+            ..task
+        };
+        for (s, ok) in [
+            (1.0, true),
+            (MAX_INIT_STD, true),
+            (MAX_INIT_STD * 1.01, false),
+            (0.0, false),
+        ] {
+            task.cem.init_std = Some(s);
+            match task.validate(&names(&["y"])) {
+                Ok(()) => assert!(ok, "{s}"),
+                Err(e) => assert!(!ok && e.field == "task.cem.init_std", "{s}: {e:?}"),
+            }
+        }
     }
 
     #[test]

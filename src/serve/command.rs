@@ -287,10 +287,6 @@ pub fn plan_command(
     })
 }
 
-/// CEM's widest first round, in half-ranges of each control: beyond a few the samples are
-/// nearly all clipped to the bounds.
-const MAX_INIT_STD: f64 = 10.0;
-
 /// The task, method and warm start of a Plan request (or of a Control session's setup). A request
 /// that names no goal (no `goal` message, or one with neither target nor cost) gets the model's own
 /// task; its horizon then defaults to that task's, and its weights to the task's unless given.
@@ -397,11 +393,14 @@ pub fn plan_task(
     };
     let init_std = match req.init_std {
         None => defaults.init_std,
-        Some(s) if s.is_finite() && s > 0.0 && s <= MAX_INIT_STD => s,
+        Some(s) if crate::goal::valid_init_std(s) => s,
         Some(s) => {
             return Err(ServeError::invalid(
                 "init_std",
-                format!("{s} must be in (0, {MAX_INIT_STD}] half-ranges"),
+                format!(
+                    "{s} must be in (0, {}] half-ranges",
+                    crate::goal::MAX_INIT_STD
+                ),
             ))
         }
     };

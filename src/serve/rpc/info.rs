@@ -86,17 +86,21 @@ impl CknetService {
                     .collect(),
                 states: s.states.clone(),
             }),
-            default_task: served.model.default_task().map(|t| pb::DefaultTask {
-                goal: Some(wire::goal(&t.goal)),
-                q: t.goal.q.clone(),
-                r: t.goal.r,
-                horizon: t.horizon as u32,
-                method: wire::plan_method(t.planner()) as i32,
-                terminal_cost: t.terminal_cost(),
-                candidates: t.cem.over(Default::default()).candidates as u32,
-                iterations: t.cem.over(Default::default()).iterations as u32,
-                init_std: t.cem.over(Default::default()).init_std,
-            }),
+            default_task: served
+                .model
+                .default_task()
+                .map(|t| (t, t.cem.over(Default::default())))
+                .map(|(t, cem)| pb::DefaultTask {
+                    goal: Some(wire::goal(&t.goal)),
+                    q: t.goal.q.clone(),
+                    r: t.goal.r,
+                    horizon: t.horizon as u32,
+                    method: wire::plan_method(t.planner()) as i32,
+                    terminal_cost: t.terminal_cost(),
+                    candidates: cem.candidates as u32,
+                    iterations: cem.iterations as u32,
+                    init_std: cem.init_std,
+                }),
         }
     }
 }
