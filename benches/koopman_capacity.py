@@ -13,7 +13,9 @@ position-to-centroid map measured on the dataset's own frames.
         1, the position and the velocity among them), [A B] by least squares on one-step pairs
         (extended DMD). Needs numpy only.
         `--bilinear` adds N z u, dynamics that depend on the control (not the paper's model), to
-        tell the control's additive entry apart from the lifting.
+        tell the control's additive entry apart from the lifting. `--reencode-every K,...` rolls
+        out re-encoded: every K steps the state is read off z (its raw-state entries) and lifted
+        again, the true-state counterpart of Predict's `reencode_every` (0: plain).
   deep  the CKNet latent model on the state: an MLP encoder s -> z (L), z' = A z + B u, an MLP
         decoder z -> s, trained on the open-loop prediction error over the whole horizon
         (`--scored` of its steps per window, `--windows` windows per step) plus a latent
@@ -36,6 +38,7 @@ horizons").
     python benches/koopman_capacity.py DATA_DIR deep --latent 32 --steps 36000 --score-every 4000 \
         --save RUN.pt      # scored on the way; stopped, the same command resumes it
     python benches/koopman_capacity.py MOUNTAINCAR_DATA edmd --latent 147 --control-scale 0
+    python benches/koopman_capacity.py MOUNTAINCAR_DATA edmd --latent 147 --reencode-every 0,30,10,5,1
     python benches/koopman_capacity.py CARTPOLE_DATA dmdc --start-noise 0,0.01,0.1,1 \
         --noise-shape 0.0032,0.047,0.0065,0.085
     python benches/koopman_capacity.py CARTPOLE_DATA dmdc --start-from models/cartpole.safetensors
@@ -194,8 +197,9 @@ def dictionary(S, scale, kind, size):
     return np.stack(cols, -1)  # an RBF grid has the nearest square/cube size; the caller prints it
 
 
-def edmd(train, windows, centroid, kind, size, bilinear=False):
-    """[A B] (and N if `bilinear`: z' = A z + B u + N z u) by least squares on one-step pairs."""
+def edmd(train, windows, centroid, kind, size, bilinear=False, reencode_every=(0,)):
+    """[A B] (and N if `bilinear`: z' = A z + B u + N z u) by least squares on one-step pairs; the
+    shares within 3 px of its rollouts re-encoded every k steps, for each k of `reencode_every`."""
     scale = Scale(train)
 
     def regressors(F, u):
@@ -209,15 +213,25 @@ def edmd(train, windows, centroid, kind, size, bilinear=False):
     n = Y.shape[1]
     A = M[:, :n]
 
-    def predict(_, s0, u):
-        z = dictionary(s0[None], scale, kind, size)[0]
-        xs = [z[1]]
-        for uk in u:
-            z = M @ regressors(z[None], np.array([uk]))[0]
-            xs.append(z[1])  # the position is the dictionary's second function
-        return np.array(xs)
+    def lift(s):
+        return dictionary(s[None], scale, kind, size)[0]
 
-    return score(predict, windows, centroid), n, max(abs(np.linalg.eigvals(A)))
+    def predictor(every):
+        def predict(_, s0, u):
+            z = lift(s0)
+            xs = [z[1]]
+            for step, uk in enumerate(u, 1):
+                z = M @ regressors(z[None], np.array([uk]))[0]
+                if every and step % every == 0:
+                    # The dictionary's entries 1..=n are the raw state: read it off and lift it again.
+                    z = lift(z[1 : 1 + len(s0)])
+                xs.append(z[1])  # the position is the dictionary's second function
+            return np.array(xs)
+
+        return predict
+
+    shares = [score(predictor(k), windows, centroid) for k in reencode_every]
+    return shares, n, max(abs(np.linalg.eigvals(A)))
 
 
 def dmdc(train):
@@ -412,6 +426,11 @@ def main():
         help="edmd only: fit z' = A z + B u + N z u, control-dependent dynamics outside the paper's linear model",
     )
     p.add_argument("--dictionary", choices=["rbf", "poly"], default="rbf", help="edmd only")
+    p.add_argument(
+        "--reencode-every",
+        default="0",
+        help="edmd only: comma-separated K; each rollout re-lifts the state read off z every K steps (0: plain)",
+    )
     p.add_argument("--steps", type=int, default=6000, help="deep and encoder: training steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--windows", type=int, default=128, help="deep only: windows per training step")
@@ -494,8 +513,16 @@ def main():
     for size in map(int, a.latent.split(",")):
         t0 = time.time()
         if a.model == "edmd":
-            shares, size, rho = edmd(train, windows, centroid, a.dictionary, size, a.bilinear)
+            every = [int(k) for k in a.reencode_every.split(",")]
+            all_shares, size, rho = edmd(train, windows, centroid, a.dictionary, size, a.bilinear, every)
             name = f"edmd {a.dictionary}" + (" bilinear" if a.bilinear else "")
+            for k, shares in zip(every[:-1], all_shares[:-1]):
+                label = f"{name}, re-encoded every {k}" if k else name
+                print(f"{label:28s} L={size:4d}  within 3 px @{'/'.join(map(str, HORIZONS))}: "
+                      + " / ".join(f"{s:.2f}" for s in shares) + f"  ({len(windows)} windows)", flush=True)
+            shares = all_shares[-1]
+            if every[-1]:
+                name = f"{name}, re-encoded every {every[-1]}"
         else:
             shares, size, rho = deep(
                 train, windows, centroid, size, a.steps, a.seed, a.threads, batch=a.windows, scored=a.scored,

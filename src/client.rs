@@ -214,6 +214,7 @@ impl RemoteController {
             model: model.to_string(),
             terminal_cost: None,
             init_std: None,
+            reencode_every: 0,
         };
         Ok(Self {
             runtime,

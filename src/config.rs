@@ -172,6 +172,11 @@ pub struct LongPrediction {
     /// `train::loss::object_error`). Unlike pixel MSE it does not reward fading the object.
     #[serde(default)]
     pub object: f64,
+    /// Weight of the re-encoding term against the latent term (not in the paper; 0: off): the
+    /// encoding of the state stacked from the rollout's own decoded frames against the true
+    /// encoding, so that re-encoded rollouts (`reencode_every`) land where the encoder would.
+    #[serde(default)]
+    pub reencode: f64,
 }
 
 fn one() -> f64 {
@@ -187,6 +192,7 @@ impl Default for LongPrediction {
             frames: 8,
             image: 1.0,
             object: 0.0,
+            reencode: 0.0,
         }
     }
 }
@@ -574,7 +580,11 @@ impl Config {
                 lp.weight
             ));
         }
-        for (name, v) in [("image", lp.image), ("object", lp.object)] {
+        for (name, v) in [
+            ("image", lp.image),
+            ("object", lp.object),
+            ("reencode", lp.reencode),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!(
                     "train.long_prediction.{name} must be non-negative, got {v}"

@@ -277,6 +277,83 @@ impl Inference {
         self.rollout(&starts, controls, horizon)
     }
 
+    /// [`Self::predict`] with re-encoding (course correction): at every `every`-th step t < h each
+    /// candidate's latent is replaced by the encoding of its own decoded state at t, the decoded
+    /// newest frames of steps t − c + 1 ..= t (or the c frames decoded from z_t where the decoder
+    /// gives all c), and the linear rollout goes on from there. A fixed (A, B) drifts in phase on a
+    /// system whose motion is not linear; the encoder pulls the latent back onto the states it knows.
+    /// `every` 0 is the plain rollout. Returns `[K, h + 1, L]` and the re-encoded steps.
+    pub fn predict_reencoded(
+        &self,
+        z0: &[f32],
+        controls: &[f32],
+        (candidates, horizon): (usize, usize),
+        every: usize,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<(Vec<f32>, Vec<usize>)> {
+        let mut latents = self.predict(z0, controls, candidates, horizon)?;
+        let steps = self.reencoded_steps(horizon, every)?;
+        let (l, n) = (self.latent(), self.controls());
+        let (k, row) = (candidates, horizon + 1);
+        for (i, &t) in steps.iter().enumerate() {
+            let encoded = self.reencode(&latents, (k, row), t, stop)?;
+            let end = steps.get(i + 1).copied().unwrap_or(horizon);
+            // Steps t + 1 ..= end from the re-encoded latent, each candidate under its own controls.
+            let segment: Vec<f32> = (0..k)
+                .flat_map(|c| &controls[(c * horizon + t) * n..(c * horizon + end) * n])
+                .copied()
+                .collect();
+            let rolled = self.rollout(&encoded, &segment, end - t)?;
+            for c in 0..k {
+                let at = (c * row + t) * l;
+                let from = c * (end - t + 1) * l;
+                latents[at..at + (end - t + 1) * l]
+                    .copy_from_slice(&rolled[from..from + (end - t + 1) * l]);
+            }
+        }
+        Ok((latents, steps))
+    }
+
+    /// The steps a rollout of `horizon` re-encodes every `every` steps: `every, 2·every, … < h`; an
+    /// error where a step would need frames from before the start (a decoder that gives only the
+    /// newest frame needs c − 1 steps behind each re-encoding).
+    pub fn reencoded_steps(&self, horizon: usize, every: usize) -> Result<Vec<usize>> {
+        if every == 0 {
+            return Ok(Vec::new());
+        }
+        let m = &self.config.model;
+        let behind = frames_behind(m.stack, m.out_channels);
+        if every < behind {
+            return Err(Error::Shape(format!(
+                "reencode_every: {every} steps, the model stacks {} frames and decodes the newest: \
+                 at least {behind}",
+                m.stack
+            )));
+        }
+        Ok((every..horizon).step_by(every).collect())
+    }
+
+    /// Each candidate's state at step `t` of trajectories `[K, row, L]`, decoded and encoded again:
+    /// `[K, L]`.
+    fn reencode(
+        &self,
+        latents: &[f32],
+        (k, row): (usize, usize),
+        t: usize,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Vec<f32>> {
+        let (l, m) = (self.latent(), &self.config.model);
+        // The latents whose decoded frames make the state: c of them (newest frame each) or one.
+        let first = t - frames_behind(m.stack, m.out_channels);
+        let picked: Vec<f32> = (0..k)
+            .flat_map(|c| &latents[(c * row + first) * l..(c * row + t + 1) * l])
+            .copied()
+            .collect();
+        // [K·(t + 1 − first), c', H, W] in candidate-major order: exactly K states [c, H, W].
+        let states = self.decode(&picked, stop)?;
+        Ok(self.encode(&states)?.mean)
+    }
+
     /// MPC's condensed form of `horizon` steps from one start `z0` `[L]` ([`Condensed`]): any number
     /// of candidates' last states, and with `readouts` (where the model has a linear read-out) their
     /// read-outs along every step, each by one gemm and no rollout. Equal to [`Self::predict`]'s up to
@@ -307,6 +384,16 @@ impl Inference {
             )));
         }
         Ok(())
+    }
+}
+
+/// The steps behind a re-encoded step whose decoded frames make its state: c − 1 where the decoder
+/// gives the newest of the c stacked frames, none where it gives all c.
+pub fn frames_behind(stack: usize, out_channels: usize) -> usize {
+    if out_channels == 1 {
+        stack - 1
+    } else {
+        0
     }
 }
 
@@ -393,6 +480,43 @@ mod tests {
         let z0 = vec![0.0; inf.latent()];
         let err = inf.predict(&z0, &[0.0; 5], 2, 3).unwrap_err();
         assert!(err.to_string().starts_with("controls:"), "{err}");
+    }
+
+    #[test]
+    fn reencoding_every_zero_is_the_plain_rollout_and_too_few_frames_behind_is_refused() {
+        let inf = tiny();
+        let (l, n, k, h) = (inf.latent(), inf.controls(), 2, 9);
+        let z0: Vec<f32> = (0..l).map(|i| 0.2 * i as f32 - 0.3).collect();
+        let u: Vec<f32> = (0..k * h * n).map(|i| (i as f32 * 0.61).sin()).collect();
+        let plain = inf.predict(&z0, &u, k, h).unwrap();
+        let (same, steps) = inf
+            .predict_reencoded(&z0, &u, (k, h), 0, &|| false)
+            .unwrap();
+        assert_eq!((same, steps), (plain.clone(), vec![]));
+        let (z, steps) = inf
+            .predict_reencoded(&z0, &u, (k, h), 4, &|| false)
+            .unwrap();
+        assert_eq!(steps, vec![4, 8]);
+        // The first four steps are untouched; the re-encoded ones are the encoder's.
+        for c in 0..k {
+            let at = c * (h + 1) * l;
+            assert_eq!(z[at..at + 4 * l], plain[at..at + 4 * l]);
+            assert_ne!(z[at + 4 * l..at + 5 * l], plain[at + 4 * l..at + 5 * l]);
+        }
+        assert!(matches!(
+            inf.predict_reencoded(&z0, &u, (k, h), 4, &|| true),
+            Err(Error::Stopped)
+        ));
+        // Three stacked frames, the newest decoded: a re-encoding needs two steps behind it.
+        let mut config = Preset::Tiny.config();
+        config.model.stack = 3;
+        let three = Inference::from_checkpoint(Checkpoint::fresh(config, 3).unwrap()).unwrap();
+        let err = three.reencoded_steps(h, 1).unwrap_err().to_string();
+        assert!(
+            err.starts_with("reencode_every: 1") && err.contains("at least 2"),
+            "{err}"
+        );
+        assert_eq!(three.reencoded_steps(h, 2).unwrap(), vec![2, 4, 6, 8]);
     }
 
     #[test]

@@ -135,6 +135,7 @@ fn mpc_costs_no_more_than_the_lqr_law_or_cem_and_beats_clipped_lqr_under_a_bindi
         elites: 32,
         init_std: 0.5,
         seed: 3,
+        reencode_every: 0,
     };
     let sampled = Planner::new(model.clone(), task(15), Method::Cem(settings))
         .unwrap()
@@ -176,6 +177,7 @@ fn cem_finds_the_quadratic_optimum() {
         elites: 32,
         init_std: 0.5,
         seed: 7,
+        reencode_every: 0,
     };
     let mut cem = Planner::new(model.clone(), task(3), Method::Cem(settings)).unwrap();
     let found = cem.plan(&z0).unwrap();
@@ -228,6 +230,7 @@ fn cem_plans_on_a_second_order_read_out_and_can_leave_out_the_terminal_cost() {
         elites: 8,
         init_std: 0.5,
         seed: 3,
+        reencode_every: 0,
     };
     for terminal_cost in [true, false] {
         let task = Task {

@@ -25,6 +25,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
         out: out.path().to_path_buf(),
         progress: false,
         precision: Default::default(),
+        reencode_every: 0,
     })
     .unwrap();
     assert_eq!(report.windows, 2);
@@ -50,6 +51,32 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
             "{model}"
         );
     }
+    // Re-encoded every 3 steps: the same windows and baselines; the model's rollout is the plain one
+    // until step 3, whose latent is a re-encoding.
+    let reencoded_out = tempfile::tempdir().unwrap();
+    let reencoded = evaluate(&EvalOptions {
+        model: run.path().join(CHECKPOINT_FILE),
+        data: data.path().to_path_buf(),
+        split: Split::Test,
+        horizon,
+        episodes: 2,
+        start_every: 1000,
+        pca_rank: 4,
+        out: reencoded_out.path().to_path_buf(),
+        progress: false,
+        precision: Default::default(),
+        reencode_every: 3,
+    })
+    .unwrap();
+    assert_eq!(reencoded.reencode_every, 3);
+    let mae = |r: &cknet::eval::Report, model: &str| r.metrics["latent_mae"][model].mean.clone();
+    assert_eq!(mae(&reencoded, "hold-last"), mae(&report, "hold-last"));
+    let (plain, re) = (mae(&report, "cknet"), mae(&reencoded, "cknet"));
+    assert_eq!(plain[..2], re[..2], "steps 1 and 2 are not re-encoded");
+    assert_ne!(plain[2], re[2], "step 3 is");
+    let summary = std::fs::read_to_string(reencoded_out.path().join("summary.md")).unwrap();
+    assert!(summary.contains("re-encoded every 3 steps"), "{summary}");
+
     // Hold-last by hand: the last observed frame (index c - 1 = 1) against frame 1 + i.
     let test = Dataset::open_split(data.path(), Split::Test).unwrap();
     for i in 1..=horizon {
@@ -103,6 +130,7 @@ fn eval_rejects_a_horizon_longer_than_the_episodes() {
         out: tempfile::tempdir().unwrap().path().to_path_buf(),
         progress: false,
         precision: Default::default(),
+        reencode_every: 0,
     })
     .unwrap_err()
     .to_string();

@@ -169,6 +169,63 @@ async fn model_infer_encodes_and_rolls_out_like_the_native_api() {
             .values
     );
 
+    // The request parameter `reencode_every` is Predict's: the same latents as the native call.
+    let reencoded_request = |every: oip::infer_parameter::ParameterChoice| oip::ModelInferRequest {
+        model_name: String::new(),
+        parameters: [(
+            "reencode_every".to_string(),
+            oip::InferParameter {
+                parameter_choice: Some(every),
+            },
+        )]
+        .into(),
+        inputs: vec![
+            input("latent", "FP32", &[1, l as i64]),
+            input("controls", "FP32", &[3, 5, 1]),
+        ],
+        raw_input_contents: vec![f32_bytes(&z[..l]), f32_bytes(&controls)],
+        ..Default::default()
+    };
+    use oip::infer_parameter::ParameterChoice;
+    let reencoded = oip
+        .model_infer(reencoded_request(ParameterChoice::Int64Param(2)))
+        .await
+        .unwrap()
+        .into_inner();
+    let native_reencoded = native
+        .predict(pb::PredictRequest {
+            start: Some(pb::predict_request::Start::Latent(wire::tensor(
+                &[l],
+                &z[..l],
+            ))),
+            horizon: 5,
+            controls: Some(wire::tensor(&[3, 5, 1], &controls)),
+            reencode_every: 2,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(native_reencoded.reencoded_steps, vec![2, 4]);
+    let native_latents = wire::dense(native_reencoded.latents.as_ref().unwrap(), "latents")
+        .unwrap()
+        .values;
+    assert_eq!(floats(&reencoded.raw_output_contents[0]), native_latents);
+    assert_ne!(floats(&rolled.raw_output_contents[0]), native_latents);
+    for (every, needle) in [
+        (ParameterChoice::BoolParam(true), "int64_param"),
+        (ParameterChoice::Int64Param(-1), "not a step count"),
+    ] {
+        let err = oip.model_infer(reencoded_request(every)).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+        assert!(
+            err.message().starts_with("parameters.reencode_every")
+                && err.message().contains(needle),
+            "{}",
+            err.message()
+        );
+    }
+
     // Refusals name what is wrong.
     let bad = |inputs: Vec<InferInputTensor>, raw: Vec<bytes::Bytes>| oip::ModelInferRequest {
         model_name: name.clone(),

@@ -327,6 +327,14 @@ async fn measure(
             calls,
         ),
         (
+            "h=120, K=1, re-encoded every 10",
+            Rpc::Predict(pb::PredictRequest {
+                reencode_every: 10,
+                ..predict_request(model, 1, 120, false)
+            }),
+            (calls / 10).max(10),
+        ),
+        (
             "latent-only h=120, K=64",
             Rpc::Predict(predict_request(model, 64, 120, false)),
             calls,
@@ -359,6 +367,14 @@ async fn measure(
         (
             "h=120 with 120 decoded frames, K=1",
             Rpc::Predict(predict_request(model, 1, 120, true)),
+            (calls / 20).max(10),
+        ),
+        (
+            "h=120 with 120 decoded frames, K=1, re-encoded every 10",
+            Rpc::Predict(pb::PredictRequest {
+                reencode_every: 10,
+                ..predict_request(model, 1, 120, true)
+            }),
             (calls / 20).max(10),
         ),
         (

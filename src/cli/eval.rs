@@ -30,6 +30,10 @@ pub struct EvalArgs {
     /// PCA components per frame for the DMDc baseline.
     #[arg(long, default_value_t = 16)]
     pub pca_rank: usize,
+    /// Re-encode the model's rollouts every K steps (decode the newest frames, encode them again,
+    /// go on linearly), as Predict's `reencode_every`; 0: the plain linear rollout.
+    #[arg(long, default_value_t = 0, value_name = "K")]
+    pub reencode_every: usize,
     /// Report folder: report.json, metrics.csv, mae_image.png, mae_latent.png, strip.png, summary.md, ...
     #[arg(long)]
     pub out: PathBuf,
@@ -72,6 +76,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         out: args.out.clone(),
         progress: !args.quiet,
         precision: super::resolve_precision(args.precision)?,
+        reencode_every: args.reencode_every,
     })?;
     let pick = |metric: &str, model: &str| {
         report

@@ -85,6 +85,11 @@ pub struct ServeArgs {
     /// Seconds a Control session may stay silent before the server closes it.
     #[arg(long, env = "CKNET_CONTROL_IDLE", default_value_t = Limits::default().control_idle.as_secs_f64())]
     pub control_idle: f64,
+    /// Control streams open at once; one more is refused with RESOURCE_EXHAUSTED and a RetryInfo
+    /// (`cknet_in_flight_requests{method="Control"}` counts the open ones). On SIGTERM open streams
+    /// end with UNAVAILABLE, telling the client to reconnect with its setup and last frames.
+    #[arg(long, env = "CKNET_MAX_CONTROL_STREAMS", default_value_t = Limits::default().max_control_streams)]
+    pub max_control_streams: usize,
     /// Open connections at most; further clients wait in the listen backlog until one closes.
     #[arg(long, env = "CKNET_MAX_CONNECTIONS", default_value_t = ServeOptions::default().max_connections)]
     pub max_connections: usize,
@@ -174,6 +179,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             queue: args.queue,
             max_queue_wait: seconds(args.max_queue_wait, "--max-queue-wait")?,
             control_idle: seconds(args.control_idle, "--control-idle")?,
+            max_control_streams: args.max_control_streams,
             max_request_pixels: args.max_request_pixels,
             decode_budget_bytes: args.decode_budget_mib << 20,
             image_threads: args.image_threads,

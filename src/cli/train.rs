@@ -175,6 +175,12 @@ pub struct TrainArgs {
     /// [default: 0].
     #[arg(long, conflicts_with = "resume")]
     pub long_pred_object: Option<f64>,
+    /// Weight, against the latent term, of the long prediction's re-encoding term: the encoding of
+    /// the state made of the rollout's own decoded frames against the true encoding, which makes
+    /// re-encoded rollouts (Predict's `reencode_every`) accurate (0 = off; not in the paper)
+    /// [default: 0].
+    #[arg(long, conflicts_with = "resume")]
+    pub long_pred_reencode: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -280,6 +286,7 @@ impl TrainArgs {
         set!(t.long_prediction.windows, self.long_pred_windows);
         set!(t.long_prediction.image, self.long_pred_image);
         set!(t.long_prediction.object, self.long_pred_object);
+        set!(t.long_prediction.reencode, self.long_pred_reencode);
         if self.anchor_modes {
             t.anchor.enabled = true;
         }

@@ -141,6 +141,9 @@ pub struct CemSettings {
     /// Initial standard deviation of the sampling distribution, in units of the control range.
     pub init_std: f64,
     pub seed: u64,
+    /// Roll the candidates out re-encoded every this many steps (0: linearly, by the condensed
+    /// form where the read-out is linear), [`Inference::predict_reencoded`].
+    pub reencode_every: usize,
 }
 
 impl Default for CemSettings {
@@ -151,6 +154,7 @@ impl Default for CemSettings {
             elites: 12,
             init_std: 0.5,
             seed: 0,
+            reencode_every: 0,
         }
     }
 }
@@ -465,9 +469,10 @@ impl Planner {
         let mut best: Option<(f64, Vec<f32>, Vec<f64>)> = None;
         // The candidates' read-outs and last latents come from the condensed form, built once for
         // all iterations: two gemms an iteration instead of K rollouts and read-outs. A
-        // second-order read-out is not linear in the controls: its candidates are rolled out.
-        let quadratic = self.readout().is_quadratic();
-        let condensed = if quadratic {
+        // second-order read-out is not linear in the controls, and re-encoded rollouts are not
+        // linear at all: those candidates are rolled out.
+        let rolled_out = self.readout().is_quadratic() || s.reencode_every > 0;
+        let condensed = if rolled_out {
             None
         } else {
             Some(self.model.condensed(z0, h, true)?)
@@ -493,7 +498,13 @@ impl Planner {
                     .expect("built with the read-out");
                 (outputs, condensed.last(&controls, s.candidates))
             } else {
-                let latents = self.model.predict(z0, &controls, s.candidates, h)?;
+                let (latents, _) = self.model.predict_reencoded(
+                    z0,
+                    &controls,
+                    (s.candidates, h),
+                    s.reencode_every,
+                    &|| false,
+                )?;
                 let outputs: Vec<f32> = self
                     .readout()
                     .apply_rows(&latents)

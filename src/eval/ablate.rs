@@ -77,6 +77,7 @@ pub fn ablate(opts: &AblateOptions) -> Result<Vec<(String, Report)>> {
                     out: run.join("eval"),
                     progress: opts.progress,
                     precision: Default::default(),
+                    reencode_every: 0,
                 })?;
                 results.push((name, report));
             }

@@ -19,7 +19,7 @@ pub mod report;
 use crate::analysis::Readout;
 use crate::data::{Dataset, Split};
 use crate::infer::Inference;
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Result};
 use baselines::Fitted;
 use metrics::{mae, object_metrics, Accumulator, Curve};
 use report::{strip_stride, write_outputs};
@@ -42,12 +42,17 @@ pub struct EvalOptions {
     pub progress: bool,
     /// The convolutions the model's encodes and decodes run on.
     pub precision: crate::model::Precision,
+    /// Re-encode the model's rollouts every this many steps (0: the plain linear rollout), as a
+    /// Predict with `reencode_every` does ([`Inference::predict_reencoded`]).
+    pub reencode_every: usize,
 }
 
 /// Everything evaluation reads from the model side, with the frames of one split.
 struct Evaluator<'a> {
     model: &'a Inference,
     data: &'a Dataset,
+    /// The model's rollouts re-encode every this many steps (0: never).
+    reencode_every: usize,
 }
 
 impl Evaluator<'_> {
@@ -120,7 +125,11 @@ pub fn fit_readout(
 ) -> Result<Readout> {
     let (c, l, n) = (model.config.model.stack, model.latent(), model.controls());
     let k = options.rollout_steps;
-    let ev = Evaluator { model, data };
+    let ev = Evaluator {
+        model,
+        data,
+        reencode_every: 0,
+    };
     let samples: Vec<(usize, usize)> = (0..data.episodes())
         .flat_map(|e| {
             (0..data.episode_len(e).saturating_sub(c - 1 + k))
@@ -209,6 +218,9 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     }
     // Windows first, so an impossible request fails before the slow fitting.
     let windows = test_windows(&test, opts, cfg.stack)?;
+    model
+        .reencoded_steps(opts.horizon, opts.reencode_every)
+        .map_err(|e| anyhow!("--reencode-every {e}"))?;
 
     let bar = crate::progress::bar(windows.len() as u64 + 2, "stages", opts.progress);
     bar.set_message("fitting the linear probe on train encodings");
@@ -232,6 +244,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     let ev = Evaluator {
         model: &model,
         data: &test,
+        reencode_every: opts.reencode_every,
     };
     let mut scores = Scores::default();
     let mut strip_rows = None;
@@ -251,6 +264,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
         dataset_id: test.meta.dataset_id.clone(),
         split: opts.split,
         horizon: opts.horizon,
+        reencode_every: opts.reencode_every,
         windows: windows.len(),
         episodes: test.episodes().min(opts.episodes),
         state_names: test.meta.system.states.clone(),
@@ -335,7 +349,13 @@ impl Evaluator<'_> {
         } else {
             Vec::new()
         };
-        let z_pred = self.model.predict(&z_true[..l], &controls, 1, horizon)?;
+        let (z_pred, _) = self.model.predict_reencoded(
+            &z_true[..l],
+            &controls,
+            (1, horizon),
+            self.reencode_every,
+            &|| false,
+        )?;
         let decoded = self.decode_newest(&z_pred[l..])?;
         Ok(Window {
             e,

@@ -22,6 +22,8 @@ pub struct Report {
     pub dataset_id: String,
     pub split: Split,
     pub horizon: usize,
+    /// The model's rollouts were re-encoded every this many steps (0: the plain linear rollout).
+    pub reencode_every: usize,
     pub windows: usize,
     pub episodes: usize,
     pub state_names: Vec<String>,
@@ -187,11 +189,14 @@ pub fn terms_beyond_the_paper(t: &crate::config::TrainConfig) -> Vec<String> {
     }
     let lp = &t.long_prediction;
     if lp.weight > 0.0 {
-        let object = if lp.object > 0.0 {
+        let mut object = if lp.object > 0.0 {
             format!(", object ×{}", lp.object)
         } else {
             String::new()
         };
+        if lp.reencode > 0.0 {
+            object += &format!(", re-encoding ×{}", lp.reencode);
+        }
         terms.push(format!(
             "long prediction loss {} over {} steps ({} scored, {} windows, image ×{}{object})",
             lp.weight, lp.steps, lp.frames, lp.windows, lp.image
@@ -335,7 +340,7 @@ pub fn write_outputs(
     plot::strip(&out.join("strip.png"), &strip_rows, h, w, 2).context("writing strip.png")?;
 
     let mut md = format!(
-        "# Evaluation of `{}`\n\nCheckpoint `{}`, dataset `{}` split `{}`: {} windows from {} episodes, horizon {}.\n\
+        "# Evaluation of `{}`\n\nCheckpoint `{}`, dataset `{}` split `{}`: {} windows from {} episodes, horizon {}{}.\n\
 Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
         report.model,
         report.checkpoint,
@@ -344,6 +349,10 @@ Linear probe R² on train encodings: {}. DMDc rank {} per frame.\n\n",
         report.windows,
         report.episodes,
         report.horizon,
+        match report.reencode_every {
+            0 => String::new(),
+            k => format!(", cknet's rollouts re-encoded every {k} steps"),
+        },
         report
             .state_names
             .iter()

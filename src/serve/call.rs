@@ -4,7 +4,7 @@
 //! the trailers), and the request log line names them.
 
 use super::engine::JobTimes;
-use super::error::Result;
+use super::error::{Result, ServeError};
 use super::metrics::{InFlight, Metrics};
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -131,6 +131,17 @@ impl Call {
                 tracing::info!(method, request_id, micros, status = ?code, message = %e, "stream failed");
                 self.metrics.finished(method, code, elapsed, None);
             }
+        }
+    }
+
+    /// A stream refused before it opened: counted and logged as one that failed with `e`, whose
+    /// status is returned for the handler to answer with.
+    pub fn refuse_stream(self, e: ServeError) -> Status {
+        let refused = Err(e);
+        self.finish_stream(&refused);
+        match refused {
+            Err(e) => e.into(),
+            Ok(_) => unreachable!("refused"),
         }
     }
 

@@ -102,6 +102,8 @@ pub struct Rollout {
     pub latent_dtype: pb::Dtype,
     /// Unary Predict: which latents the reply carries (`All`, `Last` or `None`; never `Unspecified`).
     pub latents: pb::LatentSelection,
+    /// Re-encode every k steps (0: never), [`crate::infer::Inference::predict_reencoded`].
+    pub reencode_every: usize,
 }
 
 impl Rollout {
@@ -111,6 +113,14 @@ impl Rollout {
     }
 
     /// Latent rows (of L values) the unary reply carries.
+    /// Latents decoded by re-encoding: K·c per re-encoded step (`c_behind` + 1 = c or 1).
+    pub fn reencoded_decodes(&self, c_behind: usize) -> usize {
+        match self.reencode_every {
+            0 => 0,
+            k => self.candidates * (self.horizon.saturating_sub(1) / k) * (c_behind + 1),
+        }
+    }
+
     pub fn latents_out(&self) -> usize {
         self.candidates
             * match self.latents {
@@ -233,7 +243,29 @@ pub fn predict_command(
         readouts: req.readouts,
         latent_dtype,
         latents,
+        reencode_every: req.reencode_every as usize,
     };
+    let c_behind = crate::infer::frames_behind(model.input.stack, model.out_channels);
+    if rollout.reencode_every > 0 && rollout.reencode_every < c_behind {
+        return Err(ServeError::invalid(
+            "reencode_every",
+            format!(
+                "{}: the model stacks {} frames and decodes the newest, so at least {c_behind}",
+                rollout.reencode_every, model.input.stack
+            ),
+        ));
+    }
+    let decodes = rollout.reencoded_decodes(c_behind);
+    if decodes > limits.max_batch * 16 {
+        return Err(ServeError::invalid(
+            "reencode_every",
+            format!(
+                "{decodes} latents to decode for re-encoding, the limit is {}; re-encode less often \
+                 or roll out fewer candidates",
+                limits.max_batch * 16
+            ),
+        ));
+    }
     let frames_out = rollout.frames_out();
     if frames_out > limits.max_batch * 16 {
         return Err(ServeError::invalid(
@@ -404,14 +436,40 @@ pub fn plan_task(
             ))
         }
     };
+    let kind = crate::wire::planner_kind(method_field).unwrap_or(base.planner());
+    let reencode_every = req.reencode_every as usize;
+    if reencode_every > 0 {
+        if kind != crate::goal::PlannerKind::Cem {
+            return Err(ServeError::invalid(
+                "reencode_every",
+                "LQR and MPC plan on (A, B) alone; only CEM re-encodes its candidates",
+            ));
+        }
+        let steps = model
+            .reencoded_steps(horizon, reencode_every)
+            .map_err(|e| ServeError::invalid("reencode_every", e.to_string()))?;
+        let m = &model.config.model;
+        let decodes =
+            candidates * steps.len() * (crate::infer::frames_behind(m.stack, m.out_channels) + 1);
+        if decodes > limits.max_batch * 16 {
+            return Err(ServeError::invalid(
+                "reencode_every",
+                format!(
+                    "{decodes} latents to decode a round, the limit is {}; re-encode less often or \
+                     sample fewer candidates",
+                    limits.max_batch * 16
+                ),
+            ));
+        }
+    }
     let cem = CemSettings {
         candidates,
         iterations,
         elites: (candidates / 10).max(2),
         init_std,
         seed: req.seed,
+        reencode_every,
     };
-    let kind = crate::wire::planner_kind(method_field).unwrap_or(base.planner());
     let method = Method::of(kind, cem);
     let warm_start = match &req.warm_start {
         None => None,

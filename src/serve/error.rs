@@ -31,6 +31,9 @@ pub enum ServeError {
     DeadlineExceeded(String),
     #[error("server shutting down")]
     Unavailable,
+    /// The daemon drains while a stream is open; the message says how to go on elsewhere.
+    #[error("{0}")]
+    Draining(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -60,7 +63,7 @@ impl ServeError {
             ServeError::ResourceExhausted { .. } => Code::ResourceExhausted,
             ServeError::Cancelled => Code::Cancelled,
             ServeError::DeadlineExceeded(_) => Code::DeadlineExceeded,
-            ServeError::Unavailable => Code::Unavailable,
+            ServeError::Unavailable | ServeError::Draining(_) => Code::Unavailable,
             ServeError::Internal(_) => Code::Internal,
         }
     }
@@ -74,7 +77,7 @@ impl ServeError {
             ServeError::ResourceExhausted { .. } => "OVERLOADED",
             ServeError::Cancelled => "CANCELLED",
             ServeError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
-            ServeError::Unavailable => "SHUTTING_DOWN",
+            ServeError::Unavailable | ServeError::Draining(_) => "SHUTTING_DOWN",
             ServeError::Internal(_) => "INTERNAL",
         }
     }

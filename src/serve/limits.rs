@@ -18,6 +18,8 @@ pub struct Limits {
     pub max_queue_wait: Duration,
     /// A Control session that sends nothing for this long is closed.
     pub control_idle: Duration,
+    /// Control streams open at once; one more is `RESOURCE_EXHAUSTED` with a `RetryInfo`.
+    pub max_control_streams: usize,
     /// Most pixels the images of one request may declare (checked from their headers).
     pub max_request_pixels: u64,
     /// Decoded image bytes all calls together may hold; a decode beyond it is `RESOURCE_EXHAUSTED`.
@@ -48,6 +50,8 @@ impl Default for Limits {
             queue: 64,
             max_queue_wait: Duration::from_secs(2),
             control_idle: Duration::from_secs(30),
+            // A stream holds its planner and frame stack (well under a megabyte at 64×64).
+            max_control_streams: 256,
             // 200 camera frames of 600×400 (100 states of c = 2).
             max_request_pixels: 48_000_000,
             // A 4K RGBA frame (33 MB) with its RGB copy fits; with the request budget and the

@@ -164,11 +164,13 @@ pub async fn serve(
         }
         None => None,
     };
+    let (draining_tx, draining) = tokio::sync::watch::channel(false);
     let service = Arc::new(service::CknetService::new(
         models.clone(),
         pool.clone(),
         options.limits,
         metrics.clone(),
+        draining,
     ));
     let ready = Arc::new(std::sync::atomic::AtomicBool::new(true));
     let inference = oip::OipService::new(service.clone(), ready.clone());
@@ -276,6 +278,8 @@ pub async fn serve(
             .await;
     }
     ready.store(false, std::sync::atomic::Ordering::Relaxed);
+    // Open Control streams end now, with how to go on; unary calls and other streams finish.
+    let _ = draining_tx.send(true);
     let _ = stop_tx.send(());
     tokio::select! {
         joined = &mut server => joined.map_err(|e| std::io::Error::other(e.to_string()))??,

@@ -9,6 +9,7 @@ use super::error::{Result, ServeError};
 use super::repository::Served;
 use super::service::CknetService;
 use crate::wire::pb::{self, oip};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use tonic::{Request, Response, Status};
@@ -125,8 +126,30 @@ enum Native {
     Predict(pb::PredictRequest),
 }
 
-/// `frames` alone: Encode; `controls` with `latent` or `frames`: Predict over `controls`' horizon.
-fn native(mut inputs: Vec<Input>, served: &Served) -> Result<Native> {
+/// The request parameter `reencode_every` (an `int64_param`, 0 when absent): Predict's re-encoding.
+fn reencode_every(parameters: &HashMap<String, oip::InferParameter>) -> Result<u32> {
+    use oip::infer_parameter::ParameterChoice;
+    match parameters
+        .get("reencode_every")
+        .and_then(|p| p.parameter_choice.as_ref())
+    {
+        None => Ok(0),
+        Some(ParameterChoice::Int64Param(k)) => u32::try_from(*k).map_err(|_| {
+            ServeError::invalid(
+                "parameters.reencode_every",
+                format!("{k} is not a step count"),
+            )
+        }),
+        Some(_) => Err(ServeError::invalid(
+            "parameters.reencode_every",
+            "an int64_param: re-encode every k steps (0: never)",
+        )),
+    }
+}
+
+/// `frames` alone: Encode; `controls` with `latent` or `frames`: Predict over `controls`' horizon,
+/// re-encoded every `reencode_every` steps.
+fn native(mut inputs: Vec<Input>, served: &Served, reencode_every: u32) -> Result<Native> {
     let mut take = |name: &str| {
         inputs
             .iter()
@@ -175,6 +198,7 @@ fn native(mut inputs: Vec<Input>, served: &Served) -> Result<Native> {
                 horizon,
                 controls: Some(controls.tensor()),
                 readouts,
+                reencode_every,
                 model,
                 ..Default::default()
             }))
@@ -269,7 +293,7 @@ impl OipService {
         call: &Call,
     ) -> Result<oip::ModelInferResponse> {
         let served = self.cknet.models.get(&req.model_name)?;
-        let native = native(inputs(req)?, &served)?;
+        let native = native(inputs(req)?, &served, reencode_every(&req.parameters)?)?;
         let mut outputs = match native {
             Native::Encode(r) => {
                 let reply = call

@@ -28,6 +28,10 @@ pub struct CknetService {
     /// Per-request and process-wide limits on decoding images.
     pub decode: Arc<DecodeLimits>,
     pub metrics: Arc<Metrics>,
+    /// One permit per Control stream that may be open ([`Limits::max_control_streams`]).
+    pub control_streams: Arc<tokio::sync::Semaphore>,
+    /// True once the daemon drains: open Control streams end, telling their clients to reconnect.
+    pub draining: tokio::sync::watch::Receiver<bool>,
 }
 
 impl CknetService {
@@ -36,12 +40,15 @@ impl CknetService {
         pool: Arc<Pool>,
         limits: Limits,
         metrics: Arc<Metrics>,
+        draining: tokio::sync::watch::Receiver<bool>,
     ) -> Self {
         Self {
             metrics,
             models,
             pool,
             limits,
+            control_streams: Arc::new(tokio::sync::Semaphore::new(limits.max_control_streams)),
+            draining,
             decode: Arc::new(DecodeLimits::new(
                 limits.decode_budget_bytes,
                 limits.max_request_pixels,
@@ -49,6 +56,10 @@ impl CknetService {
         }
     }
 }
+
+/// The retry delay a Control stream refused for the cap is told: streams last minutes, so a slot
+/// opens on that scale rather than a job's milliseconds.
+const CONTROL_STREAM_RETRY: Duration = Duration::from_secs(1);
 
 /// Parses `grpc-timeout` (e.g. `200m`, `5S`) into a deadline; one too far to represent is none.
 pub fn deadline<T>(req: &Request<T>) -> Option<Instant> {
@@ -241,6 +252,18 @@ impl pb::cknet_server::Cknet for CknetService {
         &self,
         req: Request<tonic::Streaming<pb::Observation>>,
     ) -> std::result::Result<Response<Self::ControlStream>, Status> {
+        let call = Call::start(&self.metrics, "Control", &req);
+        let Ok(permit) = self.control_streams.clone().try_acquire_owned() else {
+            let busy = ServeError::busy(
+                format!(
+                    "{} Control streams are open, the most this daemon keeps; retry, or connect to \
+                     another replica",
+                    self.limits.max_control_streams
+                ),
+                CONTROL_STREAM_RETRY,
+            );
+            return Err(call.refuse_stream(busy));
+        };
         let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::Action, Status>>(4);
         let session = ControlSession {
             models: self.models.clone(),
@@ -248,8 +271,8 @@ impl pb::cknet_server::Cknet for CknetService {
             decode: self.decode.clone(),
             limits: self.limits,
             metrics: self.metrics.clone(),
+            draining: self.draining.clone(),
         };
-        let call = Call::start(&self.metrics, "Control", &req);
         let inbound = req.into_inner();
         let mut response = Response::new(
             Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as Self::ControlStream
@@ -257,6 +280,7 @@ impl pb::cknet_server::Cknet for CknetService {
         call.echo_id(response.metadata_mut());
         tokio::spawn(async move {
             let result = session.run(inbound, &tx).await;
+            drop(permit);
             call.finish_stream(&result);
             if let Err(e) = result {
                 // Never wait on a client that does not read.

@@ -210,6 +210,10 @@ pub struct LongTerms {
     /// [`object_error`] of the decoded against the true frames over the picked steps, when asked
     /// for (`with_object`).
     pub object: Option<Tensor>,
+    /// Mean ‖φ(x̂_k) − φ(x_k)‖² over the picked steps, x̂_k the state stacked from the decoded newest
+    /// frames of the rollout's steps k − c + 1 ..= k (what a re-encoded rollout encodes), when asked
+    /// for (`with_reencode`).
+    pub reencode: Option<Tensor>,
 }
 
 /// `picks` steps (each in 1..=steps of the windows in `batch`, `[B, steps + c, H, W]`): one open-loop
@@ -220,7 +224,7 @@ pub fn long_prediction(
     model: &Cknet,
     batch: &Batch,
     picks: &[usize],
-    with_object: bool,
+    (with_object, with_reencode): (bool, bool),
 ) -> Result<LongTerms> {
     let m = &model.config;
     let (b, frames, _, _) = batch.frames.dims4()?;
@@ -243,11 +247,45 @@ pub fn long_prediction(
     let object = with_object
         .then(|| object_error(&newest(&decoded)?, &newest(&target)?))
         .transpose()?;
+    let reencode = with_reencode
+        .then(|| {
+            let state = decoded_states(model, &traj, picks, &decoded)?;
+            let again = model.encode_cm(&state)?.mean;
+            (again - phi.narrow(0, b, b * k)?)?.sqr()?.mean_all()
+        })
+        .transpose()?;
     Ok(LongTerms {
         latent,
         image,
         object,
+        reencode,
     })
+}
+
+/// The states `[c, B·k, H, W]` a re-encoded rollout would encode at the `picks` steps of `traj`
+/// (`[B, h + 1, L]`): the decoded newest frames of steps k − c + 1 ..= k (`decoded` holds step k's),
+/// or step k's decoded stack where the decoder gives all c frames. A step before the start is the
+/// start's (the picks begin at 1).
+fn decoded_states(
+    model: &Cknet,
+    traj: &Tensor,
+    picks: &[usize],
+    decoded: &Tensor,
+) -> Result<Tensor> {
+    let m = &model.config;
+    let (b, _, l) = traj.dims3()?;
+    let behind = crate::infer::frames_behind(m.stack, m.out_channels);
+    let mut channels = Vec::with_capacity(behind + 1);
+    for j in (1..=behind).rev() {
+        let index: Vec<u32> = picks.iter().map(|&i| i.saturating_sub(j) as u32).collect();
+        let index = Tensor::new(index, traj.device())?;
+        let z = traj
+            .index_select(&index, 1)?
+            .reshape((b * picks.len(), l))?;
+        channels.push(model.decode_cm(&z)?);
+    }
+    channels.push(decoded.clone());
+    Tensor::cat(&channels, 0)
 }
 
 /// The radius `cknet eval` scores the object within (its "within 3 px" share).
@@ -422,6 +460,57 @@ mod tests {
     }
 
     #[test]
+    fn the_reencoding_term_encodes_the_decoded_frames_of_the_step_and_the_one_before() {
+        let dev = candle_core::Device::Cpu;
+        let c = crate::config::Preset::Tiny.config();
+        let m = &c.model;
+        let (_, model) = crate::model::init::fresh_model(m, 5, &dev).unwrap();
+        let (b, steps) = (2, 7);
+        let frames =
+            Tensor::rand(0f32, 1.0, (b, steps + m.stack, m.height, m.width), &dev).unwrap();
+        let controls = (m.controls > 0)
+            .then(|| Tensor::randn(0f32, 1.0, (b, steps, m.controls), &dev).unwrap());
+        let batch = Batch { frames, controls };
+        let picks = [1, 4, 7];
+        let terms = long_prediction(&model, &batch, &picks, (false, true)).unwrap();
+        let plain = long_prediction(&model, &batch, &picks, (false, false)).unwrap();
+        assert!(plain.reencode.is_none());
+        // By hand, window by window and step by step: the tiny model stacks 2 frames and decodes
+        // the newest, so step k's state is [ψ(ẑ_{k−1}), ψ(ẑ_k)].
+        let starts = stacked_states(&batch.frames, 1, m.stack).unwrap();
+        let z0 = model.encode_cm(&starts).unwrap().mean;
+        let traj = model.rollout(&z0, batch.controls.as_ref(), steps).unwrap();
+        let mut sum = 0.0;
+        for w in 0..b {
+            for &k in &picks {
+                let newest = |step: usize| {
+                    let z = traj
+                        .get(w)
+                        .unwrap()
+                        .get(step)
+                        .unwrap()
+                        .unsqueeze(0)
+                        .unwrap();
+                    model.decode_cm(&z).unwrap()
+                };
+                let state = Tensor::cat(&[newest(k - 1), newest(k)], 0).unwrap();
+                let again = model.encode_cm(&state).unwrap().mean;
+                let truth =
+                    picked_states(&batch.frames.narrow(0, w, 1).unwrap(), &[k], m.stack).unwrap();
+                let want = model.encode_cm(&truth).unwrap().mean;
+                let err = (again - want).unwrap().sqr().unwrap().sum_all().unwrap();
+                sum += err.to_scalar::<f32>().unwrap();
+            }
+        }
+        let by_hand = sum / (b * picks.len() * m.latent) as f32;
+        let got = terms.reencode.unwrap().to_scalar::<f32>().unwrap();
+        assert!(
+            got > 0.0 && (got - by_hand).abs() <= 1e-4 * by_hand,
+            "{got} vs {by_hand}"
+        );
+    }
+
+    #[test]
     fn the_long_prediction_at_every_step_is_the_unweighted_window_losses() {
         use crate::config::Preset;
         use rand::SeedableRng;
@@ -441,7 +530,7 @@ mod tests {
         let batch = Batch { frames, controls };
         let window = losses(&model, &batch, None, &c.train, &[]).unwrap();
         let every: Vec<usize> = (1..=steps).collect();
-        let long = long_prediction(&model, &batch, &every, false).unwrap();
+        let long = long_prediction(&model, &batch, &every, (false, false)).unwrap();
         let close = |a: &Tensor, b: &Tensor| {
             let (a, b) = (a.to_scalar::<f32>().unwrap(), b.to_scalar::<f32>().unwrap());
             assert!(a > 0.0 && (a - b).abs() <= 1e-5 * b.abs(), "{a} vs {b}");
@@ -450,7 +539,7 @@ mod tests {
         close(&long.latent, &window.linear);
         close(&long.image, &window.pred);
         // A subset of the steps scores those steps alone: step 1 is the one-step error.
-        let one = long_prediction(&model, &batch, &[1], false).unwrap();
+        let one = long_prediction(&model, &batch, &[1], (false, false)).unwrap();
         let mut first = c.train.clone();
         (first.linear_steps, first.pred_steps) = (1, 1);
         let window1 = losses(&model, &batch, None, &first, &[]).unwrap();

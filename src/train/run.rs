@@ -361,14 +361,19 @@ impl Run {
                 let lp = &t.long_prediction;
                 let batch = windows.batch(&windows.random_windows(&mut rng, lp.windows))?;
                 let picks = stratified_steps(&mut rng, lp.steps, lp.frames);
-                // The object term only when on, so that runs without it keep their figures to the
-                // bit and do not compute it.
-                let terms = long_prediction(&self.trainee.model, &batch, &picks, lp.object > 0.0)?;
+                // The object and re-encoding terms only when on, so that runs without them keep
+                // their figures to the bit and do not compute them.
+                let with = (lp.object > 0.0, lp.reencode > 0.0);
+                let terms = long_prediction(&self.trainee.model, &batch, &picks, with)?;
                 let [a1, _, a3, _] = t.alpha;
                 let mut sum =
                     (terms.latent.affine(a1, 0.0)? + terms.image.affine(a3 * lp.image, 0.0)?)?;
                 if let Some(object) = &terms.object {
                     sum = (sum + object.affine(lp.object, 0.0)?)?;
+                }
+                // A latent error like the latent term's, so weighed by α1 as well.
+                if let Some(reencode) = &terms.reencode {
+                    sum = (sum + reencode.affine(a1 * lp.reencode, 0.0)?)?;
                 }
                 Ok::<_, Error>(sum)
             })

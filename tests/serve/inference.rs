@@ -537,3 +537,87 @@ async fn system_matrices_eigenvalues_and_controllability_match_the_analysis() {
     assert_eq!(c.singular_values, want.singular_values);
     server.shutdown().await;
 }
+
+/// The steps `first..=last` of candidate `c` of trajectories `[K, h + 1, L]`.
+fn steps_of(z: &[f32], (c, h, l): (usize, usize, usize), first: usize, last: usize) -> Vec<f32> {
+    z[(c * (h + 1) + first) * l..(c * (h + 1) + last + 1) * l].to_vec()
+}
+
+#[tokio::test]
+async fn reencoding_replaces_every_kth_latent_with_the_encoding_of_its_decoded_frames() {
+    let server = start(ServeOptions::default()).await;
+    let mut client = server.client().await;
+    let model = server.model.clone();
+    let (l, n, h, k, every) = (model.latent(), model.controls(), 20, 3, 6);
+    let (a, b) = (model.system.a(), model.system.b());
+    let z0 = ramp(l, 0.5);
+    let controls: Vec<f32> = ramp(k * h * n, 2.0).iter().map(|v| v - 1.0).collect();
+    let request = |reencode_every: u32| pb::PredictRequest {
+        start: Some(pb::predict_request::Start::Latent(tensor(&[l], &z0))),
+        horizon: h as u32,
+        controls: Some(tensor(&[k, h, n], &controls)),
+        reencode_every,
+        ..Default::default()
+    };
+    let plain = client.predict(request(0)).await.unwrap().into_inner();
+    assert!(plain.reencoded_steps.is_empty());
+    let plain = values(plain.latents.as_ref().unwrap());
+    let reply = client.predict(request(every)).await.unwrap().into_inner();
+    assert_eq!(reply.reencoded_steps, vec![6, 12, 18]);
+    let z = values(reply.latents.as_ref().unwrap());
+    for c in 0..k {
+        let at = (c, h, l);
+        let u = |from: usize, to: usize| controls[(c * h + from) * n..(c * h + to) * n].to_vec();
+        // Up to the first re-encoding the rollout is the plain one.
+        assert_close(&steps_of(&z, at, 0, 5), &steps_of(&plain, at, 0, 5), 1e-5);
+        // Each re-encoded step: the state of the decoded newest frames of steps t - 1 and t, encoded
+        // (the tiny model stacks 2 frames and decodes the newest), t rolled from the step before.
+        let mut previous = steps_of(&plain, at, 0, 5);
+        for t in [6, 12, 18] {
+            let rolled_from = &previous[previous.len() - l..];
+            let rolled = manual_rollout(a, b, l, n, rolled_from, &u(t - 1, t), 1);
+            let behind_and_t = [rolled_from, &rolled[l..]].concat();
+            let state = direct_decode(&model, &behind_and_t);
+            let encoded = direct_encode(&model, 1, &state);
+            assert_close(&steps_of(&z, at, t, t), &encoded, 1e-4);
+            // Between re-encodings the rollout is linear from the re-encoded latent (the step that
+            // ends a stretch short of h is the next re-encoding).
+            let end = (t + every as usize).min(h);
+            let segment = manual_rollout(a, b, l, n, &encoded, &u(t, end), end - t);
+            let last = if end < h { end - 1 } else { end };
+            assert_close(
+                &steps_of(&z, at, t, last),
+                &segment[..(last - t + 1) * l],
+                1e-4,
+            );
+            // Steps t ..= end - 1: the next re-encoding rolls on from the last of them.
+            previous = segment[..(end - t) * l].to_vec();
+        }
+        assert_ne!(steps_of(&z, at, 6, 6), steps_of(&plain, at, 6, 6));
+    }
+
+    // The stream sends the same latents and says which of each chunk's steps were re-encoded.
+    let mut streamed = request(every);
+    streamed.chunk_steps = 5;
+    let mut stream = client.predict_stream(streamed).await.unwrap().into_inner();
+    let (mut per_candidate, mut reencoded) = (vec![vec![]; k], vec![]);
+    while let Some(chunk) = stream.message().await.unwrap() {
+        reencoded.extend(chunk.reencoded_steps);
+        let t = chunk.latents.unwrap();
+        let len = t.shape[1] as usize;
+        let v = values(&t);
+        for (c, acc) in per_candidate.iter_mut().enumerate() {
+            acc.extend_from_slice(&v[c * len * l..(c + 1) * len * l]);
+        }
+    }
+    assert_eq!(reencoded, vec![6, 12, 18]);
+    assert_eq!(per_candidate.concat(), z);
+
+    // Last latents only: the reply is the re-encoded rollout's, not the condensed linear form's.
+    let mut last = request(every);
+    last.latent_selection = pb::LatentSelection::Last as i32;
+    let last = client.predict(last).await.unwrap().into_inner();
+    let want: Vec<f32> = (0..k).flat_map(|c| steps_of(&z, (c, h, l), h, h)).collect();
+    assert_eq!(values(last.latents.as_ref().unwrap()), want);
+    server.shutdown().await;
+}

@@ -59,6 +59,40 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         let want: Vec<f32> = (0..4).map(|j| k[(0, j)] as f32).collect();
         assert_eq!(values(&gain), want);
     }
+    // CEM rolls its candidates out re-encoded when asked: the in-process planner's plan with the
+    // same settings, and another plan than the linear rollouts give.
+    let reencoded = |every: u32| pb::PlanRequest {
+        reencode_every: every,
+        ..request(pb::PlanMethod::Cem)
+    };
+    let reply = client.plan(reencoded(3)).await.unwrap().into_inner();
+    let task = cknet::control::Task {
+        goal: cknet::goal::Goal {
+            target: vec![1.0, 0.0],
+            q: vec![1.0, 0.1],
+            linear: vec![],
+            r: 0.1,
+        },
+        u_min: vec![-0.5],
+        u_max: vec![0.5],
+        horizon: 8,
+        terminal_cost: true,
+    };
+    let settings = cknet::control::CemSettings {
+        reencode_every: 3,
+        ..Default::default()
+    };
+    let mut local = cknet::control::Planner::new(
+        server.model.clone(),
+        task,
+        cknet::control::Method::Cem(settings),
+    )
+    .unwrap();
+    let want = local.plan(&[0.1, 0.0, 0.0, 0.0]).unwrap();
+    assert_eq!(values(reply.controls.as_ref().unwrap()), want.controls);
+    assert_eq!(reply.cost, want.cost);
+    let linear = client.plan(reencoded(0)).await.unwrap().into_inner();
+    assert_ne!(linear.cost, reply.cost);
     // Encode and Predict carry the read-out too.
     let predict = pb::PredictRequest {
         start: Some(pb::predict_request::Start::Latent(tensor(
@@ -121,6 +155,7 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
             "warm_start.shape",
         ),
         (bad(|r| r.init_std = Some(0.0)), "init_std"),
+        (bad(|r| r.reencode_every = 2), "reencode_every"),
         (bad(|r| r.init_std = Some(f64::INFINITY)), "init_std"),
     ];
     for (req, field) in cases {
@@ -200,4 +235,65 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
         status.message()
     );
     server.shutdown().await;
+}
+
+#[tokio::test]
+async fn control_streams_past_the_cap_are_refused_and_a_drain_tells_open_ones_how_to_go_on() {
+    use tonic_types::StatusExt;
+    let server = common::start_model(
+        common::plannable_model(),
+        ServeOptions {
+            limits: Limits {
+                max_control_streams: 1,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .await;
+    let mut client = server.client().await;
+    let first = || pb::Observation {
+        setup: Some(common::control_setup(pb::PlanMethod::Lqr)),
+        frame: None,
+    };
+    let (tx, mut actions) = common::open_control(&mut client, first()).await;
+    tx.send(common::control_frame(0)).await.unwrap();
+    actions.message().await.unwrap().unwrap();
+    // One stream is the cap: the next is refused at once, with when to retry.
+    let status = client
+        .control(tokio_stream::iter(vec![first()]))
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(
+        status.message().contains("1 Control streams"),
+        "{}",
+        status.message()
+    );
+    let retry = status.get_details_retry_info().expect("a RetryInfo");
+    assert_eq!(retry.retry_delay, Some(Duration::from_secs(1)));
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.limits.unwrap().max_control_streams, 1);
+
+    // A drain ends the open stream with UNAVAILABLE saying how to go on, and does not wait for it.
+    let started = std::time::Instant::now();
+    let shutdown = tokio::spawn(server.shutdown());
+    let status = actions.message().await.unwrap_err();
+    assert_eq!(status.code(), Code::Unavailable, "{status:?}");
+    assert!(
+        status.message().contains("reconnect and send the setup"),
+        "{}",
+        status.message()
+    );
+    shutdown.await.unwrap();
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "the drain took {:?} (its timeout is 10 s)",
+        started.elapsed()
+    );
+    drop(tx);
 }

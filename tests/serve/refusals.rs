@@ -80,6 +80,17 @@ async fn bad_input_gets_invalid_argument_naming_the_field() {
             },
             "start",
         ),
+        // 64 candidates re-encoded at each of 999 steps: far more decoding than a call may ask.
+        (
+            pb::PredictRequest {
+                start: latent(),
+                horizon: 1000,
+                controls: Some(tensor(&[64, 1000, n], &vec![0.0; 64_000])),
+                reencode_every: 1,
+                ..Default::default()
+            },
+            "reencode_every",
+        ),
     ];
     for (request, field) in cases {
         let err = client.predict(request).await.unwrap_err();

@@ -25,6 +25,8 @@ pub struct ControlSession {
     pub decode: Arc<DecodeLimits>,
     pub limits: Limits,
     pub metrics: Arc<Metrics>,
+    /// True once the daemon drains.
+    pub draining: tokio::sync::watch::Receiver<bool>,
 }
 
 /// The state a Control session carries from frame to frame, shared with the one pool job at a time
@@ -109,12 +111,21 @@ impl Answer {
 }
 
 impl ControlSession {
-    /// The next message, `None` when the client closed its side; a quiet client is an error.
+    /// The next message, `None` when the client closed its side; a quiet client is an error, and
+    /// so is the daemon's drain (`UNAVAILABLE`, telling the client how to go on elsewhere).
     async fn next(
         &self,
         inbound: &mut tonic::Streaming<pb::Observation>,
+        draining: &mut tokio::sync::watch::Receiver<bool>,
     ) -> Result<Option<pb::Observation>> {
-        match tokio::time::timeout(self.limits.control_idle, inbound.message()).await {
+        let message = tokio::time::timeout(self.limits.control_idle, inbound.message());
+        let message = tokio::select! {
+            biased;
+            // A dropped sender is a daemon gone as well.
+            _ = draining.wait_for(|d| *d) => return Err(ServeError::Draining(DRAINING.into())),
+            message = message => message,
+        };
+        match message {
             Err(_) => Err(ServeError::DeadlineExceeded(format!(
                 "{:.1} s without a message; the Control session is closed",
                 self.limits.control_idle.as_secs_f64()
@@ -130,7 +141,8 @@ impl ControlSession {
         mut inbound: tonic::Streaming<pb::Observation>,
         tx: &tokio::sync::mpsc::Sender<std::result::Result<pb::Action, Status>>,
     ) -> Result<u64> {
-        let Some(first) = self.next(&mut inbound).await? else {
+        let mut draining = self.draining.clone();
+        let Some(first) = self.next(&mut inbound, &mut draining).await? else {
             return Ok(0);
         };
         let setup = first
@@ -161,7 +173,7 @@ impl ControlSession {
         loop {
             let obs = match pending.take() {
                 Some(obs) => obs,
-                None => match self.next(&mut inbound).await? {
+                None => match self.next(&mut inbound, &mut draining).await? {
                     Some(obs) => obs,
                     None => return Ok(lock_session(&state)?.step),
                 },
@@ -192,6 +204,12 @@ impl ControlSession {
         }
     }
 }
+
+/// What a Control stream ends with when the daemon drains: the session lives in this daemon's
+/// memory, so the client goes on with a new stream (a balancer sends it to another replica) that
+/// carries the same setup and the last c frames, whose first action is a fresh session's on them.
+const DRAINING: &str = "this daemon is shutting down: reconnect and send the setup and your last \
+                        c frames again (the frame stack); the session goes on from there";
 
 /// The session's state; no job holds the lock when the runtime takes it (at most one runs per
 /// session, and it is awaited).

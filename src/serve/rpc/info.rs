@@ -49,6 +49,7 @@ impl CknetService {
                 max_batch: self.limits.max_batch as u32,
                 max_message_bytes: self.limits.max_message_bytes as u64,
                 max_concurrent_requests: self.limits.queue as u32,
+                max_control_streams: self.limits.max_control_streams as u32,
             }),
             parameters: served.model.parameters as u64,
             readout: served.model.readout.as_ref().map(|r| pb::Readout {

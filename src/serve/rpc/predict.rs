@@ -29,6 +29,8 @@ pub(crate) struct Prediction {
     readouts: Option<Readouts>,
     /// `[K, len(frame_steps), c', H, W]`, when any step's frames are asked for.
     frames: Option<Vec<f32>>,
+    /// The steps whose latents are re-encodings.
+    reencoded: Vec<usize>,
 }
 
 impl Prediction {
@@ -45,6 +47,7 @@ impl Prediction {
             frames: self
                 .frames
                 .map(|f| frames_into_wire(rollout, shape, rollout.frame_steps.len(), f)),
+            reencoded_steps: self.reencoded.iter().map(|&s| s as u32).collect(),
         }
     }
 }
@@ -96,6 +99,7 @@ impl CknetService {
             // request holds an async worker for milliseconds.
             Start::Latent(z0)
                 if rollout.frame_steps.is_empty()
+                    && rollout.reencode_every == 0
                     && rollout.candidates * rollout.horizon <= INLINE_ROLLOUT_STEPS
                     && linear_readouts(&model, &rollout) =>
             {
@@ -138,11 +142,25 @@ fn linear_readouts(model: &Inference, rollout: &Rollout) -> bool {
     !rollout.readouts || model.readout.as_ref().is_none_or(|r| !r.is_quadratic())
 }
 
-/// The latent trajectories `[K, h + 1, L]` of a rollout from `z0`.
-pub(crate) fn trajectories(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Vec<f32>> {
-    let latents = model.predict(z0, &rollout.controls, rollout.candidates, rollout.horizon)?;
+/// The latent trajectories `[K, h + 1, L]` of a rollout from `z0`, re-encoded every
+/// `rollout.reencode_every` steps, and the steps that were.
+pub(crate) fn trajectories(
+    model: &Inference,
+    rollout: &Rollout,
+    z0: &[f32],
+    token: &CancelToken,
+) -> Result<(Vec<f32>, Vec<usize>)> {
+    let (latents, reencoded) = model
+        .predict_reencoded(
+            z0,
+            &rollout.controls,
+            (rollout.candidates, rollout.horizon),
+            rollout.reencode_every,
+            &|| token.stopped(),
+        )
+        .map_err(|e| token.explain(e))?;
     reply::finite_trajectories(&latents, rollout.candidates, model.latent(), "latent")?;
-    Ok(latents)
+    Ok((latents, reencoded))
 }
 
 /// The rollout, its selected latents, read-outs and frames from a known start latent.
@@ -153,13 +171,15 @@ fn roll_out(
     token: &CancelToken,
 ) -> Result<Prediction> {
     // The condensed form's read-outs are linear in the controls: a second-order read-out's are not.
+    // Re-encoding leaves the linear form.
     if rollout.frame_steps.is_empty()
         && rollout.latents != pb::LatentSelection::All
+        && rollout.reencode_every == 0
         && linear_readouts(model, rollout)
     {
         return condensed(model, rollout, z0);
     }
-    let latents = trajectories(model, rollout, z0)?;
+    let (latents, reencoded) = trajectories(model, rollout, z0, token)?;
     Ok(Prediction {
         readouts: rollout
             .readouts
@@ -167,6 +187,7 @@ fn roll_out(
             .flatten(),
         frames: decode_steps(model, rollout, &latents, &rollout.frame_steps, token)?,
         latents: selected_latents(model, rollout, latents),
+        reencoded,
     })
 }
 
@@ -199,6 +220,7 @@ fn condensed(model: &Inference, rollout: &Rollout, z0: &[f32]) -> Result<Predict
         latents,
         readouts,
         frames: None,
+        reencoded: Vec::new(),
     })
 }
 

@@ -56,6 +56,8 @@ struct Chunk {
     frame_steps: Vec<usize>,
     /// `[K, len(frame_steps), c', H, W]`.
     frames: Option<Vec<f32>>,
+    /// The re-encoded steps among them.
+    reencoded: Vec<usize>,
 }
 
 impl Chunk {
@@ -69,6 +71,7 @@ impl Chunk {
             frames: self
                 .frames
                 .map(|f| frames_into_wire(rollout, shape, steps, f)),
+            reencoded_steps: self.reencoded.iter().map(|&s| s as u32).collect(),
         }
     }
 }
@@ -89,13 +92,13 @@ pub(crate) async fn stream_chunks(
     let rollout = Arc::new(rollout);
     let (m, r) = (model.clone(), rollout.clone());
     let lane = start.lane();
-    let latents = Arc::new(
-        pool.run_in(lane, deadline, move |token| {
+    let (latents, reencoded) = pool
+        .run_in(lane, deadline, move |token| {
             let z0 = start_latent(&m, &decode, start, token)?;
-            trajectories(&m, &r, &z0)
+            trajectories(&m, &r, &z0, token)
         })
-        .await?,
-    );
+        .await?;
+    let latents = Arc::new(latents);
     let (k, h, l) = (rollout.candidates, rollout.horizon, model.latent());
     let (mut first, mut sent) = (0, 0);
     while first <= h {
@@ -106,12 +109,14 @@ pub(crate) async fn stream_chunks(
             let at = (c * (h + 1) + first) * l;
             chunk.extend_from_slice(&latents[at..at + len * l]);
         }
-        let steps: Vec<usize> = rollout
-            .frame_steps
-            .iter()
-            .copied()
-            .filter(|s| (first..last).contains(s))
-            .collect();
+        let within = |steps: &[usize]| -> Vec<usize> {
+            steps
+                .iter()
+                .copied()
+                .filter(|s| (first..last).contains(s))
+                .collect()
+        };
+        let steps = within(&rollout.frame_steps);
         let frames = if steps.is_empty() {
             None
         } else {
@@ -130,6 +135,7 @@ pub(crate) async fn stream_chunks(
             latents: chunk,
             frame_steps: steps,
             frames,
+            reencoded: within(&reencoded),
         };
         let message = chunk.into_wire(&rollout, &shape);
         super::send_or_end(tx, message, "the stream").await?;
