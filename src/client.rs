@@ -85,6 +85,77 @@ pub async fn connect(url: String) -> std::result::Result<Channel, tonic::transpo
         .await
 }
 
+/// How often a `dns:///` channel resolves its name again ([`connect_dns`]).
+pub const RESOLVE_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// A channel over every address `authority` (`host:port`) resolves to, what `dns:///host:port`
+/// names: a Kubernetes headless Service's pods. Each call goes to one of them (tower's balancer,
+/// which picks the less loaded of two), and the name is resolved again every [`RESOLVE_EVERY`] so
+/// that pods which come and go join and leave; a failed or empty lookup keeps the last addresses.
+pub async fn connect_dns(authority: &str) -> std::io::Result<Channel> {
+    let authority = authority.to_string();
+    connect_resolved(
+        move || {
+            let authority = authority.clone();
+            async move { Ok(tokio::net::lookup_host(authority).await?.collect()) }
+        },
+        RESOLVE_EVERY,
+    )
+    .await
+}
+
+/// [`connect_dns`] with the lookup `resolve`, asked again every `every`.
+pub async fn connect_resolved<R, F>(
+    resolve: R,
+    every: std::time::Duration,
+) -> std::io::Result<Channel>
+where
+    R: Fn() -> F + Send + 'static,
+    F: std::future::Future<Output = std::io::Result<Vec<std::net::SocketAddr>>> + Send,
+{
+    use std::collections::BTreeSet;
+    use tonic::transport::channel::Change;
+    let first: BTreeSet<_> = resolve().await?.into_iter().collect();
+    if first.is_empty() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            "the name resolves to no address",
+        ));
+    }
+    let (channel, changes) = Channel::balance_channel(first.len().max(16));
+    let endpoint_of = |addr: std::net::SocketAddr| {
+        endpoint(format!("http://{addr}")).expect("a socket address makes a valid URL")
+    };
+    for &addr in &first {
+        let _ = changes.send(Change::Insert(addr, endpoint_of(addr))).await;
+    }
+    tokio::spawn(async move {
+        let mut known = first;
+        loop {
+            tokio::select! {
+                () = tokio::time::sleep(every) => {}
+                // The channel and its clones are gone: nothing to keep up to date.
+                () = changes.closed() => return,
+            }
+            let now: BTreeSet<_> = match resolve().await {
+                Ok(addrs) if !addrs.is_empty() => addrs.into_iter().collect(),
+                _ => continue,
+            };
+            let inserts = now
+                .difference(&known)
+                .map(|&a| Change::Insert(a, endpoint_of(a)));
+            let removes = known.difference(&now).map(|&a| Change::Remove(a));
+            for change in inserts.chain(removes).collect::<Vec<_>>() {
+                if changes.send(change).await.is_err() {
+                    return;
+                }
+            }
+            known = now;
+        }
+    });
+    Ok(channel)
+}
+
 /// Opens TCP connections for tonic as [`crate::gather::Gathering`] sockets, without Nagle's delay.
 #[derive(Clone, Copy)]
 struct GatheringConnector;
@@ -138,8 +209,9 @@ fn reply_tensor(t: Option<&pb::Tensor>, name: &str) -> Result<crate::wire::Dense
 }
 
 impl RemoteController {
-    /// Connects to `addr` (host:port, plaintext) and prepares Plan requests for `task` on the served
-    /// model `model` (`""`: the daemon's default).
+    /// Connects to `addr` (host:port, plaintext; `dns:///host:port` for every address the name
+    /// resolves to, [`connect_dns`]) and prepares Plan requests for `task` on the served model
+    /// `model` (`""`: the daemon's default).
     pub fn connect(addr: &str, model: &str, task: &TaskRequest) -> Result<Self> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
@@ -151,7 +223,10 @@ impl RemoteController {
             format!("http://{addr}")
         };
         let (client, info) = runtime.block_on(async {
-            let channel = connect(url).await.map_err(transport)?;
+            let channel = match url.strip_prefix("dns:///") {
+                Some(authority) => connect_dns(authority).await.map_err(transport)?,
+                None => connect(url).await.map_err(transport)?,
+            };
             let mut client = CknetClient::new(channel);
             let info = client
                 .get_model_info(pb::GetModelInfoRequest {

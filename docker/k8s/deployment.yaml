@@ -19,6 +19,19 @@ spec:
     spec:
       # preStop (5 s) + drain (10 s) + margin: the kubelet must not kill a draining pod.
       terminationGracePeriodSeconds: 25
+      # Replicas on different nodes (and zones where there are any), so that one node lost is one
+      # replica lost.
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app: cknet}
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app: cknet}
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

@@ -584,9 +584,9 @@ fn print_against_in_process(label: &str, served: &[f64], local: &[f64]) {
     );
 }
 
-/// The rollout and decoded frames of `request` (a latent start) computed here, as a compute thread of
-/// the daemon would, timed against its served latencies `served`: what the transport and the reply
-/// cost on top of the work.
+/// The rollout (re-encoded as the request asks) and decoded frames of `request` (a latent start)
+/// computed here, as a compute thread of the daemon would, timed against its served latencies
+/// `served`: what the transport and the reply cost on top of the work.
 async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f64]) -> Result<()> {
     let Some(pb::predict_request::Start::Latent(z0)) = &request.start else {
         anyhow::bail!("the bench's frame case starts from a latent");
@@ -599,8 +599,9 @@ async fn in_process(model: &Inference, request: &pb::PredictRequest, served: &[f
     let horizon = request.horizon as usize;
     // The daemon's compute threads flush subnormals; so must this one (rayon's pool already does).
     cknet::flush_denormals();
+    let every = request.reencode_every as usize;
     let t = latencies(served.len(), || async {
-        let traj = model.predict(&z0, &controls, 1, horizon)?;
+        let (traj, _) = model.predict_reencoded(&z0, &controls, (1, horizon), every, &|| false)?;
         std::hint::black_box(model.decode(&traj, &|| false)?);
         Ok(())
     })

@@ -355,7 +355,8 @@ pub struct ControlArgs {
     #[arg(long, conflicts_with = "server")]
     pub model: Option<PathBuf>,
     /// Plan through a running `cknet serve` at this address (host:port) instead: each step sends the
-    /// preprocessed frame stack in a Plan call.
+    /// preprocessed frame stack in a Plan call. `dns:///host:port` spreads the calls over every
+    /// address the name resolves to (a Kubernetes headless Service's pods).
     #[arg(long)]
     pub server: Option<String>,
     /// With --server: hold one Control session per episode (only the newest frame per step) instead

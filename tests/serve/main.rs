@@ -4,6 +4,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod balancing;
 mod inference;
 mod load;
 mod observability;
