@@ -18,6 +18,7 @@ Prints what it measured and exits non-zero if any of it fails.
     python benches/replicas.py --cknet target/release/cknet --via nginx --seconds 30 \
         --swap models/mountaincar-variational.safetensors
     python benches/replicas.py --cknet target/release/cknet --via client --seconds 30
+    python benches/replicas.py --container cknet:0.1.0 --engine docker --via nginx   # the image
 
 Needs the python package (python/) and, for `--via nginx`, nginx (Debian's package).
 """
@@ -68,17 +69,31 @@ def wait_for_port(port, proc, log, seconds=60):
 
 
 class Replica:
-    """One `cknet serve` on free ports, serving the folder `repo`."""
+    """One `cknet serve` on free ports, serving the folder `repo`: the binary `binary`, or the image
+    `container` run by `engine` (host network, `repo`'s folder mounted at the same path)."""
 
-    def __init__(self, binary, repo, workdir, i):
+    def __init__(self, binary, repo, workdir, i, container=None, engine="docker"):
         self.port, self.metrics_port = free_port(), free_port()
         self.log = os.path.join(workdir, f"replica{i}.log")
-        self.proc = subprocess.Popen(
-            [binary, "serve", "--addr", f"127.0.0.1:{self.port}", "--metrics-addr",
-             f"127.0.0.1:{self.metrics_port}", "--model-dir", repo, "--reload-interval", "0.5",
-             "--workers", "1"],
-            stdout=open(self.log, "w"), stderr=subprocess.STDOUT,
-        )
+        serve = ["serve", "--addr", f"127.0.0.1:{self.port}", "--metrics-addr",
+                 f"127.0.0.1:{self.metrics_port}", "--model-dir", repo, "--reload-interval", "0.5",
+                 "--workers", "1"]
+        self.engine, self.name = engine.split(), None
+        if container:
+            self.name = f"cknet-replica-{os.getpid()}-{i}"
+            command = self.engine + ["run", "--rm", "--name", self.name, "--network", "host", "-v",
+                                     f"{workdir}:{workdir}", "--entrypoint", "cknet", container] + serve
+        else:
+            command = [binary] + serve
+        self.proc = subprocess.Popen(command, stdout=open(self.log, "w"), stderr=subprocess.STDOUT)
+
+    def signal(self, sig):
+        """Sends `sig` to the daemon (inside its container if it has one)."""
+        if self.name:
+            subprocess.run(self.engine + ["kill", "--signal", sig, self.name], check=True,
+                           stdout=subprocess.DEVNULL)
+        else:
+            self.proc.send_signal(getattr(signal, f"SIG{sig}"))
 
     def calls(self):
         """Finished calls by method and code, from this replica's /metrics."""
@@ -100,11 +115,12 @@ class Replica:
 
     def stop(self):
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            self.signal("TERM")
             try:
                 self.proc.wait(15)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
+                self.signal("KILL")
+                self.proc.wait(15)
 
 
 class Nginx:
@@ -252,6 +268,8 @@ def main():
     p.add_argument("--swap", metavar="MODEL", help="then replace the served file with this checkpoint under load")
     p.add_argument("--via", choices=["nginx", "client"], default="nginx")
     p.add_argument("--replicas", type=int, default=3)
+    p.add_argument("--container", metavar="IMAGE", help="run the replicas from this image (docker/Dockerfile's)")
+    p.add_argument("--engine", default="docker", help="with --container: the engine command, e.g. podman")
     p.add_argument("--signal", choices=["KILL", "TERM"], default="KILL",
                    help="how the replica is stopped: SIGKILL (a crash) or SIGTERM (a rollout's drain)")
     p.add_argument("--seconds", type=float, default=20.0, help="load before and after the kill, in all")
@@ -261,6 +279,8 @@ def main():
     a = p.parse_args()
 
     work = tempfile.mkdtemp(prefix="cknet-replicas-")
+    # A container's daemon runs as its own user: it reads the repositories through the mount.
+    os.chmod(work, 0o755)
     repo = os.path.join(work, "repo")
     os.makedirs(repo)
     shutil.copy(a.model, os.path.join(repo, f"{MODEL_NAME}.safetensors"))
@@ -273,7 +293,7 @@ def main():
     helpers = []
     failures = []
     try:
-        replicas = [Replica(a.cknet, repo, work, i) for i in range(a.replicas)]
+        replicas = [Replica(a.cknet, repo, work, i, a.container, a.engine) for i in range(a.replicas)]
         reference = Replica(a.cknet, ref_repo, work, "-reference")
         helpers += replicas + [reference]
         for r in helpers:
@@ -306,7 +326,7 @@ def main():
         streams = [r.open_streams() for r in replicas]
         v = max(range(len(replicas)), key=lambda i: streams[i])
         victim = replicas.pop(v)
-        victim.proc.send_signal(getattr(signal, f"SIG{a.signal}"))
+        victim.signal(a.signal)
         killed_at = time.time() - start
         victim.proc.wait(30)
         print(f"stopped replica {v} (SIG{a.signal}, {streams[v]} Control streams open on it) at {killed_at:.1f} s; "

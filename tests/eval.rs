@@ -14,7 +14,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
     let run = common::tiny_run(data.path(), 5);
     let out = tempfile::tempdir().unwrap();
     let horizon = 6;
-    let report = evaluate(&EvalOptions {
+    let options = |out: &std::path::Path, reencode_every: usize| EvalOptions {
         model: run.path().join(CHECKPOINT_FILE),
         data: data.path().to_path_buf(),
         split: Split::Test,
@@ -22,12 +22,12 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
         episodes: 2,
         start_every: 1000,
         pca_rank: 4,
-        out: out.path().to_path_buf(),
+        out: out.to_path_buf(),
         progress: false,
         precision: Default::default(),
-        reencode_every: 0,
-    })
-    .unwrap();
+        reencode_every,
+    };
+    let report = evaluate(&options(out.path(), 0)).unwrap();
     assert_eq!(report.windows, 2);
     for metric in [
         "image_mae",
@@ -54,20 +54,7 @@ fn eval_writes_every_step_the_plots_and_the_right_hold_last_error() {
     // Re-encoded every 3 steps: the same windows and baselines; the model's rollout is the plain one
     // until step 3, whose latent is a re-encoding.
     let reencoded_out = tempfile::tempdir().unwrap();
-    let reencoded = evaluate(&EvalOptions {
-        model: run.path().join(CHECKPOINT_FILE),
-        data: data.path().to_path_buf(),
-        split: Split::Test,
-        horizon,
-        episodes: 2,
-        start_every: 1000,
-        pca_rank: 4,
-        out: reencoded_out.path().to_path_buf(),
-        progress: false,
-        precision: Default::default(),
-        reencode_every: 3,
-    })
-    .unwrap();
+    let reencoded = evaluate(&options(reencoded_out.path(), 3)).unwrap();
     assert_eq!(reencoded.reencode_every, 3);
     let mae = |r: &cknet::eval::Report, model: &str| r.metrics["latent_mae"][model].mean.clone();
     assert_eq!(mae(&reencoded, "hold-last"), mae(&report, "hold-last"));

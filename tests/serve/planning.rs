@@ -30,6 +30,19 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         method: method as i32,
         ..Default::default()
     };
+    // The request's task, as the planner in process takes it.
+    let task = || cknet::control::Task {
+        goal: cknet::goal::Goal {
+            target: vec![1.0, 0.0],
+            q: vec![1.0, 0.1],
+            linear: vec![],
+            r: 0.1,
+        },
+        u_min: vec![-0.5],
+        u_max: vec![0.5],
+        horizon: 8,
+        terminal_cost: true,
+    };
     for method in [pb::PlanMethod::Lqr, pb::PlanMethod::Cem] {
         let reply = client.plan(request(method)).await.unwrap().into_inner();
         let controls = reply.controls.unwrap();
@@ -40,20 +53,8 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         assert_eq!(gain.shape, vec![1, 4]);
         assert!(reply.cost.is_finite());
         // The gain is the planner's own K, row-major.
-        let task = cknet::control::Task {
-            goal: cknet::goal::Goal {
-                target: vec![1.0, 0.0],
-                q: vec![1.0, 0.1],
-                linear: vec![],
-                r: 0.1,
-            },
-            u_min: vec![-0.5],
-            u_max: vec![0.5],
-            horizon: 8,
-            terminal_cost: true,
-        };
         let local =
-            cknet::control::Planner::new(server.model.clone(), task, cknet::control::Method::Lqr)
+            cknet::control::Planner::new(server.model.clone(), task(), cknet::control::Method::Lqr)
                 .unwrap();
         let k = &local.regulator().unwrap().k;
         let want: Vec<f32> = (0..4).map(|j| k[(0, j)] as f32).collect();
@@ -66,25 +67,13 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         ..request(pb::PlanMethod::Cem)
     };
     let reply = client.plan(reencoded(3)).await.unwrap().into_inner();
-    let task = cknet::control::Task {
-        goal: cknet::goal::Goal {
-            target: vec![1.0, 0.0],
-            q: vec![1.0, 0.1],
-            linear: vec![],
-            r: 0.1,
-        },
-        u_min: vec![-0.5],
-        u_max: vec![0.5],
-        horizon: 8,
-        terminal_cost: true,
-    };
     let settings = cknet::control::CemSettings {
         reencode_every: 3,
         ..Default::default()
     };
     let mut local = cknet::control::Planner::new(
         server.model.clone(),
-        task,
+        task(),
         cknet::control::Method::Cem(settings),
     )
     .unwrap();
