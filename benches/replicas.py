@@ -24,6 +24,7 @@ Needs the python package (python/) and, for `--via nginx`, nginx (Debian's packa
 """
 
 import argparse
+import collections
 import os
 import re
 import shutil
@@ -44,6 +45,10 @@ import cknet  # noqa: E402
 from cknet import from_tensor, to_tensor  # noqa: E402
 from cknet.v1 import cknet_pb2 as pb  # noqa: E402
 from cknet.v1 import cknet_pb2_grpc  # noqa: E402
+
+# One Control session's record: the frame ids sent, the actions received, how often it resumed, the
+# statuses its lost streams ended with, and the indices of the frames answered right after a resume.
+Episode = collections.namedtuple("Episode", "sent actions resumes statuses resumed_at")
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 MODEL_NAME = "served"
@@ -191,7 +196,7 @@ class Load:
         self.stop = threading.Event()
         self.lock = threading.Lock()
         self.unary_ok, self.unary_failed, self.predictions = 0, [], []
-        self.sessions = []  # (frames sent, actions, resumes, statuses, resume points)
+        self.episodes = []  # an Episode per finished Control session
         self.stream_failed = []
         self.threads = [threading.Thread(target=self.unary_client, args=(i,)) for i in range(unary)]
         self.threads += [threading.Thread(target=self.stream_client, args=(i, steps)) for i in range(streams)]
@@ -246,7 +251,7 @@ class Load:
                     time.sleep(0.02)
                 session.close()
                 with self.lock:
-                    self.sessions.append((sent, actions, session.resumes, session.statuses, resumed_at))
+                    self.episodes.append(Episode(sent, actions, session.resumes, session.statuses, resumed_at))
             except grpc.RpcError as e:
                 with self.lock:
                     self.stream_failed.append((e.code().name, e.details()))
@@ -348,10 +353,10 @@ def main():
         print(f"unary calls: {load.unary_ok} succeeded, {len(load.unary_failed)} failed", flush=True)
         if load.unary_failed:
             failures.append(f"unary calls failed: {sorted(set(load.unary_failed))[:5]}")
-        sessions = load.sessions
-        resumes = sum(s[2] for s in sessions)
-        statuses = sorted({f"{code.name}: {details}" for s in sessions for code, details in s[3]})
-        print(f"Control sessions: {len(sessions)} finished, {resumes} resumed after losing their replica, "
+        episodes = load.episodes
+        resumes = sum(e.resumes for e in episodes)
+        statuses = sorted({f"{code.name}: {details}" for e in episodes for code, details in e.statuses})
+        print(f"Control sessions: {len(episodes)} finished, {resumes} resumed after losing their replica, "
               f"{len(load.stream_failed)} failed", flush=True)
         for status in statuses:
             print(f"  a lost stream ended with {status}", flush=True)
@@ -362,8 +367,9 @@ def main():
         # The first action after each resume against a fresh session on the same frames (on the
         # reference daemon: the same binary and checkpoint, a process that was never killed).
         checked = 0
-        for sent, actions, _, _, resumed_at in sessions:
-            for at in resumed_at:
+        for e in episodes:
+            sent, actions = e.sent, e.actions
+            for at in e.resumed_at:
                 depth = info.input_shape[0]
                 window = sent[max(0, at - depth + 1) : at + 1]
                 model = "old"
@@ -384,11 +390,11 @@ def main():
             if counts.get("new", 0) == 0:
                 failures.append("no Predict reply came from the new model: the swap did not happen")
             mixed_sessions = 0
-            for sent, actions, resumes_, _, _ in sessions:
-                if resumes_:
+            for e in episodes:
+                if e.resumes:
                     continue  # a resumed session may cross the swap by design: a new session
-                by_model = {m: fresh_actions(ref_stub, info, m, sent) for m in expected}
-                if actions not in by_model.values():
+                by_model = {m: fresh_actions(ref_stub, info, m, e.sent) for m in expected}
+                if e.actions not in by_model.values():
                     mixed_sessions += 1
             print(f"Control sessions whose actions are neither all one model's: {mixed_sessions}", flush=True)
             if mixed_sessions:
