@@ -448,15 +448,18 @@ pub fn plan_task(
         let steps = model
             .reencoded_steps(horizon, reencode_every)
             .map_err(|e| ServeError::invalid("reencode_every", e.to_string()))?;
+        // Over all rounds: the planner's rollouts cannot be stopped once the plan has started, so
+        // the bound is what one call may hold a compute thread for.
         let m = &model.config.model;
-        let decodes =
+        let per_round =
             candidates * steps.len() * (crate::infer::frames_behind(m.stack, m.out_channels) + 1);
+        let decodes = per_round * iterations;
         if decodes > limits.max_batch * 16 {
             return Err(ServeError::invalid(
                 "reencode_every",
                 format!(
-                    "{decodes} latents to decode a round, the limit is {}; re-encode less often or \
-                     sample fewer candidates",
+                    "{decodes} latents to decode over {iterations} rounds, the limit is {}; \
+                     re-encode less often, or sample fewer candidates or rounds",
                     limits.max_batch * 16
                 ),
             ));

@@ -145,6 +145,15 @@ async fn plan_answers_lqr_and_cem_and_names_bad_fields() {
         ),
         (bad(|r| r.init_std = Some(0.0)), "init_std"),
         (bad(|r| r.reencode_every = 2), "reencode_every"),
+        // CEM's 128 candidates × 7 re-encoded steps × 2 frames × 3 rounds: more decoding than a call
+        // may hold a compute thread for.
+        (
+            bad(|r| {
+                r.method = pb::PlanMethod::Cem as i32;
+                r.reencode_every = 1;
+            }),
+            "reencode_every",
+        ),
         (bad(|r| r.init_std = Some(f64::INFINITY)), "init_std"),
     ];
     for (req, field) in cases {
