@@ -575,3 +575,40 @@ fn control_takes_the_tasks_weights_from_its_flags() {
     assert_eq!(steps(&[]), 200.0);
     assert!(steps(&["--r", "1e12", "--q", "1,0.1,10,0.1"]) < 150.0);
 }
+
+#[test]
+fn control_starts_where_start_says_and_the_true_state_reference_balances_them() {
+    let control = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+            .args(["control", "--episodes", "3", "--max-steps", "200"])
+            .args(args)
+            .output()
+            .unwrap();
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (out.status.success(), text(&out.stdout), text(&out.stderr))
+    };
+    let start = "theta=0.1|-0.1,theta_dot=-0.1:0.1";
+    let (ok, out, err) = control(&["--env", "cartpole", "--true-state", "--start", start]);
+    assert!(ok, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["successes"], 3, "{out}");
+    assert!(
+        out.contains("true-state LQR, q [1.0, 0.1, 10.0, 0.1], r 0.1"),
+        "{out}"
+    );
+    // A start past CartPole's 12° ends the episode at its first step: the start is the one asked.
+    let (ok, out, err) = control(&["--env", "cartpole", "--true-state", "--start", "theta=0.3"]);
+    assert!(ok, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["successes"], 0, "{out}");
+    assert_eq!(summary["mean_steps"], 1.0, "{out}");
+    let (ok, _, err) = control(&["--env", "cartpole", "--start", "angle=0.1"]);
+    assert!(
+        !ok && err.contains("--start: cartpole has no state component 'angle'"),
+        "{err}"
+    );
+    let (ok, _, err) = control(&["--env", "cartpole", "--start", "theta=0.2:0.1"]);
+    assert!(!ok && err.contains("low end is above"), "{err}");
+    let (ok, _, err) = control(&["--env", "mountaincar", "--true-state"]);
+    assert!(!ok && err.contains("upright equilibrium"), "{err}");
+}

@@ -167,6 +167,7 @@ fn tiny_collect(dir: &std::path::Path, env: EnvKind, seed: u64) -> CollectOption
         steps: Some((20, 30)),
         holds: None,
         pairs: None,
+        start: None,
         progress: false,
     }
 }
@@ -209,6 +210,41 @@ fn collection_is_deterministic_and_round_trips() {
         std::fs::read(Split::Train.file_in(c.path())).unwrap(),
         "a different seed gives different data"
     );
+}
+
+#[test]
+fn collection_starts_where_start_says_and_records_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = tiny_collect(dir.path(), EnvKind::CartPole, 7);
+    let spec = "theta=0.15|-0.15,theta_dot=-0.3:0.3";
+    opts.start = Some(spec.parse().unwrap());
+    collect(&opts).unwrap();
+    for split in Split::ALL {
+        let data = Dataset::open_split(dir.path(), split).unwrap();
+        assert_eq!(data.meta.start.as_deref(), Some(spec));
+        assert!(
+            data.meta.dataset_id.ends_with("-start"),
+            "{}",
+            data.meta.dataset_id
+        );
+        for e in 0..data.episodes() {
+            let s = data.state(e, 0);
+            assert!(
+                (s[2].abs() - 0.15).abs() < 1e-9 && s[3].abs() <= 0.3,
+                "{split:?} {e}: {s:?}"
+            );
+        }
+    }
+    // A name the system does not have is refused before anything is written.
+    let bad = tempfile::tempdir().unwrap();
+    let mut opts = tiny_collect(&bad.path().join("out"), EnvKind::CartPole, 7);
+    opts.start = Some("angle=0.1".parse().unwrap());
+    let err = collect(&opts).unwrap_err().to_string();
+    assert!(
+        err.contains("start: cartpole has no state component 'angle'"),
+        "{err}"
+    );
+    assert!(!bad.path().join("out").exists());
 }
 
 /// Share of the split's controls that lie in runs of at least `min` equal ±1 values.
@@ -305,6 +341,7 @@ fn windows_hold_the_right_frames_and_controls() {
         controller: "test".into(),
         holds: None,
         pairs: None,
+        start: None,
     };
     dataset::write_split(dir.path(), &meta, &episodes).unwrap();
     let ds = Dataset::open_split(dir.path(), Split::Train).unwrap();

@@ -128,7 +128,10 @@ fn only_the_command_line_knows_clap() {
 #[test]
 fn only_the_daemon_and_its_clients_know_the_wire_types() {
     let allowed = |p: &str| {
-        p.starts_with("wire/") || p.starts_with("serve/") || p == "bench/rpc.rs" || p == "client.rs"
+        p.starts_with("wire/")
+            || p.starts_with("serve/")
+            || p.starts_with("bench/")
+            || p == "client.rs"
     };
     let mut users = sources_mentioning("wire::pb");
     users.extend(sources_mentioning("serve::pb"));

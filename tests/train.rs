@@ -889,6 +889,7 @@ fn paired_dataset(dir: &Path, pairs: Option<cknet::data::collect::PairBranches>)
         steps: Some((20, 30)),
         holds: None,
         pairs,
+        start: None,
         progress: false,
     })
     .unwrap();

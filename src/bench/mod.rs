@@ -2,6 +2,7 @@
 //! reference net compared with PyTorch (convolutions 2→32→64→64→128, MLP 256→32, c' = 1, windows of
 //! 11 frame stacks).
 
+pub mod capacity;
 pub mod rpc;
 
 use anyhow::Result;

@@ -95,6 +95,30 @@ pub enum BenchCommand {
         #[arg(long)]
         only: Option<String>,
     },
+    /// Calls per second per core of each call a controller makes (Encode, Predict K=1 and K=64,
+    /// Plan by LQR, MPC and CEM, a Control step): starts `cknet serve` pinned to the first
+    /// --daemon-cores CPUs, drives it from the others with --clients closed loops per case, and
+    /// divides the calls by the daemon's CPU time. What a fleet is sized by (docs/BENCHMARKS.md).
+    Capacity {
+        /// Checkpoint [default: the shipped default model].
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Seconds per case, after one second of warm-up.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Concurrent clients per case, each one call (or one Control stream) at a time.
+        #[arg(long, default_value_t = 4)]
+        clients: usize,
+        /// CPUs given to the daemon (and its --workers); the clients get the rest.
+        #[arg(long, default_value_t = 1)]
+        daemon_cores: usize,
+        /// The daemon's convolutions (as `cknet serve --precision`).
+        #[arg(long, default_value_t = RequestedPrecision::Auto)]
+        precision: RequestedPrecision,
+        /// Time only the cases whose name contains this, e.g. "Plan" or "Control" [default: all].
+        #[arg(long)]
+        only: Option<String>,
+    },
     /// Mixed load from many concurrent clients against an in-process daemon.
     Load {
         /// Checkpoint [default: the shipped default model].
@@ -158,6 +182,21 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             super::resolve_precision(precision)?,
             only.as_deref(),
         ),
+        BenchCommand::Capacity {
+            model,
+            seconds,
+            clients,
+            daemon_cores,
+            precision,
+            only,
+        } => bench::capacity::capacity(bench::capacity::Options {
+            model: model.unwrap_or_else(default_model),
+            seconds,
+            clients: clients.max(1),
+            daemon_cores: daemon_cores.max(1),
+            precision,
+            only,
+        }),
         BenchCommand::Load {
             model,
             clients,

@@ -6,9 +6,10 @@ use cknet::analysis::readout::Output;
 use cknet::checkpoint::Checkpoint;
 use cknet::client::{RemoteController, SessionController, TaskRequest};
 use cknet::control::episode::{self, Controller, Episode, LocalController};
+use cknet::control::reference::StateLqr;
 use cknet::control::{CemSettings, Method, Planner, PlannerKind, Task};
 use cknet::data::{Dataset, Split};
-use cknet::env::EnvKind;
+use cknet::env::{EnvKind, StartSpec};
 use cknet::goal::{DefaultTask, Goal};
 use cknet::infer::Inference;
 use clap::Args;
@@ -375,6 +376,16 @@ pub struct ControlArgs {
     /// Episode i starts from the reset distribution seeded with seed + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Start states other than the reset distribution's: components by name, each `lo:hi`
+    /// (uniform) or `a|b|…` (one of them), the rest as reset draws them. CartPole's hard starts:
+    /// `theta=0.15|-0.15,theta_dot=-0.3:0.3,x_dot=-0.3:0.3,x=-0.5:0.5`.
+    #[arg(long, value_parser = |s: &str| s.parse::<StartSpec>())]
+    pub start: Option<StartSpec>,
+    /// Instead of a model: LQR on the simulator's true state, the plant linearised at the upright
+    /// equilibrium, weights --q and --r (default: the model's task's). The reference a pixel
+    /// controller is measured against on the same starts (CartPole only).
+    #[arg(long, conflicts_with = "server")]
+    pub true_state: bool,
     /// Planning horizon in steps [default: 30 for cem, 10 for lqr].
     #[arg(long)]
     pub horizon: Option<usize>,
@@ -404,7 +415,68 @@ pub struct ControlArgs {
     pub plot: Option<PathBuf>,
 }
 
+/// A fresh simulator for episode `i`: the reset distribution seeded with seed + i, with --start's
+/// components.
+fn start_episode(args: &ControlArgs, i: usize) -> Result<Box<dyn cknet::env::Simulator>> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed + i as u64);
+    match &args.start {
+        None => Ok(args.env.reset(&mut rng)),
+        Some(spec) => spec
+            .reset(args.env, &mut rng)
+            .map_err(|e| anyhow::anyhow!("--start: {e}")),
+    }
+}
+
+/// `cknet control --true-state`: the reference regulator on the same starts.
+fn control_true_state(args: &ControlArgs) -> Result<()> {
+    StateLqr::check_env(args.env)?;
+    let path = args
+        .model
+        .clone()
+        .unwrap_or_else(|| default_model(args.env));
+    let model = Inference::load(&path).with_context(|| format!("loading {}", path.display()))?;
+    let task = Task::default_of(&model, None).with_context(|| format!("{}", path.display()))?;
+    let names = model
+        .readout
+        .as_ref()
+        .map(|r| r.names.clone())
+        .unwrap_or_default();
+    let q = match &args.q {
+        Some(q) => q.clone(),
+        None if names == args.env.state_names() => task.goal.q.clone(),
+        None => bail!(
+            "the model's read-out ({}) is not {}'s state ({}): give --q",
+            names.join(", "),
+            args.env,
+            args.env.state_names().join(", ")
+        ),
+    };
+    let r = args.r.unwrap_or(task.goal.r);
+    let reference = StateLqr::new(args.env, &q, r)?;
+    let max_steps = args.max_steps.unwrap_or(episode::step_limit(args.env));
+    let mut episodes = Vec::with_capacity(args.episodes);
+    for i in 0..args.episodes {
+        let mut sim = start_episode(args, i)?;
+        let ep = episode::run_on_state(sim.as_mut(), &mut |s| reference.control(s), max_steps)?;
+        println!(
+            "episode {i}: {} after {} steps (true-state LQR, q {q:?}, r {r})",
+            if ep.success { "success" } else { "failure" },
+            ep.steps
+        );
+        episodes.push(ep);
+    }
+    println!("{}", summary(args.env, PlannerKind::Lqr, &episodes));
+    Ok(())
+}
+
 pub fn control(args: ControlArgs) -> Result<()> {
+    if let Some(spec) = &args.start {
+        spec.validate(args.env)
+            .map_err(|e| anyhow::anyhow!("--start: {e}"))?;
+    }
+    if args.true_state {
+        return control_true_state(&args);
+    }
     let cem = CemSettings {
         candidates: args.candidates,
         iterations: args.iterations,
@@ -491,8 +563,7 @@ pub fn control(args: ControlArgs) -> Result<()> {
     let max_steps = args.max_steps.unwrap_or(episode::step_limit(args.env));
     let mut episodes = Vec::with_capacity(args.episodes);
     for i in 0..args.episodes {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed + i as u64);
-        let mut sim = args.env.reset(&mut rng);
+        let mut sim = start_episode(&args, i)?;
         let keep = (i == 0 && args.strip.is_some()).then_some(10);
         let ep = episode::run(sim.as_mut(), controller.as_mut(), max_steps, keep)?;
         println!("episode {i}: {}", describe(&ep));

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use cknet::data::{self, CollectOptions, Split};
-use cknet::env::{CropBand, EnvKind, Preprocess};
+use cknet::env::{CropBand, EnvKind, Preprocess, StartSpec};
 use clap::{Args, Subcommand};
 use std::io::BufRead;
 use std::path::PathBuf;
@@ -42,6 +42,11 @@ pub struct CollectArgs {
     /// Length range of the opposite pushes, e.g. 30..60 [default: 30..60 mountaincar, 4..10 cartpole].
     #[arg(long, value_parser = parse_range, requires = "pairs")]
     pub pair_hold: Option<(usize, usize)>,
+    /// Start the episodes elsewhere than the reset distribution: components by name, `lo:hi` or
+    /// `a|b|…` (as `cknet control --start`), e.g. CartPole's hard starts
+    /// `theta=0.15|-0.15,theta_dot=-0.3:0.3,x_dot=-0.3:0.3,x=-0.5:0.5` (recorded in the metadata).
+    #[arg(long, value_parser = |s: &str| s.parse::<StartSpec>())]
+    pub start: Option<StartSpec>,
     /// Also write a contact sheet of frames from a few training episodes.
     #[arg(long)]
     pub preview: Option<PathBuf>,
@@ -225,6 +230,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
             }
             p
         }),
+        start: args.start.clone(),
         progress: !args.quiet,
     };
     let s = data::collect(&opts)?;

@@ -202,8 +202,36 @@ pub fn run(
     max_steps: usize,
     keep_every: Option<usize>,
 ) -> Result<Episode> {
-    let env = sim.kind();
     controller.reset()?;
+    drive(sim, max_steps, keep_every, &mut |sim| {
+        controller.act(&sim.render())
+    })
+}
+
+/// [`run`] for a controller that reads the simulator's true state instead of its frames, such as
+/// [`super::reference::StateLqr`]: the reference the pixel controllers are measured against.
+pub fn run_on_state(
+    sim: &mut dyn Simulator,
+    control: &mut dyn FnMut(&[f64]) -> f64,
+    max_steps: usize,
+) -> Result<Episode> {
+    drive(sim, max_steps, None, &mut |sim| {
+        let state = sim.state();
+        Ok(Action {
+            u: vec![control(&state)],
+            readout: state,
+            timing: StepTiming::default(),
+        })
+    })
+}
+
+fn drive(
+    sim: &mut dyn Simulator,
+    max_steps: usize,
+    keep_every: Option<usize>,
+    act: &mut dyn FnMut(&dyn Simulator) -> Result<Action>,
+) -> Result<Episode> {
+    let env = sim.kind();
     let mut episode = Episode {
         success: false,
         steps: 0,
@@ -214,11 +242,10 @@ pub fn run(
         frames: Vec::new(),
     };
     for step in 0..max_steps {
-        let frame = sim.render();
         if keep_every.is_some_and(|k| step % k == 0) {
-            episode.frames.push(frame.clone());
+            episode.frames.push(sim.render());
         }
-        let action = controller.act(&frame)?;
+        let action = act(sim)?;
         let outcome = sim.step(action.u[0]);
         episode.steps = step + 1;
         episode.timings.push(action.timing);

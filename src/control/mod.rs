@@ -8,6 +8,7 @@
 pub mod episode;
 pub mod lqr;
 pub mod mpc;
+pub mod reference;
 pub mod response;
 
 use crate::analysis::Readout;

@@ -12,7 +12,7 @@
 use super::dataset::{write_split, DatasetMeta, EpisodeData, Split, FORMAT_VERSION};
 pub use super::dataset::{HoldSegments, PairBranches};
 use super::{Error, Result};
-use crate::env::{cartpole, mountaincar::MountainCar, EnvKind, Preprocess, Simulator};
+use crate::env::{cartpole, mountaincar::MountainCar, EnvKind, Preprocess, Simulator, StartSpec};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector4};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -34,6 +34,9 @@ pub struct CollectOptions {
     pub holds: Option<HoldSegments>,
     /// Paired branches appended to the train split; `None` adds none.
     pub pairs: Option<PairBranches>,
+    /// Start states other than the reset distribution's for the episodes (not the pairs' warm-ups);
+    /// `None` keeps Table I's.
+    pub start: Option<StartSpec>,
     pub progress: bool,
 }
 
@@ -140,6 +143,11 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
     if let Some(p) = &opts.pairs {
         p.validate()?;
     }
+    if let Some(start) = &opts.start {
+        start
+            .validate(opts.env)
+            .map_err(|e| Error::Options(format!("start: {e}")))?;
+    }
     let total = opts.episodes.unwrap_or_else(|| {
         let (a, b, c) = opts.env.table_one_split();
         a + b + c
@@ -201,6 +209,7 @@ pub fn collect(opts: &CollectOptions) -> Result<CollectSummary> {
             controller: opts.env.controller_description().into(),
             holds: opts.holds,
             pairs: opts.pairs.filter(|_| split == Split::Train),
+            start: opts.start.as_ref().map(|s| s.to_string()),
         };
         bytes_on_disk += write_split(&opts.out, &meta, &episodes[a..b])?;
     }
@@ -237,6 +246,9 @@ pub fn dataset_id(opts: &CollectOptions, episodes: usize) -> String {
             b.count, b.steps, b.min_hold, b.max_hold
         );
     }
+    if opts.start.is_some() {
+        id += "-start";
+    }
     id
 }
 
@@ -251,7 +263,13 @@ fn run_episode(
     let mut rng = StdRng::seed_from_u64(episode_seed);
     let mut holder = opts.holds.map(|h| Holder::new(h, episode_seed));
     let steps = rng.random_range(min_steps..=max_steps);
-    let mut sim = opts.env.reset(&mut rng);
+    let mut sim = match &opts.start {
+        None => opts.env.reset(&mut rng),
+        // `collect` validated the names, and the parser let only finite values in.
+        Some(start) => start
+            .reset(opts.env, &mut rng)
+            .expect("a validated start spec draws a valid state"),
+    };
     let mut controller = Controller::new(opts.env, &mut rng);
     let mut ep = EpisodeData::default();
     let record = |sim: &dyn Simulator, ep: &mut EpisodeData| {

@@ -66,6 +66,10 @@ pub struct DatasetMeta {
     /// Paired branches appended to the train split (its last `2 · count` episodes), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pairs: Option<PairBranches>,
+    /// The episodes' start states where they are not the reset distribution's (`cknet collect
+    /// --start`'s spec).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start: Option<String>,
 }
 
 /// Pairs of episodes that start from one simulator state and differ only in the control: the first

@@ -126,6 +126,7 @@ pub fn import(opts: &ImportOptions) -> Result<ImportSummary> {
                 .unwrap_or_else(|| format!("recorded; imported from {}", folder_name(&opts.from))),
             holds: None,
             pairs: None,
+            start: None,
         };
         bytes_on_disk += write_split(&staging, &meta, &members, &opts.preprocess, &bar)?;
     }

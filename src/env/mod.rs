@@ -9,6 +9,7 @@ pub mod cartpole;
 pub mod mountaincar;
 pub mod preprocess;
 pub mod raster;
+pub mod start;
 
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
@@ -16,6 +17,7 @@ use serde::{Deserialize, Serialize};
 pub use cartpole::CartPole;
 pub use mountaincar::MountainCar;
 pub use preprocess::{CropBand, Preprocess};
+pub use start::StartSpec;
 
 /// Errors of the simulator layer.
 #[derive(Debug, thiserror::Error)]

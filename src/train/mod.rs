@@ -554,6 +554,7 @@ mod tests {
             steps: Some((20, 30)),
             holds: None,
             pairs: Some(pairs),
+            start: None,
             progress: false,
         })
         .unwrap();

@@ -69,6 +69,7 @@ pub fn synthetic_dataset(dir: &Path, nan_control: bool) {
             controller: "synthetic".into(),
             holds: None,
             pairs: None,
+            start: None,
         };
         write_split(dir, &meta, &eps).unwrap();
     }

@@ -183,3 +183,54 @@ async fn shed_calls_say_when_to_retry_and_a_control_session_outlives_shed_frames
     drop(tx);
     server.shutdown().await;
 }
+
+#[test]
+fn bench_capacity_measures_every_controller_call_against_its_own_daemon() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+        .args([
+            "bench",
+            "capacity",
+            "--seconds",
+            "0.3",
+            "--clients",
+            "2",
+            "--model",
+        ])
+        .arg(&model)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    let cases = [
+        "Encode",
+        "Predict K=1 h=120",
+        "Predict K=64 h=120",
+        "Plan LQR",
+        "Plan MPC",
+        "Plan CEM",
+        "Control step",
+    ];
+    for case in cases {
+        let line = stdout
+            .lines()
+            .find(|l| l.trim_start().starts_with(&format!("{case} ")))
+            .unwrap_or_else(|| panic!("no {case} line in\n{stdout}"));
+        let fields: Vec<&str> = line.trim_start()[case.len()..].split_whitespace().collect();
+        // calls/s, daemon CPU, %, calls per core-second, p50, p99, controllers per core.
+        let number = |i: usize| -> f64 {
+            fields
+                .get(i)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| panic!("{case}: field {i} of {fields:?}"))
+        };
+        assert!(number(0) > 0.0 && number(3) > 0.0, "{line}");
+        assert!(number(1) > 0.0 && number(1) <= 110.0, "{line}");
+        assert!(number(4) > 0.0 && number(4) <= number(5), "{line}");
+    }
+    assert!(stdout.contains("peak resident memory"), "{stdout}");
+}
