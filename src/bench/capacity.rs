@@ -10,6 +10,7 @@
 //! planner sees the states it would see in control; a model of a system without a simulator gets
 //! mid-grey frames.
 
+use super::{percentile, rss_mib};
 use anyhow::{bail, Context, Result};
 use cknet::infer::Inference;
 use cknet::model::RequestedPrecision;
@@ -175,7 +176,7 @@ pub fn capacity(options: Options) -> Result<()> {
     );
     println!(
         "  the daemon's peak resident memory: {:.0} MiB",
-        daemon.peak_rss_mib()?
+        rss_mib(&daemon.child.id().to_string()).1
     );
     daemon.stop()
 }
@@ -197,13 +198,6 @@ fn print_case(case: Case, m: &Measured) {
             String::new()
         }
     );
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
 /// The frames of a seeded run of the model's simulator under random controls (mid-grey frames
@@ -577,18 +571,6 @@ impl Daemon {
         // utime and stime are the 14th and 15th fields; the state, the 3rd, is fields[0].
         let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
         Ok((ticks(11)? + ticks(12)?) / hz)
-    }
-
-    /// The daemon's peak resident set so far (VmHWM).
-    fn peak_rss_mib(&self) -> Result<f64> {
-        let path = format!("/proc/{}/status", self.child.id());
-        let status = std::fs::read_to_string(&path).with_context(|| format!("reading {path}"))?;
-        let kib = status
-            .lines()
-            .find_map(|l| l.strip_prefix("VmHWM:"))
-            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-            .with_context(|| format!("{path}: no VmHWM"))?;
-        Ok(kib / 1024.0)
     }
 
     fn stop(mut self) -> Result<()> {

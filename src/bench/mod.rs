@@ -17,6 +17,29 @@ use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+/// Percentile `p` of sorted samples (NaN for none).
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Current and peak resident set in MiB of process `pid` ("self" for this one), from Linux's
+/// `/proc/PID/status`; NaN where it cannot be read.
+pub fn rss_mib(pid: &str) -> (f64, f64) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<f64>().ok())
+            .map_or(f64::NAN, |kb| kb / 1024.0)
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
 /// The PyTorch comparison's reference net (convs 32-64-64-128, MLP 256) at `size`×`size`.
 pub fn reference_net(size: usize) -> Config {
     let mut c = Preset::Mountaincar.config();

@@ -14,27 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::transport::Channel;
 
-/// Percentile of sorted microsecond samples.
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
-/// Peak and current resident set of this process in MiB (Linux `/proc/self/status`).
-fn rss_mib() -> (f64, f64) {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let field = |name: &str| {
-        status
-            .lines()
-            .find(|l| l.starts_with(name))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|v| v.parse::<f64>().ok())
-            .map_or(f64::NAN, |kb| kb / 1024.0)
-    };
-    (field("VmRSS:"), field("VmHWM:"))
-}
+use super::{percentile, rss_mib};
 
 struct Harness {
     model: Arc<Inference>,
@@ -620,7 +600,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let (rss_start, _) = rss_mib();
+        let (rss_start, _) = rss_mib("self");
         let options = ServeOptions {
             limits: Limits {
                 queue: 32,
@@ -696,7 +676,7 @@ pub fn load(model_path: &Path, clients: usize, seconds: f64) -> Result<()> {
             shed += sh;
             errors.extend(e);
         }
-        let (rss_end, rss_peak) = rss_mib();
+        let (rss_end, rss_peak) = rss_mib("self");
         println!(
             "bench load: {clients} clients for {seconds:.0} s, model {}",
             h.model.config.name
