@@ -506,9 +506,14 @@ impl Daemon {
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log)?);
         let cpus = cpus.to_vec();
-        // SAFETY: sched_setaffinity is async-signal-safe; nothing else runs between fork and exec.
+        // SAFETY: sched_setaffinity and prctl are async-signal-safe; nothing else runs between
+        // fork and exec.
         unsafe {
             std::os::unix::process::CommandExt::pre_exec(&mut command, move || {
+                // The daemon goes when this command does, even on Ctrl-C (no Drop runs then).
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
                 set_affinity(0, &cpus)
             });
         }

@@ -234,3 +234,45 @@ fn bench_capacity_measures_every_controller_call_against_its_own_daemon() {
     }
     assert!(stdout.contains("peak resident memory"), "{stdout}");
 }
+
+#[test]
+fn bench_capacity_takes_its_daemon_with_it_when_killed() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
+    let mut bench = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+        .args(["bench", "capacity", "--seconds", "30", "--model"])
+        .arg(&model)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let children = format!("/proc/{0}/task/{0}/children", bench.id());
+    let started = std::time::Instant::now();
+    let daemon: u32 = loop {
+        let listed = std::fs::read_to_string(&children).unwrap_or_default();
+        if let Some(pid) = listed.split_whitespace().next() {
+            break pid.parse().unwrap();
+        }
+        assert!(started.elapsed().as_secs() < 30, "no daemon started");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    // SIGKILL: no Drop, no handler runs in the bench.
+    bench.kill().unwrap();
+    bench.wait().unwrap();
+    let gone = std::time::Instant::now();
+    while std::path::Path::new(&format!("/proc/{daemon}")).exists() {
+        // A zombie until its new parent reaps it still counts as gone.
+        let stat = std::fs::read_to_string(format!("/proc/{daemon}/stat")).unwrap_or_default();
+        if stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'))
+        {
+            break;
+        }
+        assert!(
+            gone.elapsed().as_secs() < 15,
+            "the daemon {daemon} outlived its bench"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
