@@ -98,8 +98,8 @@ struct Inputs {
     shape: [usize; 3],
     states: Vec<Vec<u8>>,
     frames: Vec<Vec<u8>>,
-    latent: usize,
-    controls: usize,
+    /// The Predict cases' requests, by candidate count ([`super::rpc::predict_request`]).
+    predicts: Vec<((usize, usize), pb::PredictRequest)>,
     /// For LQR and MPC where the model's own task is not quadratic (MountainCar's energy cost):
     /// its target with unit weights on every read-out, so that they have a task of their shape.
     quadratic: Option<(pb::Goal, Vec<f64>, f64, usize)>,
@@ -150,6 +150,7 @@ pub fn capacity(options: Options) -> Result<()> {
         );
     }
     let only = options.only.as_deref().unwrap_or("");
+    let mut failed = Vec::new();
     for case in CASES.into_iter().filter(|c| c.name().contains(only)) {
         let result = rt.block_on(async {
             let channel = cknet::client::connect(format!("http://{}", daemon.addr)).await?;
@@ -166,7 +167,10 @@ pub fn capacity(options: Options) -> Result<()> {
         });
         match result {
             Ok(m) => print_case(case, &m),
-            Err(e) => println!("  {:<20} failed: {e:#}", case.name()),
+            Err(e) => {
+                println!("  {:<20} failed: {e:#}", case.name());
+                failed.push(case.name());
+            }
         }
     }
     println!(
@@ -178,7 +182,13 @@ pub fn capacity(options: Options) -> Result<()> {
         "  the daemon's peak resident memory: {:.0} MiB",
         rss_mib(&daemon.child.id().to_string()).1
     );
-    daemon.stop()
+    daemon.stop()?;
+    anyhow::ensure!(
+        failed.is_empty(),
+        "cases that failed: {}",
+        failed.join(", ")
+    );
+    Ok(())
 }
 
 fn print_case(case: Case, m: &Measured) {
@@ -253,8 +263,19 @@ fn inputs(model: &Inference) -> Result<Inputs> {
         shape,
         states,
         frames,
-        latent: model.latent(),
-        controls: model.controls(),
+        predicts: CASES
+            .iter()
+            .filter_map(|c| match *c {
+                Case::Predict {
+                    candidates,
+                    horizon,
+                } => Some((
+                    (candidates, horizon),
+                    super::rpc::predict_request(model, candidates, horizon, false),
+                )),
+                _ => None,
+            })
+            .collect(),
         quadratic,
     })
 }
@@ -363,7 +384,14 @@ async fn unary_loop(
                 candidates,
                 horizon,
             } => client
-                .predict(predict_request(inputs, candidates, horizon, k))
+                .predict(
+                    inputs
+                        .predicts
+                        .iter()
+                        .find(|(key, _)| *key == (candidates, horizon))
+                        .map(|(_, r)| r.clone())
+                        .expect("a request for every Predict case"),
+                )
                 .await
                 .map(drop),
             Case::Plan(method) => {
@@ -386,29 +414,6 @@ async fn unary_loop(
         }
     }
     Ok((latencies, shed))
-}
-
-/// A Predict of `candidates` control sequences from a latent near the origin.
-fn predict_request(
-    inputs: &Inputs,
-    candidates: usize,
-    horizon: usize,
-    k: usize,
-) -> pb::PredictRequest {
-    let (l, n) = (inputs.latent, inputs.controls);
-    let controls: Vec<f32> = (0..candidates * horizon * n)
-        .map(|i| (((i + k) % 7) as f32 - 3.0) / 3.0)
-        .collect();
-    pb::PredictRequest {
-        start: Some(pb::predict_request::Start::Latent(cknet::wire::tensor(
-            &[l],
-            &vec![0.05; l],
-        ))),
-        horizon: horizon as u32,
-        controls: (n > 0).then(|| cknet::wire::tensor(&[candidates, horizon, n], &controls)),
-        frame_selection: pb::FrameSelection::None as i32,
-        ..Default::default()
-    }
 }
 
 /// One client's Control stream until `deadline`: the latency of each step, and the stale steps.

@@ -49,7 +49,7 @@ async fn connect(addr: std::net::SocketAddr) -> Result<Channel> {
 }
 
 /// A Predict from a fixed latent with `candidates` control sequences of `horizon` steps.
-fn predict_request(
+pub(super) fn predict_request(
     model: &Inference,
     candidates: usize,
     horizon: usize,
