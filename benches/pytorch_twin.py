@@ -9,6 +9,7 @@ decode the 120 predicted latents. PyTorch runs in fp32 and under bf16 autocast (
 threads as cknet uses.
 
     python benches/pytorch_twin.py --cknet target/release/cknet [--sizes 64 32] [--rounds 3]
+    python benches/pytorch_twin.py --cknet BASELINE target/release/cknet   # a build beside its baseline
     python benches/pytorch_twin.py --cknet target/release/cknet --check   # the same loss, first
 
 `--check` has cknet write its fresh weights, its synthetic batch and its loss terms on them
@@ -224,7 +225,12 @@ def cknet_median(binary, what, size, count, precision):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--cknet", default="target/release/cknet")
+    parser.add_argument(
+        "--cknet",
+        nargs="+",
+        default=["target/release/cknet"],
+        help="cknet binaries to time, each in every precision, interleaved (a build against its baseline in one run)",
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 32])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2, help="PyTorch threads (cknet uses the machine's cores)")
@@ -248,19 +254,25 @@ def main():
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
     if a.check:
-        worst = max(check(a.cknet, size, f"{a.check_dir}/{size}") for size in a.sizes)
+        worst = max(check(a.cknet[0], size, f"{a.check_dir}/{size}") for size in a.sizes)
         # f32 sums in a different order: a few parts in a million.
         print(f"check: worst relative gap {worst:.1e}")
         raise SystemExit(0 if worst < 1e-4 else 1)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, oneDNN {torch.backends.mkldnn.is_available()}")
+    if len(a.cknet) > 1:
+        print(", ".join(f"cknet#{i + 1} = {binary}" for i, binary in enumerate(a.cknet)))
     for size in a.sizes:
         for what, count in [("train", a.steps), ("predict", a.repeats)]:
-            ours = [f"cknet {p}" for p in a.precisions]
+            ours = {
+                (f"cknet {p}" if len(a.cknet) == 1 else f"cknet#{i + 1} {p}"): (binary, p)
+                for i, binary in enumerate(a.cknet)
+                for p in a.precisions
+            }
             theirs = [f"torch {t}" for t in a.torch]
             runs = {k: [] for k in [*ours, *theirs]}
             for r in range(a.rounds):
-                for p, k in zip(a.precisions, ours):
-                    runs[k].append(cknet_median(a.cknet, what, size, count, p))
+                for k, (binary, p) in ours.items():
+                    runs[k].append(cknet_median(binary, what, size, count, p))
                 measure = train_median if what == "train" else predict_median
                 for t, k in zip(a.torch, theirs):
                     runs[k].append(measure(size, t == "bf16", count))

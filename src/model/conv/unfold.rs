@@ -4,6 +4,7 @@
 use super::ConvGeometry;
 use crate::model::fused::for_each_chunk;
 use crate::model::onednn;
+use std::mem::MaybeUninit;
 
 /// Sizes of one im2col/col2im pairing: an image `[C, N, H, W]` and its column matrix
 /// `[C·K·K, N·OH·OW]`, where tap (kh, kw) of output pixel (oh, ow) reads image pixel
@@ -73,8 +74,20 @@ impl Unfold {
         (lo..hi, (lo * s + t).saturating_sub(p).min(size))
     }
 
+    /// Whether this is a CKNet layer's geometry (kernel 4, stride 2, padding 1) at the sizes it
+    /// gives (`oh = h / 2`, `ow = w / 2`), which the row-at-a-time passes below take.
+    fn halves(&self) -> bool {
+        self.g == ConvGeometry::HALVING
+            && self.oh == self.h / 2
+            && self.ow == self.w / 2
+            && self.oh > 0
+            && self.ow > 0
+    }
+
     pub(super) fn im2col<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
-        use std::mem::MaybeUninit;
+        if self.halves() {
+            return self.im2col_halving(x);
+        }
         let (k, s) = (self.g.kernel, self.g.stride);
         let (rows, cols) = self.cols_shape();
         // Every element is written below (taps inside the image get the pixel, taps in the padding
@@ -113,6 +126,9 @@ impl Unfold {
         &self,
         cols: &[T],
     ) -> Vec<T> {
+        if self.halves() {
+            return self.col2im_halving(cols);
+        }
         let (k, s) = (self.g.kernel, self.g.stride);
         let ncols = self.cols_shape().1;
         let mut out = vec![T::default(); self.c * self.n * self.h * self.w];
@@ -136,6 +152,115 @@ impl Unfold {
         });
         out
     }
+
+    /// [`Unfold::im2col`] for [`Unfold::halves`]: each image row read once into the four rows of
+    /// its (channel, kh), one task per (channel, kh). The generic pass spent most of its time on
+    /// per-row bookkeeping at these layers' short rows (16 down to 2 pixels at 32×32).
+    fn im2col_halving<T: Copy + Default + Send + Sync>(&self, x: &[T]) -> Vec<T> {
+        let (rows, cols) = self.cols_shape();
+        let (plane, block) = (self.h * self.w, self.oh * self.ow);
+        let mut out = Vec::<T>::with_capacity(rows * cols);
+        for_each_chunk(
+            &mut out.spare_capacity_mut()[..rows * cols],
+            4 * cols,
+            |ckh, four| {
+                let (c, kh) = (ckh / 4, ckh % 4);
+                let (d0, rest) = four.split_at_mut(cols);
+                let (d1, rest) = rest.split_at_mut(cols);
+                let (d2, d3) = rest.split_at_mut(cols);
+                for n in 0..self.n {
+                    let image = &x[(c * self.n + n) * plane..][..plane];
+                    for oh in 0..self.oh {
+                        let at = n * block + oh * self.ow;
+                        let dst = [&mut *d0, &mut *d1, &mut *d2, &mut *d3]
+                            .map(|d| &mut d[at..at + self.ow]);
+                        match (2 * oh + kh).checked_sub(1).filter(|&ih| ih < self.h) {
+                            Some(ih) => unfold_row(&image[ih * self.w..][..self.w], dst),
+                            None => dst.into_iter().flatten().for_each(|d| {
+                                d.write(T::default());
+                            }),
+                        }
+                    }
+                }
+            },
+        );
+        // SAFETY: every (channel, kh) task wrote its four rows in full: each (n, oh) segment of
+        // each of them is written by `unfold_row` or zeroed.
+        unsafe { out.set_len(rows * cols) };
+        out
+    }
+
+    /// [`Unfold::col2im`] for [`Unfold::halves`]: each image row gathered from the (at most two)
+    /// (kh, oh) of the column matrix that land on it, one task per (channel, image) plane.
+    fn col2im_halving<T: Copy + Default + Send + Sync + std::ops::AddAssign>(
+        &self,
+        cols: &[T],
+    ) -> Vec<T> {
+        let ncols = self.cols_shape().1;
+        let block = self.oh * self.ow;
+        let mut out = vec![T::default(); self.c * self.n * self.h * self.w];
+        for_each_chunk(&mut out, self.h * self.w, |cn, plane| {
+            let (c, n) = (cn / self.n, cn % self.n);
+            for (ih, dst) in plane.chunks_exact_mut(self.w).enumerate() {
+                // Row ih = 2·oh + kh - 1: kh = (ih + 1) % 2 at oh = (ih + 1) / 2, and kh + 2 at oh - 1.
+                let (a, b) = ((ih + 1) / 2, (ih + 1) % 2);
+                for (kh, oh) in [(b, Some(a)), (b + 2, a.checked_sub(1))] {
+                    let Some(oh) = oh.filter(|&oh| oh < self.oh) else {
+                        continue;
+                    };
+                    let at = n * block + oh * self.ow;
+                    let row = |kw: usize| &cols[(c * 16 + kh * 4 + kw) * ncols + at..][..self.ow];
+                    fold_row(dst, [row(0), row(1), row(2), row(3)]);
+                }
+            }
+        });
+        out
+    }
+}
+
+/// One image row `src` (`w` pixels) into its four column-matrix rows `d[kw]` of `w / 2` entries,
+/// `d[kw][j] = src[2j + kw - 1]` (zero outside the row): the odd pixels shifted right, the even
+/// ones, the odd ones, the even ones shifted left.
+#[inline]
+fn unfold_row<T: Copy + Default>(src: &[T], [d0, d1, d2, d3]: [&mut [MaybeUninit<T>]; 4]) {
+    let (pairs, rest) = src.as_chunks::<2>();
+    let ow = d1.len();
+    let pairs = &pairs[..ow];
+    for ((a, b), p) in d1.iter_mut().zip(d2.iter_mut()).zip(pairs) {
+        a.write(p[0]);
+        b.write(p[1]);
+    }
+    d0[0].write(T::default());
+    for (d, p) in d0[1..].iter_mut().zip(pairs) {
+        d.write(p[1]);
+    }
+    for (d, p) in d3.iter_mut().zip(&pairs[1..]) {
+        d.write(p[0]);
+    }
+    // The last tap reads the row's odd last pixel when the width is odd, the padding when even.
+    d3[ow - 1].write(rest.first().copied().unwrap_or_default());
+}
+
+/// The adjoint of [`unfold_row`]: the four column-matrix rows `r[kw]` of `w / 2` entries added
+/// into the image row `dst` (`w` pixels), `dst[2j + kw - 1] += r[kw][j]`.
+#[inline]
+fn fold_row<T: Copy + std::ops::AddAssign>(dst: &mut [T], [r0, r1, r2, r3]: [&[T]; 4]) {
+    let (pairs, rest) = dst.as_chunks_mut::<2>();
+    let ow = r1.len();
+    let pairs = &mut pairs[..ow];
+    for ((p, &a), &b) in pairs.iter_mut().zip(r1).zip(r2) {
+        p[0] += a;
+        p[1] += b;
+    }
+    for (p, &v) in pairs.iter_mut().zip(&r0[1..]) {
+        p[1] += v;
+    }
+    for (p, &v) in pairs[1..].iter_mut().zip(r3) {
+        p[0] += v;
+    }
+    if let Some(last) = rest.first_mut() {
+        *last += r3[ow - 1];
+    }
 }
 
 /// `dst[j] = src[s·j]` for every `j` (`src` holds at least `s·(dst.len() - 1) + 1` elements): every
@@ -145,7 +270,7 @@ impl Unfold {
 /// take the first element of each s-chunk (chunks, not step_by, whose per-element arithmetic
 /// showed in perf).
 #[inline]
-pub(super) fn gather_strided<T: Copy>(dst: &mut [std::mem::MaybeUninit<T>], src: &[T], s: usize) {
+pub(super) fn gather_strided<T: Copy>(dst: &mut [MaybeUninit<T>], src: &[T], s: usize) {
     if s == 2 {
         let (pairs, rest) = src.as_chunks::<2>();
         let whole = pairs.len().min(dst.len());
