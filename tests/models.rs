@@ -223,9 +223,7 @@ fn a_reload_keeps_the_daemons_precision() {
         let served = repo.get("m").unwrap();
         assert_eq!(served.precision, precision);
         assert_eq!(served.model.net.precision(), precision);
-        assert!(repo
-            .precision_reason(&served)
-            .starts_with(&precision.to_string()));
+        assert!(served.precision_reason.starts_with(&precision.to_string()));
     }
 }
 

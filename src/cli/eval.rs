@@ -17,7 +17,8 @@ pub struct EvalArgs {
     pub split: Split,
     #[arg(long, default_value_t = 120)]
     pub horizon: usize,
-    /// The convolutions of the model's encodes and decodes: auto (f32-onednn where libdnnl.so.2
+    /// The convolutions of the model's encodes and decodes: auto (bf16 on AVX512-BF16 or AMX-BF16
+    /// if the model's latents in it stay within 2 % of f32's, else f32-onednn where libdnnl.so.2
     /// loads, else f32), f32, f32-onednn or bf16 (as `cknet serve --precision`).
     #[arg(long, default_value_t = cknet::model::RequestedPrecision::Auto)]
     pub precision: cknet::model::RequestedPrecision,
@@ -75,7 +76,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         pca_rank: args.pca_rank,
         out: args.out.clone(),
         progress: !args.quiet,
-        precision: super::resolve_precision(args.precision)?,
+        precision: super::resolve_inference_precision(args.precision)?,
         reencode_every: args.reencode_every,
     })?;
     let pick = |metric: &str, model: &str| {

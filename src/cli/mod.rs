@@ -130,7 +130,19 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// `--precision` resolved on this machine, the choice and its reason in the log.
+/// `--precision` resolved on this machine for running trained models (bf16 possible, each model
+/// then checked as it loads), the choice and its reason in the log.
+fn resolve_inference_precision(
+    requested: cknet::model::RequestedPrecision,
+) -> anyhow::Result<cknet::model::precision::Resolved> {
+    use anyhow::Context;
+    let resolved = requested.resolve_for_inference().context("--precision")?;
+    tracing::info!(precision = %resolved.precision, "{}", resolved.reason);
+    Ok(resolved)
+}
+
+/// `--precision` resolved on this machine for training or timing, the choice and its reason in
+/// the log.
 fn resolve_precision(
     requested: cknet::model::RequestedPrecision,
 ) -> anyhow::Result<cknet::model::Precision> {

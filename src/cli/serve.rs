@@ -110,8 +110,10 @@ pub struct ServeArgs {
     /// 127.0.0.1:9090; off by default.
     #[arg(long, env = "CKNET_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,
-    /// The convolutions (Encode, Decode, frames of Predict): auto (f32-onednn where libdnnl.so.2
-    /// loads, else f32; the choice and why in the log, GetModelInfo and /metrics), f32 (built in),
+    /// The convolutions (Encode, Decode, frames of Predict): auto (bf16 on a CPU with AVX512-BF16
+    /// or AMX-BF16 for each model whose latents of fixed probe frames stay within 2 % of f32's in
+    /// it, else f32-onednn where libdnnl.so.2 loads, else f32; the choice and why in the log,
+    /// GetModelInfo and /metrics, per model), f32 (built in),
     /// f32-onednn (oneDNN's f32 convolutions: the same arithmetic, faster; frames differ from f32's
     /// by ~1e-6) or bf16 (oneDNN, on AVX512-BF16 or AMX-BF16 where the CPU has them; frames differ
     /// by bf16 rounding, ~0.5 % of the largest value). The oneDNN ones need libdnnl.so.2 (Debian's
@@ -128,7 +130,10 @@ fn seconds(value: f64, flag: &str) -> Result<Duration> {
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
-    let precision = args.precision.resolve().context("--precision")?;
+    let precision = args
+        .precision
+        .resolve_for_inference()
+        .context("--precision")?;
     tracing::info!(precision = %precision.precision, "{}", precision.reason);
     let models = Arc::new(match &args.model_dir {
         Some(dir) => Repository::open_dir(dir, args.default_model.as_deref(), precision)

@@ -41,7 +41,10 @@ pub struct EvalOptions {
     pub out: PathBuf,
     pub progress: bool,
     /// The convolutions the model's encodes and decodes run on.
-    pub precision: crate::model::Precision,
+    /// The convolutions' arithmetic (`auto`'s choice checked against this model: [`Resolved::apply`]).
+    ///
+    /// [`Resolved::apply`]: crate::model::precision::Resolved::apply
+    pub precision: crate::model::precision::Resolved,
     /// Re-encode the model's rollouts every this many steps (0: the plain linear rollout), as a
     /// Predict with `reencode_every` does ([`Inference::predict_reencoded`]).
     pub reencode_every: usize,
@@ -207,7 +210,10 @@ pub fn fit_readout(
 
 pub fn evaluate(opts: &EvalOptions) -> Result<Report> {
     let mut model = Inference::load(&opts.model)?;
-    model.net.set_precision(opts.precision)?;
+    let settled = opts.precision.apply(&mut model.net)?;
+    if settled != opts.precision {
+        tracing::info!(precision = %settled.precision, "{}", settled.reason);
+    }
     let cfg = &model.config.model;
     let test = Dataset::open_split(&opts.data, opts.split)?;
     let train = Dataset::open_split(&opts.data, Split::Train)?;

@@ -329,7 +329,7 @@ fn model_labels(models: &Repository) -> Vec<[String; metrics::MODEL_LABELS.len()
             s.model.provenance.steps.to_string(),
             env!("CARGO_PKG_VERSION").to_string(),
             s.precision.to_string(),
-            models.precision_reason(s),
+            s.precision_reason.clone(),
         ]
     };
     models.list().iter().map(|s| labels(s)).collect()

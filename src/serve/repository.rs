@@ -54,13 +54,22 @@ pub struct Served {
     pub loaded_unix: u64,
     /// The arithmetic its convolutions run in.
     pub precision: Precision,
+    /// Why it runs in that one (`auto`'s choice for this machine and this model, or as asked).
+    pub precision_reason: String,
     /// The file's length and modification time when read; a change means reload.
     stamp: Option<Stamp>,
 }
 
 impl Served {
-    fn new(name: String, sha256: String, model: Arc<Inference>, stamp: Option<Stamp>) -> Self {
+    fn new(
+        name: String,
+        sha256: String,
+        model: Arc<Inference>,
+        stamp: Option<Stamp>,
+        precision_reason: String,
+    ) -> Self {
         Self {
+            precision_reason,
             shape: ModelShape::of(&model.config),
             regulators: Arc::new(RegulatorCache::new(REGULATOR_CACHE)),
             loaded_unix: SystemTime::now()
@@ -145,7 +154,8 @@ impl Repository {
         let catalogue = models
             .into_iter()
             .map(|(name, model)| {
-                let served = Served::new(name.clone(), String::new(), model, None);
+                let reason = format!("{}, as handed to the daemon", model.net.precision());
+                let served = Served::new(name.clone(), String::new(), model, None, reason);
                 (name, Arc::new(served))
             })
             .collect();
@@ -156,7 +166,7 @@ impl Repository {
     pub fn open_file(path: &Path, precision: impl Into<Resolved>) -> Result<Self, Error> {
         let precision = precision.into();
         let name = name_of(path)?;
-        let served = load(&name, path, precision.precision)?;
+        let served = load(&name, path, &precision)?;
         Ok(Self {
             precision,
             ..Self::with(
@@ -179,10 +189,7 @@ impl Repository {
         let mut catalogue = Catalogue::new();
         for path in checkpoint_files(dir)? {
             let name = name_of(&path)?;
-            catalogue.insert(
-                name.clone(),
-                Arc::new(load(&name, &path, precision.precision)?),
-            );
+            catalogue.insert(name.clone(), Arc::new(load(&name, &path, &precision)?));
         }
         let first = catalogue
             .keys()
@@ -219,16 +226,6 @@ impl Repository {
     /// The precision models are loaded in, and why.
     pub fn precision(&self) -> &Resolved {
         &self.precision
-    }
-
-    /// Why `served` runs in its precision: the daemon's choice, or (for a model handed over in
-    /// memory) what it came with.
-    pub fn precision_reason(&self, served: &Served) -> String {
-        if served.precision == self.precision.precision {
-            self.precision.reason.clone()
-        } else {
-            format!("{}, as handed to the daemon", served.precision)
-        }
     }
 
     /// The name requests get when they name none.
@@ -300,7 +297,7 @@ impl Repository {
                     continue;
                 }
             }
-            match load(&name, &path, self.precision.precision) {
+            match load(&name, &path, &self.precision) {
                 // A rewrite with the same bytes (touch, copy) keeps the loaded model and its caches.
                 Ok(fresh) => match old.get(&name) {
                     Some(served) if served.sha256 == fresh.sha256 => {
@@ -312,6 +309,7 @@ impl Repository {
                             regulators: served.regulators.clone(),
                             loaded_unix: served.loaded_unix,
                             precision: served.precision,
+                            precision_reason: served.precision_reason.clone(),
                             stamp: fresh.stamp,
                         };
                         next.insert(name, Arc::new(same));
@@ -371,26 +369,31 @@ fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
 }
 
 /// Reads, hashes and loads one checkpoint (hash and weights from the same bytes), its convolutions
-/// in `precision`.
-fn load(name: &str, path: &Path, precision: Precision) -> Result<Served, Error> {
+/// in `precision` (where `auto` chose bf16, if this model passes its check: [`Resolved::apply`]).
+fn load(name: &str, path: &Path, precision: &Resolved) -> Result<Served, Error> {
     let stamp = Stamp::of(path).ok();
     let bytes = std::fs::read(path).map_err(crate::fsio::at::<Error>(path))?;
     let sha256 = hex(ring::digest::digest(&ring::digest::SHA256, &bytes).as_ref());
     let model = Checkpoint::from_bytes(path, &bytes, &candle_core::Device::Cpu)
         .and_then(Inference::from_checkpoint)
         .and_then(|mut model| {
-            model.net.set_precision(precision)?;
-            Ok(model)
+            let settled = precision.apply(&mut model.net)?;
+            Ok((model, settled))
         })
         .map_err(|reason| Error::Load {
             name: name.to_string(),
             reason: Box::new(reason),
         })?;
+    let (model, settled) = model;
+    if settled != *precision {
+        tracing::info!(model = name, precision = %settled.precision, "{}", settled.reason);
+    }
     Ok(Served::new(
         name.to_string(),
         sha256,
         Arc::new(model),
         stamp,
+        settled.reason,
     ))
 }
 

@@ -19,7 +19,7 @@ async fn model_info_health_and_reflection() {
     assert!(info.parameters > 0);
     // The in-process server was handed its model as it is: built-in f32.
     assert_eq!(info.precision, "f32");
-    assert_eq!(info.precision_reason, "f32, as asked");
+    assert_eq!(info.precision_reason, "f32, as handed to the daemon");
 
     let channel = Channel::from_shared(format!("http://{}", server.addr))
         .unwrap()

@@ -203,7 +203,8 @@ impl Unfold {
             let (c, n) = (cn / self.n, cn % self.n);
             for (ih, dst) in plane.chunks_exact_mut(self.w).enumerate() {
                 // Row ih = 2·oh + kh - 1: kh = (ih + 1) % 2 at oh = (ih + 1) / 2, and kh + 2 at oh - 1.
-                let (a, b) = ((ih + 1) / 2, (ih + 1) % 2);
+                let below = ih + 1;
+                let (a, b) = (below / 2, below % 2);
                 for (kh, oh) in [(b, Some(a)), (b + 2, a.checked_sub(1))] {
                     let Some(oh) = oh.filter(|&oh| oh < self.oh) else {
                         continue;

@@ -380,6 +380,19 @@ impl Compute {
     }
 }
 
+/// The CPU's bf16 dot-product instructions, by name, if it has any: what makes oneDNN's bf16
+/// convolutions faster than its f32 ones (without them bf16 is emulated on AVX-512 and slower).
+pub fn bf16_hardware() -> Option<&'static str> {
+    if cpu_has_amx_bf16() {
+        return Some("AMX-BF16");
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512bf16") {
+        return Some("AVX512-BF16");
+    }
+    None
+}
+
 /// AMX-BF16 (CPUID leaf 7, EDX bit 22), read once: CPUID exits to the hypervisor on a VM, and the
 /// weight-gradient pass asks on every call.
 fn cpu_has_amx_bf16() -> bool {

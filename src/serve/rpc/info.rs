@@ -73,7 +73,7 @@ impl CknetService {
             is_default: served.name == self.models.default_name(),
             loaded_unix: served.loaded_unix,
             precision: served.precision.to_string(),
-            precision_reason: self.models.precision_reason(served),
+            precision_reason: served.precision_reason.clone(),
             system: m.system.as_ref().map(|s| pb::SystemDescription {
                 name: s.name.clone(),
                 controls: s
