@@ -40,8 +40,8 @@ pub struct EvalOptions {
     pub pca_rank: usize,
     pub out: PathBuf,
     pub progress: bool,
-    /// The convolutions the model's encodes and decodes run on.
-    /// The convolutions' arithmetic (`auto`'s choice checked against this model: [`Resolved::apply`]).
+    /// The arithmetic of the model's encodes and decodes (`auto`'s choice is checked against this
+    /// model: [`Resolved::apply`]).
     ///
     /// [`Resolved::apply`]: crate::model::precision::Resolved::apply
     pub precision: crate::model::precision::Resolved,
