@@ -135,10 +135,7 @@ pub fn run(cli: Cli) -> Result<()> {
 fn resolve_inference_precision(
     requested: cknet::model::RequestedPrecision,
 ) -> anyhow::Result<cknet::model::precision::Resolved> {
-    use anyhow::Context;
-    let resolved = requested.resolve_for_inference().context("--precision")?;
-    tracing::info!(precision = %resolved.precision, "{}", resolved.reason);
-    Ok(resolved)
+    logged(requested.resolve_for_inference())
 }
 
 /// `--precision` resolved on this machine for training or timing, the choice and its reason in
@@ -146,8 +143,15 @@ fn resolve_inference_precision(
 fn resolve_precision(
     requested: cknet::model::RequestedPrecision,
 ) -> anyhow::Result<cknet::model::Precision> {
+    Ok(logged(requested.resolve())?.precision)
+}
+
+/// A resolved `--precision`, its choice and reason logged.
+fn logged(
+    resolved: candle_core::Result<cknet::model::precision::Resolved>,
+) -> anyhow::Result<cknet::model::precision::Resolved> {
     use anyhow::Context;
-    let resolved = requested.resolve().context("--precision")?;
+    let resolved = resolved.context("--precision")?;
     tracing::info!(precision = %resolved.precision, "{}", resolved.reason);
-    Ok(resolved.precision)
+    Ok(resolved)
 }

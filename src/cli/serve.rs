@@ -130,11 +130,7 @@ fn seconds(value: f64, flag: &str) -> Result<Duration> {
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
-    let precision = args
-        .precision
-        .resolve_for_inference()
-        .context("--precision")?;
-    tracing::info!(precision = %precision.precision, "{}", precision.reason);
+    let precision = super::resolve_inference_precision(args.precision)?;
     let models = Arc::new(match &args.model_dir {
         Some(dir) => Repository::open_dir(dir, args.default_model.as_deref(), precision)
             .with_context(|| format!("loading the models to serve ({})", dir.display()))?,

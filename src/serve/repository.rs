@@ -133,8 +133,8 @@ type Catalogue = BTreeMap<String, Arc<Served>>;
 pub struct Repository {
     source: Source,
     default: String,
-    /// The arithmetic of the convolutions of every model loaded from disk (at start and on reload),
-    /// and why it is that one.
+    /// The precision asked for the models loaded from disk (at start and on reload); each model
+    /// settles its own from it ([`Resolved::apply`], kept in [`Served::precision_reason`]).
     precision: Resolved,
     current: RwLock<Arc<Catalogue>>,
     /// One reload at a time.
@@ -221,11 +221,6 @@ impl Repository {
             current: RwLock::new(Arc::new(catalogue)),
             reloading: Mutex::new(()),
         }
-    }
-
-    /// The precision models are loaded in, and why.
-    pub fn precision(&self) -> &Resolved {
-        &self.precision
     }
 
     /// The name requests get when they name none.
