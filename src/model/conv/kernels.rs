@@ -24,14 +24,17 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
         act: Activation,
     ) -> Result<Vec<T>>;
     /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
-    /// the weight.
+    /// the weight; `kept` is the forward pass's reordered `x` ([`LayerKernel::take_kept_input`]).
     fn backward<T: Real>(
         &self,
-        x: &[T],
+        x: (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
         need_x: bool,
     ) -> Result<(Option<Vec<T>>, Vec<T>)>;
+    /// The input as the oneDNN forward pass reordered it, if it did: the weight gradient reads it
+    /// in the same layout. Taken, so that it is freed with the backward pass.
+    fn take_kept_input(&self) -> Option<onednn::Kept>;
     /// The layer's oneDNN convolution and the role its output gradient plays in it, where both
     /// backward passes run on oneDNN (and so can take the gradient staged, [`staged_backward`]).
     fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)>;
@@ -46,7 +49,7 @@ pub(super) type Gradients<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
 /// not channel-blocked ([`onednn::stage_gradient`]).
 pub(super) fn staged_backward<T: Real>(
     (shape, role): (onednn::ConvShape, onednn::Role),
-    (x, weight): (&[T], &[T]),
+    (x, kept, weight): (&[T], Option<&onednn::Kept>, &[T]),
     (grad, y, act): (&[T], &[T], Activation),
     need_x: bool,
 ) -> Result<Option<Gradients<T>>> {
@@ -55,7 +58,7 @@ pub(super) fn staged_backward<T: Real>(
     };
     let (gy, x, weight) = (
         onednn::Input::Staged(&staged),
-        onednn::Input::Plain(as_f32(x)?),
+        onednn_input(x, kept)?,
         onednn::Input::Plain(as_f32(weight)?),
     );
     // A convolution's output gradient is diff_dst to backward data and backward weights; a
@@ -74,28 +77,34 @@ pub(super) fn staged_backward<T: Real>(
     Ok(Some((gx, from_f32(gw), from_f32(staged.bias))))
 }
 
-/// A oneDNN pass that gives an image: [`onednn::conv_forward`] or [`onednn::conv_backward_data`].
-pub(super) type OnednnPass = fn(
-    onednn::ConvShape,
-    onednn::Input,
-    onednn::Input,
-    Option<onednn::Epilogue>,
-) -> Result<Vec<f32>>;
+/// A layer's input as a oneDNN operand: the forward pass's reordered copy where there is one.
+pub(super) fn onednn_input<'a, T: Real>(
+    x: &'a [T],
+    kept: Option<&'a onednn::Kept>,
+) -> Result<onednn::Input<'a>> {
+    let x = as_f32(x)?;
+    Ok(match kept {
+        Some(kept) => onednn::Input::Kept(x, kept),
+        None => onednn::Input::Plain(x),
+    })
+}
 
 /// A layer's output on oneDNN: `pass` (the convolution's forward pass, or for a transposed layer
-/// its backward-data pass) with the bias and activation as its epilogue.
+/// its backward-data pass) with the bias and activation as its epilogue; its reordered input is
+/// put in `keep` for the weight gradient.
 pub(super) fn onednn_layer_forward<T: Real>(
-    pass: OnednnPass,
-    shape: onednn::ConvShape,
+    (shape, pass): (onednn::ConvShape, onednn::LayerPass),
     (x, weight, bias): (&[T], onednn::Input, &[T]),
     act: Activation,
+    keep: &Mutex<Option<onednn::Kept>>,
 ) -> Result<Vec<T>> {
     let epilogue = onednn::Epilogue {
         bias: as_f32(bias)?,
         act,
     };
-    let x = onednn::Input::Plain(as_f32(x)?);
-    Ok(from_f32(pass(shape, x, weight, Some(epilogue))?))
+    let (y, kept) = onednn::layer_forward(shape, pass, as_f32(x)?, weight, epilogue)?;
+    *keep.lock().expect("not poisoned") = kept;
+    Ok(from_f32(y))
 }
 
 /// A layer's weight as a oneDNN operand: from its kept copies where the layer has them.
@@ -179,15 +188,17 @@ impl<K: LayerKernel> FusedLayer<K> {
         let (ws, wl) = w.storage_and_layout();
         let (xv, wv) = (tensor_slice::<T>(&xs, xl)?, tensor_slice(&ws, wl)?);
         let need_x = x.track_op();
+        let kept = self.kernel.take_kept_input();
+        let kept = kept.as_ref();
         let staged = match self.kernel.staged() {
-            Some(conv) => staged_backward(conv, (xv, wv), (grad, y, self.act), need_x)?,
+            Some(conv) => staged_backward(conv, (xv, kept, wv), (grad, y, self.act), need_x)?,
             None => None,
         };
         let (gx, gw, gb) = match staged {
             Some(gradients) => gradients,
             None => {
                 let (gy, gb) = act_backward(grad, y, self.out_channels, self.act);
-                let (gx, gw) = self.kernel.backward(xv, wv, &gy, need_x)?;
+                let (gx, gw) = self.kernel.backward((xv, kept), wv, &gy, need_x)?;
                 (gx, gw, gb)
             }
         };
@@ -274,6 +285,8 @@ pub(super) struct ConvKernel {
     pub(super) packed: Option<Arc<onednn::PackedWeight>>,
     /// The column matrix of the f32 forward pass, kept for the weight gradient.
     pub(super) cols: Mutex<Option<CpuStorage>>,
+    /// The input as oneDNN's forward pass reordered it, kept for the weight gradient.
+    pub(super) kept: Mutex<Option<onednn::Kept>>,
 }
 
 impl ConvKernel {
@@ -301,7 +314,8 @@ impl LayerKernel for ConvKernel {
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape() {
             let weight = onednn_weight(weight, &self.packed)?;
-            return onednn_layer_forward(onednn::conv_forward, shape, (x, weight, bias), act);
+            let pass = (shape, onednn::LayerPass::Forward);
+            return onednn_layer_forward(pass, (x, weight, bias), act, &self.kept);
         }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
@@ -320,9 +334,13 @@ impl LayerKernel for ConvKernel {
         Some((shape, onednn::Role::Output))
     }
 
+    fn take_kept_input(&self) -> Option<onednn::Kept> {
+        self.kept.lock().expect("not poisoned").take()
+    }
+
     fn backward<T: Real>(
         &self,
-        x: &[T],
+        (x, kept): (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
         need_x: bool,
@@ -332,7 +350,7 @@ impl LayerKernel for ConvKernel {
         let gw = match shape.filter(|s| !few_image_channels(s)) {
             Some(shape) => from_f32(onednn::conv_backward_weights(
                 shape,
-                onednn::Input::Plain(as_f32(x)?),
+                onednn_input(x, kept)?,
                 onednn::Input::Plain(as_f32(gy)?),
             )?),
             None => {
@@ -376,6 +394,8 @@ pub(super) struct ConvTransposeKernel {
     pub(super) in_channels: usize,
     pub(super) precision: Precision,
     pub(super) packed: Option<Arc<onednn::PackedWeight>>,
+    /// The input as oneDNN's backward-data pass reordered it, kept for the weight gradient.
+    pub(super) kept: Mutex<Option<onednn::Kept>>,
 }
 
 impl ConvTransposeKernel {
@@ -404,7 +424,8 @@ impl LayerKernel for ConvTransposeKernel {
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
             let weight = onednn_weight(weight, &self.packed)?;
-            return onednn_layer_forward(onednn::conv_backward_data, shape, (x, weight, bias), act);
+            let pass = (shape, onednn::LayerPass::BackwardData);
+            return onednn_layer_forward(pass, (x, weight, bias), act, &self.kept);
         }
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
@@ -422,9 +443,13 @@ impl LayerKernel for ConvTransposeKernel {
         Some((shape, onednn::Role::Image))
     }
 
+    fn take_kept_input(&self) -> Option<onednn::Kept> {
+        self.kept.lock().expect("not poisoned").take()
+    }
+
     fn backward<T: Real>(
         &self,
-        x: &[T],
+        (x, kept): (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
         need_x: bool,
@@ -439,7 +464,7 @@ impl LayerKernel for ConvTransposeKernel {
             Some(shape) => from_f32(onednn::conv_backward_weights(
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
-                onednn::Input::Plain(as_f32(x)?),
+                onednn_input(x, kept)?,
             )?),
             None => gemm(
                 Operand::row_major(x, pixels),

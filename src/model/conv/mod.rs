@@ -176,6 +176,7 @@ impl Conv2d {
                 precision: self.precision,
                 packed: self.packed.clone(),
                 cols: Mutex::new(None),
+                kept: Mutex::new(None),
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }
@@ -234,6 +235,7 @@ impl ConvTranspose2d {
                 in_channels: ic,
                 precision: self.precision,
                 packed: self.packed.clone(),
+                kept: Mutex::new(None),
             };
             return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
         }

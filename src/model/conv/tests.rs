@@ -231,6 +231,65 @@ fn onednn_gradients_are_staged_in_channel_blocked_layouts() {
     }
 }
 
+/// A layer's forward pass keeps its input as oneDNN reordered it (both passes that give a
+/// layer's output), and the weight gradient read from that copy is the one read from the plain
+/// input, bit for bit; where the weight gradient runs in another operand type there is no copy.
+#[test]
+fn onednn_keeps_the_reordered_input_for_the_weight_gradient() {
+    let here =
+        Precision::onednn_ones_here("onednn_keeps_the_reordered_input_for_the_weight_gradient");
+    let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for precision in here {
+        let compute = precision.onednn().expect("a oneDNN precision");
+        let shape = onednn::ConvShape {
+            n: 3,
+            ic: 32,
+            oc: 64,
+            h: 16,
+            w: 16,
+            oh: 8,
+            ow: 8,
+            kernel: 4,
+            stride: 2,
+            padding: 1,
+            compute,
+        };
+        let (image, output) = (rand(&[32, 3, 16, 16], 1), rand(&[64, 3, 8, 8], 2));
+        let weight = values(rand(&[64, 32, 4, 4], 3));
+        let (image, output) = (values(image), values(output));
+        for (pass, x, bias, other) in [
+            (onednn::LayerPass::Forward, &image, 64, &output),
+            (onednn::LayerPass::BackwardData, &output, 32, &image),
+        ] {
+            let bias = vec![0.25f32; bias];
+            let epilogue = onednn::Epilogue {
+                bias: &bias,
+                act: Activation::Relu,
+            };
+            let weight_in = onednn::Input::Plain(&weight);
+            let (_, kept) = onednn::layer_forward(shape, pass, x, weight_in, epilogue).unwrap();
+            let case = (precision, pass);
+            if compute.weight_gradient() != compute {
+                assert!(kept.is_none(), "{case:?}: a copy of no use");
+                continue;
+            }
+            let kept = kept.unwrap_or_else(|| panic!("{case:?}: the reordered input not kept"));
+            let plain = onednn::Input::Plain(x);
+            let from_kept = onednn::Input::Kept(x, &kept);
+            let other = onednn::Input::Plain(other);
+            let gradient = |x| match pass {
+                onednn::LayerPass::Forward => onednn::conv_backward_weights(shape, x, other),
+                onednn::LayerPass::BackwardData => onednn::conv_backward_weights(shape, other, x),
+            };
+            assert_eq!(
+                gradient(from_kept).unwrap(),
+                gradient(plain).unwrap(),
+                "{case:?}"
+            );
+        }
+    }
+}
+
 /// A layer told its weight no longer changes gives the same output from the copies it keeps
 /// (the same reorder made once), makes them once (one layout a layer for its forward pass),
 /// and a layer not told so keeps none.

@@ -17,7 +17,8 @@
 //! blocked layout with its bias and activation applied ([`Epilogue`]), and its output gradient
 //! enters both backward passes blocked, with the activation's gradient applied
 //! ([`stage_gradient`]), which halves the reorders of a bf16 training step at 32×32
-//! (docs/NOTES.md, "Kernel choices"). Primitives are built once per shape (and reorders
+//! (docs/NOTES.md, "Kernel choices"); and a layer's input, reordered for the pass that gives its
+//! output, is kept for its weight gradient, which reads it in the same layout ([`Kept`]). Primitives are built once per shape (and reorders
 //! once per pair of layouts) and kept: they may run on several threads at once; each thread keeps
 //! its own stream and scratch memory (user-managed scratchpads: the library's own is shared by all
 //! primitives).
@@ -905,8 +906,12 @@ impl OneDnn {
         let wanted = &pass.operands[i];
         let (desc, data) = match input {
             Input::Packed(x, packed) => return self.packed(packed, x, plain, wanted),
+            // The kept buffer lives as long as the caller's `kept`, which outlives the pass.
+            Input::Kept(_, kept) if kept.desc.0 == wanted.0 => (&kept.desc, kept.buffer.as_ptr()),
             // The library only reads an input memory; the pointer is mutable in its API alone.
-            Input::Plain(x) => (plain, x.as_ptr() as *mut c_void),
+            Input::Plain(x) | Input::Keep(x) | Input::Kept(x, _) => {
+                (plain, x.as_ptr() as *mut c_void)
+            }
             Input::Staged(g) => {
                 let (desc, buffer) = g
                     .copies
@@ -918,6 +923,37 @@ impl OneDnn {
         };
         let m = self.memory(desc, Some(data))?;
         self.reorder(m, desc, wanted)
+    }
+
+    /// Input `i` of `pass`, the plain `x`, in the layout the pass wants, and the reordered copy as a
+    /// [`Kept`] for a later pass (`None` where the pass reads `x` as it is).
+    fn input_keeping(
+        &'static self,
+        pass: &Pass,
+        i: usize,
+        x: &[f32],
+        plain: &MemoryDesc,
+        compute: Compute,
+    ) -> Result<(Memory, Option<Kept>)> {
+        let wanted = &pass.operands[i];
+        // The library only reads an input memory; the pointer is mutable in its API alone.
+        let from = self.memory(plain, Some(x.as_ptr() as *mut c_void))?;
+        if plain.0 == wanted.0 {
+            return Ok((from, None));
+        }
+        // SAFETY: a valid descriptor.
+        let bytes = unsafe { self.api.dnnl_memory_desc_get_size(wanted.ptr()) };
+        let buffer = match compute {
+            Compute::F32 => Buffer::F32(Aligned::uninit(bytes.div_ceil(4))),
+            Compute::Bf16 => Buffer::Bf16(Aligned::uninit(bytes.div_ceil(2))),
+        };
+        let to = self.memory(wanted, Some(buffer.as_ptr()))?;
+        self.reorder_into(&from, plain, &to, wanted)?;
+        let kept = Kept {
+            desc: wanted.duplicate(),
+            buffer,
+        };
+        Ok((to, Some(kept)))
     }
 
     /// The copy of the weight `x` (in the plain layout `plain`) in `wanted`'s layout kept in
@@ -959,11 +995,12 @@ impl OneDnn {
         plain: [&MemoryDesc; 3],
         (out_dims, compute): ([usize; 4], Compute),
         epilogue: Option<Epilogue>,
-    ) -> Result<Vec<f32>> {
-        let ins = [
-            self.input(pass, 0, inputs[0], plain[0])?,
-            self.input(pass, 1, inputs[1], plain[1])?,
-        ];
+    ) -> Result<(Vec<f32>, Option<Kept>)> {
+        let (first, kept) = match inputs[0] {
+            Input::Keep(x) => self.input_keeping(pass, 0, x, plain[0], compute)?,
+            other => (self.input(pass, 0, other, plain[0])?, None),
+        };
+        let ins = [first, self.input(pass, 1, inputs[1], plain[1])?];
         let out_len = out_dims.iter().product();
         let run = |result: &Memory| {
             self.run(
@@ -988,10 +1025,11 @@ impl OneDnn {
                 block,
             };
             let out = &pass.operands[2];
-            return match compute {
-                Compute::F32 => self.run_unblocked::<f32>(out, g, e, run),
-                Compute::Bf16 => self.run_unblocked::<bf16>(out, g, e, run),
+            let y = match compute {
+                Compute::F32 => self.run_unblocked::<f32>(out, g, e, run)?,
+                Compute::Bf16 => self.run_unblocked::<bf16>(out, g, e, run)?,
             };
+            return Ok((y, kept));
         }
         let mut out = Vec::<f32>::with_capacity(out_len);
         let target = self.memory(plain[2], Some(out.as_mut_ptr().cast()))?;
@@ -1008,7 +1046,7 @@ impl OneDnn {
         if let Some(e) = epilogue {
             fused::bias_act_in_place(&mut out, e.bias, e.act);
         }
-        Ok(out)
+        Ok((out, kept))
     }
 
     /// `run` (a primitive whose result is `desc`, `g`'s map blocked in `L`s) into a new aligned
@@ -1043,6 +1081,28 @@ pub enum Input<'a> {
     Staged(&'a StagedGradient),
     /// A weight `[oc, ic, k, k]` that does not change, with the copies of it made so far.
     Packed(&'a [f32], &'a PackedWeight),
+    /// A plain operand whose reordered copy the pass returns ([`layer_forward`]), for a later
+    /// pass that reads it again.
+    Keep(&'a [f32]),
+    /// A plain operand and the copy an earlier pass kept of it: the copy where this pass wants its
+    /// layout (and type), the plain slice reordered otherwise.
+    Kept(&'a [f32], &'a Kept),
+}
+
+/// A layer's input in the layout (and operand type) of the pass that reordered it, kept for the
+/// weight gradient, which reads the same input in the same layout: the forward pass and backward
+/// weights of a convolution, the backward-data pass and backward weights of a transposed one.
+/// Reordered once instead of twice, a reference 32×32 training step runs 35 reorders, not 41
+/// (`ONEDNN_VERBOSE=1`).
+pub struct Kept {
+    desc: MemoryDesc,
+    buffer: Buffer,
+}
+
+impl std::fmt::Debug for Kept {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Kept")
+    }
 }
 
 /// Copies of a weight that no longer changes (a model that serves or is evaluated, not one that
@@ -1266,13 +1326,13 @@ enum Which {
 }
 
 /// Runs pass `which` of `shape`'s convolution on its two inputs, with `epilogue` applied to its
-/// output.
+/// output; and the first input's reordered copy where it is [`Input::Keep`].
 fn convolve(
     shape: ConvShape,
     which: Which,
     inputs: [Input; 2],
     epilogue: Option<Epilogue>,
-) -> Result<Vec<f32>> {
+) -> Result<(Vec<f32>, Option<Kept>)> {
     let ConvShape { n, ic, oc, .. } = shape;
     let image = [n, ic, shape.h, shape.w];
     let output = [n, oc, shape.oh, shape.ow];
@@ -1301,7 +1361,7 @@ fn convolve(
         ),
     };
     for (input, dims) in inputs.iter().zip(dims) {
-        if let Input::Plain(x) | Input::Packed(x, _) = input {
+        if let Input::Plain(x) | Input::Packed(x, _) | Input::Keep(x) | Input::Kept(x, _) = input {
             assert!(
                 x.len() == dims.iter().product::<usize>(),
                 "operands of other sizes than {shape:?}"
@@ -1326,7 +1386,7 @@ pub fn conv_forward(
     weight: Input,
     epilogue: Option<Epilogue>,
 ) -> Result<Vec<f32>> {
-    convolve(shape, Which::Forward, [x, weight], epilogue)
+    Ok(convolve(shape, Which::Forward, [x, weight], epilogue)?.0)
 }
 
 /// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
@@ -1337,17 +1397,43 @@ pub fn conv_backward_data(
     weight: Input,
     epilogue: Option<Epilogue>,
 ) -> Result<Vec<f32>> {
-    convolve(shape, Which::BackwardData, [gy, weight], epilogue)
+    Ok(convolve(shape, Which::BackwardData, [gy, weight], epilogue)?.0)
+}
+
+/// Which pass gives a layer its output: a convolution's forward pass, or the backward-data pass of
+/// the convolution a transposed layer is the adjoint of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LayerPass {
+    Forward,
+    BackwardData,
+}
+
+/// A layer's output, `epilogue(pass(x, weight))`, and its input `x` as the pass reordered it, kept
+/// for the layer's weight gradient ([`Input::Kept`]); `None` where the pass read `x` as it was.
+pub fn layer_forward(
+    shape: ConvShape,
+    pass: LayerPass,
+    x: &[f32],
+    weight: Input,
+    epilogue: Epilogue,
+) -> Result<(Vec<f32>, Option<Kept>)> {
+    let which = match pass {
+        LayerPass::Forward => Which::Forward,
+        LayerPass::BackwardData => Which::BackwardData,
+    };
+    // The weight gradient reads x in its own operand type; a copy in another is of no use to it.
+    let x = if shape.compute.weight_gradient() == shape.compute {
+        Input::Keep(x)
+    } else {
+        Input::Plain(x)
+    };
+    convolve(shape, which, [x, weight], Some(epilogue))
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
 /// [`Compute::weight_gradient`] of `shape.compute`.
 pub fn conv_backward_weights(shape: ConvShape, x: Input, gy: Input) -> Result<Vec<f32>> {
     let compute = shape.compute.weight_gradient();
-    convolve(
-        ConvShape { compute, ..shape },
-        Which::BackwardWeights,
-        [x, gy],
-        None,
-    )
+    let shape = ConvShape { compute, ..shape };
+    Ok(convolve(shape, Which::BackwardWeights, [x, gy], None)?.0)
 }
