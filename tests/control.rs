@@ -596,6 +596,23 @@ fn control_starts_where_start_says_and_the_true_state_reference_balances_them() 
         out.contains("true-state LQR, q [1.0, 0.1, 10.0, 0.1], r 0.1"),
         "{out}"
     );
+    // The same gains fed the shipped model's read-out of the frames balance these easy starts too.
+    let estimate = [
+        "--env",
+        "cartpole",
+        "--true-state",
+        "--estimate",
+        "--start",
+        start,
+    ];
+    let (ok, out, err) = control(&estimate);
+    assert!(ok, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["successes"], 3, "{out}");
+    assert!(
+        out.contains("true-state LQR on the model's read-out"),
+        "{out}"
+    );
     // A start past CartPole's 12° ends the episode at its first step: the start is the one asked.
     let (ok, out, err) = control(&["--env", "cartpole", "--true-state", "--start", "theta=0.3"]);
     assert!(ok, "{err}");

@@ -386,6 +386,11 @@ pub struct ControlArgs {
     /// controller is measured against on the same starts (CartPole only).
     #[arg(long, conflicts_with = "server")]
     pub true_state: bool,
+    /// With --true-state: feed the reference the model's read-out of the frames instead of the
+    /// true state (the same gains): separates what the state estimate loses from what the model's
+    /// (A, B) does.
+    #[arg(long, requires = "true_state")]
+    pub estimate: bool,
     /// Planning horizon in steps [default: 30 for cem, 10 for lqr].
     #[arg(long)]
     pub horizon: Option<usize>,
@@ -455,13 +460,26 @@ fn control_true_state(args: &ControlArgs) -> Result<()> {
     let reference = StateLqr::new(args.env, &q, r)?;
     let max_steps = args.max_steps.unwrap_or(episode::step_limit(args.env));
     let mut episodes = Vec::with_capacity(args.episodes);
+    let model = Arc::new(model);
+    let mut estimated = match args.estimate {
+        true => Some(EstimatedState::new(model.clone(), &reference)?),
+        false => None,
+    };
     for i in 0..args.episodes {
         let mut sim = start_episode(args, i)?;
-        let ep = episode::run_on_state(sim.as_mut(), &mut |s| reference.control(s), max_steps)?;
+        let ep = match &mut estimated {
+            Some(c) => episode::run(sim.as_mut(), c, max_steps, None)?,
+            None => episode::run_on_state(sim.as_mut(), &mut |s| reference.control(s), max_steps)?,
+        };
         println!(
-            "episode {i}: {} after {} steps (true-state LQR, q {q:?}, r {r})",
+            "episode {i}: {} after {} steps (true-state LQR{}, q {q:?}, r {r})",
             if ep.success { "success" } else { "failure" },
-            ep.steps
+            ep.steps,
+            if args.estimate {
+                " on the model's read-out"
+            } else {
+                ""
+            }
         );
         episodes.push(ep);
     }
@@ -574,6 +592,50 @@ pub fn control(args: ControlArgs) -> Result<()> {
     }
     println!("{}", summary(args.env, kind, &episodes));
     Ok(())
+}
+
+/// The true-state reference fed the model's read-out of the frames.
+struct EstimatedState<'a> {
+    model: Arc<Inference>,
+    stack: episode::FrameStack,
+    reference: &'a StateLqr,
+}
+
+impl<'a> EstimatedState<'a> {
+    fn new(model: Arc<Inference>, reference: &'a StateLqr) -> Result<Self> {
+        let m = &model.config.model;
+        let preprocess = m
+            .preprocess
+            .context("the model records no image preprocessing")?;
+        if model.readout.is_none() {
+            bail!("--estimate needs a model with a read-out of the state");
+        }
+        let stack = episode::FrameStack::new(preprocess, m.stack);
+        Ok(Self {
+            model,
+            stack,
+            reference,
+        })
+    }
+}
+
+impl Controller for EstimatedState<'_> {
+    fn reset(&mut self) -> cknet::control::Result<()> {
+        self.stack.clear();
+        Ok(())
+    }
+
+    fn act(&mut self, frame: &image::RgbImage) -> cknet::control::Result<episode::Action> {
+        let state = self.stack.push(frame);
+        let z = self.model.encode(&state)?.mean;
+        let readout = self.model.readout.as_ref().expect("checked in new");
+        let y = readout.apply_rows(&z);
+        Ok(episode::Action {
+            u: vec![self.reference.control(&y)],
+            readout: y,
+            timing: Default::default(),
+        })
+    }
 }
 
 /// One episode's line: outcome, steps and where the step time went.
