@@ -85,6 +85,13 @@ pub struct TrainConfig {
     /// was better than either on θ (docs/NOTES.md).
     #[serde(default)]
     pub ema_decay: f64,
+    /// Weight of the read-out term (0 = off, the paper's loss): the encoder asked for the recorded
+    /// state through the `--init-from` checkpoint's fixed read-out `y = C z + d`, each output's
+    /// error in units of its spread over the train split (`crate::train::readout_term`). Why: the
+    /// encoders trained on frames alone hold a swinging pole's angle and rate too loosely for LQR
+    /// from hard starts (docs/NOTES.md, "Hard starts").
+    #[serde(default)]
+    pub readout_weight: f64,
 }
 
 /// Keeps the dynamics of the system's modes with |λ| ≥ `min_modulus` as the run started (from
@@ -371,6 +378,7 @@ fn base_train() -> TrainConfig {
         system_only: false,
         anchor: ModeAnchor::default(),
         ema_decay: 0.0,
+        readout_weight: 0.0,
     }
 }
 
@@ -553,6 +561,12 @@ impl Config {
                  fixed whole: set one of them"
                     .into(),
             );
+        }
+        if !(t.readout_weight.is_finite() && t.readout_weight >= 0.0) {
+            return Err(format!(
+                "train.readout_weight must be 0 (off) or more, got {}",
+                t.readout_weight
+            ));
         }
         if !(0.0..1.0).contains(&t.ema_decay) {
             return Err(format!(

@@ -1057,3 +1057,69 @@ fn a_curriculum_trains_its_stages_in_order_and_resumes_where_it_stopped() {
     let again = train_curriculum(o, &windows).unwrap();
     assert!(again.stages.iter().all(|s| s.run.last.is_none()));
 }
+
+/// The read-out term asks the encoder for the recorded state through the `--init-from`
+/// checkpoint's read-out: it is logged every step, training lowers it, the run's checkpoints carry
+/// that read-out unchanged and a resumed run asks for the same one; a checkpoint without a
+/// read-out is refused with what to do.
+#[test]
+fn the_readout_term_asks_for_the_init_checkpoints_readout_and_keeps_it() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let first = common::tiny_run(data.path(), 4);
+    let first_ckpt = first.path().join(CHECKPOINT_FILE);
+    let run = |init: &Path, out: &Path, steps: usize| {
+        let mut opts = options(data.path(), out, steps);
+        opts.config.train.readout_weight = 10.0;
+        opts.init_from = Some(init.to_path_buf());
+        train(opts)
+    };
+
+    let refused = tempfile::tempdir().unwrap();
+    let err = run(&first_ckpt, refused.path(), 2).unwrap_err().to_string();
+    assert!(
+        err.contains("no read-out") && err.contains("cknet readout"),
+        "{err}"
+    );
+
+    let mut ckpt = Checkpoint::load(&first_ckpt, &Device::Cpu).unwrap();
+    let train_split =
+        cknet::data::Dataset::open_split(data.path(), cknet::data::Split::Train).unwrap();
+    let outputs = cknet::analysis::readout::Output::columns(&train_split.meta.system.states);
+    let model = cknet::infer::Inference::from_checkpoint(ckpt.clone()).unwrap();
+    let fitted =
+        cknet::eval::fit_readout(&model, &train_split, &outputs, Default::default()).unwrap();
+    ckpt.readout = Some(fitted.clone());
+    let with_readout = first.path().join("with-readout.safetensors");
+    ckpt.save(&with_readout).unwrap();
+
+    let out = tempfile::tempdir().unwrap();
+    run(&with_readout, out.path(), 12).unwrap();
+    let terms: Vec<f64> = metrics(out.path())
+        .iter()
+        .map(|m| {
+            m["readout"]
+                .as_f64()
+                .expect("the term is logged every step")
+        })
+        .collect();
+    assert!(terms.iter().all(|t| t.is_finite() && *t > 0.0), "{terms:?}");
+    let (head, tail) = (
+        terms[..3].iter().sum::<f64>(),
+        terms[9..].iter().sum::<f64>(),
+    );
+    assert!(tail < head, "training did not lower the term: {terms:?}");
+    let saved = |dir: &Path| {
+        Checkpoint::load(&dir.join(CHECKPOINT_FILE), &Device::Cpu)
+            .unwrap()
+            .readout
+    };
+    assert_eq!(saved(out.path()).as_ref(), Some(&fitted));
+
+    let mut resume = options(data.path(), out.path(), 14);
+    resume.resume = true;
+    train(resume).unwrap();
+    assert_eq!(saved(out.path()).as_ref(), Some(&fitted));
+    assert_eq!(metrics(out.path()).len(), 14);
+    assert!(metrics(out.path())[13]["readout"].as_f64().is_some());
+}

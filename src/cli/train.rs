@@ -181,6 +181,13 @@ pub struct TrainArgs {
     /// [default: 0].
     #[arg(long, conflicts_with = "resume")]
     pub long_pred_reencode: Option<f64>,
+    /// Weight of the read-out term: the encoder asked for the recorded state through the
+    /// --init-from checkpoint's read-out (`cknet readout`), which stays fixed and is written into
+    /// this run's checkpoints; each output's error in units of its spread over the train split.
+    /// Needs a dataset that records the state (0 = off; not in the paper; try 1e-3 against window
+    /// losses of about 1e-3) [default: 0].
+    #[arg(long, conflicts_with = "resume")]
+    pub readout_weight: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
@@ -287,6 +294,7 @@ impl TrainArgs {
         set!(t.long_prediction.image, self.long_pred_image);
         set!(t.long_prediction.object, self.long_pred_object);
         set!(t.long_prediction.reencode, self.long_pred_reencode);
+        set!(t.readout_weight, self.readout_weight);
         if self.anchor_modes {
             t.anchor.enabled = true;
         }

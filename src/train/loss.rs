@@ -30,6 +30,9 @@ pub struct Losses {
     pub total: Tensor,
     /// MSE of predicting the batch's mean frame everywhere: the plateau a stuck run sits on.
     pub mean_frame_mse: f32,
+    /// The encodings `[B, max(p, p_l) + 1, L]` of each window's stacked states (sampled, for a
+    /// variational encoder in training), for terms the trainer adds.
+    pub phi: Tensor,
 }
 
 /// Per-step mean squared error: `a`, `b` `[c', B, steps, H, W]` → `[steps]`.
@@ -168,6 +171,7 @@ pub fn losses(
         kl,
         total,
         mean_frame_mse,
+        phi,
     })
 }
 

@@ -8,6 +8,7 @@ mod ema;
 pub mod long_val;
 pub mod loss;
 pub mod optim;
+pub mod readout_term;
 mod run;
 pub mod schedule;
 
@@ -108,6 +109,9 @@ pub struct StepMetrics {
     /// `train.long_prediction` is on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub long_prediction: Option<f32>,
+    /// The read-out term (unweighted), when `train.readout_weight` is on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub readout: Option<f32>,
     pub total: f32,
     pub mean_frame_mse: f32,
     pub lr: f64,

@@ -8,6 +8,7 @@ use super::loss::{
     growth_penalty, long_prediction, losses, pair_difference, stratified_steps, Batch,
 };
 use super::optim::Adam;
+use super::readout_term::ReadoutTerm;
 use super::schedule::{learning_rate, PlateauState, Verdict};
 use super::{
     curves, io_err, optimizer_file, Error, PairSampler, Result, Sampler, StepMetrics, TrainOptions,
@@ -43,6 +44,8 @@ pub(super) struct Run {
     long_windows: Option<Sampler>,
     val_batches: Vec<Batch>,
     long_validator: Option<LongValidator>,
+    /// The read-out term, when `train.readout_weight` is on.
+    readout_term: Option<ReadoutTerm>,
     /// The anchored modes of the starting system, when `train.anchor` is on.
     anchor: Option<ModeAnchor>,
     /// The moving average of the weights, when `train.ema_decay` is on: what validation and the
@@ -145,6 +148,15 @@ impl Run {
                 LongValidator::new(data, &t.long_validation, config.model.stack, t.seed)
             })
             .transpose()?;
+        let readout_term = (t.readout_weight > 0.0)
+            .then(|| {
+                let readout = readout_to_ask_for(resumed.as_ref(), opts.init_from.as_deref())?;
+                readout
+                    .validate(config.model.latent)
+                    .map_err(|e| Error::Config(format!("train.readout_weight: {e}")))?;
+                ReadoutTerm::new(readout, &train.data, &device)
+            })
+            .transpose()?;
         std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
 
         let trainee = Trainee::new(&config, &device)?;
@@ -163,6 +175,7 @@ impl Run {
             long_windows,
             val_batches,
             long_validator,
+            readout_term,
             anchor: None,
             average: None,
             history: Vec::new(),
@@ -324,9 +337,8 @@ impl Run {
         let (t, m) = (&self.config.train, &self.config.model);
         let step_started = Instant::now();
         let mut rng = step_rng(t.seed, step);
-        let batch = self
-            .train
-            .batch(&self.train.random_windows(&mut rng, t.batch_size))?;
+        let windows = self.train.random_windows(&mut rng, t.batch_size);
+        let batch = self.train.batch(&windows)?;
         let noise = match m.encoder {
             crate::model::EncoderKind::Variational => {
                 let rows = t.batch_size * (t.recon_steps.max(t.linear_steps) + 1);
@@ -344,6 +356,17 @@ impl Run {
             t,
             &self.trainee.l2_params,
         )?;
+        // Of the window batch's own encodings; it draws nothing.
+        let readout = self
+            .readout_term
+            .as_ref()
+            .map(|term| {
+                let count = l.phi.dim(1)?;
+                let shape = (count, m.stack);
+                let targets = term.targets(&self.train.data, &windows, shape, &self.device)?;
+                term.loss(&l.phi, &targets)
+            })
+            .transpose()?;
         // Drawn after the window batch and its noise, so that runs without pairs keep their batches.
         let pair = self
             .pairs
@@ -399,6 +422,9 @@ impl Run {
         if let Some(g) = &long {
             objective = (&objective + g.affine(t.long_prediction.weight, 0.0)?)?;
         }
+        if let Some(r) = &readout {
+            objective = (&objective + r.affine(t.readout_weight, 0.0)?)?;
+        }
         let scalar = |x: &Tensor| x.to_scalar::<f32>();
         let (linear, recon, pred, l2, total) = (
             scalar(&l.linear)?,
@@ -409,12 +435,14 @@ impl Run {
         );
         let pair = pair.as_ref().map(scalar).transpose()?;
         let long_prediction = long.as_ref().map(scalar).transpose()?;
+        let readout = readout.as_ref().map(scalar).transpose()?;
         for (term, value) in [
             ("linearity", linear),
             ("reconstruction", recon),
             ("prediction", pred),
             ("pair difference", pair.unwrap_or(0.0)),
             ("long prediction", long_prediction.unwrap_or(0.0)),
+            ("read-out", readout.unwrap_or(0.0)),
             ("total", total),
         ] {
             if !value.is_finite() {
@@ -450,6 +478,7 @@ impl Run {
             growth: growth.as_ref().map(scalar).transpose()?,
             pair,
             long_prediction,
+            readout,
             total,
             mean_frame_mse: l.mean_frame_mse,
             lr,
@@ -593,7 +622,8 @@ impl Run {
             config: self.config.clone(),
             provenance: self.provenance.clone(),
             tensors,
-            readout: None,
+            // The read-out the run asks for: a resumed run asks for the same one.
+            readout: self.readout_term.as_ref().map(|t| t.readout().clone()),
             task: None,
         }
         .save(&self.checkpoint_path())?;
@@ -645,6 +675,32 @@ fn effective_config(
     opts.schedule.apply(&mut config);
     config.validate().map_err(Error::Config)?;
     Ok(config)
+}
+
+/// The read-out a run with `train.readout_weight` asks for: the resumed run's own, or the
+/// `--init-from` checkpoint's.
+fn readout_to_ask_for(
+    resumed: Option<&Checkpoint>,
+    init_from: Option<&Path>,
+) -> Result<crate::analysis::Readout> {
+    let (readout, from) = match (resumed, init_from) {
+        (Some(ckpt), _) => (ckpt.readout.clone(), "the resumed checkpoint".to_string()),
+        (None, Some(init)) => {
+            let ckpt = Checkpoint::load(init, &Device::Cpu)?;
+            (ckpt.readout, init.display().to_string())
+        }
+        (None, None) => {
+            return Err(Error::Config(
+                "train.readout_weight asks for the read-out of the --init-from checkpoint; give                  --init-from"
+                    .into(),
+            ))
+        }
+    };
+    readout.ok_or_else(|| {
+        Error::Config(format!(
+            "train.readout_weight: {from} has no read-out to ask for; fit one with `cknet readout              --model CKPT --data DIR`"
+        ))
+    })
 }
 
 fn open_append(path: &Path) -> Result<std::fs::File> {
