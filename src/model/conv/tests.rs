@@ -188,6 +188,23 @@ fn onednn_layers_agree_with_f32_within_their_rounding() {
     }
 }
 
+/// A layer whose passes oneDNN runs in its channel-blocked layouts: 32 → 64 channels, 16×16 → 8×8.
+fn blocked_layer(compute: onednn::Compute) -> onednn::ConvShape {
+    onednn::ConvShape {
+        n: 3,
+        ic: 32,
+        oc: 64,
+        h: 16,
+        w: 16,
+        oh: 8,
+        ow: 8,
+        kernel: 4,
+        stride: 2,
+        padding: 1,
+        compute,
+    }
+}
+
 /// The layers' blocked paths ([`onednn::stage_gradient`], and the forward epilogue, which makes
 /// the same layout check) only run where oneDNN picks its channel-blocked layouts; a change that
 /// made it pick another (or compare descriptors wrongly) would fall back silently and only be
@@ -198,19 +215,7 @@ fn onednn_gradients_are_staged_in_channel_blocked_layouts() {
         Precision::onednn_ones_here("onednn_gradients_are_staged_in_channel_blocked_layouts");
     for precision in here {
         let compute = precision.onednn().expect("a oneDNN precision");
-        let shape = onednn::ConvShape {
-            n: 3,
-            ic: 32,
-            oc: 64,
-            h: 16,
-            w: 16,
-            oh: 8,
-            ow: 8,
-            kernel: 4,
-            stride: 2,
-            padding: 1,
-            compute,
-        };
+        let shape = blocked_layer(compute);
         let len = |c: usize, plane: usize| c * shape.n * plane;
         for (role, channels, plane) in [
             (onednn::Role::Output, shape.oc, 64),
@@ -241,19 +246,7 @@ fn onednn_keeps_the_reordered_input_for_the_weight_gradient() {
     let values = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     for precision in here {
         let compute = precision.onednn().expect("a oneDNN precision");
-        let shape = onednn::ConvShape {
-            n: 3,
-            ic: 32,
-            oc: 64,
-            h: 16,
-            w: 16,
-            oh: 8,
-            ow: 8,
-            kernel: 4,
-            stride: 2,
-            padding: 1,
-            compute,
-        };
+        let shape = blocked_layer(compute);
         let (image, output) = (rand(&[32, 3, 16, 16], 1), rand(&[64, 3, 8, 8], 2));
         let weight = values(rand(&[64, 32, 4, 4], 3));
         let (image, output) = (values(image), values(output));
