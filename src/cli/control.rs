@@ -6,7 +6,7 @@ use cknet::analysis::readout::Output;
 use cknet::checkpoint::Checkpoint;
 use cknet::client::{RemoteController, SessionController, TaskRequest};
 use cknet::control::episode::{self, Controller, Episode, LocalController};
-use cknet::control::reference::StateLqr;
+use cknet::control::reference::{OnReadout, StateLqr};
 use cknet::control::{CemSettings, Method, Planner, PlannerKind, Task};
 use cknet::data::{Dataset, Split};
 use cknet::env::{EnvKind, StartSpec};
@@ -462,7 +462,7 @@ fn control_true_state(args: &ControlArgs) -> Result<()> {
     let mut episodes = Vec::with_capacity(args.episodes);
     let model = Arc::new(model);
     let mut estimated = match args.estimate {
-        true => Some(EstimatedState::new(model.clone(), &reference)?),
+        true => Some(OnReadout::new(model.clone(), &reference)?),
         false => None,
     };
     for i in 0..args.episodes {
@@ -592,50 +592,6 @@ pub fn control(args: ControlArgs) -> Result<()> {
     }
     println!("{}", summary(args.env, kind, &episodes));
     Ok(())
-}
-
-/// The true-state reference fed the model's read-out of the frames.
-struct EstimatedState<'a> {
-    model: Arc<Inference>,
-    stack: episode::FrameStack,
-    reference: &'a StateLqr,
-}
-
-impl<'a> EstimatedState<'a> {
-    fn new(model: Arc<Inference>, reference: &'a StateLqr) -> Result<Self> {
-        let m = &model.config.model;
-        let preprocess = m
-            .preprocess
-            .context("the model records no image preprocessing")?;
-        if model.readout.is_none() {
-            bail!("--estimate needs a model with a read-out of the state");
-        }
-        let stack = episode::FrameStack::new(preprocess, m.stack);
-        Ok(Self {
-            model,
-            stack,
-            reference,
-        })
-    }
-}
-
-impl Controller for EstimatedState<'_> {
-    fn reset(&mut self) -> cknet::control::Result<()> {
-        self.stack.clear();
-        Ok(())
-    }
-
-    fn act(&mut self, frame: &image::RgbImage) -> cknet::control::Result<episode::Action> {
-        let state = self.stack.push(frame);
-        let z = self.model.encode(&state)?.mean;
-        let readout = self.model.readout.as_ref().expect("checked in new");
-        let y = readout.apply_rows(&z);
-        Ok(episode::Action {
-            u: vec![self.reference.control(&y)],
-            readout: y,
-            timing: Default::default(),
-        })
-    }
 }
 
 /// One episode's line: outcome, steps and where the step time went.

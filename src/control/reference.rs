@@ -4,9 +4,12 @@
 //! these starts, the true-state LQR M" separates what the learned model loses from what the plant
 //! and the control bound make impossible.
 
+use super::episode::{Action, Controller, FrameStack};
 use super::{lqr, Error};
 use crate::env::EnvKind;
+use crate::infer::Inference;
 use nalgebra::DMatrix;
+use std::sync::Arc;
 
 /// Step of the central differences: small beside the hard starts' 0.15 rad, large beside f64's
 /// rounding of a step.
@@ -65,6 +68,56 @@ impl StateLqr {
         -(0..state.len())
             .map(|j| self.k[(0, j)] * state[j])
             .sum::<f64>()
+    }
+}
+
+/// The reference's gains on a model's read-out of the frames instead of the true state
+/// (`cknet control --true-state --estimate`): with the exact plant's gains, what it loses against
+/// [`StateLqr`] on the true state is what the state estimate loses, whatever the model's (A, B).
+pub struct OnReadout<'a> {
+    model: Arc<Inference>,
+    stack: FrameStack,
+    reference: &'a StateLqr,
+}
+
+impl<'a> OnReadout<'a> {
+    /// `model` must see camera frames and have a read-out of the state, in the reference's order.
+    pub fn new(model: Arc<Inference>, reference: &'a StateLqr) -> Result<Self, Error> {
+        let m = &model.config.model;
+        let preprocess = m.preprocess.ok_or_else(|| {
+            Error::invalid(
+                "model",
+                "it records no image preprocessing; it cannot see camera frames",
+            )
+        })?;
+        if model.readout.is_none() {
+            return Err(Error::NoReadout);
+        }
+        let stack = FrameStack::new(preprocess, m.stack);
+        Ok(Self {
+            model,
+            stack,
+            reference,
+        })
+    }
+}
+
+impl Controller for OnReadout<'_> {
+    fn reset(&mut self) -> Result<(), Error> {
+        self.stack.clear();
+        Ok(())
+    }
+
+    fn act(&mut self, frame: &image::RgbImage) -> Result<Action, Error> {
+        let state = self.stack.push(frame);
+        let z = self.model.encode(&state)?.mean;
+        let readout = self.model.readout.as_ref().ok_or(Error::NoReadout)?;
+        let y = readout.apply_rows(&z);
+        Ok(Action {
+            u: vec![self.reference.control(&y)],
+            readout: y,
+            timing: Default::default(),
+        })
     }
 }
 

@@ -18,10 +18,10 @@
 //! enters both backward passes blocked, with the activation's gradient applied
 //! ([`stage_gradient`]), which halves the reorders of a bf16 training step at 32×32
 //! (docs/NOTES.md, "Kernel choices"); and a layer's input, reordered for the pass that gives its
-//! output, is kept for its weight gradient, which reads it in the same layout ([`Kept`]). Primitives are built once per shape (and reorders
-//! once per pair of layouts) and kept: they may run on several threads at once; each thread keeps
-//! its own stream and scratch memory (user-managed scratchpads: the library's own is shared by all
-//! primitives).
+//! output, is kept for its weight gradient, which reads it in the same layout ([`Kept`]).
+//! Primitives are built once per shape (and reorders once per pair of layouts) and kept: they may
+//! run on several threads at once; each thread keeps its own stream and scratch memory
+//! (user-managed scratchpads: the library's own is shared by all primitives).
 
 use super::fused::{self, Activation, ChannelBlocks, Lane};
 use candle_core::{Error, Result};
