@@ -184,8 +184,9 @@ pub struct TrainArgs {
     /// Weight of the read-out term: the encoder asked for the recorded state through the
     /// --init-from checkpoint's read-out (`cknet readout`), which stays fixed and is written into
     /// this run's checkpoints; each output's error in units of its spread over the train split.
-    /// Needs a dataset that records the state (0 = off; not in the paper; try 1e-3 against window
-    /// losses of about 1e-3) [default: 0].
+    /// Needs a dataset that records the state (0 = off; not in the paper). On CartPole with A and B
+    /// frozen, 0.01 moved the read-out little and 1 cost the latent its fit to (A, B)
+    /// (docs/NOTES.md, "Hard starts") [default: 0].
     #[arg(long, conflicts_with = "resume")]
     pub readout_weight: Option<f64>,
     /// Steps between checkpoints (a checkpoint is also written at the end and on Ctrl-C).
