@@ -99,6 +99,15 @@ impl FrameStack {
         self.planes.clear();
     }
 
+    /// The stack `model` reads camera frames through, or why it cannot see them.
+    pub fn of_model(model: &Inference) -> std::result::Result<Self, &'static str> {
+        let m = &model.config.model;
+        let preprocess = m
+            .preprocess
+            .ok_or("the model records no image preprocessing; it cannot see camera frames")?;
+        Ok(Self::new(preprocess, m.stack))
+    }
+
     pub fn preprocess(&self) -> Preprocess {
         self.preprocess
     }
@@ -124,11 +133,7 @@ pub struct LocalController {
 
 impl LocalController {
     pub fn new(model: Arc<Inference>, planner: Planner) -> std::result::Result<Self, String> {
-        let m = &model.config.model;
-        let preprocess = m
-            .preprocess
-            .ok_or("the model records no image preprocessing; it cannot see camera frames")?;
-        let stack = FrameStack::new(preprocess, m.stack);
+        let stack = FrameStack::of_model(&model)?;
         Ok(Self {
             model,
             planner,

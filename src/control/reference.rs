@@ -83,17 +83,10 @@ pub struct OnReadout<'a> {
 impl<'a> OnReadout<'a> {
     /// `model` must see camera frames and have a read-out of the state, in the reference's order.
     pub fn new(model: Arc<Inference>, reference: &'a StateLqr) -> Result<Self, Error> {
-        let m = &model.config.model;
-        let preprocess = m.preprocess.ok_or_else(|| {
-            Error::invalid(
-                "model",
-                "it records no image preprocessing; it cannot see camera frames",
-            )
-        })?;
+        let stack = FrameStack::of_model(&model).map_err(|e| Error::invalid("model", e))?;
         if model.readout.is_none() {
             return Err(Error::NoReadout);
         }
-        let stack = FrameStack::new(preprocess, m.stack);
         Ok(Self {
             model,
             stack,
