@@ -46,9 +46,10 @@ from cknet import from_tensor, to_tensor  # noqa: E402
 from cknet.v1 import cknet_pb2 as pb  # noqa: E402
 from cknet.v1 import cknet_pb2_grpc  # noqa: E402
 
-# One Control session's record: the frame ids sent, the actions received, how often it resumed, the
-# statuses its lost streams ended with, and the indices of the frames answered right after a resume.
-Episode = collections.namedtuple("Episode", "sent actions resumes statuses resumed_at")
+# One Control session's record: the frame ids sent, the actions received, how often it resumed, how
+# often a busy daemon had it ask again, the statuses its lost streams ended with, and the indices of
+# the frames answered right after a resume.
+Episode = collections.namedtuple("Episode", "sent actions resumes retries statuses resumed_at")
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 MODEL_NAME = "served"
@@ -251,7 +252,8 @@ class Load:
                     time.sleep(0.02)
                 session.close()
                 with self.lock:
-                    self.episodes.append(Episode(sent, actions, session.resumes, session.statuses, resumed_at))
+                    self.episodes.append(Episode(sent, actions, session.resumes, session.retries, session.statuses,
+                                                 resumed_at))
             except grpc.RpcError as e:
                 with self.lock:
                     self.stream_failed.append((e.code().name, e.details()))
@@ -356,8 +358,10 @@ def main():
         episodes = load.episodes
         resumes = sum(e.resumes for e in episodes)
         statuses = sorted({f"{code.name}: {details}" for e in episodes for code, details in e.statuses})
+        retries = sum(e.retries for e in episodes)
         print(f"Control sessions: {len(episodes)} finished, {resumes} resumed after losing their replica, "
-              f"{len(load.stream_failed)} failed", flush=True)
+              f"{retries} asked again after a busy daemon's retry delay, {len(load.stream_failed)} failed",
+              flush=True)
         for status in statuses:
             print(f"  a lost stream ended with {status}", flush=True)
         if load.stream_failed:

@@ -8,6 +8,6 @@ The file formats are documented in docs/FORMAT.md of the repository; this packag
 from .tensors import from_tensor, to_tensor
 from .preprocess import Preprocess
 from .model import Checkpoint
-from .channel import ControlSession, channel, service_config
+from .channel import ControlSession, channel, retry_delay, service_config
 
-__all__ = ["Checkpoint", "ControlSession", "Preprocess", "channel", "from_tensor", "service_config", "to_tensor"]
+__all__ = ["Checkpoint", "ControlSession", "Preprocess", "channel", "from_tensor", "retry_delay", "service_config", "to_tensor"]

@@ -9,13 +9,17 @@ With `dns:///` the channel resolves a Kubernetes headless Service to all its pod
 over them (gRPC's default, pick_first, would pin one pod). A unary call that fails with UNAVAILABLE
 (a replica killed or draining, a proxy with no upstream) is retried on the next pick; a Control stream
 is not retried by gRPC, because the session lived in the lost replica: `ControlSession` below goes on
-with a new stream.
+with a new stream, and also after a daemon too busy to start it (RESOURCE_EXHAUSTED), once the delay
+the status's `google.rpc.RetryInfo` asks for has passed.
 """
 
 import json
 import queue
+import time
 
 import grpc
+from google.rpc import error_details_pb2
+from grpc_status import rpc_status
 
 from .v1 import cknet_pb2 as pb
 from .v1 import cknet_pb2_grpc
@@ -69,12 +73,17 @@ class ControlSession:
     RST_STREAM a proxy sends when its replica dies), it opens a new one on the same channel (the
     balancer picks a live replica), sends the setup and the last `depth` frames again, and answers
     the frame from the new session: the same action a fresh session on those frames gives.
-    `resumes` counts how often that happened; any other error (a bad frame, say) is raised."""
+    `resumes` counts how often that happened. A daemon that sheds the stream's first frames
+    (RESOURCE_EXHAUSTED: no compute thread soon enough, and no earlier action to answer with) is
+    asked again the same way after the status's `RetryInfo` delay, up to `busy_retries` times in a
+    row; `retries` counts those. Any other error (a bad frame, say) is raised."""
 
-    def __init__(self, stub, setup, depth, timeout=600):
+    def __init__(self, stub, setup, depth, timeout=600, busy_retries=5):
         self.stub, self.setup, self.depth, self.timeout = stub, setup, depth, timeout
+        self.busy_retries = busy_retries
         self.frames = []
         self.resumes = 0
+        self.retries = 0
         self.statuses = []
         self._open()
 
@@ -87,16 +96,29 @@ class ControlSession:
         """The action for `frame` (a `pb.Frames`)."""
         self.frames = (self.frames + [frame])[-self.depth :]
         self.outbox.put(pb.Observation(frame=frame))
-        try:
-            return next(self.calls)
-        except grpc.RpcError as e:
-            if not lost(e):
-                raise
-            self.statuses.append((e.code(), e.details()))
-            return self._resume()
+        answer, busy, resumed = self._next, 0, False
+        while True:
+            try:
+                return answer()
+            except grpc.RpcError as e:
+                delay = retry_delay(e)
+                if delay is not None and busy < self.busy_retries:
+                    busy += 1
+                    self.retries += 1
+                    time.sleep(delay)
+                elif lost(e) and not resumed:
+                    resumed = True
+                    self.resumes += 1
+                    self.statuses.append((e.code(), e.details()))
+                else:
+                    raise
+                answer = self._replay
 
-    def _resume(self):
-        self.resumes += 1
+    def _next(self):
+        return next(self.calls)
+
+    def _replay(self):
+        """A new stream: the setup and the last `depth` frames; the last frame's action."""
         self.close()
         self._open()
         for frame in self.frames:
@@ -121,6 +143,20 @@ def lost(error):
         trailers = dict(error.trailing_metadata() or ())
         return "grpc-status-details-bin" not in trailers
     return False
+
+
+def retry_delay(error):
+    """The delay in seconds a RESOURCE_EXHAUSTED status asks for in its `google.rpc.RetryInfo`, or
+    None for any other status (or one without the detail)."""
+    if error.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
+        return None
+    status = rpc_status.from_call(error)
+    for detail in status.details if status else ():
+        if detail.Is(error_details_pb2.RetryInfo.DESCRIPTOR):
+            info = error_details_pb2.RetryInfo()
+            detail.Unpack(info)
+            return info.retry_delay.ToTimedelta().total_seconds()
+    return None
 
 
 def stub(target, balance=True):
