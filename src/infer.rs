@@ -452,6 +452,7 @@ mod tests {
             samples: 1,
             fitted_on: "test".into(),
             quadratic: None,
+            calibration: Vec::new(),
         };
         let z0 = start(0.1);
         for scale in [1.0, -2.0] {

@@ -34,6 +34,7 @@ fn known_system() -> Inference {
         fitted_on: "synthetic".into(),
         formulas: vec![],
         quadratic: None,
+        calibration: Vec::new(),
     });
     model
 }
@@ -352,6 +353,7 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
         cknet::eval::ReadoutOptions {
             rollout_steps: 3,
             terms: cknet::analysis::readout::Terms::Quadratic,
+            calibrate: false,
         },
     )
     .unwrap();

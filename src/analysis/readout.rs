@@ -1,12 +1,23 @@
 //! Task read-outs: a linear map `y = C z + d` from the latent to physical quantities (the simulator's
 //! state), fitted by ridge regression. A controller states its goal and its cost in `y`, which means
 //! something to a person, instead of in the latent, which does not.
+//!
+//! A least-squares read-out shrinks each output toward its mean where the latent holds it only in
+//! part: on the samples it was fitted on, its regression on the truth has slope R², not 1, so a
+//! component read at R² 0.6 moves 0.6 as far as the truth does, and a cost or a gain stated in the
+//! truth's units weighs it at 0.6 (or 0.36, squared). [`Readout::calibrate`] divides that slope
+//! out: the read-out is noisier (a lower R²) but moves one for one with what it reads, which is what
+//! feedback needs.
 
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
 /// Ridge on the normal equations (bias column included), small against latent variances of ~1e-2.
 pub const DEFAULT_RIDGE: f64 = 1e-3;
+
+/// The smallest slope [`Readout::calibrate`] divides out: below it the latent holds too little of
+/// the output, and the calibrated read-out would be mostly its noise magnified.
+pub const MIN_CALIBRATION_SLOPE: f64 = 0.2;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Error {
@@ -40,6 +51,10 @@ pub struct Readout {
     /// evaluation) uses it; `c` and `d` stay the first-order fit, which LQR and MPC need.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub quadratic: Option<Quadratic>,
+    /// For a calibrated read-out ([`Readout::calibrate`]), the slope of each output's least-squares
+    /// fit on the truth that was divided out; empty for a plain least-squares read-out.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub calibration: Vec<f64>,
 }
 
 /// `y_i = d_i + C_i z + Σ_{j ≤ k} Q_i,jk z_j z_k`: a read-out of what a linear latent holds only
@@ -193,7 +208,73 @@ impl Readout {
             fitted_on,
             formulas: Vec::new(),
             quadratic,
+            calibration: Vec::new(),
         })
+    }
+
+    /// Rescales each output about its mean so that on the samples `z` `[N, L]`, `y` `[N, m]` its
+    /// regression on the truth has slope 1 instead of the least-squares fit's (about its R²):
+    /// `y'_i = ȳ_i + (ŷ_i − mean ŷ_i) / b_i`, `b_i = cov(ŷ_i, y_i) / var(y_i)`. `r2` becomes the
+    /// calibrated read-out's own R² on the samples, `calibration` the slopes `b`. Linear read-outs
+    /// only: a second-order one is evaluated by Encode and Predict, and LQR uses its linear part.
+    pub fn calibrate(&mut self, z: &[f32], y: &[f64]) -> Result<(), Error> {
+        if self.quadratic.is_some() {
+            return Err(Error::Shape(
+                "a second-order read-out cannot be calibrated (fit it without --quadratic)".into(),
+            ));
+        }
+        let (m, l) = (self.outputs(), self.latent);
+        let n = z.len() / l.max(1);
+        if n < 2 || z.len() != n * l || y.len() != n * m {
+            return Err(Error::Shape(format!(
+                "calibration needs at least two samples of L = {l} latents and {m} targets, got {} \
+                 latent and {} target values",
+                z.len(),
+                y.len()
+            )));
+        }
+        let fitted = self.apply_rows(z);
+        let mut slopes = Vec::with_capacity(m);
+        for i in 0..m {
+            let truth = y.iter().skip(i).step_by(m);
+            let read = fitted.iter().skip(i).step_by(m);
+            let (mean_y, mean_read) = (mean(truth.clone()), mean(read.clone()));
+            let (mut cov, mut var) = (0.0, 0.0);
+            for (&t, &r) in truth.zip(read) {
+                cov += (r - mean_read) * (t - mean_y);
+                var += (t - mean_y) * (t - mean_y);
+            }
+            let b = cov / var;
+            if !(b >= MIN_CALIBRATION_SLOPE) {
+                return Err(Error::Shape(format!(
+                    "output '{}': the latent holds too little of it to calibrate (the read-out's \
+                     slope on the truth is {b:.3}, under {MIN_CALIBRATION_SLOPE}; R² {:.3}); drop \
+                     the output or fit without --calibrate",
+                    self.names[i], self.r2[i]
+                )));
+            }
+            for c in &mut self.c[i * l..(i + 1) * l] {
+                *c /= b;
+            }
+            self.d[i] = mean_y + (self.d[i] - mean_read) / b;
+            slopes.push(b);
+        }
+        let calibrated = self.apply_rows(z);
+        self.r2 = (0..m)
+            .map(|i| {
+                let truth = || y.iter().skip(i).step_by(m);
+                let mean_y = mean(truth());
+                let (sse, sst) = truth().zip(calibrated.iter().skip(i).step_by(m)).fold(
+                    (0.0, 0.0),
+                    |(sse, sst), (&t, &r)| {
+                        (sse + (t - r) * (t - r), sst + (t - mean_y) * (t - mean_y))
+                    },
+                );
+                1.0 - sse / sst
+            })
+            .collect();
+        self.calibration = slopes;
+        Ok(())
     }
 
     /// R² of each output as the read-out is evaluated: the second-order fit's where there is one.
@@ -299,6 +380,15 @@ impl Readout {
         if self.c.iter().chain(&self.d).any(|v| !v.is_finite()) {
             return Err(Error::Shape("C or d has a non-finite entry".into()));
         }
+        if !(self.calibration.is_empty()
+            || self.calibration.len() == m
+                && self.calibration.iter().all(|b| b.is_finite() && *b > 0.0))
+        {
+            return Err(Error::Shape(format!(
+                "calibration: {} slopes for {m} outputs, each finite and positive",
+                self.calibration.len()
+            )));
+        }
         if let Some(q) = &self.quadratic {
             if q.c.len() != m * latent
                 || q.d.len() != m
@@ -321,6 +411,11 @@ impl Readout {
         }
         Ok(())
     }
+}
+
+fn mean<'a>(values: impl Iterator<Item = &'a f64> + Clone) -> f64 {
+    let n = values.clone().count();
+    values.sum::<f64>() / n as f64
 }
 
 /// The products `z_j z_k`, `j ≤ k`, row by row: `[L(L+1)/2]` into `out`.
@@ -531,6 +626,85 @@ mod tests {
         }
         let mut broken = fit.clone();
         broken.quadratic.as_mut().unwrap().q.pop();
+        assert!(broken.validate(l).is_err());
+    }
+
+    /// A latent that holds the state with noise of its own: the least-squares read-out moves
+    /// R² as far as the truth, the calibrated one as far (slope 1 on the samples), noisier.
+    #[test]
+    fn calibration_divides_out_the_least_squares_shrinkage() {
+        let (l, n) = (2, 400);
+        let noise = |i: usize, k: f64| ((i as f64 * k).sin() * 43758.5453).fract() - 0.5;
+        let (mut z, mut y) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            let s = 2.0 * noise(i, 12.9898) + 3.0;
+            // z0 reads s with noise of half its spread; z1 is noise alone.
+            z.extend([
+                (0.5 * s + 0.5 * noise(i, 78.233)) as f32,
+                noise(i, 37.719) as f32,
+            ]);
+            y.push(s);
+        }
+        let fit = |z: &[f32]| {
+            Readout::fit(
+                z,
+                l,
+                &y,
+                vec!["s".into()],
+                1e-12,
+                String::new(),
+                Terms::Linear,
+            )
+            .unwrap()
+        };
+        let plain = fit(&z);
+        let slope = |r: &Readout| {
+            let read = r.apply_rows(&z);
+            let (my, mr) = (mean(y.iter()), mean(read.iter()));
+            let cov: f64 = y.iter().zip(&read).map(|(t, p)| (t - my) * (p - mr)).sum();
+            let var: f64 = y.iter().map(|t| (t - my) * (t - my)).sum();
+            (cov / var, mr - my)
+        };
+        let (b, _) = slope(&plain);
+        assert!(
+            b < 0.9 && (b - plain.r2[0]).abs() < 1e-6,
+            "slope {b}, R² {}",
+            plain.r2[0]
+        );
+        let mut calibrated = plain.clone();
+        calibrated.calibrate(&z, &y).unwrap();
+        let (b1, offset) = slope(&calibrated);
+        assert!(
+            (b1 - 1.0).abs() < 1e-9 && offset.abs() < 1e-9,
+            "slope {b1}, mean off by {offset}"
+        );
+        assert!((calibrated.calibration[0] - b).abs() < 1e-12);
+        assert!(
+            calibrated.r2[0] < plain.r2[0],
+            "{:?} vs {:?}",
+            calibrated.r2,
+            plain.r2
+        );
+        calibrated.validate(l).unwrap();
+        // An output the latent does not hold is refused by name.
+        let unrelated: Vec<f64> = (0..n).map(|i| noise(i, 3.1)).collect();
+        let mut blind = Readout::fit(
+            &z,
+            l,
+            &unrelated,
+            vec!["blind".into()],
+            1e-12,
+            String::new(),
+            Terms::Linear,
+        )
+        .unwrap();
+        let err = blind.calibrate(&z, &unrelated).unwrap_err().to_string();
+        assert!(
+            err.contains("'blind'") && err.contains("too little"),
+            "{err}"
+        );
+        let mut broken = calibrated;
+        broken.calibration = vec![0.0];
         assert!(broken.validate(l).is_err());
     }
 }

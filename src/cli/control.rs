@@ -43,6 +43,13 @@ pub struct ReadoutArgs {
     /// Predict and CEM then use the second-order read-out; LQR and MPC the linear one.
     #[arg(long)]
     pub quadratic: bool,
+    /// Calibrate for feedback: rescale each output so that it moves one for one with the truth on
+    /// the fitted samples. A least-squares read-out moves only R² as far as the truth (a component
+    /// read at R² 0.6 swings 0.6 as wide), so an LQR cost in the state's units underweighs it; the
+    /// calibrated one is noisier (its R² is lower) and unbiased in scale. For regulating a state
+    /// the latent holds in part (CartPole's pole rate); outputs read at R² under 0.2 are refused.
+    #[arg(long, conflicts_with = "quadratic")]
+    pub calibrate: bool,
     /// Where to write the checkpoint with its read-out [default: over --model, atomically].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -82,10 +89,15 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
             } else {
                 cknet::analysis::readout::Terms::Linear
             },
+            calibrate: args.calibrate,
         },
     )?;
     for (i, name) in fit.names.iter().enumerate() {
         match &fit.quadratic {
+            None if args.calibrate => println!(
+                "{name:>10}: R² {:.4} calibrated (the least-squares fit moved {:.3} as far as the truth)",
+                fit.r2[i], fit.calibration[i]
+            ),
             None => println!("{name:>10}: R² {:.4}", fit.r2[i]),
             Some(q) => println!(
                 "{name:>10}: R² {:.4} (linear part, for LQR and MPC: {:.4})",

@@ -99,6 +99,8 @@ pub struct ReadoutOptions {
     /// Also fit on the latents predicted 1..=K steps ahead (0: encodings only).
     pub rollout_steps: usize,
     pub terms: crate::analysis::readout::Terms,
+    /// Divide each output's least-squares shrinkage out ([`Readout::calibrate`]).
+    pub calibrate: bool,
 }
 
 impl Default for ReadoutOptions {
@@ -106,6 +108,7 @@ impl Default for ReadoutOptions {
         Self {
             rollout_steps: 0,
             terms: crate::analysis::readout::Terms::Linear,
+            calibrate: false,
         }
     }
 }
@@ -202,6 +205,9 @@ pub fn fit_readout(
         },
         options.terms,
     )?;
+    if options.calibrate {
+        fit.calibrate(&z_rows, &targets)?;
+    }
     if outputs.iter().any(|o| o.expr.to_string() != o.name) {
         fit.formulas = outputs.iter().map(|o| o.expr.to_string()).collect();
     }

@@ -154,6 +154,7 @@ mod tests {
                 fitted_on: String::new(),
                 formulas: Vec::new(),
                 quadratic: None,
+                calibration: Vec::new(),
             },
             outputs: Vec::new(),
             c_t: Tensor::new(&[[1f32, 0.0], [0.0, 2.0]], &dev).unwrap(),

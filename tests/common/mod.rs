@@ -217,6 +217,7 @@ pub fn plannable_model() -> Arc<Inference> {
         formulas: vec![],
         fitted_on: "synthetic".into(),
         quadratic: None,
+        calibration: Vec::new(),
     });
     Arc::new(model)
 }
