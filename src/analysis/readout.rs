@@ -244,8 +244,14 @@ impl Readout {
                 cov += (r - mean_read) * (t - mean_y);
                 var += (t - mean_y) * (t - mean_y);
             }
+            if var <= 0.0 {
+                return Err(Error::Shape(format!(
+                    "output '{}' does not vary on these samples: nothing to calibrate against",
+                    self.names[i]
+                )));
+            }
             let b = cov / var;
-            if !(b >= MIN_CALIBRATION_SLOPE) {
+            if b.is_nan() || b < MIN_CALIBRATION_SLOPE {
                 return Err(Error::Shape(format!(
                     "output '{}': the latent holds too little of it to calibrate (the read-out's \
                      slope on the truth is {b:.3}, under {MIN_CALIBRATION_SLOPE}; R² {:.3}); drop \
@@ -703,6 +709,8 @@ mod tests {
             err.contains("'blind'") && err.contains("too little"),
             "{err}"
         );
+        let err = plain.clone().calibrate(&z, &vec![1.5; n]).unwrap_err();
+        assert!(err.to_string().contains("does not vary"), "{err}");
         let mut broken = calibrated;
         broken.calibration = vec![0.0];
         assert!(broken.validate(l).is_err());
