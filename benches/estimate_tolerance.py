@@ -44,7 +44,8 @@ def gains(q=(1, 0.1, 10, 0.1), r=0.1, delta=1e-4):
         e = np.eye(4)[j] * delta
         a[:, j] = (step(e, 0.0) - step(-e, 0.0)) / (2 * delta)
     b[:, 0] = (step(zero, delta) - step(zero, -delta)) / (2 * delta)
-    p, q, r = np.diag(q).astype(float), np.diag(q).astype(float), np.array([[r]])
+    q, r = np.diag(q).astype(float), np.array([[r]])
+    p = q.copy()
     for _ in range(5000):  # the DARE by fixed-point iteration
         k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
         p = q + a.T @ p @ (a - b @ k)

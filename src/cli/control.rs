@@ -47,7 +47,8 @@ pub struct ReadoutArgs {
     /// the fitted samples. A least-squares read-out moves only R² as far as the truth (a component
     /// read at R² 0.6 swings 0.6 as wide), so an LQR cost in the state's units underweighs it; the
     /// calibrated one is noisier (its R² is lower) and unbiased in scale. For regulating a state
-    /// the latent holds in part (CartPole's pole rate); outputs read at R² under 0.2 are refused.
+    /// the latent holds in part (CartPole's pole rate). An output whose fit moves under 0.2 as far
+    /// as the truth (about R² 0.2), or that does not vary, is refused.
     #[arg(long, conflicts_with = "quadratic")]
     pub calibrate: bool,
     /// Where to write the checkpoint with its read-out [default: over --model, atomically].
