@@ -391,7 +391,26 @@ pub struct SessionController {
     last_readout: Vec<f64>,
     /// Actions the daemon answered stale on this stream.
     pub stale_actions: u64,
+    /// Sessions opened again after a busy daemon's retry delay (RESOURCE_EXHAUSTED with a
+    /// `RetryInfo`), over the controller's life.
+    pub busy_retries: u64,
+    /// Busy refusals in a row waited out before opening fails ([`BUSY_RETRIES`]).
+    pub busy_retry_limit: usize,
     pub model: RemoteModel,
+}
+
+/// How many busy refusals in a row a [`SessionController`] waits out before it gives up, as the
+/// Python client's `ControlSession(busy_retries=5)`.
+pub const BUSY_RETRIES: usize = 5;
+
+/// The delay a busy daemon asks for: RESOURCE_EXHAUSTED with a `google.rpc.RetryInfo`; `None` for
+/// any other status.
+pub fn retry_delay(status: &tonic::Status) -> Option<std::time::Duration> {
+    use tonic_types::StatusExt;
+    if status.code() != tonic::Code::ResourceExhausted {
+        return None;
+    }
+    status.get_details_retry_info()?.retry_delay
 }
 
 impl SessionController {
@@ -406,27 +425,56 @@ impl SessionController {
             session: None,
             last_readout: Vec::new(),
             stale_actions: 0,
+            busy_retries: 0,
+            busy_retry_limit: BUSY_RETRIES,
         })
+    }
+
+    /// Opens a Control stream and sends the setup; a busy refusal is waited out
+    /// `busy_retry_limit` times in a row, each after the delay the daemon asks for.
+    fn open(
+        &mut self,
+    ) -> Result<(
+        tokio::sync::mpsc::Sender<pb::Observation>,
+        tonic::Streaming<pb::Action>,
+    )> {
+        let mut busy = 0;
+        loop {
+            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            tx.try_send(pb::Observation {
+                setup: Some(self.setup.clone()),
+                frame: None,
+            })
+            .map_err(transport)?;
+            let opened = self.runtime.block_on(
+                self.client
+                    .control(tokio_stream::wrappers::ReceiverStream::new(rx)),
+            );
+            match opened {
+                Ok(actions) => return Ok((tx, actions.into_inner())),
+                Err(status) => match retry_delay(&status) {
+                    Some(delay) if busy < self.busy_retry_limit => {
+                        busy += 1;
+                        self.busy_retries += 1;
+                        std::thread::sleep(delay);
+                    }
+                    _ => {
+                        return Err(transport(format!(
+                            "{:?}: {}",
+                            status.code(),
+                            status.message()
+                        )))
+                    }
+                },
+            }
+        }
     }
 }
 
 impl Controller for SessionController {
     fn reset(&mut self) -> Result<()> {
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
-        tx.try_send(pb::Observation {
-            setup: Some(self.setup.clone()),
-            frame: None,
-        })
-        .map_err(transport)?;
-        let actions = self
-            .runtime
-            .block_on(
-                self.client
-                    .control(tokio_stream::wrappers::ReceiverStream::new(rx)),
-            )
-            .map_err(|s| transport(format!("{:?}: {}", s.code(), s.message())))?
-            .into_inner();
-        self.session = Some((tx, actions));
+        self.session = None;
+        self.session = Some(self.open()?);
         self.last_readout.clear();
         Ok(())
     }

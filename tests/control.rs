@@ -548,6 +548,51 @@ fn both_daemon_clients_reach_the_flag_through_a_loopback_daemon() {
 }
 
 #[test]
+fn a_session_waits_out_a_busy_daemon_and_gives_up_after_its_limit() {
+    // One Control stream at a time: a second session is refused RESOURCE_EXHAUSTED with a RetryInfo
+    // delay (1 s) until the first closes.
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mountaincar.safetensors");
+    let model = Arc::new(Inference::load(&path).unwrap());
+    let options = cknet::serve::ServeOptions {
+        limits: cknet::serve::Limits {
+            max_control_streams: 1,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let server = runtime.block_on(common::start_model(model, options));
+    let addr = server.addr.to_string();
+    let task = cknet::client::TaskRequest::default();
+    use cknet::control::episode::Controller;
+    let mut first = cknet::client::SessionController::connect(&addr, "", &task).unwrap();
+    first.reset().unwrap();
+
+    let mut impatient = cknet::client::SessionController::connect(&addr, "", &task).unwrap();
+    impatient.busy_retry_limit = 1;
+    let err = impatient.reset().unwrap_err().to_string();
+    assert!(err.contains("ResourceExhausted"), "{err}");
+    assert_eq!(impatient.busy_retries, 1);
+
+    let waiting = std::thread::spawn({
+        let addr = addr.clone();
+        move || {
+            let mut second = cknet::client::SessionController::connect(&addr, "", &task).unwrap();
+            let started = std::time::Instant::now();
+            second.reset().unwrap();
+            (second.busy_retries, started.elapsed())
+        }
+    });
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    drop(first);
+    let (retries, waited) = waiting.join().unwrap();
+    assert!(retries >= 1, "opened without a refusal");
+    assert!(waited >= std::time::Duration::from_secs(1), "{waited:?}");
+    runtime.block_on(server.shutdown());
+}
+
+#[test]
 fn control_takes_the_tasks_weights_from_its_flags() {
     let control = |args: &[&str]| {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
