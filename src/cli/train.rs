@@ -503,6 +503,7 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 "samples": r.samples,
                 "fitted_on": r.fitted_on,
                 "formulas": r.formulas,
+                "calibration": r.calibration,
             })),
             "task": model.task,
         });
@@ -590,6 +591,15 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 r.samples,
                 r.fitted_on
             );
+            if !r.calibration.is_empty() {
+                let slopes: Vec<String> = (0..r.names.len())
+                    .map(|i| format!("{} {:.3}", r.names[i], r.calibration[i]))
+                    .collect();
+                println!(
+                    "           calibrated for feedback; the least-squares slopes it divided out: {}",
+                    slopes.join(", ")
+                );
+            }
         }
         None => println!("read-out   none (fit one with `cknet readout`)"),
     }

@@ -58,6 +58,7 @@ impl CknetService {
                 c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &r.c)),
                 d: Some(wire::tensor_f64(&[r.outputs()], &r.d)),
                 formulas: r.formulas.clone(),
+                calibration: r.calibration.clone(),
                 quadratic: r.quadratic.as_ref().map(|q| pb::QuadraticReadout {
                     c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &q.c)),
                     d: Some(wire::tensor_f64(&[r.outputs()], &q.d)),
