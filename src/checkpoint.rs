@@ -197,7 +197,7 @@ impl Checkpoint {
             Some(v) => {
                 let r: Readout =
                     serde_json::from_value(v.clone()).map_err(|e| bad(format!("readout: {e}")))?;
-                r.validate(config.model.latent)
+                r.validate(config.model.latent, config.model.controls)
                     .map_err(|e| bad(format!("readout: {e}")))?;
                 Some(r)
             }

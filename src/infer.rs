@@ -453,6 +453,7 @@ mod tests {
             fitted_on: "test".into(),
             quadratic: None,
             calibration: Vec::new(),
+            filter: None,
         };
         let z0 = start(0.1);
         for scale in [1.0, -2.0] {

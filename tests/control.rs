@@ -35,6 +35,7 @@ fn known_system() -> Inference {
         formulas: vec![],
         quadratic: None,
         calibration: Vec::new(),
+        filter: None,
     });
     model
 }
@@ -326,6 +327,84 @@ fn bad_tasks_are_refused_naming_the_field() {
     ));
 }
 
+/// The known system's read-out with a Kalman filter in read-out space: `y' = 1.02 y + u − 0.02`
+/// (the latent's first mode, moved by the read-out's offset of 1), process noise 1e-4, read-out
+/// noise 1e-2.
+fn filtered_known_system() -> Inference {
+    use cknet::analysis::filter::ReadoutFilter;
+    let mut model = known_system();
+    let (f, q, r) = (1.02, 1e-4, 1e-2);
+    let dare = lqr::dare(
+        &DMatrix::from_element(1, 1, f),
+        &DMatrix::identity(1, 1),
+        &DMatrix::from_element(1, 1, q),
+        &DMatrix::from_element(1, 1, r),
+    )
+    .unwrap();
+    let gain = ReadoutFilter::gain_of(&dare.p, &DMatrix::from_element(1, 1, r)).unwrap();
+    let readout = model.readout.as_mut().unwrap();
+    readout.filter = Some(ReadoutFilter {
+        f: vec![f],
+        g: vec![1.0],
+        h: vec![-0.02],
+        feedthrough: vec![0.0],
+        gain: vec![gain[(0, 0)]],
+        process_noise: vec![q],
+        readout_noise: vec![r],
+        r2: vec![0.9],
+        transitions: 0,
+        readouts: 0,
+    });
+    readout.validate(4, 1).unwrap();
+    model
+}
+
+#[test]
+fn a_feedback_loop_plans_on_the_filtered_estimate_and_plan_alone_does_not() {
+    let model = Arc::new(filtered_known_system());
+    let mut plain = Planner::new(Arc::new(known_system()), task(20), Method::Lqr).unwrap();
+    let mut looped = Planner::new(model.clone(), task(20), Method::Lqr).unwrap();
+    assert!(looped.filters() && !plain.filters());
+    let filter = model.readout.as_ref().unwrap().filter.clone().unwrap();
+    // The first frame is taken as it is read.
+    let z0 = [0.5f32, 0.0, 0.0, 0.0];
+    let first = looped.plan_observed(&z0).unwrap();
+    assert_eq!(first, plain.plan(&z0).unwrap());
+    let u0 = first.controls[0] as f64;
+    // The next read-out is off the model's prediction by 0.3: the estimate moves only part of the
+    // way, and the early gain (large start uncertainty) is above the steady state's.
+    let predicted = 1.02 * 1.5 + u0 - 0.02;
+    let z1 = [(predicted - 1.0 + 0.3) as f32, 0.0, 0.0, 0.0];
+    let second = looped.plan_observed(&z1).unwrap();
+    let estimate = second.readouts[0];
+    let read = z1[0] as f64 + 1.0;
+    assert!(
+        estimate > predicted + 1e-6 && estimate < read - 1e-6,
+        "estimate {estimate} between prediction {predicted} and read-out {read}"
+    );
+    assert!((estimate - predicted) / 0.3 > filter.gain[0]);
+    assert_ne!(second, plain.plan(&z1).unwrap());
+    // Plan on its own, a stateless call, never filters.
+    assert_eq!(looped.plan(&z1).unwrap(), plain.plan(&z1).unwrap());
+    // A new episode starts from its read-out again.
+    looped.reset();
+    assert_eq!(looped.plan_observed(&z1).unwrap(), plain.plan(&z1).unwrap());
+    // A control applied without a plan (a stale answer) is predicted through: once the gain has
+    // settled below one, the estimate follows it.
+    let after = |stale: bool| {
+        let mut p = Planner::new(model.clone(), task(20), Method::Lqr).unwrap();
+        for z in [z0, z1, z1] {
+            p.plan_observed(&z).unwrap();
+        }
+        if stale {
+            p.applied(&[2.0]);
+        }
+        p.plan_observed(&z1).unwrap().readouts[0]
+    };
+    let (with_stale, without) = (after(true), after(false));
+    assert!(with_stale > without + 0.5, "{with_stale} vs {without}");
+}
+
 #[test]
 fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
     let data = tempfile::tempdir().unwrap();
@@ -370,6 +449,13 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
     for (full, first) in second.r2.iter().zip(&along.r2) {
         assert!(full >= &(first - 1e-9), "{full} < {first}");
     }
+    // `cknet readout --filter`'s fit on the same split: one R² per output, a stable filter.
+    let mut fit = fit;
+    let filtered = cknet::eval::filter::fit_filter(&model, &train, &fit).unwrap();
+    assert_eq!(filtered.filter.r2.len(), 2);
+    assert_eq!(filtered.raw_r2.len(), 2);
+    assert!(filtered.filter.error_dynamics_radius() < 1.0);
+    fit.filter = Some(filtered.filter);
     ckpt.readout = Some(fit.clone());
     ckpt.save(&path).unwrap();
     let back = Checkpoint::load(&path, &candle_core::Device::Cpu).unwrap();
@@ -391,7 +477,12 @@ fn a_readout_survives_the_checkpoint_file_and_training_drops_it() {
         "{line} not in\n{}",
         inspect(false)
     );
+    assert!(inspect(false).contains("filtered in feedback loops"));
     let json: serde_json::Value = serde_json::from_str(&inspect(true)).unwrap();
+    assert_eq!(
+        json["readout"]["filter"]["r2"],
+        serde_json::json!(fit.filter.as_ref().unwrap().r2)
+    );
     assert_eq!(json["readout"]["names"], serde_json::json!(fit.names));
     assert_eq!(json["readout"]["samples"], fit.samples);
 }

@@ -6,6 +6,7 @@
 //! input, so a corrupt matrix is an error instead of a hang.
 
 pub mod expr;
+pub mod filter;
 pub mod object;
 pub mod readout;
 

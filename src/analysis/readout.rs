@@ -55,6 +55,10 @@ pub struct Readout {
     /// fit on the truth that was divided out; empty for a plain least-squares read-out.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub calibration: Vec<f64>,
+    /// The Kalman filter a feedback controller runs on this read-out (`cknet readout --filter`),
+    /// [`super::filter`]; refitting the read-out drops it, since its noise is the read-out's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub filter: Option<super::filter::ReadoutFilter>,
 }
 
 /// `y_i = d_i + C_i z + Σ_{j ≤ k} Q_i,jk z_j z_k`: a read-out of what a linear latent holds only
@@ -209,6 +213,7 @@ impl Readout {
             formulas: Vec::new(),
             quadratic,
             calibration: Vec::new(),
+            filter: None,
         })
     }
 
@@ -361,8 +366,9 @@ impl Readout {
         truth_of(&self.names, &self.formulas, columns)
     }
 
-    /// Checks the sizes and that every number is finite (a read-out from a file).
-    pub fn validate(&self, latent: usize) -> Result<(), Error> {
+    /// Checks the sizes against a model of `latent` latents and `controls` controls, and that every
+    /// number is finite (a read-out from a file).
+    pub fn validate(&self, latent: usize, controls: usize) -> Result<(), Error> {
         let m = self.outputs();
         if !self.formulas.is_empty() && self.formulas.len() != m {
             return Err(Error::Shape(format!(
@@ -394,6 +400,14 @@ impl Readout {
                 "calibration: {} slopes for {m} outputs, each finite and positive",
                 self.calibration.len()
             )));
+        }
+        if let Some(filter) = &self.filter {
+            if self.quadratic.is_some() {
+                return Err(Error::Shape(
+                    "a filter needs a linear read-out (the latent correction inverts C)".into(),
+                ));
+            }
+            filter.validate(m, controls)?;
         }
         if let Some(q) = &self.quadratic {
             if q.c.len() != m * latent
@@ -571,8 +585,8 @@ mod tests {
         assert!(fit.r2.iter().all(|&r| r > 1.0 - 1e-9));
         let y0 = fit.apply(&z[..l]);
         assert!((y0[0] - y[0]).abs() < 1e-6 && (y0[1] - y[1]).abs() < 1e-6);
-        fit.validate(l).unwrap();
-        assert!(fit.validate(l + 1).is_err());
+        fit.validate(l, 1).unwrap();
+        assert!(fit.validate(l + 1, 1).is_err());
     }
 
     #[test]
@@ -613,7 +627,7 @@ mod tests {
             Terms::Quadratic,
         )
         .unwrap();
-        fit.validate(l).unwrap();
+        fit.validate(l, 1).unwrap();
         let q = fit.quadratic.as_ref().unwrap();
         // Upper triangle of L = 3: (0,0) (0,1) (0,2) (1,1) (1,2) (2,2).
         let want = [0.0, 0.0, -2.0, 1.0, 0.0, 0.0];
@@ -632,7 +646,7 @@ mod tests {
         }
         let mut broken = fit.clone();
         broken.quadratic.as_mut().unwrap().q.pop();
-        assert!(broken.validate(l).is_err());
+        assert!(broken.validate(l, 1).is_err());
     }
 
     /// A latent that holds the state with noise of its own: the least-squares read-out moves
@@ -691,7 +705,7 @@ mod tests {
             calibrated.r2,
             plain.r2
         );
-        calibrated.validate(l).unwrap();
+        calibrated.validate(l, 1).unwrap();
         // An output the latent does not hold is refused by name.
         let unrelated: Vec<f64> = (0..n).map(|i| noise(i, 3.1)).collect();
         let mut blind = Readout::fit(
@@ -713,6 +727,6 @@ mod tests {
         assert!(err.to_string().contains("does not vary"), "{err}");
         let mut broken = calibrated;
         broken.calibration = vec![0.0];
-        assert!(broken.validate(l).is_err());
+        assert!(broken.validate(l, 1).is_err());
     }
 }

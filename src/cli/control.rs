@@ -51,6 +51,14 @@ pub struct ReadoutArgs {
     /// as the truth (about R² 0.2), or that does not vary, is refused.
     #[arg(long, conflicts_with = "quadratic")]
     pub calibrate: bool,
+    /// Fit a Kalman filter on the read-out too, which feedback loops (`cknet control`, the Control
+    /// RPC) run on it: a linear model of the outputs `s' = F s + G u + h` from the recorded states
+    /// and controls, and the read-out's error on them, weigh each new read-out against the
+    /// prediction from the last estimate. For outputs that single encodings read poorly (a rate two
+    /// frames barely resolve); it prints each output's R² before and after. Plan and Predict stay
+    /// unfiltered (they see one state at a time).
+    #[arg(long, conflicts_with = "quadratic")]
+    pub filter: bool,
     /// Where to write the checkpoint with its read-out [default: over --model, atomically].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -79,7 +87,7 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
             .collect::<std::result::Result<_, _>>()?
     };
     let model = Inference::from_checkpoint(ckpt.clone())?;
-    let fit = cknet::eval::fit_readout(
+    let mut fit = cknet::eval::fit_readout(
         &model,
         &data,
         &outputs,
@@ -107,6 +115,24 @@ pub fn readout(args: ReadoutArgs) -> Result<()> {
         }
     }
     println!("fitted on {} samples of {}", fit.samples, fit.fitted_on);
+    if args.filter {
+        let filtered = cknet::eval::filter::fit_filter(&model, &data, &fit)?;
+        let f = &filtered.filter;
+        for (i, name) in fit.names.iter().enumerate() {
+            println!(
+                "{name:>10}: R² {:.4} read from single encodings, {:.4} filtered",
+                filtered.raw_r2[i], f.r2[i]
+            );
+        }
+        println!(
+            "filter fitted on {} recorded transitions; its noise and R² measured on {} read-outs \
+             along whole episodes (error decay per step {:.3})",
+            f.transitions,
+            f.readouts,
+            f.error_dynamics_radius()
+        );
+        fit.filter = Some(filtered.filter);
+    }
     if let Some(task) = &ckpt.task {
         if task.validate(&fit.names).is_err() {
             println!("the model's task was stated on other read-outs and is dropped (set one with `cknet task`)");

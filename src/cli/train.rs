@@ -504,6 +504,11 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 "fitted_on": r.fitted_on,
                 "formulas": r.formulas,
                 "calibration": r.calibration,
+                "filter": r.filter.as_ref().map(|f| serde_json::json!({
+                    "r2": f.r2,
+                    "transitions": f.transitions,
+                    "readouts": f.readouts,
+                })),
             })),
             "task": model.task,
         });
@@ -598,6 +603,16 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
                 println!(
                     "           calibrated for feedback; the least-squares slopes it divided out: {}",
                     slopes.join(", ")
+                );
+            }
+            if let Some(f) = &r.filter {
+                let r2: Vec<String> = (0..r.names.len())
+                    .map(|i| format!("{} {:.3}", r.names[i], f.r2[i]))
+                    .collect();
+                println!(
+                    "           filtered in feedback loops (Kalman, {} transitions); R² filtered: {}",
+                    f.transitions,
+                    r2.join(", ")
                 );
             }
         }

@@ -155,7 +155,7 @@ impl Controller for LocalController {
         let t1 = Instant::now();
         let z = self.model.encode(&state)?.mean;
         let t2 = Instant::now();
-        let plan = self.planner.plan(&z)?;
+        let plan = self.planner.plan_observed(&z)?;
         let t3 = Instant::now();
         let m = self.model.readout.as_ref().map_or(0, |r| r.outputs());
         let n = self.model.controls();

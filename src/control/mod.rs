@@ -10,6 +10,7 @@ pub mod lqr;
 pub mod mpc;
 pub mod reference;
 pub mod response;
+pub mod tracking;
 
 use crate::analysis::Readout;
 use crate::goal::Goal;
@@ -191,6 +192,8 @@ pub struct Planner {
     /// Mean of the sampling distribution from the previous plan, `[h, n]`.
     warm: Vec<f64>,
     rng: StdRng,
+    /// The read-out filter's state, for a read-out with a filter ([`Planner::plan_observed`]).
+    tracking: Option<tracking::Tracking>,
 }
 
 /// LQR solutions of recent tasks, so that a controller calling Plan every step does not solve the
@@ -309,6 +312,7 @@ impl Planner {
         };
         Ok(Self {
             warm: vec![0.0; task.horizon * model.controls()],
+            tracking: tracking::Tracking::of(readout),
             model,
             task,
             method,
@@ -350,23 +354,45 @@ impl Planner {
         Ok(())
     }
 
-    /// Forgets the warm start (a new episode).
+    /// Forgets the warm start and the filtered estimate (a new episode).
     pub fn reset(&mut self) {
         self.warm.iter_mut().for_each(|v| *v = 0.0);
+        if let Some(t) = &mut self.tracking {
+            t.reset();
+        }
+    }
+
+    /// Whether [`Planner::plan_observed`] filters (the read-out has a filter).
+    pub fn filters(&self) -> bool {
+        self.tracking.is_some()
+    }
+
+    /// A plan for the newest frame of a feedback loop, from its encoding `z` `[L]`: on the read-out
+    /// filter's estimate where the read-out has a filter (the estimate carried from the previous
+    /// frames of the episode through the controls applied since), as [`Planner::plan`] where not.
+    /// The plan's first control counts as applied; the plan's first read-out is the estimate.
+    pub fn plan_observed(&mut self, z: &[f32]) -> Result<Plan> {
+        let Some(tracking) = &mut self.tracking else {
+            return self.plan(z);
+        };
+        check_latent(z, self.model.latent())?;
+        let readout = self.model.readout.as_ref().expect("checked in new");
+        let z = tracking.observe(readout, z);
+        let plan = self.plan(&z)?;
+        self.applied(&plan.controls[..self.model.controls()]);
+        Ok(plan)
+    }
+
+    /// Tells the filter of a control applied without a plan of its own (a stale answer's).
+    pub fn applied(&mut self, u: &[f32]) {
+        if let Some(t) = &mut self.tracking {
+            t.applied(&u.iter().map(|&v| v as f64).collect::<Vec<_>>());
+        }
     }
 
     /// A plan from latent `z0` `[L]`.
     pub fn plan(&mut self, z0: &[f32]) -> Result<Plan> {
-        if z0.len() != self.model.latent() {
-            return Err(Error::invalid(
-                "start",
-                format!(
-                    "{} values, the latent has {}",
-                    z0.len(),
-                    self.model.latent()
-                ),
-            ));
-        }
+        check_latent(z0, self.model.latent())?;
         match self.method {
             Method::Lqr => self.plan_lqr(z0),
             Method::Cem(settings) => self.plan_cem(z0, settings),
@@ -616,6 +642,16 @@ fn validate(task: &Task, readout: &Readout, controls: usize) -> Result<()> {
     }
     if task.horizon == 0 {
         return Err(Error::invalid("horizon", "must be at least 1"));
+    }
+    Ok(())
+}
+
+fn check_latent(z: &[f32], latent: usize) -> Result<()> {
+    if z.len() != latent {
+        return Err(Error::invalid(
+            "start",
+            format!("{} values, the latent has {latent}", z.len()),
+        ));
     }
     Ok(())
 }

@@ -74,20 +74,21 @@ impl StateLqr {
 /// The reference's gains on a model's read-out of the frames instead of the true state
 /// (`cknet control --true-state --estimate`): with the exact plant's gains, what it loses against
 /// [`StateLqr`] on the true state is what the state estimate loses, whatever the model's (A, B).
+/// A read-out with a filter is filtered, as the planners' feedback loops filter it.
 pub struct OnReadout<'a> {
     model: Arc<Inference>,
     stack: FrameStack,
     reference: &'a StateLqr,
+    tracking: Option<super::tracking::Tracking>,
 }
 
 impl<'a> OnReadout<'a> {
     /// `model` must see camera frames and have a read-out of the state, in the reference's order.
     pub fn new(model: Arc<Inference>, reference: &'a StateLqr) -> Result<Self, Error> {
         let stack = FrameStack::of_model(&model).map_err(|e| Error::invalid("model", e))?;
-        if model.readout.is_none() {
-            return Err(Error::NoReadout);
-        }
+        let readout = model.readout.as_ref().ok_or(Error::NoReadout)?;
         Ok(Self {
+            tracking: super::tracking::Tracking::of(readout),
             model,
             stack,
             reference,
@@ -98,6 +99,9 @@ impl<'a> OnReadout<'a> {
 impl Controller for OnReadout<'_> {
     fn reset(&mut self) -> Result<(), Error> {
         self.stack.clear();
+        if let Some(t) = &mut self.tracking {
+            t.reset();
+        }
         Ok(())
     }
 
@@ -105,9 +109,19 @@ impl Controller for OnReadout<'_> {
         let state = self.stack.push(frame);
         let z = self.model.encode(&state)?.mean;
         let readout = self.model.readout.as_ref().ok_or(Error::NoReadout)?;
-        let y = readout.apply_rows(&z);
+        let mut y = readout.apply_rows(&z);
+        if let Some(t) = &mut self.tracking {
+            t.observe(readout, &z);
+            y = t.estimate().expect("observed").to_vec();
+        }
+        // The plant applies the control within its bounds; so does the filter's prediction.
+        let (lo, hi) = self.model.control_bounds();
+        let u = self.reference.control(&y).clamp(lo[0], hi[0]);
+        if let Some(t) = &mut self.tracking {
+            t.applied(&[u]);
+        }
         Ok(Action {
-            u: vec![self.reference.control(&y)],
+            u: vec![u],
             readout: y,
             timing: Default::default(),
         })

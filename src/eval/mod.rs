@@ -13,6 +13,7 @@
 
 pub mod ablate;
 pub mod baselines;
+pub mod filter;
 pub mod metrics;
 pub mod report;
 

@@ -155,6 +155,7 @@ mod tests {
                 formulas: Vec::new(),
                 quadratic: None,
                 calibration: Vec::new(),
+                filter: None,
             },
             outputs: Vec::new(),
             c_t: Tensor::new(&[[1f32, 0.0], [0.0, 2.0]], &dev).unwrap(),

@@ -152,7 +152,7 @@ impl Run {
             .then(|| {
                 let readout = readout_to_ask_for(resumed.as_ref(), opts.init_from.as_deref())?;
                 readout
-                    .validate(config.model.latent)
+                    .validate(config.model.latent, config.model.controls)
                     .map_err(|e| Error::Config(format!("train.readout_weight: {e}")))?;
                 ReadoutTerm::new(readout, &train.data, &device)
             })

@@ -218,6 +218,7 @@ pub fn plannable_model() -> Arc<Inference> {
         fitted_on: "synthetic".into(),
         quadratic: None,
         calibration: Vec::new(),
+        filter: None,
     });
     Arc::new(model)
 }

@@ -6,8 +6,7 @@ use std::sync::Arc;
 #[tokio::test]
 async fn model_info_says_whether_the_readout_is_calibrated() {
     // The shipped CartPole read-out is calibrated for feedback; the planning test model's is not.
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cartpole.safetensors");
     let model = Arc::new(Inference::load(&path).unwrap());
     let slopes = model.readout.as_ref().unwrap().calibration.clone();
     assert_eq!(slopes.len(), 4, "x, ẋ, θ, θ̇");
@@ -22,7 +21,10 @@ async fn model_info_says_whether_the_readout_is_calibrated() {
             .into_inner();
         let calibration = info.readout.unwrap().calibration;
         assert_eq!(calibration, expected);
-        assert!(calibration.iter().all(|b| *b > 0.2 && *b < 1.0), "{calibration:?}");
+        assert!(
+            calibration.iter().all(|b| *b > 0.2 && *b < 1.0),
+            "{calibration:?}"
+        );
         server.shutdown().await;
     }
 }

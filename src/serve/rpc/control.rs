@@ -74,6 +74,7 @@ impl SessionState {
             control: controls[i * n..(i + 1) * n].to_vec(),
             plan: None,
         };
+        self.planner.applied(&answer.control);
         self.step += 1;
         Some(answer)
     }
@@ -240,7 +241,7 @@ fn control_step(
     let state =
         state.ok_or_else(|| ServeError::Internal("a Control step without a frame".into()))?;
     let z = model.encode(&state).map_err(|e| token.explain(e))?.mean;
-    let plan = session.planner.plan(&z)?;
+    let plan = session.planner.plan_observed(&z)?;
     let control = plan.controls[..model.controls()].to_vec();
     session.last_plan = Some((plan.controls.clone(), 1));
     let answer = Answer {

@@ -59,6 +59,7 @@ impl CknetService {
                 d: Some(wire::tensor_f64(&[r.outputs()], &r.d)),
                 formulas: r.formulas.clone(),
                 calibration: r.calibration.clone(),
+                filtered_r2: r.filter.as_ref().map_or_else(Vec::new, |f| f.r2.clone()),
                 quadratic: r.quadratic.as_ref().map(|q| pb::QuadraticReadout {
                     c: Some(wire::tensor_f64(&[r.outputs(), r.latent], &q.c)),
                     d: Some(wire::tensor_f64(&[r.outputs()], &q.d)),
