@@ -410,12 +410,12 @@ impl Dataset {
         &self.mmap[start..start + h * w]
     }
 
-    /// Control applied between frames `t` and `t + 1` of episode `e`.
     /// Frame `t` of episode `e` as values in [0, 1], as the model sees it.
     pub fn frame_unit(&self, e: usize, t: usize) -> Vec<f32> {
         self.frame(e, t).iter().map(|&p| p as f32 / 255.0).collect()
     }
 
+    /// Control applied between frames `t` and `t + 1` of episode `e`.
     pub fn control(&self, e: usize, t: usize) -> &[f32] {
         let n = self.meta.control_dim;
         let i = self.offsets[e] - e + t;
