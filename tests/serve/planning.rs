@@ -235,6 +235,83 @@ async fn a_control_session_answers_each_frame_and_a_quiet_one_is_closed() {
     server.shutdown().await;
 }
 
+/// The plannable model with a Kalman filter on its read-out (position, velocity).
+fn filtered_plannable_model() -> std::sync::Arc<cknet::infer::Inference> {
+    use cknet::analysis::filter::ReadoutFilter;
+    use nalgebra::DMatrix;
+    let mut model = std::sync::Arc::try_unwrap(common::plannable_model())
+        .ok()
+        .unwrap();
+    let f = DMatrix::from_row_slice(2, 2, &[1.0, 0.1, 0.0, 0.95]);
+    let (q, r) = (
+        DMatrix::identity(2, 2) * 1e-4,
+        DMatrix::identity(2, 2) * 1e-2,
+    );
+    let dare = cknet::control::lqr::dare(&f.transpose(), &DMatrix::identity(2, 2), &q, &r).unwrap();
+    let gain = ReadoutFilter::gain_of(&dare.p, &r).unwrap();
+    let rows = |m: &DMatrix<f64>| m.transpose().iter().copied().collect::<Vec<_>>();
+    let readout = model.readout.as_mut().unwrap();
+    readout.filter = Some(ReadoutFilter {
+        f: rows(&f),
+        g: vec![0.0, 0.1],
+        h: vec![0.0, 0.0],
+        feedthrough: vec![0.0, 0.0],
+        gain: rows(&gain),
+        process_noise: rows(&q),
+        readout_noise: rows(&r),
+        r2: vec![0.99, 0.8],
+        transitions: 0,
+        readouts: 0,
+    });
+    readout.validate(4, 1).unwrap();
+    std::sync::Arc::new(model)
+}
+
+#[tokio::test]
+async fn a_control_session_plans_on_the_filtered_read_out_and_model_info_says_so() {
+    // The first read-out of each action: the estimate the plan starts from.
+    async fn estimates(model: std::sync::Arc<cknet::infer::Inference>) -> (Vec<f64>, Vec<f64>) {
+        let server = common::start_model(model, ServeOptions::default()).await;
+        let mut client = server.client().await;
+        let info = client
+            .get_model_info(pb::GetModelInfoRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        let first = pb::Observation {
+            setup: Some(common::control_setup(pb::PlanMethod::Lqr)),
+            frame: None,
+        };
+        let (tx, mut actions) = common::open_control(&mut client, first).await;
+        let mut out = Vec::new();
+        for k in 0..4 {
+            tx.send(common::control_frame(k)).await.unwrap();
+            let action = actions.message().await.unwrap().unwrap();
+            assert!(!action.stale);
+            out.push(values(action.readouts.as_ref().unwrap())[0] as f64);
+        }
+        drop(tx);
+        server.shutdown().await;
+        (out, info.readout.unwrap().filtered_r2)
+    }
+    let (plain, none) = estimates(common::plannable_model()).await;
+    let (filtered, r2) = estimates(filtered_plannable_model()).await;
+    assert!(none.is_empty());
+    assert_eq!(r2, vec![0.99, 0.8]);
+    // The first frame is taken as it is read; later ones are weighed against the prediction.
+    assert!(
+        (plain[0] - filtered[0]).abs() < 1e-6,
+        "{plain:?} {filtered:?}"
+    );
+    assert!(
+        plain[1..]
+            .iter()
+            .zip(&filtered[1..])
+            .any(|(p, f)| (p - f).abs() > 1e-4),
+        "{plain:?} {filtered:?}"
+    );
+}
+
 #[tokio::test]
 async fn control_streams_past_the_cap_are_refused_and_a_drain_tells_open_ones_how_to_go_on() {
     use tonic_types::StatusExt;
