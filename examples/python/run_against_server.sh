@@ -33,7 +33,9 @@ for f in cknet_pb2.py cknet_pb2_grpc.py; do
   fi
 done
 . examples/serve_on_free_port.sh
-serve_on_free_port "$bin" "$out/server.log" "$py"
+# The reference tests compare f32 arithmetic at 1e-5: the built-in f32 path, whatever `auto` would
+# choose on this CPU (bf16 where it has AVX512-BF16 and libdnnl2 is installed).
+serve_on_free_port "$bin" "$out/server.log" "$py" --precision f32
 CKNET_ADDR="127.0.0.1:$port" CKNET_BIN="$bin" CKNET_MODEL=models/mountaincar.safetensors CKNET_OIP_PYTHON="$oip_venv/bin/python" \
   "$py" -m pytest -q python/tests
 "$py" examples/python/client.py "127.0.0.1:$port"
