@@ -30,6 +30,9 @@ pub fn fit_filter(model: &Inference, data: &Dataset, readout: &Readout) -> Resul
         model.controls(),
         model.config.model.stack,
     );
+    if n == 0 {
+        bail!("--filter needs a model with controls: the filter predicts through the applied one");
+    }
     let columns = &data.meta.system.states;
     let truth: Vec<_> = readout
         .truth(columns)
