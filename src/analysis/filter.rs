@@ -7,7 +7,7 @@
 //! model of the read-out itself, `s' = F s + G u + h`, fitted on the recorded states and controls
 //! (`cknet readout --filter`), weighting the two by their measured errors: `Q`, the covariance of
 //! that model's one-step residual on the truth, and `R`, the covariance of the read-out's error on
-//! the truth. Its gain is the steady-state Kalman gain of `(F, Q, R)`.
+//! the truth, less the part the control before the frame explains (`D`, below).
 //!
 //! The update is `x⁻ = F x + G u + h` ([`ReadoutFilter::predict`], once per control applied since
 //! the previous estimate `x`), `x = x⁻ + K (y − x⁻)` ([`ReadoutFilter::correct`]) with `y` the
@@ -34,7 +34,8 @@ pub struct ReadoutFilter {
     pub gain: Vec<f64>,
     /// `Q`, row-major `[m, m]`: the covariance of `F s + G u + h − s'` on the recorded states.
     pub process_noise: Vec<f64>,
-    /// `R`, row-major `[m, m]`: the second moment of the read-out's error on the recorded states.
+    /// `R`, row-major `[m, m]`: the second moment of the read-out's error on the recorded states,
+    /// less the part `D` explains.
     pub readout_noise: Vec<f64>,
     /// R² of each output, filtered along the episodes it was fitted on (the read-out's own `r2`
     /// is that of single encodings).
@@ -163,9 +164,7 @@ impl ReadoutFilter {
     /// The spectral radius of `(I − K) F`, which carries the estimate's error from step to step.
     pub fn error_dynamics_radius(&self) -> f64 {
         let m = self.outputs();
-        let f = DMatrix::from_row_slice(m, m, &self.f);
-        let k = DMatrix::from_row_slice(m, m, &self.gain);
-        let e = (DMatrix::identity(m, m) - k) * f;
+        let e = (DMatrix::identity(m, m) - self.matrix(&self.gain)) * self.matrix(&self.f);
         e.complex_eigenvalues()
             .iter()
             .map(|l| l.norm())

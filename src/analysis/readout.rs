@@ -270,20 +270,7 @@ impl Readout {
             self.d[i] = mean_y + (self.d[i] - mean_read) / b;
             slopes.push(b);
         }
-        let calibrated = self.apply_rows(z);
-        self.r2 = (0..m)
-            .map(|i| {
-                let truth = || y.iter().skip(i).step_by(m);
-                let mean_y = mean(truth());
-                let (sse, sst) = truth().zip(calibrated.iter().skip(i).step_by(m)).fold(
-                    (0.0, 0.0),
-                    |(sse, sst), (&t, &r)| {
-                        (sse + (t - r) * (t - r), sst + (t - mean_y) * (t - mean_y))
-                    },
-                );
-                1.0 - sse / sst
-            })
-            .collect();
+        self.r2 = r2_per_output(&self.apply_rows(z), y, m);
         self.calibration = slopes;
         Ok(())
     }
@@ -431,6 +418,22 @@ impl Readout {
         }
         Ok(())
     }
+}
+
+/// `1 − SSE / SST` of each of `m` outputs, `estimate` and `truth` `[N, m]` row by row.
+pub fn r2_per_output(estimate: &[f64], truth: &[f64], m: usize) -> Vec<f64> {
+    (0..m)
+        .map(|i| {
+            let truth = || truth.iter().skip(i).step_by(m);
+            let mean_y = mean(truth());
+            let (sse, sst) = truth()
+                .zip(estimate.iter().skip(i).step_by(m))
+                .fold((0.0, 0.0), |(sse, sst), (&t, &x)| {
+                    (sse + (t - x) * (t - x), sst + (t - mean_y) * (t - mean_y))
+                });
+            1.0 - sse / sst.max(1e-300)
+        })
+        .collect()
 }
 
 fn mean<'a>(values: impl Iterator<Item = &'a f64> + Clone) -> f64 {

@@ -192,7 +192,8 @@ pub struct Planner {
     /// Mean of the sampling distribution from the previous plan, `[h, n]`.
     warm: Vec<f64>,
     rng: StdRng,
-    /// The read-out filter's state, for a read-out with a filter ([`Planner::plan_observed`]).
+    /// The read-out filter's state, made by the first [`Planner::plan_observed`] of a read-out with
+    /// a filter (a Plan call's planner, which never filters, does not build it).
     tracking: Option<tracking::Tracking>,
 }
 
@@ -312,7 +313,7 @@ impl Planner {
         };
         Ok(Self {
             warm: vec![0.0; task.horizon * model.controls()],
-            tracking: tracking::Tracking::of(readout),
+            tracking: None,
             model,
             task,
             method,
@@ -364,7 +365,7 @@ impl Planner {
 
     /// Whether [`Planner::plan_observed`] filters (the read-out has a filter).
     pub fn filters(&self) -> bool {
-        self.tracking.is_some()
+        self.readout().filter.is_some()
     }
 
     /// A plan for the newest frame of a feedback loop, from its encoding `z` `[L]`: on the read-out
@@ -372,11 +373,14 @@ impl Planner {
     /// frames of the episode through the controls applied since), as [`Planner::plan`] where not.
     /// The plan's first control counts as applied; the plan's first read-out is the estimate.
     pub fn plan_observed(&mut self, z: &[f32]) -> Result<Plan> {
-        let Some(tracking) = &mut self.tracking else {
+        if !self.filters() {
             return self.plan(z);
-        };
+        }
         check_latent(z, self.model.latent())?;
         let readout = self.model.readout.as_ref().expect("checked in new");
+        let tracking = self
+            .tracking
+            .get_or_insert_with(|| tracking::Tracking::of(readout).expect("a filter"));
         let z = tracking.observe(readout, z);
         let plan = self.plan(&z)?;
         self.applied(&plan.controls[..self.model.controls()]);

@@ -109,11 +109,13 @@ impl Controller for OnReadout<'_> {
         let state = self.stack.push(frame);
         let z = self.model.encode(&state)?.mean;
         let readout = self.model.readout.as_ref().ok_or(Error::NoReadout)?;
-        let mut y = readout.apply_rows(&z);
-        if let Some(t) = &mut self.tracking {
-            t.observe(readout, &z);
-            y = t.estimate().expect("observed").to_vec();
-        }
+        let y = match &mut self.tracking {
+            Some(t) => {
+                t.observe(readout, &z);
+                t.estimate().expect("observed").to_vec()
+            }
+            None => readout.apply_rows(&z),
+        };
         // The plant applies the control within its bounds; so does the filter's prediction.
         let (lo, hi) = self.model.control_bounds();
         let u = self.reference.control(&y).clamp(lo[0], hi[0]);

@@ -1,6 +1,7 @@
 //! Fitting a read-out's Kalman filter on a dataset split ([`crate::analysis::filter`]).
 
 use crate::analysis::filter::{fit_transitions, ReadoutFilter, Transitions};
+use crate::analysis::readout::r2_per_output;
 use crate::analysis::Readout;
 use crate::data::Dataset;
 use crate::infer::Inference;
@@ -155,23 +156,4 @@ pub fn fit_filter(model: &Inference, data: &Dataset, readout: &Readout) -> Resul
         raw_r2: r2_per_output(&raw, &truth, m),
         filter,
     })
-}
-
-/// `1 − SSE / SST` of each of `m` interleaved outputs.
-fn r2_per_output(estimate: &[f64], truth: &[f64], m: usize) -> Vec<f64> {
-    (0..m)
-        .map(|i| {
-            let t: Vec<f64> = truth.iter().skip(i).step_by(m).copied().collect();
-            let mean = t.iter().sum::<f64>() / t.len() as f64;
-            let (sse, sst) = estimate
-                .iter()
-                .skip(i)
-                .step_by(m)
-                .zip(&t)
-                .fold((0.0, 0.0), |(sse, sst), (x, t)| {
-                    (sse + (x - t) * (x - t), sst + (t - mean) * (t - mean))
-                });
-            1.0 - sse / sst.max(1e-300)
-        })
-        .collect()
 }
