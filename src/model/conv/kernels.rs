@@ -1,7 +1,7 @@
 //! Each layer as one candle custom op: its forward and hand-written backward passes on the built-in
 //! unfold + gemm or on oneDNN's convolutions.
 
-use super::matmul::{gemm, Operand};
+use super::matmul::{gemm, gemm_nt, Operand};
 use super::unfold::Unfold;
 use crate::model::fused::{act_backward, bias_act_in_place, Activation, Real};
 use crate::model::onednn;
@@ -359,11 +359,7 @@ impl LayerKernel for ConvKernel {
                     Some(storage) => T::cpu_storage_data(storage)?,
                     None => self.unfold.im2col(x),
                 };
-                gemm(
-                    Operand::row_major(gy, pixels),
-                    Operand::transposed(&cols, pixels),
-                    (self.out_channels, rows, pixels),
-                )
+                gemm_nt(gy, &cols, (self.out_channels, rows, pixels))
             }
         };
         let gx = match (need_x, shape) {
@@ -466,11 +462,7 @@ impl LayerKernel for ConvTransposeKernel {
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn_input(x, kept)?,
             )?),
-            None => gemm(
-                Operand::row_major(x, pixels),
-                Operand::transposed(gcols(), pixels),
-                (self.in_channels, rows, pixels),
-            ),
+            None => gemm_nt(x, gcols(), (self.in_channels, rows, pixels)),
         };
         let gx = match (need_x, shape) {
             (false, _) => None,

@@ -57,8 +57,8 @@ impl<'a, T> Operand<'a, T> {
 ///
 /// gemm's own threading splits these shapes poorly (on 2 cores it was slower than one thread alone;
 /// docs/NOTES.md, "Kernel choices"), so the work is cut here, one slice per thread, each a single-threaded
-/// gemm: a weight gradient (small output, inner dimension = every pixel of the batch) is cut along
-/// the inner dimension and the partial products summed; a layer's output (few channels, many pixels)
+/// gemm: a product with a small output and a long inner dimension (a weight gradient in f64 or
+/// without AVX2, [`gemm_nt`]) is cut along the inner dimension and the partial products summed; a layer's output (few channels, many pixels)
 /// is cut into column blocks.
 pub(super) fn gemm<T: Real>(
     a: Operand<T>,
@@ -131,6 +131,18 @@ pub(super) fn gemm<T: Real>(
     // SAFETY: the blocks cover every column of every row.
     unsafe { dst.set_len(m * n) };
     dst
+}
+
+/// `a [m, k] · bᵀ` for `b` `[n, k]`, both row-major and contiguous along k: a weight gradient,
+/// on the dot-product kernels of [`super::dot`] where they run, else on the packing gemm.
+pub(super) fn gemm_nt<T: Real>(a: &[T], b: &[T], (m, n, k): (usize, usize, usize)) -> Vec<T> {
+    super::dot::dot_rows(a, b, (m, n, k)).unwrap_or_else(|| {
+        gemm(
+            Operand::row_major(a, k),
+            Operand::transposed(b, k),
+            (m, n, k),
+        )
+    })
 }
 
 /// Single-threaded `dst = a [m, k] · b [k, n]` into a row-major `dst` with row stride `dst_row_stride`;

@@ -12,8 +12,10 @@
 //!
 //! This file is the layer API (weights, geometry, `forward_cm`); `kernels.rs` the custom ops and
 //! their backward passes, `unfold.rs` im2col/col2im, `matmul.rs` the gemms, cut across threads here
-//! rather than by the gemm crate.
+//! rather than by the gemm crate, `dot.rs` the weight gradients' products (rows by rows along k,
+//! without packing).
 
+mod dot;
 mod kernels;
 mod matmul;
 mod unfold;
