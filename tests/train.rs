@@ -364,6 +364,68 @@ fn init_from_starts_a_new_run_from_the_weights_of_another() {
 }
 
 #[test]
+fn cknet_train_init_from_continues_the_checkpoints_network_unless_a_preset_names_another() {
+    let data = tempfile::tempdir().unwrap();
+    common::synthetic_dataset(data.path(), false);
+    let dir = tempfile::tempdir().unwrap();
+    // A first run whose network is not the preset's: three stacked frames.
+    let mut config = Preset::Tiny.config();
+    config.model.stack = 3;
+    config.train.steps = 2;
+    let config_file = dir.path().join("three.toml");
+    std::fs::write(&config_file, toml::to_string(&config).unwrap()).unwrap();
+    let train_cli = |args: &[&str], out: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_cknet"))
+            .args(["train", "--quiet", "--data"])
+            .arg(data.path())
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let first = train_cli(&["--config", config_file.to_str().unwrap()], "first");
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let init = dir.path().join("first").join(CHECKPOINT_FILE);
+    let init = init.to_str().unwrap();
+
+    // Without --preset or --config the second stage takes the checkpoint's network and the
+    // flags' training settings.
+    let second = train_cli(
+        &["--init-from", init, "--steps", "1", "--linear-steps", "3"],
+        "second",
+    );
+    assert!(
+        second.status.success(),
+        "{}",
+        String::from_utf8_lossy(&second.stderr)
+    );
+    let b = Checkpoint::load(
+        &dir.path().join("second").join(CHECKPOINT_FILE),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(b.config.model.stack, 3);
+    assert_eq!(b.config.train.linear_steps, 3);
+
+    // A preset that names another network is refused, and the field is named.
+    let third = train_cli(
+        &["--preset", "tiny", "--init-from", init, "--steps", "1"],
+        "third",
+    );
+    assert!(!third.status.success());
+    let err = String::from_utf8_lossy(&third.stderr);
+    assert!(
+        err.contains("stack") && err.contains("--init-from"),
+        "{err}"
+    );
+}
+
+#[test]
 fn init_from_a_shorter_latent_widens_it_and_keeps_the_old_system() {
     let data = tempfile::tempdir().unwrap();
     common::synthetic_dataset(data.path(), false);

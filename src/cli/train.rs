@@ -1,6 +1,7 @@
 //! `cknet train`, `cknet curves` and `cknet inspect`.
 
 use anyhow::{Context, Result};
+use cknet::checkpoint::Checkpoint;
 use cknet::config::{Config, PlateauMetric, Preset};
 use cknet::model::{EncoderKind, LatentActivation};
 use cknet::model::{Precision, RequestedPrecision};
@@ -27,8 +28,9 @@ pub struct TrainArgs {
     #[arg(long, required_unless_present = "show_preset")]
     pub out: Option<PathBuf>,
     /// Starting configuration [default: the preset whose network takes the dataset's frame size:
-    /// 64x64 mountaincar, 40x120 cartpole, 16x16 tiny]. Its name becomes the model's unless --name
-    /// is given; the dataset sets the system, dt, preprocessing and number of controls.
+    /// 64x64 mountaincar, 40x120 cartpole, 16x16 tiny; with --init-from, that preset's training
+    /// settings and the checkpoint's network]. Its name becomes the model's unless --name is given;
+    /// the dataset sets the system, dt, preprocessing and number of controls.
     #[arg(long, value_parser = super::values::parser::<Preset>(), conflicts_with_all = ["resume", "config"])]
     pub preset: Option<Preset>,
     /// A TOML config file (replaces the preset; see --show-preset for the layout).
@@ -39,8 +41,9 @@ pub struct TrainArgs {
     /// may change it.
     #[arg(long)]
     pub resume: bool,
-    /// Start a new run from this checkpoint's weights (same architecture; fresh optimiser, step 0), e.g.
-    /// longer prediction windows after a short-window run. With a larger --latent than the
+    /// Start a new run from this checkpoint's weights (its network unless --preset or --config names
+    /// one, which must then match; fresh optimiser, step 0), e.g. longer prediction windows after a
+    /// short-window run. With a larger --latent than the
     /// checkpoint's, its weights are widened: the new model computes what the old one did (the decoder
     /// starts blind to the new states, A does not mix them with the old) and training grows the rest.
     #[arg(long, conflicts_with = "resume")]
@@ -260,6 +263,14 @@ impl TrainArgs {
                 if let (None, false) = (&self.name, self.resume) {
                     // A preset names the network, not the system: the model takes the data's name.
                     c.name = self.train_split()?.meta.system.name.clone();
+                }
+                if let (Some(init), None) = (&self.init_from, self.preset) {
+                    // A run from a checkpoint continues its network (a three-frame model is not
+                    // the preset's two-frame one); --latent may still widen it below.
+                    c.model = Checkpoint::load(init, &candle_core::Device::Cpu)
+                        .with_context(|| format!("reading --init-from {}", init.display()))?
+                        .config
+                        .model;
                 }
                 c
             }
