@@ -58,8 +58,8 @@ impl<'a, T> Operand<'a, T> {
 /// gemm's own threading splits these shapes poorly (on 2 cores it was slower than one thread alone;
 /// docs/NOTES.md, "Kernel choices"), so the work is cut here, one slice per thread, each a single-threaded
 /// gemm: a product with a small output and a long inner dimension (a weight gradient in f64 or
-/// without AVX2, [`gemm_nt`]) is cut along the inner dimension and the partial products summed; a layer's output (few channels, many pixels)
-/// is cut into column blocks.
+/// without AVX2, [`gemm_nt`]) is cut along the inner dimension and the partial products summed; a
+/// layer's output (few channels, many pixels) is cut into column blocks.
 pub(super) fn gemm<T: Real>(
     a: Operand<T>,
     b: Operand<T>,
