@@ -24,12 +24,14 @@
 //! - [`client`]: clients of the daemon (a controller that plans through it).
 //! - [`gather`]: the socket of the daemon's connections and the client's, which sends what h2 writes
 //!   between two flushes in one `write`.
+//! - [`alloc`]: the global allocator (the system's, large blocks on cache lines, for oneDNN).
 //! - [`fsio`], [`tensorfile`], [`imageio`], [`plot`], [`progress`]: atomic writes, the one-entry
 //!   safetensors header, PNG helpers, plots, progress bars.
 //!
 //! The `cknet` binary (`main.rs` with `cli/`, the command line, and `bench/`, the timing harness of
 //! `cknet bench`) is built on this library and is not part of it.
 
+pub mod alloc;
 pub mod analysis;
 pub mod checkpoint;
 pub mod client;
@@ -51,6 +53,10 @@ pub mod system;
 pub mod tensorfile;
 pub mod train;
 pub mod wire;
+
+/// Large blocks on cache lines ([`alloc`]), for every binary built on this library.
+#[global_allocator]
+static GLOBAL: alloc::CacheLines = alloc::CacheLines;
 
 /// Keeps freed tensor memory in the process instead of returning it to the kernel.
 ///
