@@ -431,6 +431,136 @@ fn block_images<A: Lane, B: Lane, const BL: usize>(
     }
 }
 
+/// `y = act(y + bias)` in place on a blocked map (a feature map linked between two oneDNN
+/// layers, [`super::onednn::Link`]): element-wise, the bias of position `p`'s lane `l` in block
+/// `cb` being channel `cb · block + l`.
+pub fn bias_act_blocked(y: &mut [f32], g: ChannelBlocks, bias: &[f32], act: Activation) {
+    assert!(y.len() == g.len() && bias.len() == g.channels);
+    assert!(g.block <= MAX_BLOCK && g.channels.is_multiple_of(g.block));
+    let (block, blocks) = (g.block, g.channels / g.block);
+    #[cfg(target_arch = "x86_64")]
+    if block == 16 && act == Activation::Relu && avx512_here() {
+        for_each_chunk(y, block * g.plane, |i, run| {
+            let bias = &bias[(i % blocks) * block..][..block];
+            // SAFETY: AVX-512F is present.
+            unsafe { avx512::bias_relu_lines(run, bias) }
+        });
+        return;
+    }
+    macro_rules! run {
+        ($bl:literal, $f:expr) => {
+            for_each_chunk(y, block * g.plane, |i, run| {
+                let bias = &bias[(i % blocks) * block..][..block];
+                for line in run.chunks_exact_mut(block) {
+                    for (v, &b) in line.iter_mut().zip(bias) {
+                        *v = $f(*v, b);
+                    }
+                }
+            })
+        };
+    }
+    per_block_and_activation!(g, act, run);
+}
+
+/// The gradient before the activation, `grad ⊙ act'(y)`, of a blocked map's `grad` and `y` in
+/// the same layout, and its per-channel sums (the bias gradient).
+pub fn act_backward_in_blocks(
+    grad: &[f32],
+    y: &[f32],
+    g: ChannelBlocks,
+    act: Activation,
+) -> (Vec<f32>, Vec<f32>) {
+    let len = g.len();
+    assert!(grad.len() == len && y.len() == len);
+    assert!(g.block <= MAX_BLOCK && g.channels.is_multiple_of(g.block));
+    let (block, blocks, plane) = (g.block, g.channels / g.block, g.plane);
+    let chunk = g.images_per_task() * g.channels * plane;
+    let run = block * plane;
+    // Written in full below, so not zero-filled first.
+    let mut pre = Vec::<f32>::with_capacity(len);
+    let sums = pre.spare_capacity_mut()[..len]
+        .par_chunks_mut(chunk)
+        .zip(grad.par_chunks(chunk).zip(y.par_chunks(chunk)))
+        .map(|(dst, (grad, y))| {
+            let mut sums = vec![0f32; g.channels];
+            let runs = dst.chunks_mut(run).zip(grad.chunks(run).zip(y.chunks(run)));
+            // A chunk starts at an image, so its i-th run is channel block i % blocks.
+            for (i, (dst, (grad, y))) in runs.enumerate() {
+                let acc = gradient_run(dst, (grad, y), block, act);
+                let first = (i % blocks) * block;
+                for (s, a) in sums[first..first + block].iter_mut().zip(acc) {
+                    *s += a;
+                }
+            }
+            sums
+        })
+        .reduce(
+            || vec![0f32; g.channels],
+            |mut x, y| {
+                x.iter_mut().zip(y).for_each(|(x, y)| *x += y);
+                x
+            },
+        );
+    // SAFETY: every chunk of the map was written (grad, y and pre have the same length).
+    unsafe { pre.set_len(len) };
+    (pre, sums)
+}
+
+/// `grad ⊙ act'(y)` of one channel block's run of positions (lines of `block` lanes) into `dst`,
+/// and each lane's sum; the block and the activation made constants for the common cases, so
+/// that a line is one vector.
+fn gradient_run(
+    dst: &mut [std::mem::MaybeUninit<f32>],
+    (grad, y): (&[f32], &[f32]),
+    block: usize,
+    act: Activation,
+) -> [f32; MAX_BLOCK] {
+    fn lines<const BL: usize>(
+        dst: &mut [std::mem::MaybeUninit<f32>],
+        (grad, y): (&[f32], &[f32]),
+        f: impl Fn(f32, f32) -> f32,
+    ) -> [f32; MAX_BLOCK] {
+        let mut acc = [0f32; MAX_BLOCK];
+        let lines = dst
+            .chunks_exact_mut(BL)
+            .zip(grad.chunks_exact(BL).zip(y.chunks_exact(BL)));
+        for (d, (g, y)) in lines {
+            for l in 0..BL {
+                let v = f(g[l], y[l]);
+                d[l].write(v);
+                acc[l] += v;
+            }
+        }
+        acc
+    }
+    #[cfg(target_arch = "x86_64")]
+    if block == 16 && act == Activation::Relu && avx512_here() {
+        // SAFETY: AVX-512F is present.
+        return unsafe { avx512::relu_gradient_lines(dst, (grad, y)) };
+    }
+    let relu = |g: f32, y: f32| if y > 0.0 { g } else { 0.0 };
+    match (block, act) {
+        (16, Activation::Relu) => lines::<16>(dst, (grad, y), relu),
+        (8, Activation::Relu) => lines::<8>(dst, (grad, y), relu),
+        (16, act) => lines::<16>(dst, (grad, y), |g, y| act.gradient(g, y)),
+        (8, act) => lines::<8>(dst, (grad, y), |g, y| act.gradient(g, y)),
+        (_, act) => {
+            let mut acc = [0f32; MAX_BLOCK];
+            let lines = dst
+                .chunks_exact_mut(block)
+                .zip(grad.chunks_exact(block).zip(y.chunks_exact(block)));
+            for (d, (g, y)) in lines {
+                for l in 0..block {
+                    let v = act.gradient(g[l], y[l]);
+                    d[l].write(v);
+                    acc[l] += v;
+                }
+            }
+            acc
+        }
+    }
+}
+
 /// Whether the CPU has AVX-512F, which the 16-channel tile kernels of [`avx512`] need.
 fn avx512_here() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -484,6 +614,53 @@ mod avx512 {
             }
         }
         tiles * 16
+    }
+
+    /// `max(v + bias, 0)` on each line of 16 of `run` (a channel block of a blocked map).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn bias_relu_lines(run: &mut [f32], bias: &[f32]) {
+        assert!(bias.len() == 16 && run.len().is_multiple_of(16));
+        // SAFETY: 16 floats (asserted).
+        let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
+        let zero = _mm512_setzero_ps();
+        for line in run.chunks_exact_mut(16) {
+            // SAFETY: a line is 16 floats.
+            unsafe {
+                let v = _mm512_add_ps(_mm512_loadu_ps(line.as_ptr()), b);
+                _mm512_storeu_ps(line.as_mut_ptr(), _mm512_max_ps(v, zero));
+            }
+        }
+    }
+
+    /// ReLU's gradient on lines of 16 (`grad` where `y > 0`, else 0) into `dst`, and each lane's
+    /// sum.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn relu_gradient_lines(
+        dst: &mut [MaybeUninit<f32>],
+        (grad, y): (&[f32], &[f32]),
+    ) -> [f32; 16] {
+        assert!(dst.len().is_multiple_of(16) && grad.len() == dst.len() && y.len() == dst.len());
+        let (zero, mut acc) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        for k in (0..dst.len()).step_by(16) {
+            // SAFETY: positions k..k + 16 are inside all three slices (asserted).
+            unsafe {
+                let g = _mm512_loadu_ps(grad.as_ptr().add(k));
+                let up = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(_mm512_loadu_ps(y.as_ptr().add(k)), zero);
+                let v = _mm512_maskz_mov_ps(up, g);
+                _mm512_storeu_ps(dst.as_mut_ptr().add(k).cast(), v);
+                acc = _mm512_add_ps(acc, v);
+            }
+        }
+        let mut sums = [0f32; 16];
+        // SAFETY: 16 floats.
+        unsafe { _mm512_storeu_ps(sums.as_mut_ptr(), acc) };
+        sums
     }
 
     /// The 16 lines of 16 `L`s in `lines` as 16 rows of f32: `tile[l][i] = lines[16 i + l]`.

@@ -17,7 +17,7 @@ pub use precision::{Precision, Requested as RequestedPrecision};
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
-use conv::{Conv2d, ConvGeometry, ConvTranspose2d};
+use conv::{Conv2d, ConvGeometry, ConvTranspose2d, FeatureMap};
 use fused::Activation;
 
 /// What the encoder returns for a batch.
@@ -99,10 +99,16 @@ impl Encoder {
 
     /// `x`: stacked frames `[c, N, H, W]`, values in [0, 1].
     pub fn forward_cm(&self, x: &Tensor) -> Result<Encoded> {
-        let mut h = x.clone();
-        for conv in &self.convs {
-            h = conv.forward_cm(&h, Activation::Relu)?;
+        // Each layer hands its output on linked where the next one reads it so.
+        let mut map = FeatureMap::plain(x.clone());
+        for (i, conv) in self.convs.iter().enumerate() {
+            let link = self
+                .convs
+                .get(i + 1)
+                .is_some_and(Conv2d::takes_linked_input);
+            map = conv.forward_map(&map, Activation::Relu, link)?;
         }
+        let h = map.into_plain()?;
         let n = h.dim(1)?;
         // Flatten each sample in NCHW order, as PyTorch's nn.Flatten would.
         let mut h = h.transpose(0, 1)?.contiguous()?.reshape((n, ()))?;
@@ -191,16 +197,22 @@ impl Decoder {
         }
         let n = h.dim(0)?;
         let (c, fh, fw) = self.feature;
-        let mut h = h.reshape((n, c, fh, fw))?.transpose(0, 1)?.contiguous()?;
+        let h = h.reshape((n, c, fh, fw))?.transpose(0, 1)?.contiguous()?;
         let last = self.deconvs.len().saturating_sub(1);
+        let mut map = FeatureMap::plain(h);
         for (i, (deconv, &op)) in self.deconvs.iter().zip(&self.output_padding).enumerate() {
             let act = if i < last {
                 Activation::Relu
             } else {
                 Activation::Sigmoid
             };
-            h = deconv.forward_cm(&h, op, act)?;
+            let link = self
+                .deconvs
+                .get(i + 1)
+                .is_some_and(ConvTranspose2d::takes_linked_input);
+            map = deconv.forward_map(&map, op, act, link)?;
         }
+        let mut h = map.into_plain()?;
         if self.deconvs.is_empty() {
             h = candle_nn::ops::sigmoid(&h)?;
         }

@@ -38,6 +38,16 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
     /// The layer's oneDNN convolution and the role its output gradient plays in it, where both
     /// backward passes run on oneDNN (and so can take the gradient staged, [`staged_backward`]).
     fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)>;
+    /// How the layer's input and output lie.
+    fn links(&self) -> Links;
+}
+
+/// How a layer's input arrives and its output leaves (and their gradients, the other way):
+/// channel-major, or linked in oneDNN's layout between two layers on oneDNN ([`onednn::Link`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(super) struct Links {
+    pub(super) input: Option<onednn::Link>,
+    pub(super) output: Option<onednn::Link>,
 }
 
 /// A layer's gradients: of its input (when asked for), its weight and its bias.
@@ -51,30 +61,54 @@ pub(super) fn staged_backward<T: Real>(
     (shape, role): (onednn::ConvShape, onednn::Role),
     (x, kept, weight): (&[T], Option<&onednn::Kept>, &[T]),
     (grad, y, act): (&[T], &[T], Activation),
-    need_x: bool,
+    (need_x, links): (bool, Links),
 ) -> Result<Option<Gradients<T>>> {
-    let Some(staged) = onednn::stage_gradient(shape, role, as_f32(grad)?, as_f32(y)?, act)? else {
-        return Ok(None);
+    let (grad, y) = (as_f32(grad)?, as_f32(y)?);
+    let x = match links.input {
+        Some(link) => onednn::Input::Linked(as_f32(x)?, link),
+        None => onednn_input(x, kept)?,
     };
-    let (gy, x, weight) = (
-        onednn::Input::Staged(&staged),
-        onednn_input(x, kept)?,
-        onednn::Input::Plain(as_f32(weight)?),
-    );
+    let weight = onednn::Input::Plain(as_f32(weight)?);
+    let passes = (shape, role, links.input);
+    // The gradient before the activation in the layout the output lies in, or staged from the
+    // channel-major one into the passes' layouts.
+    let (gx, gw, gb) = if let Some(out) = links.output {
+        let (gy, gb) = onednn::linked_gradient(out, grad, y, act)?;
+        let gy = onednn::Input::Linked(&gy, out);
+        let (gx, gw) = onednn_backward(passes, (x, weight), gy, need_x)?;
+        (gx, gw, gb)
+    } else {
+        let Some(staged) = onednn::stage_gradient(shape, role, grad, y, act)? else {
+            return Ok(None);
+        };
+        let gy = onednn::Input::Staged(&staged);
+        let (gx, gw) = onednn_backward(passes, (x, weight), gy, need_x)?;
+        (gx, gw, staged.bias)
+    };
+    Ok(Some((gx.map(from_f32), from_f32(gw), from_f32(gb))))
+}
+
+/// The gradients of a layer's input (if `need_x`; laid out as `gx_out` says) and weight, both
+/// backward passes on oneDNN, from the gradient before its activation `gy`.
+fn onednn_backward(
+    (shape, role, gx_out): (onednn::ConvShape, onednn::Role, Option<onednn::Link>),
+    (x, weight): (onednn::Input, onednn::Input),
+    gy: onednn::Input,
+    need_x: bool,
+) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
     // A convolution's output gradient is diff_dst to backward data and backward weights; a
     // transposed convolution's is the image of the convolution it is the adjoint of.
     let (gw, gx) = match role {
         onednn::Role::Output => (
             onednn::conv_backward_weights(shape, x, gy)?,
-            need_x.then(|| onednn::conv_backward_data(shape, gy, weight, None)),
+            need_x.then(|| onednn::conv_backward_data(shape, gy, weight, (None, gx_out))),
         ),
         onednn::Role::Image => (
             onednn::conv_backward_weights(shape, gy, x)?,
-            need_x.then(|| onednn::conv_forward(shape, gy, weight, None)),
+            need_x.then(|| onednn::conv_forward(shape, gy, weight, (None, gx_out))),
         ),
     };
-    let gx = gx.transpose()?.map(from_f32);
-    Ok(Some((gx, from_f32(gw), from_f32(staged.bias))))
+    Ok((gx.transpose()?, gw))
 }
 
 /// A layer's input as a oneDNN operand: the forward pass's reordered copy where there is one.
@@ -93,7 +127,7 @@ pub(super) fn onednn_input<'a, T: Real>(
 /// its backward-data pass) with the bias and activation as its epilogue; its reordered input is
 /// put in `keep` for the weight gradient.
 pub(super) fn onednn_layer_forward<T: Real>(
-    (shape, pass): (onednn::ConvShape, onednn::LayerPass),
+    (shape, pass, links): (onednn::ConvShape, onednn::LayerPass, Links),
     (x, weight, bias): (&[T], onednn::Input, &[T]),
     act: Activation,
     keep: &Mutex<Option<onednn::Kept>>,
@@ -102,7 +136,8 @@ pub(super) fn onednn_layer_forward<T: Real>(
         bias: as_f32(bias)?,
         act,
     };
-    let (y, kept) = onednn::layer_forward(shape, pass, as_f32(x)?, weight, epilogue)?;
+    let links = (links.input, links.output);
+    let (y, kept) = onednn::layer_forward(shape, pass, (as_f32(x)?, weight), epilogue, links)?;
     *keep.lock().expect("not poisoned") = kept;
     Ok(from_f32(y))
 }
@@ -190,17 +225,16 @@ impl<K: LayerKernel> FusedLayer<K> {
         let need_x = x.track_op();
         let kept = self.kernel.take_kept_input();
         let kept = kept.as_ref();
+        let links = self.kernel.links();
         let staged = match self.kernel.staged() {
-            Some(conv) => staged_backward(conv, (xv, kept, wv), (grad, y, self.act), need_x)?,
+            Some(conv) => {
+                staged_backward(conv, (xv, kept, wv), (grad, y, self.act), (need_x, links))?
+            }
             None => None,
         };
         let (gx, gw, gb) = match staged {
             Some(gradients) => gradients,
-            None => {
-                let (gy, gb) = act_backward(grad, y, self.out_channels, self.act);
-                let (gx, gw) = self.kernel.backward((xv, kept), wv, &gy, need_x)?;
-                (gx, gw, gb)
-            }
+            None => self.unlinked_backward((xv, kept, wv), (grad, y), need_x)?,
         };
         let dev = &Device::Cpu;
         let gx = gx
@@ -211,6 +245,40 @@ impl<K: LayerKernel> FusedLayer<K> {
             Some(Tensor::from_vec(gw, w.shape(), dev)?),
             Some(Tensor::from_vec(gb, b.shape(), dev)?),
         ))
+    }
+}
+
+impl<K: LayerKernel> FusedLayer<K> {
+    /// The gradients on the kernel's own backward passes, from channel-major maps: the layer's
+    /// linked input and its output gradient (before the activation, taken in the layout the output
+    /// lies in) made channel-major first, the input gradient laid out as the input is.
+    fn unlinked_backward<T: Real>(
+        &self,
+        (x, kept, weight): (&[T], Option<&onednn::Kept>, &[T]),
+        (grad, y): (&[T], &[T]),
+        need_x: bool,
+    ) -> Result<Gradients<T>> {
+        let links = self.kernel.links();
+        let x_plain = match links.input {
+            Some(link) => Some(from_f32(onednn::unlink(link, as_f32(x)?)?)),
+            None => None,
+        };
+        let x = x_plain.as_deref().unwrap_or(x);
+        // A kept copy is of the plain input only.
+        let kept = kept.filter(|_| links.input.is_none());
+        let (gy, gb) = match links.output {
+            Some(link) => {
+                let (gy, gb) = onednn::linked_gradient(link, as_f32(grad)?, as_f32(y)?, self.act)?;
+                (from_f32(onednn::unlink(link, &gy)?), from_f32(gb))
+            }
+            None => act_backward(grad, y, self.out_channels, self.act),
+        };
+        let (gx, gw) = self.kernel.backward((x, kept), weight, &gy, need_x)?;
+        let gx = match (gx, links.input) {
+            (Some(gx), Some(link)) => Some(from_f32(onednn::relink(link, as_f32(&gx)?)?)),
+            (gx, _) => gx,
+        };
+        Ok((gx, gw, gb))
     }
 }
 
@@ -287,6 +355,7 @@ pub(super) struct ConvKernel {
     pub(super) cols: Mutex<Option<CpuStorage>>,
     /// The input as oneDNN's forward pass reordered it, kept for the weight gradient.
     pub(super) kept: Mutex<Option<onednn::Kept>>,
+    pub(super) links: Links,
 }
 
 impl ConvKernel {
@@ -314,8 +383,11 @@ impl LayerKernel for ConvKernel {
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape() {
             let weight = onednn_weight(weight, &self.packed)?;
-            let pass = (shape, onednn::LayerPass::Forward);
+            let pass = (shape, onednn::LayerPass::Forward, self.links);
             return onednn_layer_forward(pass, (x, weight, bias), act, &self.kept);
+        }
+        if self.links != Links::default() {
+            candle_core::bail!("{}: a linked map on the built-in pass", Self::NAME);
         }
         let cols = self.unfold.im2col(x);
         let (rows, pixels) = self.unfold.cols_shape();
@@ -332,6 +404,10 @@ impl LayerKernel for ConvKernel {
     fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
         let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
         Some((shape, onednn::Role::Output))
+    }
+
+    fn links(&self) -> Links {
+        self.links
     }
 
     fn take_kept_input(&self) -> Option<onednn::Kept> {
@@ -368,7 +444,7 @@ impl LayerKernel for ConvKernel {
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn::Input::Plain(as_f32(weight)?),
-                None,
+                (None, None),
             )?)),
             (true, None) => {
                 let gcols = gemm(
@@ -392,6 +468,7 @@ pub(super) struct ConvTransposeKernel {
     pub(super) packed: Option<Arc<onednn::PackedWeight>>,
     /// The input as oneDNN's backward-data pass reordered it, kept for the weight gradient.
     pub(super) kept: Mutex<Option<onednn::Kept>>,
+    pub(super) links: Links,
 }
 
 impl ConvTransposeKernel {
@@ -420,8 +497,11 @@ impl LayerKernel for ConvTransposeKernel {
     ) -> Result<Vec<T>> {
         if let Some(shape) = self.onednn_shape().filter(|s| !few_image_channels(s)) {
             let weight = onednn_weight(weight, &self.packed)?;
-            let pass = (shape, onednn::LayerPass::BackwardData);
+            let pass = (shape, onednn::LayerPass::BackwardData, self.links);
             return onednn_layer_forward(pass, (x, weight, bias), act, &self.kept);
+        }
+        if self.links != Links::default() {
+            candle_core::bail!("{}: a linked map on the built-in pass", Self::NAME);
         }
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
@@ -437,6 +517,10 @@ impl LayerKernel for ConvTransposeKernel {
     fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)> {
         let shape = self.onednn_shape().filter(|s| !few_image_channels(s))?;
         Some((shape, onednn::Role::Image))
+    }
+
+    fn links(&self) -> Links {
+        self.links
     }
 
     fn take_kept_input(&self) -> Option<onednn::Kept> {
@@ -470,7 +554,7 @@ impl LayerKernel for ConvTransposeKernel {
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn::Input::Plain(as_f32(weight)?),
-                None,
+                (None, None),
             )?)),
             (true, None) => Some(gemm(
                 Operand::row_major(weight, rows),

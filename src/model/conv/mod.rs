@@ -25,7 +25,7 @@ use super::onednn;
 use super::Precision;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use kernels::{ConvKernel, ConvTransposeKernel, FusedLayer};
+use kernels::{ConvKernel, ConvTransposeKernel, FusedLayer, Links};
 use std::sync::{Arc, Mutex};
 use unfold::Unfold;
 
@@ -53,6 +53,51 @@ impl ConvGeometry {
     pub fn transpose_out(&self, size: usize) -> usize {
         (size - 1) * self.stride + self.kernel - 2 * self.padding
     }
+}
+
+/// A feature map between layers, `[C, N, H, W]`: channel-major, or, between two layers on oneDNN's
+/// f32 convolutions, in the layout of the pass that produced it ([`onednn::Link`]), which only the
+/// next layer can read (its values are in another order than the shape says).
+#[derive(Debug, Clone)]
+pub struct FeatureMap {
+    tensor: Tensor,
+    link: Option<onednn::Link>,
+}
+
+impl FeatureMap {
+    pub fn plain(tensor: Tensor) -> Self {
+        Self { tensor, link: None }
+    }
+
+    /// The channel-major tensor; an error if the map is linked (a stack must hand its last
+    /// layer's output on channel-major).
+    pub fn into_plain(self) -> Result<Tensor> {
+        match self.link {
+            None => Ok(self.tensor),
+            Some(link) => candle_core::bail!("a feature map linked as {link:?} read as a tensor"),
+        }
+    }
+
+    pub fn is_linked(&self) -> bool {
+        self.link.is_some()
+    }
+}
+
+/// The layer's [`Links`]: its input's, and its output's where `link_out` asks for it and the pass
+/// that gives the output (`pass`, on oneDNN) can hand it on linked.
+fn links(
+    x: &FeatureMap,
+    pass: Option<(onednn::ConvShape, onednn::LayerPass)>,
+    link_out: bool,
+) -> Result<Links> {
+    let output = match pass {
+        Some((shape, pass)) if link_out => onednn::link(shape, pass)?,
+        _ => None,
+    };
+    Ok(Links {
+        input: x.link,
+        output,
+    })
 }
 
 /// PyTorch's default initialisation of weights and biases: U(±1/√fan_in).
@@ -158,6 +203,27 @@ impl Conv2d {
 
     /// `x`: `[IC, N, H, W]` (channel-major) → `act([OC, N, OH, OW] + bias)`.
     pub fn forward_cm(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        self.forward_map(&FeatureMap::plain(x.clone()), act, false)?
+            .into_plain()
+    }
+
+    /// Whether this layer reads a linked input: f32 on oneDNN, and not the image (whose
+    /// layer's weight gradient runs on cknet's own kernels).
+    pub fn takes_linked_input(&self) -> bool {
+        let ic = self.weight.dims().get(1).copied().unwrap_or(0);
+        self.precision.onednn() == Some(onednn::Compute::F32) && ic > 2
+    }
+
+    /// [`Conv2d::forward_cm`] on a feature map, the output linked where `link_out` asks (the
+    /// next layer [takes it](Conv2d::takes_linked_input)) and this layer can.
+    pub fn forward_map(
+        &self,
+        x: &FeatureMap,
+        act: Activation,
+        link_out: bool,
+    ) -> Result<FeatureMap> {
+        let x_map = x;
+        let x = &x_map.tensor;
         let (oc, ic, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -172,19 +238,27 @@ impl Conv2d {
                 oh,
                 ow,
             };
-            let kernel = ConvKernel {
+            let mut kernel = ConvKernel {
                 unfold,
                 out_channels: oc,
                 precision: self.precision,
                 packed: self.packed.clone(),
                 cols: Mutex::new(None),
                 kept: Mutex::new(None),
+                links: Links::default(),
             };
-            return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
+            let pass = kernel
+                .onednn_shape()
+                .map(|s| (s, onednn::LayerPass::Forward));
+            kernel.links = links(x_map, pass, link_out)?;
+            let link = kernel.links.output;
+            let y = FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias)?;
+            return Ok(FeatureMap { tensor: y, link });
         }
-        let nchw = x.transpose(0, 1)?.contiguous()?;
+        let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
-        bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)
+        let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;
+        Ok(FeatureMap::plain(y))
     }
 }
 
@@ -214,9 +288,32 @@ impl ConvTranspose2d {
     pub fn forward_cm(
         &self,
         x: &Tensor,
-        (out_h, out_w): (usize, usize),
+        output_padding: (usize, usize),
         act: Activation,
     ) -> Result<Tensor> {
+        let x = FeatureMap::plain(x.clone());
+        self.forward_map(&x, output_padding, act, false)?
+            .into_plain()
+    }
+
+    /// Whether this layer reads a linked input: f32 on oneDNN, and an output of more than two
+    /// channels (a frame's layer runs its forward pass on cknet's own kernels).
+    pub fn takes_linked_input(&self) -> bool {
+        let oc = self.weight.dims().get(1).copied().unwrap_or(0);
+        self.precision.onednn() == Some(onednn::Compute::F32) && oc > 2
+    }
+
+    /// [`ConvTranspose2d::forward_cm`] on a feature map, the output linked where `link_out` asks
+    /// (the next layer [takes it](ConvTranspose2d::takes_linked_input)) and this layer can.
+    pub fn forward_map(
+        &self,
+        x: &FeatureMap,
+        (out_h, out_w): (usize, usize),
+        act: Activation,
+        link_out: bool,
+    ) -> Result<FeatureMap> {
+        let x_map = x;
+        let x = &x_map.tensor;
         let (ic, oc, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -232,19 +329,28 @@ impl ConvTranspose2d {
                 oh: h,
                 ow: w,
             };
-            let kernel = ConvTransposeKernel {
+            let mut kernel = ConvTransposeKernel {
                 unfold,
                 in_channels: ic,
                 precision: self.precision,
                 packed: self.packed.clone(),
                 kept: Mutex::new(None),
+                links: Links::default(),
             };
-            return FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias);
+            let pass = kernel
+                .onednn_shape()
+                .filter(|s| !kernels::few_image_channels(s))
+                .map(|s| (s, onednn::LayerPass::BackwardData));
+            kernel.links = links(x_map, pass, link_out)?;
+            let link = kernel.links.output;
+            let y = FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias)?;
+            return Ok(FeatureMap { tensor: y, link });
         }
-        let nchw = x.transpose(0, 1)?.contiguous()?;
+        let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
         let y = y.narrow(2, 0, oh)?.narrow(3, 0, ow)?;
-        bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)
+        let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;
+        Ok(FeatureMap::plain(y))
     }
 }
 

@@ -260,7 +260,8 @@ fn onednn_keeps_the_reordered_input_for_the_weight_gradient() {
                 act: Activation::Relu,
             };
             let weight_in = onednn::Input::Plain(&weight);
-            let (_, kept) = onednn::layer_forward(shape, pass, x, weight_in, epilogue).unwrap();
+            let (_, kept) =
+                onednn::layer_forward(shape, pass, (x, weight_in), epilogue, (None, None)).unwrap();
             let case = (precision, pass);
             if compute.weight_gradient() != compute {
                 assert!(kept.is_none(), "{case:?}: a copy of no use");
@@ -364,15 +365,20 @@ fn onednn_convolutions_run_on_several_threads_at_once() {
             let gy = values(rand(&[oc, shape.n, h / 2, h / 2], 5));
             let weight = values(rand(&[oc, ic, 4, 4], 6));
             let (gy_in, weight_in) = (onednn::Input::Plain(&gy), onednn::Input::Plain(&weight));
-            let alone = onednn::conv_backward_data(shape, gy_in, weight_in, None).unwrap();
+            let alone = onednn::conv_backward_data(shape, gy_in, weight_in, (None, None)).unwrap();
             let together: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
                 let runs: Vec<_> = (0..2)
                     .map(|_| {
                         scope.spawn(|| {
                             (0..10)
                                 .map(|_| {
-                                    onednn::conv_backward_data(shape, gy_in, weight_in, None)
-                                        .unwrap()
+                                    onednn::conv_backward_data(
+                                        shape,
+                                        gy_in,
+                                        weight_in,
+                                        (None, None),
+                                    )
+                                    .unwrap()
                                 })
                                 .collect()
                         })
@@ -699,6 +705,146 @@ fn finite_difference_gradient_check() {
                 "idx {idx}: {numeric} vs {}",
                 analytic[idx]
             );
+        }
+    }
+}
+
+/// A stack of layers run on feature maps, each output linked where `link` and the next layer say
+/// so, with the maps it handed on linked.
+type Stack<'a> = &'a dyn Fn(&Tensor, bool) -> (Tensor, Vec<bool>);
+
+/// Between two f32 oneDNN layers a feature map stays in oneDNN's layout ([`onednn::Link`]): the
+/// stacks' outputs are the unlinked ones exactly (the same convolutions on the same values), their
+/// gradients the same up to the order of the bias sums, and the maps in between were linked.
+#[test]
+fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
+    let here = Precision::onednn_ones_here(
+        "linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones",
+    );
+    if !here.contains(&Precision::F32Onednn) {
+        return;
+    }
+    let g = ConvGeometry::HALVING;
+    let var = |shape: &[usize], seed| Var::from_tensor(&rand(shape, seed)).unwrap();
+    // An encoder's convolutions (the image's two channels, then 32 and 64) and a decoder's
+    // transposed ones (down to one channel, sigmoid last).
+    let enc = [(2, 32), (32, 32), (32, 64)];
+    let enc_w: Vec<_> = enc
+        .iter()
+        .enumerate()
+        .map(|(i, &(ic, oc))| var(&[oc, ic, 4, 4], i as u64))
+        .collect();
+    let enc_b: Vec<_> = enc
+        .iter()
+        .enumerate()
+        .map(|(i, &(_, oc))| var(&[oc], 10 + i as u64))
+        .collect();
+    let dec = [(64, 32), (32, 32), (32, 1)];
+    let dec_w: Vec<_> = dec
+        .iter()
+        .enumerate()
+        .map(|(i, &(ic, oc))| var(&[ic, oc, 4, 4], 20 + i as u64))
+        .collect();
+    let dec_b: Vec<_> = dec
+        .iter()
+        .enumerate()
+        .map(|(i, &(_, oc))| var(&[oc], 30 + i as u64))
+        .collect();
+    let encoder = |x: &Tensor, link: bool| {
+        let layers: Vec<Conv2d> = (0..enc.len())
+            .map(|i| {
+                let (w, b) = (enc_w[i].as_tensor().clone(), enc_b[i].as_tensor().clone());
+                let mut layer = Conv2d::from_tensors(w, b, g);
+                layer.set_precision(Precision::F32Onednn);
+                layer
+            })
+            .collect();
+        let (mut map, mut linked) = (FeatureMap::plain(x.clone()), Vec::new());
+        for (i, layer) in layers.iter().enumerate() {
+            let next = layers.get(i + 1).is_some_and(Conv2d::takes_linked_input);
+            map = layer
+                .forward_map(&map, Activation::Relu, link && next)
+                .unwrap();
+            linked.push(map.is_linked());
+        }
+        (map.into_plain().unwrap(), linked)
+    };
+    let decoder = |x: &Tensor, link: bool| {
+        let layers: Vec<ConvTranspose2d> = (0..dec.len())
+            .map(|i| {
+                let (w, b) = (dec_w[i].as_tensor().clone(), dec_b[i].as_tensor().clone());
+                let mut layer = ConvTranspose2d::from_tensors(w, b, g);
+                layer.set_precision(Precision::F32Onednn);
+                layer
+            })
+            .collect();
+        let (mut map, mut linked) = (FeatureMap::plain(x.clone()), Vec::new());
+        for (i, layer) in layers.iter().enumerate() {
+            let act = if i + 1 < layers.len() {
+                Activation::Relu
+            } else {
+                Activation::Sigmoid
+            };
+            let next = layers
+                .get(i + 1)
+                .is_some_and(ConvTranspose2d::takes_linked_input);
+            map = layer.forward_map(&map, (0, 0), act, link && next).unwrap();
+            linked.push(map.is_linked());
+        }
+        (map.into_plain().unwrap(), linked)
+    };
+    let enc_x = var(&[2, 3, 16, 16], 40);
+    let dec_x = var(&[64, 3, 2, 2], 41);
+    // (name, stack, input, parameters, which maps the stack hands on linked)
+    type Case<'a> = (&'a str, Stack<'a>, &'a Var, Vec<&'a Var>, Vec<bool>);
+    let cases: [Case; 2] = [
+        (
+            "encoder",
+            &encoder,
+            &enc_x,
+            enc_w.iter().chain(&enc_b).collect(),
+            vec![true, true, false],
+        ),
+        (
+            "decoder",
+            &decoder,
+            &dec_x,
+            dec_w.iter().chain(&dec_b).collect(),
+            vec![true, false, false],
+        ),
+    ];
+    for (name, stack, x, params, expected_links) in cases {
+        let run = |link: bool| {
+            let (y, linked) = stack(x.as_tensor(), link);
+            let grads = (&y * gradient_probe(&y))
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let mut out = vec![y];
+            out.extend(
+                std::iter::once(x)
+                    .chain(params.iter().copied())
+                    .map(|v| grads.get(v).unwrap().clone()),
+            );
+            (out, linked)
+        };
+        let (plain, plain_links) = run(false);
+        let (linked, links) = run(true);
+        assert_eq!(plain_links, vec![false; expected_links.len()], "{name}");
+        assert_eq!(
+            links, expected_links,
+            "{name}: which maps were handed on linked"
+        );
+        assert_eq!(
+            linked[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            plain[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            "{name}: output"
+        );
+        for (i, (l, p)) in linked.iter().zip(&plain).enumerate().skip(1) {
+            let rel = max_rel(l, p);
+            assert!(rel < 1e-5, "{name}: gradient {i} off by {rel}");
         }
     }
 }

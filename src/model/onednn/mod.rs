@@ -877,6 +877,58 @@ impl OneDnn {
         }
     }
 
+    /// The layout of a linked map: the output operand of the pass that produces it.
+    fn link_desc(&'static self, link: Link) -> Result<MemoryDesc> {
+        let c = self.convolution(link.shape)?;
+        let pass = match link.pass {
+            LayerPass::Forward => &c.forward,
+            LayerPass::BackwardData => &c.backward_data,
+        };
+        Ok(pass.operands[2].duplicate())
+    }
+
+    /// The plain (channel-major f32) layout of a linked map's sizes.
+    fn link_plain(&'static self, link: Link) -> Result<MemoryDesc> {
+        let c = self.convolution(link.shape)?;
+        Ok(match link.pass {
+            LayerPass::Forward => c.output.duplicate(),
+            LayerPass::BackwardData => c.image.duplicate(),
+        })
+    }
+
+    /// A linked map's channel blocks; an error if its layout is not channel-blocked (a [`Link`]
+    /// is only made for one that is, [`link`]).
+    fn link_blocks(&'static self, link: Link) -> Result<ChannelBlocks> {
+        let dims = link.dims();
+        let block = self
+            .channel_block(dims, &self.link_desc(link)?, Compute::F32)?
+            .ok_or_else(|| Error::msg(format!("{link:?}: not a channel-blocked layout")))?;
+        Ok(ChannelBlocks {
+            n: dims[0],
+            channels: dims[1],
+            plane: dims[2] * dims[3],
+            block,
+        })
+    }
+
+    /// Copies `x` from layout `from` into a new f32 buffer of `len` floats in layout `to`.
+    fn relaid(
+        &'static self,
+        x: &[f32],
+        (from, to): (&MemoryDesc, &MemoryDesc),
+        len: usize,
+    ) -> Result<Vec<f32>> {
+        let mut out = Vec::<f32>::with_capacity(len);
+        // The library only reads the source; its pointer is mutable in the API alone.
+        let source = self.memory(from, Some(x.as_ptr() as *mut c_void))?;
+        let target = self.memory(to, Some(out.as_mut_ptr().cast()))?;
+        self.reorder_into(&source, from, &target, to)?;
+        // SAFETY: the reorder wrote the whole target, `len` floats (the callers' layouts of as
+        // many elements, in f32).
+        unsafe { out.set_len(len) };
+        Ok(out)
+    }
+
     /// The block of `desc`, a descriptor of `dims` in `compute`, if it is one of oneDNN's
     /// channel-blocked layouts ([`CHANNEL_BLOCKED`]), which cknet's own kernels read and write.
     fn channel_block(
@@ -911,6 +963,11 @@ impl OneDnn {
             // The library only reads an input memory; the pointer is mutable in its API alone.
             Input::Plain(x) | Input::Keep(x) | Input::Kept(x, _) => {
                 (plain, x.as_ptr() as *mut c_void)
+            }
+            Input::Linked(x, link) => {
+                let desc = self.link_desc(link)?;
+                let m = self.memory(&desc, Some(x.as_ptr() as *mut c_void))?;
+                return self.reorder(m, &desc, wanted);
             }
             Input::Staged(g) => {
                 let (desc, buffer) = g
@@ -994,7 +1051,7 @@ impl OneDnn {
         inputs: [Input; 2],
         plain: [&MemoryDesc; 3],
         (out_dims, compute): ([usize; 4], Compute),
-        epilogue: Option<Epilogue>,
+        (epilogue, linked): (Option<Epilogue>, Option<Link>),
     ) -> Result<(Vec<f32>, Option<Kept>)> {
         let (first, kept) = match inputs[0] {
             Input::Keep(x) => self.input_keeping(pass, 0, x, plain[0], compute)?,
@@ -1008,6 +1065,32 @@ impl OneDnn {
                 &[(args[0], &ins[0]), (args[1], &ins[1]), (args[2], result)],
             )
         };
+        if let Some(link) = linked {
+            let desc = self.link_desc(link)?;
+            let mut out = Vec::<f32>::with_capacity(out_len);
+            // SAFETY: a valid descriptor.
+            let bytes = unsafe { self.api.dnnl_memory_desc_get_size(desc.ptr()) };
+            if link.dims() != out_dims || bytes != 4 * out_len {
+                return Err(Error::msg(format!(
+                    "{link:?}: not a layout of the {out_dims:?} f32 result"
+                )));
+            }
+            let target = self.memory(&desc, Some(out.as_mut_ptr().cast()))?;
+            if pass.operands[2].0 == desc.0 {
+                run(&target)?;
+            } else {
+                let result = self.memory(&pass.operands[2], None)?;
+                run(&result)?;
+                drop(ins);
+                self.reorder_into(&result, &pass.operands[2], &target, &desc)?;
+            }
+            // SAFETY: the primitive or the reorder wrote all of the target, out_len floats.
+            unsafe { out.set_len(out_len) };
+            if let Some(e) = epilogue {
+                fused::bias_act_blocked(&mut out, self.link_blocks(link)?, e.bias, e.act);
+            }
+            return Ok((out, kept));
+        }
         let blocked = match epilogue {
             Some(e) => self
                 .channel_block(out_dims, &pass.operands[2], compute)?
@@ -1087,6 +1170,30 @@ pub enum Input<'a> {
     /// A plain operand and the copy an earlier pass kept of it: the copy where this pass wants its
     /// layout (and type), the plain slice reordered otherwise.
     Kept(&'a [f32], &'a Kept),
+    /// A feature map (or its gradient) in the layout of the pass that produced it ([`Link`]).
+    Linked(&'a [f32], Link),
+}
+
+/// Where a feature map handed from one layer's oneDNN convolution to the next lies: in the layout
+/// `pass` of `shape`'s convolution wrote it in (a channel-blocked one, f32), not channel-major; its
+/// gradient lies the same way. Between two such layers this saves the reorder out of oneDNN's layout
+/// after one layer and the reorder into it before the next, forward and backward, and the bias and
+/// activation run on the blocked map in place. Only the next layer reads such a map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Link {
+    pub shape: ConvShape,
+    pub pass: LayerPass,
+}
+
+impl Link {
+    /// The sizes of the map, `[n, channels, h, w]`: the output of the pass.
+    fn dims(&self) -> [usize; 4] {
+        let s = &self.shape;
+        match self.pass {
+            LayerPass::Forward => [s.n, s.oc, s.oh, s.ow],
+            LayerPass::BackwardData => [s.n, s.ic, s.h, s.w],
+        }
+    }
 }
 
 /// A layer's input in the layout (and operand type) of the pass that reordered it, kept for the
@@ -1331,7 +1438,7 @@ fn convolve(
     shape: ConvShape,
     which: Which,
     inputs: [Input; 2],
-    epilogue: Option<Epilogue>,
+    out: (Option<Epilogue>, Option<Link>),
 ) -> Result<(Vec<f32>, Option<Kept>)> {
     let ConvShape { n, ic, oc, .. } = shape;
     let image = [n, ic, shape.h, shape.w];
@@ -1361,43 +1468,43 @@ fn convolve(
         ),
     };
     for (input, dims) in inputs.iter().zip(dims) {
-        if let Input::Plain(x) | Input::Packed(x, _) | Input::Keep(x) | Input::Kept(x, _) = input {
+        if let Input::Plain(x)
+        | Input::Packed(x, _)
+        | Input::Keep(x)
+        | Input::Kept(x, _)
+        | Input::Linked(x, _) = input
+        {
             assert!(
                 x.len() == dims.iter().product::<usize>(),
                 "operands of other sizes than {shape:?}"
             );
         }
     }
-    dnn.convolve(
-        pass,
-        args,
-        inputs,
-        plain,
-        (dims[2], shape.compute),
-        epilogue,
-    )
+    dnn.convolve(pass, args, inputs, plain, (dims[2], shape.compute), out)
 }
 
 /// The convolution `y [oc, n, oh, ow] = conv(x [ic, n, h, w], weight [oc, ic, k, k])`, then
-/// `epilogue`, in `shape.compute` with f32 sums; all three f32, channel-major.
+/// `epilogue`, in `shape.compute` with f32 sums; all three f32, channel-major, or the result in
+/// `out`'s layout where it is given.
 pub fn conv_forward(
     shape: ConvShape,
     x: Input,
     weight: Input,
-    epilogue: Option<Epilogue>,
+    (epilogue, out): (Option<Epilogue>, Option<Link>),
 ) -> Result<Vec<f32>> {
-    Ok(convolve(shape, Which::Forward, [x, weight], epilogue)?.0)
+    Ok(convolve(shape, Which::Forward, [x, weight], (epilogue, out))?.0)
 }
 
 /// The gradient of the image from the output's: the adjoint of [`conv_forward`] in x (a transposed
-/// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`, then `epilogue`.
+/// convolution), `[oc, n, oh, ow]` to `[ic, n, h, w]`, then `epilogue`; channel-major, or in
+/// `out`'s layout where it is given.
 pub fn conv_backward_data(
     shape: ConvShape,
     gy: Input,
     weight: Input,
-    epilogue: Option<Epilogue>,
+    (epilogue, out): (Option<Epilogue>, Option<Link>),
 ) -> Result<Vec<f32>> {
-    Ok(convolve(shape, Which::BackwardData, [gy, weight], epilogue)?.0)
+    Ok(convolve(shape, Which::BackwardData, [gy, weight], (epilogue, out))?.0)
 }
 
 /// Which pass gives a layer its output: a convolution's forward pass, or the backward-data pass of
@@ -1410,24 +1517,65 @@ pub enum LayerPass {
 
 /// A layer's output, `epilogue(pass(x, weight))`, and its input `x` as the pass reordered it, kept
 /// for the layer's weight gradient ([`Input::Kept`]); `None` where the pass read `x` as it was.
+/// `x` is channel-major, or linked where `links.0` says how; the output is channel-major, or in
+/// this pass's own layout where `links.1` is this pass's [`Link`] ([`link`]).
 pub fn layer_forward(
     shape: ConvShape,
     pass: LayerPass,
-    x: &[f32],
-    weight: Input,
+    (x, weight): (&[f32], Input),
     epilogue: Epilogue,
+    links: (Option<Link>, Option<Link>),
 ) -> Result<(Vec<f32>, Option<Kept>)> {
     let which = match pass {
         LayerPass::Forward => Which::Forward,
         LayerPass::BackwardData => Which::BackwardData,
     };
-    // The weight gradient reads x in its own operand type; a copy in another is of no use to it.
-    let x = if shape.compute.weight_gradient() == shape.compute {
-        Input::Keep(x)
-    } else {
-        Input::Plain(x)
+    let x = match links.0 {
+        // Read in its layout by the weight gradient too: nothing to keep.
+        Some(link) => Input::Linked(x, link),
+        // The weight gradient reads x in its own operand type; a copy in another is of no use.
+        None if shape.compute.weight_gradient() == shape.compute => Input::Keep(x),
+        None => Input::Plain(x),
     };
-    convolve(shape, which, [x, weight], Some(epilogue))
+    convolve(shape, which, [x, weight], (Some(epilogue), links.1))
+}
+
+/// The [`Link`] of `pass` of `shape`'s convolution, if its output can be handed on linked: f32
+/// (bf16 layers keep their maps channel-major) in a channel-blocked layout.
+pub fn link(shape: ConvShape, pass: LayerPass) -> Result<Option<Link>> {
+    if shape.compute != Compute::F32 {
+        return Ok(None);
+    }
+    let link = Link { shape, pass };
+    let dnn = library()?;
+    let block = dnn.channel_block(link.dims(), &dnn.link_desc(link)?, Compute::F32)?;
+    Ok(block.map(|_| link))
+}
+
+/// A layer's gradient before its activation, `grad ⊙ act'(y)`, with `grad` and `y` linked by
+/// `link`, in the same layout; and its per-channel sums, the bias gradient.
+pub fn linked_gradient(
+    link: Link,
+    grad: &[f32],
+    y: &[f32],
+    act: Activation,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let g = library()?.link_blocks(link)?;
+    Ok(fused::act_backward_in_blocks(grad, y, g, act))
+}
+
+/// A linked map made channel-major, for a pass that runs on cknet's own kernels.
+pub fn unlink(link: Link, x: &[f32]) -> Result<Vec<f32>> {
+    let dnn = library()?;
+    let (from, to) = (dnn.link_desc(link)?, dnn.link_plain(link)?);
+    dnn.relaid(x, (&from, &to), x.len())
+}
+
+/// A channel-major map laid out as `link` says.
+pub fn relink(link: Link, x: &[f32]) -> Result<Vec<f32>> {
+    let dnn = library()?;
+    let (from, to) = (dnn.link_plain(link)?, dnn.link_desc(link)?);
+    dnn.relaid(x, (&from, &to), x.len())
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
@@ -1435,5 +1583,5 @@ pub fn layer_forward(
 pub fn conv_backward_weights(shape: ConvShape, x: Input, gy: Input) -> Result<Vec<f32>> {
     let compute = shape.compute.weight_gradient();
     let shape = ConvShape { compute, ..shape };
-    Ok(convolve(shape, Which::BackwardWeights, [x, gy], None)?.0)
+    Ok(convolve(shape, Which::BackwardWeights, [x, gy], (None, None))?.0)
 }
