@@ -23,15 +23,21 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
         bias: &[T],
         act: Activation,
     ) -> Result<Vec<T>>;
-    /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`) and of
-    /// the weight; `kept` is the forward pass's reordered `x` ([`LayerKernel::take_kept_input`]).
+    /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`; laid
+    /// out as `gx_out` says) and of the weight; `kept` is the forward pass's reordered `x`
+    /// ([`LayerKernel::take_kept_input`]). All channel-major.
     fn backward<T: Real>(
         &self,
         x: (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
-        need_x: bool,
+        need_x: (bool, Option<onednn::Link>),
     ) -> Result<(Option<Vec<T>>, Vec<T>)>;
+    /// The linked input as the forward pass made it channel-major for a pass of cknet's own, if
+    /// it did. Taken, as [`LayerKernel::take_kept_input`].
+    fn take_plain_input(&self) -> Option<Vec<f32>> {
+        None
+    }
     /// The input as the oneDNN forward pass reordered it, if it did: the weight gradient reads it
     /// in the same layout. Taken, so that it is freed with the backward pass.
     fn take_kept_input(&self) -> Option<onednn::Kept>;
@@ -260,7 +266,10 @@ impl<K: LayerKernel> FusedLayer<K> {
     ) -> Result<Gradients<T>> {
         let links = self.kernel.links();
         let x_plain = match links.input {
-            Some(link) => Some(from_f32(onednn::unlink(link, as_f32(x)?)?)),
+            Some(link) => Some(match self.kernel.take_plain_input() {
+                Some(plain) => from_f32(plain),
+                None => from_f32(onednn::unlink(link, as_f32(x)?)?),
+            }),
             None => None,
         };
         let x = x_plain.as_deref().unwrap_or(x);
@@ -273,11 +282,9 @@ impl<K: LayerKernel> FusedLayer<K> {
             }
             None => act_backward(grad, y, self.out_channels, self.act),
         };
-        let (gx, gw) = self.kernel.backward((x, kept), weight, &gy, need_x)?;
-        let gx = match (gx, links.input) {
-            (Some(gx), Some(link)) => Some(from_f32(onednn::relink(link, as_f32(&gx)?)?)),
-            (gx, _) => gx,
-        };
+        let (gx, gw) = self
+            .kernel
+            .backward((x, kept), weight, &gy, (need_x, links.input))?;
         Ok((gx, gw, gb))
     }
 }
@@ -332,9 +339,31 @@ pub(super) fn as_f32<T: Real>(x: &[T]) -> Result<&[f32]> {
     Ok(unsafe { std::slice::from_raw_parts(x.as_ptr().cast(), x.len()) })
 }
 
-/// `v` as `T`s; `T` is f32 wherever oneDNN ran ([`as_f32`] checked it).
+/// The `T` slice behind an f32 slice: the other way of [`as_f32`].
+pub(super) fn as_real<T: Real>(x: &[f32]) -> Result<&[T]> {
+    if T::DTYPE != DType::F32 {
+        candle_core::bail!("oneDNN's f32 results read as {:?}", T::DTYPE);
+    }
+    // SAFETY: T is f32 (its dtype says so).
+    Ok(unsafe { std::slice::from_raw_parts(x.as_ptr().cast(), x.len()) })
+}
+
+/// `v` as `T`s; `T` is f32 wherever oneDNN ran ([`as_f32`] checked it), and then `v` itself.
 pub(super) fn from_f32<T: Real>(v: Vec<f32>) -> Vec<T> {
+    if T::DTYPE == DType::F32 {
+        let mut v = std::mem::ManuallyDrop::new(v);
+        // SAFETY: T is f32 (its dtype says so): the same allocation, length and capacity.
+        return unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast(), v.len(), v.capacity()) };
+    }
     v.into_iter().map(|x| T::from_f64(x as f64)).collect()
+}
+
+/// A channel-major input gradient `gx` from a pass of cknet's own, laid out as `out` says.
+fn laid_out<T: Real>(gx: Vec<T>, out: Option<onednn::Link>) -> Result<Vec<T>> {
+    match out {
+        Some(link) => Ok(from_f32(onednn::relink(link, as_f32(&gx)?)?)),
+        None => Ok(gx),
+    }
 }
 
 /// Whether a oneDNN convolution has an image of at most two channels: oneDNN runs its weight
@@ -419,7 +448,7 @@ impl LayerKernel for ConvKernel {
         (x, kept): (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
-        need_x: bool,
+        (need_x, gx_out): (bool, Option<onednn::Link>),
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
         let shape = self.onednn_shape();
         let (rows, pixels) = self.unfold.cols_shape();
@@ -444,7 +473,7 @@ impl LayerKernel for ConvKernel {
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn::Input::Plain(as_f32(weight)?),
-                (None, None),
+                (None, gx_out),
             )?)),
             (true, None) => {
                 let gcols = gemm(
@@ -452,7 +481,7 @@ impl LayerKernel for ConvKernel {
                     Operand::row_major(gy, pixels),
                     (rows, pixels, self.out_channels),
                 );
-                Some(self.unfold.col2im(&gcols))
+                Some(laid_out(self.unfold.col2im(&gcols), gx_out)?)
             }
         };
         Ok((gx, gw))
@@ -468,6 +497,9 @@ pub(super) struct ConvTransposeKernel {
     pub(super) packed: Option<Arc<onednn::PackedWeight>>,
     /// The input as oneDNN's backward-data pass reordered it, kept for the weight gradient.
     pub(super) kept: Mutex<Option<onednn::Kept>>,
+    /// A linked input made channel-major for the built-in forward pass (a frame's layer), kept
+    /// for the weight gradient.
+    pub(super) plain_input: Mutex<Option<Vec<f32>>>,
     pub(super) links: Links,
 }
 
@@ -500,15 +532,24 @@ impl LayerKernel for ConvTransposeKernel {
             let pass = (shape, onednn::LayerPass::BackwardData, self.links);
             return onednn_layer_forward(pass, (x, weight, bias), act, &self.kept);
         }
-        if self.links != Links::default() {
-            candle_core::bail!("{}: a linked map on the built-in pass", Self::NAME);
+        if self.links.output.is_some() {
+            candle_core::bail!("{}: a linked output from the built-in pass", Self::NAME);
         }
+        let plain = match self.links.input {
+            Some(link) => Some(onednn::unlink(link, as_f32(x)?)?),
+            None => None,
+        };
+        let x = match &plain {
+            Some(plain) => as_real(plain)?,
+            None => x,
+        };
         let (rows, pixels) = self.unfold.cols_shape();
         let cols = gemm(
             Operand::transposed(weight, rows),
             Operand::row_major(x, pixels),
             (rows, pixels, self.in_channels),
         );
+        *self.plain_input.lock().expect("not poisoned") = plain;
         let mut y = self.unfold.col2im(&cols);
         bias_act_in_place(&mut y, bias, act);
         Ok(y)
@@ -527,12 +568,16 @@ impl LayerKernel for ConvTransposeKernel {
         self.kept.lock().expect("not poisoned").take()
     }
 
+    fn take_plain_input(&self) -> Option<Vec<f32>> {
+        self.plain_input.lock().expect("not poisoned").take()
+    }
+
     fn backward<T: Real>(
         &self,
         (x, kept): (&[T], Option<&onednn::Kept>),
         weight: &[T],
         gy: &[T],
-        need_x: bool,
+        (need_x, gx_out): (bool, Option<onednn::Link>),
     ) -> Result<(Option<Vec<T>>, Vec<T>)> {
         let shape = self.onednn_shape();
         let (rows, pixels) = self.unfold.cols_shape();
@@ -554,13 +599,16 @@ impl LayerKernel for ConvTransposeKernel {
                 shape,
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn::Input::Plain(as_f32(weight)?),
-                (None, None),
+                (None, gx_out),
             )?)),
-            (true, None) => Some(gemm(
-                Operand::row_major(weight, rows),
-                Operand::row_major(gcols(), pixels),
-                (self.in_channels, pixels, rows),
-            )),
+            (true, None) => {
+                let gx = gemm(
+                    Operand::row_major(weight, rows),
+                    Operand::row_major(gcols(), pixels),
+                    (self.in_channels, pixels, rows),
+                );
+                Some(laid_out(gx, gx_out)?)
+            }
         };
         Ok((gx, gw))
     }

@@ -296,11 +296,11 @@ impl ConvTranspose2d {
             .into_plain()
     }
 
-    /// Whether this layer reads a linked input: f32 on oneDNN, and an output of more than two
-    /// channels (a frame's layer runs its forward pass on cknet's own kernels).
+    /// Whether this layer reads a linked input: f32 on oneDNN (a frame's layer, whose forward
+    /// pass is cknet's own, makes it channel-major for it and keeps that for its weight
+    /// gradient; its input gradient comes out of oneDNN linked).
     pub fn takes_linked_input(&self) -> bool {
-        let oc = self.weight.dims().get(1).copied().unwrap_or(0);
-        self.precision.onednn() == Some(onednn::Compute::F32) && oc > 2
+        self.precision.onednn() == Some(onednn::Compute::F32)
     }
 
     /// [`ConvTranspose2d::forward_cm`] on a feature map, the output linked where `link_out` asks
@@ -335,6 +335,7 @@ impl ConvTranspose2d {
                 precision: self.precision,
                 packed: self.packed.clone(),
                 kept: Mutex::new(None),
+                plain_input: Mutex::new(None),
                 links: Links::default(),
             };
             let pass = kernel

@@ -810,7 +810,7 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
             &decoder,
             &dec_x,
             dec_w.iter().chain(&dec_b).collect(),
-            vec![true, false, false],
+            vec![true, true, false],
         ),
     ];
     for (name, stack, x, params, expected_links) in cases {
