@@ -19,6 +19,10 @@
 //! ([`stage_gradient`]), which halves the reorders of a bf16 training step at 32×32
 //! (docs/NOTES.md, "Kernel choices"); and a layer's input, reordered for the pass that gives its
 //! output, is kept for its weight gradient, which reads it in the same layout ([`Kept`]).
+//! Between two layers on the f32 convolutions a map need not leave the blocked layout at all: the
+//! layer stacks hand it on in the layout of the pass that wrote it ([`Link`]; `conv::FeatureMap`),
+//! the bias and activation applied there in place, and its gradient comes back the same way
+//! ([`linked_gradient`]), so a stack reorders its maps once on the way in and once on the way out.
 //! Primitives are built once per shape (and reorders once per pair of layouts) and kept: they may
 //! run on several threads at once; each thread keeps its own stream and scratch memory
 //! (user-managed scratchpads: the library's own is shared by all primitives).
