@@ -462,6 +462,54 @@ pub fn bias_act_blocked(y: &mut [f32], g: ChannelBlocks, bias: &[f32], act: Acti
     per_block_and_activation!(g, act, run);
 }
 
+/// A blocked map of `L`s (a bf16 pass's output) widened to f32 in the same layout, with
+/// `act(· + bias)` applied where `epilogue` is given: what a reorder into f32 and
+/// [`bias_act_blocked`] do, in one pass.
+pub fn widen_blocked<L: Lane>(
+    raw: &[L],
+    g: ChannelBlocks,
+    epilogue: Option<(&[f32], Activation)>,
+) -> Vec<f32> {
+    assert!(raw.len() == g.len() && g.channels.is_multiple_of(g.block));
+    let zeros;
+    let (bias, act) = match epilogue {
+        Some(e) => e,
+        None => {
+            zeros = vec![0f32; g.channels];
+            (zeros.as_slice(), Activation::Identity)
+        }
+    };
+    assert!(bias.len() == g.channels);
+    let (block, blocks, run) = (g.block, g.channels / g.block, g.block * g.plane);
+    let mut out = Vec::<f32>::with_capacity(g.len());
+    let pieces = out.spare_capacity_mut()[..g.len()]
+        .par_chunks_mut(run)
+        .zip(raw.par_chunks(run))
+        .enumerate();
+    macro_rules! widen {
+        ($bl:literal, $f:expr) => {
+            pieces.for_each(|(i, (dst, src))| {
+                let bias = &bias[(i % blocks) * block..][..block];
+                #[cfg(target_arch = "x86_64")]
+                if L::BF16 && block == 16 && act != Activation::Sigmoid && avx512_here() {
+                    // SAFETY: AVX-512F is present.
+                    return unsafe { avx512::widen_lines(src, dst, bias, act == Activation::Relu) };
+                }
+                let lines = dst.chunks_exact_mut(block).zip(src.chunks_exact(block));
+                for (d, s) in lines {
+                    for ((d, s), &b) in d.iter_mut().zip(s).zip(bias) {
+                        d.write($f(s.to_f32(), b));
+                    }
+                }
+            })
+        };
+    }
+    per_block_and_activation!(g, act, widen);
+    // SAFETY: every run of the map was written (raw and out have the same length).
+    unsafe { out.set_len(g.len()) };
+    out
+}
+
 /// The gradient before the activation, `grad ⊙ act'(y)`, of a blocked map's `grad` and `y` in
 /// the same layout, and its per-channel sums (the bias gradient).
 pub fn act_backward_in_blocks(
@@ -631,6 +679,37 @@ mod avx512 {
             unsafe {
                 let v = _mm512_add_ps(_mm512_loadu_ps(line.as_ptr()), b);
                 _mm512_storeu_ps(line.as_mut_ptr(), _mm512_max_ps(v, zero));
+            }
+        }
+    }
+
+    /// Lines of 16 `L`s widened to f32 into `dst`, `bias` added and, if `relu`, clamped at 0.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn widen_lines<L: Lane>(
+        src: &[L],
+        dst: &mut [MaybeUninit<f32>],
+        bias: &[f32],
+        relu: bool,
+    ) {
+        assert!(L::BF16 && bias.len() == 16 && src.len() == dst.len());
+        assert!(src.len().is_multiple_of(16));
+        // SAFETY: 16 floats (asserted).
+        let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
+        let zero = _mm512_setzero_ps();
+        for k in (0..src.len()).step_by(16) {
+            // SAFETY: positions k..k + 16 are inside both slices (asserted); bf16 is the top half
+            // of an f32.
+            unsafe {
+                let half = _mm256_loadu_si256(src.as_ptr().add(k).cast());
+                let wide = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half));
+                let mut v = _mm512_add_ps(_mm512_castsi512_ps(wide), b);
+                if relu {
+                    v = _mm512_max_ps(v, zero);
+                }
+                _mm512_storeu_ps(dst.as_mut_ptr().add(k).cast(), v);
             }
         }
     }

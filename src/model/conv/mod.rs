@@ -56,7 +56,7 @@ impl ConvGeometry {
 }
 
 /// A feature map between layers, `[C, N, H, W]`: channel-major, or, between two layers on oneDNN's
-/// f32 convolutions, in the layout of the pass that produced it ([`onednn::Link`]), which only the
+/// convolutions, in the layout of the pass that produced it ([`onednn::Link`]), which only the
 /// next layer can read (its values are in another order than the shape says).
 #[derive(Debug, Clone)]
 pub struct FeatureMap {
@@ -207,11 +207,11 @@ impl Conv2d {
             .into_plain()
     }
 
-    /// Whether this layer reads a linked input: f32 on oneDNN, and not the image (whose
-    /// layer's weight gradient runs on cknet's own kernels).
+    /// Whether this layer reads a linked input: on oneDNN, and not the image (whose layer's
+    /// weight gradient runs on cknet's own kernels).
     pub fn takes_linked_input(&self) -> bool {
         let ic = self.weight.dims().get(1).copied().unwrap_or(0);
-        self.precision.onednn() == Some(onednn::Compute::F32) && ic > 2
+        self.precision.onednn().is_some() && ic > 2
     }
 
     /// [`Conv2d::forward_cm`] on a feature map, the output linked where `link_out` asks (the
@@ -296,11 +296,11 @@ impl ConvTranspose2d {
             .into_plain()
     }
 
-    /// Whether this layer reads a linked input: f32 on oneDNN (a frame's layer, whose forward
-    /// pass is cknet's own, makes it channel-major for it and keeps that for its weight
-    /// gradient; its input gradient comes out of oneDNN linked).
+    /// Whether this layer reads a linked input: on oneDNN (a frame's layer, whose forward pass is
+    /// cknet's own, makes it channel-major for it and keeps that for its weight gradient; its
+    /// input gradient comes out of oneDNN linked).
     pub fn takes_linked_input(&self) -> bool {
-        self.precision.onednn() == Some(onednn::Compute::F32)
+        self.precision.onednn().is_some()
     }
 
     /// [`ConvTranspose2d::forward_cm`] on a feature map, the output linked where `link_out` asks

@@ -711,7 +711,7 @@ fn finite_difference_gradient_check() {
 
 /// A stack of layers run on feature maps, each output linked where `link` and the next layer say
 /// so, with the maps it handed on linked.
-type Stack<'a> = &'a dyn Fn(&Tensor, bool) -> (Tensor, Vec<bool>);
+type Stack<'a> = &'a dyn Fn(&Tensor, bool, Precision) -> (Tensor, Vec<bool>);
 
 /// Between two f32 oneDNN layers a feature map stays in oneDNN's layout ([`onednn::Link`]): the
 /// stacks' outputs are the unlinked ones exactly (the same convolutions on the same values), their
@@ -721,9 +721,6 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
     let here = Precision::onednn_ones_here(
         "linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones",
     );
-    if !here.contains(&Precision::F32Onednn) {
-        return;
-    }
     let g = ConvGeometry::HALVING;
     let var = |shape: &[usize], seed| Var::from_tensor(&rand(shape, seed)).unwrap();
     // An encoder's convolutions (the image's two channels, then 32 and 64) and a decoder's
@@ -750,12 +747,12 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
         .enumerate()
         .map(|(i, &(_, oc))| var(&[oc], 30 + i as u64))
         .collect();
-    let encoder = |x: &Tensor, link: bool| {
+    let encoder = |x: &Tensor, link: bool, precision| {
         let layers: Vec<Conv2d> = (0..enc.len())
             .map(|i| {
                 let (w, b) = (enc_w[i].as_tensor().clone(), enc_b[i].as_tensor().clone());
                 let mut layer = Conv2d::from_tensors(w, b, g);
-                layer.set_precision(Precision::F32Onednn);
+                layer.set_precision(precision);
                 layer
             })
             .collect();
@@ -769,12 +766,12 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
         }
         (map.into_plain().unwrap(), linked)
     };
-    let decoder = |x: &Tensor, link: bool| {
+    let decoder = |x: &Tensor, link: bool, precision| {
         let layers: Vec<ConvTranspose2d> = (0..dec.len())
             .map(|i| {
                 let (w, b) = (dec_w[i].as_tensor().clone(), dec_b[i].as_tensor().clone());
                 let mut layer = ConvTranspose2d::from_tensors(w, b, g);
-                layer.set_precision(Precision::F32Onednn);
+                layer.set_precision(precision);
                 layer
             })
             .collect();
@@ -813,9 +810,13 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
             vec![true, true, false],
         ),
     ];
-    for (name, stack, x, params, expected_links) in cases {
+    for ((name, stack, x, params, expected_links), precision) in cases
+        .iter()
+        .flat_map(|case| here.iter().map(move |&p| (case, p)))
+    {
+        let name = (name, precision);
         let run = |link: bool| {
-            let (y, linked) = stack(x.as_tensor(), link);
+            let (y, linked) = stack(x.as_tensor(), link, precision);
             let grads = (&y * gradient_probe(&y))
                 .unwrap()
                 .sum_all()
@@ -824,7 +825,7 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
                 .unwrap();
             let mut out = vec![y];
             out.extend(
-                std::iter::once(x)
+                std::iter::once(*x)
                     .chain(params.iter().copied())
                     .map(|v| grads.get(v).unwrap().clone()),
             );
@@ -832,19 +833,19 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
         };
         let (plain, plain_links) = run(false);
         let (linked, links) = run(true);
-        assert_eq!(plain_links, vec![false; expected_links.len()], "{name}");
+        assert_eq!(plain_links, vec![false; expected_links.len()], "{name:?}");
         assert_eq!(
-            links, expected_links,
-            "{name}: which maps were handed on linked"
+            &links, expected_links,
+            "{name:?}: which maps were handed on linked"
         );
         assert_eq!(
             linked[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
             plain[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            "{name}: output"
+            "{name:?}: output"
         );
         for (i, (l, p)) in linked.iter().zip(&plain).enumerate().skip(1) {
             let rel = max_rel(l, p);
-            assert!(rel < 1e-5, "{name}: gradient {i} off by {rel}");
+            assert!(rel < 1e-5, "{name:?}: gradient {i} off by {rel}");
         }
     }
 }

@@ -881,14 +881,25 @@ impl OneDnn {
         }
     }
 
-    /// The layout of a linked map: the output operand of the pass that produces it.
+    /// The layout of a linked map: the output operand of the pass that produces it, in f32.
     fn link_desc(&'static self, link: Link) -> Result<MemoryDesc> {
         let c = self.convolution(link.shape)?;
         let pass = match link.pass {
             LayerPass::Forward => &c.forward,
             LayerPass::BackwardData => &c.backward_data,
         };
-        Ok(pass.operands[2].duplicate())
+        let out = &pass.operands[2];
+        if link.shape.compute == Compute::F32 {
+            return Ok(out.duplicate());
+        }
+        let dims = link.dims();
+        let block = self.channel_block(dims, out, link.shape.compute)?;
+        match CHANNEL_BLOCKED.iter().find(|(b, _)| Some(*b) == block) {
+            Some(&(_, tag)) => self.desc_by_tag(dims, sys::dnnl_f32, tag),
+            None => Err(Error::msg(format!(
+                "{link:?}: not a channel-blocked layout"
+            ))),
+        }
     }
 
     /// The plain (channel-major f32) layout of a linked map's sizes.
@@ -1070,29 +1081,8 @@ impl OneDnn {
             )
         };
         if let Some(link) = linked {
-            let desc = self.link_desc(link)?;
-            let mut out = Vec::<f32>::with_capacity(out_len);
-            // SAFETY: a valid descriptor.
-            let bytes = unsafe { self.api.dnnl_memory_desc_get_size(desc.ptr()) };
-            if link.dims() != out_dims || bytes != 4 * out_len {
-                return Err(Error::msg(format!(
-                    "{link:?}: not a layout of the {out_dims:?} f32 result"
-                )));
-            }
-            let target = self.memory(&desc, Some(out.as_mut_ptr().cast()))?;
-            if pass.operands[2].0 == desc.0 {
-                run(&target)?;
-            } else {
-                let result = self.memory(&pass.operands[2], None)?;
-                run(&result)?;
-                drop(ins);
-                self.reorder_into(&result, &pass.operands[2], &target, &desc)?;
-            }
-            // SAFETY: the primitive or the reorder wrote all of the target, out_len floats.
-            unsafe { out.set_len(out_len) };
-            if let Some(e) = epilogue {
-                fused::bias_act_blocked(&mut out, self.link_blocks(link)?, e.bias, e.act);
-            }
+            let out =
+                self.run_linked(&pass.operands[2], link, (out_dims, compute), epilogue, run)?;
             return Ok((out, kept));
         }
         let blocked = match epilogue {
@@ -1134,6 +1124,58 @@ impl OneDnn {
             fused::bias_act_in_place(&mut out, e.bias, e.act);
         }
         Ok((out, kept))
+    }
+
+    /// `run` (a primitive whose result is laid out as `result`, `out_dims` in `compute`) into a
+    /// new f32 buffer in `link`'s layout, then `epilogue` on it in place.
+    fn run_linked(
+        &'static self,
+        result: &MemoryDesc,
+        link: Link,
+        (out_dims, compute): ([usize; 4], Compute),
+        epilogue: Option<Epilogue>,
+        run: impl FnOnce(&Memory) -> Result<()>,
+    ) -> Result<Vec<f32>> {
+        let desc = self.link_desc(link)?;
+        let out_len = out_dims.iter().product();
+        // SAFETY: a valid descriptor.
+        let bytes = unsafe { self.api.dnnl_memory_desc_get_size(desc.ptr()) };
+        if link.dims() != out_dims || bytes != 4 * out_len {
+            return Err(Error::msg(format!(
+                "{link:?}: not a layout of the {out_dims:?} f32 result"
+            )));
+        }
+        let g = self.link_blocks(link)?;
+        if compute == Compute::Bf16
+            && self.channel_block(out_dims, result, compute)? == Some(g.block)
+        {
+            // A bf16 result in the link's blocks: widened (with the epilogue) by cknet's kernel,
+            // one pass where a reorder and the epilogue were two.
+            let raw = Aligned::<bf16>::uninit(out_len);
+            run(&self.memory(result, Some(raw.as_mut_ptr()))?)?;
+            // SAFETY: the primitive wrote its whole result, all of `raw`.
+            let raw = unsafe { raw.assume_init() };
+            return Ok(fused::widen_blocked(
+                raw,
+                g,
+                epilogue.map(|e| (e.bias, e.act)),
+            ));
+        }
+        let mut out = Vec::<f32>::with_capacity(out_len);
+        let target = self.memory(&desc, Some(out.as_mut_ptr().cast()))?;
+        if result.0 == desc.0 {
+            run(&target)?;
+        } else {
+            let other = self.memory(result, None)?;
+            run(&other)?;
+            self.reorder_into(&other, result, &target, &desc)?;
+        }
+        // SAFETY: the primitive or the reorder wrote all of the target, out_len floats.
+        unsafe { out.set_len(out_len) };
+        if let Some(e) = epilogue {
+            fused::bias_act_blocked(&mut out, g, e.bias, e.act);
+        }
+        Ok(out)
     }
 
     /// `run` (a primitive whose result is `desc`, `g`'s map blocked in `L`s) into a new aligned
@@ -1179,7 +1221,8 @@ pub enum Input<'a> {
 }
 
 /// Where a feature map handed from one layer's oneDNN convolution to the next lies: in the layout
-/// `pass` of `shape`'s convolution wrote it in (a channel-blocked one, f32), not channel-major; its
+/// `pass` of `shape`'s convolution wrote it in (a channel-blocked one), in f32 whatever the pass's
+/// operand type (a bf16 layer's weight gradient reads its input in f32), not channel-major; its
 /// gradient lies the same way. Between two such layers this saves the reorder out of oneDNN's layout
 /// after one layer and the reorder into it before the next, forward and backward, and the bias and
 /// activation run on the blocked map in place. Only the next layer reads such a map.
@@ -1544,15 +1587,17 @@ pub fn layer_forward(
     convolve(shape, which, [x, weight], (Some(epilogue), links.1))
 }
 
-/// The [`Link`] of `pass` of `shape`'s convolution, if its output can be handed on linked: f32
-/// (bf16 layers keep their maps channel-major) in a channel-blocked layout.
+/// The [`Link`] of `pass` of `shape`'s convolution, if its output can be handed on linked: the
+/// pass writes it in a channel-blocked layout.
 pub fn link(shape: ConvShape, pass: LayerPass) -> Result<Option<Link>> {
-    if shape.compute != Compute::F32 {
-        return Ok(None);
-    }
     let link = Link { shape, pass };
     let dnn = library()?;
-    let block = dnn.channel_block(link.dims(), &dnn.link_desc(link)?, Compute::F32)?;
+    let c = dnn.convolution(shape)?;
+    let out = match pass {
+        LayerPass::Forward => &c.forward.operands[2],
+        LayerPass::BackwardData => &c.backward_data.operands[2],
+    };
+    let block = dnn.channel_block(link.dims(), out, shape.compute)?;
     Ok(block.map(|_| link))
 }
 
