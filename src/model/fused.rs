@@ -563,17 +563,20 @@ fn gradient_run(
     block: usize,
     act: Activation,
 ) -> [f32; MAX_BLOCK] {
+    // BL is the block when known at compile time, else 0 and `block` is read.
     fn lines<const BL: usize>(
         dst: &mut [std::mem::MaybeUninit<f32>],
         (grad, y): (&[f32], &[f32]),
+        block: usize,
         f: impl Fn(f32, f32) -> f32,
     ) -> [f32; MAX_BLOCK] {
+        let block = if BL == 0 { block } else { BL };
         let mut acc = [0f32; MAX_BLOCK];
         let lines = dst
-            .chunks_exact_mut(BL)
-            .zip(grad.chunks_exact(BL).zip(y.chunks_exact(BL)));
+            .chunks_exact_mut(block)
+            .zip(grad.chunks_exact(block).zip(y.chunks_exact(block)));
         for (d, (g, y)) in lines {
-            for l in 0..BL {
+            for l in 0..block {
                 let v = f(g[l], y[l]);
                 d[l].write(v);
                 acc[l] += v;
@@ -587,25 +590,13 @@ fn gradient_run(
         return unsafe { avx512::relu_gradient_lines(dst, (grad, y)) };
     }
     let relu = |g: f32, y: f32| if y > 0.0 { g } else { 0.0 };
+    let gradient = |g, y| act.gradient(g, y);
     match (block, act) {
-        (16, Activation::Relu) => lines::<16>(dst, (grad, y), relu),
-        (8, Activation::Relu) => lines::<8>(dst, (grad, y), relu),
-        (16, act) => lines::<16>(dst, (grad, y), |g, y| act.gradient(g, y)),
-        (8, act) => lines::<8>(dst, (grad, y), |g, y| act.gradient(g, y)),
-        (_, act) => {
-            let mut acc = [0f32; MAX_BLOCK];
-            let lines = dst
-                .chunks_exact_mut(block)
-                .zip(grad.chunks_exact(block).zip(y.chunks_exact(block)));
-            for (d, (g, y)) in lines {
-                for l in 0..block {
-                    let v = act.gradient(g[l], y[l]);
-                    d[l].write(v);
-                    acc[l] += v;
-                }
-            }
-            acc
-        }
+        (16, Activation::Relu) => lines::<16>(dst, (grad, y), block, relu),
+        (8, Activation::Relu) => lines::<8>(dst, (grad, y), block, relu),
+        (16, _) => lines::<16>(dst, (grad, y), block, gradient),
+        (8, _) => lines::<8>(dst, (grad, y), block, gradient),
+        _ => lines::<0>(dst, (grad, y), block, gradient),
     }
 }
 

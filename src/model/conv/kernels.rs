@@ -46,6 +46,7 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
     fn staged(&self) -> Option<(onednn::ConvShape, onednn::Role)>;
     /// How the layer's input and output lie.
     fn links(&self) -> Links;
+    fn set_links(&mut self, links: Links);
 }
 
 /// How a layer's input arrives and its output leaves (and their gradients, the other way):
@@ -439,6 +440,10 @@ impl LayerKernel for ConvKernel {
         self.links
     }
 
+    fn set_links(&mut self, links: Links) {
+        self.links = links;
+    }
+
     fn take_kept_input(&self) -> Option<onednn::Kept> {
         self.kept.lock().expect("not poisoned").take()
     }
@@ -562,6 +567,10 @@ impl LayerKernel for ConvTransposeKernel {
 
     fn links(&self) -> Links {
         self.links
+    }
+
+    fn set_links(&mut self, links: Links) {
+        self.links = links;
     }
 
     fn take_kept_input(&self) -> Option<onednn::Kept> {

@@ -25,7 +25,7 @@ use super::onednn;
 use super::Precision;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use kernels::{ConvKernel, ConvTransposeKernel, FusedLayer, Links};
+use kernels::{ConvKernel, ConvTransposeKernel, FusedLayer, LayerKernel, Links};
 use std::sync::{Arc, Mutex};
 use unfold::Unfold;
 
@@ -83,20 +83,27 @@ impl FeatureMap {
     }
 }
 
-/// The layer's [`Links`]: its input's, and its output's where `link_out` asks for it and the pass
-/// that gives the output (`pass`, on oneDNN) can hand it on linked.
-fn links(
-    x: &FeatureMap,
+/// `kernel` on the map `x` as one graph node: its input lying as `x` does, its output linked
+/// where `link_out` asks and the pass that gives it (`pass`, on oneDNN) can hand it on so.
+fn apply_on_map<K: LayerKernel>(
+    mut kernel: K,
     pass: Option<(onednn::ConvShape, onednn::LayerPass)>,
-    link_out: bool,
-) -> Result<Links> {
+    x: &FeatureMap,
+    (act, out_channels, link_out): (Activation, usize, bool),
+    (weight, bias): (&Tensor, &Tensor),
+) -> Result<FeatureMap> {
     let output = match pass {
         Some((shape, pass)) if link_out => onednn::link(shape, pass)?,
         _ => None,
     };
-    Ok(Links {
+    kernel.set_links(Links {
         input: x.link,
         output,
+    });
+    let y = FusedLayer::apply(kernel, act, out_channels, &x.tensor, weight, bias)?;
+    Ok(FeatureMap {
+        tensor: y,
+        link: output,
     })
 }
 
@@ -238,7 +245,7 @@ impl Conv2d {
                 oh,
                 ow,
             };
-            let mut kernel = ConvKernel {
+            let kernel = ConvKernel {
                 unfold,
                 out_channels: oc,
                 precision: self.precision,
@@ -250,10 +257,8 @@ impl Conv2d {
             let pass = kernel
                 .onednn_shape()
                 .map(|s| (s, onednn::LayerPass::Forward));
-            kernel.links = links(x_map, pass, link_out)?;
-            let link = kernel.links.output;
-            let y = FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias)?;
-            return Ok(FeatureMap { tensor: y, link });
+            let params = (&self.weight, &self.bias);
+            return apply_on_map(kernel, pass, x_map, (act, oc, link_out), params);
         }
         let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
@@ -329,7 +334,7 @@ impl ConvTranspose2d {
                 oh: h,
                 ow: w,
             };
-            let mut kernel = ConvTransposeKernel {
+            let kernel = ConvTransposeKernel {
                 unfold,
                 in_channels: ic,
                 precision: self.precision,
@@ -342,10 +347,8 @@ impl ConvTranspose2d {
                 .onednn_shape()
                 .filter(|s| !kernels::few_image_channels(s))
                 .map(|s| (s, onednn::LayerPass::BackwardData));
-            kernel.links = links(x_map, pass, link_out)?;
-            let link = kernel.links.output;
-            let y = FusedLayer::apply(kernel, act, oc, x, &self.weight, &self.bias)?;
-            return Ok(FeatureMap { tensor: y, link });
+            let params = (&self.weight, &self.bias);
+            return apply_on_map(kernel, pass, x_map, (act, oc, link_out), params);
         }
         let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;

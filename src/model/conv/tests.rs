@@ -61,7 +61,11 @@ fn output_and_gradients(
     bias: &Var,
     precision: Precision,
 ) -> Vec<Tensor> {
-    let y = forward(x.as_tensor(), precision);
+    with_gradients(forward(x.as_tensor(), precision), [x, weight, bias])
+}
+
+/// `y` and the gradients of the random functional `sum(y ⊙ probe)` in `vars`.
+fn with_gradients<'a>(y: Tensor, vars: impl IntoIterator<Item = &'a Var>) -> Vec<Tensor> {
     let probe = gradient_probe(&y);
     let grads = (&y * &probe)
         .unwrap()
@@ -70,7 +74,7 @@ fn output_and_gradients(
         .backward()
         .unwrap();
     let mut out = vec![y];
-    out.extend([x, weight, bias].map(|v| grads.get(v).unwrap().clone()));
+    out.extend(vars.into_iter().map(|v| grads.get(v).unwrap().clone()));
     out
 }
 
@@ -713,7 +717,36 @@ fn finite_difference_gradient_check() {
 /// so, with the maps it handed on linked.
 type Stack<'a> = &'a dyn Fn(&Tensor, bool, Precision) -> (Tensor, Vec<bool>);
 
-/// Between two f32 oneDNN layers a feature map stays in oneDNN's layout ([`onednn::Link`]): the
+/// The layers of `params` (weight, bias) in `precision`.
+fn stack_layers<K>(params: &[(Var, Var)], precision: Precision) -> Vec<ConvLayer<K>> {
+    let layer = |(w, b): &(Var, Var)| {
+        let (w, b) = (w.as_tensor().clone(), b.as_tensor().clone());
+        let mut layer = ConvLayer::from_tensors(w, b, ConvGeometry::HALVING);
+        layer.set_precision(precision);
+        layer
+    };
+    params.iter().map(layer).collect()
+}
+
+/// `layers` run on `x` by `step(layer, map, i, link)`, each output linked where `link` is set
+/// and the next layer takes it so; the output and which maps were handed on linked.
+fn run_stack<L>(
+    layers: &[L],
+    x: &Tensor,
+    link: bool,
+    takes_linked_input: impl Fn(&L) -> bool,
+    step: impl Fn(&L, &FeatureMap, usize, bool) -> Result<FeatureMap>,
+) -> (Tensor, Vec<bool>) {
+    let (mut map, mut linked) = (FeatureMap::plain(x.clone()), Vec::new());
+    for (i, layer) in layers.iter().enumerate() {
+        let next = layers.get(i + 1).is_some_and(&takes_linked_input);
+        map = step(layer, &map, i, link && next).unwrap();
+        linked.push(map.is_linked());
+    }
+    (map.into_plain().unwrap(), linked)
+}
+
+/// Between two oneDNN layers a feature map stays in oneDNN's layout ([`onednn::Link`]): the
 /// stacks' outputs are the unlinked ones exactly (the same convolutions on the same values), their
 /// gradients the same up to the order of the bias sums, and the maps in between were linked.
 #[test]
@@ -721,74 +754,51 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
     let here = Precision::onednn_ones_here(
         "linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones",
     );
-    let g = ConvGeometry::HALVING;
     let var = |shape: &[usize], seed| Var::from_tensor(&rand(shape, seed)).unwrap();
+    // Each layer's weight of `shape` and bias of `bias` values, seeded from `seed`.
+    let params = |layers: &[([usize; 4], usize)], seed: u64| -> Vec<(Var, Var)> {
+        let seeds = (seed..).step_by(2);
+        let made = layers.iter().zip(seeds);
+        made.map(|(&(shape, bias), s)| (var(&shape, s), var(&[bias], s + 1)))
+            .collect()
+    };
     // An encoder's convolutions (the image's two channels, then 32 and 64) and a decoder's
     // transposed ones (down to one channel, sigmoid last).
-    let enc = [(2, 32), (32, 32), (32, 64)];
-    let enc_w: Vec<_> = enc
-        .iter()
-        .enumerate()
-        .map(|(i, &(ic, oc))| var(&[oc, ic, 4, 4], i as u64))
-        .collect();
-    let enc_b: Vec<_> = enc
-        .iter()
-        .enumerate()
-        .map(|(i, &(_, oc))| var(&[oc], 10 + i as u64))
-        .collect();
-    let dec = [(64, 32), (32, 32), (32, 1)];
-    let dec_w: Vec<_> = dec
-        .iter()
-        .enumerate()
-        .map(|(i, &(ic, oc))| var(&[ic, oc, 4, 4], 20 + i as u64))
-        .collect();
-    let dec_b: Vec<_> = dec
-        .iter()
-        .enumerate()
-        .map(|(i, &(_, oc))| var(&[oc], 30 + i as u64))
-        .collect();
+    let enc = params(
+        &[
+            ([32, 2, 4, 4], 32),
+            ([32, 32, 4, 4], 32),
+            ([64, 32, 4, 4], 64),
+        ],
+        0,
+    );
+    let dec = params(
+        &[
+            ([64, 32, 4, 4], 32),
+            ([32, 32, 4, 4], 32),
+            ([32, 1, 4, 4], 1),
+        ],
+        20,
+    );
     let encoder = |x: &Tensor, link: bool, precision| {
-        let layers: Vec<Conv2d> = (0..enc.len())
-            .map(|i| {
-                let (w, b) = (enc_w[i].as_tensor().clone(), enc_b[i].as_tensor().clone());
-                let mut layer = Conv2d::from_tensors(w, b, g);
-                layer.set_precision(precision);
-                layer
-            })
-            .collect();
-        let (mut map, mut linked) = (FeatureMap::plain(x.clone()), Vec::new());
-        for (i, layer) in layers.iter().enumerate() {
-            let next = layers.get(i + 1).is_some_and(Conv2d::takes_linked_input);
-            map = layer
-                .forward_map(&map, Activation::Relu, link && next)
-                .unwrap();
-            linked.push(map.is_linked());
-        }
-        (map.into_plain().unwrap(), linked)
+        let layers: Vec<Conv2d> = stack_layers(&enc, precision);
+        let step = |layer: &Conv2d, map: &FeatureMap, _, link| {
+            layer.forward_map(map, Activation::Relu, link)
+        };
+        run_stack(&layers, x, link, Conv2d::takes_linked_input, step)
     };
     let decoder = |x: &Tensor, link: bool, precision| {
-        let layers: Vec<ConvTranspose2d> = (0..dec.len())
-            .map(|i| {
-                let (w, b) = (dec_w[i].as_tensor().clone(), dec_b[i].as_tensor().clone());
-                let mut layer = ConvTranspose2d::from_tensors(w, b, g);
-                layer.set_precision(precision);
-                layer
-            })
-            .collect();
-        let (mut map, mut linked) = (FeatureMap::plain(x.clone()), Vec::new());
-        for (i, layer) in layers.iter().enumerate() {
-            let act = if i + 1 < layers.len() {
+        let layers: Vec<ConvTranspose2d> = stack_layers(&dec, precision);
+        let last = layers.len() - 1;
+        let step = |layer: &ConvTranspose2d, map: &FeatureMap, i, link| {
+            let act = if i < last {
                 Activation::Relu
             } else {
                 Activation::Sigmoid
             };
-            let next = layers
-                .get(i + 1)
-                .is_some_and(ConvTranspose2d::takes_linked_input);
-            map = layer.forward_map(&map, (0, 0), act, link && next).unwrap();
-            linked.push(map.is_linked());
-        }
-        (map.into_plain().unwrap(), linked)
+            layer.forward_map(map, (0, 0), act, link)
+        };
+        run_stack(&layers, x, link, ConvTranspose2d::takes_linked_input, step)
     };
     let enc_x = var(&[2, 3, 16, 16], 40);
     let dec_x = var(&[64, 3, 2, 2], 41);
@@ -799,14 +809,14 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
             "encoder",
             &encoder,
             &enc_x,
-            enc_w.iter().chain(&enc_b).collect(),
+            enc.iter().flat_map(|(w, b)| [w, b]).collect(),
             vec![true, true, false],
         ),
         (
             "decoder",
             &decoder,
             &dec_x,
-            dec_w.iter().chain(&dec_b).collect(),
+            dec.iter().flat_map(|(w, b)| [w, b]).collect(),
             vec![true, true, false],
         ),
     ];
@@ -817,19 +827,8 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
         let name = (name, precision);
         let run = |link: bool| {
             let (y, linked) = stack(x.as_tensor(), link, precision);
-            let grads = (&y * gradient_probe(&y))
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let mut out = vec![y];
-            out.extend(
-                std::iter::once(*x)
-                    .chain(params.iter().copied())
-                    .map(|v| grads.get(v).unwrap().clone()),
-            );
-            (out, linked)
+            let vars = std::iter::once(*x).chain(params.iter().copied());
+            (with_gradients(y, vars), linked)
         };
         let (plain, plain_links) = run(false);
         let (linked, links) = run(true);
