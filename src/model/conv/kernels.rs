@@ -24,8 +24,8 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
         act: Activation,
     ) -> Result<Vec<T>>;
     /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`; laid
-    /// out as `gx_out` says) and of the weight; `kept` is the forward pass's reordered `x`
-    /// ([`LayerKernel::take_kept_input`]). All channel-major.
+    /// out as `gx_out` says, else channel-major) and of the weight; `kept` is the forward pass's
+    /// reordered `x` ([`LayerKernel::take_kept_input`]); `x`, `weight` and `gy` channel-major.
     fn backward<T: Real>(
         &self,
         x: (&[T], Option<&onednn::Kept>),
@@ -62,8 +62,9 @@ pub(super) type Gradients<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
 
 /// The gradients of `x` (only when `need_x`), the weight and the bias of a layer whose backward
 /// passes run on oneDNN convolution `shape`, its output gradient in `role`, from `gradient`: the
-/// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`. `None` where oneDNN's layouts are
-/// not channel-blocked ([`onednn::stage_gradient`]).
+/// gradient `grad` of the output `y = act(…)`, `(grad, y, act)`, both lying as `links.output`
+/// says (linked, or channel-major and then staged). `None` where a channel-major gradient cannot be
+/// staged, oneDNN's layouts not being channel-blocked ([`onednn::stage_gradient`]).
 pub(super) fn staged_backward<T: Real>(
     (shape, role): (onednn::ConvShape, onednn::Role),
     (x, kept, weight): (&[T], Option<&onednn::Kept>, &[T]),
