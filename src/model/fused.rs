@@ -905,6 +905,55 @@ mod tests {
         }
     }
 
+    /// The in-layout kernels of linked maps against the definition, on blocks of 16 (AVX-512's
+    /// kernels where the CPU has it), 8 (AVX2's oneDNN layouts) and 4 (the generic loop).
+    #[test]
+    fn blocked_kernels_apply_each_channels_bias_and_sum_each_channels_gradient() {
+        for g in shapes() {
+            let x: Vec<f32> = (0..g.len()).map(|i| ((i as f32) * 0.37).sin()).collect();
+            let x16: Vec<half::bf16> = x.iter().map(|&v| half::bf16::from_f32(v)).collect();
+            let grad: Vec<f32> = (0..g.len()).map(|i| ((i as f32) * 0.53).cos()).collect();
+            let bias: Vec<f32> = (0..g.channels).map(|c| c as f32 * 0.01 - 0.1).collect();
+            // The channel of each blocked position.
+            let channel = |k: usize| {
+                (k / (g.block * g.plane) % (g.channels / g.block)) * g.block + k % g.block
+            };
+            for act in [Activation::Identity, Activation::Relu, Activation::Sigmoid] {
+                let case = (g, act);
+                let mut y = x.clone();
+                bias_act_blocked(&mut y, g, &bias, act);
+                let widened = widen_blocked(&x16, g, Some((&bias, act)));
+                for k in 0..g.len() {
+                    let b = bias[channel(k)];
+                    assert_eq!(y[k], act.apply(x[k] + b), "{case:?} at {k}");
+                    assert_eq!(
+                        widened[k],
+                        act.apply(x16[k].to_f32() + b),
+                        "{case:?} at {k}"
+                    );
+                }
+                let plain = widen_blocked(&x16, g, None);
+                assert!(
+                    plain.iter().zip(&x16).all(|(&w, v)| w == v.to_f32()),
+                    "{case:?}"
+                );
+                let (pre, sums) = act_backward_in_blocks(&grad, &y, g, act);
+                let mut exact = vec![0f64; g.channels];
+                for k in 0..g.len() {
+                    let v = act.gradient(grad[k], y[k]);
+                    assert_eq!(pre[k], v, "{case:?} at {k}");
+                    exact[channel(k)] += v as f64;
+                }
+                for (c, (&sum, &e)) in sums.iter().zip(&exact).enumerate() {
+                    assert!(
+                        (sum as f64 - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "{case:?} channel {c}: {sum} against {e}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn act_backward_blocked_writes_every_element_to_its_blocked_place_and_sums_channels() {
         for g in shapes() {
