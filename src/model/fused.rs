@@ -450,8 +450,10 @@ pub fn bias_act_blocked(y: &mut [f32], g: ChannelBlocks, bias: &[f32], act: Acti
     macro_rules! run {
         ($bl:literal, $f:expr) => {
             for_each_chunk(y, block * g.plane, |i, run| {
-                let bias = &bias[(i % blocks) * block..][..block];
-                for line in run.chunks_exact_mut(block) {
+                // A constant line length where the block is one (8, 16), so a line is a vector.
+                let bl = if $bl == 0 { block } else { $bl };
+                let bias = &bias[(i % blocks) * bl..][..bl];
+                for line in run.chunks_exact_mut(bl) {
                     for (v, &b) in line.iter_mut().zip(bias) {
                         *v = $f(*v, b);
                     }
@@ -486,25 +488,33 @@ pub fn widen_blocked<L: Lane>(
         .par_chunks_mut(run)
         .zip(raw.par_chunks(run))
         .enumerate();
+    let bias_of = |i: usize| &bias[(i % blocks) * block..][..block];
+    #[cfg(target_arch = "x86_64")]
+    let vector = L::BF16 && block == 16 && act != Activation::Sigmoid && avx512_here();
+    #[cfg(not(target_arch = "x86_64"))]
+    let vector = false;
     macro_rules! widen {
         ($bl:literal, $f:expr) => {
             pieces.for_each(|(i, (dst, src))| {
-                let bias = &bias[(i % blocks) * block..][..block];
-                #[cfg(target_arch = "x86_64")]
-                if L::BF16 && block == 16 && act != Activation::Sigmoid && avx512_here() {
-                    // SAFETY: AVX-512F is present.
-                    return unsafe { avx512::widen_lines(src, dst, bias, act == Activation::Relu) };
-                }
-                let lines = dst.chunks_exact_mut(block).zip(src.chunks_exact(block));
+                let bl = if $bl == 0 { block } else { $bl };
+                let lines = dst.chunks_exact_mut(bl).zip(src.chunks_exact(bl));
                 for (d, s) in lines {
-                    for ((d, s), &b) in d.iter_mut().zip(s).zip(bias) {
+                    for ((d, s), &b) in d.iter_mut().zip(s).zip(bias_of(i)) {
                         d.write($f(s.to_f32(), b));
                     }
                 }
             })
         };
     }
-    per_block_and_activation!(g, act, widen);
+    if vector {
+        #[cfg(target_arch = "x86_64")]
+        pieces.for_each(|(i, (dst, src))| {
+            // SAFETY: AVX-512F is present (`vector`).
+            unsafe { avx512::widen_lines(src, dst, bias_of(i), act == Activation::Relu) }
+        });
+    } else {
+        per_block_and_activation!(g, act, widen);
+    }
     // SAFETY: every run of the map was written (raw and out have the same length).
     unsafe { out.set_len(g.len()) };
     out

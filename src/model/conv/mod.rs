@@ -225,12 +225,11 @@ impl Conv2d {
     /// next layer [takes it](Conv2d::takes_linked_input)) and this layer can.
     pub fn forward_map(
         &self,
-        x: &FeatureMap,
+        map: &FeatureMap,
         act: Activation,
         link_out: bool,
     ) -> Result<FeatureMap> {
-        let x_map = x;
-        let x = &x_map.tensor;
+        let x = &map.tensor;
         let (oc, ic, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -258,9 +257,9 @@ impl Conv2d {
                 .onednn_shape()
                 .map(|s| (s, onednn::LayerPass::Forward));
             let params = (&self.weight, &self.bias);
-            return apply_on_map(kernel, pass, x_map, (act, oc, link_out), params);
+            return apply_on_map(kernel, pass, map, (act, oc, link_out), params);
         }
-        let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
+        let nchw = map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
         let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;
         Ok(FeatureMap::plain(y))
@@ -312,13 +311,12 @@ impl ConvTranspose2d {
     /// (the next layer [takes it](ConvTranspose2d::takes_linked_input)) and this layer can.
     pub fn forward_map(
         &self,
-        x: &FeatureMap,
+        map: &FeatureMap,
         (out_h, out_w): (usize, usize),
         act: Activation,
         link_out: bool,
     ) -> Result<FeatureMap> {
-        let x_map = x;
-        let x = &x_map.tensor;
+        let x = &map.tensor;
         let (ic, oc, _, _) = self.weight.dims4()?;
         let (_, n, h, w) = x.dims4()?;
         let g = self.geometry;
@@ -348,9 +346,9 @@ impl ConvTranspose2d {
                 .filter(|s| !kernels::few_image_channels(s))
                 .map(|s| (s, onednn::LayerPass::BackwardData));
             let params = (&self.weight, &self.bias);
-            return apply_on_map(kernel, pass, x_map, (act, oc, link_out), params);
+            return apply_on_map(kernel, pass, map, (act, oc, link_out), params);
         }
-        let nchw = x_map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
+        let nchw = map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
         let y = y.narrow(2, 0, oh)?.narrow(3, 0, ow)?;
         let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;

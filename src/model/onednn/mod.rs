@@ -19,7 +19,7 @@
 //! ([`stage_gradient`]), which halves the reorders of a bf16 training step at 32×32
 //! (docs/NOTES.md, "Kernel choices"); and a layer's input, reordered for the pass that gives its
 //! output, is kept for its weight gradient, which reads it in the same layout ([`Kept`]).
-//! Between two layers on the f32 convolutions a map need not leave the blocked layout at all: the
+//! Between two layers on oneDNN's convolutions a map need not leave the blocked layout at all: the
 //! layer stacks hand it on in the layout of the pass that wrote it ([`Link`]; `conv::FeatureMap`),
 //! the bias and activation applied there in place, and its gradient comes back the same way
 //! ([`linked_gradient`]), so a stack reorders its maps once on the way in and once on the way out.
@@ -881,25 +881,37 @@ impl OneDnn {
         }
     }
 
-    /// The layout of a linked map: the output operand of the pass that produces it, in f32.
-    fn link_desc(&'static self, link: Link) -> Result<MemoryDesc> {
+    /// The layout of `link`'s map, the producing pass's output in f32 (the same blocks in a bf16
+    /// pass), and its channel blocks; `None` where that pass's output is not channel-blocked (no
+    /// [`Link`] is then made, [`link`]).
+    fn link_layout(&'static self, link: Link) -> Result<Option<(MemoryDesc, ChannelBlocks)>> {
         let c = self.convolution(link.shape)?;
-        let pass = match link.pass {
-            LayerPass::Forward => &c.forward,
-            LayerPass::BackwardData => &c.backward_data,
+        let out = match link.pass {
+            LayerPass::Forward => &c.forward.operands[2],
+            LayerPass::BackwardData => &c.backward_data.operands[2],
         };
-        let out = &pass.operands[2];
-        if link.shape.compute == Compute::F32 {
-            return Ok(out.duplicate());
-        }
         let dims = link.dims();
         let block = self.channel_block(dims, out, link.shape.compute)?;
-        match CHANNEL_BLOCKED.iter().find(|(b, _)| Some(*b) == block) {
-            Some(&(_, tag)) => self.desc_by_tag(dims, sys::dnnl_f32, tag),
-            None => Err(Error::msg(format!(
-                "{link:?}: not a channel-blocked layout"
-            ))),
-        }
+        let Some(&(block, tag)) = CHANNEL_BLOCKED.iter().find(|(b, _)| Some(*b) == block) else {
+            return Ok(None);
+        };
+        let desc = match link.shape.compute {
+            Compute::F32 => out.duplicate(),
+            Compute::Bf16 => self.desc_by_tag(dims, sys::dnnl_f32, tag)?,
+        };
+        let blocks = ChannelBlocks {
+            n: dims[0],
+            channels: dims[1],
+            plane: dims[2] * dims[3],
+            block,
+        };
+        Ok(Some((desc, blocks)))
+    }
+
+    /// [`OneDnn::link_layout`] of a link that was made: an error if it is not channel-blocked.
+    fn linked_layout(&'static self, link: Link) -> Result<(MemoryDesc, ChannelBlocks)> {
+        self.link_layout(link)?
+            .ok_or_else(|| Error::msg(format!("{link:?}: not a channel-blocked layout")))
     }
 
     /// The plain (channel-major f32) layout of a linked map's sizes.
@@ -911,36 +923,20 @@ impl OneDnn {
         })
     }
 
-    /// A linked map's channel blocks; an error if its layout is not channel-blocked (a [`Link`]
-    /// is only made for one that is, [`link`]).
-    fn link_blocks(&'static self, link: Link) -> Result<ChannelBlocks> {
-        let dims = link.dims();
-        let block = self
-            .channel_block(dims, &self.link_desc(link)?, Compute::F32)?
-            .ok_or_else(|| Error::msg(format!("{link:?}: not a channel-blocked layout")))?;
-        Ok(ChannelBlocks {
-            n: dims[0],
-            channels: dims[1],
-            plane: dims[2] * dims[3],
-            block,
-        })
-    }
-
-    /// Copies `x` from layout `from` into a new f32 buffer of `len` floats in layout `to`.
+    /// Copies `x` from layout `from` into a new f32 buffer, as many floats, in layout `to`.
     fn relaid(
         &'static self,
         x: &[f32],
         (from, to): (&MemoryDesc, &MemoryDesc),
-        len: usize,
     ) -> Result<Vec<f32>> {
-        let mut out = Vec::<f32>::with_capacity(len);
+        let mut out = Vec::<f32>::with_capacity(x.len());
         // The library only reads the source; its pointer is mutable in the API alone.
         let source = self.memory(from, Some(x.as_ptr() as *mut c_void))?;
         let target = self.memory(to, Some(out.as_mut_ptr().cast()))?;
         self.reorder_into(&source, from, &target, to)?;
-        // SAFETY: the reorder wrote the whole target, `len` floats (the callers' layouts of as
-        // many elements, in f32).
-        unsafe { out.set_len(len) };
+        // SAFETY: the reorder wrote the whole target, `x.len()` floats (the callers' layouts of
+        // as many elements, in f32).
+        unsafe { out.set_len(x.len()) };
         Ok(out)
     }
 
@@ -980,7 +976,7 @@ impl OneDnn {
                 (plain, x.as_ptr() as *mut c_void)
             }
             Input::Linked(x, link) => {
-                let desc = self.link_desc(link)?;
+                let (desc, _) = self.linked_layout(link)?;
                 let m = self.memory(&desc, Some(x.as_ptr() as *mut c_void))?;
                 return self.reorder(m, &desc, wanted);
             }
@@ -1136,7 +1132,7 @@ impl OneDnn {
         epilogue: Option<Epilogue>,
         run: impl FnOnce(&Memory) -> Result<()>,
     ) -> Result<Vec<f32>> {
-        let desc = self.link_desc(link)?;
+        let (desc, g) = self.linked_layout(link)?;
         let out_len = out_dims.iter().product();
         // SAFETY: a valid descriptor.
         let bytes = unsafe { self.api.dnnl_memory_desc_get_size(desc.ptr()) };
@@ -1145,7 +1141,6 @@ impl OneDnn {
                 "{link:?}: not a layout of the {out_dims:?} f32 result"
             )));
         }
-        let g = self.link_blocks(link)?;
         if compute == Compute::Bf16
             && self.channel_block(out_dims, result, compute)? == Some(g.block)
         {
@@ -1591,14 +1586,7 @@ pub fn layer_forward(
 /// pass writes it in a channel-blocked layout.
 pub fn link(shape: ConvShape, pass: LayerPass) -> Result<Option<Link>> {
     let link = Link { shape, pass };
-    let dnn = library()?;
-    let c = dnn.convolution(shape)?;
-    let out = match pass {
-        LayerPass::Forward => &c.forward.operands[2],
-        LayerPass::BackwardData => &c.backward_data.operands[2],
-    };
-    let block = dnn.channel_block(link.dims(), out, shape.compute)?;
-    Ok(block.map(|_| link))
+    Ok(library()?.link_layout(link)?.map(|_| link))
 }
 
 /// A layer's gradient before its activation, `grad ⊙ act'(y)`, with `grad` and `y` linked by
@@ -1609,22 +1597,22 @@ pub fn linked_gradient(
     y: &[f32],
     act: Activation,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    let g = library()?.link_blocks(link)?;
+    let (_, g) = library()?.linked_layout(link)?;
     Ok(fused::act_backward_in_blocks(grad, y, g, act))
 }
 
 /// A linked map made channel-major, for a pass that runs on cknet's own kernels.
 pub fn unlink(link: Link, x: &[f32]) -> Result<Vec<f32>> {
     let dnn = library()?;
-    let (from, to) = (dnn.link_desc(link)?, dnn.link_plain(link)?);
-    dnn.relaid(x, (&from, &to), x.len())
+    let (from, to) = (dnn.linked_layout(link)?.0, dnn.link_plain(link)?);
+    dnn.relaid(x, (&from, &to))
 }
 
 /// A channel-major map laid out as `link` says.
 pub fn relink(link: Link, x: &[f32]) -> Result<Vec<f32>> {
     let dnn = library()?;
-    let (from, to) = (dnn.link_plain(link)?, dnn.link_desc(link)?);
-    dnn.relaid(x, (&from, &to), x.len())
+    let (from, to) = (dnn.link_plain(link)?, dnn.linked_layout(link)?.0);
+    dnn.relaid(x, (&from, &to))
 }
 
 /// The gradient of the weight `[oc, ic, k, k]` from the image and the output's gradient, in
