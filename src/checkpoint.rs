@@ -250,7 +250,7 @@ impl Checkpoint {
             .lock()
             .expect("var map lock")
             .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
             .collect();
         Ok(Self {
             config,

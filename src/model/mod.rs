@@ -17,7 +17,7 @@ pub use precision::{Precision, Requested as RequestedPrecision};
 
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
-use conv::{Conv2d, ConvGeometry, ConvTranspose2d, FeatureMap};
+use conv::{Conv2d, ConvGeometry, ConvTranspose2d};
 use fused::Activation;
 
 /// What the encoder returns for a batch.
@@ -99,16 +99,7 @@ impl Encoder {
 
     /// `x`: stacked frames `[c, N, H, W]`, values in [0, 1].
     pub fn forward_cm(&self, x: &Tensor) -> Result<Encoded> {
-        // Each layer hands its output on linked where the next one reads it so.
-        let mut map = FeatureMap::plain(x.clone());
-        for (i, conv) in self.convs.iter().enumerate() {
-            let link = self
-                .convs
-                .get(i + 1)
-                .is_some_and(Conv2d::takes_linked_input);
-            map = conv.forward_map(&map, Activation::Relu, link)?;
-        }
-        let h = map.into_plain()?;
+        let h = Conv2d::forward_stack(&self.convs, x, Activation::Relu)?;
         let n = h.dim(1)?;
         // Flatten each sample in NCHW order, as PyTorch's nn.Flatten would.
         let mut h = h.transpose(0, 1)?.contiguous()?.reshape((n, ()))?;
@@ -199,20 +190,17 @@ impl Decoder {
         let (c, fh, fw) = self.feature;
         let h = h.reshape((n, c, fh, fw))?.transpose(0, 1)?.contiguous()?;
         let last = self.deconvs.len().saturating_sub(1);
-        let mut map = FeatureMap::plain(h);
-        for (i, (deconv, &op)) in self.deconvs.iter().zip(&self.output_padding).enumerate() {
-            let act = if i < last {
-                Activation::Relu
-            } else {
-                Activation::Sigmoid
-            };
-            let link = self
-                .deconvs
-                .get(i + 1)
-                .is_some_and(ConvTranspose2d::takes_linked_input);
-            map = deconv.forward_map(&map, op, act, link)?;
-        }
-        let mut h = map.into_plain()?;
+        let settings: Vec<_> = (self.output_padding.iter().enumerate())
+            .map(|(i, &padding)| {
+                let act = if i < last {
+                    Activation::Relu
+                } else {
+                    Activation::Sigmoid
+                };
+                (padding, act)
+            })
+            .collect();
+        let mut h = ConvTranspose2d::forward_stack(&self.deconvs, &settings, &h)?;
         if self.deconvs.is_empty() {
             h = candle_nn::ops::sigmoid(&h)?;
         }

@@ -2,12 +2,12 @@
 //! unfold + gemm or on oneDNN's convolutions.
 
 use super::matmul::{gemm, gemm_nt, Operand};
+use super::node::{Fused, Node};
 use super::unfold::Unfold;
 use crate::model::fused::{act_backward, bias_act_in_place, Activation, Real};
 use crate::model::onednn;
 use crate::model::Precision;
-use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, DType, Result, Shape, Tensor};
 use std::sync::{Arc, Mutex};
 
 /// The CPU arithmetic of one layer, written once for f32 and f64. `forward` and `backward` see the
@@ -171,88 +171,45 @@ pub(super) struct FusedLayer<K> {
     pub(super) out_channels: usize,
 }
 
-pub(super) fn cpu_slice<'a, T: Real>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&T::cpu_storage_as_slice(storage)?[start..end]),
-        None => candle_core::bail!("fused conv layers need contiguous operands"),
-    }
-}
-
-/// The CPU slice behind a contiguous tensor (held by the read guard `storage`).
-pub(super) fn tensor_slice<'a, T: Real>(storage: &'a Storage, layout: &Layout) -> Result<&'a [T]> {
-    match storage {
-        Storage::Cpu(cpu) => cpu_slice(cpu, layout),
-        _ => candle_core::bail!("fused conv layers run on the CPU only"),
-    }
-}
-
 impl<K: LayerKernel> FusedLayer<K> {
     /// `act(layer(x) + bias)` as one graph node.
-    pub(super) fn apply(
-        kernel: K,
-        act: Activation,
-        out_channels: usize,
-        x: &Tensor,
-        weight: &Tensor,
-        bias: &Tensor,
-    ) -> Result<Tensor> {
-        let layer = Self {
-            kernel,
-            act,
-            out_channels,
-        };
-        x.contiguous()?
-            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, layer)
+    pub(super) fn apply(self, x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        Node::apply(self, x, weight, bias)
+    }
+}
+
+impl<K: LayerKernel> Fused for FusedLayer<K> {
+    fn name(&self) -> &'static str {
+        K::NAME
     }
 
-    pub(super) fn fwd<T: Real>(
-        &self,
-        (x, w, b): (&CpuStorage, &CpuStorage, &CpuStorage),
-        (lx, lw, lb): (&Layout, &Layout, &Layout),
-    ) -> Result<CpuStorage> {
-        let (x, w, b) = (cpu_slice::<T>(x, lx)?, cpu_slice(w, lw)?, cpu_slice(b, lb)?);
-        let y = self.kernel.forward(x, w, b, self.act)?;
-        Ok(T::to_cpu_storage_owned(y))
+    fn out_shape(&self) -> Shape {
+        self.kernel.out_shape()
     }
 
-    pub(super) fn bwd_t<T: Real>(
+    fn forward<T: Real>(&self, x: &[T], weight: &[T], bias: &[T]) -> Result<Vec<T>> {
+        self.kernel.forward(x, weight, bias, self.act)
+    }
+
+    fn gradients<T: Real>(
         &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        y: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let (gs, gl) = grad.storage_and_layout();
-        let (ys, yl) = y.storage_and_layout();
-        let (grad, y) = (tensor_slice::<T>(&gs, gl)?, tensor_slice(&ys, yl)?);
-        let (xs, xl) = x.storage_and_layout();
-        let (ws, wl) = w.storage_and_layout();
-        let (xv, wv) = (tensor_slice::<T>(&xs, xl)?, tensor_slice(&ws, wl)?);
-        let need_x = x.track_op();
+        (x, w): (&[T], &[T]),
+        (y, grad): (&[T], &[T]),
+        need_x: bool,
+    ) -> Result<Gradients<T>> {
         let kept = self.kernel.take_kept_input();
         let kept = kept.as_ref();
         let links = self.kernel.links();
         let staged = match self.kernel.staged() {
             Some(conv) => {
-                staged_backward(conv, (xv, kept, wv), (grad, y, self.act), (need_x, links))?
+                staged_backward(conv, (x, kept, w), (grad, y, self.act), (need_x, links))?
             }
             None => None,
         };
-        let (gx, gw, gb) = match staged {
-            Some(gradients) => gradients,
-            None => self.unlinked_backward((xv, kept, wv), (grad, y), need_x)?,
-        };
-        let dev = &Device::Cpu;
-        let gx = gx
-            .map(|v| Tensor::from_vec(v, x.shape(), dev))
-            .transpose()?;
-        Ok((
-            gx,
-            Some(Tensor::from_vec(gw, w.shape(), dev)?),
-            Some(Tensor::from_vec(gb, b.shape(), dev)?),
-        ))
+        match staged {
+            Some(gradients) => Ok(gradients),
+            None => self.unlinked_backward((x, kept, w), (grad, y), need_x),
+        }
     }
 }
 
@@ -288,44 +245,6 @@ impl<K: LayerKernel> FusedLayer<K> {
             .kernel
             .backward((x, kept), weight, &gy, (need_x, links.input))?;
         Ok((gx, gw, gb))
-    }
-}
-
-impl<K: LayerKernel> CustomOp3 for FusedLayer<K> {
-    fn name(&self) -> &'static str {
-        K::NAME
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let out = match s1 {
-            CpuStorage::F32(_) => self.fwd::<f32>((s1, s2, s3), (l1, l2, l3))?,
-            CpuStorage::F64(_) => self.fwd::<f64>((s1, s2, s3), (l1, l2, l3))?,
-            other => candle_core::bail!("{}: unsupported dtype {:?}", K::NAME, other.dtype()),
-        };
-        Ok((out, self.kernel.out_shape()))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        y: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        match y.dtype() {
-            DType::F32 => self.bwd_t::<f32>(x, w, b, y, grad),
-            DType::F64 => self.bwd_t::<f64>(x, w, b, y, grad),
-            other => candle_core::bail!("{}: unsupported dtype {other:?}", K::NAME),
-        }
     }
 }
 

@@ -18,6 +18,7 @@
 mod dot;
 mod kernels;
 mod matmul;
+mod node;
 mod unfold;
 
 use super::fused::{bias_act, Activation};
@@ -26,6 +27,7 @@ use super::Precision;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use kernels::{ConvKernel, ConvTransposeKernel, FusedLayer, LayerKernel, Links};
+use node::FusedStack;
 use std::sync::{Arc, Mutex};
 use unfold::Unfold;
 
@@ -83,28 +85,97 @@ impl FeatureMap {
     }
 }
 
-/// `kernel` on the map `x` as one graph node: its input lying as `x` does, its output linked
-/// where `link_out` asks and the pass that gives it (`pass`, on oneDNN) can hand it on so.
-fn apply_on_map<K: LayerKernel>(
-    mut kernel: K,
+/// A layer's node for the map it is given, and the oneDNN pass that can hand its output on
+/// linked (`None` off oneDNN).
+struct Step<K> {
+    layer: FusedLayer<K>,
     pass: Option<(onednn::ConvShape, onednn::LayerPass)>,
-    x: &FeatureMap,
-    (act, out_channels, link_out): (Activation, usize, bool),
-    (weight, bias): (&Tensor, &Tensor),
-) -> Result<FeatureMap> {
-    let output = match pass {
-        Some((shape, pass)) if link_out => onednn::link(shape, pass)?,
-        _ => None,
-    };
-    kernel.set_links(Links {
-        input: x.link,
-        output,
-    });
-    let y = FusedLayer::apply(kernel, act, out_channels, &x.tensor, weight, bias)?;
-    Ok(FeatureMap {
-        tensor: y,
-        link: output,
-    })
+}
+
+impl<K: LayerKernel> Step<K> {
+    /// The link of this layer's output where `link_out` asks for one and its pass can give it.
+    fn output_link(&self, link_out: bool) -> Result<Option<onednn::Link>> {
+        match self.pass {
+            Some((shape, pass)) if link_out => onednn::link(shape, pass),
+            _ => Ok(None),
+        }
+    }
+
+    /// The layer on the map `x` as one graph node: its input lying as `x` does, its output linked
+    /// where `link_out` asks and the pass can hand it on so.
+    fn apply(
+        mut self,
+        x: &FeatureMap,
+        link_out: bool,
+        params: (&Tensor, &Tensor),
+    ) -> Result<FeatureMap> {
+        let output = self.output_link(link_out)?;
+        self.layer.kernel.set_links(Links {
+            input: x.link,
+            output,
+        });
+        let y = self.layer.apply(&x.tensor, params.0, params.1)?;
+        Ok(FeatureMap {
+            tensor: y,
+            link: output,
+        })
+    }
+}
+
+/// A layer with what it runs with in a stack (its activation, and a transposed layer's output
+/// padding).
+trait Stacked {
+    type Kernel: LayerKernel;
+    fn params(&self) -> (&Tensor, &Tensor);
+    /// Whether the layer's weight can change and take gradients: it is a variable (or made from
+    /// one) and was not promised constant ([`ConvLayer::keep_packed_weight`]).
+    fn trains(&self) -> bool;
+    fn takes_linked_input(&self) -> bool;
+    /// The layer's node for a CPU input of `dims`, `[C, N, H, W]`.
+    fn step(&self, dims: (usize, usize, usize, usize)) -> Result<Step<Self::Kernel>>;
+    fn forward_map(&self, map: &FeatureMap, link_out: bool) -> Result<FeatureMap>;
+}
+
+/// `layers` one after the other on the channel-major `x`, the maps between them linked where both
+/// sides run on oneDNN. While the layers train (on the CPU) the stack is one graph node whose
+/// backward pass hands each inner map's gradient from layer to layer, so that candle does not
+/// accumulate those ([`node`]); otherwise each layer is its own node.
+fn forward_stack<L: Stacked>(layers: &[L], x: &Tensor) -> Result<Tensor> {
+    let trains = layers.iter().any(L::trains);
+    if layers.is_empty() || !trains || !matches!(x.device(), Device::Cpu) {
+        return layer_nodes(layers, x);
+    }
+    stack_node(layers, x)
+}
+
+/// Whether the layer after the `i`-th of `layers` reads a linked input.
+fn next_takes_link<L: Stacked>(layers: &[L], i: usize) -> bool {
+    layers.get(i + 1).is_some_and(L::takes_linked_input)
+}
+
+/// [`forward_stack`] as one node per layer.
+fn layer_nodes<L: Stacked>(layers: &[L], x: &Tensor) -> Result<Tensor> {
+    let mut map = FeatureMap::plain(x.clone());
+    for (i, layer) in layers.iter().enumerate() {
+        map = layer.forward_map(&map, next_takes_link(layers, i))?;
+    }
+    map.into_plain()
+}
+
+/// [`forward_stack`] as one node ([`FusedStack`]), on the CPU.
+fn stack_node<L: Stacked>(layers: &[L], x: &Tensor) -> Result<Tensor> {
+    let (mut dims, mut input) = (x.dims4()?, None);
+    let mut fused = Vec::with_capacity(layers.len());
+    for (i, layer) in layers.iter().enumerate() {
+        let mut step = layer.step(dims)?;
+        let output = step.output_link(next_takes_link(layers, i))?;
+        step.layer.kernel.set_links(Links { input, output });
+        input = output;
+        dims = step.layer.kernel.out_shape().dims4()?;
+        fused.push(step.layer);
+    }
+    let params: Vec<_> = layers.iter().map(L::params).collect();
+    FusedStack::apply(fused, x, &params)
 }
 
 /// PyTorch's default initialisation of weights and biases: U(±1/√fan_in).
@@ -183,6 +254,12 @@ impl<K> ConvLayer<K> {
         self.packed.get_or_insert_with(Default::default);
     }
 
+    /// Whether the weight can change and take gradients ([`ConvLayer::keep_packed_weight`] not
+    /// called, the weight a variable or made from one).
+    fn trains(&self) -> bool {
+        self.packed.is_none() && (self.weight.track_op() || self.bias.track_op())
+    }
+
     /// The weight's kept oneDNN copies, if [`ConvLayer::keep_packed_weight`] was called.
     pub fn packed_weight(&self) -> Option<&onednn::PackedWeight> {
         self.packed.as_deref()
@@ -230,39 +307,83 @@ impl Conv2d {
         link_out: bool,
     ) -> Result<FeatureMap> {
         let x = &map.tensor;
-        let (oc, ic, _, _) = self.weight.dims4()?;
-        let (_, n, h, w) = x.dims4()?;
-        let g = self.geometry;
-        let (oh, ow) = (g.conv_out(h), g.conv_out(w));
         if matches!(x.device(), Device::Cpu) {
-            let unfold = Unfold {
-                g,
-                c: ic,
-                n,
-                h,
-                w,
-                oh,
-                ow,
-            };
-            let kernel = ConvKernel {
-                unfold,
-                out_channels: oc,
-                precision: self.precision,
-                packed: self.packed.clone(),
-                cols: Mutex::new(None),
-                kept: Mutex::new(None),
-                links: Links::default(),
-            };
-            let pass = kernel
-                .onednn_shape()
-                .map(|s| (s, onednn::LayerPass::Forward));
             let params = (&self.weight, &self.bias);
-            return apply_on_map(kernel, pass, map, (act, oc, link_out), params);
+            return self.step(x.dims4()?, act)?.apply(map, link_out, params);
         }
+        let g = self.geometry;
         let nchw = map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv2d(&self.weight, g.padding, g.stride, 1, 1)?;
         let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;
         Ok(FeatureMap::plain(y))
+    }
+
+    /// `layers` one after the other on `x` (channel-major), each followed by `act`: one graph node
+    /// while they train, the maps between them linked where both sides run on oneDNN.
+    pub fn forward_stack(layers: &[Conv2d], x: &Tensor, act: Activation) -> Result<Tensor> {
+        let layers: Vec<_> = layers.iter().map(|layer| (layer, act)).collect();
+        forward_stack(&layers, x)
+    }
+
+    /// This layer's node for a CPU input of `(IC, N, H, W)`.
+    fn step(
+        &self,
+        (_, n, h, w): (usize, usize, usize, usize),
+        act: Activation,
+    ) -> Result<Step<ConvKernel>> {
+        let (oc, ic, _, _) = self.weight.dims4()?;
+        let g = self.geometry;
+        let unfold = Unfold {
+            g,
+            c: ic,
+            n,
+            h,
+            w,
+            oh: g.conv_out(h),
+            ow: g.conv_out(w),
+        };
+        let kernel = ConvKernel {
+            unfold,
+            out_channels: oc,
+            precision: self.precision,
+            packed: self.packed.clone(),
+            cols: Mutex::new(None),
+            kept: Mutex::new(None),
+            links: Links::default(),
+        };
+        let pass = kernel
+            .onednn_shape()
+            .map(|s| (s, onednn::LayerPass::Forward));
+        let layer = FusedLayer {
+            kernel,
+            act,
+            out_channels: oc,
+        };
+        Ok(Step { layer, pass })
+    }
+}
+
+impl Stacked for (&Conv2d, Activation) {
+    type Kernel = ConvKernel;
+
+    fn params(&self) -> (&Tensor, &Tensor) {
+        (&self.0.weight, &self.0.bias)
+    }
+
+    fn trains(&self) -> bool {
+        self.0.trains()
+    }
+
+    fn takes_linked_input(&self) -> bool {
+        self.0.takes_linked_input()
+    }
+
+    fn step(&self, dims: (usize, usize, usize, usize)) -> Result<Step<ConvKernel>> {
+        self.0.step(dims, self.1)
+    }
+
+    fn forward_map(&self, map: &FeatureMap, link_out: bool) -> Result<FeatureMap> {
+        self.0.forward_map(map, self.1, link_out)
     }
 }
 
@@ -312,47 +433,112 @@ impl ConvTranspose2d {
     pub fn forward_map(
         &self,
         map: &FeatureMap,
-        (out_h, out_w): (usize, usize),
+        output_padding: (usize, usize),
         act: Activation,
         link_out: bool,
     ) -> Result<FeatureMap> {
         let x = &map.tensor;
-        let (ic, oc, _, _) = self.weight.dims4()?;
-        let (_, n, h, w) = x.dims4()?;
+        if matches!(x.device(), Device::Cpu) {
+            let params = (&self.weight, &self.bias);
+            let step = self.step(x.dims4()?, output_padding, act)?;
+            return step.apply(map, link_out, params);
+        }
+        let (_, _, h, w) = x.dims4()?;
+        let (out_h, out_w) = output_padding;
         let g = self.geometry;
         let (oh, ow) = (g.transpose_out(h) + out_h, g.transpose_out(w) + out_w);
-        if matches!(x.device(), Device::Cpu) {
-            // The output plays the image of the unfold, the input pixels its column positions.
-            let unfold = Unfold {
-                g,
-                c: oc,
-                n,
-                h: oh,
-                w: ow,
-                oh: h,
-                ow: w,
-            };
-            let kernel = ConvTransposeKernel {
-                unfold,
-                in_channels: ic,
-                precision: self.precision,
-                packed: self.packed.clone(),
-                kept: Mutex::new(None),
-                plain_input: Mutex::new(None),
-                links: Links::default(),
-            };
-            let pass = kernel
-                .onednn_shape()
-                .filter(|s| !kernels::few_image_channels(s))
-                .map(|s| (s, onednn::LayerPass::BackwardData));
-            let params = (&self.weight, &self.bias);
-            return apply_on_map(kernel, pass, map, (act, oc, link_out), params);
-        }
         let nchw = map.clone().into_plain()?.transpose(0, 1)?.contiguous()?;
         let y = nchw.conv_transpose2d(&self.weight, g.padding, out_h.max(out_w), g.stride, 1)?;
         let y = y.narrow(2, 0, oh)?.narrow(3, 0, ow)?;
         let y = bias_act(&y.transpose(0, 1)?.contiguous()?, &self.bias, act)?;
         Ok(FeatureMap::plain(y))
+    }
+
+    /// `layers` one after the other on `x` (channel-major), each with its output padding and
+    /// activation from `settings`: one graph node while they train, the maps between them linked
+    /// where both sides run on oneDNN.
+    pub fn forward_stack(
+        layers: &[ConvTranspose2d],
+        settings: &[((usize, usize), Activation)],
+        x: &Tensor,
+    ) -> Result<Tensor> {
+        if layers.len() != settings.len() {
+            candle_core::bail!(
+                "{} transposed layers given {} settings",
+                layers.len(),
+                settings.len()
+            );
+        }
+        let layers: Vec<_> = layers
+            .iter()
+            .zip(settings)
+            .map(|(layer, &(padding, act))| (layer, padding, act))
+            .collect();
+        forward_stack(&layers, x)
+    }
+
+    /// This layer's node for a CPU input of `(IC, N, H, W)`.
+    fn step(
+        &self,
+        (_, n, h, w): (usize, usize, usize, usize),
+        (out_h, out_w): (usize, usize),
+        act: Activation,
+    ) -> Result<Step<ConvTransposeKernel>> {
+        let (ic, oc, _, _) = self.weight.dims4()?;
+        let g = self.geometry;
+        // The output plays the image of the unfold, the input pixels its column positions.
+        let unfold = Unfold {
+            g,
+            c: oc,
+            n,
+            h: g.transpose_out(h) + out_h,
+            w: g.transpose_out(w) + out_w,
+            oh: h,
+            ow: w,
+        };
+        let kernel = ConvTransposeKernel {
+            unfold,
+            in_channels: ic,
+            precision: self.precision,
+            packed: self.packed.clone(),
+            kept: Mutex::new(None),
+            plain_input: Mutex::new(None),
+            links: Links::default(),
+        };
+        let pass = kernel
+            .onednn_shape()
+            .filter(|s| !kernels::few_image_channels(s))
+            .map(|s| (s, onednn::LayerPass::BackwardData));
+        let layer = FusedLayer {
+            kernel,
+            act,
+            out_channels: oc,
+        };
+        Ok(Step { layer, pass })
+    }
+}
+
+impl Stacked for (&ConvTranspose2d, (usize, usize), Activation) {
+    type Kernel = ConvTransposeKernel;
+
+    fn params(&self) -> (&Tensor, &Tensor) {
+        (&self.0.weight, &self.0.bias)
+    }
+
+    fn trains(&self) -> bool {
+        self.0.trains()
+    }
+
+    fn takes_linked_input(&self) -> bool {
+        self.0.takes_linked_input()
+    }
+
+    fn step(&self, dims: (usize, usize, usize, usize)) -> Result<Step<ConvTransposeKernel>> {
+        self.0.step(dims, self.1, self.2)
+    }
+
+    fn forward_map(&self, map: &FeatureMap, link_out: bool) -> Result<FeatureMap> {
+        self.0.forward_map(map, self.1, self.2, link_out)
     }
 }
 

@@ -746,6 +746,37 @@ fn run_stack<L>(
     (map.into_plain().unwrap(), linked)
 }
 
+/// A random variable of `shape`.
+fn var(shape: &[usize], seed: u64) -> Var {
+    Var::from_tensor(&rand(shape, seed)).unwrap()
+}
+
+/// Each layer's weight and bias.
+type StackParams = Vec<(Var, Var)>;
+
+/// The weights and biases of an encoder's convolutions (the image's two channels, then 32 and
+/// 64) and of a decoder's transposed ones (from 64 down to one channel).
+fn test_stacks() -> (StackParams, StackParams) {
+    // Each layer's weight of `shape` and bias of `bias` values, seeded from `seed`.
+    let params = |layers: &[([usize; 4], usize)], seed: u64| -> StackParams {
+        let seeds = (seed..).step_by(2);
+        let made = layers.iter().zip(seeds);
+        made.map(|(&(shape, bias), s)| (var(&shape, s), var(&[bias], s + 1)))
+            .collect()
+    };
+    let enc = [
+        ([32, 2, 4, 4], 32),
+        ([32, 32, 4, 4], 32),
+        ([64, 32, 4, 4], 64),
+    ];
+    let dec = [
+        ([64, 32, 4, 4], 32),
+        ([32, 32, 4, 4], 32),
+        ([32, 1, 4, 4], 1),
+    ];
+    (params(&enc, 0), params(&dec, 20))
+}
+
 /// Between two oneDNN layers a feature map stays in oneDNN's layout ([`onednn::Link`]): the
 /// stacks' outputs are the unlinked ones exactly (the same convolutions on the same values), their
 /// gradients the same up to the order of the bias sums, and the maps in between were linked.
@@ -754,32 +785,7 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
     let here = Precision::onednn_ones_here(
         "linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones",
     );
-    let var = |shape: &[usize], seed| Var::from_tensor(&rand(shape, seed)).unwrap();
-    // Each layer's weight of `shape` and bias of `bias` values, seeded from `seed`.
-    let params = |layers: &[([usize; 4], usize)], seed: u64| -> Vec<(Var, Var)> {
-        let seeds = (seed..).step_by(2);
-        let made = layers.iter().zip(seeds);
-        made.map(|(&(shape, bias), s)| (var(&shape, s), var(&[bias], s + 1)))
-            .collect()
-    };
-    // An encoder's convolutions (the image's two channels, then 32 and 64) and a decoder's
-    // transposed ones (down to one channel, sigmoid last).
-    let enc = params(
-        &[
-            ([32, 2, 4, 4], 32),
-            ([32, 32, 4, 4], 32),
-            ([64, 32, 4, 4], 64),
-        ],
-        0,
-    );
-    let dec = params(
-        &[
-            ([64, 32, 4, 4], 32),
-            ([32, 32, 4, 4], 32),
-            ([32, 1, 4, 4], 1),
-        ],
-        20,
-    );
+    let (enc, dec) = test_stacks();
     let encoder = |x: &Tensor, link: bool, precision| {
         let layers: Vec<Conv2d> = stack_layers(&enc, precision);
         let step = |layer: &Conv2d, map: &FeatureMap, _, link| {
@@ -845,6 +851,57 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
         for (i, (l, p)) in linked.iter().zip(&plain).enumerate().skip(1) {
             let rel = max_rel(l, p);
             assert!(rel < 1e-5, "{name:?}: gradient {i} off by {rel}");
+        }
+    }
+}
+
+/// While its layers train, a stack is one graph node ([`node::FusedStack`]) that hands its inner
+/// maps' gradients from layer to layer instead of leaving them to candle's accumulation: its output
+/// and every gradient are exactly those of the same layers run as a node each, in every precision
+/// here, the maps between oneDNN layers linked in both.
+#[test]
+fn a_stack_as_one_node_gives_the_outputs_and_gradients_of_a_node_a_layer() {
+    let mut here = vec![Precision::F32];
+    here.extend(Precision::onednn_ones_here(
+        "a_stack_as_one_node_gives_the_outputs_and_gradients_of_a_node_a_layer",
+    ));
+    let (enc, dec) = test_stacks();
+    let (enc_x, dec_x) = (var(&[2, 3, 16, 16], 40), var(&[64, 3, 2, 2], 41));
+    // The decoder's second layer pads its output, so that sizes are not all powers of two.
+    let settings = [((0, 0), Activation::Relu), ((1, 0), Activation::Relu)];
+    let settings = [settings.as_slice(), &[((0, 1), Activation::Sigmoid)]].concat();
+    for precision in here {
+        let convs: Vec<Conv2d> = stack_layers(&enc, precision);
+        let encoder: Vec<_> = convs.iter().map(|c| (c, Activation::Relu)).collect();
+        let deconvs: Vec<ConvTranspose2d> = stack_layers(&dec, precision);
+        let decoder: Vec<_> = (deconvs.iter().zip(&settings))
+            .map(|(d, &(padding, act))| (d, padding, act))
+            .collect();
+        let enc_vars = std::iter::once(&enc_x).chain(enc.iter().flat_map(|(w, b)| [w, b]));
+        let dec_vars = std::iter::once(&dec_x).chain(dec.iter().flat_map(|(w, b)| [w, b]));
+        let cases = [
+            (
+                "encoder",
+                stack_node(&encoder, enc_x.as_tensor()),
+                layer_nodes(&encoder, enc_x.as_tensor()),
+                enc_vars.collect::<Vec<_>>(),
+            ),
+            (
+                "decoder",
+                stack_node(&decoder, dec_x.as_tensor()),
+                layer_nodes(&decoder, dec_x.as_tensor()),
+                dec_vars.collect(),
+            ),
+        ];
+        for (name, stacked, per_layer, vars) in cases {
+            let stacked = with_gradients(stacked.unwrap(), vars.iter().copied());
+            let per_layer = with_gradients(per_layer.unwrap(), vars.iter().copied());
+            assert_eq!(stacked.len(), per_layer.len());
+            for (i, (s, l)) in stacked.iter().zip(&per_layer).enumerate() {
+                assert_eq!(s.dims(), l.dims(), "{name} {precision}: tensor {i}");
+                let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert_eq!(values(s), values(l), "{name} {precision}: tensor {i}");
+            }
         }
     }
 }
