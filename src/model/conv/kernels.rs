@@ -1,6 +1,7 @@
 //! Each layer as one candle custom op: its forward and hand-written backward passes on the built-in
 //! unfold + gemm or on oneDNN's convolutions.
 
+use super::frame::FrameLayer;
 use super::matmul::{gemm, gemm_nt, Operand};
 use super::node::{Fused, Node};
 use super::unfold::Unfold;
@@ -37,6 +38,11 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
     /// it did. Taken, as [`LayerKernel::take_kept_input`].
     fn take_plain_input(&self) -> Option<Vec<f32>> {
         None
+    }
+    /// Whether the built-in backward pass reads a linked input as it lies (else it is made
+    /// channel-major for it).
+    fn reads_linked_input(&self) -> Result<bool> {
+        Ok(false)
     }
     /// The input as the oneDNN forward pass reordered it, if it did: the weight gradient reads it
     /// in the same layout. Taken, so that it is freed with the backward pass.
@@ -225,6 +231,7 @@ impl<K: LayerKernel> FusedLayer<K> {
     ) -> Result<Gradients<T>> {
         let links = self.kernel.links();
         let x_plain = match links.input {
+            Some(_) if self.kernel.reads_linked_input()? => None,
             Some(link) => Some(match self.kernel.take_plain_input() {
                 Some(plain) => from_f32(plain),
                 None => from_f32(onednn::unlink(link, as_f32(x)?)?),
@@ -437,6 +444,17 @@ impl ConvTransposeKernel {
     }
 }
 
+impl ConvTransposeKernel {
+    /// This layer as a frame layer on its input as it lies, where [`FrameLayer`] runs it.
+    fn frame(&self) -> Result<Option<FrameLayer>> {
+        let blocks = match self.links.input {
+            Some(link) => Some(onednn::linked_blocks(link)?),
+            None => None,
+        };
+        Ok(FrameLayer::new(self.unfold, self.in_channels, blocks))
+    }
+}
+
 impl LayerKernel for ConvTransposeKernel {
     const NAME: &'static str = "cknet-conv-transpose2d";
 
@@ -459,6 +477,11 @@ impl LayerKernel for ConvTransposeKernel {
         }
         if self.links.output.is_some() {
             candle_core::bail!("{}: a linked output from the built-in pass", Self::NAME);
+        }
+        if let Some(frame) = self.frame()? {
+            let mut y = frame.forward(x, weight);
+            bias_act_in_place(&mut y, bias, act);
+            return Ok(y);
         }
         let plain = match self.links.input {
             Some(link) => Some(onednn::unlink(link, as_f32(x)?)?),
@@ -501,6 +524,10 @@ impl LayerKernel for ConvTransposeKernel {
         self.plain_input.lock().expect("not poisoned").take()
     }
 
+    fn reads_linked_input(&self) -> Result<bool> {
+        Ok(self.links.input.is_some() && self.frame()?.is_some())
+    }
+
     fn backward<T: Real>(
         &self,
         (x, kept): (&[T], Option<&onednn::Kept>),
@@ -520,7 +547,10 @@ impl LayerKernel for ConvTransposeKernel {
                 onednn::Input::Plain(as_f32(gy)?),
                 onednn_input(x, kept)?,
             )?),
-            None => gemm_nt(x, gcols(), (self.in_channels, rows, pixels)),
+            None => match self.frame()? {
+                Some(frame) => frame.weight_gradient(x, gy),
+                None => gemm_nt(x, gcols(), (self.in_channels, rows, pixels)),
+            },
         };
         let gx = match (need_x, shape) {
             (false, _) => None,

@@ -16,6 +16,7 @@
 //! without packing).
 
 mod dot;
+mod frame;
 mod kernels;
 mod matmul;
 mod node;

@@ -416,13 +416,15 @@ fn candle_act(t: Tensor, act: Activation) -> Tensor {
     }
 }
 
-const SHAPES: [(usize, usize, usize, usize, usize); 5] = [
+const SHAPES: [(usize, usize, usize, usize, usize); 6] = [
     // (N, IC, OC, H, W)
     (2, 2, 3, 8, 8),
     (3, 1, 4, 7, 9),
     (1, 3, 2, 5, 5),
     (2, 4, 4, 6, 11),
     (1, 2, 2, 2, 7),
+    // A frame layer's one channel (the frame kernel, `frame.rs`), from more than a block of 4.
+    (2, 5, 1, 4, 6),
 ];
 
 /// Unfoldings over strides, paddings, kernels and sizes with and without remainders, odd and

@@ -1601,6 +1601,11 @@ pub fn linked_gradient(
     Ok(fused::act_backward_in_blocks(grad, y, g, act))
 }
 
+/// How a linked map's channels are blocked, for a pass of cknet's own that reads it as it lies.
+pub fn linked_blocks(link: Link) -> Result<ChannelBlocks> {
+    Ok(library()?.linked_layout(link)?.1)
+}
+
 /// A linked map made channel-major, for a pass that runs on cknet's own kernels.
 pub fn unlink(link: Link, x: &[f32]) -> Result<Vec<f32>> {
     let dnn = library()?;
