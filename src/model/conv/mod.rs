@@ -10,10 +10,14 @@
 //! (see [`onednn`]); bias, activation and their gradients stay here.
 //! On other devices (a `cuda` build) the layers call candle's own kernels.
 //!
-//! This file is the layer API (weights, geometry, `forward_cm`); `kernels.rs` the custom ops and
-//! their backward passes, `unfold.rs` im2col/col2im, `matmul.rs` the gemms, cut across threads here
-//! rather than by the gemm crate, `dot.rs` the weight gradients' products (rows by rows along k,
-//! without packing).
+//! While a stack of layers trains, it is one graph node (`node.rs`) that hands the inner maps'
+//! gradients from layer to layer itself, instead of candle's zero-fill + add for each.
+//!
+//! This file is the layer API (weights, geometry, `forward_cm`, `forward_stack`); `node.rs` the
+//! generic custom op and the stack node, `kernels.rs` each layer's passes, `frame.rs` the decoder's
+//! one- or two-channel layer on kernels of its own, `unfold.rs` im2col/col2im, `matmul.rs` the gemms,
+//! cut across threads here rather than by the gemm crate, `dot.rs` the weight gradients' products
+//! (rows by rows along k, without packing).
 
 mod dot;
 mod frame;
