@@ -512,3 +512,89 @@ mod x86 {
         _mm256_fmadd_ps
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every instruction set this CPU has: the AVX-512 machines also run the AVX2 kernels here,
+    /// which an AVX2-only machine would take.
+    fn isas_here() -> Vec<Isa> {
+        let mut isas = vec![Isa::Baseline];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                isas.push(Isa::Avx2);
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                isas.push(Isa::Avx512);
+            }
+        }
+        isas
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        (0..len as u32)
+            .map(|i| {
+                ((i.wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The vector kernels give each group's sums as the definition does (to f32 rounding: FMA
+    /// against a multiply and an add), whole groups and part ones, from strided values.
+    #[test]
+    fn group_kernels_of_every_instruction_set_sum_as_defined() {
+        let (channels, pixels, pixel) = (12, 40, 3);
+        let offsets: Vec<usize> = (0..channels).map(|c| c * (pixels * pixel + 1)).collect();
+        let x = values(channels * (pixels * pixel + 1), 1);
+        let rows: Vec<[f32; TAPS]> = values(channels * TAPS, 2)
+            .chunks_exact(TAPS)
+            .map(|r| r.try_into().unwrap())
+            .collect();
+        let taps: Vec<[f32; TAPS]> = values(pixels * TAPS, 3)
+            .chunks_exact(TAPS)
+            .map(|r| r.try_into().unwrap())
+            .collect();
+        let view = |start, offsets| Strided {
+            x: &x,
+            start,
+            offsets,
+            pixel,
+        };
+        let close = |got: &[[f32; TAPS]; GROUP], want: &dyn Fn(usize, usize) -> f64, n: usize| {
+            for (j, row) in got.iter().take(n).enumerate() {
+                for (t, &g) in row.iter().enumerate() {
+                    let w = want(j, t);
+                    assert!(
+                        (g as f64 - w).abs() < 1e-5 * (1.0 + w.abs()),
+                        "{j} {t}: {g} vs {w}"
+                    );
+                }
+            }
+        };
+        for isa in isas_here() {
+            for group in [GROUP, 3] {
+                let start = 5;
+                let mut out = [[0f32; TAPS]; GROUP];
+                group_taps(isa, &rows, (view(start, &offsets), group), &mut out);
+                let want = |q: usize, t: usize| -> f64 {
+                    (0..channels)
+                        .map(|c| rows[c][t] as f64 * x[start + offsets[c] + q * pixel] as f64)
+                        .sum()
+                };
+                close(&out, &want, group);
+                let chosen = &offsets[2..2 + group];
+                group_gradient(isa, &taps, view(start, chosen), &mut out);
+                let want = |j: usize, t: usize| -> f64 {
+                    (0..pixels)
+                        .map(|p| taps[p][t] as f64 * x[start + chosen[j] + p * pixel] as f64)
+                        .sum()
+                };
+                close(&out, &want, group);
+            }
+        }
+    }
+}
