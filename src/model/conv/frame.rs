@@ -328,24 +328,14 @@ fn group_taps<T: Real>(
     out: &mut [[T; TAPS]; GROUP],
 ) {
     assert!(pixels.offsets.len() == rows.len() && group <= GROUP && pixels.holds(group));
+    // SAFETY (`at`): `holds` checked every read.
     #[cfg(target_arch = "x86_64")]
     if let (GROUP, Some((rows, pixels, out))) = (group, as_f32(rows, pixels, out)) {
-        // SAFETY: `Isa::here` found the features on this CPU; `holds` checked every read.
-        match isa {
-            Isa::Avx512 => return unsafe { x86::group_taps_avx512(rows, pixels, out) },
-            Isa::Avx2 => return unsafe { x86::group_taps_avx2(rows, pixels, out) },
-            Isa::Baseline => {}
-        }
+        return x86::weighted_rows(isa, rows, |c, q| unsafe { x86::at(&pixels, c, q) }, out);
     }
-    *out = [[T::zero(); TAPS]; GROUP];
-    for (c, row) in rows.iter().enumerate() {
-        for (q, acc) in out.iter_mut().take(group).enumerate() {
-            let v = pixels.at(c, q);
-            for (t, &w) in acc.iter_mut().zip(row) {
-                *t += w * v;
-            }
-        }
-    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = isa;
+    weighted_rows(rows, group, |c, q| pixels.at(c, q), out);
 }
 
 /// `out[j] = Σ_p channels(j, p) · taps[p]` for the channels of `channels`: their weight-gradient
@@ -358,21 +348,30 @@ fn group_gradient<T: Real>(
 ) {
     let group = channels.offsets.len();
     assert!(group <= GROUP && channels.holds(taps.len()));
+    // SAFETY (`at`): `holds` checked every read.
     #[cfg(target_arch = "x86_64")]
     if let (GROUP, Some((taps, channels, out))) = (group, as_f32(taps, channels, out)) {
-        // SAFETY: `Isa::here` found the features on this CPU; `holds` checked every read.
-        match isa {
-            Isa::Avx512 => return unsafe { x86::group_gradient_avx512(taps, channels, out) },
-            Isa::Avx2 => return unsafe { x86::group_gradient_avx2(taps, channels, out) },
-            Isa::Baseline => {}
-        }
+        return x86::weighted_rows(isa, taps, |p, j| unsafe { x86::at(&channels, j, p) }, out);
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = isa;
+    weighted_rows(taps, group, |p, j| channels.at(j, p), out);
+}
+
+/// `out[j] = Σ_i rows[i] · value(i, j)` for `j < count`, the rest of `out` zero: the sums of both
+/// group kernels.
+fn weighted_rows<T: Real>(
+    rows: &[[T; TAPS]],
+    count: usize,
+    value: impl Fn(usize, usize) -> T,
+    out: &mut [[T; TAPS]; GROUP],
+) {
     *out = [[T::zero(); TAPS]; GROUP];
-    for (p, tap) in taps.iter().enumerate() {
-        for (j, a) in out.iter_mut().take(group).enumerate() {
-            let v = channels.at(j, p);
-            for (a, &g) in a.iter_mut().zip(tap) {
-                *a += v * g;
+    for (i, row) in rows.iter().enumerate() {
+        for (j, acc) in out.iter_mut().take(count).enumerate() {
+            let v = value(i, j);
+            for (a, &w) in acc.iter_mut().zip(row) {
+                *a += w * v;
             }
         }
     }
@@ -408,88 +407,74 @@ fn as_f32<'a, T: Real>(
     }
 }
 
-/// The frame layer's vector kernels: 16 taps are one AVX-512 register or two AVX2 ones, and a
-/// group's eight sums run side by side (FMA's latency hidden). Every read was checked by the
-/// caller ([`Strided::holds`]).
+/// The frame layer's vector kernel: 16 taps are one AVX-512 register or two AVX2 ones, and a
+/// group's eight sums run side by side (FMA's latency hidden).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Strided, GROUP, TAPS};
+    use super::{Isa, Strided, GROUP, TAPS};
     use std::arch::x86_64::*;
 
-    /// `pixels(i, k)` without the bounds check.
+    /// `v.at(i, k)` without the bounds check.
     ///
     /// # Safety
     /// The value is inside the slice.
     #[inline(always)]
-    unsafe fn at(v: &Strided<f32>, i: usize, k: usize) -> f32 {
+    pub(super) unsafe fn at(v: &Strided<f32>, i: usize, k: usize) -> f32 {
         // SAFETY: the caller's.
         unsafe {
             *v.x.get_unchecked(v.start + *v.offsets.get_unchecked(i) + k * v.pixel)
         }
     }
 
-    /// `acc[j] += a(j) · b(j)` for one vector width, the sums of [`super::group_taps`] and
-    /// [`super::group_gradient`] for both instruction sets.
-    macro_rules! kernels {
-        ($taps:ident, $gradient:ident, $features:literal, $vec:ty, $lanes:literal, $zero:ident,
-         $loadu:ident, $storeu:ident, $set1:ident, $fmadd:ident) => {
-            /// [`super::group_taps`] for a whole group.
-            ///
-            /// # Safety
-            /// The CPU has the features; every pixel read is inside `pixels.x`.
-            #[target_feature(enable = $features)]
-            pub(super) unsafe fn $taps(
-                rows: &[[f32; TAPS]],
-                pixels: Strided<f32>,
-                out: &mut [[f32; TAPS]; GROUP],
-            ) {
-                for half in (0..TAPS).step_by($lanes) {
-                    let mut acc: [$vec; GROUP] = [$zero(); GROUP];
-                    for (c, row) in rows.iter().enumerate() {
-                        // SAFETY: `half + $lanes ≤ 16`; the pixel reads are the caller's.
-                        let w = unsafe { $loadu(row.as_ptr().add(half)) };
-                        for (q, a) in acc.iter_mut().enumerate() {
-                            *a = $fmadd(w, $set1(unsafe { at(&pixels, c, q) }), *a);
-                        }
-                    }
-                    for (o, a) in out.iter_mut().zip(acc) {
-                        // SAFETY: as above.
-                        unsafe { $storeu(o.as_mut_ptr().add(half), a) };
-                    }
-                }
-            }
+    /// [`super::weighted_rows`] of a whole group on `isa`'s vector unit, or on the generic loop
+    /// where the CPU has neither.
+    pub(super) fn weighted_rows(
+        isa: Isa,
+        rows: &[[f32; TAPS]],
+        value: impl Fn(usize, usize) -> f32,
+        out: &mut [[f32; TAPS]; GROUP],
+    ) {
+        // SAFETY: `Isa::here` found the features on this CPU.
+        match isa {
+            Isa::Avx512 => unsafe { weighted_rows_avx512(rows, value, out) },
+            Isa::Avx2 => unsafe { weighted_rows_avx2(rows, value, out) },
+            Isa::Baseline => super::weighted_rows(rows, GROUP, value, out),
+        }
+    }
 
-            /// [`super::group_gradient`] for a whole group.
-            ///
+    /// One kernel per vector width: the taps in pieces of `$lanes`, a piece's eight sums side by
+    /// side.
+    macro_rules! kernel {
+        ($name:ident, $features:literal, $vec:ty, $lanes:literal, $zero:ident, $loadu:ident,
+         $storeu:ident, $set1:ident, $fmadd:ident) => {
             /// # Safety
-            /// The CPU has the features; every channel read is inside `channels.x`.
+            /// The CPU has the features.
             #[target_feature(enable = $features)]
-            pub(super) unsafe fn $gradient(
-                taps: &[[f32; TAPS]],
-                channels: Strided<f32>,
+            unsafe fn $name(
+                rows: &[[f32; TAPS]],
+                value: impl Fn(usize, usize) -> f32,
                 out: &mut [[f32; TAPS]; GROUP],
             ) {
-                for half in (0..TAPS).step_by($lanes) {
+                for piece in (0..TAPS).step_by($lanes) {
                     let mut acc: [$vec; GROUP] = [$zero(); GROUP];
-                    for (p, tap) in taps.iter().enumerate() {
-                        // SAFETY: `half + $lanes ≤ 16`; the channel reads are the caller's.
-                        let g = unsafe { $loadu(tap.as_ptr().add(half)) };
+                    for (i, row) in rows.iter().enumerate() {
+                        // SAFETY: `piece + $lanes ≤ 16`, a row's length.
+                        let w = unsafe { $loadu(row.as_ptr().add(piece)) };
                         for (j, a) in acc.iter_mut().enumerate() {
-                            *a = $fmadd($set1(unsafe { at(&channels, j, p) }), g, *a);
+                            *a = $fmadd(w, $set1(value(i, j)), *a);
                         }
                     }
                     for (o, a) in out.iter_mut().zip(acc) {
                         // SAFETY: as above.
-                        unsafe { $storeu(o.as_mut_ptr().add(half), a) };
+                        unsafe { $storeu(o.as_mut_ptr().add(piece), a) };
                     }
                 }
             }
         };
     }
 
-    kernels!(
-        group_taps_avx512,
-        group_gradient_avx512,
+    kernel!(
+        weighted_rows_avx512,
         "avx512f",
         __m512,
         16,
@@ -499,9 +484,8 @@ mod x86 {
         _mm512_set1_ps,
         _mm512_fmadd_ps
     );
-    kernels!(
-        group_taps_avx2,
-        group_gradient_avx2,
+    kernel!(
+        weighted_rows_avx2,
         "avx2,fma",
         __m256,
         8,

@@ -131,10 +131,8 @@ impl<K: LayerKernel> Step<K> {
 /// padding).
 trait Stacked {
     type Kernel: LayerKernel;
-    fn params(&self) -> (&Tensor, &Tensor);
-    /// Whether the layer's weight can change and take gradients: it is a variable (or made from
-    /// one) and was not promised constant ([`ConvLayer::keep_packed_weight`]).
-    fn trains(&self) -> bool;
+    type Kind;
+    fn layer(&self) -> &ConvLayer<Self::Kind>;
     fn takes_linked_input(&self) -> bool;
     /// The layer's node for a CPU input of `dims`, `[C, N, H, W]`.
     fn step(&self, dims: (usize, usize, usize, usize)) -> Result<Step<Self::Kernel>>;
@@ -146,7 +144,7 @@ trait Stacked {
 /// backward pass hands each inner map's gradient from layer to layer, so that candle does not
 /// accumulate those ([`node`]); otherwise each layer is its own node.
 fn forward_stack<L: Stacked>(layers: &[L], x: &Tensor) -> Result<Tensor> {
-    let trains = layers.iter().any(L::trains);
+    let trains = layers.iter().any(|l| l.layer().trains());
     if layers.is_empty() || !trains || !matches!(x.device(), Device::Cpu) {
         return layer_nodes(layers, x);
     }
@@ -179,7 +177,7 @@ fn stack_node<L: Stacked>(layers: &[L], x: &Tensor) -> Result<Tensor> {
         dims = step.layer.kernel.out_shape().dims4()?;
         fused.push(step.layer);
     }
-    let params: Vec<_> = layers.iter().map(L::params).collect();
+    let params: Vec<_> = layers.iter().map(|l| l.layer().params()).collect();
     FusedStack::apply(fused, x, &params)
 }
 
@@ -259,6 +257,10 @@ impl<K> ConvLayer<K> {
         self.packed.get_or_insert_with(Default::default);
     }
 
+    fn params(&self) -> (&Tensor, &Tensor) {
+        (&self.weight, &self.bias)
+    }
+
     /// Whether the weight can change and take gradients ([`ConvLayer::keep_packed_weight`] not
     /// called, the weight a variable or made from one).
     fn trains(&self) -> bool {
@@ -313,7 +315,7 @@ impl Conv2d {
     ) -> Result<FeatureMap> {
         let x = &map.tensor;
         if matches!(x.device(), Device::Cpu) {
-            let params = (&self.weight, &self.bias);
+            let params = self.params();
             return self.step(x.dims4()?, act)?.apply(map, link_out, params);
         }
         let g = self.geometry;
@@ -370,13 +372,10 @@ impl Conv2d {
 
 impl Stacked for (&Conv2d, Activation) {
     type Kernel = ConvKernel;
+    type Kind = Forward;
 
-    fn params(&self) -> (&Tensor, &Tensor) {
-        (&self.0.weight, &self.0.bias)
-    }
-
-    fn trains(&self) -> bool {
-        self.0.trains()
+    fn layer(&self) -> &ConvLayer<Forward> {
+        self.0
     }
 
     fn takes_linked_input(&self) -> bool {
@@ -444,7 +443,7 @@ impl ConvTranspose2d {
     ) -> Result<FeatureMap> {
         let x = &map.tensor;
         if matches!(x.device(), Device::Cpu) {
-            let params = (&self.weight, &self.bias);
+            let params = self.params();
             let step = self.step(x.dims4()?, output_padding, act)?;
             return step.apply(map, link_out, params);
         }
@@ -525,13 +524,10 @@ impl ConvTranspose2d {
 
 impl Stacked for (&ConvTranspose2d, (usize, usize), Activation) {
     type Kernel = ConvTransposeKernel;
+    type Kind = Transposed;
 
-    fn params(&self) -> (&Tensor, &Tensor) {
-        (&self.0.weight, &self.0.bias)
-    }
-
-    fn trains(&self) -> bool {
-        self.0.trains()
+    fn layer(&self) -> &ConvLayer<Transposed> {
+        self.0
     }
 
     fn takes_linked_input(&self) -> bool {
