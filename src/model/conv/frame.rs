@@ -108,7 +108,7 @@ impl FrameLayer {
         in_channels: usize,
         blocks: Option<ChannelBlocks>,
     ) -> Option<Self> {
-        if unfold.g.kernel != KERNEL || unfold.c > 2 || unfold.oh == 0 || unfold.ow == 0 {
+        if !Self::runs(&unfold) {
             return None;
         }
         let plane = unfold.oh * unfold.ow;
@@ -124,6 +124,11 @@ impl FrameLayer {
             in_channels,
             layout,
         })
+    }
+
+    /// Whether this kernel runs the layer of `unfold`: a kernel of 4, at most two image channels.
+    pub(super) fn runs(unfold: &Unfold) -> bool {
+        unfold.g.kernel == KERNEL && unfold.c <= 2 && unfold.oh > 0 && unfold.ow > 0
     }
 
     /// The output plane with a margin: `(oh - 1)·s + K` rows of `(ow - 1)·s + K`, so that every tap

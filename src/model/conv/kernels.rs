@@ -44,6 +44,11 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
     fn reads_linked_input(&self) -> Result<bool> {
         Ok(false)
     }
+    /// How the output gradient is handed to [`LayerKernel::backward`] when the output is linked:
+    /// linked as it lies (`Some`), or channel-major.
+    fn gradient_link(&self, _need_x: bool) -> Option<onednn::Link> {
+        None
+    }
     /// The input as the oneDNN forward pass reordered it, if it did: the weight gradient reads it
     /// in the same layout. Taken, so that it is freed with the backward pass.
     fn take_kept_input(&self) -> Option<onednn::Kept>;
@@ -244,7 +249,11 @@ impl<K: LayerKernel> FusedLayer<K> {
         let (gy, gb) = match links.output {
             Some(link) => {
                 let (gy, gb) = onednn::linked_gradient(link, as_f32(grad)?, as_f32(y)?, self.act)?;
-                (from_f32(onednn::unlink(link, &gy)?), from_f32(gb))
+                let gy = match self.kernel.gradient_link(need_x) {
+                    Some(_) => gy,
+                    None => onednn::unlink(link, &gy)?,
+                };
+                (from_f32(gy), from_f32(gb))
             }
             None => act_backward(grad, y, self.out_channels, self.act),
         };
@@ -323,6 +332,27 @@ impl ConvKernel {
     }
 }
 
+impl ConvKernel {
+    /// The layer of a one- or two-channel image as the frame layer it is the adjoint of (the
+    /// transposed layer from this output back to the image): its weight gradient, with this
+    /// layer's output gradient lying as [`LayerKernel::gradient_link`] says, where
+    /// [`FrameLayer`] runs it.
+    fn adjoint_frame(&self, need_x: bool) -> Result<Option<FrameLayer>> {
+        let blocks = match self.gradient_link(need_x) {
+            Some(link) => Some(onednn::linked_blocks(link)?),
+            None => None,
+        };
+        let frame = FrameLayer::new(self.unfold, self.out_channels, blocks);
+        if frame.is_none() && blocks.is_some() {
+            candle_core::bail!(
+                "{}: a linked gradient the frame kernel does not read",
+                Self::NAME
+            );
+        }
+        Ok(frame)
+    }
+}
+
 impl LayerKernel for ConvKernel {
     const NAME: &'static str = "cknet-conv2d";
 
@@ -375,6 +405,13 @@ impl LayerKernel for ConvKernel {
         self.kept.lock().expect("not poisoned").take()
     }
 
+    /// Linked only for the weight gradient alone of an image's layer (the input gradient's
+    /// passes read it channel-major).
+    fn gradient_link(&self, need_x: bool) -> Option<onednn::Link> {
+        let image = FrameLayer::runs(&self.unfold);
+        self.links.output.filter(|_| image && !need_x)
+    }
+
     fn backward<T: Real>(
         &self,
         (x, kept): (&[T], Option<&onednn::Kept>),
@@ -390,14 +427,18 @@ impl LayerKernel for ConvKernel {
                 onednn_input(x, kept)?,
                 onednn::Input::Plain(as_f32(gy)?),
             )?),
-            None => {
-                let cached = self.cols.lock().expect("not poisoned").take();
-                let cols = match cached {
-                    Some(storage) => T::cpu_storage_data(storage)?,
-                    None => self.unfold.im2col(x),
-                };
-                gemm_nt(gy, &cols, (self.out_channels, rows, pixels))
-            }
+            None => match self.adjoint_frame(need_x)? {
+                // The image's layer: the frame layer's weight gradient with the roles swapped.
+                Some(frame) => frame.weight_gradient(gy, x),
+                None => {
+                    let cached = self.cols.lock().expect("not poisoned").take();
+                    let cols = match cached {
+                        Some(storage) => T::cpu_storage_data(storage)?,
+                        None => self.unfold.im2col(x),
+                    };
+                    gemm_nt(gy, &cols, (self.out_channels, rows, pixels))
+                }
+            },
         };
         let gx = match (need_x, shape) {
             (false, _) => None,

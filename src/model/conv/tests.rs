@@ -810,13 +810,24 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
     };
     let enc_x = var(&[2, 3, 16, 16], 40);
     let dec_x = var(&[64, 3, 2, 2], 41);
-    // (name, stack, input, parameters, which maps the stack hands on linked)
-    type Case<'a> = (&'a str, Stack<'a>, &'a Var, Vec<&'a Var>, Vec<bool>);
-    let cases: [Case; 2] = [
+    // (name, stack, input, whether the input takes a gradient, parameters, which maps the stack
+    // hands on linked). Without the image's gradient (as in training) the first layer's weight
+    // gradient reads its output gradient linked.
+    type Case<'a> = (&'a str, Stack<'a>, &'a Var, bool, Vec<&'a Var>, Vec<bool>);
+    let cases: [Case; 3] = [
         (
             "encoder",
             &encoder,
             &enc_x,
+            true,
+            enc.iter().flat_map(|(w, b)| [w, b]).collect(),
+            vec![true, true, false],
+        ),
+        (
+            "encoder, the image without a gradient",
+            &encoder,
+            &enc_x,
+            false,
             enc.iter().flat_map(|(w, b)| [w, b]).collect(),
             vec![true, true, false],
         ),
@@ -824,18 +835,24 @@ fn linked_stacks_give_the_outputs_and_gradients_of_channel_major_ones() {
             "decoder",
             &decoder,
             &dec_x,
+            true,
             dec.iter().flat_map(|(w, b)| [w, b]).collect(),
             vec![true, true, false],
         ),
     ];
-    for ((name, stack, x, params, expected_links), precision) in cases
+    for ((name, stack, x, x_gradient, params, expected_links), precision) in cases
         .iter()
         .flat_map(|case| here.iter().map(move |&p| (case, p)))
     {
         let name = (name, precision);
         let run = |link: bool| {
-            let (y, linked) = stack(x.as_tensor(), link, precision);
-            let vars = std::iter::once(*x).chain(params.iter().copied());
+            let input = match x_gradient {
+                true => x.as_tensor().clone(),
+                false => x.as_tensor().detach(),
+            };
+            let (y, linked) = stack(&input, link, precision);
+            let x = x_gradient.then_some(*x);
+            let vars = x.into_iter().chain(params.iter().copied());
             (with_gradients(y, vars), linked)
         };
         let (plain, plain_links) = run(false);
