@@ -10,6 +10,11 @@
 //! added into the output plane; the weight gradient is the same walk with the output gradient's
 //! taps, eight channels side by side. Images run in parallel; the weight gradient's parts are added
 //! in a fixed order, so that training stays reproducible.
+//!
+//! The encoder's first layer, a convolution from the one- or two-channel image, is this layer's
+//! adjoint: its weight gradient is [`FrameLayer::weight_gradient`] with the roles swapped (its
+//! output gradient, linked or channel-major, where the frame layer reads its input; the image where
+//! the frame layer reads its output gradient).
 
 use super::unfold::Unfold;
 use crate::model::fused::{ChannelBlocks, Real, PARALLEL_MIN};
