@@ -1,5 +1,6 @@
-//! Each layer as one candle custom op: its forward and hand-written backward passes on the built-in
-//! unfold + gemm or on oneDNN's convolutions.
+//! Each layer's forward and hand-written backward passes, on the built-in unfold + gemm, on
+//! oneDNN's convolutions, or on the frame kernels (`frame.rs`); `node.rs` makes a layer, or a stack
+//! of them, one candle graph node.
 
 use super::frame::FrameLayer;
 use super::matmul::{gemm, gemm_nt, Operand};
@@ -26,7 +27,9 @@ pub(super) trait LayerKernel: Send + Sync + 'static {
     ) -> Result<Vec<T>>;
     /// From the gradient before the activation, `gy`, the gradients of `x` (only when `need_x`; laid
     /// out as `gx_out` says, else channel-major) and of the weight; `kept` is the forward pass's
-    /// reordered `x` ([`LayerKernel::take_kept_input`]); `x`, `weight` and `gy` channel-major.
+    /// reordered `x` ([`LayerKernel::take_kept_input`]); `weight` channel-major, `x` linked where
+    /// [`LayerKernel::reads_linked_input`] says, `gy` where [`LayerKernel::gradient_link`] does,
+    /// both channel-major otherwise.
     fn backward<T: Real>(
         &self,
         x: (&[T], Option<&onednn::Kept>),
