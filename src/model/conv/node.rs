@@ -155,12 +155,12 @@ impl<L: Fused> FusedStack<L> {
             .iter()
             .map(|(w, b)| (w.elem_count(), b.elem_count()))
             .collect();
-        let flat = |pick: fn(&(&Tensor, &Tensor)) -> Tensor| -> Result<Tensor> {
-            let parts: Vec<Tensor> = params.iter().map(pick).collect();
-            Tensor::cat(&parts, 0)
+        let flat = |parts: Vec<&Tensor>| -> Result<Tensor> {
+            let parts = parts.iter().map(|t| t.flatten_all());
+            Tensor::cat(&parts.collect::<Result<Vec<_>>>()?, 0)
         };
-        let weights = flat(|(w, _)| w.flatten_all().expect("flattens"))?;
-        let biases = flat(|(_, b)| b.flatten_all().expect("flattens"))?;
+        let weights = flat(params.iter().map(|p| p.0).collect())?;
+        let biases = flat(params.iter().map(|p| p.1).collect())?;
         let stack = Self {
             layers,
             lens,
@@ -231,6 +231,9 @@ impl<L: Fused> Fused for FusedStack<L> {
             let (gx, gw, gb) = layer.gradients((input, w), (output, g), i > 0 || need_x)?;
             gws.push(gw);
             gbs.push(gb);
+            if gx.is_none() && i > 0 {
+                candle_core::bail!("{}: layer {i} gave no input gradient", self.name());
+            }
             upstream = gx;
         }
         let concat = |parts: Vec<Vec<T>>| parts.into_iter().rev().flatten().collect();
