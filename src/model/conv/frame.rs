@@ -18,6 +18,7 @@
 
 use super::unfold::Unfold;
 use crate::model::fused::{ChannelBlocks, Real, PARALLEL_MIN};
+use crate::model::onednn;
 use rayon::prelude::*;
 
 /// The kernel sizes [`FrameLayer`] runs (the only one CKNet's layers have, `ConvGeometry::HALVING`).
@@ -129,6 +130,16 @@ impl FrameLayer {
             in_channels,
             layout,
         })
+    }
+
+    /// [`FrameLayer::new`] for a map lying as `link` says (`None`: channel-major).
+    pub(super) fn reading(
+        unfold: Unfold,
+        in_channels: usize,
+        link: Option<onednn::Link>,
+    ) -> candle_core::Result<Option<Self>> {
+        let blocks = link.map(onednn::linked_blocks).transpose()?;
+        Ok(Self::new(unfold, in_channels, blocks))
     }
 
     /// Whether this kernel runs the layer of `unfold`: a kernel of 4, at most two image channels.

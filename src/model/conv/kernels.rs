@@ -341,12 +341,9 @@ impl ConvKernel {
     /// layer's output gradient lying as [`LayerKernel::gradient_link`] says, where
     /// [`FrameLayer`] runs it.
     fn adjoint_frame(&self, need_x: bool) -> Result<Option<FrameLayer>> {
-        let blocks = match self.gradient_link(need_x) {
-            Some(link) => Some(onednn::linked_blocks(link)?),
-            None => None,
-        };
-        let frame = FrameLayer::new(self.unfold, self.out_channels, blocks);
-        if frame.is_none() && blocks.is_some() {
+        let link = self.gradient_link(need_x);
+        let frame = FrameLayer::reading(self.unfold, self.out_channels, link)?;
+        if frame.is_none() && link.is_some() {
             candle_core::bail!(
                 "{}: a linked gradient the frame kernel does not read",
                 Self::NAME
@@ -386,7 +383,10 @@ impl LayerKernel for ConvKernel {
             Operand::row_major(&cols, pixels),
             (self.out_channels, pixels, rows),
         );
-        *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
+        // The image's layer takes its weight gradient on the frame kernel, without the columns.
+        if !FrameLayer::runs(&self.unfold) {
+            *self.cols.lock().expect("not poisoned") = Some(T::to_cpu_storage_owned(cols));
+        }
         bias_act_in_place(&mut y, bias, act);
         Ok(y)
     }
@@ -491,11 +491,7 @@ impl ConvTransposeKernel {
 impl ConvTransposeKernel {
     /// This layer as a frame layer on its input as it lies, where [`FrameLayer`] runs it.
     fn frame(&self) -> Result<Option<FrameLayer>> {
-        let blocks = match self.links.input {
-            Some(link) => Some(onednn::linked_blocks(link)?),
-            None => None,
-        };
-        Ok(FrameLayer::new(self.unfold, self.in_channels, blocks))
+        FrameLayer::reading(self.unfold, self.in_channels, self.links.input)
     }
 }
 
