@@ -30,6 +30,11 @@ pub struct TrainConfig {
     pub alpha: [f64; 4],
     /// Weight of the optional KL term of the variational encoder (the paper uses none).
     pub kl_weight: f64,
+    /// β of the motion-weighted image losses: each pixel's squared error weighs `1 + β |x_t −
+    /// x_{t−1}|` (the change of its target from the frame before), normalised to a mean weight of
+    /// one, so that what moves counts for more than what stands still (0 = the paper's loss).
+    #[serde(default)]
+    pub motion_weight: f64,
     pub learning_rate: f64,
     /// Linear learning-rate warm-up from 0 over this many steps.
     pub warmup_steps: usize,
@@ -359,6 +364,7 @@ fn base_train() -> TrainConfig {
         tau_pred: 0.05,
         alpha: [1.0, 1.0, 1.0, 1e-7],
         kl_weight: 0.0,
+        motion_weight: 0.0,
         learning_rate: 1e-3,
         warmup_steps: 100,
         batch_size: 32,
@@ -568,6 +574,12 @@ impl Config {
                 t.readout_weight
             ));
         }
+        if !(t.motion_weight.is_finite() && t.motion_weight >= 0.0) {
+            return Err(format!(
+                "train.motion_weight must be 0 (off) or more, got {}",
+                t.motion_weight
+            ));
+        }
         if !(0.0..1.0).contains(&t.ema_decay) {
             return Err(format!(
                 "train.ema_decay must be in [0, 1) (0 = off; try 0.99), got {}",
@@ -643,6 +655,25 @@ mod tests {
             toml::from_str("weight = 1.0\nwindows = 16\nsteps = 120\nframes = 8").unwrap();
         assert_eq!(old.image, 1.0);
         assert_eq!(old.object, 0.0);
+    }
+
+    #[test]
+    fn the_motion_weight_is_checked_and_off_in_old_configs() {
+        let mut c = Preset::Cartpole.config();
+        assert_eq!(c.train.motion_weight, 0.0);
+        c.train.motion_weight = 20.0;
+        c.validate().unwrap();
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            c.train.motion_weight = bad;
+            let e = c.validate().unwrap_err();
+            assert!(e.contains("train.motion_weight"), "{e}");
+        }
+        // A config written before the field existed reads as the paper's loss.
+        let mut t = toml::to_string(&Preset::Cartpole.config().train).unwrap();
+        t = t.replace("motion_weight = 0.0\n", "");
+        assert!(!t.contains("motion_weight"));
+        let old: TrainConfig = toml::from_str(&t).unwrap();
+        assert_eq!(old.motion_weight, 0.0);
     }
 
     #[test]

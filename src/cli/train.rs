@@ -102,6 +102,13 @@ pub struct TrainArgs {
     /// Weight of the KL term of a variational encoder (0 = the paper's loss).
     #[arg(long, conflicts_with = "resume")]
     pub kl_weight: Option<f64>,
+    /// β of the motion-weighted image losses: a pixel's squared error weighs 1 + β |x_t − x_{t−1}|,
+    /// its target's change from the frame before, normalised to a mean of one (0 = the paper's
+    /// loss, which weighs every pixel alike; not in the paper): for a small moving part, such as
+    /// CartPole's pole, whose motion changes few pixels. Short CartPole fine-tunes with it did not
+    /// read the pole's rate better (docs/NOTES.md, "Hard starts").
+    #[arg(long, conflicts_with = "resume")]
+    pub motion_weight: Option<f64>,
     /// Weight of the long-horizon growth penalty max(ln σ(A^k)/k − ln(1 + margin), 0), which pushes
     /// modes with |λ| > 1 + margin back inside (0 = off, the paper's loss; try 0.1). With
     /// --anchor-modes it sees only the modes that are not anchored (try 1: CartPole's regulator
@@ -293,6 +300,7 @@ impl TrainArgs {
         set!(t.tau_linear, self.tau_linear);
         set!(t.tau_pred, self.tau_pred);
         set!(t.kl_weight, self.kl_weight);
+        set!(t.motion_weight, self.motion_weight);
         set!(t.growth.weight, self.growth_weight);
         set!(t.growth.steps, self.growth_steps);
         set!(t.growth.margin, self.growth_margin);

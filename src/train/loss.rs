@@ -35,10 +35,14 @@ pub struct Losses {
     pub phi: Tensor,
 }
 
-/// Per-step mean squared error: `a`, `b` `[c', B, steps, H, W]` → `[steps]`.
-fn per_step_mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    (a - b)?
-        .sqr()?
+/// Per-step mean squared error: `a`, `b` `[c', B, steps, H, W]` → `[steps]`; each element's
+/// squared error times `weights` (of the same shape, mean one) where they are given.
+fn per_step_mse(a: &Tensor, b: &Tensor, weights: Option<&Tensor>) -> Result<Tensor> {
+    let mut squared = (a - b)?.sqr()?;
+    if let Some(w) = weights {
+        squared = (squared * w)?;
+    }
+    squared
         .mean_keepdim(4)?
         .mean_keepdim(3)?
         .mean_keepdim(1)?
@@ -64,6 +68,20 @@ fn targets(
         .map(|j| frames.narrow(1, first + j, steps))
         .collect::<Result<_>>()?;
     Tensor::stack(&channels, 0)
+}
+
+/// The weights of a motion-weighted image loss for decoder targets of the states from `first` on:
+/// `1 + β |x_t − x_{t−1}|` per pixel, over the frames before each target, divided by their mean.
+fn motion_weights(
+    frames: &Tensor,
+    (first, steps): (usize, usize),
+    (stack, out_channels): (usize, usize),
+    beta: f64,
+) -> Result<Tensor> {
+    let now = targets(frames, first, steps, stack, out_channels)?;
+    let before = targets(frames, first - 1, steps, stack, out_channels)?;
+    let w = (now - before)?.abs()?.affine(beta, 1.0)?;
+    Ok(w.broadcast_div(&w.mean_all()?)?.detach())
 }
 
 /// Stacked states `x_0 .. x_{count-1}` of every window, channel-major: `[c, B·count, H, W]`.
@@ -130,9 +148,17 @@ pub fn losses(
     let pred_out = unflatten(&decoded.narrow(1, b * p, b * pp)?, b, pp)?;
     let recon_target = targets(&batch.frames, 1, p, m.stack, m.out_channels)?;
     let pred_target = targets(&batch.frames, 1, pp, m.stack, m.out_channels)?;
-    let recon = per_step_mse(&recon_out, &recon_target)?.mean_all()?;
+    let motion = |steps| {
+        let shape = (m.stack, m.out_channels);
+        (cfg.motion_weight > 0.0)
+            .then(|| motion_weights(&batch.frames, (1, steps), shape, cfg.motion_weight))
+            .transpose()
+    };
+    let (recon_w, pred_w) = (motion(p)?, motion(pp)?);
+    let recon = per_step_mse(&recon_out, &recon_target, recon_w.as_ref())?.mean_all()?;
     let iota = Tensor::new(auxiliary_weights(cfg.tau_pred, pp), device)?;
-    let pred = ((per_step_mse(&pred_out, &pred_target)? * iota)?.sum_all()? / pp as f64)?;
+    let pred_err = per_step_mse(&pred_out, &pred_target, pred_w.as_ref())?;
+    let pred = ((pred_err * iota)?.sum_all()? / pp as f64)?;
 
     // Eq. 15: squared L2 norm of the weights (biases excluded) of encoder, decoder, A and B.
     let mut l2 = Tensor::zeros((), candle_core::DType::F32, device)?;
@@ -393,6 +419,47 @@ pub fn growth_penalty(a: &Tensor, steps: usize, margin: f64) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn motion_weights_favour_the_pixels_whose_target_changed() {
+        let dev = candle_core::Device::Cpu;
+        // One window of four 2 × 2 frames; pixel (0, 1) darkens by 0.5 from frame 1 to frame 2,
+        // nothing else changes. Stack 2, one output channel: the target of state i is frame i + 1.
+        let mut frames = vec![1f32; 16];
+        for f in 2..4 {
+            frames[f * 4 + 1] = 0.5;
+        }
+        let frames = Tensor::from_vec(frames, (1, 4, 2, 2), &dev).unwrap();
+        let beta = 4.0;
+        let w = motion_weights(&frames, (1, 2), (2, 1), beta).unwrap();
+        assert_eq!(w.dims(), &[1, 1, 2, 2, 2]);
+        let w: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+        // Target frames 2 and 3: only frame 2's pixel 1 changed (by 0.5), so it weighs 1 + 4 · 0.5
+        // = 3 before the division by the mean weight, (3 + 7) / 8.
+        let mean = 10.0 / 8.0;
+        for (i, &v) in w.iter().enumerate() {
+            let raw = if i == 1 { 3.0 } else { 1.0 };
+            assert!((v - raw / mean).abs() < 1e-6, "weight {i}: {v}");
+        }
+        // The weighted error of a miss at that pixel counts three times one elsewhere.
+        let target = Tensor::zeros((1, 1, 2, 2, 2), candle_core::DType::F32, &dev).unwrap();
+        let miss = |at: usize| {
+            let mut v = vec![0f32; 8];
+            v[at] = 1.0;
+            let out = Tensor::from_vec(v, (1, 1, 2, 2, 2), &dev).unwrap();
+            let w = motion_weights(&frames, (1, 2), (2, 1), beta).unwrap();
+            per_step_mse(&out, &target, Some(&w))
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (moving, still) = (miss(1), miss(2));
+        assert!(
+            (moving[0] - 3.0 * still[0]).abs() < 1e-6,
+            "{moving:?} vs {still:?}"
+        );
+        assert_eq!(moving[1], 0.0);
+    }
 
     #[test]
     fn growth_penalty_is_the_excess_of_the_spectral_radius() {
