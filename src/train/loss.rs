@@ -70,16 +70,20 @@ fn targets(
     Tensor::stack(&channels, 0)
 }
 
-/// The weights of a motion-weighted image loss for decoder targets of the states from `first` on:
-/// `1 + β |x_t − x_{t−1}|` per pixel, over the frames before each target, divided by their mean.
+/// The weights of a motion-weighted image loss for decoder targets of the states from `first` on
+/// (at least 1, so that every target has a frame before it): `1 + β |x_t − x_{t−1}|` per pixel,
+/// divided by their mean.
 fn motion_weights(
     frames: &Tensor,
     (first, steps): (usize, usize),
     (stack, out_channels): (usize, usize),
     beta: f64,
 ) -> Result<Tensor> {
+    let Some(previous) = first.checked_sub(1) else {
+        candle_core::bail!("motion weights: the first target has no frame before it");
+    };
     let now = targets(frames, first, steps, stack, out_channels)?;
-    let before = targets(frames, first - 1, steps, stack, out_channels)?;
+    let before = targets(frames, previous, steps, stack, out_channels)?;
     let w = (now - before)?.abs()?.affine(beta, 1.0)?;
     Ok(w.broadcast_div(&w.mean_all()?)?.detach())
 }
