@@ -105,8 +105,9 @@ pub struct TrainArgs {
     /// β of the motion-weighted image losses: a pixel's squared error weighs 1 + β |x_t − x_{t−1}|,
     /// its target's change from the frame before, normalised to a mean of one (0 = the paper's
     /// loss, which weighs every pixel alike; not in the paper): for a small moving part, such as
-    /// CartPole's pole, whose motion changes few pixels. Short CartPole fine-tunes with it did not
-    /// read the pole's rate better (docs/NOTES.md, "Hard starts").
+    /// CartPole's pole, whose motion changes few pixels. A CartPole model trained with 20 from the
+    /// start read the pole's rate better (R² 0.41 against 0.32) without balancing more hard starts
+    /// (docs/NOTES.md, "Hard starts").
     #[arg(long, conflicts_with = "resume")]
     pub motion_weight: Option<f64>,
     /// Weight of the long-horizon growth penalty max(ln σ(A^k)/k − ln(1 + margin), 0), which pushes
