@@ -106,7 +106,7 @@ pub struct TrainArgs {
     /// its target's change from the frame before, normalised to a mean of one (0 = the paper's
     /// loss, which weighs every pixel alike; not in the paper): for a small moving part, such as
     /// CartPole's pole, whose motion changes few pixels. A CartPole model trained with 20 from the
-    /// start read the pole's rate better (R² 0.41 against 0.32) without balancing more hard starts
+    /// start read the pole's rate better (R² 0.38-0.41 against 0.32) but balanced fewer hard starts
     /// (docs/NOTES.md, "Hard starts").
     #[arg(long, conflicts_with = "resume")]
     pub motion_weight: Option<f64>,
