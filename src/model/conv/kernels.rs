@@ -333,23 +333,13 @@ impl ConvKernel {
         let compute = self.precision.onednn()?;
         Some(self.unfold.conv_shape(self.out_channels, compute))
     }
-}
 
-impl ConvKernel {
     /// The layer of a one- or two-channel image as the frame layer it is the adjoint of (the
     /// transposed layer from this output back to the image): its weight gradient, with this
-    /// layer's output gradient lying as [`LayerKernel::gradient_link`] says, where
-    /// [`FrameLayer`] runs it.
+    /// layer's output gradient lying as [`LayerKernel::gradient_link`] says (linked only where
+    /// [`FrameLayer`] runs the layer), where [`FrameLayer`] runs it.
     fn adjoint_frame(&self, need_x: bool) -> Result<Option<FrameLayer>> {
-        let link = self.gradient_link(need_x);
-        let frame = FrameLayer::reading(self.unfold, self.out_channels, link)?;
-        if frame.is_none() && link.is_some() {
-            candle_core::bail!(
-                "{}: a linked gradient the frame kernel does not read",
-                Self::NAME
-            );
-        }
-        Ok(frame)
+        FrameLayer::reading(self.unfold, self.out_channels, self.gradient_link(need_x))
     }
 }
 
@@ -486,9 +476,7 @@ impl ConvTransposeKernel {
         let compute = self.precision.onednn()?;
         Some(self.unfold.conv_shape(self.in_channels, compute))
     }
-}
 
-impl ConvTransposeKernel {
     /// This layer as a frame layer on its input as it lies, where [`FrameLayer`] runs it.
     fn frame(&self) -> Result<Option<FrameLayer>> {
         FrameLayer::reading(self.unfold, self.in_channels, self.links.input)
