@@ -70,21 +70,18 @@ fn targets(
     Tensor::stack(&channels, 0)
 }
 
-/// The weights of a motion-weighted image loss for decoder targets of the states from `first` on
-/// (at least 1, so that every target has a frame before it): `1 + β |x_t − x_{t−1}|` per pixel,
-/// divided by their mean.
+/// The weights of a motion-weighted image loss on the decoder targets of states `1 ..= steps`,
+/// `target` (as [`targets`] makes them from `frames`): `1 + β |x_t − x_{t−1}|` per pixel, the
+/// target's change from the frame one step before it, divided by their mean.
 fn motion_weights(
     frames: &Tensor,
-    (first, steps): (usize, usize),
-    (stack, out_channels): (usize, usize),
+    target: &Tensor,
+    (steps, stack, out_channels): (usize, usize, usize),
     beta: f64,
 ) -> Result<Tensor> {
-    let Some(previous) = first.checked_sub(1) else {
-        candle_core::bail!("motion weights: the first target has no frame before it");
-    };
-    let now = targets(frames, first, steps, stack, out_channels)?;
-    let before = targets(frames, previous, steps, stack, out_channels)?;
-    let w = (now - before)?.abs()?.affine(beta, 1.0)?;
+    // The targets start at state 1, so the frames before them start at state 0.
+    let before = targets(frames, 0, steps, stack, out_channels)?;
+    let w = (target - before)?.abs()?.affine(beta, 1.0)?;
     Ok(w.broadcast_div(&w.mean_all()?)?.detach())
 }
 
@@ -152,13 +149,13 @@ pub fn losses(
     let pred_out = unflatten(&decoded.narrow(1, b * p, b * pp)?, b, pp)?;
     let recon_target = targets(&batch.frames, 1, p, m.stack, m.out_channels)?;
     let pred_target = targets(&batch.frames, 1, pp, m.stack, m.out_channels)?;
-    let motion = |steps| {
-        let shape = (m.stack, m.out_channels);
+    let motion = |target: &Tensor, steps| {
+        let sizes = (steps, m.stack, m.out_channels);
         (cfg.motion_weight > 0.0)
-            .then(|| motion_weights(&batch.frames, (1, steps), shape, cfg.motion_weight))
+            .then(|| motion_weights(&batch.frames, target, sizes, cfg.motion_weight))
             .transpose()
     };
-    let (recon_w, pred_w) = (motion(p)?, motion(pp)?);
+    let (recon_w, pred_w) = (motion(&recon_target, p)?, motion(&pred_target, pp)?);
     let recon = per_step_mse(&recon_out, &recon_target, recon_w.as_ref())?.mean_all()?;
     let iota = Tensor::new(auxiliary_weights(cfg.tau_pred, pp), device)?;
     let pred_err = per_step_mse(&pred_out, &pred_target, pred_w.as_ref())?;
@@ -435,7 +432,11 @@ mod tests {
         }
         let frames = Tensor::from_vec(frames, (1, 4, 2, 2), &dev).unwrap();
         let beta = 4.0;
-        let w = motion_weights(&frames, (1, 2), (2, 1), beta).unwrap();
+        let weights = || {
+            let now = targets(&frames, 1, 2, 2, 1).unwrap();
+            motion_weights(&frames, &now, (2, 2, 1), beta).unwrap()
+        };
+        let w = weights();
         assert_eq!(w.dims(), &[1, 1, 2, 2, 2]);
         let w: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
         // Target frames 2 and 3: only frame 2's pixel 1 changed (by 0.5), so it weighs 1 + 4 · 0.5
@@ -451,8 +452,7 @@ mod tests {
             let mut v = vec![0f32; 8];
             v[at] = 1.0;
             let out = Tensor::from_vec(v, (1, 1, 2, 2, 2), &dev).unwrap();
-            let w = motion_weights(&frames, (1, 2), (2, 1), beta).unwrap();
-            per_step_mse(&out, &target, Some(&w))
+            per_step_mse(&out, &target, Some(&weights()))
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap()
